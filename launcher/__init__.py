@@ -1,0 +1,1 @@
+"""Launches and evaluates multi-vehicle runs: scenario setup, agent processes and scoring."""

@@ -1,0 +1,133 @@
+"""Fleet files: which IVs run and with which per-vehicle settings, resolved into agent configs.
+
+A fleet file is TOML:
+
+    [defaults]                    # any AgentConfig field, for every vehicle
+    perception_range_m = 50.0
+
+    [[vehicle]]
+    id = "iv_north"
+    iv_index = 0                  # the scenario's first IV (or: object_id = 17)
+    prediction_horizon_s = 3.0
+    clock = { offset_s = 0.05, drift_ppm = 20.0 }
+
+Without a fleet file (or without [[vehicle]] tables) every IV of the scenario runs as
+`iv_<k>` with the defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from vehicle_agent.config import AgentConfig, from_mapping
+from vehicle_agent.scenario.model import Scenario
+
+# Fields the launcher owns; a fleet file setting them would break the run's wiring.
+RESERVED_FIELDS = frozenset({"run_id", "vehicle_id", "object_id", "scenario_path", "router_endpoint", "peers", "mode", "seed"})
+
+
+@dataclasses.dataclass(frozen=True)
+class FleetVehicle:
+    vehicle_id: str
+    object_id: int
+    settings: dict[str, Any]
+
+
+def load_fleet_file(path: Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"fleet file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ValueError(f"fleet file {path} is not valid TOML: {error}") from error
+
+
+def fleet_vehicles(fleet: dict[str, Any] | None, scenario: Scenario) -> list[FleetVehicle]:
+    """The vehicles of a parsed fleet file (or all of the scenario's IVs), validated."""
+    fleet = fleet or {}
+    unknown = set(fleet) - {"defaults", "vehicle"}
+    if unknown:
+        raise ValueError(f"fleet file: unknown top-level keys {sorted(unknown)}; expected [defaults] and [[vehicle]]")
+    defaults = dict(fleet.get("defaults", {}))
+    _check_reserved(defaults, "[defaults]")
+    entries = fleet.get("vehicle") or [{"id": f"iv_{k}", "iv_index": k} for k in range(len(scenario.iv_ids))]
+    if not scenario.iv_ids:
+        raise ValueError(f"scenario {scenario.name!r} has no intelligent vehicles to run")
+    vehicles: list[FleetVehicle] = []
+    for n, entry in enumerate(entries):
+        where = f"[[vehicle]] #{n + 1}"
+        entry = dict(entry)
+        vehicle_id = str(entry.pop("id", f"iv_{n}"))
+        object_id = _object_id(entry, scenario, where)
+        _check_reserved(entry, where)
+        settings = _merge(defaults, entry)
+        vehicles.append(FleetVehicle(vehicle_id, object_id, settings))
+    ids = [v.vehicle_id for v in vehicles]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"fleet file: vehicle ids must be unique, got {ids}")
+    objects = [v.object_id for v in vehicles]
+    if len(set(objects)) != len(objects):
+        raise ValueError(f"fleet file: two vehicles drive the same scenario object: {objects}")
+    return vehicles
+
+
+def resolve_agent_configs(
+    vehicles: list[FleetVehicle],
+    *,
+    run_id: str,
+    scenario_path: Path,
+    router_endpoint: str,
+    mode: str,
+    seed: int,
+    run_dir: Path,
+) -> list[AgentConfig]:
+    ids = tuple(v.vehicle_id for v in vehicles)
+    configs = []
+    for vehicle in vehicles:
+        data = {
+            **vehicle.settings,
+            "run_id": run_id,
+            "vehicle_id": vehicle.vehicle_id,
+            "object_id": vehicle.object_id,
+            "scenario_path": str(scenario_path),
+            "router_endpoint": router_endpoint,
+            "peers": [peer for peer in ids if peer != vehicle.vehicle_id],
+            "mode": mode,
+            "seed": seed,
+        }
+        configs.append(from_mapping(AgentConfig, data, f"vehicle {vehicle.vehicle_id!r}"))
+    return configs
+
+
+def _object_id(entry: dict[str, Any], scenario: Scenario, where: str) -> int:
+    if "object_id" in entry and "iv_index" in entry:
+        raise ValueError(f"fleet file {where}: give either object_id or iv_index, not both")
+    if "object_id" in entry:
+        object_id = int(entry.pop("object_id"))
+        if object_id not in scenario.iv_ids:
+            raise ValueError(f"fleet file {where}: object_id {object_id} is not an IV of {scenario.name!r} (IVs: {list(scenario.iv_ids)})")
+        return object_id
+    index = int(entry.pop("iv_index", -1))
+    if not 0 <= index < len(scenario.iv_ids):
+        raise ValueError(f"fleet file {where}: iv_index must be in 0..{len(scenario.iv_ids) - 1} for {scenario.name!r}")
+    return int(scenario.iv_ids[index])
+
+
+def _check_reserved(settings: dict[str, Any], where: str) -> None:
+    reserved = RESERVED_FIELDS & set(settings)
+    if reserved:
+        raise ValueError(f"fleet file {where}: {sorted(reserved)} are set by the launcher, not the fleet file")
+
+
+def _merge(defaults: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(defaults)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **value}
+        else:
+            merged[key] = value
+    return merged

@@ -1,0 +1,274 @@
+"""One run of a scenario: router, collector and one process per vehicle, clock, shutdown, scoring.
+
+Run directory layout:
+    scenario.npz            the unified scenario every process replays
+    configs/<name>.json     one config per process
+    logs/<name>.log         one structured log per process (and launcher.log)
+    collected/<v>.rec       the collector's append-only record files
+    metrics.json, metrics.md
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import queue
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from launcher.collector import CollectorConfig
+from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, load_vehicle_outputs
+from launcher.evaluation.report import write_reports
+from launcher.fleet import fleet_vehicles, load_fleet_file, resolve_agent_configs
+from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
+from launcher.supervisor import Supervisor
+from vehicle_agent.config import AgentConfig, RunMode
+from vehicle_agent.scenario.model import NS_PER_S, Scenario
+from vehicle_agent.transport.keys import COLLECTOR_NAME, RunKeys
+from vehicle_agent.transport.session import free_tcp_port, router_config
+
+SHUTDOWN_GRACE_S = 20.0
+REALTIME_START_DELAY_S = 0.5
+
+
+class RunFailure(RuntimeError):
+    """The run could not complete; the message names the process and its log."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    scenario: str = DEFAULT_SCENARIO
+    seed: int = 0
+    mode: RunMode = RunMode.LOCKSTEP
+    out_dir: Path | None = None
+    fleet_path: Path | None = None
+    startup_timeout_s: float = 30.0
+    tick_timeout_s: float = 30.0
+    evaluation: EvaluationConfig = EvaluationConfig()
+    show_progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.startup_timeout_s <= 0 or self.tick_timeout_s <= 0:
+            raise ValueError("startup_timeout_s and tick_timeout_s must be positive")
+
+
+def default_run_dir(options: RunOptions) -> Path:
+    slug = options.scenario.replace(":", "_").replace("/", "_").strip("_")[-40:]
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{stamp}_{slug}_seed{options.seed}_{options.mode.value}"
+
+
+class _Launcher:
+    def __init__(self, options: RunOptions, console: Console) -> None:
+        self.options = options
+        self.console = console
+        self.run_dir = Path(options.out_dir) if options.out_dir else default_run_dir(options)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "configs").mkdir(exist_ok=True)
+        self.run_id = f"r{os.getpid()}x{time.time_ns() % 10**12}"
+        self.keys = RunKeys(self.run_id)
+        self.messages: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
+        self.ready: set[str] = set()
+        (self.run_dir / "logs").mkdir(exist_ok=True)
+        self._log_file = open(self.run_dir / "logs" / "launcher.log", "a")
+
+    def log(self, event: str, **fields: Any) -> None:
+        self._log_file.write(json.dumps({"t_wall": round(time.time(), 6), "event": event, **fields}, default=str) + "\n")
+        self._log_file.flush()
+
+    # Zenoh callbacks: enqueue only.
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        try:
+            self.messages.put(json.loads(sample.payload.to_bytes()))
+        except Exception as error:
+            self.messages.put({"type": "bad_ack", "error": repr(error)})
+
+    def _on_ready(self, sample: zenoh.Sample) -> None:
+        name = RunKeys.last_segment(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.messages.put({"type": "ready", "vehicle": name})
+        else:
+            self.messages.put({"type": "gone", "vehicle": name})
+
+    def run(self) -> dict[str, Any]:
+        started = time.perf_counter()
+        options = self.options
+        scenario = resolve_scenario(options.scenario, options.seed)
+        scenario_path = self.run_dir / "scenario.npz"
+        scenario.save(scenario_path)
+        fleet = load_fleet_file(options.fleet_path) if options.fleet_path else None
+        vehicles = fleet_vehicles(fleet, scenario)
+        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        configs = resolve_agent_configs(
+            vehicles, run_id=self.run_id, scenario_path=scenario_path.resolve(), router_endpoint=endpoint,
+            mode=options.mode.value, seed=options.seed, run_dir=self.run_dir,
+        )
+        vehicle_ids = [c.vehicle_id for c in configs]
+        self.log("run_start", run_id=self.run_id, scenario=scenario.name, seed=options.seed, mode=options.mode.value, router=endpoint, vehicles=vehicle_ids)
+
+        supervisor = Supervisor(self.run_dir / "logs")
+        router = zenoh.open(router_config(endpoint))
+        try:
+            subscribers = [
+                router.declare_subscriber(self.keys.ack_all, self._on_ack),
+                router.liveliness().declare_subscriber(self.keys.ready_all, self._on_ready, history=True),
+            ]
+            clock = router.declare_publisher(self.keys.clock, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            collector_config = CollectorConfig(self.run_id, endpoint, tuple(vehicle_ids), str((self.run_dir / "collected").resolve()))
+            collector_path = self.run_dir / "configs" / f"{COLLECTOR_NAME}.json"
+            collector_config.save(collector_path)
+            supervisor.spawn(COLLECTOR_NAME, "launcher.collector", collector_path)
+            for config in configs:
+                path = self.run_dir / "configs" / f"{config.vehicle_id}.json"
+                config.save(path)
+                supervisor.spawn(config.vehicle_id, "vehicle_agent", path)
+            try:
+                self._wait_ready({*vehicle_ids, COLLECTOR_NAME}, supervisor)
+                startup_s = time.perf_counter() - started
+                self.log("all_ready", startup_s=startup_s)
+                if options.mode is RunMode.LOCKSTEP:
+                    self._drive_lockstep(clock, scenario, vehicle_ids, supervisor)
+                else:
+                    self._drive_realtime(clock, scenario, vehicle_ids, supervisor)
+            finally:
+                # Stop is idempotent and reaches every process still listening.
+                clock.put(json.dumps({"type": "stop", "reason": "end_of_run"}).encode())
+            codes = supervisor.wait_all(SHUTDOWN_GRACE_S)
+            failed = {name: code for name, code in codes.items() if code != 0}
+            if failed:
+                raise RunFailure(self._describe_exits(failed, supervisor, "did not exit cleanly"))
+            for subscriber in subscribers:
+                subscriber.undeclare()
+        finally:
+            final_codes = supervisor.close()
+            router.close()
+            self.log("processes_reaped", exit_codes=final_codes)
+        wall_s = time.perf_counter() - started
+        timing = {"wall_s": wall_s, "sim_s": scenario.n_frames * scenario.dt_s, "startup_s": startup_s}
+        metrics = self._score(scenario, configs, supervisor, timing)
+        write_reports(metrics, self.run_dir)
+        self.log("run_end", **timing)
+        return metrics
+
+    def _wait_ready(self, names: set[str], supervisor: Supervisor) -> None:
+        deadline = time.monotonic() + self.options.startup_timeout_s
+        while not names <= self.ready:
+            self._check_processes(supervisor)
+            if time.monotonic() > deadline:
+                missing = sorted(names - self.ready)
+                raise RunFailure(f"{missing} did not come up within {self.options.startup_timeout_s:.0f} s; see {self.run_dir / 'logs'}")
+            self._handle(self._next_message(0.1))
+
+    def _next_message(self, timeout_s: float) -> dict[str, Any] | None:
+        try:
+            return self.messages.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def _handle(self, message: dict[str, Any] | None) -> dict[str, Any] | None:
+        """Book-keep lifecycle messages; return tick-level ones to the caller."""
+        if message is None:
+            return None
+        kind = message.get("type")
+        if kind == "ready":
+            self.ready.add(message["vehicle"])
+            return None
+        if kind == "gone":
+            self.ready.discard(message["vehicle"])
+            return None
+        if kind == "error":
+            raise RunFailure(f"vehicle {message.get('vehicle')!r} failed: {message.get('message')}; see {self.run_dir / 'logs'}")
+        if kind == "bad_ack":
+            self.log("bad_ack", error=message.get("error"))
+            return None
+        return message
+
+    def _check_processes(self, supervisor: Supervisor) -> None:
+        exited = supervisor.failures()
+        if exited:
+            raise RunFailure(self._describe_exits(exited, supervisor, "exited during the run"))
+
+    def _describe_exits(self, exits: dict[str, int | None], supervisor: Supervisor, what: str) -> str:
+        parts = [f"{name} (exit {code}, log {supervisor.processes[name].log_path}):\n{supervisor.log_tail(name)}" for name, code in exits.items()]
+        return f"{', '.join(exits)} {what}:\n" + "\n".join(parts)
+
+    def _drive_lockstep(self, clock: zenoh.Publisher, scenario: Scenario, vehicle_ids: list[str], supervisor: Supervisor) -> None:
+        expected = {vehicle: -1 for vehicle in vehicle_ids}
+        with Progress(TextColumn("lockstep"), BarColumn(), TextColumn("{task.completed}/{task.total} ticks"), TimeElapsedColumn(), console=self.console, transient=True, disable=not self.options.show_progress) as progress:
+            task = progress.add_task("ticks", total=scenario.n_frames)
+            for tick, gps_ns in enumerate(scenario.timestamps_ns.tolist()):
+                clock.put(json.dumps({"type": "tick", "tick": tick, "gps_ns": gps_ns, "expected": expected}).encode())
+                pending = set(vehicle_ids)
+                deadline = time.monotonic() + self.options.tick_timeout_s
+                while pending:
+                    message = self._handle(self._next_message(0.2))
+                    if message is not None and message.get("type") == "ack" and message.get("tick") == tick:
+                        vehicle = message["vehicle"]
+                        pending.discard(vehicle)
+                        expected[vehicle] = int(message["last_seq"])
+                    elif message is None:
+                        self._check_processes(supervisor)
+                        if time.monotonic() > deadline:
+                            raise RunFailure(f"tick {tick}: no acknowledgement from {sorted(pending)} within {self.options.tick_timeout_s:.0f} s")
+                progress.update(task, advance=1)
+
+    def _drive_realtime(self, clock: zenoh.Publisher, scenario: Scenario, vehicle_ids: list[str], supervisor: Supervisor) -> None:
+        wall_start_ns = time.time_ns() + int(REALTIME_START_DELAY_S * NS_PER_S)
+        gps_start_ns = int(scenario.timestamps_ns[0])
+        gps_end_ns = int(scenario.timestamps_ns[-1])
+        clock.put(json.dumps({"type": "start", "wall_start_ns": wall_start_ns, "gps_start_ns": gps_start_ns, "gps_end_ns": gps_end_ns}).encode())
+        duration_s = (gps_end_ns - gps_start_ns) / NS_PER_S
+        deadline = time.monotonic() + REALTIME_START_DELAY_S + duration_s + self.options.tick_timeout_s
+        pending = set(vehicle_ids)
+        with Progress(TextColumn("realtime"), BarColumn(), TextColumn("{task.completed:.1f}/{task.total:.1f} s"), TimeElapsedColumn(), console=self.console, transient=True, disable=not self.options.show_progress) as progress:
+            task = progress.add_task("time", total=duration_s)
+            while pending:
+                message = self._handle(self._next_message(0.1))
+                if message is not None and message.get("type") == "finished":
+                    pending.discard(message["vehicle"])
+                    self.log("vehicle_finished", vehicle=message["vehicle"], late_ticks=message.get("late_ticks"))
+                self._check_processes(supervisor)
+                if time.monotonic() > deadline:
+                    raise RunFailure(f"realtime run: {sorted(pending)} did not finish within {duration_s + self.options.tick_timeout_s:.0f} s")
+                progress.update(task, completed=min(max((time.time_ns() - wall_start_ns) / NS_PER_S, 0.0), duration_s))
+
+    def _score(self, scenario: Scenario, configs: list[AgentConfig], supervisor: Supervisor, timing: dict[str, float]) -> dict[str, Any]:
+        vehicles: dict[str, Any] = {}
+        for config in configs:
+            outputs = load_vehicle_outputs(self.run_dir / "collected" / f"{config.vehicle_id}.rec")
+            if outputs.done is None:
+                raise RunFailure(f"the collector has no final statistics of {config.vehicle_id}; see {self.run_dir / 'logs'}")
+            pid = int(outputs.done["pid"])
+            if pid != supervisor.processes[config.vehicle_id].pid or pid == os.getpid():
+                raise RunFailure(f"{config.vehicle_id} reported pid {pid}, but the launcher started pid {supervisor.processes[config.vehicle_id].pid}")
+            settings = {
+                setting: evaluate_forecast_records(scenario, config.object_id, records, config.evaluation_range_m, self.options.evaluation).to_json()
+                for setting, records in sorted(outputs.forecasts.items())
+            }
+            vehicles[config.vehicle_id] = {
+                "pid": pid,
+                "object_id": config.object_id,
+                "settings": settings,
+                "packets": outputs.done["packets"],
+                "runtime_ms": outputs.done["runtime_ms"],
+            }
+        return {
+            "scenario": scenario.name,
+            "seed": self.options.seed,
+            "mode": self.options.mode.value,
+            "run_dir": str(self.run_dir),
+            "evaluation": dataclasses.asdict(self.options.evaluation),
+            "timing": timing,
+            "vehicles": vehicles,
+        }
+
+
+def run_scenario(options: RunOptions, console: Console | None = None) -> dict[str, Any]:
+    """Run one scenario end to end and return its metrics (also written to the run directory)."""
+    return _Launcher(options, console or Console(stderr=True)).run()

@@ -1,0 +1,95 @@
+"""Process supervision: spawn each agent as its own OS process, watch it, reap it.
+
+Shutdown follows the usual ladder: a stop message (sent by the caller), then waiting for a
+grace period, then SIGTERM, then SIGKILL. Nothing is left running when `close` returns.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import IO
+
+
+@dataclasses.dataclass
+class ManagedProcess:
+    name: str
+    popen: subprocess.Popen[bytes]
+    log_path: Path
+    log_file: IO[bytes]
+
+    @property
+    def pid(self) -> int:
+        return int(self.popen.pid)
+
+
+class Supervisor:
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.processes: dict[str, ManagedProcess] = {}
+
+    def spawn(self, name: str, module: str, config_path: Path) -> ManagedProcess:
+        """Start `python -m module --config config_path`; stdout and stderr go to logs/<name>.log."""
+        if name in self.processes:
+            raise ValueError(f"a process named {name!r} is already running")
+        log_path = self.log_dir / f"{name}.log"
+        log_file = open(log_path, "ab")
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        # One BLAS thread per agent: the fleet shares the machine's cores.
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            env.setdefault(var, "1")
+        popen = subprocess.Popen(
+            [sys.executable, "-m", module, "--config", str(config_path)],
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            start_new_session=True,  # a Ctrl-C in the launcher's terminal reaches only the launcher
+        )
+        process = ManagedProcess(name, popen, log_path, log_file)
+        self.processes[name] = process
+        return process
+
+    def failures(self) -> dict[str, int]:
+        """Processes that already exited, with their exit codes (any exit before stop is a failure)."""
+        return {name: code for name, p in self.processes.items() if (code := p.popen.poll()) is not None}
+
+    def wait_all(self, timeout_s: float) -> dict[str, int | None]:
+        """Wait up to `timeout_s` for every process to exit by itself; exit codes (None: still running)."""
+        deadline = time.monotonic() + timeout_s
+        for process in self.processes.values():
+            remaining = max(deadline - time.monotonic(), 0.0)
+            try:
+                process.popen.wait(timeout=remaining)
+            except subprocess.TimeoutExpired:
+                pass
+        return {name: p.popen.poll() for name, p in self.processes.items()}
+
+    def close(self, grace_s: float = 5.0) -> dict[str, int]:
+        """Terminate whatever still runs (SIGTERM, then SIGKILL after `grace_s`) and reap all."""
+        for process in self.processes.values():
+            if process.popen.poll() is None:
+                process.popen.terminate()
+        deadline = time.monotonic() + grace_s
+        for process in self.processes.values():
+            try:
+                process.popen.wait(timeout=max(deadline - time.monotonic(), 0.0))
+            except subprocess.TimeoutExpired:
+                process.popen.kill()
+                process.popen.wait()
+        for process in self.processes.values():
+            process.log_file.close()
+        return {name: int(p.popen.returncode) for name, p in self.processes.items()}
+
+    def log_tail(self, name: str, n_lines: int = 5) -> str:
+        try:
+            lines = self.processes[name].log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n_lines:])

@@ -1,0 +1,140 @@
+"""End to end: `launch-scenario` starts one OS process per vehicle plus the collector, over a
+real Zenoh router on a random loopback port, and scores the run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.integration.support import launch, logged_pids, pid_alive, read_metrics, wait_for
+
+pytestmark = pytest.mark.integration
+
+SETTING_KEYS = {"ade_m", "fde_m", "mr", "tsr_0_5", "n_gt", "n_matched"}
+PACKET_KEYS = {"sent", "received", "bytes_mean", "bytes_max", "targets_mean"}
+
+
+def test_lockstep_run_prints_table_and_writes_contract(lockstep_runs) -> None:
+    result, out = lockstep_runs["seed0_a"]
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "ADE" in result.stdout and "individual" in result.stdout
+    metrics = read_metrics(out)
+    assert metrics["scenario"] == "builtin:urban" and metrics["seed"] == 0 and metrics["mode"] == "lockstep"
+    assert set(metrics["timing"]) >= {"wall_s", "sim_s", "startup_s"}
+    assert metrics["timing"]["sim_s"] >= 20.0
+    assert len(metrics["vehicles"]) >= 4
+    for vehicle in metrics["vehicles"].values():
+        individual = vehicle["settings"]["individual"]
+        assert set(individual) == SETTING_KEYS
+        assert 0.0 <= individual["mr"] <= 1.0 and 0.0 <= individual["tsr_0_5"] <= 1.0
+        assert individual["n_matched"] > 0 and individual["ade_m"] >= 0.0
+        assert PACKET_KEYS <= set(vehicle["packets"])
+        assert {"individual_p50", "individual_p95"} <= set(vehicle["runtime_ms"])
+    assert (out / "metrics.md").read_text().count("individual") == len(metrics["vehicles"])
+
+
+def test_every_vehicle_is_its_own_process_and_hears_its_peers(lockstep_runs) -> None:
+    result, out = lockstep_runs["seed0_a"]
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = read_metrics(out)
+    vehicles = metrics["vehicles"]
+    pids = [v["pid"] for v in vehicles.values()]
+    assert len(set(pids)) == len(pids)
+    assert os.getpid() not in pids
+    assert logged_pids(out) == {**{name: v["pid"] for name, v in vehicles.items()}, "collector": logged_pids(out)["collector"]}
+    for name, vehicle in vehicles.items():
+        peers = set(vehicles) - {name}
+        by_sender = vehicle["packets"]["received_by_sender"]
+        assert set(by_sender) == peers, f"{name} heard {sorted(by_sender)}"
+        # Every broadcast of every peer reached this vehicle (lossless loopback, no channel loss).
+        for peer in peers:
+            assert by_sender[peer] == vehicles[peer]["packets"]["sent"]
+    for name in vehicles:
+        assert (out / "logs" / f"{name}.log").stat().st_size > 0
+
+
+def test_no_process_outlives_the_run(lockstep_runs) -> None:
+    for _, out in lockstep_runs.values():
+        pids = logged_pids(out)
+        assert pids and not [name for name, pid in pids.items() if pid_alive(pid)]
+
+
+def test_same_seed_gives_identical_settings_and_other_seed_differs(lockstep_runs) -> None:
+    settings = {}
+    for name, (result, out) in lockstep_runs.items():
+        assert result.returncode == 0, result.stderr[-3000:]
+        settings[name] = {v: data["settings"] for v, data in read_metrics(out)["vehicles"].items()}
+    assert settings["seed0_a"] == settings["seed0_b"]
+    assert settings["seed0_a"] != settings["seed1"]
+
+
+def test_realtime_run_keeps_to_the_wall_clock(tmp_path: Path) -> None:
+    result = launch(["run", "--mode", "realtime", "--out", str(tmp_path), "--no-progress"])
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = read_metrics(tmp_path)
+    timing = metrics["timing"]
+    pace = timing["sim_s"] / (timing["wall_s"] - timing["startup_s"])
+    assert 0.75 <= pace <= 1.25, timing
+    for vehicle in metrics["vehicles"].values():
+        assert vehicle["settings"]["individual"]["n_matched"] > 0
+        assert vehicle["packets"]["received"] > 0
+
+
+def test_a_crashed_agent_fails_the_run_and_nothing_is_orphaned(tmp_path: Path) -> None:
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "launcher", "run", "--mode", "realtime", "--out", str(tmp_path), "--no-progress"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+    )
+    try:
+        launcher_log = tmp_path / "logs" / "launcher.log"
+        assert wait_for(lambda: launcher_log.exists() and "all_ready" in launcher_log.read_text(), 60.0)
+        pids = logged_pids(tmp_path)
+        os.kill(pids["iv_1"], signal.SIGKILL)
+        _, stderr = launcher.communicate(timeout=60)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.communicate()
+    assert launcher.returncode != 0
+    assert "iv_1" in stderr
+    assert wait_for(lambda: not any(pid_alive(pid) for pid in pids.values()), 10.0), pids
+    # What the collector had received is still on disk.
+    assert (tmp_path / "collected" / "iv_0.rec").stat().st_size > 0
+
+
+def test_bad_fleet_file_is_rejected_before_anything_starts(tmp_path: Path) -> None:
+    fleet = tmp_path / "fleet.toml"
+    fleet.write_text('[[vehicle]]\nid = "a"\niv_index = 0\nframe_rate = 5\n')
+    result = launch(["run", "--fleet", str(fleet), "--out", str(tmp_path / "run"), "--no-progress"])
+    assert result.returncode == 2
+    assert "frame_rate" in result.stderr
+    assert not list((tmp_path / "run" / "logs").glob("iv_*.log"))
+
+
+def test_list_shows_the_builtin_scenario() -> None:
+    result = launch(["list"])
+    assert result.returncode == 0 and "builtin:urban" in result.stdout
+
+
+def test_fleet_file_sets_per_vehicle_rates(tmp_path: Path) -> None:
+    fleet = tmp_path / "fleet.toml"
+    fleet.write_text(
+        "[defaults]\nperception_range_m = 45.0\n"
+        '[[vehicle]]\nid = "fast"\niv_index = 0\n'
+        '[[vehicle]]\nid = "slow"\niv_index = 1\nframe_rate_hz = 5.0\nprediction_rate_hz = 5.0\nbroadcast_rate_hz = 5.0\nprediction_horizon_s = 3.0\n'
+        "clock = { offset_s = 0.02, drift_ppm = 50.0 }\n"
+    )
+    result = launch(["run", "--fleet", str(fleet), "--out", str(tmp_path / "run"), "--no-progress"])
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = read_metrics(tmp_path / "run")
+    fast, slow = metrics["vehicles"]["fast"], metrics["vehicles"]["slow"]
+    assert slow["packets"]["sent"] == pytest.approx(fast["packets"]["sent"] / 2, abs=2)
+    assert fast["packets"]["received_by_sender"]["slow"] == slow["packets"]["sent"]
+    config = json.loads((tmp_path / "run" / "configs" / "slow.json").read_text())
+    assert config["perception_range_m"] == 45.0 and config["clock"]["offset_s"] == 0.02

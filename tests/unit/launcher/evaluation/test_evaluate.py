@@ -1,0 +1,100 @@
+"""Scoring collected forecast records against a hand-built scenario."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, ground_truth_positions
+from vehicle_agent.scenario.model import Scenario
+
+DT_NS = 100_000_000
+
+
+def _scenario() -> Scenario:
+    """Ego (id 0, an IV) at the origin; target 1 drives +x at 10 m/s from (10, 0); target 2 is
+    parked at (0, 30), out of a 20 m evaluation range; 40 frames at 10 Hz."""
+    t, n = 40, 3
+    time_s = np.arange(t) * 0.1
+    position = np.zeros((t, n, 3))
+    position[:, 1, 0] = 10.0 + 10.0 * time_s
+    position[:, 2, 1] = 30.0
+    velocity = np.zeros((t, n, 2))
+    velocity[:, 1, 0] = 10.0
+    return Scenario(
+        name="test:eval",
+        timestamps_ns=np.arange(t, dtype=np.int64) * DT_NS,
+        object_ids=np.arange(n, dtype=np.int64),
+        object_class=np.zeros(n, dtype=np.int64),
+        size_m=np.tile([4.0, 2.0, 1.5], (n, 1)),
+        position_m=position,
+        yaw_rad=np.zeros((t, n)),
+        velocity_mps=velocity,
+        valid=np.ones((t, n), dtype=bool),
+        iv_ids=(0,),
+    )
+
+
+def _record(frame: int, state_xy: np.ndarray, mean_xy: np.ndarray, step_s: float = 0.1) -> tuple[dict, dict]:
+    k = state_xy.shape[0]
+    header = {"frame_index": frame, "step_s": step_s}
+    arrays = {
+        "state_xy_m": state_xy,
+        "size_m": np.tile([4.0, 2.0, 1.5], (k, 1)).astype(np.float32),
+        "yaw_rad": np.zeros(k, dtype=np.float32),
+        "mean_xy_m": mean_xy.astype(np.float32),
+    }
+    return header, arrays
+
+
+def test_interpolates_between_frames_and_flags_the_end() -> None:
+    scenario = _scenario()
+    positions, valid = ground_truth_positions(scenario, np.array([5 * DT_NS, 5 * DT_NS + DT_NS // 2, 45 * DT_NS]))
+    assert positions[1, 0, 0] == pytest.approx(15.0)
+    assert positions[1, 1, 0] == pytest.approx(15.5)
+    assert valid[:, :2].all() and not valid[:, 2].any()
+
+
+def test_perfect_forecast_scores_zero_error_and_full_success() -> None:
+    scenario = _scenario()
+    steps = np.arange(1, 11) * 0.1
+    records = []
+    for frame in range(0, 20):
+        x0 = 10.0 + frame
+        mean = np.stack([x0 + 10.0 * steps, np.zeros(10)], axis=1)[None]
+        records.append(_record(frame, np.array([[x0, 0.0]]), mean))
+    result = evaluate_forecast_records(scenario, 0, records, eval_range_m=20.0, config=EvaluationConfig())
+    # Target 1 is within 20 m while x0 <= 20 (frames 0..10); the parked target is out of range.
+    assert result.ade_m == pytest.approx(0.0, abs=1e-5) and result.fde_m == pytest.approx(0.0, abs=1e-5)
+    assert result.mr == 0.0 and result.tsr_0_5 == 1.0
+    assert result.n_gt == 11 and result.n_matched == 11
+    # Frames 11..19 have no ground truth in range: they are skipped, not counted as zero.
+    assert result.n_timestamps == 20
+
+
+def test_constant_offset_forecast_and_missed_target() -> None:
+    scenario = _scenario()
+    steps = np.arange(1, 11) * 0.1
+    mean = np.stack([10.0 + 10.0 * steps + 0.3, np.full(10, 0.4)], axis=1)[None]  # 0.5 m off everywhere
+    with_target = _record(0, np.array([[10.0, 0.0]]), mean)
+    without_target = _record(1, np.zeros((0, 2)), np.zeros((0, 10, 2)))
+    result = evaluate_forecast_records(scenario, 0, [with_target, without_target], eval_range_m=20.0, config=EvaluationConfig())
+    assert result.ade_m == pytest.approx(0.5, abs=1e-5) and result.fde_m == pytest.approx(0.5, abs=1e-5)
+    assert result.mr == pytest.approx(0.5)  # matched at frame 0, missed at frame 1
+    assert result.tsr_0_5 == pytest.approx(0.5, abs=1e-6)  # FDE 0.5 <= 0.5 counts at frame 0
+
+
+def test_forecast_box_far_from_truth_is_a_miss() -> None:
+    scenario = _scenario()
+    far = _record(0, np.array([[13.0, 0.0]]), np.zeros((1, 10, 2)))  # 3 m off: IoU 1/7 < 0.5
+    result = evaluate_forecast_records(scenario, 0, [far], eval_range_m=20.0, config=EvaluationConfig())
+    assert result.mr == 1.0 and result.n_matched == 0 and np.isnan(result.ade_m)
+    loose = evaluate_forecast_records(scenario, 0, [far], eval_range_m=20.0, config=EvaluationConfig(iou_threshold=0.1))
+    assert loose.n_matched == 1
+
+
+def test_evaluation_config_rejects_bad_thresholds() -> None:
+    with pytest.raises(ValueError, match="iou_threshold"):
+        EvaluationConfig(iou_threshold=0.0)
+    with pytest.raises(ValueError, match="tsr_threshold_m"):
+        EvaluationConfig(tsr_threshold_m=-1.0)

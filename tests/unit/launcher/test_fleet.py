@@ -1,0 +1,208 @@
+"""Fleet files -> validated vehicles -> one AgentConfig per vehicle."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from launcher.fleet import FleetVehicle, fleet_vehicles, load_fleet_file, resolve_agent_configs
+from vehicle_agent.config import AgentConfig, ClockConfig, RunMode
+from vehicle_agent.scenario.model import Scenario
+
+IV_IDS = (10, 20, 30)
+
+
+def _scenario(iv_ids: tuple[int, ...] = IV_IDS) -> Scenario:
+    """Two frames, three IVs and one non-IV target, all at rest."""
+    object_ids = np.array([10, 20, 30, 5], dtype=np.int64)
+    t, n = 2, object_ids.size
+    position = np.zeros((t, n, 3))
+    position[:, :, 0] = np.arange(n) * 10.0
+    return Scenario(
+        name="test:tiny",
+        timestamps_ns=np.array([0, 100_000_000], dtype=np.int64),
+        object_ids=object_ids,
+        object_class=np.zeros(n, dtype=np.int64),
+        size_m=np.tile([4.5, 1.8, 1.5], (n, 1)),
+        position_m=position,
+        yaw_rad=np.zeros((t, n)),
+        velocity_mps=np.zeros((t, n, 2)),
+        valid=np.ones((t, n), dtype=bool),
+        iv_ids=iv_ids,
+    )
+
+
+@pytest.fixture(scope="module")
+def scenario() -> Scenario:
+    return _scenario()
+
+
+def _resolve(vehicles: list[FleetVehicle]) -> list[AgentConfig]:
+    return resolve_agent_configs(
+        vehicles,
+        run_id="run-7",
+        scenario_path=Path("/runs/run-7/scenario.npz"),
+        router_endpoint="tcp/127.0.0.1:7447",
+        mode="lockstep",
+        seed=3,
+        run_dir=Path("/runs/run-7"),
+    )
+
+
+@pytest.mark.parametrize(
+    "fleet", [None, {}, {"defaults": {}}, {"vehicle": []}], ids=["none", "empty", "defaults-only", "empty-vehicle-list"]
+)
+def test_no_vehicles_runs_every_iv(fleet: dict[str, Any] | None, scenario: Scenario) -> None:
+    vehicles = fleet_vehicles(fleet, scenario)
+    assert [(v.vehicle_id, v.object_id) for v in vehicles] == [("iv_0", 10), ("iv_1", 20), ("iv_2", 30)]
+    assert all(v.settings == {} for v in vehicles)
+
+
+def test_defaults_apply_and_vehicle_overrides_win(scenario: Scenario) -> None:
+    fleet = {
+        "defaults": {"perception_range_m": 60.0, "prediction_horizon_s": 2.0, "clock": {"offset_s": 0.01, "drift_ppm": 5.0}},
+        "vehicle": [
+            {"id": "north", "iv_index": 0, "prediction_horizon_s": 3.0, "clock": {"drift_ppm": 20.0}},
+            {"id": "south", "iv_index": 2},
+        ],
+    }
+    north, south = fleet_vehicles(fleet, scenario)
+    assert (north.vehicle_id, north.object_id) == ("north", 10)
+    assert (south.vehicle_id, south.object_id) == ("south", 30)
+    assert north.settings == {"perception_range_m": 60.0, "prediction_horizon_s": 3.0, "clock": {"offset_s": 0.01, "drift_ppm": 20.0}}
+    assert south.settings == fleet["defaults"]
+    # The merge must not write the override back into the shared defaults.
+    assert fleet["defaults"]["clock"] == {"offset_s": 0.01, "drift_ppm": 5.0}
+    configs = _resolve([north, south])
+    assert configs[0].clock == ClockConfig(offset_s=0.01, drift_ppm=20.0)
+    assert configs[0].prediction_horizon_s == 3.0 and configs[1].prediction_horizon_s == 2.0
+    assert configs[0].perception_range_m == configs[1].perception_range_m == 60.0
+
+
+def test_select_by_object_id(scenario: Scenario) -> None:
+    vehicles = fleet_vehicles({"vehicle": [{"id": "a", "object_id": 30}, {"id": "b", "object_id": 10}]}, scenario)
+    assert [(v.vehicle_id, v.object_id) for v in vehicles] == [("a", 30), ("b", 10)]
+    assert all("object_id" not in v.settings for v in vehicles)
+
+
+def test_vehicle_without_id_is_named_by_position(scenario: Scenario) -> None:
+    vehicles = fleet_vehicles({"vehicle": [{"iv_index": 1}, {"id": "x", "iv_index": 0}]}, scenario)
+    assert [v.vehicle_id for v in vehicles] == ["iv_0", "x"]
+    assert vehicles[0].object_id == 20
+
+
+@pytest.mark.parametrize(
+    ("fleet", "match"),
+    [
+        ({"vehicle": [{"id": "a", "iv_index": 0, "object_id": 10}]}, "not both"),
+        ({"vehicle": [{"id": "a", "object_id": 5}]}, "not an IV"),
+        ({"vehicle": [{"id": "a", "object_id": 99}]}, "not an IV"),
+        ({"vehicle": [{"id": "a", "iv_index": 3}]}, "iv_index"),
+        ({"vehicle": [{"id": "a", "iv_index": -1}]}, "iv_index"),
+        ({"vehicle": [{"id": "a"}]}, "iv_index"),
+        ({"defaults": {"run_id": "mine"}}, "run_id"),
+        ({"defaults": {"seed": 4}, "vehicle": [{"id": "a", "iv_index": 0}]}, "seed"),
+        ({"vehicle": [{"id": "a", "iv_index": 0, "peers": ["b"]}]}, "peers"),
+        ({"vehicle": [{"id": "a", "iv_index": 0, "vehicle_id": "b"}]}, "vehicle_id"),
+        ({"vehicle": [{"id": "a", "iv_index": 0}, {"id": "a", "iv_index": 1}]}, "unique"),
+        ({"vehicle": [{"id": "a", "iv_index": 0}, {"id": "b", "object_id": 10}]}, "same scenario object"),
+        ({"vehicles": [{"id": "a", "iv_index": 0}]}, "unknown top-level"),
+        ({"default": {}}, "unknown top-level"),
+    ],
+    ids=[
+        "index-and-object",
+        "object-not-iv",
+        "object-unknown",
+        "index-too-large",
+        "index-negative",
+        "no-selector",
+        "reserved-in-defaults",
+        "seed-reserved",
+        "peers-reserved-in-vehicle",
+        "vehicle-id-reserved",
+        "duplicate-ids",
+        "same-object",
+        "typo-vehicles",
+        "typo-defaults",
+    ],
+)
+def test_invalid_fleets_rejected(fleet: dict[str, Any], match: str, scenario: Scenario) -> None:
+    with pytest.raises(ValueError, match=match):
+        fleet_vehicles(fleet, scenario)
+
+
+def test_scenario_without_ivs_rejected() -> None:
+    with pytest.raises(ValueError, match="no intelligent vehicles"):
+        fleet_vehicles(None, _scenario(iv_ids=()))
+
+
+@pytest.mark.parametrize(
+    ("settings", "match"),
+    [
+        ({"frame_rat_hz": 20.0}, "frame_rat_hz"),
+        ({"clock": {"offset": 0.1}}, "offset"),
+        ({"detector": "lidar"}, "detector"),
+        ({"frame_rate_hz": 0.0}, "frame_rate_hz"),
+    ],
+    ids=["typo-top-level", "typo-nested", "bad-enum", "invalid-value"],
+)
+def test_bad_agent_settings_rejected_at_resolve(settings: dict[str, Any], match: str, scenario: Scenario) -> None:
+    vehicles = fleet_vehicles({"defaults": settings}, scenario)
+    with pytest.raises(ValueError, match=match):
+        _resolve(vehicles)
+
+
+def test_resolve_gives_each_vehicle_the_others_as_peers(scenario: Scenario) -> None:
+    configs = _resolve(fleet_vehicles(None, scenario))
+    assert [c.vehicle_id for c in configs] == ["iv_0", "iv_1", "iv_2"]
+    assert [c.peers for c in configs] == [("iv_1", "iv_2"), ("iv_0", "iv_2"), ("iv_0", "iv_1")]
+    assert [c.object_id for c in configs] == list(IV_IDS)
+    for config in configs:
+        assert config.run_id == "run-7" and config.seed == 3
+        assert config.mode is RunMode.LOCKSTEP
+        assert config.scenario_path == "/runs/run-7/scenario.npz"
+        assert config.router_endpoint == "tcp/127.0.0.1:7447"
+
+
+def test_single_vehicle_has_no_peers(scenario: Scenario) -> None:
+    (config,) = _resolve(fleet_vehicles({"vehicle": [{"id": "solo", "object_id": 20}]}, scenario))
+    assert config.peers == ()
+    assert config.object_id == 20
+
+
+def test_load_fleet_file(tmp_path: Path, scenario: Scenario) -> None:
+    path = tmp_path / "fleet.toml"
+    path.write_text(
+        "[defaults]\n"
+        "perception_range_m = 40.0\n"
+        "\n"
+        "[[vehicle]]\n"
+        'id = "iv_north"\n'
+        "iv_index = 0\n"
+        "clock = { offset_s = 0.05, drift_ppm = 20.0 }\n"
+        "\n"
+        "[[vehicle]]\n"
+        'id = "iv_east"\n'
+        "object_id = 30\n"
+    )
+    fleet = load_fleet_file(path)
+    configs = _resolve(fleet_vehicles(fleet, scenario))
+    assert [(c.vehicle_id, c.object_id) for c in configs] == [("iv_north", 10), ("iv_east", 30)]
+    assert configs[0].clock == ClockConfig(offset_s=0.05, drift_ppm=20.0)
+    assert configs[1].clock == ClockConfig()
+    assert all(c.perception_range_m == 40.0 for c in configs)
+
+
+def test_load_fleet_file_invalid_toml(tmp_path: Path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text("[[vehicle]\nid = \n")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        load_fleet_file(path)
+
+
+def test_load_fleet_file_missing(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_fleet_file(tmp_path / "missing.toml")

@@ -1,0 +1,246 @@
+"""Inbox: decode/count/dedupe on accept, channel-delayed drain, and the lockstep wait."""
+
+from __future__ import annotations
+
+import threading
+import time
+from unittest import mock
+
+import numpy as np
+import pytest
+
+from netem.channel import ChannelModel, Delivery, IdealChannel
+from vehicle_agent.codec.packet import ForecastPacket, encode_packet
+from vehicle_agent.inbox import Inbox
+from vehicle_agent.prediction.forecast import ForecastSet
+
+RECEIVER_XY = (0.0, 0.0)
+JOIN_TIMEOUT_S = 5.0
+
+
+def _payload(sender: str, sequence: int, send_ns: int = 1_000_000_000, pose: tuple[float, float, float] = (30.0, 40.0, 0.0)) -> bytes:
+    forecasts = ForecastSet(
+        prediction_time_ns=send_ns,
+        step_s=0.1,
+        target_id=np.array([3]),
+        target_class=np.array([0]),
+        size_m=np.array([[4.5, 1.8, 1.5]]),
+        state_xy_m=np.array([[10.0, 5.0]]),
+        velocity_mps=np.array([[2.0, 0.0]]),
+        yaw_rad=np.array([0.0]),
+        mean_xy_m=np.array([[[10.2, 5.0], [10.4, 5.0]]]),
+        var_xy_m2=np.array([[[0.1, 0.1], [0.2, 0.2]]]),
+    )
+    packet = ForecastPacket(sender_id=sender, sequence=sequence, gps_send_time_ns=send_ns, sender_pose=pose, forecasts=forecasts)
+    return encode_packet(packet)
+
+
+class _FixedDelay:
+    """Delays each packet by a per-sequence amount; records what the inbox asked."""
+
+    name = "fixed-delay"
+
+    def __init__(self, delay_ns_by_sequence: dict[int, int]) -> None:
+        self.delay_ns_by_sequence = delay_ns_by_sequence
+        self.calls: list[tuple[str, str, int, int, int, float]] = []
+
+    def deliver(self, sender: str, receiver: str, sequence: int, size_bytes: int, send_ns: int, distance_m: float) -> Delivery:
+        self.calls.append((sender, receiver, sequence, size_bytes, send_ns, distance_m))
+        return Delivery(arrival_ns=send_ns + self.delay_ns_by_sequence.get(sequence, 0))
+
+
+def _inbox(channel: ChannelModel | None = None) -> Inbox:
+    return Inbox("iv_0", ("iv_1", "iv_2"), channel or IdealChannel())
+
+
+def test_valid_packet_counted_and_drained_at_send_time() -> None:
+    inbox = _inbox()
+    payload = _payload("iv_1", 0, send_ns=2_000_000_000)
+    inbox.accept(payload, send_ns=2_000_000_000, receiver_xy=RECEIVER_XY)
+    assert inbox.received == 1 and inbox.received_bytes == len(payload)
+    assert inbox.received_by_sender == {"iv_1": 1}
+    assert not inbox.rejected and not inbox.lost_on_channel
+    assert inbox.drain(1_999_999_999) == []  # not before it was sent
+    packets = inbox.drain(2_000_000_000)
+    assert [(p.sender_id, p.sequence) for p in packets] == [("iv_1", 0)]
+    assert packets[0].forecasts.target_id.tolist() == [3]
+    assert inbox.drain(3_000_000_000) == []  # drained once
+
+
+def test_channel_sees_distance_size_and_link() -> None:
+    channel = _FixedDelay({})
+    inbox = _inbox(channel)
+    payload = _payload("iv_2", 4, send_ns=7, pose=(30.0, 40.0, 1.0))
+    inbox.accept(payload, send_ns=7, receiver_xy=(0.0, 0.0))
+    (sender, receiver, sequence, size, send_ns, distance) = channel.calls[0]
+    assert (sender, receiver, sequence, size, send_ns) == ("iv_2", "iv_0", 4, len(payload), 7)
+    assert distance == pytest.approx(50.0)  # 3-4-5 triangle
+
+
+def test_delayed_packet_not_drained_before_arrival() -> None:
+    inbox = _inbox(_FixedDelay({0: 30_000_000}))
+    inbox.accept(_payload("iv_1", 0, send_ns=1_000_000_000), send_ns=1_000_000_000, receiver_xy=RECEIVER_XY)
+    assert inbox.drain(1_029_999_999) == []
+    assert len(inbox.drain(1_030_000_000)) == 1
+
+
+def test_unknown_sender_rejected() -> None:
+    inbox = _inbox()
+    inbox.accept(_payload("iv_9", 0), send_ns=0, receiver_xy=RECEIVER_XY)
+    assert inbox.rejected == {"unknown_sender": 1}
+    assert inbox.received == 0
+    assert inbox.drain(10**12) == []
+
+
+def test_own_packet_is_unknown_sender() -> None:
+    inbox = _inbox()
+    inbox.accept(_payload("iv_0", 0), send_ns=0, receiver_xy=RECEIVER_XY)
+    assert inbox.rejected == {"unknown_sender": 1}
+
+
+@pytest.mark.parametrize("second_sequence", [5, 3], ids=["same", "older"])
+def test_replayed_or_older_sequence_rejected(second_sequence: int) -> None:
+    inbox = _inbox()
+    inbox.accept(_payload("iv_1", 5), send_ns=0, receiver_xy=RECEIVER_XY)
+    inbox.accept(_payload("iv_1", second_sequence), send_ns=0, receiver_xy=RECEIVER_XY)
+    assert inbox.rejected == {"replayed": 1}
+    assert inbox.received == 1
+    assert len(inbox.drain(10**12)) == 1
+
+
+def test_sequences_are_tracked_per_sender() -> None:
+    inbox = _inbox()
+    inbox.accept(_payload("iv_1", 5), send_ns=0, receiver_xy=RECEIVER_XY)
+    inbox.accept(_payload("iv_2", 5), send_ns=0, receiver_xy=RECEIVER_XY)
+    assert not inbox.rejected and inbox.received == 2
+
+
+@pytest.mark.parametrize(
+    "payload", [b"", b"\x00" * 3, b"garbage bytes that are not a packet", bytes(range(256))], ids=["empty", "short", "text", "ramp"]
+)
+def test_garbage_counted_undecodable_never_raises(payload: bytes) -> None:
+    inbox = _inbox()
+    inbox.accept(payload, send_ns=0, receiver_xy=RECEIVER_XY)
+    assert inbox.rejected == {"undecodable": 1}
+    assert inbox.received == 0
+
+
+def test_decoder_crash_counted_not_raised() -> None:
+    inbox = _inbox()
+    with mock.patch("vehicle_agent.inbox.decode_packet", side_effect=RuntimeError("bug")):
+        inbox.accept(_payload("iv_1", 0), send_ns=0, receiver_xy=RECEIVER_XY)
+    assert inbox.rejected == {"decoder_error": 1}
+
+
+def test_drain_returns_arrival_order() -> None:
+    # Sent in sequence order, but the channel reorders: arrivals 1.05 s, 1.01 s, 1.03 s.
+    inbox = _inbox(_FixedDelay({0: 50_000_000, 1: 10_000_000, 2: 30_000_000}))
+    for sequence in range(3):
+        inbox.accept(_payload("iv_1", sequence), send_ns=1_000_000_000, receiver_xy=RECEIVER_XY)
+    assert [p.sequence for p in inbox.drain(1_020_000_000)] == [1]
+    assert [p.sequence for p in inbox.drain(2_000_000_000)] == [2, 0]
+
+
+def test_drain_interleaves_senders_by_arrival() -> None:
+    inbox = _inbox(_FixedDelay({0: 20_000_000, 1: 0}))
+    inbox.accept(_payload("iv_1", 0), send_ns=0, receiver_xy=RECEIVER_XY)  # arrives at 20 ms
+    inbox.accept(_payload("iv_2", 1), send_ns=5_000_000, receiver_xy=RECEIVER_XY)  # arrives at 5 ms
+    assert [(p.sender_id, p.sequence) for p in inbox.drain(10**9)] == [("iv_2", 1), ("iv_1", 0)]
+
+
+def test_wait_for_returns_empty_when_announced_sequences_arrived() -> None:
+    inbox = _inbox()
+    inbox.accept(_payload("iv_1", 2), send_ns=0, receiver_xy=RECEIVER_XY)
+    inbox.accept(_payload("iv_2", 0), send_ns=0, receiver_xy=RECEIVER_XY)
+    assert inbox.wait_for({"iv_1": 2, "iv_2": 0}, timeout_s=0.05) == {}
+    assert inbox.wait_for({"iv_1": 1}, timeout_s=0.05) == {}  # a later sequence covers earlier ones
+    assert inbox.wait_for({}, timeout_s=0.05) == {}
+
+
+def test_wait_for_reports_missing_peers_after_timeout() -> None:
+    inbox = _inbox()
+    inbox.accept(_payload("iv_1", 1), send_ns=0, receiver_xy=RECEIVER_XY)
+    start = time.monotonic()
+    missing = inbox.wait_for({"iv_1": 3, "iv_2": 0}, timeout_s=0.05)
+    assert missing == {"iv_1": 3, "iv_2": 0}
+    assert time.monotonic() - start >= 0.04
+
+
+def test_wait_for_ignores_non_peers() -> None:
+    assert _inbox().wait_for({"iv_9": 4}, timeout_s=0.05) == {}
+
+
+def test_lost_packet_still_counts_as_seen_for_wait_for() -> None:
+    # Lockstep must not stall on a packet the channel dropped: it was "seen" and declared lost.
+    channel = mock.Mock(spec=["name", "deliver"])
+    channel.deliver.return_value = Delivery(arrival_ns=None, reason="dropped")
+    inbox = _inbox(channel)
+    inbox.accept(_payload("iv_1", 0), send_ns=0, receiver_xy=RECEIVER_XY)
+    assert inbox.wait_for({"iv_1": 0}, timeout_s=0.05) == {}
+
+
+class _SignallingCondition(threading.Condition):
+    """A condition that says when a thread starts waiting on it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.waiting = threading.Event()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        self.waiting.set()  # still holding the lock: a notifier cannot get in before the wait
+        return super().wait(timeout)
+
+
+def test_wait_for_woken_by_accept_from_another_thread() -> None:
+    inbox = _inbox()
+    condition = _SignallingCondition()
+    inbox._cond = condition  # white-box: to accept only once the waiter is really blocked
+    result: dict[str, dict[str, int]] = {}
+
+    def waiter() -> None:
+        result["missing"] = inbox.wait_for({"iv_1": 0}, timeout_s=JOIN_TIMEOUT_S)
+
+    thread = threading.Thread(target=waiter, daemon=True)
+    start = time.monotonic()
+    thread.start()
+    assert condition.waiting.wait(JOIN_TIMEOUT_S)
+    inbox.accept(_payload("iv_1", 0), send_ns=0, receiver_xy=RECEIVER_XY)  # as a Zenoh callback would
+    thread.join(JOIN_TIMEOUT_S)
+    assert not thread.is_alive()
+    assert result["missing"] == {}
+    assert time.monotonic() - start < JOIN_TIMEOUT_S / 2  # woken by the accept, not by the timeout
+
+
+def test_concurrent_accepts_are_all_counted() -> None:
+    inbox = _inbox()
+    payloads = {sender: [_payload(sender, seq) for seq in range(50)] for sender in ("iv_1", "iv_2")}
+
+    def feed(sender: str) -> None:
+        for payload in payloads[sender]:
+            inbox.accept(payload, send_ns=0, receiver_xy=RECEIVER_XY)
+
+    threads = [threading.Thread(target=feed, args=(sender,), daemon=True) for sender in payloads]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(JOIN_TIMEOUT_S)
+        assert not thread.is_alive()
+    assert inbox.received == 100 and not inbox.rejected
+    assert inbox.wait_for({"iv_1": 49, "iv_2": 49}, timeout_s=0.05) == {}
+    assert len(inbox.drain(1)) == 100
+
+
+def test_dropping_channel_counts_loss_and_drains_nothing() -> None:
+    channel = mock.Mock(spec=["name", "deliver"])
+    channel.deliver.side_effect = [
+        Delivery(arrival_ns=None, reason="dropped"),
+        Delivery(arrival_ns=None, reason="out_of_range"),
+        Delivery(arrival_ns=None),
+    ]
+    inbox = _inbox(channel)
+    for sequence in range(3):
+        inbox.accept(_payload("iv_1", sequence), send_ns=0, receiver_xy=RECEIVER_XY)
+    assert inbox.lost_on_channel == {"dropped": 1, "out_of_range": 1, "lost": 1}
+    assert inbox.received == 3  # decoded and accepted, then lost on the emulated link
+    assert inbox.drain(10**15) == []
+    assert channel.deliver.call_count == 3

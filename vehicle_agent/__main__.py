@@ -1,0 +1,3 @@
+from vehicle_agent.cli import entry_point
+
+entry_point()

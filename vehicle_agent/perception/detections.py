@@ -1,0 +1,91 @@
+"""Detections of one sensor frame and the detectors that produce them from the replayed scene."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from vehicle_agent.perception.occlusion import occlusion_scores
+from vehicle_agent.scenario.model import Scenario
+from vehicle_agent.typing import NDArrayFloat, NDArrayInt
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Detections:
+    """D boxes of one frame (ids are ground-truth ids for the replay detectors)."""
+
+    object_id: NDArrayInt  # (D,)
+    object_class: NDArrayInt  # (D,)
+    xy_m: NDArrayFloat  # (D, 2)
+    size_m: NDArrayFloat  # (D, 3)
+    yaw_rad: NDArrayFloat  # (D,)
+    occlusion: NDArrayFloat  # (D,) occlusion score of the kept boxes
+
+    def __len__(self) -> int:
+        return int(self.object_id.shape[0])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FrameView:
+    """What one IV's sensor sees at one frame, before the detector's decision."""
+
+    ego_xy_m: NDArrayFloat  # (2,)
+    ego_yaw_rad: float
+    in_range: Detections  # every non-IV object within perception range, with its occlusion score
+
+
+class SceneReplay:
+    """Replays one IV's view of a scenario: boxes in range with ray-cast occlusion scores.
+
+    Every other valid object, IVs included, may occlude; only non-IV objects are targets.
+    """
+
+    def __init__(self, scenario: Scenario, ego_object_id: int, perception_range_m: float, n_rays: int) -> None:
+        self.scenario = scenario
+        self.ego_index = scenario.index_of(ego_object_id)
+        self.perception_range_m = perception_range_m
+        self.n_rays = n_rays
+        self._is_target = ~scenario.is_iv
+
+    def view(self, frame: int) -> FrameView:
+        sc = self.scenario
+        valid = sc.valid[frame].copy()
+        if not valid[self.ego_index]:
+            raise ValueError(f"ego object {sc.object_ids[self.ego_index]} is not valid at frame {frame} of {sc.name!r}")
+        ego_xy = sc.xy[frame, self.ego_index]
+        valid[self.ego_index] = False
+        distance = np.linalg.norm(sc.xy[frame] - ego_xy, axis=1)
+        # Boxes beyond range cannot be nearer than an in-range target, so they never occlude one.
+        candidates = np.flatnonzero(valid & (distance <= self.perception_range_m))
+        scores = occlusion_scores(
+            ego_xy,
+            sc.xy[frame, candidates],
+            sc.size_m[candidates, :2],
+            sc.size_m[candidates, 2],
+            sc.yaw_rad[frame, candidates],
+            n_rays=self.n_rays,
+        )
+        targets = self._is_target[candidates]
+        rows = candidates[targets]
+        boxes = Detections(
+            object_id=sc.object_ids[rows],
+            object_class=sc.object_class[rows],
+            xy_m=sc.xy[frame, rows],
+            size_m=sc.size_m[rows],
+            yaw_rad=sc.yaw_rad[frame, rows],
+            occlusion=scores[targets],
+        )
+        return FrameView(ego_xy_m=ego_xy, ego_yaw_rad=float(sc.yaw_rad[frame, self.ego_index]), in_range=boxes)
+
+
+def detect_gt(view: FrameView) -> Detections:
+    """Every box in range, occluded or not (the paper's no-occlusion setting)."""
+    return view.in_range
+
+
+def detect_gt_occluded(view: FrameView, occlusion_threshold: float) -> Detections:
+    """Boxes in range whose occlusion score is at most the threshold (paper: drop > 0.75)."""
+    boxes = view.in_range
+    keep = boxes.occlusion <= occlusion_threshold
+    return Detections(**{f.name: getattr(boxes, f.name)[keep] for f in dataclasses.fields(boxes)})

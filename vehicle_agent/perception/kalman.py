@@ -1,0 +1,101 @@
+"""A bank of 6-state constant-acceleration Kalman filters, one per track, batched with numpy.
+
+State x = [x, y, vx, vy, ax, ay], measurement z = [x, y] (paper section 4.1). The process
+noise is filterpy's discrete white-noise model of the jerk; the predict and update equations
+are filterpy's, applied to all tracks at once with per-track time steps (tests check the bank
+against `filterpy.kalman.KalmanFilter` step for step).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+
+from vehicle_agent.typing import NDArrayFloat
+
+STATE_DIM = 6
+MEAS_DIM = 2
+H_MATRIX = np.hstack([np.eye(2), np.zeros((2, 4))])  # (2, 6): measures x, y
+
+
+def transition_matrices(dt_s: NDArrayFloat) -> NDArrayFloat:
+    """(K, 6, 6) constant-acceleration transition for (K,) time steps."""
+    dt = np.asarray(dt_s, dtype=np.float64)
+    f = np.broadcast_to(np.eye(STATE_DIM), dt.shape + (STATE_DIM, STATE_DIM)).copy()
+    for axis in range(2):
+        f[..., axis, 2 + axis] = dt
+        f[..., axis, 4 + axis] = 0.5 * dt * dt
+        f[..., 2 + axis, 4 + axis] = dt
+    return f
+
+
+def _q_powers() -> NDArrayFloat:
+    """Power of dt in each entry of filterpy's order-2 white-noise Q (per axis [[4,3,2],[3,2,1],[2,1,0]])."""
+    per_axis = np.array([[4, 3, 2], [3, 2, 1], [2, 1, 0]], dtype=np.float64)
+    powers = np.zeros((STATE_DIM, STATE_DIM))
+    for axis in range(2):
+        powers[axis::2, axis::2] = per_axis
+    return powers
+
+
+_Q_POWERS = _q_powers()
+
+
+def process_noise(dt_s: NDArrayFloat, accel_noise_std_mps2: float) -> NDArrayFloat:
+    """(K, 6, 6) process noise for (K,) time steps.
+
+    filterpy builds one Q per dt; each entry is c * dt^p, so we take filterpy's Q at dt = 1 for
+    the coefficients and scale them by the per-entry powers, for every track's dt at once.
+    """
+    base = Q_discrete_white_noise(dim=3, dt=1.0, var=accel_noise_std_mps2**2, block_size=2, order_by_dim=False)
+    dt = np.asarray(dt_s, dtype=np.float64)
+    return base[None, :, :] * dt[:, None, None] ** _Q_POWERS[None, :, :]
+
+
+
+def predict(x: NDArrayFloat, p: NDArrayFloat, dt_s: NDArrayFloat, accel_noise_std_mps2: float) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """Propagate (K, 6) states and (K, 6, 6) covariances by (K,) time steps."""
+    f = transition_matrices(dt_s)
+    q = process_noise(dt_s, accel_noise_std_mps2)
+    x_new = np.einsum("kij,kj->ki", f, x)
+    p_new = np.einsum("kij,kjl,kml->kim", f, p, f) + q
+    return x_new, p_new
+
+
+def update(x: NDArrayFloat, p: NDArrayFloat, z: NDArrayFloat, measurement_std_m: float) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """Correct (K, 6) states and (K, 6, 6) covariances with (K, 2) position measurements.
+
+    Uses the Joseph form, as filterpy does, so covariances stay symmetric positive definite.
+    """
+    r = np.eye(MEAS_DIM) * measurement_std_m**2
+    innovation = z - x[:, :2]
+    s = p[:, :2, :2] + r  # H P H^T + R, with H selecting the positions
+    p_ht = p[:, :, :2]  # P H^T: (K, 6, 2)
+    gain = np.linalg.solve(s, np.swapaxes(p_ht, 1, 2))  # S^-1 (P H^T)^T = K^T: (K, 2, 6)
+    gain = np.swapaxes(gain, 1, 2)  # (K, 6, 2)
+    x_new = x + np.einsum("kij,kj->ki", gain, innovation)
+    i_kh = np.eye(STATE_DIM)[None] - gain @ H_MATRIX[None]
+    p_new = i_kh @ p @ np.swapaxes(i_kh, 1, 2) + gain @ r[None] @ np.swapaxes(gain, 1, 2)
+    return x_new, p_new
+
+
+def rollout(x: NDArrayFloat, p: NDArrayFloat, step_s: float, n_steps: int, accel_noise_std_mps2: float) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """Predict-only rollout: (K, H, 2) mean positions and (K, H, 2) position variances."""
+    k = x.shape[0]
+    means = np.empty((k, n_steps, 2))
+    variances = np.empty((k, n_steps, 2))
+    dt = np.full(k, step_s)
+    f = transition_matrices(dt)
+    q = process_noise(dt, accel_noise_std_mps2)
+    for step in range(n_steps):
+        x = np.einsum("kij,kj->ki", f, x)
+        p = np.einsum("kij,kjl,kml->kim", f, p, f) + q
+        means[:, step] = x[:, :2]
+        variances[:, step] = np.stack([p[:, 0, 0], p[:, 1, 1]], axis=1)
+    return means, variances
+
+
+def initial_covariance(n: int, measurement_std_m: float, velocity_std_mps: float, accel_std_mps2: float) -> NDArrayFloat:
+    """(n, 6, 6) covariance of freshly initialized tracks (position from the first detection)."""
+    diag = np.array([measurement_std_m**2] * 2 + [velocity_std_mps**2] * 2 + [accel_std_mps2**2] * 2)
+    return np.broadcast_to(np.diag(diag), (n, STATE_DIM, STATE_DIM)).copy()

@@ -1,0 +1,175 @@
+"""Ground-truth-ID tracker (paper section 4.1.1): association by object id, one CA Kalman
+filter per track, tracklet management by a miss lifetime, and the two signals the fusion gate
+reads: the prediction-only streak and the running median of the covariance trace.
+
+All tracks live in one set of arrays (the filter bank), so a frame costs a handful of
+vectorized operations whatever the number of targets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from vehicle_agent.config import TrackerConfig
+from vehicle_agent.perception import kalman
+from vehicle_agent.perception.detections import Detections
+from vehicle_agent.scenario.model import NS_PER_S
+from vehicle_agent.typing import NDArrayFloat, NDArrayInt
+
+HISTORY_FRAMES = 30  # positions kept per track for history-based predictors
+_MIN_SPEED_FOR_YAW_MPS = 0.5
+
+
+@dataclasses.dataclass
+class TrackBank:
+    """(K, ...) arrays, one row per live track."""
+
+    track_id: NDArrayInt
+    object_class: NDArrayInt
+    x: NDArrayFloat  # (K, 6) [x, y, vx, vy, ax, ay]
+    p: NDArrayFloat  # (K, 6, 6)
+    last_update_ns: NDArrayInt  # (K,) time the filter was last propagated to
+    size_m: NDArrayFloat  # (K, 3) EMA of the detected box size
+    yaw_rad: NDArrayFloat  # (K,)
+    hits: NDArrayInt  # (K,) detection updates so far
+    age_frames: NDArrayInt  # (K,) frames since creation
+    streak: NDArrayInt  # (K,) consecutive predict-only frames (paper's l)
+    cov_trace_history: NDArrayFloat  # (K, M) recent covariance traces, NaN-padded
+    history_xy_m: NDArrayFloat  # (K, HISTORY_FRAMES, 2) recent estimated positions, newest last
+    history_valid: NDArrayInt  # (K,) how many history rows are filled
+
+    @classmethod
+    def empty(cls, trace_history: int) -> TrackBank:
+        return cls(
+            track_id=np.zeros(0, dtype=np.int64),
+            object_class=np.zeros(0, dtype=np.int64),
+            x=np.zeros((0, 6)),
+            p=np.zeros((0, 6, 6)),
+            last_update_ns=np.zeros(0, dtype=np.int64),
+            size_m=np.zeros((0, 3)),
+            yaw_rad=np.zeros(0),
+            hits=np.zeros(0, dtype=np.int64),
+            age_frames=np.zeros(0, dtype=np.int64),
+            streak=np.zeros(0, dtype=np.int64),
+            cov_trace_history=np.zeros((0, trace_history)),
+            history_xy_m=np.zeros((0, HISTORY_FRAMES, 2)),
+            history_valid=np.zeros(0, dtype=np.int64),
+        )
+
+    def __len__(self) -> int:
+        return int(self.track_id.shape[0])
+
+    def select(self, keep: np.ndarray) -> TrackBank:
+        return TrackBank(**{field.name: getattr(self, field.name)[keep] for field in dataclasses.fields(self)})
+
+    @staticmethod
+    def concat(a: TrackBank, b: TrackBank) -> TrackBank:
+        return TrackBank(**{f.name: np.concatenate([getattr(a, f.name), getattr(b, f.name)]) for f in dataclasses.fields(a)})
+
+    @property
+    def cov_trace(self) -> NDArrayFloat:
+        """(K,) trace of the current filter covariance (paper's u)."""
+        return np.trace(self.p, axis1=1, axis2=2)
+
+    @property
+    def cov_trace_median(self) -> NDArrayFloat:
+        """(K,) running median of the covariance trace over the tracklet's recent history."""
+        if len(self) == 0:
+            return np.zeros(0)
+        return np.nanmedian(self.cov_trace_history, axis=1)
+
+
+class GroundTruthIdTracker:
+    """Associates detections to tracks by ground-truth id; see the module docstring."""
+
+    def __init__(self, config: TrackerConfig) -> None:
+        self.config = config
+        self.tracks = TrackBank.empty(config.cov_trace_history)
+
+    def step(self, detections: Detections, frame_time_ns: int) -> TrackBank:
+        """Advance every track to `frame_time_ns`, correct the detected ones, manage the set."""
+        cfg = self.config
+        tracks = self.tracks
+        if len(tracks):
+            dt_s = (frame_time_ns - tracks.last_update_ns) / NS_PER_S
+            tracks.x, tracks.p = kalman.predict(tracks.x, tracks.p, dt_s, cfg.accel_noise_std_mps2)
+            tracks.last_update_ns = np.full(len(tracks), frame_time_ns, dtype=np.int64)
+            tracks.age_frames = tracks.age_frames + 1
+
+        # Association by id: which detections belong to which existing track.
+        if len(tracks):
+            order = np.argsort(tracks.track_id, kind="stable")
+            slot = np.minimum(np.searchsorted(tracks.track_id[order], detections.object_id), len(tracks) - 1)
+            known = tracks.track_id[order[slot]] == detections.object_id
+            det_rows = np.flatnonzero(known)
+            track_rows = order[slot[known]]
+        else:
+            known = np.zeros(len(detections), dtype=bool)
+            det_rows = track_rows = np.zeros(0, dtype=np.int64)
+
+        if det_rows.size:
+            x_upd, p_upd = kalman.update(tracks.x[track_rows], tracks.p[track_rows], detections.xy_m[det_rows], cfg.measurement_std_m)
+            tracks.x[track_rows] = x_upd
+            tracks.p[track_rows] = p_upd
+            alpha = cfg.size_ema_alpha
+            tracks.size_m[track_rows] = (1 - alpha) * tracks.size_m[track_rows] + alpha * detections.size_m[det_rows]
+            tracks.yaw_rad[track_rows] = detections.yaw_rad[det_rows]
+            tracks.hits[track_rows] += 1
+            tracks.object_class[track_rows] = detections.object_class[det_rows]
+
+        updated = np.zeros(len(tracks), dtype=bool)
+        updated[track_rows] = True
+        tracks.streak = np.where(updated, 0, tracks.streak + 1)
+        coasting = ~updated
+        if np.any(coasting):
+            # Without a detection the heading follows the estimated velocity when moving.
+            velocity = tracks.x[coasting, 2:4]
+            moving = np.linalg.norm(velocity, axis=1) > _MIN_SPEED_FOR_YAW_MPS
+            coast_yaw = tracks.yaw_rad[coasting]
+            coast_yaw[moving] = np.arctan2(velocity[moving, 1], velocity[moving, 0])
+            tracks.yaw_rad[coasting] = coast_yaw
+
+        # Drop tracks that coasted past their lifetime.
+        tracks = tracks.select(tracks.streak <= cfg.lifetime_frames)
+
+        # New tracks for detections with unseen ids.
+        new_rows = np.flatnonzero(~known)
+        if new_rows.size:
+            tracks = TrackBank.concat(tracks, self._new_tracks(detections, new_rows, frame_time_ns))
+
+        self._record_history(tracks)
+        self.tracks = tracks
+        return tracks
+
+    def _new_tracks(self, detections: Detections, rows: NDArrayInt, frame_time_ns: int) -> TrackBank:
+        cfg = self.config
+        n = rows.size
+        x = np.zeros((n, 6))
+        x[:, :2] = detections.xy_m[rows]
+        return TrackBank(
+            track_id=detections.object_id[rows].copy(),
+            object_class=detections.object_class[rows].copy(),
+            x=x,
+            p=kalman.initial_covariance(n, cfg.measurement_std_m, cfg.initial_velocity_std_mps, cfg.initial_accel_std_mps2),
+            last_update_ns=np.full(n, frame_time_ns, dtype=np.int64),
+            size_m=detections.size_m[rows].copy(),
+            yaw_rad=detections.yaw_rad[rows].copy(),
+            hits=np.ones(n, dtype=np.int64),
+            age_frames=np.zeros(n, dtype=np.int64),
+            streak=np.zeros(n, dtype=np.int64),
+            cov_trace_history=np.full((n, cfg.cov_trace_history), np.nan),
+            history_xy_m=np.zeros((n, HISTORY_FRAMES, 2)),
+            history_valid=np.zeros(n, dtype=np.int64),
+        )
+
+    @staticmethod
+    def _record_history(tracks: TrackBank) -> None:
+        if not len(tracks):
+            return
+        tracks.cov_trace_history = np.roll(tracks.cov_trace_history, -1, axis=1)
+        tracks.cov_trace_history[:, -1] = tracks.cov_trace
+        tracks.history_xy_m = np.roll(tracks.history_xy_m, -1, axis=1)
+        tracks.history_xy_m[:, -1] = tracks.x[:, :2]
+        tracks.history_valid = np.minimum(tracks.history_valid + 1, HISTORY_FRAMES)

@@ -1,0 +1,36 @@
+"""Kalman-filter predictor: each track's CA filter rolled forward over the horizon.
+
+The per-step variance is the filter's propagated position covariance (its diagonal), so the
+forecast's uncertainty grows with the horizon and with the time the track has coasted.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vehicle_agent.perception import kalman
+from vehicle_agent.perception.tracker import TrackBank
+from vehicle_agent.prediction.forecast import ForecastSet
+
+
+class KalmanPredictor:
+    def __init__(self, accel_noise_std_mps2: float) -> None:
+        self.accel_noise_std_mps2 = accel_noise_std_mps2
+
+    def predict(self, tracks: TrackBank, prediction_time_ns: int, step_s: float, n_steps: int) -> ForecastSet:
+        """Forecast every track from its state at `prediction_time_ns` (all tracks share it)."""
+        if len(tracks) == 0:
+            return ForecastSet.empty(prediction_time_ns, step_s, n_steps)
+        mean_xy, var_xy = kalman.rollout(tracks.x, tracks.p, step_s, n_steps, self.accel_noise_std_mps2)
+        return ForecastSet(
+            prediction_time_ns=prediction_time_ns,
+            step_s=step_s,
+            target_id=tracks.track_id.copy(),
+            target_class=tracks.object_class.copy(),
+            size_m=tracks.size_m.copy(),
+            state_xy_m=tracks.x[:, :2].copy(),
+            velocity_mps=tracks.x[:, 2:4].copy(),
+            yaw_rad=tracks.yaw_rad.copy(),
+            mean_xy_m=mean_xy,
+            var_xy_m2=np.maximum(var_xy, 0.0),
+        )

@@ -1,0 +1,314 @@
+"""The agent process: the vehicle's stack wired to Zenoh, in lockstep or realtime mode.
+
+Lifecycle: declare subscribers -> liveliness `alive/<id>` -> wait until every peer and the
+collector are alive -> liveliness `ready/<id>` -> obey the launcher's clock (ticks in lockstep,
+one start message in realtime) -> on stop, send the final statistics to the collector and
+close. Any failure is logged, reported on the ack key and ends the process non-zero.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import queue
+import struct
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from netem.channel import make_channel
+from vehicle_agent.clock import RateGate
+from vehicle_agent.codec.packet import ForecastPacket, encode_packet
+from vehicle_agent.config import AgentConfig, RunMode
+from vehicle_agent.inbox import Inbox
+from vehicle_agent.process import log
+from vehicle_agent.prediction.forecast import ForecastSet
+from vehicle_agent.scenario.model import Scenario
+from vehicle_agent.stack import StackOutput, VehicleStack
+from vehicle_agent.transport.keys import COLLECTOR_NAME, RunKeys
+from vehicle_agent.transport.records import encode_record
+from vehicle_agent.transport.session import client_config
+
+_SEND_TIME = struct.Struct("<q")  # true GPS send time, carried beside the packet for the channel model
+STARTUP_TIMEOUT_S = 30.0
+
+
+class AgentFailure(RuntimeError):
+    pass
+
+
+@dataclasses.dataclass
+class AgentStats:
+    sent: int = 0
+    sent_bytes: list[int] = dataclasses.field(default_factory=list)
+    sent_targets: list[int] = dataclasses.field(default_factory=list)
+    individual_runtime_s: list[float] = dataclasses.field(default_factory=list)
+    forecast_records: int = 0
+    shares_usable: int = 0
+    callback_errors: int = 0
+
+    def to_json(self, inbox: Inbox) -> dict[str, Any]:
+        runtime_ms = np.asarray(self.individual_runtime_s) * 1e3
+        return {
+            "packets": {
+                "sent": self.sent,
+                "received": inbox.received,
+                "bytes_mean": float(np.mean(self.sent_bytes)) if self.sent_bytes else 0.0,
+                "bytes_max": int(max(self.sent_bytes, default=0)),
+                "targets_mean": float(np.mean(self.sent_targets)) if self.sent_targets else 0.0,
+                "received_by_sender": dict(inbox.received_by_sender),
+                "rejected": dict(inbox.rejected),
+                "lost_on_channel": dict(inbox.lost_on_channel),
+                "usable": self.shares_usable,
+            },
+            "runtime_ms": {
+                "individual_p50": float(np.percentile(runtime_ms, 50)) if runtime_ms.size else 0.0,
+                "individual_p95": float(np.percentile(runtime_ms, 95)) if runtime_ms.size else 0.0,
+            },
+            "callback_errors": self.callback_errors,
+        }
+
+
+class AgentRuntime:
+    def __init__(self, config: AgentConfig) -> None:
+        self.config = config
+        self.keys = RunKeys(config.run_id)
+        self.scenario = Scenario.load(config.scenario_path)
+        self.stack = VehicleStack(config, self.scenario)
+        self.inbox = Inbox(config.vehicle_id, config.peers, make_channel(config.channel_profile, config.seed))
+        self.broadcast_gate = RateGate(config.broadcast_rate_hz)
+        self.control: queue.Queue[dict[str, Any]] = queue.Queue()
+        self.stats = AgentStats()
+        self.sequence = 0
+        self.latest_forecasts: ForecastSet | None = None
+        self.ego_xy = (0.0, 0.0)
+        self.gps_now_ns = int(self.scenario.timestamps_ns[0])
+        self._alive_seen: set[str] = set()
+        self._alive_cond = threading.Condition()
+        self._realtime_offset_ns: int | None = None  # gps = wall + offset, in realtime
+
+    # --- Zenoh callbacks (run on Zenoh threads: never raise) ----------------------------------
+
+    def _on_clock(self, sample: zenoh.Sample) -> None:
+        try:
+            self.control.put(json.loads(sample.payload.to_bytes()))
+        except Exception as error:
+            self.stats.callback_errors += 1
+            log("bad_control_message", error=repr(error))
+
+    def _on_packet(self, sample: zenoh.Sample) -> None:
+        try:
+            sender = RunKeys.last_segment(sample.key_expr)
+            if sender == self.config.vehicle_id:
+                return
+            if self.config.mode is RunMode.LOCKSTEP:
+                attachment = sample.attachment
+                send_ns = _SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else self.gps_now_ns
+            else:
+                send_ns = self._realtime_gps_ns()  # real delay already happened; netem adds its own
+            self.inbox.accept(sample.payload.to_bytes(), send_ns, self.ego_xy)
+        except Exception as error:
+            self.stats.callback_errors += 1
+            log("packet_callback_error", error=repr(error))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            name = RunKeys.last_segment(sample.key_expr)
+            with self._alive_cond:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self._alive_seen.add(name)
+                else:
+                    self._alive_seen.discard(name)
+                self._alive_cond.notify_all()
+        except Exception as error:
+            self.stats.callback_errors += 1
+            log("alive_callback_error", error=repr(error))
+
+    # --- lifecycle ---------------------------------------------------------------------------
+
+    def run(self) -> int:
+        cfg = self.config
+        session = zenoh.open(client_config(cfg.router_endpoint))
+        try:
+            self._pred_pub = session.declare_publisher(self.keys.pred(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            self._ack_pub = session.declare_publisher(self.keys.ack(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            self._out_pub = session.declare_publisher(self.keys.out(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK)
+            subscribers = [
+                session.declare_subscriber(self.keys.clock, self._on_clock),
+                session.declare_subscriber(self.keys.pred_all, self._on_packet),
+                session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True),
+            ]
+            alive_token = session.liveliness().declare_token(self.keys.alive(cfg.vehicle_id))
+            log("alive", vehicle=cfg.vehicle_id, pid=os.getpid(), mode=cfg.mode.value, peers=list(cfg.peers))
+            self._wait_for_alive({*cfg.peers, COLLECTOR_NAME}, STARTUP_TIMEOUT_S)
+            ready_token = session.liveliness().declare_token(self.keys.ready(cfg.vehicle_id))
+            log("ready", vehicle=cfg.vehicle_id)
+            try:
+                self._control_loop()
+            except Exception as error:
+                log("agent_failed", error=repr(error))
+                self._ack({"type": "error", "message": repr(error)})
+                return 1
+            finally:
+                self._send_done()
+            ready_token.undeclare()
+            alive_token.undeclare()
+            for subscriber in subscribers:
+                subscriber.undeclare()
+            return 0
+        finally:
+            session.close()
+
+    def _wait_for_alive(self, names: set[str], timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        with self._alive_cond:
+            while not names <= self._alive_seen:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise AgentFailure(f"peers {sorted(names - self._alive_seen)} did not come up within {timeout_s:.0f} s")
+                self._alive_cond.wait(remaining)
+
+    def _control_loop(self) -> None:
+        while True:
+            message = self.control.get()
+            kind = message.get("type")
+            if kind == "tick":
+                self._on_tick(message)
+            elif kind == "start":
+                self._run_realtime(message)
+            elif kind == "stop":
+                log("stop", reason=message.get("reason"))
+                return
+            else:
+                log("unknown_control_message", message=message)
+
+    # --- lockstep ------------------------------------------------------------------------------
+
+    def _on_tick(self, message: dict[str, Any]) -> None:
+        tick = int(message["tick"])
+        expected = {str(peer): int(seq) for peer, seq in message.get("expected", {}).items()}
+        missing = self.inbox.wait_for(expected, self.config.peer_wait_timeout_s)
+        if missing:
+            raise AgentFailure(f"tick {tick}: packets announced by {sorted(missing)} never arrived within {self.config.peer_wait_timeout_s} s")
+        self._process(int(message["gps_ns"]), tick)
+        self._ack({"type": "ack", "tick": tick, "last_seq": self.sequence - 1})
+
+    # --- realtime ------------------------------------------------------------------------------
+
+    def _realtime_gps_ns(self) -> int:
+        offset = self._realtime_offset_ns
+        return time.time_ns() + offset if offset is not None else self.gps_now_ns
+
+    def _run_realtime(self, message: dict[str, Any]) -> None:
+        wall_start_ns = int(message["wall_start_ns"])
+        gps_start_ns = int(message["gps_start_ns"])
+        gps_end_ns = int(message["gps_end_ns"])
+        self._realtime_offset_ns = gps_start_ns - wall_start_ns
+        cfg = self.config
+        period_ns = int(1e9 / max(cfg.frame_rate_hz, cfg.prediction_rate_hz, cfg.broadcast_rate_hz))
+        tick = 0
+        late_ticks = 0
+        while True:
+            due_wall_ns = wall_start_ns + tick * period_ns
+            wait_s = (due_wall_ns - time.time_ns()) / 1e9
+            if wait_s > 0:
+                try:
+                    message = self.control.get(timeout=wait_s)
+                    if message.get("type") == "stop":
+                        self.control.put(message)  # let the control loop see it
+                        break
+                except queue.Empty:
+                    pass
+            gps_ns = self._realtime_gps_ns()
+            if gps_ns > gps_end_ns:
+                break
+            self._process(gps_ns, tick)
+            # Never queue up missed ticks: skip to the next slot in the future.
+            next_tick = (time.time_ns() - wall_start_ns) // period_ns + 1
+            late_ticks += max(0, next_tick - tick - 1)
+            tick = max(tick + 1, next_tick)
+        log("realtime_finished", ticks=tick, late_ticks=late_ticks)
+        self._ack({"type": "finished", "last_seq": self.sequence - 1, "late_ticks": late_ticks})
+
+    # --- one tick -------------------------------------------------------------------------------
+
+    def _process(self, gps_ns: int, tick: int) -> None:
+        self.gps_now_ns = gps_ns
+        output = self.stack.step(gps_ns)
+        if output.frame_index is not None:
+            x, y, _ = self.stack.ego_pose(output.frame_index)
+            self.ego_xy = (x, y)
+        shares = self.inbox.drain(gps_ns)
+        self.stats.shares_usable += len(shares)
+        if output.forecasts is not None:
+            self.latest_forecasts = output.forecasts
+            self.stats.individual_runtime_s.append(output.runtime_s)
+            self._publish_forecasts(output, tick, "individual")
+        if self.latest_forecasts is not None and self.broadcast_gate.due(output.local_time_ns):
+            self._broadcast(self.latest_forecasts, output)
+
+    def _broadcast(self, forecasts: ForecastSet, output: StackOutput) -> None:
+        frame = output.frame_index if output.frame_index is not None else self.stack.last_frame_index
+        pose = self.stack.ego_pose(frame if frame is not None else 0)
+        packet = ForecastPacket(
+            sender_id=self.config.vehicle_id,
+            sequence=self.sequence,
+            gps_send_time_ns=output.local_time_ns,  # the vehicle's own GPS-time estimate
+            sender_pose=pose,
+            forecasts=forecasts,
+            position_quantum_m=self.config.position_quantum_m,
+        )
+        payload = encode_packet(packet)
+        self._pred_pub.put(payload, attachment=_SEND_TIME.pack(output.gps_time_ns))
+        self.sequence += 1
+        self.stats.sent += 1
+        self.stats.sent_bytes.append(len(payload))
+        self.stats.sent_targets.append(forecasts.n_targets)
+
+    def _publish_forecasts(self, output: StackOutput, tick: int, setting: str) -> None:
+        forecasts = output.forecasts
+        assert forecasts is not None and output.forecast_frame_index is not None
+        header = {
+            "kind": "forecast",
+            "vehicle": self.config.vehicle_id,
+            "setting": setting,
+            "tick": tick,
+            "gps_ns": output.gps_time_ns,
+            "frame_index": output.forecast_frame_index,
+            "prediction_time_ns": forecasts.prediction_time_ns,
+            "step_s": forecasts.step_s,
+        }
+        arrays = {
+            "target_id": forecasts.target_id,
+            "target_class": forecasts.target_class.astype(np.int8),
+            "size_m": forecasts.size_m.astype(np.float32),
+            "state_xy_m": forecasts.state_xy_m,
+            "yaw_rad": forecasts.yaw_rad.astype(np.float32),
+            "mean_xy_m": forecasts.mean_xy_m.astype(np.float32),
+            "var_xy_m2": forecasts.var_xy_m2.astype(np.float32),
+        }
+        self._out_pub.put(encode_record(header, arrays))
+        self.stats.forecast_records += 1
+
+    def _send_done(self) -> None:
+        header = {
+            "kind": "done",
+            "vehicle": self.config.vehicle_id,
+            "pid": os.getpid(),
+            "n_forecast_records": self.stats.forecast_records,
+            "detections_seen": self.stack.detections_seen,
+            "ego_missing_frames": self.stack.ego_missing_frames,
+            **self.stats.to_json(self.inbox),
+        }
+        try:
+            self._out_pub.put(encode_record(header))
+            log("done", **header)
+        except Exception as error:
+            log("done_not_sent", error=repr(error))
+
+    def _ack(self, message: dict[str, Any]) -> None:
+        self._ack_pub.put(json.dumps({"vehicle": self.config.vehicle_id, **message}).encode())

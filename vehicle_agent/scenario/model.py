@@ -1,0 +1,177 @@
+"""The unified scenario model every adapter converts into and every vehicle replays.
+
+A scenario is a GPS-time timeline (integer nanoseconds, normally 10 Hz) of a fixed set of
+objects. Per-frame quantities are dense (T, N, ...) arrays with an explicit validity mask, so
+objects may appear and disappear; box sizes are per object. Intelligent vehicles (IVs) are
+ordinary objects whose ids are listed in `iv_ids`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+from pathlib import Path
+
+import numpy as np
+
+from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
+
+NS_PER_S = 1_000_000_000
+
+
+class ObjectClass(enum.IntEnum):
+    """Object classes shared by all datasets (adapters map their labels onto these)."""
+
+    CAR = 0
+    VAN = 1
+    TRUCK = 2
+    BUS = 3
+    CYCLIST = 4
+    PEDESTRIAN = 5
+
+    @classmethod
+    def parse(cls, name: str) -> ObjectClass:
+        try:
+            return cls[name.upper()]
+        except KeyError:
+            known = ", ".join(c.name.lower() for c in cls)
+            raise ValueError(f"unknown object class {name!r}; known classes: {known}") from None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scenario:
+    """A replayable scene.
+
+    Attributes:
+        name: scenario name, e.g. "builtin:urban".
+        timestamps_ns: (T,) strictly increasing GPS times of the frames.
+        object_ids: (N,) unique non-negative object ids.
+        object_class: (N,) `ObjectClass` values.
+        size_m: (N, 3) box length, width, height.
+        position_m: (T, N, 3) box centre x, y, z in the global frame.
+        yaw_rad: (T, N) heading of the box's length axis.
+        velocity_mps: (T, N, 2) ground-plane velocity vx, vy.
+        valid: (T, N) whether the object exists in the frame.
+        iv_ids: ids of the objects that are intelligent vehicles.
+    """
+
+    name: str
+    timestamps_ns: NDArrayInt
+    object_ids: NDArrayInt
+    object_class: NDArrayInt
+    size_m: NDArrayFloat
+    position_m: NDArrayFloat
+    yaw_rad: NDArrayFloat
+    velocity_mps: NDArrayFloat
+    valid: NDArrayBool
+    iv_ids: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.timestamps_ns.shape[0])
+
+    @property
+    def n_objects(self) -> int:
+        return int(self.object_ids.shape[0])
+
+    @property
+    def dt_s(self) -> float:
+        """Median frame period."""
+        return float(np.median(np.diff(self.timestamps_ns))) / NS_PER_S
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.timestamps_ns[-1] - self.timestamps_ns[0]) / NS_PER_S
+
+    @property
+    def xy(self) -> NDArrayFloat:
+        """(T, N, 2) ground-plane positions."""
+        return self.position_m[..., :2]
+
+    @property
+    def is_iv(self) -> NDArrayBool:
+        """(N,) mask of the intelligent vehicles."""
+        return np.isin(self.object_ids, np.asarray(self.iv_ids, dtype=np.int64))
+
+    def index_of(self, object_id: int) -> int:
+        hits = np.flatnonzero(self.object_ids == object_id)
+        if hits.size == 0:
+            raise KeyError(f"object id {object_id} is not in scenario {self.name!r}")
+        return int(hits[0])
+
+    def frame_at(self, gps_time_ns: int) -> int:
+        """Index of the last frame at or before `gps_time_ns` (clipped to the timeline)."""
+        index = int(np.searchsorted(self.timestamps_ns, gps_time_ns, side="right")) - 1
+        return min(max(index, 0), self.n_frames - 1)
+
+    def validate(self) -> None:
+        """Check shapes, dtypes and cross-field consistency; raise ValueError naming the field."""
+        t, n = self.valid.shape if self.valid.ndim == 2 else (-1, -1)
+        expected = {
+            "timestamps_ns": (self.timestamps_ns, (t,), np.int64),
+            "object_ids": (self.object_ids, (n,), np.int64),
+            "object_class": (self.object_class, (n,), np.int64),
+            "size_m": (self.size_m, (n, 3), np.float64),
+            "position_m": (self.position_m, (t, n, 3), np.float64),
+            "yaw_rad": (self.yaw_rad, (t, n), np.float64),
+            "velocity_mps": (self.velocity_mps, (t, n, 2), np.float64),
+            "valid": (self.valid, (t, n), np.bool_),
+        }
+        if t < 2:
+            raise ValueError(f"scenario {self.name!r}: valid must be (T, N) with T >= 2 frames")
+        for field, (array, shape, dtype) in expected.items():
+            if not isinstance(array, np.ndarray) or array.shape != shape:
+                got = getattr(array, "shape", type(array).__name__)
+                raise ValueError(f"scenario {self.name!r}: {field} has shape {got}, expected {shape}")
+            if array.dtype != dtype:
+                raise ValueError(f"scenario {self.name!r}: {field} has dtype {array.dtype}, expected {np.dtype(dtype)}")
+        if np.any(np.diff(self.timestamps_ns) <= 0):
+            raise ValueError(f"scenario {self.name!r}: timestamps_ns must be strictly increasing")
+        if np.unique(self.object_ids).size != n:
+            raise ValueError(f"scenario {self.name!r}: object_ids must be unique")
+        known_classes = np.array([c.value for c in ObjectClass])
+        if not np.all(np.isin(self.object_class, known_classes)):
+            raise ValueError(f"scenario {self.name!r}: object_class holds values outside ObjectClass")
+        if np.any(self.size_m <= 0.0):
+            raise ValueError(f"scenario {self.name!r}: every box dimension in size_m must be positive")
+        for name, array in (("position_m", self.position_m), ("yaw_rad", self.yaw_rad), ("velocity_mps", self.velocity_mps)):
+            if not np.all(np.isfinite(array[self.valid])):
+                raise ValueError(f"scenario {self.name!r}: {name} is not finite for some valid object")
+        missing = set(self.iv_ids) - set(self.object_ids.tolist())
+        if missing:
+            raise ValueError(f"scenario {self.name!r}: iv_ids {sorted(missing)} are not object ids")
+
+    # --- persistence -------------------------------------------------------------------------
+
+    def save(self, path: Path) -> None:
+        """Write the scenario as one compressed .npz file (metadata as a JSON string)."""
+        meta = json.dumps({"name": self.name, "iv_ids": list(self.iv_ids), "format": 1})
+        np.savez_compressed(
+            path,
+            meta=np.array(meta),
+            timestamps_ns=self.timestamps_ns,
+            object_ids=self.object_ids,
+            object_class=self.object_class,
+            size_m=self.size_m,
+            position_m=self.position_m,
+            yaw_rad=self.yaw_rad,
+            velocity_mps=self.velocity_mps,
+            valid=self.valid,
+        )
+
+    @classmethod
+    def load(cls, path: Path) -> Scenario:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"scenario file {path} does not exist")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                meta = json.loads(str(data["meta"]))
+                arrays = {key: data[key] for key in data.files if key != "meta"}
+        except (OSError, ValueError, KeyError) as error:
+            raise ValueError(f"scenario file {path} is not a valid scenario archive: {error}") from error
+        return cls(name=meta["name"], iv_ids=tuple(int(i) for i in meta["iv_ids"]), **arrays)
