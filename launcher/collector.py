@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import queue
 import sys
 import time
@@ -102,7 +103,7 @@ class Collector:
             ]
             token = session.liveliness().declare_token(self.keys.alive(COLLECTOR_NAME))
             ready = session.liveliness().declare_token(self.keys.ready(COLLECTOR_NAME))
-            log("alive", vehicles=list(self.config.vehicles))
+            log("alive", pid=os.getpid(), vehicles=list(self.config.vehicles))
             while not self.complete:
                 try:
                     vehicle, payload = self.events.get(timeout=0.5)

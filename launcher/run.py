@@ -97,6 +97,15 @@ class _Launcher:
             self.messages.put({"type": "gone", "vehicle": name})
 
     def run(self) -> dict[str, Any]:
+        try:
+            return self._run()
+        except RunFailure as error:
+            self.log("run_failed", error=str(error))
+            raise
+        finally:
+            self._log_file.close()
+
+    def _run(self) -> dict[str, Any]:
         started = time.perf_counter()
         options = self.options
         scenario = resolve_scenario(options.scenario, options.seed)
@@ -110,7 +119,7 @@ class _Launcher:
             mode=options.mode.value, seed=options.seed, run_dir=self.run_dir,
         )
         vehicle_ids = [c.vehicle_id for c in configs]
-        self.log("run_start", run_id=self.run_id, scenario=scenario.name, seed=options.seed, mode=options.mode.value, router=endpoint, vehicles=vehicle_ids)
+        self.log("run_start", pid=os.getpid(), run_id=self.run_id, scenario=scenario.name, seed=options.seed, mode=options.mode.value, router=endpoint, vehicles=vehicle_ids)
 
         supervisor = Supervisor(self.run_dir / "logs")
         router = zenoh.open(router_config(endpoint))
@@ -200,6 +209,7 @@ class _Launcher:
 
     def _drive_lockstep(self, clock: zenoh.Publisher, scenario: Scenario, vehicle_ids: list[str], supervisor: Supervisor) -> None:
         expected = {vehicle: -1 for vehicle in vehicle_ids}
+        loop_started = time.perf_counter()
         with Progress(TextColumn("lockstep"), BarColumn(), TextColumn("{task.completed}/{task.total} ticks"), TimeElapsedColumn(), console=self.console, transient=True, disable=not self.options.show_progress) as progress:
             task = progress.add_task("ticks", total=scenario.n_frames)
             for tick, gps_ns in enumerate(scenario.timestamps_ns.tolist()):
@@ -217,6 +227,7 @@ class _Launcher:
                         if time.monotonic() > deadline:
                             raise RunFailure(f"tick {tick}: no acknowledgement from {sorted(pending)} within {self.options.tick_timeout_s:.0f} s")
                 progress.update(task, advance=1)
+        self.log("lockstep_done", ticks=scenario.n_frames, tick_ms_mean=(time.perf_counter() - loop_started) / scenario.n_frames * 1e3)
 
     def _drive_realtime(self, clock: zenoh.Publisher, scenario: Scenario, vehicle_ids: list[str], supervisor: Supervisor) -> None:
         wall_start_ns = time.time_ns() + int(REALTIME_START_DELAY_S * NS_PER_S)

@@ -47,12 +47,16 @@ class AgentStats:
     sent_bytes: list[int] = dataclasses.field(default_factory=list)
     sent_targets: list[int] = dataclasses.field(default_factory=list)
     individual_runtime_s: list[float] = dataclasses.field(default_factory=list)
+    tick_runtime_s: list[float] = dataclasses.field(default_factory=list)  # whole tick, I/O included
+    peer_wait_s: list[float] = dataclasses.field(default_factory=list)  # lockstep: waiting for announced packets
     forecast_records: int = 0
     shares_usable: int = 0
     callback_errors: int = 0
 
     def to_json(self, inbox: Inbox) -> dict[str, Any]:
         runtime_ms = np.asarray(self.individual_runtime_s) * 1e3
+        tick_ms = np.asarray(self.tick_runtime_s) * 1e3
+        wait_ms = np.asarray(self.peer_wait_s) * 1e3
         return {
             "packets": {
                 "sent": self.sent,
@@ -68,6 +72,9 @@ class AgentStats:
             "runtime_ms": {
                 "individual_p50": float(np.percentile(runtime_ms, 50)) if runtime_ms.size else 0.0,
                 "individual_p95": float(np.percentile(runtime_ms, 95)) if runtime_ms.size else 0.0,
+                "tick_p50": float(np.percentile(tick_ms, 50)) if tick_ms.size else 0.0,
+                "tick_p95": float(np.percentile(tick_ms, 95)) if tick_ms.size else 0.0,
+                "peer_wait_p50": float(np.percentile(wait_ms, 50)) if wait_ms.size else 0.0,
             },
             "callback_errors": self.callback_errors,
         }
@@ -191,11 +198,15 @@ class AgentRuntime:
     def _on_tick(self, message: dict[str, Any]) -> None:
         tick = int(message["tick"])
         expected = {str(peer): int(seq) for peer, seq in message.get("expected", {}).items()}
+        started = time.perf_counter()
         missing = self.inbox.wait_for(expected, self.config.peer_wait_timeout_s)
         if missing:
             raise AgentFailure(f"tick {tick}: packets announced by {sorted(missing)} never arrived within {self.config.peer_wait_timeout_s} s")
+        waited = time.perf_counter()
         self._process(int(message["gps_ns"]), tick)
         self._ack({"type": "ack", "tick": tick, "last_seq": self.sequence - 1})
+        self.stats.peer_wait_s.append(waited - started)
+        self.stats.tick_runtime_s.append(time.perf_counter() - waited)
 
     # --- realtime ------------------------------------------------------------------------------
 
@@ -226,7 +237,9 @@ class AgentRuntime:
             gps_ns = self._realtime_gps_ns()
             if gps_ns > gps_end_ns:
                 break
+            started = time.perf_counter()
             self._process(gps_ns, tick)
+            self.stats.tick_runtime_s.append(time.perf_counter() - started)
             # Never queue up missed ticks: skip to the next slot in the future.
             next_tick = (time.time_ns() - wall_start_ns) // period_ns + 1
             late_ticks += max(0, next_tick - tick - 1)

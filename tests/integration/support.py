@@ -38,17 +38,15 @@ def pid_alive(pid: int) -> bool:
 
 
 def logged_pids(run_dir: Path) -> dict[str, int]:
-    """pid of every agent and the collector, from their structured logs (the `alive` event)."""
+    """pid of every process of a run, from the structured logs (`alive` / `run_start` events)."""
     pids: dict[str, int] = {}
     for log in (run_dir / "logs").glob("*.log"):
-        if log.stem == "launcher":
-            continue
         for line in log.read_text().splitlines():
             try:
                 event = json.loads(line)
             except ValueError:
                 continue
-            if event.get("event") == "alive" and "pid" in event:
+            if event.get("event") in ("alive", "run_start") and "pid" in event:
                 pids[log.stem] = int(event["pid"])
     return pids
 

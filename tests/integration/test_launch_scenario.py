@@ -45,9 +45,10 @@ def test_every_vehicle_is_its_own_process_and_hears_its_peers(lockstep_runs) -> 
     metrics = read_metrics(out)
     vehicles = metrics["vehicles"]
     pids = [v["pid"] for v in vehicles.values()]
+    logged = logged_pids(out)
     assert len(set(pids)) == len(pids)
-    assert os.getpid() not in pids
-    assert logged_pids(out) == {**{name: v["pid"] for name, v in vehicles.items()}, "collector": logged_pids(out)["collector"]}
+    assert logged["launcher"] not in pids and logged["collector"] not in pids and os.getpid() not in pids
+    assert {name: logged[name] for name in vehicles} == {name: v["pid"] for name, v in vehicles.items()}
     for name, vehicle in vehicles.items():
         peers = set(vehicles) - {name}
         by_sender = vehicle["packets"]["received_by_sender"]
@@ -94,8 +95,12 @@ def test_a_crashed_agent_fails_the_run_and_nothing_is_orphaned(tmp_path: Path) -
     try:
         launcher_log = tmp_path / "logs" / "launcher.log"
         assert wait_for(lambda: launcher_log.exists() and "all_ready" in launcher_log.read_text(), 60.0)
+        collected = tmp_path / "collected" / "iv_0.rec"
+        assert wait_for(lambda: collected.stat().st_size > 0, 30.0), "no output reached the collector"
+        size_before_crash = collected.stat().st_size
         pids = logged_pids(tmp_path)
         os.kill(pids["iv_1"], signal.SIGKILL)
+        del pids["launcher"]  # checked through its exit below
         _, stderr = launcher.communicate(timeout=60)
     finally:
         if launcher.poll() is None:
@@ -104,8 +109,8 @@ def test_a_crashed_agent_fails_the_run_and_nothing_is_orphaned(tmp_path: Path) -
     assert launcher.returncode != 0
     assert "iv_1" in stderr
     assert wait_for(lambda: not any(pid_alive(pid) for pid in pids.values()), 10.0), pids
-    # What the collector had received is still on disk.
-    assert (tmp_path / "collected" / "iv_0.rec").stat().st_size > 0
+    # What the collector had received is still on disk, and why the run failed is recorded.
+    assert collected.stat().st_size >= size_before_crash
 
 
 def test_bad_fleet_file_is_rejected_before_anything_starts(tmp_path: Path) -> None:

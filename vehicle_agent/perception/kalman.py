@@ -57,8 +57,8 @@ def predict(x: NDArrayFloat, p: NDArrayFloat, dt_s: NDArrayFloat, accel_noise_st
     """Propagate (K, 6) states and (K, 6, 6) covariances by (K,) time steps."""
     f = transition_matrices(dt_s)
     q = process_noise(dt_s, accel_noise_std_mps2)
-    x_new = np.einsum("kij,kj->ki", f, x)
-    p_new = np.einsum("kij,kjl,kml->kim", f, p, f) + q
+    x_new = (f @ x[:, :, None])[:, :, 0]
+    p_new = f @ p @ np.swapaxes(f, 1, 2) + q
     return x_new, p_new
 
 
@@ -80,18 +80,25 @@ def update(x: NDArrayFloat, p: NDArrayFloat, z: NDArrayFloat, measurement_std_m:
 
 
 def rollout(x: NDArrayFloat, p: NDArrayFloat, step_s: float, n_steps: int, accel_noise_std_mps2: float) -> tuple[NDArrayFloat, NDArrayFloat]:
-    """Predict-only rollout: (K, H, 2) mean positions and (K, H, 2) position variances."""
-    k = x.shape[0]
-    means = np.empty((k, n_steps, 2))
-    variances = np.empty((k, n_steps, 2))
-    dt = np.full(k, step_s)
-    f = transition_matrices(dt)
-    q = process_noise(dt, accel_noise_std_mps2)
+    """Predict-only rollout: (K, H, 2) mean positions and (K, H, 2) position variances.
+
+    Every track shares the step, so the powers F^h and the accumulated noise
+    sum_{j<h} F^j Q F^jT are computed once and applied to all tracks:
+    mean_h = F^h x and P_h = F^h P F^hT + Qacc_h (only the position diagonal is formed).
+    """
+    f = transition_matrices(np.array([step_s]))[0]
+    q = process_noise(np.array([step_s]), accel_noise_std_mps2)[0]
+    powers = np.empty((n_steps, STATE_DIM, STATE_DIM))
+    noise = np.empty((n_steps, STATE_DIM, STATE_DIM))
+    power, accumulated = np.eye(STATE_DIM), np.zeros((STATE_DIM, STATE_DIM))
     for step in range(n_steps):
-        x = np.einsum("kij,kj->ki", f, x)
-        p = np.einsum("kij,kjl,kml->kim", f, p, f) + q
-        means[:, step] = x[:, :2]
-        variances[:, step] = np.stack([p[:, 0, 0], p[:, 1, 1]], axis=1)
+        power = f @ power
+        accumulated = f @ accumulated @ f.T + q
+        powers[step], noise[step] = power, accumulated
+    position_rows = powers[:, :2, :]  # (H, 2, 6)
+    means = np.einsum("hai,ki->kha", position_rows, x)
+    projected = position_rows[None] @ p[:, None]  # (K, H, 2, 6)
+    variances = np.sum(projected * position_rows[None], axis=-1) + np.diagonal(noise[:, :2, :2], axis1=1, axis2=2)[None]
     return means, variances
 
 

@@ -73,16 +73,21 @@ def occlusion_scores(
     fractions = (np.arange(n_rays) + 0.5) / n_rays
     ray_angle = theta_left[:, None] + fractions[None, :] * (theta_right - theta_left)[:, None]  # (M, R)
 
-    hits = _ray_hits_boxes(ego_xy, ray_angle, center_xy, length_width_m, yaw_rad)  # (M, R, O)
-
     # Nearer and tall enough (paper's similar-triangles height rule), never the target itself.
     safe_distance = np.maximum(distance, 1e-9)
     nearer = distance[None, :] < distance[:, None]  # (M, O)
     tall_enough = height_m[None, :] >= height_m[:, None] * (distance[None, :] / safe_distance[:, None])
-    can_occlude = nearer & tall_enough
-    np.fill_diagonal(can_occlude, False)
+    # Only occluders whose angular span overlaps the target's can block one of its rays; this
+    # prunes most pairs before the per-ray test.
+    span_center = 0.5 * (theta_left + theta_right)
+    span_half = 0.5 * (theta_right - theta_left)
+    gap = np.abs(np.angle(np.exp(1j * (span_center[:, None] - span_center[None, :]))))
+    overlapping = gap <= span_half[:, None] + span_half[None, :] + 1e-9
+    target_rows, occluder_rows = np.nonzero(nearer & tall_enough & overlapping)
 
-    occluded_ray = np.any(hits & can_occlude[:, None, :], axis=2)  # (M, R)
+    hits = _ray_hits_boxes(ego_xy, ray_angle[target_rows], center_xy[occluder_rows], length_width_m[occluder_rows], yaw_rad[occluder_rows])  # (P, R)
+    occluded_ray = np.zeros((n_boxes, n_rays), dtype=bool)
+    np.logical_or.at(occluded_ray, target_rows, hits)
     return occluded_ray.mean(axis=1)
 
 
@@ -93,20 +98,22 @@ def _ray_hits_boxes(
     length_width_m: NDArrayFloat,
     yaw_rad: NDArrayFloat,
 ) -> NDArrayBool:
-    """(M, R, O) whether ray (m, r) from `origin_xy` meets box o, by the slab test in box frames."""
-    cos_box, sin_box = np.cos(yaw_rad), np.sin(yaw_rad)  # (O,)
-    rel = origin_xy - center_xy  # (O, 2)
+    """(P, R) whether ray (p, r) from `origin_xy` meets box p, by the slab test in the box frame.
+
+    ray_angle is (P, R); the box arrays are (P, 2), (P, 2) and (P,): one box per row of rays.
+    """
+    cos_box, sin_box = np.cos(yaw_rad)[:, None], np.sin(yaw_rad)[:, None]  # (P, 1)
+    rel = origin_xy - center_xy  # (P, 2)
     # Ray origin in each box frame (rotation by -yaw); independent of the ray.
-    origin_x = rel[:, 0] * cos_box + rel[:, 1] * sin_box
-    origin_y = -rel[:, 0] * sin_box + rel[:, 1] * cos_box
-    cos_ray = np.cos(ray_angle)[..., None]  # (M, R, 1)
-    sin_ray = np.sin(ray_angle)[..., None]
-    dir_x = cos_ray * cos_box + sin_ray * sin_box  # (M, R, O)
+    origin_x = rel[:, :1] * cos_box + rel[:, 1:] * sin_box
+    origin_y = -rel[:, :1] * sin_box + rel[:, 1:] * cos_box
+    cos_ray, sin_ray = np.cos(ray_angle), np.sin(ray_angle)
+    dir_x = cos_ray * cos_box + sin_ray * sin_box  # (P, R)
     dir_y = -cos_ray * sin_box + sin_ray * cos_box
     dir_x = np.where(np.abs(dir_x) < _PARALLEL_EPS, _PARALLEL_EPS, dir_x)
     dir_y = np.where(np.abs(dir_y) < _PARALLEL_EPS, _PARALLEL_EPS, dir_y)
-    half_l = 0.5 * length_width_m[:, 0]
-    half_w = 0.5 * length_width_m[:, 1]
+    half_l = 0.5 * length_width_m[:, :1]
+    half_w = 0.5 * length_width_m[:, 1:]
     tx1, tx2 = (-half_l - origin_x) / dir_x, (half_l - origin_x) / dir_x
     ty1, ty2 = (-half_w - origin_y) / dir_y, (half_w - origin_y) / dir_y
     t_near = np.maximum(np.minimum(tx1, tx2), np.minimum(ty1, ty2))

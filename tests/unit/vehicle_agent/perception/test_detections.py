@@ -1,0 +1,48 @@
+"""One IV's view of a scene: range filter, IVs occlude but are not targets, the gt_occ rule."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vehicle_agent.perception.detections import SceneReplay, detect_gt, detect_gt_occluded
+from vehicle_agent.scenario.model import ObjectClass, Scenario
+
+
+def _scene() -> Scenario:
+    """Ego IV 0 at the origin; IV 1 (a bus-sized box) at 10 m ahead; car 2 hidden 20 m ahead
+    behind it; car 3 visible at 15 m to the side; car 4 beyond a 50 m range."""
+    xy = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [0.0, 15.0], [80.0, 0.0]])
+    n, t = len(xy), 2
+    size = np.array([[4.5, 1.9, 1.5], [12.0, 2.6, 3.2], [4.5, 1.9, 1.5], [4.5, 1.9, 1.5], [4.5, 1.9, 1.5]])
+    position = np.concatenate([np.broadcast_to(xy, (t, n, 2)), np.broadcast_to(size[:, 2] / 2, (t, n))[..., None]], axis=2)
+    return Scenario(
+        name="test:view",
+        timestamps_ns=np.array([0, 100_000_000], dtype=np.int64),
+        object_ids=np.arange(10, 10 + n, dtype=np.int64),
+        object_class=np.array([ObjectClass.CAR, ObjectClass.BUS, ObjectClass.CAR, ObjectClass.CAR, ObjectClass.CAR], dtype=np.int64),
+        size_m=size,
+        position_m=np.ascontiguousarray(position),
+        yaw_rad=np.zeros((t, n)),
+        velocity_mps=np.zeros((t, n, 2)),
+        valid=np.ones((t, n), dtype=bool),
+        iv_ids=(10, 11),
+    )
+
+
+def test_view_keeps_non_iv_targets_in_range_with_scores() -> None:
+    view = SceneReplay(_scene(), ego_object_id=10, perception_range_m=50.0, n_rays=16).view(0)
+    assert view.in_range.object_id.tolist() == [12, 13]  # not the ego, not IV 11, not the far car
+    assert view.in_range.occlusion.tolist() == [1.0, 0.0]  # IV 11 hides car 12
+
+
+def test_gt_keeps_everything_and_gt_occ_drops_hidden_boxes() -> None:
+    view = SceneReplay(_scene(), ego_object_id=10, perception_range_m=50.0, n_rays=16).view(0)
+    assert detect_gt(view).object_id.tolist() == [12, 13]
+    assert detect_gt_occluded(view, 0.75).object_id.tolist() == [13]
+    assert detect_gt_occluded(view, 1.0).object_id.tolist() == [12, 13]
+
+
+def test_another_vantage_point_sees_the_hidden_car() -> None:
+    view = SceneReplay(_scene(), ego_object_id=11, perception_range_m=50.0, n_rays=16).view(0)
+    visible = detect_gt_occluded(view, 0.75).object_id.tolist()
+    assert 12 in visible
