@@ -75,6 +75,7 @@ class _Launcher:
         self.keys = RunKeys(self.run_id)
         self.messages: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
         self.ready: set[str] = set()
+        self.last_sequences: dict[str, int] = {}  # latest acknowledged broadcast sequence per vehicle
         (self.run_dir / "logs").mkdir(exist_ok=True)
         self._log_file = open(self.run_dir / "logs" / "launcher.log", "a")
 
@@ -147,7 +148,8 @@ class _Launcher:
                     self._drive_realtime(clock, scenario, vehicle_ids, supervisor)
             finally:
                 # Stop is idempotent and reaches every process still listening.
-                clock.put(json.dumps({"type": "stop", "reason": "end_of_run"}).encode())
+                # Announcing the last sequences lets receivers count every packet before they report.
+                clock.put(json.dumps({"type": "stop", "reason": "end_of_run", "expected": self.last_sequences}).encode())
             codes = supervisor.wait_all(SHUTDOWN_GRACE_S)
             failed = {name: code for name, code in codes.items() if code != 0}
             if failed:
@@ -208,7 +210,7 @@ class _Launcher:
         return f"{', '.join(exits)} {what}:\n" + "\n".join(parts)
 
     def _drive_lockstep(self, clock: zenoh.Publisher, scenario: Scenario, vehicle_ids: list[str], supervisor: Supervisor) -> None:
-        expected = {vehicle: -1 for vehicle in vehicle_ids}
+        expected = self.last_sequences = {vehicle: -1 for vehicle in vehicle_ids}
         loop_started = time.perf_counter()
         with Progress(TextColumn("lockstep"), BarColumn(), TextColumn("{task.completed}/{task.total} ticks"), TimeElapsedColumn(), console=self.console, transient=True, disable=not self.options.show_progress) as progress:
             task = progress.add_task("ticks", total=scenario.n_frames)
@@ -243,6 +245,7 @@ class _Launcher:
                 message = self._handle(self._next_message(0.1))
                 if message is not None and message.get("type") == "finished":
                     pending.discard(message["vehicle"])
+                    self.last_sequences[message["vehicle"]] = int(message["last_seq"])
                     self.log("vehicle_finished", vehicle=message["vehicle"], late_ticks=message.get("late_ticks"))
                 self._check_processes(supervisor)
                 if time.monotonic() > deadline:

@@ -188,7 +188,9 @@ class AgentRuntime:
             elif kind == "start":
                 self._run_realtime(message)
             elif kind == "stop":
-                log("stop", reason=message.get("reason"))
+                expected = {str(peer): int(seq) for peer, seq in message.get("expected", {}).items()}
+                missing = self.inbox.wait_for(expected, self.config.peer_wait_timeout_s)
+                log("stop", reason=message.get("reason"), missing_at_stop=missing)
                 return
             else:
                 log("unknown_control_message", message=message)
