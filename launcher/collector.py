@@ -55,6 +55,11 @@ class Collector:
         self.bad_records = 0
         self.unknown_vehicle_records = 0
         self.events: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self.session: zenoh.Session | None = None
+
+    def _confirm(self, vehicle: str) -> None:
+        if self.session is not None:
+            self.session.put(self.keys.receipt(vehicle), b"ok", express=True, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _on_out(self, sample: zenoh.Sample) -> None:
         # Only enqueue here: the main thread owns the files.
@@ -81,12 +86,16 @@ class Collector:
             self.bad_records += 1
             log("bad_record", vehicle=vehicle, error=str(error))
             return
-        writer.append(payload)
         if header.get("kind") == "done":
+            self._confirm(vehicle)
+            if vehicle in self.done:
+                return  # a resend whose receipt crossed it
+            writer.append(payload)
             self.done[vehicle] = header
             if header.get("n_forecast_records") != self.records[vehicle]:
                 log("record_count_mismatch", vehicle=vehicle, announced=header.get("n_forecast_records"), received=self.records[vehicle])
         else:
+            writer.append(payload)
             self.records[vehicle] += 1
 
     @property
@@ -94,7 +103,7 @@ class Collector:
         return set(self.done) == set(self.config.vehicles)
 
     def run(self) -> int:
-        session = zenoh.open(client_config(self.config.router_endpoint))
+        session = self.session = zenoh.open(client_config(self.config.router_endpoint))
         stop_seen_at: float | None = None
         try:
             subscribers = [

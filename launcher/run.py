@@ -61,7 +61,11 @@ class RunOptions:
 def default_run_dir(options: RunOptions) -> Path:
     slug = options.scenario.replace(":", "_").replace("/", "_").strip("_")[-40:]
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{stamp}_{slug}_seed{options.seed}_{options.mode.value}"
+    base = Path("runs") / f"{stamp}_{slug}_seed{options.seed}_{options.mode.value}"
+    candidate, n = base, 1
+    while candidate.exists():  # two runs started within the same second
+        candidate, n = base.with_name(f"{base.name}-{n}"), n + 1
+    return candidate
 
 
 class _Launcher:
@@ -69,6 +73,9 @@ class _Launcher:
         self.options = options
         self.console = console
         self.run_dir = Path(options.out_dir) if options.out_dir else default_run_dir(options)
+        if self.run_dir.exists() and any(self.run_dir.iterdir()):
+            # Appending to another run's records would mix two runs in one evaluation.
+            raise ValueError(f"run directory {self.run_dir} is not empty; choose another --out or remove it")
         self.run_dir.mkdir(parents=True, exist_ok=True)
         (self.run_dir / "configs").mkdir(exist_ok=True)
         self.run_id = f"r{os.getpid()}x{time.time_ns() % 10**12}"

@@ -24,6 +24,14 @@ class LocalClock:
         error_ns = self.config.offset_s * NS_PER_S + self.config.drift_ppm * 1e-6 * elapsed_ns
         return gps_ns + int(round(error_ns))
 
+    def stated_offset_ns(self, gps_ns: int) -> int:
+        """The (local - GPS) offset the vehicle states in its packets at GPS time `gps_ns`."""
+        return self.local_ns(gps_ns) - gps_ns if self.config.offset_known else 0
+
+    def to_gps_ns(self, local_ns: int, gps_ns: int) -> int:
+        """The vehicle's GPS-time estimate of a local stamp (exact when the offset is known)."""
+        return local_ns - self.stated_offset_ns(gps_ns)
+
 
 @dataclasses.dataclass
 class RateGate:

@@ -25,10 +25,15 @@ class PredictorKind(str, enum.Enum):
 
 @dataclasses.dataclass(frozen=True)
 class ClockConfig:
-    """The vehicle's local clock: local = gps + offset_s + drift_ppm * 1e-6 * (gps - epoch)."""
+    """The vehicle's local clock: local = gps + offset_s + drift_ppm * 1e-6 * (gps - epoch).
+
+    offset_known: the vehicle knows its clock error (e.g. from its GPS receiver) and states it
+    in its packets so receivers can align in GPS time; otherwise it states 0.
+    """
 
     offset_s: float = 0.0
     drift_ppm: float = 0.0
+    offset_known: bool = True
 
 
 @dataclasses.dataclass(frozen=True)

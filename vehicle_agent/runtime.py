@@ -35,6 +35,8 @@ from vehicle_agent.transport.session import client_config
 
 _SEND_TIME = struct.Struct("<q")  # true GPS send time, carried beside the packet for the channel model
 STARTUP_TIMEOUT_S = 30.0
+DONE_RESEND_S = 1.0  # resend the final record until the collector confirms it
+DONE_TIMEOUT_S = 10.0
 
 
 class AgentFailure(RuntimeError):
@@ -143,8 +145,10 @@ class AgentRuntime:
         try:
             self._pred_pub = session.declare_publisher(self.keys.pred(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
             self._ack_pub = session.declare_publisher(self.keys.ack(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-            self._out_pub = session.declare_publisher(self.keys.out(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK)
+            self._out_pub = session.declare_publisher(self.keys.out(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            self._receipt = threading.Event()
             subscribers = [
+                session.declare_subscriber(self.keys.receipt(cfg.vehicle_id), lambda sample: self._receipt.set()),
                 session.declare_subscriber(self.keys.clock, self._on_clock),
                 session.declare_subscriber(self.keys.pred_all, self._on_packet),
                 session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True),
@@ -319,9 +323,18 @@ class AgentRuntime:
             "ego_missing_frames": self.stack.ego_missing_frames,
             **self.stats.to_json(self.inbox),
         }
+        record = encode_record(header)
+        deadline = time.monotonic() + DONE_TIMEOUT_S
         try:
-            self._out_pub.put(encode_record(header))
-            log("done", **header)
+            # Closing a session may drop what is still batched: wait for the collector's receipt.
+            while True:
+                self._out_pub.put(record)
+                if self._receipt.wait(DONE_RESEND_S):
+                    log("done", **header)
+                    return
+                if time.monotonic() > deadline:
+                    log("done_not_confirmed", timeout_s=DONE_TIMEOUT_S, **header)
+                    return
         except Exception as error:
             log("done_not_sent", error=repr(error))
 

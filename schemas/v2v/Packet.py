@@ -64,8 +64,15 @@ class Packet(object):
         return 0
 
     # Packet
-    def SenderPose(self):
+    def ClockOffsetNs(self):
         o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(14))
+        if o != 0:
+            return self._tab.Get(flatbuffers.number_types.Int64Flags, o + self._tab.Pos)
+        return 0
+
+    # Packet
+    def SenderPose(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(16))
         if o != 0:
             x = o + self._tab.Pos
             from schemas.v2v.Pose import Pose
@@ -76,42 +83,42 @@ class Packet(object):
 
     # Packet
     def StepS(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(16))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(18))
         if o != 0:
             return self._tab.Get(flatbuffers.number_types.Float32Flags, o + self._tab.Pos)
         return 0.0
 
     # Packet
     def NSteps(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(18))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(20))
         if o != 0:
             return self._tab.Get(flatbuffers.number_types.Uint16Flags, o + self._tab.Pos)
         return 0
 
     # Packet
     def PositionQuantumM(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(20))
-        if o != 0:
-            return self._tab.Get(flatbuffers.number_types.Float32Flags, o + self._tab.Pos)
-        return 0.0
-
-    # Packet
-    def VarianceMinM2(self):
         o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(22))
         if o != 0:
             return self._tab.Get(flatbuffers.number_types.Float32Flags, o + self._tab.Pos)
         return 0.0
 
     # Packet
-    def VarianceLogStep(self):
+    def VarianceMinM2(self):
         o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(24))
         if o != 0:
             return self._tab.Get(flatbuffers.number_types.Float32Flags, o + self._tab.Pos)
         return 0.0
 
     # Packet
-    def TargetId(self, j):
+    def VarianceLogStep(self):
         o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(26))
+        if o != 0:
+            return self._tab.Get(flatbuffers.number_types.Float32Flags, o + self._tab.Pos)
+        return 0.0
+
+    # Packet
+    def TargetId(self, j):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
         if o != 0:
             a = self._tab.Vector(o)
             return self._tab.Get(flatbuffers.number_types.Uint32Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 4))
@@ -119,26 +126,26 @@ class Packet(object):
 
     # Packet
     def TargetIdAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(26))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
         if o != 0:
             return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Uint32Flags, o)
         return 0
 
     # Packet
     def TargetIdLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(26))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
         if o != 0:
             return self._tab.VectorLen(o)
         return 0
 
     # Packet
     def TargetIdIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(26))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
         return o == 0
 
     # Packet
     def TargetClass(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
         if o != 0:
             a = self._tab.Vector(o)
             return self._tab.Get(flatbuffers.number_types.Uint8Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 1))
@@ -146,26 +153,26 @@ class Packet(object):
 
     # Packet
     def TargetClassAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
         if o != 0:
             return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Uint8Flags, o)
         return 0
 
     # Packet
     def TargetClassLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
         if o != 0:
             return self._tab.VectorLen(o)
         return 0
 
     # Packet
     def TargetClassIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
         return o == 0
 
     # Packet
     def SizeCm(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
         if o != 0:
             a = self._tab.Vector(o)
             return self._tab.Get(flatbuffers.number_types.Uint16Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 2))
@@ -173,26 +180,26 @@ class Packet(object):
 
     # Packet
     def SizeCmAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
         if o != 0:
             return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Uint16Flags, o)
         return 0
 
     # Packet
     def SizeCmLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
         if o != 0:
             return self._tab.VectorLen(o)
         return 0
 
     # Packet
     def SizeCmIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
         return o == 0
 
     # Packet
     def StateXyM(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(34))
         if o != 0:
             a = self._tab.Vector(o)
             return self._tab.Get(flatbuffers.number_types.Float64Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 8))
@@ -200,26 +207,26 @@ class Packet(object):
 
     # Packet
     def StateXyMAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(34))
         if o != 0:
             return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Float64Flags, o)
         return 0
 
     # Packet
     def StateXyMLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(34))
         if o != 0:
             return self._tab.VectorLen(o)
         return 0
 
     # Packet
     def StateXyMIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(34))
         return o == 0
 
     # Packet
     def VelocityMps(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(34))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(36))
         if o != 0:
             a = self._tab.Vector(o)
             return self._tab.Get(flatbuffers.number_types.Float32Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 4))
@@ -227,26 +234,26 @@ class Packet(object):
 
     # Packet
     def VelocityMpsAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(34))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(36))
         if o != 0:
             return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Float32Flags, o)
         return 0
 
     # Packet
     def VelocityMpsLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(34))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(36))
         if o != 0:
             return self._tab.VectorLen(o)
         return 0
 
     # Packet
     def VelocityMpsIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(34))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(36))
         return o == 0
 
     # Packet
     def YawRad(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(36))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(38))
         if o != 0:
             a = self._tab.Vector(o)
             return self._tab.Get(flatbuffers.number_types.Float32Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 4))
@@ -254,26 +261,26 @@ class Packet(object):
 
     # Packet
     def YawRadAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(36))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(38))
         if o != 0:
             return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Float32Flags, o)
         return 0
 
     # Packet
     def YawRadLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(36))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(38))
         if o != 0:
             return self._tab.VectorLen(o)
         return 0
 
     # Packet
     def YawRadIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(36))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(38))
         return o == 0
 
     # Packet
     def OffsetQ(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(38))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(40))
         if o != 0:
             a = self._tab.Vector(o)
             return self._tab.Get(flatbuffers.number_types.Int16Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 2))
@@ -281,26 +288,26 @@ class Packet(object):
 
     # Packet
     def OffsetQAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(38))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(40))
         if o != 0:
             return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Int16Flags, o)
         return 0
 
     # Packet
     def OffsetQLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(38))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(40))
         if o != 0:
             return self._tab.VectorLen(o)
         return 0
 
     # Packet
     def OffsetQIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(38))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(40))
         return o == 0
 
     # Packet
     def VarianceQ(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(40))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(42))
         if o != 0:
             a = self._tab.Vector(o)
             return self._tab.Get(flatbuffers.number_types.Uint8Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 1))
@@ -308,25 +315,25 @@ class Packet(object):
 
     # Packet
     def VarianceQAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(40))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(42))
         if o != 0:
             return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Uint8Flags, o)
         return 0
 
     # Packet
     def VarianceQLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(40))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(42))
         if o != 0:
             return self._tab.VectorLen(o)
         return 0
 
     # Packet
     def VarianceQIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(40))
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(42))
         return o == 0
 
 def PacketStart(builder):
-    builder.StartObject(19)
+    builder.StartObject(20)
 
 def Start(builder):
     PacketStart(builder)
@@ -361,44 +368,50 @@ def PacketAddPredictionTimeNs(builder, predictionTimeNs):
 def AddPredictionTimeNs(builder, predictionTimeNs):
     PacketAddPredictionTimeNs(builder, predictionTimeNs)
 
+def PacketAddClockOffsetNs(builder, clockOffsetNs):
+    builder.PrependInt64Slot(5, clockOffsetNs, 0)
+
+def AddClockOffsetNs(builder, clockOffsetNs):
+    PacketAddClockOffsetNs(builder, clockOffsetNs)
+
 def PacketAddSenderPose(builder, senderPose):
-    builder.PrependStructSlot(5, flatbuffers.number_types.UOffsetTFlags.py_type(senderPose), 0)
+    builder.PrependStructSlot(6, flatbuffers.number_types.UOffsetTFlags.py_type(senderPose), 0)
 
 def AddSenderPose(builder, senderPose):
     PacketAddSenderPose(builder, senderPose)
 
 def PacketAddStepS(builder, stepS):
-    builder.PrependFloat32Slot(6, stepS, 0.0)
+    builder.PrependFloat32Slot(7, stepS, 0.0)
 
 def AddStepS(builder, stepS):
     PacketAddStepS(builder, stepS)
 
 def PacketAddNSteps(builder, nSteps):
-    builder.PrependUint16Slot(7, nSteps, 0)
+    builder.PrependUint16Slot(8, nSteps, 0)
 
 def AddNSteps(builder, nSteps):
     PacketAddNSteps(builder, nSteps)
 
 def PacketAddPositionQuantumM(builder, positionQuantumM):
-    builder.PrependFloat32Slot(8, positionQuantumM, 0.0)
+    builder.PrependFloat32Slot(9, positionQuantumM, 0.0)
 
 def AddPositionQuantumM(builder, positionQuantumM):
     PacketAddPositionQuantumM(builder, positionQuantumM)
 
 def PacketAddVarianceMinM2(builder, varianceMinM2):
-    builder.PrependFloat32Slot(9, varianceMinM2, 0.0)
+    builder.PrependFloat32Slot(10, varianceMinM2, 0.0)
 
 def AddVarianceMinM2(builder, varianceMinM2):
     PacketAddVarianceMinM2(builder, varianceMinM2)
 
 def PacketAddVarianceLogStep(builder, varianceLogStep):
-    builder.PrependFloat32Slot(10, varianceLogStep, 0.0)
+    builder.PrependFloat32Slot(11, varianceLogStep, 0.0)
 
 def AddVarianceLogStep(builder, varianceLogStep):
     PacketAddVarianceLogStep(builder, varianceLogStep)
 
 def PacketAddTargetId(builder, targetId):
-    builder.PrependUOffsetTRelativeSlot(11, flatbuffers.number_types.UOffsetTFlags.py_type(targetId), 0)
+    builder.PrependUOffsetTRelativeSlot(12, flatbuffers.number_types.UOffsetTFlags.py_type(targetId), 0)
 
 def AddTargetId(builder, targetId):
     PacketAddTargetId(builder, targetId)
@@ -410,7 +423,7 @@ def StartTargetIdVector(builder, numElems):
     return PacketStartTargetIdVector(builder, numElems)
 
 def PacketAddTargetClass(builder, targetClass):
-    builder.PrependUOffsetTRelativeSlot(12, flatbuffers.number_types.UOffsetTFlags.py_type(targetClass), 0)
+    builder.PrependUOffsetTRelativeSlot(13, flatbuffers.number_types.UOffsetTFlags.py_type(targetClass), 0)
 
 def AddTargetClass(builder, targetClass):
     PacketAddTargetClass(builder, targetClass)
@@ -422,7 +435,7 @@ def StartTargetClassVector(builder, numElems):
     return PacketStartTargetClassVector(builder, numElems)
 
 def PacketAddSizeCm(builder, sizeCm):
-    builder.PrependUOffsetTRelativeSlot(13, flatbuffers.number_types.UOffsetTFlags.py_type(sizeCm), 0)
+    builder.PrependUOffsetTRelativeSlot(14, flatbuffers.number_types.UOffsetTFlags.py_type(sizeCm), 0)
 
 def AddSizeCm(builder, sizeCm):
     PacketAddSizeCm(builder, sizeCm)
@@ -434,7 +447,7 @@ def StartSizeCmVector(builder, numElems):
     return PacketStartSizeCmVector(builder, numElems)
 
 def PacketAddStateXyM(builder, stateXyM):
-    builder.PrependUOffsetTRelativeSlot(14, flatbuffers.number_types.UOffsetTFlags.py_type(stateXyM), 0)
+    builder.PrependUOffsetTRelativeSlot(15, flatbuffers.number_types.UOffsetTFlags.py_type(stateXyM), 0)
 
 def AddStateXyM(builder, stateXyM):
     PacketAddStateXyM(builder, stateXyM)
@@ -446,7 +459,7 @@ def StartStateXyMVector(builder, numElems):
     return PacketStartStateXyMVector(builder, numElems)
 
 def PacketAddVelocityMps(builder, velocityMps):
-    builder.PrependUOffsetTRelativeSlot(15, flatbuffers.number_types.UOffsetTFlags.py_type(velocityMps), 0)
+    builder.PrependUOffsetTRelativeSlot(16, flatbuffers.number_types.UOffsetTFlags.py_type(velocityMps), 0)
 
 def AddVelocityMps(builder, velocityMps):
     PacketAddVelocityMps(builder, velocityMps)
@@ -458,7 +471,7 @@ def StartVelocityMpsVector(builder, numElems):
     return PacketStartVelocityMpsVector(builder, numElems)
 
 def PacketAddYawRad(builder, yawRad):
-    builder.PrependUOffsetTRelativeSlot(16, flatbuffers.number_types.UOffsetTFlags.py_type(yawRad), 0)
+    builder.PrependUOffsetTRelativeSlot(17, flatbuffers.number_types.UOffsetTFlags.py_type(yawRad), 0)
 
 def AddYawRad(builder, yawRad):
     PacketAddYawRad(builder, yawRad)
@@ -470,7 +483,7 @@ def StartYawRadVector(builder, numElems):
     return PacketStartYawRadVector(builder, numElems)
 
 def PacketAddOffsetQ(builder, offsetQ):
-    builder.PrependUOffsetTRelativeSlot(17, flatbuffers.number_types.UOffsetTFlags.py_type(offsetQ), 0)
+    builder.PrependUOffsetTRelativeSlot(18, flatbuffers.number_types.UOffsetTFlags.py_type(offsetQ), 0)
 
 def AddOffsetQ(builder, offsetQ):
     PacketAddOffsetQ(builder, offsetQ)
@@ -482,7 +495,7 @@ def StartOffsetQVector(builder, numElems):
     return PacketStartOffsetQVector(builder, numElems)
 
 def PacketAddVarianceQ(builder, varianceQ):
-    builder.PrependUOffsetTRelativeSlot(18, flatbuffers.number_types.UOffsetTFlags.py_type(varianceQ), 0)
+    builder.PrependUOffsetTRelativeSlot(19, flatbuffers.number_types.UOffsetTFlags.py_type(varianceQ), 0)
 
 def AddVarianceQ(builder, varianceQ):
     PacketAddVarianceQ(builder, varianceQ)

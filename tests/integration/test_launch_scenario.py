@@ -122,6 +122,12 @@ def test_bad_fleet_file_is_rejected_before_anything_starts(tmp_path: Path) -> No
     assert not list((tmp_path / "run" / "logs").glob("iv_*.log"))
 
 
+def test_a_used_run_directory_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "metrics.json").write_text("{}")
+    result = launch(["run", "--out", str(tmp_path), "--no-progress"])
+    assert result.returncode == 2 and "not empty" in result.stderr
+
+
 def test_list_shows_the_builtin_scenario() -> None:
     result = launch(["list"])
     assert result.returncode == 0 and "builtin:urban" in result.stdout

@@ -45,6 +45,7 @@ class ForecastPacket:
     sender_pose: tuple[float, float, float]  # x_m, y_m, yaw_rad
     forecasts: ForecastSet
     position_quantum_m: float = 0.01
+    clock_offset_ns: int = 0  # sender's stated (local - GPS) offset: GPS time = stamp - offset
     schema_version: int = SCHEMA_VERSION
 
 
@@ -81,6 +82,7 @@ def encode_packet(packet: ForecastPacket) -> bytes:
     fb_packet.AddSequence(builder, packet.sequence)
     fb_packet.AddGpsSendTimeNs(builder, packet.gps_send_time_ns)
     fb_packet.AddPredictionTimeNs(builder, forecasts.prediction_time_ns)
+    fb_packet.AddClockOffsetNs(builder, packet.clock_offset_ns)
     x_m, y_m, yaw_rad = packet.sender_pose
     fb_packet.AddSenderPose(builder, CreatePose(builder, x_m, y_m, yaw_rad))
     fb_packet.AddStepS(builder, forecasts.step_s)
@@ -123,13 +125,13 @@ def decode_packet(buffer: bytes) -> ForecastPacket:
                 raise PacketError("inconsistent_lengths", f"{name} has {vector.shape[0]} values, expected {length}")
         quantum = root.PositionQuantumM()
         step_s = root.StepS()
-        header = (root.Sequence(), root.GpsSendTimeNs(), root.PredictionTimeNs(), root.VarianceMinM2(), root.VarianceLogStep())
+        header = (root.Sequence(), root.GpsSendTimeNs(), root.PredictionTimeNs(), root.VarianceMinM2(), root.VarianceLogStep(), root.ClockOffsetNs())
     except PacketError:
         raise
     except Exception as error:  # flatbuffers raises assorted errors on corrupt offsets
         raise PacketError("undecodable", f"{type(error).__name__}: {error}") from error
 
-    sequence, gps_send_time_ns, prediction_time_ns, variance_min, variance_step = header
+    sequence, gps_send_time_ns, prediction_time_ns, variance_min, variance_step, clock_offset_ns = header
     if sender is None or not sender:
         raise PacketError("undecodable", "empty sender id")
     if pose is None:
@@ -165,6 +167,7 @@ def decode_packet(buffer: bytes) -> ForecastPacket:
         sender_pose=pose,
         forecasts=forecasts,
         position_quantum_m=float(quantum),
+        clock_offset_ns=int(clock_offset_ns),
         schema_version=int(version),
     )
 

@@ -48,6 +48,10 @@ class RunKeys:
     def out_all(self) -> str:
         return f"{self.root}/out/*"
 
+    def receipt(self, vehicle_id: str) -> str:
+        """Collector -> agent: the final record of this vehicle is on disk."""
+        return f"{self.root}/receipt/{vehicle_id}"
+
     def alive(self, name: str) -> str:
         """Liveliness token: the process is up and its subscribers are declared."""
         return f"{self.root}/alive/{name}"
