@@ -24,6 +24,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from launcher.collector import CollectorConfig
 from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, load_vehicle_outputs
+from launcher.evaluation.plots import RUNTIME_BOXPLOT_FILE, plot_runtime_boxplot
 from launcher.evaluation.report import write_reports
 from launcher.fleet import fleet_vehicles, load_fleet_file, resolve_agent_configs
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
@@ -169,8 +170,9 @@ class _Launcher:
             self.log("processes_reaped", exit_codes=final_codes)
         wall_s = time.perf_counter() - started
         timing = {"wall_s": wall_s, "sim_s": scenario.n_frames * scenario.dt_s, "startup_s": startup_s}
-        metrics = self._score(scenario, configs, supervisor, timing)
+        metrics, runtime_samples = self._score(scenario, configs, supervisor, timing)
         write_reports(metrics, self.run_dir)
+        plot_runtime_boxplot(runtime_samples, self.run_dir / RUNTIME_BOXPLOT_FILE)
         self.log("run_end", **timing)
         return metrics
 
@@ -259,8 +261,9 @@ class _Launcher:
                     raise RunFailure(f"realtime run: {sorted(pending)} did not finish within {duration_s + self.options.tick_timeout_s:.0f} s")
                 progress.update(task, completed=min(max((time.time_ns() - wall_start_ns) / NS_PER_S, 0.0), duration_s))
 
-    def _score(self, scenario: Scenario, configs: list[AgentConfig], supervisor: Supervisor, timing: dict[str, float]) -> dict[str, Any]:
+    def _score(self, scenario: Scenario, configs: list[AgentConfig], supervisor: Supervisor, timing: dict[str, float]) -> tuple[dict[str, Any], dict[str, Any]]:
         vehicles: dict[str, Any] = {}
+        runtime_samples: dict[str, Any] = {}
         for config in configs:
             outputs = load_vehicle_outputs(self.run_dir / "collected" / f"{config.vehicle_id}.rec")
             if outputs.done is None:
@@ -268,18 +271,23 @@ class _Launcher:
             pid = int(outputs.done["pid"])
             if pid != supervisor.processes[config.vehicle_id].pid or pid == os.getpid():
                 raise RunFailure(f"{config.vehicle_id} reported pid {pid}, but the launcher started pid {supervisor.processes[config.vehicle_id].pid}")
-            settings = {
-                setting: evaluate_forecast_records(scenario, config.object_id, records, config.evaluation_range_m, self.options.evaluation).to_json()
-                for setting, records in sorted(outputs.forecasts.items())
-            }
+            scored: dict[str, Any] = {}
+            for setting, records in outputs.forecasts.items():
+                scored |= evaluate_forecast_records(scenario, config.object_id, records, config.evaluation_range_m, self.options.evaluation)
+            settings = {name: scored[name].to_json() for name in sorted(scored, key=_setting_order)}
             vehicles[config.vehicle_id] = {
                 "pid": pid,
                 "object_id": config.object_id,
                 "settings": settings,
                 "packets": outputs.done["packets"],
                 "runtime_ms": outputs.done["runtime_ms"],
+                "collaboration": outputs.done.get("collaboration", {}),
             }
-        return {
+            runtime_samples[config.vehicle_id] = {
+                "individual": outputs.done_arrays.get("individual_runtime_ms", []),
+                "collaborative": outputs.done_arrays.get("collaborative_runtime_ms", []),
+            }
+        metrics = {
             "scenario": scenario.name,
             "seed": self.options.seed,
             "mode": self.options.mode.value,
@@ -288,6 +296,14 @@ class _Launcher:
             "timing": timing,
             "vehicles": vehicles,
         }
+        return metrics, runtime_samples
+
+
+_SETTING_ORDER = ("individual", "fusion", "fusion_L_ego", "fusion_L_fused", "fusion_S")
+
+
+def _setting_order(name: str) -> tuple[int, str]:
+    return (_SETTING_ORDER.index(name) if name in _SETTING_ORDER else len(_SETTING_ORDER), name)
 
 
 def run_scenario(options: RunOptions, console: Console | None = None) -> dict[str, Any]:

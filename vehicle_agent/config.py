@@ -60,6 +60,55 @@ class TrackerConfig:
             raise ValueError(f"tracker.cov_trace_history must be >= 1, got {self.cov_trace_history}")
 
 
+FUSION_METHODS = ("gp", "gp-exact", "ivw", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class AssociationGate:
+    euclidean_m: float = 3.0
+    mahalanobis_sq: float | None = 13.8  # chi-square(2) at 0.999; None disables the gate
+    variance_floor_m2: float = 0.1  # per axis, absorbs alignment jitter on near-certain states
+
+    def __post_init__(self) -> None:
+        if self.euclidean_m <= 0:
+            raise ValueError(f"association euclidean_m must be positive, got {self.euclidean_m}")
+        if self.mahalanobis_sq is not None and self.mahalanobis_sq <= 0:
+            raise ValueError(f"association mahalanobis_sq must be positive or None, got {self.mahalanobis_sq}")
+        if self.variance_floor_m2 < 0:
+            raise ValueError(f"association variance_floor_m2 must be >= 0, got {self.variance_floor_m2}")
+
+
+@dataclasses.dataclass(frozen=True)
+class MapConfig:
+    match_threshold_m: float = 2.0  # Algorithm 1: promote the nearest S node within this distance
+    relevance_radius_m: float = 50.0  # Algorithm 2: create S nodes for shares this close to the ego
+    s_expiry_cycles: int = 3  # Algorithm 1: remove S nodes unmatched for more cycles than this
+    gate: AssociationGate = AssociationGate()
+
+    def __post_init__(self) -> None:
+        if self.match_threshold_m <= 0 or self.relevance_radius_m <= 0:
+            raise ValueError("match_threshold_m and relevance_radius_m must be positive")
+        if self.s_expiry_cycles < 0:
+            raise ValueError(f"s_expiry_cycles must be >= 0, got {self.s_expiry_cycles}")
+
+
+@dataclasses.dataclass(frozen=True)
+class FusionConfig:
+    """Aggregating mode: whether to fuse, with which fuser, and the KF-gate thresholds."""
+
+    enabled: bool = True
+    method: str = "gp"  # one of FUSION_METHODS
+    min_streak: int = 1  # lambda_min_streak: open the gate after this many predict-only frames
+    cov_ratio: float = 1.5  # lambda_cov_ratio: or when trace(P) / running median reaches this
+    map: MapConfig = MapConfig()
+
+    def __post_init__(self) -> None:
+        if self.method not in FUSION_METHODS:
+            raise ValueError(f"fusion.method must be one of {', '.join(FUSION_METHODS)}, got {self.method!r}")
+        if self.min_streak < 1 or self.cov_ratio <= 0:
+            raise ValueError("fusion.min_streak must be >= 1 and fusion.cov_ratio positive")
+
+
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
     """Everything one `vehicle-agent` process needs; the launcher resolves it from the fleet file."""
@@ -87,6 +136,7 @@ class AgentConfig:
     channel_profile: str = "none"  # netem profile applied to packets this vehicle receives
     clock: ClockConfig = ClockConfig()
     tracker: TrackerConfig = TrackerConfig()
+    fusion: FusionConfig = FusionConfig()
     # Lockstep: how long to wait for peers' packets announced by the tick before failing.
     peer_wait_timeout_s: float = 10.0
 

@@ -23,6 +23,7 @@ import zenoh
 from netem.channel import make_channel
 from vehicle_agent.clock import RateGate
 from vehicle_agent.codec.packet import ForecastPacket, encode_packet
+from vehicle_agent.collaboration.layer import CollaborationLayer, CollaborativeOutput
 from vehicle_agent.config import AgentConfig, RunMode
 from vehicle_agent.inbox import Inbox
 from vehicle_agent.process import log
@@ -49,6 +50,7 @@ class AgentStats:
     sent_bytes: list[int] = dataclasses.field(default_factory=list)
     sent_targets: list[int] = dataclasses.field(default_factory=list)
     individual_runtime_s: list[float] = dataclasses.field(default_factory=list)
+    collaborative_runtime_s: list[float] = dataclasses.field(default_factory=list)  # local stack + collaboration layer
     tick_runtime_s: list[float] = dataclasses.field(default_factory=list)  # whole tick, I/O included
     peer_wait_s: list[float] = dataclasses.field(default_factory=list)  # lockstep: waiting for announced packets
     forecast_records: int = 0
@@ -57,6 +59,7 @@ class AgentStats:
 
     def to_json(self, inbox: Inbox) -> dict[str, Any]:
         runtime_ms = np.asarray(self.individual_runtime_s) * 1e3
+        collaborative_ms = np.asarray(self.collaborative_runtime_s) * 1e3
         tick_ms = np.asarray(self.tick_runtime_s) * 1e3
         wait_ms = np.asarray(self.peer_wait_s) * 1e3
         return {
@@ -74,6 +77,8 @@ class AgentStats:
             "runtime_ms": {
                 "individual_p50": float(np.percentile(runtime_ms, 50)) if runtime_ms.size else 0.0,
                 "individual_p95": float(np.percentile(runtime_ms, 95)) if runtime_ms.size else 0.0,
+                "collaborative_p50": float(np.percentile(collaborative_ms, 50)) if collaborative_ms.size else 0.0,
+                "collaborative_p95": float(np.percentile(collaborative_ms, 95)) if collaborative_ms.size else 0.0,
                 "tick_p50": float(np.percentile(tick_ms, 50)) if tick_ms.size else 0.0,
                 "tick_p95": float(np.percentile(tick_ms, 95)) if tick_ms.size else 0.0,
                 "peer_wait_p50": float(np.percentile(wait_ms, 50)) if wait_ms.size else 0.0,
@@ -94,6 +99,10 @@ class AgentRuntime:
         self.stats = AgentStats()
         self.sequence = 0
         self.latest_forecasts: ForecastSet | None = None
+        # Aggregating mode: packets wait here between prediction cycles.
+        self.collaboration = CollaborationLayer(config.fusion) if config.fusion.enabled and config.peers else None
+        self.pending_packets: list[ForecastPacket] = []
+        self.collaboration_counters: dict[str, int] = {}
         self.ego_xy = (0.0, 0.0)
         self.gps_now_ns = int(self.scenario.timestamps_ns[0])
         self._alive_seen: set[str] = set()
@@ -261,14 +270,29 @@ class AgentRuntime:
         if output.frame_index is not None:
             x, y, _ = self.stack.ego_pose(output.frame_index)
             self.ego_xy = (x, y)
-        shares = self.inbox.drain(gps_ns)
-        self.stats.shares_usable += len(shares)
+        packets = self.inbox.drain(gps_ns)
+        self.stats.shares_usable += len(packets)
+        self.pending_packets.extend(packets)
         if output.forecasts is not None:
             self.latest_forecasts = output.forecasts
             self.stats.individual_runtime_s.append(output.runtime_s)
-            self._publish_forecasts(output, tick, "individual")
+            self._publish_forecasts(output, tick, "individual", output.forecasts)
+            if self.collaboration is not None:
+                fused = self._collaborate(output)
+                self._publish_forecasts(output, tick, "fusion", fused.forecasts, fused)
         if self.latest_forecasts is not None and self.broadcast_gate.due(output.local_time_ns):
             self._broadcast(self.latest_forecasts, output)
+
+    def _collaborate(self, output: StackOutput) -> CollaborativeOutput:
+        assert self.collaboration is not None and output.forecasts is not None and output.forecast_frame_index is not None
+        frame_gps_ns = int(self.scenario.timestamps_ns[output.forecast_frame_index])
+        prediction_gps_ns = self.stack.clock.to_gps_ns(output.forecasts.prediction_time_ns, frame_gps_ns)
+        x, y, _ = self.stack.ego_pose(output.forecast_frame_index)
+        fused = self.collaboration.cycle(output.forecasts, self.stack.tracks, self.pending_packets, prediction_gps_ns, np.array([x, y]))
+        self.pending_packets = []
+        self.collaboration_counters = fused.counters
+        self.stats.collaborative_runtime_s.append(output.runtime_s + fused.runtime_s)
+        return fused
 
     def _broadcast(self, forecasts: ForecastSet, output: StackOutput) -> None:
         frame = output.frame_index if output.frame_index is not None else self.stack.last_frame_index
@@ -276,10 +300,11 @@ class AgentRuntime:
         packet = ForecastPacket(
             sender_id=self.config.vehicle_id,
             sequence=self.sequence,
-            gps_send_time_ns=output.local_time_ns,  # the vehicle's own GPS-time estimate
+            gps_send_time_ns=output.local_time_ns,  # stamped with the local clock ...
             sender_pose=pose,
             forecasts=forecasts,
             position_quantum_m=self.config.position_quantum_m,
+            clock_offset_ns=self.stack.clock.stated_offset_ns(output.gps_time_ns),  # ... and its stated offset
         )
         payload = encode_packet(packet)
         self._pred_pub.put(payload, attachment=_SEND_TIME.pack(output.gps_time_ns))
@@ -288,9 +313,8 @@ class AgentRuntime:
         self.stats.sent_bytes.append(len(payload))
         self.stats.sent_targets.append(forecasts.n_targets)
 
-    def _publish_forecasts(self, output: StackOutput, tick: int, setting: str) -> None:
-        forecasts = output.forecasts
-        assert forecasts is not None and output.forecast_frame_index is not None
+    def _publish_forecasts(self, output: StackOutput, tick: int, setting: str, forecasts: ForecastSet, fused: CollaborativeOutput | None = None) -> None:
+        assert output.forecast_frame_index is not None
         header = {
             "kind": "forecast",
             "vehicle": self.config.vehicle_id,
@@ -310,6 +334,13 @@ class AgentRuntime:
             "mean_xy_m": forecasts.mean_xy_m.astype(np.float32),
             "var_xy_m2": forecasts.var_xy_m2.astype(np.float32),
         }
+        if fused is not None:
+            arrays |= {
+                "category": fused.category,
+                "pooled": fused.pooled,
+                "gate_open": fused.gate_open,
+                "local_mean_xy_m": fused.local_mean_xy_m.astype(np.float32),
+            }
         self._out_pub.put(encode_record(header, arrays))
         self.stats.forecast_records += 1
 
@@ -321,9 +352,14 @@ class AgentRuntime:
             "n_forecast_records": self.stats.forecast_records,
             "detections_seen": self.stack.detections_seen,
             "ego_missing_frames": self.stack.ego_missing_frames,
+            "collaboration": self.collaboration_counters,
             **self.stats.to_json(self.inbox),
         }
-        record = encode_record(header)
+        samples = {
+            "individual_runtime_ms": np.asarray(self.stats.individual_runtime_s) * 1e3,
+            "collaborative_runtime_ms": np.asarray(self.stats.collaborative_runtime_s) * 1e3,
+        }
+        record = encode_record(header, samples)
         deadline = time.monotonic() + DONE_TIMEOUT_S
         try:
             # Closing a session may drop what is still batched: wait for the collector's receipt.

@@ -44,18 +44,19 @@ class VehicleOutputs:
 
     forecasts: dict[str, list[tuple[dict[str, Any], dict[str, np.ndarray]]]]  # by setting
     done: dict[str, Any] | None
+    done_arrays: dict[str, np.ndarray]
 
 
 def load_vehicle_outputs(path: Path) -> VehicleOutputs:
     forecasts: dict[str, list[tuple[dict[str, Any], dict[str, np.ndarray]]]] = collections.defaultdict(list)
-    done = None
+    done, done_arrays = None, {}
     for record in read_records(path):
         header, arrays = decode_record(record)
         if header.get("kind") == "forecast":
             forecasts[header["setting"]].append((header, arrays))
         elif header.get("kind") == "done":
-            done = header
-    return VehicleOutputs(forecasts=dict(forecasts), done=done)
+            done, done_arrays = header, arrays
+    return VehicleOutputs(forecasts=dict(forecasts), done=done, done_arrays=done_arrays)
 
 
 def ground_truth_positions(scenario: Scenario, times_ns: NDArrayInt) -> tuple[NDArrayFloat, NDArrayBool]:
@@ -74,28 +75,64 @@ def ground_truth_positions(scenario: Scenario, times_ns: NDArrayInt) -> tuple[ND
     return positions, valid
 
 
+# Node categories in fusion records (vehicle_agent.collaboration.prediction_map.Category).
+_CATEGORY_L, _CATEGORY_S = 0, 1
+
+
+def score_record(
+    scenario: Scenario,
+    ego_index: int,
+    header: dict[str, Any],
+    arrays: dict[str, np.ndarray],
+    eval_range_m: float,
+    config: EvaluationConfig,
+) -> dict[str, TimestampMetrics]:
+    """Metrics of one forecast record at its timestamp, per setting it contributes to.
+
+    An `individual` record gives `individual`. A `fusion` record gives `fusion` (every node of
+    the fused map) and the node breakdown of paper Table 3, each over the ground truth matched
+    to that breakdown's nodes: `fusion_L_ego` / `fusion_L_fused` (L nodes that received shares,
+    before / after fusion, so both are scored on the same targets) and `fusion_S`.
+    """
+    frame = int(header["frame_index"])
+    mean_xy = arrays["mean_xy_m"].astype(np.float64)
+    n_steps = mean_xy.shape[1]
+    # The forecast's physical anchor is the frame it was made from, whatever its clock said.
+    offsets_ns = np.round(np.arange(1, n_steps + 1) * float(header["step_s"]) * NS_PER_S).astype(np.int64)
+    future_xy, future_valid = ground_truth_positions(scenario, scenario.timestamps_ns[frame] + offsets_ns)
+    in_range = np.linalg.norm(scenario.xy[frame] - scenario.xy[frame, ego_index], axis=1) <= eval_range_m
+    gt = np.flatnonzero(scenario.valid[frame] & ~scenario.is_iv & in_range & future_valid.all(axis=1))
+    gt_boxes = np.column_stack([scenario.xy[frame, gt], scenario.size_m[gt, :2], scenario.yaw_rad[frame, gt]])
+    forecast_boxes = np.column_stack([arrays["state_xy_m"], arrays["size_m"][:, :2].astype(np.float64), arrays["yaw_rad"].astype(np.float64)])
+    match = greedy_match(rotated_bev_iou(gt_boxes, forecast_boxes), config.iou_threshold)
+    gt_future = future_xy[gt]
+    setting = str(header["setting"])
+    results = {setting: timestamp_metrics(gt_future, mean_xy, match, config.tsr_threshold_m)}
+    if setting == "fusion":
+        category = arrays["category"]
+        local_l = (category == _CATEGORY_L) & arrays["pooled"].astype(bool)
+        subsets = {
+            "fusion_L_ego": (local_l, arrays["local_mean_xy_m"].astype(np.float64)),
+            "fusion_L_fused": (local_l, mean_xy),
+            "fusion_S": (category == _CATEGORY_S, mean_xy),
+        }
+        for name, (node_mask, means) in subsets.items():
+            rows = np.flatnonzero((match >= 0) & node_mask[np.maximum(match, 0)])
+            results[name] = timestamp_metrics(gt_future[rows], means, match[rows], config.tsr_threshold_m)
+    return results
+
+
 def evaluate_forecast_records(
     scenario: Scenario,
     ego_object_id: int,
     records: list[tuple[dict[str, Any], dict[str, np.ndarray]]],
     eval_range_m: float,
     config: EvaluationConfig,
-) -> AggregateMetrics:
+) -> dict[str, AggregateMetrics]:
+    """Per-setting metrics of a vehicle's records, averaged over timestamps."""
     ego = scenario.index_of(ego_object_id)
-    is_target = ~scenario.is_iv
-    per_timestamp: list[TimestampMetrics] = []
+    per_setting: dict[str, list[TimestampMetrics]] = collections.defaultdict(list)
     for header, arrays in records:
-        frame = int(header["frame_index"])
-        mean_xy = arrays["mean_xy_m"].astype(np.float64)
-        n_steps = mean_xy.shape[1]
-        # The forecast's physical anchor is the frame it was made from, whatever its clock said.
-        offsets_ns = np.round(np.arange(1, n_steps + 1) * float(header["step_s"]) * NS_PER_S).astype(np.int64)
-        sample_times = scenario.timestamps_ns[frame] + offsets_ns
-        future_xy, future_valid = ground_truth_positions(scenario, sample_times)
-        in_range = np.linalg.norm(scenario.xy[frame] - scenario.xy[frame, ego], axis=1) <= eval_range_m
-        gt = np.flatnonzero(scenario.valid[frame] & is_target & in_range & future_valid.all(axis=1))
-        gt_boxes = np.column_stack([scenario.xy[frame, gt], scenario.size_m[gt, :2], scenario.yaw_rad[frame, gt]])
-        forecast_boxes = np.column_stack([arrays["state_xy_m"], arrays["size_m"][:, :2].astype(np.float64), arrays["yaw_rad"].astype(np.float64)])
-        match = greedy_match(rotated_bev_iou(gt_boxes, forecast_boxes), config.iou_threshold)
-        per_timestamp.append(timestamp_metrics(future_xy[gt], mean_xy, match, config.tsr_threshold_m))
-    return aggregate(per_timestamp)
+        for setting, metrics in score_record(scenario, ego, header, arrays, eval_range_m, config).items():
+            per_setting[setting].append(metrics)
+    return {setting: aggregate(values) for setting, values in per_setting.items()}

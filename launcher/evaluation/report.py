@@ -40,12 +40,12 @@ def table_rows(metrics: dict[str, Any]) -> list[list[str]]:
                 [vehicle_id]
                 + [setting]
                 + [_fmt(values[key]) for key, _ in _COLUMNS[1:]]
-                + [f"{packets['sent']}/{packets['received']}", f"{packets['bytes_mean']:.0f}", f"{runtime['individual_p50']:.2f}"]
+                + [f"{packets['sent']}/{packets['received']}", f"{packets['bytes_mean']:.0f}", f"{runtime['individual_p50']:.2f}/{runtime.get('collaborative_p50', 0.0):.2f}"]
             )
     return rows
 
 
-HEADERS = ["Vehicle"] + [title for _, title in _COLUMNS] + ["pkts sent/recv", "bytes/pkt", "stack p50 [ms]"]
+HEADERS = ["Vehicle"] + [title for _, title in _COLUMNS] + ["pkts sent/recv", "bytes/pkt", "p50 ind/collab [ms]"]
 
 
 def write_reports(metrics: dict[str, Any], run_dir: Path) -> None:

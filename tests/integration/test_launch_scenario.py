@@ -71,8 +71,24 @@ def test_same_seed_gives_identical_settings_and_other_seed_differs(lockstep_runs
     for name, (result, out) in lockstep_runs.items():
         assert result.returncode == 0, result.stderr[-3000:]
         settings[name] = {v: data["settings"] for v, data in read_metrics(out)["vehicles"].items()}
-    assert settings["seed0_a"] == settings["seed0_b"]
+    assert settings["seed0_a"] == settings["seed0_b"]  # fusion included: bit-for-bit per seed
     assert settings["seed0_a"] != settings["seed1"]
+
+
+@pytest.mark.parametrize("run", ["seed0_a", "seed1", "seed2"])
+def test_fusion_sees_more_and_never_worsens_local_forecasts(lockstep_runs, run: str) -> None:
+    result, out = lockstep_runs[run]
+    assert result.returncode == 0, result.stderr[-3000:]
+    for name, vehicle in read_metrics(out)["vehicles"].items():
+        settings = vehicle["settings"]
+        assert {"individual", "fusion", "fusion_L_ego", "fusion_L_fused", "fusion_S"} <= set(settings), name
+        individual, fusion = settings["individual"], settings["fusion"]
+        assert fusion["mr"] < individual["mr"], name
+        assert fusion["tsr_0_5"] > individual["tsr_0_5"], name
+        assert settings["fusion_L_fused"]["ade_m"] <= settings["fusion_L_ego"]["ade_m"], name
+        assert settings["fusion_S"]["n_matched"] > 0, name
+        assert {"collaborative_p50", "collaborative_p95"} <= set(vehicle["runtime_ms"])
+    assert (out / "runtime_boxplot.png").stat().st_size > 0
 
 
 def test_realtime_run_keeps_to_the_wall_clock(tmp_path: Path) -> None:

@@ -78,7 +78,11 @@ class TrackBank:
         """(K,) running median of the covariance trace over the tracklet's recent history."""
         if len(self) == 0:
             return np.zeros(0)
-        return np.nanmedian(self.cov_trace_history, axis=1)
+        # np.nanmedian is slow on small rows: sort (NaN last) and pick the middle of the filled part.
+        ordered = np.sort(self.cov_trace_history, axis=1)
+        count = np.maximum(np.sum(~np.isnan(ordered), axis=1), 1)
+        rows = np.arange(len(self))
+        return 0.5 * (ordered[rows, (count - 1) // 2] + ordered[rows, count // 2])
 
 
 class GroundTruthIdTracker:

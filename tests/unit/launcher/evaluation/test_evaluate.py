@@ -37,7 +37,7 @@ def _scenario() -> Scenario:
 
 def _record(frame: int, state_xy: np.ndarray, mean_xy: np.ndarray, step_s: float = 0.1) -> tuple[dict, dict]:
     k = state_xy.shape[0]
-    header = {"frame_index": frame, "step_s": step_s}
+    header = {"frame_index": frame, "step_s": step_s, "setting": "individual"}
     arrays = {
         "state_xy_m": state_xy,
         "size_m": np.tile([4.0, 2.0, 1.5], (k, 1)).astype(np.float32),
@@ -63,7 +63,7 @@ def test_perfect_forecast_scores_zero_error_and_full_success() -> None:
         x0 = 10.0 + frame
         mean = np.stack([x0 + 10.0 * steps, np.zeros(10)], axis=1)[None]
         records.append(_record(frame, np.array([[x0, 0.0]]), mean))
-    result = evaluate_forecast_records(scenario, 0, records, eval_range_m=20.0, config=EvaluationConfig())
+    result = evaluate_forecast_records(scenario, 0, records, eval_range_m=20.0, config=EvaluationConfig())["individual"]
     # Target 1 is within 20 m while x0 <= 20 (frames 0..10); the parked target is out of range.
     assert result.ade_m == pytest.approx(0.0, abs=1e-5) and result.fde_m == pytest.approx(0.0, abs=1e-5)
     assert result.mr == 0.0 and result.tsr_0_5 == 1.0
@@ -78,7 +78,7 @@ def test_constant_offset_forecast_and_missed_target() -> None:
     mean = np.stack([10.0 + 10.0 * steps + 0.3, np.full(10, 0.4)], axis=1)[None]  # 0.5 m off everywhere
     with_target = _record(0, np.array([[10.0, 0.0]]), mean)
     without_target = _record(1, np.zeros((0, 2)), np.zeros((0, 10, 2)))
-    result = evaluate_forecast_records(scenario, 0, [with_target, without_target], eval_range_m=20.0, config=EvaluationConfig())
+    result = evaluate_forecast_records(scenario, 0, [with_target, without_target], eval_range_m=20.0, config=EvaluationConfig())["individual"]
     assert result.ade_m == pytest.approx(0.5, abs=1e-5) and result.fde_m == pytest.approx(0.5, abs=1e-5)
     assert result.mr == pytest.approx(0.5)  # matched at frame 0, missed at frame 1
     assert result.tsr_0_5 == pytest.approx(0.5, abs=1e-6)  # FDE 0.5 <= 0.5 counts at frame 0
@@ -87,9 +87,9 @@ def test_constant_offset_forecast_and_missed_target() -> None:
 def test_forecast_box_far_from_truth_is_a_miss() -> None:
     scenario = _scenario()
     far = _record(0, np.array([[13.0, 0.0]]), np.zeros((1, 10, 2)))  # 3 m off: IoU 1/7 < 0.5
-    result = evaluate_forecast_records(scenario, 0, [far], eval_range_m=20.0, config=EvaluationConfig())
+    result = evaluate_forecast_records(scenario, 0, [far], eval_range_m=20.0, config=EvaluationConfig())["individual"]
     assert result.mr == 1.0 and result.n_matched == 0 and np.isnan(result.ade_m)
-    loose = evaluate_forecast_records(scenario, 0, [far], eval_range_m=20.0, config=EvaluationConfig(iou_threshold=0.1))
+    loose = evaluate_forecast_records(scenario, 0, [far], eval_range_m=20.0, config=EvaluationConfig(iou_threshold=0.1))["individual"]
     assert loose.n_matched == 1
 
 

@@ -1,0 +1,1 @@
+"""Collaboration layer: prediction map, alignment, association and late fusion of shared forecasts."""

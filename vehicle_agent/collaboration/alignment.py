@@ -1,0 +1,80 @@
+"""Temporal alignment of a received forecast packet to the receiver's prediction timeline.
+
+Every time is converted to GPS time with the offset the sender states in its packet. Samples
+before the receiver's prediction time t_i are dropped (paper section 3.1); the share's current
+state is its trajectory at t_i (linear interpolation between the sender's state and its
+samples, or the first remaining sample when the sender's forecast starts after t_i); the
+remaining samples are re-anchored as seconds after t_i. Senders may use any frame rate,
+prediction rate, horizon or step: only their own stamps and step are used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from vehicle_agent.codec.packet import ForecastPacket
+from vehicle_agent.scenario.model import NS_PER_S
+from vehicle_agent.typing import NDArrayFloat, NDArrayInt
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class AlignedShares:
+    """The K targets of one packet on the receiver's timeline (S samples left after alignment)."""
+
+    sender_id: str
+    sequence: int
+    target_id: NDArrayInt  # (K,) sender's track ids
+    target_class: NDArrayInt  # (K,)
+    size_m: NDArrayFloat  # (K, 3)
+    yaw_rad: NDArrayFloat  # (K,)
+    state_xy_m: NDArrayFloat  # (K, 2) at the receiver's prediction time
+    state_var_xy_m2: NDArrayFloat  # (K, 2)
+    times_s: NDArrayFloat  # (S,) seconds after the receiver's prediction time, >= 0
+    mean_xy_m: NDArrayFloat  # (K, S, 2)
+    var_xy_m2: NDArrayFloat  # (K, S, 2)
+
+    @property
+    def n_targets(self) -> int:
+        return int(self.target_id.shape[0])
+
+
+def align_packet(packet: ForecastPacket, receiver_time_gps_ns: int) -> AlignedShares | None:
+    """Align `packet` to the receiver's prediction time; None when every sample is older."""
+    forecasts = packet.forecasts
+    if forecasts.n_targets == 0:
+        return None
+    start_gps_ns = forecasts.prediction_time_ns - packet.clock_offset_ns
+    # Times of [state, sample_1 .. sample_H] relative to t_i, in seconds.
+    relative_s = (start_gps_ns - receiver_time_gps_ns) / NS_PER_S + np.arange(forecasts.n_steps + 1) * forecasts.step_s
+    keep = relative_s[1:] >= -1e-9
+    if not np.any(keep):
+        return None
+    positions = np.concatenate([forecasts.state_xy_m[:, None, :], forecasts.mean_xy_m], axis=1)  # (K, H+1, 2)
+    variances = np.concatenate([forecasts.var_xy_m2[:, :1, :], forecasts.var_xy_m2], axis=1)
+    if relative_s[0] >= 0.0:
+        state, state_var = positions[:, 0], variances[:, 0]
+    else:
+        # t_i lies after the state: interpolate between the bracketing samples (same tolerance
+        # as for keeping samples, so a sample a hair before t_i is used as it is).
+        right = 1 + int(np.argmax(relative_s[1:] >= -1e-9))
+        if relative_s[right] <= 0.0:
+            state, state_var = positions[:, right], variances[:, right]
+        else:
+            weight = -relative_s[right - 1] / (relative_s[right] - relative_s[right - 1])
+            state = (1.0 - weight) * positions[:, right - 1] + weight * positions[:, right]
+            state_var = (1.0 - weight) * variances[:, right - 1] + weight * variances[:, right]
+    return AlignedShares(
+        sender_id=packet.sender_id,
+        sequence=packet.sequence,
+        target_id=forecasts.target_id,
+        target_class=forecasts.target_class,
+        size_m=forecasts.size_m,
+        yaw_rad=forecasts.yaw_rad,
+        state_xy_m=state,
+        state_var_xy_m2=state_var,
+        times_s=np.maximum(relative_s[1:][keep], 0.0),
+        mean_xy_m=forecasts.mean_xy_m[:, keep],
+        var_xy_m2=forecasts.var_xy_m2[:, keep],
+    )
