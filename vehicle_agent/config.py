@@ -94,9 +94,13 @@ class MapConfig:
 
 @dataclasses.dataclass(frozen=True)
 class FusionConfig:
-    """Aggregating mode: whether to fuse, with which fuser, and the KF-gate thresholds."""
+    """Aggregating mode: whether to fuse, with which fuser, and the KF-gate thresholds.
 
-    enabled: bool = True
+    Off by default until the fast GP path meets its runtime budget (see README); enable it per
+    fleet with `fusion = { enabled = true }`.
+    """
+
+    enabled: bool = False
     method: str = "gp"  # one of FUSION_METHODS
     min_streak: int = 1  # lambda_min_streak: open the gate after this many predict-only frames
     cov_ratio: float = 1.5  # lambda_cov_ratio: or when trace(P) / running median reaches this

@@ -87,10 +87,22 @@ class Inbox:
                     return missing
                 self._cond.wait(remaining)
 
-    def drain(self, now_ns: int) -> list[ForecastPacket]:
-        """Packets whose emulated arrival is at or before `now_ns`, in arrival order."""
+    def drain(self, now_ns: int, announced: dict[str, int] | None = None) -> list[ForecastPacket]:
+        """Packets whose emulated arrival is at or before `now_ns`, in arrival order.
+
+        announced: in lockstep, the highest sequence per sender that this tick may use (what the
+        tick announced); a faster peer's packet from the current tick stays pending, so what a
+        vehicle fuses never depends on OS scheduling.
+        """
         usable: list[ForecastPacket] = []
+        held: list[_Pending] = []
         with self._cond:
             while self._pending and self._pending[0].arrival_ns <= now_ns:
-                usable.append(heapq.heappop(self._pending).packet)
+                item = heapq.heappop(self._pending)
+                if announced is not None and item.sequence > announced.get(item.sender, -1):
+                    held.append(item)
+                else:
+                    usable.append(item.packet)
+            for item in held:
+                heapq.heappush(self._pending, item)
         return usable

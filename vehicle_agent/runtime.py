@@ -218,7 +218,7 @@ class AgentRuntime:
         if missing:
             raise AgentFailure(f"tick {tick}: packets announced by {sorted(missing)} never arrived within {self.config.peer_wait_timeout_s} s")
         waited = time.perf_counter()
-        self._process(int(message["gps_ns"]), tick)
+        self._process(int(message["gps_ns"]), tick, announced=expected)
         self._ack({"type": "ack", "tick": tick, "last_seq": self.sequence - 1})
         self.stats.peer_wait_s.append(waited - started)
         self.stats.tick_runtime_s.append(time.perf_counter() - waited)
@@ -264,13 +264,13 @@ class AgentRuntime:
 
     # --- one tick -------------------------------------------------------------------------------
 
-    def _process(self, gps_ns: int, tick: int) -> None:
+    def _process(self, gps_ns: int, tick: int, announced: dict[str, int] | None = None) -> None:
         self.gps_now_ns = gps_ns
         output = self.stack.step(gps_ns)
         if output.frame_index is not None:
             x, y, _ = self.stack.ego_pose(output.frame_index)
             self.ego_xy = (x, y)
-        packets = self.inbox.drain(gps_ns)
+        packets = self.inbox.drain(gps_ns, announced)
         self.stats.shares_usable += len(packets)
         self.pending_packets.extend(packets)
         if output.forecasts is not None:

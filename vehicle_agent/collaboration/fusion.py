@@ -3,7 +3,7 @@
 Model (both GP kinds): per node and per coordinate (x, y) an independent scalar GP in time with a
 squared-exponential kernel k(t, t') = sf2 * exp(-(t - t')^2 / (2 l^2)), zero prior mean, and
 heteroscedastic diagonal observation noise equal to the per-sample variances the senders shared.
-A tiny white-noise jitter sf2 * JITTER_REL on every observation keeps the Cholesky factor stable.
+The variances are floored at NOISE_FLOOR (working units) to keep the factorization well conditioned.
 The hyperparameters (l, sf2) are chosen at every fusion step by maximizing the log marginal
 likelihood (LML) within LENGTH_BOUNDS_S x SF2_BOUNDS, in log-parameters.
 
@@ -34,20 +34,21 @@ FUSER_KINDS = ("gp", "gp-exact", "ivw", "none")
 
 LENGTH_BOUNDS_S = (0.05, 20.0)  # kernel length scale l
 SF2_BOUNDS = (1e-6, 1e4)  # kernel signal variance, in the working units (m^2 for L, normalized for S)
-JITTER_REL = 1e-8  # white-noise jitter on each observation, relative to sf2
+NOISE_FLOOR = 1e-8  # smallest observation variance used by the GP, in the working units
 STD_FLOOR_M = 1e-3  # Category S normalization: smallest std used to scale a coordinate
-COINCIDENT_TOL_S = 1e-6  # baselines: samples closer in time than this count as one time
-MERGE_TOL_S = 1e-3  # gp kind: samples closer than this are merged (exact for equal times, else O((tol/l)^2))
+COINCIDENT_TOL_S = 1e-6  # samples closer in time than this count as one time (merged; exact for the GP)
 DEFAULT_HALF_STEP_S = 0.05  # ivw: half query step when there is a single query time
 
 _LOG_LO = np.array([math.log(LENGTH_BOUNDS_S[0]), math.log(SF2_BOUNDS[0])])
 _LOG_HI = np.array([math.log(LENGTH_BOUNDS_S[1]), math.log(SF2_BOUNDS[1])])
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 _MIN_VAR_RATIO = 1e-9  # floor of posterior / prior variance, keeps every output variance > 0
-_EXACT_START_LENGTHS_S = (0.3, 1.5, 6.0)
 _GRID_LENGTHS_S = (0.08, 0.17, 0.35, 0.7, 1.4, 2.8, 5.6, 12.0)
-_GRID_SF2_FACTORS = (0.05, 0.5, 5.0)
+_GRID_SF2_FACTORS = (0.01, 0.1, 1.0, 10.0, 100.0, 1000.0)
 _N_COLD_STARTS = 3
+_GAIN_TOL = 1e-6  # Newton stops when a step promises less LML than this (nats)
+_SWITCH_MARGIN = 1e-3  # nats an alternative mode must gain before it gets a Newton run
+_MAX_BATCH_ELEMENTS = 4_000_000  # cap on the size of one (batch, m, m) work array (32 MB)
 
 
 # --------------------------------------------------------------------------------------------
@@ -191,18 +192,20 @@ def _check_shared_nonempty(pooled: PooledSamples) -> None:
 def _interp_on_query(query_times_s: NDArrayFloat, values: NDArrayFloat, times_s: NDArrayFloat) -> NDArrayFloat:
     """Linear interpolation of (N, H, C) values given on the common grid query_times_s (H,) at
     per-node times (N, M), clamped to the end values outside the grid -> (N, M, C)."""
-    h = query_times_s.size
+    n, h, c = values.shape
     if h == 1:
         return np.repeat(values, times_s.shape[1], axis=1)
     hi = np.clip(np.searchsorted(query_times_s, times_s, side="right"), 1, h - 1)
-    t0, t1 = query_times_s[hi - 1], query_times_s[hi]
-    w = np.clip((times_s - t0) / (t1 - t0), 0.0, 1.0)[..., None]
-    f0 = np.take_along_axis(values, (hi - 1)[..., None], axis=1)
-    f1 = np.take_along_axis(values, hi[..., None], axis=1)
-    return f0 + w * (f1 - f0)
+    t0 = query_times_s[hi - 1]
+    w = np.clip((times_s - t0) / (query_times_s[hi] - t0), 0.0, 1.0)[..., None]
+    flat = (hi + (np.arange(n) * h)[:, None]).ravel()
+    rows = values.reshape(n * h, c)
+    f0 = np.take(rows, flat - 1, axis=0).reshape(n, -1, c)
+    f1 = np.take(rows, flat, axis=0).reshape(n, -1, c)
+    return f0 * (1.0 - w) + f1 * w  # exact at both ends of a segment
 
 
-def _interp_rows(query_times_s: NDArrayFloat, times_s: NDArrayFloat, values: NDArrayFloat, n_valid: NDArrayFloat) -> NDArrayFloat:
+def _interp_rows(query_times_s: NDArrayFloat, times_s: NDArrayFloat, values: NDArrayFloat, n_valid: NDArrayInt) -> NDArrayFloat:
     """Per-node linear interpolation, clamped outside each node's span.
 
     query_times_s (H,); times_s (N, P) ascending in their first n_valid (N,) >= 1 entries;
@@ -220,75 +223,77 @@ def _interp_rows(query_times_s: NDArrayFloat, times_s: NDArrayFloat, values: NDA
     w = np.clip(w, 0.0, 1.0)[..., None]
     f0 = np.take_along_axis(values, lo[..., None], axis=1)
     f1 = np.take_along_axis(values, hi[..., None], axis=1)
-    return f0 + w * (f1 - f0)
+    return f0 * (1.0 - w) + f1 * w  # exact at both ends of a segment
 
 
 class _Merged(NamedTuple):
     times_s: NDArrayFloat  # (N, m) plain mean time of each group, ascending, real entries first; padding 0
-    coord_times_s: NDArrayFloat  # (N, m, C) per-coordinate weighted centroid time (see _merge_close)
-    values: NDArrayFloat  # (N, m, C); padding 0
-    variances: NDArrayFloat  # (N, m, C); padding 1
+    coord_times_s: NDArrayFloat  # (N, C, m) per-coordinate weighted centroid time (see _merge_close)
+    values: NDArrayFloat  # (N, C, m); padding 0
+    variances: NDArrayFloat  # (N, C, m); padding 1
     n_valid: NDArrayInt  # (N,) real entries per node
 
 
-def _merge_close(times_s: NDArrayFloat, values: NDArrayFloat, variances: NDArrayFloat, mask: NDArrayBool, tol_s: float, plain: bool) -> _Merged:
-    """Sort each node's real samples by time and merge runs of samples less than tol_s apart (a run
-    is cut into windows of tol_s so that a group never spans more than tol_s).
+def _merge_close(
+    times_s: NDArrayFloat, values: NDArrayFloat, variances: NDArrayFloat, mask: NDArrayBool, tol_s: float, plain: bool
+) -> _Merged:
+    """Sort each node's real samples (N, M) / (N, M, C) by time and merge runs of samples less than
+    tol_s apart (a run is cut into windows of tol_s so that a group never spans more than tol_s).
 
     IVW merge (plain=False): a group becomes one sample with value sum(y / v) / sum(1 / v), variance
     1 / sum(1 / v), at the precision-weighted centroid time (per coordinate). For samples at one time
     this is exact for a GP: the product of the group's Gaussian likelihoods equals the merged one up
     to a factor that depends on neither f nor the hyperparameters, so posterior and LML optimum are
-    unchanged. For times spread by at most tau the error is second order, O((tau / l)^2), because a
-    locally linear f is reproduced exactly at the weighted centroid.
+    unchanged. It is not a good approximation for times that merely lie close: two disagreeing
+    samples a few milliseconds apart tell the GP about a steep slope, which merging discards.
     Plain merge (plain=True): plain means of times, values and variances.
-    Output has m = max(1, max groups) columns."""
+    Output has m = max(1, max groups) columns, in (N, C, m) layout."""
     n, m, c = values.shape
-    if n == 0 or m == 0:
-        return _Merged(np.zeros((n, 1)), np.zeros((n, 1, c)), np.zeros((n, 1, c)), np.ones((n, 1, c)), np.zeros(n, dtype=np.int64))
-    key = np.where(mask, times_s, np.inf)
-    order = np.argsort(key, axis=1, kind="stable")
-    ts = np.take_along_axis(key, order, axis=1)
-    ms = np.take_along_axis(mask, order, axis=1)
-    ys = np.take_along_axis(values, order[..., None], axis=1)
-    vs = np.take_along_axis(variances, order[..., None], axis=1)
-    tsf = np.where(ms, ts, 0.0)
-    new = np.ones((n, m), dtype=bool)
-    new[:, 1:] = ~(ms[:, 1:] & ((tsf[:, 1:] - tsf[:, :-1]) <= tol_s))
-    # cut long runs into windows of tol_s measured from the run's first sample
-    run_start = np.take_along_axis(tsf, np.maximum.accumulate(np.where(new, np.arange(m)[None, :], 0), axis=1), axis=1)
-    window = np.floor((tsf - run_start) / tol_s)
-    new[:, 1:] |= window[:, 1:] != window[:, :-1]
-    gid = np.cumsum(new, axis=1) - 1
-    n_groups = (new & ms).sum(axis=1)
+    n_real = int(mask.sum())
+    if n_real == 0:
+        return _Merged(np.zeros((n, 1)), np.zeros((n, c, 1)), np.zeros((n, c, 1)), np.ones((n, c, 1)), np.zeros(n, dtype=np.int64))
+    order = np.argsort(np.where(mask, times_s, np.inf), axis=1, kind="stable")
+    flat = (order + (np.arange(n) * m)[:, None]).ravel()
+    flat = flat[np.take(mask.ravel(), flat)]  # real samples, node-major, ascending time within a node
+    node = flat // m
+    t = np.take(times_s.ravel(), flat)
+    y = np.take(values.reshape(n * m, c), flat, axis=0)
+    v = np.take(variances.reshape(n * m, c), flat, axis=0)
+    new = np.ones(n_real, dtype=bool)
+    new[1:] = (node[1:] != node[:-1]) | (t[1:] - t[:-1] > tol_s)
+    run_start = np.take(t, np.maximum.accumulate(np.where(new, np.arange(n_real), 0)))
+    window = np.floor((t - run_start) / tol_s)
+    new[1:] |= window[1:] != window[:-1]
+    starts = np.flatnonzero(new)
+    group_node = np.take(node, starts)
+    n_groups = np.bincount(group_node, minlength=n)
+    pos = np.arange(starts.size) - (np.cumsum(n_groups) - n_groups)[group_node]
     m_out = max(1, int(n_groups.max()))
-    flat = (np.arange(n)[:, None] * m_out + gid)[ms]
-    size = n * m_out
-    counts = np.bincount(flat, minlength=size).astype(np.float64)
-    filled = (counts > 0).reshape(n, m_out)
-    safe = np.maximum(counts, 1.0)
-    t_real, y_real, v_real = ts[ms], ys[ms], vs[ms]
-    t_out = np.where(filled, (np.bincount(flat, weights=t_real, minlength=size) / safe).reshape(n, m_out), 0.0)
-    ct_out, y_out, v_out = np.zeros((n, m_out, c)), np.zeros((n, m_out, c)), np.ones((n, m_out, c))
+    count = np.diff(np.append(starts, n_real)).astype(np.float64)
+    t_out = np.zeros((n, m_out))
+    t_out.reshape(-1)[group_node * m_out + pos] = np.add.reduceat(t, starts) / count
+    ct_out, y_out, v_out = np.zeros((n, c, m_out)), np.zeros((n, c, m_out)), np.ones((n, c, m_out))
+    base = group_node * (c * m_out) + pos
     for j in range(c):
+        idx = base + j * m_out
         if plain:
-            w = np.ones_like(t_real)
+            ct_out.reshape(-1)[idx] = t_out.reshape(-1)[group_node * m_out + pos]
+            y_out.reshape(-1)[idx] = np.add.reduceat(y[:, j], starts) / count
+            v_out.reshape(-1)[idx] = np.add.reduceat(v[:, j], starts) / count
         else:
-            w = 1.0 / v_real[:, j]
-        sum_w = np.bincount(flat, weights=w, minlength=size)
-        sum_w = np.where(sum_w > 0.0, sum_w, 1.0)
-        ct_j = np.bincount(flat, weights=w * t_real, minlength=size) / sum_w
-        y_j = np.bincount(flat, weights=w * y_real[:, j], minlength=size) / sum_w
-        v_j = np.bincount(flat, weights=v_real[:, j], minlength=size) / safe if plain else 1.0 / sum_w
-        ct_out[..., j] = np.where(filled, ct_j.reshape(n, m_out), 0.0)
-        y_out[..., j] = np.where(filled, y_j.reshape(n, m_out), 0.0)
-        v_out[..., j] = np.where(filled, v_j.reshape(n, m_out), 1.0)
+            w = 1.0 / v[:, j]
+            sum_w = np.add.reduceat(w, starts)
+            ct_out.reshape(-1)[idx] = np.add.reduceat(w * t, starts) / sum_w
+            y_out.reshape(-1)[idx] = np.add.reduceat(w * y[:, j], starts) / sum_w
+            v_out.reshape(-1)[idx] = 1.0 / sum_w
     return _Merged(t_out, ct_out, y_out, v_out, n_groups)
 
 
 # --------------------------------------------------------------------------------------------
 # GP core, batched: a leading batch axis B (nodes x coordinates); padded entries are masked out
 # --------------------------------------------------------------------------------------------
+
+_FAR_D2 = 1e30  # squared time distance given to padded pairs: their kernel value underflows to 0
 
 
 def se_kernel(times_a_s: NDArrayFloat, times_b_s: NDArrayFloat, sf2: NDArrayFloat | float, length_s: NDArrayFloat | float) -> NDArrayFloat:
@@ -304,7 +309,7 @@ def se_kernel(times_a_s: NDArrayFloat, times_b_s: NDArrayFloat, sf2: NDArrayFloa
 
 def _tri_inv_lower(lower: NDArrayFloat) -> NDArrayFloat:
     """Inverse of a batch (B, m, m) of lower-triangular matrices by forward substitution, one row
-    per step (numpy's batched inv is several times slower for the small m seen here)."""
+    per step (numpy's batched inv is about three times slower for the small m seen here)."""
     b, m, _ = lower.shape
     out = np.zeros_like(lower)
     inv_diag = 1.0 / np.diagonal(lower, axis1=1, axis2=2)
@@ -322,7 +327,7 @@ class _Problem(NamedTuple):
     y: NDArrayFloat  # (B, m) targets, 0 at padding
     noise: NDArrayFloat  # (B, m) observation variances, 1 at padding
     maskf: NDArrayFloat  # (B, m) 1.0 for real entries
-    d2: NDArrayFloat  # (B, m, m) squared time differences
+    d2: NDArrayFloat  # (B, m, m) squared time differences, _FAR_D2 where either entry is padding
     n_real: NDArrayFloat  # (B,)
 
     def take(self, idx: NDArrayFloat) -> _Problem:
@@ -330,87 +335,99 @@ class _Problem(NamedTuple):
 
 
 def _make_problem(times_s: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat, maskf: NDArrayFloat) -> _Problem:
-    y = np.where(maskf > 0, y, 0.0)
-    noise = np.where(maskf > 0, noise, 1.0)
-    d2 = (times_s[:, :, None] - times_s[:, None, :]) ** 2
+    """Padding gets a zero target, unit noise and no kernel coupling (so C has a unit diagonal
+    there): it changes no LML, gradient, Hessian or posterior term."""
+    real = maskf > 0
+    y = np.where(real, y, 0.0)
+    noise = np.where(real, noise, 1.0)
+    d2 = np.where(real[:, :, None] & real[:, None, :], (times_s[:, :, None] - times_s[:, None, :]) ** 2, _FAR_D2)
     return _Problem(times_s, y, noise, maskf, d2, maskf.sum(axis=1))
 
 
 class _Eval(NamedTuple):
     lml: NDArrayFloat  # (B,)
     grad: NDArrayFloat  # (B, 2) d lml / d (log l, log sf2)
-    hess: NDArrayFloat  # (B, 2, 2)
-    cinv: NDArrayFloat  # (B, m, m) (K + noise)^-1
-    alpha: NDArrayFloat  # (B, m) (K + noise)^-1 y
+    hess: NDArrayFloat  # (B, 2, 2), zeros unless asked for
+    linv: NDArrayFloat  # (B, m, m) L^-1 for the Cholesky factor L of C = K + Sigma
+    alpha: NDArrayFloat  # (B, m) (K + Sigma)^-1 y
 
 
-def _evaluate(prob: _Problem, log_params: NDArrayFloat, jitter_rel: float, hessian: bool = True) -> _Eval:
-    """LML, analytic gradient and Hessian in (log l, log sf2) for a batch.
+def _evaluate(prob: _Problem, log_params: NDArrayFloat, level: int = 2) -> _Eval:
+    """LML (level 0), + analytic gradient (level 1), + Hessian (level 2) in (log l, log sf2).
 
-    With C = K + Sigma, dC/dlog sf2 = K and dC/dlog l = K * S where S = (t - t')^2 / l^2, the usual
-    identities give g_i = a^T C_i a / 2 - tr(C^-1 C_i) / 2 and
-    H_ij = -a^T C_i C^-1 C_j a + a^T C_ij a / 2 + tr(C^-1 C_i C^-1 C_j) / 2 - tr(C^-1 C_ij) / 2.
-    Padded entries have unit diagonal and no coupling, so they add nothing to any term."""
+    With C = K + Sigma, C_w = dC/dlog sf2 = K and C_u = dC/dlog l = K * S where S = (t - t')^2 / l^2
+    (C_ww = K, C_uw = K * S, C_uu = K * S * (S - 2)), the usual identities give, with a = C^-1 y,
+    g_i = a^T C_i a / 2 - tr(C^-1 C_i) / 2 and
+    H_ij = -a^T C_i C^-1 C_j a + a^T C_ij a / 2 + tr(C^-1 C_i C^-1 C_j) / 2 - tr(C^-1 C_ij) / 2."""
     sf2 = np.exp(log_params[:, 1])
     s = prob.d2 * np.exp(-2.0 * log_params[:, 0])[:, None, None]
-    mm = prob.maskf[:, :, None] * prob.maskf[:, None, :]
-    k = np.exp(-0.5 * s) * mm
-    diag = np.arange(k.shape[1])
-    k[:, diag, diag] += jitter_rel * prob.maskf
+    k = np.multiply(s, -0.5)
+    np.exp(k, out=k)
     k *= sf2[:, None, None]
+    diag = np.arange(k.shape[1])
     c = k.copy()
     c[:, diag, diag] += prob.noise
     try:
         chol = np.linalg.cholesky(c)
-    except np.linalg.LinAlgError:  # should not happen with the jitter; a larger one as last resort
-        c[:, diag, diag] += 1e-6 * sf2[:, None] * prob.maskf
+    except np.linalg.LinAlgError:  # only for absurd inputs (noise ~1e-16 of sf2): add a last-resort jitter
+        c[:, diag, diag] += 1e-9 * sf2[:, None] * prob.maskf
         chol = np.linalg.cholesky(c)
     linv = _tri_inv_lower(chol)
-    cinv = np.swapaxes(linv, 1, 2) @ linv
-    alpha = np.einsum("bij,bj->bi", cinv, prob.y)
+    linv_t = np.ascontiguousarray(np.swapaxes(linv, 1, 2))
+    z = (linv @ prob.y[:, :, None])[:, :, 0]
+    alpha = (linv_t @ z[:, :, None])[:, :, 0]
     logdet = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
-    lml = -0.5 * np.einsum("bi,bi->b", prob.y, alpha) - 0.5 * logdet - _HALF_LOG_2PI * prob.n_real
+    lml = -0.5 * np.einsum("bi,bi->b", z, z) - 0.5 * logdet - _HALF_LOG_2PI * prob.n_real
+    hess = np.zeros((lml.size, 2, 2))
+    if level == 0:
+        return _Eval(lml, np.zeros((lml.size, 2)), hess, linv, alpha)
+    cinv = linv_t @ linv
     ku = k * s
-    vw = np.einsum("bij,bj->bi", k, alpha)
-    vu = np.einsum("bij,bj->bi", ku, alpha)
+    vw = (k @ alpha[:, :, None])[:, :, 0]
+    vu = (ku @ alpha[:, :, None])[:, :, 0]
     a_kw_a = np.einsum("bi,bi->b", alpha, vw)
     a_ku_a = np.einsum("bi,bi->b", alpha, vu)
-    tr_w = np.einsum("bij,bij->b", cinv, k)
+    # tr(C^-1 K) = tr(I - C^-1 Sigma) over the real entries
+    noise_real = prob.noise * prob.maskf
+    tr_w = prob.n_real - np.einsum("bi,bi->b", np.diagonal(cinv, axis1=1, axis2=2), noise_real)
     tr_u = np.einsum("bij,bij->b", cinv, ku)
-    grad = np.stack([0.5 * a_ku_a - 0.5 * tr_u, 0.5 * a_kw_a - 0.5 * tr_w], axis=1)
-    hess = np.zeros((grad.shape[0], 2, 2))
-    if hessian:
-        kuu = ku * (s - 2.0)
-        # C^-1 K = I - C^-1 Sigma: no product needed for the sf2 direction
-        pw = -cinv * prob.noise[:, None, :]
-        pw[:, diag, diag] += 1.0
+    grad = np.stack([0.5 * (a_ku_a - tr_u), 0.5 * (a_kw_a - tr_w)], axis=1)
+    if level >= 2:
+        kus = ku * s  # C_uu = K S^2 - 2 K S: its terms follow from K S^2 and the K S ones
+        # C^-1 K = I_real - C^-1 Sigma (zero at padding): tr((C^-1 K)^2) without a product
+        cs = cinv * noise_real[:, None, :]
         pu = cinv @ ku
-        cvw = np.einsum("bij,bj->bi", cinv, vw)
-        cvu = np.einsum("bij,bj->bi", cinv, vu)
-        tr_ww = np.einsum("bij,bji->b", pw, pw)
-        tr_wu = np.einsum("bij,bji->b", pw, pu)
+        tr_ww = prob.n_real - 2.0 * np.einsum("bii->b", cs) + np.einsum("bij,bji->b", cs, cs)
+        tr_wu = tr_u - np.einsum("bij,bji->b", cs, pu)
         tr_uu = np.einsum("bij,bji->b", pu, pu)
-        a_kuu_a = np.einsum("bi,bij,bj->b", alpha, kuu, alpha)
-        tr_kuu = np.einsum("bij,bij->b", cinv, kuu)
-        h_ww = -np.einsum("bi,bi->b", vw, cvw) + 0.5 * a_kw_a + 0.5 * tr_ww - 0.5 * tr_w
-        h_wu = -np.einsum("bi,bi->b", vw, cvu) + 0.5 * a_ku_a + 0.5 * tr_wu - 0.5 * tr_u
-        h_uu = -np.einsum("bi,bi->b", vu, cvu) + 0.5 * a_kuu_a + 0.5 * tr_uu - 0.5 * tr_kuu
+        cvw = (cinv @ vw[:, :, None])[:, :, 0]
+        cvu = (cinv @ vu[:, :, None])[:, :, 0]
+        a_kuu_a = np.einsum("bi,bi->b", alpha, (kus @ alpha[:, :, None])[:, :, 0]) - 2.0 * a_ku_a
+        tr_kuu = np.einsum("bij,bij->b", cinv, kus) - 2.0 * tr_u
+        h_ww = -np.einsum("bi,bi->b", vw, cvw) + 0.5 * (a_kw_a + tr_ww - tr_w)
+        h_wu = -np.einsum("bi,bi->b", vw, cvu) + 0.5 * (a_ku_a + tr_wu - tr_u)
+        h_uu = -np.einsum("bi,bi->b", vu, cvu) + 0.5 * (a_kuu_a + tr_uu - tr_kuu)
         hess[:, 0, 0], hess[:, 0, 1], hess[:, 1, 0], hess[:, 1, 1] = h_uu, h_wu, h_wu, h_ww
-    return _Eval(lml, grad, hess, cinv, alpha)
+    return _Eval(lml, grad, hess, linv, alpha)
 
 
-def _posterior(prob: _Problem, log_params: NDArrayFloat, cinv: NDArrayFloat, alpha: NDArrayFloat, query_times_s: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
+def _posterior(
+    prob: _Problem, log_params: NDArrayFloat, linv: NDArrayFloat, alpha: NDArrayFloat, query_times_s: NDArrayFloat
+) -> tuple[NDArrayFloat, NDArrayFloat]:
     """Posterior mean and variance of the latent f at query_times_s (H,) -> (B, H) each."""
     sf2 = np.exp(log_params[:, 1])
     inv_l2 = np.exp(-2.0 * log_params[:, 0])
     dq = query_times_s[None, :, None] - prob.times_s[:, None, :]
     kq = sf2[:, None, None] * np.exp(-0.5 * dq * dq * inv_l2[:, None, None]) * prob.maskf[:, None, :]
-    mean = np.einsum("bhm,bm->bh", kq, alpha)
-    var = sf2[:, None] - np.einsum("bhm,bhm->bh", kq @ cinv, kq)
+    mean = (kq @ alpha[:, :, None])[:, :, 0]
+    proj = kq @ np.swapaxes(linv, 1, 2)  # rows: (L^-1 k*)^T, so diag(K*^T C^-1 K*) = |row|^2
+    var = sf2[:, None] - np.einsum("bhm,bhm->bh", proj, proj)
     return mean, np.maximum(var, _MIN_VAR_RATIO * sf2[:, None])
 
 
-def _batch_inputs(times_obs_s: NDArrayFloat, y_obs: NDArrayFloat, noise_var: NDArrayFloat, mask: NDArrayBool | None) -> tuple[_Problem, tuple[int, ...]]:
+def _batch_inputs(
+    times_obs_s: NDArrayFloat, y_obs: NDArrayFloat, noise_var: NDArrayFloat, mask: NDArrayBool | None
+) -> tuple[_Problem, tuple[int, ...]]:
     t, y, v = (np.asarray(a, dtype=np.float64) for a in (times_obs_s, y_obs, noise_var))
     if not t.shape == y.shape == v.shape or t.ndim < 1:
         raise ValueError(f"times_obs_s, y_obs and noise_var must share one shape (..., M), got {t.shape}, {y.shape}, {v.shape}")
@@ -433,21 +450,19 @@ def gp_posterior(
     sf2: NDArrayFloat | float,
     length_s: NDArrayFloat | float,
     mask: NDArrayBool | None = None,
-    jitter_rel: float = JITTER_REL,
 ) -> tuple[NDArrayFloat, NDArrayFloat]:
     """GP posterior of the latent function at fixed hyperparameters.
 
     times_obs_s, y_obs, noise_var, mask: (..., M) observations (mask: which are real, default all);
     times_query_s: (H,) common query times; sf2, length_s: scalars or (...) per batch entry.
     Returns the posterior mean and variance, (..., H) each:
-    mean = K*^T (K + Sigma)^-1 y, var = sf2 - diag(K*^T (K + Sigma)^-1 K*), with Sigma = diag(noise_var)
-    (+ jitter_rel * sf2 on each observation)."""
+    mean = K*^T (K + Sigma)^-1 y, var = sf2 - diag(K*^T (K + Sigma)^-1 K*), Sigma = diag(noise_var)."""
     prob, batch = _batch_inputs(times_obs_s, y_obs, noise_var, mask)
     tq = np.asarray(times_query_s, dtype=np.float64).reshape(-1)
     b = prob.y.shape[0]
     log_params = np.stack([np.broadcast_to(np.log(length_s), batch).reshape(b), np.broadcast_to(np.log(sf2), batch).reshape(b)], axis=1)
-    ev = _evaluate(prob, log_params, jitter_rel, hessian=False)
-    mean, var = _posterior(prob, log_params, ev.cinv, ev.alpha, tq)
+    ev = _evaluate(prob, log_params, level=0)
+    mean, var = _posterior(prob, log_params, ev.linv, ev.alpha, tq)
     return mean.reshape(*batch, tq.size), var.reshape(*batch, tq.size)
 
 
@@ -458,17 +473,17 @@ def log_marginal_likelihood(
     log_length_s: NDArrayFloat | float,
     log_sf2: NDArrayFloat | float,
     mask: NDArrayBool | None = None,
-    jitter_rel: float = JITTER_REL,
 ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-    """log p(y | t, l, sf2) = -y^T C^-1 y / 2 - log|C| / 2 - n log(2 pi) / 2, C = K + Sigma.
+    """log p(y | t, l, sf2) = -y^T C^-1 y / 2 - log|C| / 2 - n log(2 pi) / 2, C = K + diag(noise_var).
 
     Inputs (..., M) as in `gp_posterior`; log_length_s, log_sf2 scalars or (...).
     Returns lml (...), its gradient (..., 2) and Hessian (..., 2, 2) with respect to
     (log l, log sf2), in that order."""
     prob, batch = _batch_inputs(times_obs_s, y_obs, noise_var, mask)
     b = prob.y.shape[0]
-    log_params = np.stack([np.broadcast_to(log_length_s, batch).reshape(b), np.broadcast_to(log_sf2, batch).reshape(b)], axis=1).astype(np.float64)
-    ev = _evaluate(prob, log_params, jitter_rel, hessian=True)
+    log_l = np.broadcast_to(np.asarray(log_length_s, dtype=np.float64), batch).reshape(b)
+    log_params = np.stack([log_l, np.broadcast_to(np.asarray(log_sf2, dtype=np.float64), batch).reshape(b)], axis=1)
+    ev = _evaluate(prob, log_params, level=2)
     return ev.lml.reshape(batch), ev.grad.reshape(*batch, 2), ev.hess.reshape(*batch, 2, 2)
 
 
@@ -482,38 +497,64 @@ def _second_moment(prob: _Problem) -> NDArrayFloat:
     return np.clip((prob.y**2).sum(axis=1) / np.maximum(prob.n_real, 1.0), SF2_BOUNDS[0], SF2_BOUNDS[1])
 
 
-def _grid_starts(prob: _Problem, jitter_rel: float, n_starts: int) -> NDArrayFloat:
+def _bordered_lml(c: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat) -> NDArrayFloat:
+    """LML up to the constant -n log(2 pi) / 2 from one Cholesky of the bordered matrix
+    [[C, y], [y^T, c0]] per entry, whose last row holds L^-1 y: no inverse needed.
+
+    c: (..., m + 1, m + 1) with C = K + Sigma filled in [..., :m, :m] (the border is written here);
+    y, noise: (..., m) -> (...)."""
+    m = y.shape[-1]
+    c[..., :m, m] = y
+    c[..., m, :m] = y
+    # any corner above y^T C^-1 y <= |y|^2 / min(noise) keeps the bordered matrix positive definite
+    c[..., m, m] = (y**2).sum(axis=-1) / noise.min(axis=-1) + 1.0
+    chol = np.linalg.cholesky(c)
+    logdet = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)[..., :m]).sum(axis=-1)
+    return -0.5 * (chol[..., m, :m] ** 2).sum(axis=-1) - 0.5 * logdet
+
+
+def _lml_at(prob: _Problem, log_params: NDArrayFloat) -> NDArrayFloat:
+    """(B,) LML at log_params (B, 2), value only (cheaper than `_evaluate`)."""
+    b, m = prob.y.shape
+    aug = np.empty((b, m + 1, m + 1))
+    aug[:, :m, :m] = np.exp(-0.5 * prob.d2 * np.exp(-2.0 * log_params[:, 0])[:, None, None]) * np.exp(log_params[:, 1])[:, None, None]
+    diag = np.arange(m)
+    aug[:, diag, diag] += prob.noise
+    return _bordered_lml(aug, prob.y, prob.noise) - _HALF_LOG_2PI * prob.n_real
+
+
+def _grid_starts(prob: _Problem, n_starts: int) -> NDArrayFloat:
+    """Starting points (B, n_starts, 2), see `_grid_starts_batch`, in chunks that bound the memory."""
+    b, m = prob.y.shape
+    per = max(1, _MAX_BATCH_ELEMENTS // (len(_GRID_LENGTHS_S) * len(_GRID_SF2_FACTORS) * (m + 1) ** 2))
+    if b <= per:
+        return _grid_starts_batch(prob, n_starts)
+    return np.concatenate([_grid_starts_batch(prob.take(np.arange(lo, min(b, lo + per))), n_starts) for lo in range(0, b, per)])
+
+
+def _grid_starts_batch(prob: _Problem, n_starts: int) -> NDArrayFloat:
     """Starting points (B, n_starts, 2) in (log l, log sf2) from a coarse grid of LML values.
 
     The grid is _GRID_LENGTHS_S x (_GRID_SF2_FACTORS * mean y^2); per length the best sf2 gives a
     profile over l, whose local maxima (best first, then the best remaining lengths) are the starts,
-    so that separate modes of the LML each get a Newton run. All grid points are factorized in one
-    batched Cholesky of the bordered matrix [[C, y], [y^T, c]]: its last row holds L^-1 y, so the
-    factor gives both log|C| and y^T C^-1 y."""
+    so that separate modes of the LML each get a run of the local optimizer. All grid points are
+    factorized in one batched call (`_bordered_lml`)."""
     b, m = prob.y.shape
     log_l = np.log(np.asarray(_GRID_LENGTHS_S))
     log_sf2 = np.clip(np.log(_second_moment(prob))[:, None] + np.log(np.asarray(_GRID_SF2_FACTORS))[None, :], _LOG_LO[1], _LOG_HI[1])
     nl, ns = log_l.size, log_sf2.shape[1]
-    mm = prob.maskf[:, :, None] * prob.maskf[:, None, :]
-    r = np.exp(-0.5 * prob.d2[:, None] * np.exp(-2.0 * log_l)[None, :, None, None]) * mm[:, None]  # (B, nl, m, m)
+    r = np.exp(-0.5 * prob.d2[:, None] * np.exp(-2.0 * log_l)[None, :, None, None])  # (B, nl, m, m)
     diag = np.arange(m)
-    r[..., diag, diag] += jitter_rel * prob.maskf[:, None, :]
     aug = np.empty((b, nl, ns, m + 1, m + 1))
     aug[..., :m, :m] = np.exp(log_sf2)[:, None, :, None, None] * r[:, :, None]
     aug[..., diag, diag] += prob.noise[:, None, None, :]
-    aug[..., :m, m] = prob.y[:, None, None, :]
-    aug[..., m, :m] = prob.y[:, None, None, :]
-    # any corner above y^T C^-1 y <= |y|^2 / min(noise) keeps the bordered matrix positive definite
-    aug[..., m, m] = ((prob.y**2).sum(axis=1) / prob.noise.min(axis=1) + 1.0)[:, None, None]
-    chol = np.linalg.cholesky(aug)
-    logdet = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)[..., :m]).sum(axis=-1)
-    quad = (chol[..., m, :m] ** 2).sum(axis=-1)
-    lml = -0.5 * quad - 0.5 * logdet  # (B, nl, ns)
+    lml = _bordered_lml(aug, prob.y[:, None, None, :], prob.noise[:, None, None, :])  # (B, nl, ns)
     best_s = np.argmax(lml, axis=2)
     profile = np.take_along_axis(lml, best_s[..., None], axis=2)[..., 0]  # (B, nl)
     padded = np.pad(profile, ((0, 0), (1, 1)), constant_values=-np.inf)
     peak = (profile >= padded[:, :-2]) & (profile >= padded[:, 2:])
-    rank = np.argsort(-(profile + np.where(peak, 1e300, 0.0)), axis=1, kind="stable")[:, :n_starts]
+    # local maxima first (best first), then the remaining lengths by value
+    rank = np.lexsort((-profile, ~peak), axis=-1)[:, :n_starts]
     rows = np.arange(b)[:, None]
     return np.stack([log_l[rank], log_sf2[rows, best_s[rows, rank]]], axis=2)
 
@@ -527,11 +568,13 @@ def _newton_direction(log_params: NDArrayFloat, grad: NDArrayFloat, hess: NDArra
     frozen = ((log_params <= _LOG_LO + eps) & (grad < 0.0)) | ((log_params >= _LOG_HI - eps) & (grad > 0.0))
     free = ~frozen
     g = np.where(free, grad, 0.0)
-    a = np.where(free[:, 0], hess[:, 0, 0], -1.0)
-    c = np.where(free[:, 1], hess[:, 1, 1], -1.0)
+    # a frozen coordinate gets no gradient, no coupling and a curvature that leaves the other alone
+    h00, h11 = hess[:, 0, 0], hess[:, 1, 1]
+    a = np.where(free[:, 0], h00, -np.abs(h11) - 1e-300)
+    c = np.where(free[:, 1], h11, -np.abs(h00) - 1e-300)
     b = np.where(free[:, 0] & free[:, 1], hess[:, 0, 1], 0.0)
     lam_max = 0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b)
-    margin = 1e-3 * (np.abs(a) + np.abs(c)) + 1e-9
+    margin = 1e-3 * (np.abs(a) + np.abs(c)) + 1e-12
     shift = np.maximum(lam_max + margin, 0.0)
     a, c = a - shift, c - shift
     det = a * c - b * b
@@ -542,40 +585,101 @@ def _newton_direction(log_params: NDArrayFloat, grad: NDArrayFloat, hess: NDArra
 
 
 def _maximize_newton(
-    prob: _Problem, start: NDArrayFloat, jitter_rel: float, max_iter: int, step_tol: float
+    prob: _Problem, start: NDArrayFloat, max_iter: int | NDArrayInt, step_tol: float, final_tol: float
 ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-    """Batched projected Newton ascent of the LML from start (B, 2), with step halving on failure.
+    """Batched projected Newton ascent of the LML from start (B, 2), step shortened on failure.
 
-    An entry stops when its Newton step is below step_tol in every log-parameter (quadratic
-    convergence: the remaining error is about that step) or after max_iter steps. Returns the
-    log-parameters (B, 2), their LML (B,) and the matching C^-1 (B, m, m) and alpha (B, m)."""
+    An entry stops when its Newton step is below step_tol in every log-parameter or promises less
+    than _GAIN_TOL in LML; once the step is below final_tol, right after taking it (quadratic
+    convergence leaves an error of the order of that step squared, so no Hessian is needed there);
+    or after max_iter steps (a scalar, or (B,) per entry). Returns the log-parameters (B, 2), their
+    LML (B,) and the matching L^-1 (B, m, m) and alpha (B, m) of the last accepted point."""
+    caps = np.broadcast_to(np.asarray(max_iter, dtype=np.int64), (start.shape[0],))
+    max_iter = int(caps.max()) if caps.size else 0
     theta = np.clip(start, _LOG_LO, _LOG_HI)
-    ev = _evaluate(prob, theta, jitter_rel)
-    lml, grad, hess, cinv, alpha = ev.lml.copy(), ev.grad.copy(), ev.hess.copy(), ev.cinv.copy(), ev.alpha.copy()
+    ev = _evaluate(prob, theta)
+    lml, grad, hess, linv, alpha = ev.lml, ev.grad, ev.hess, ev.linv, ev.alpha
     scale = np.ones(theta.shape[0])
     active = np.arange(theta.shape[0])
-    for _ in range(max_iter):
+    for iteration in range(max_iter):
         step = _newton_direction(theta[active], grad[active], hess[active], max_step=2.0)
-        done = (np.abs(step).max(axis=1) < step_tol) | (scale[active] < 1e-4)
-        active, step = active[~done], step[~done]
+        size = np.abs(step).max(axis=1)
+        # flat directions (e.g. sf2 -> 0 when the shares carry no signal) creep for ever: stop once
+        # the step promises less than _GAIN_TOL in LML
+        gain = np.einsum("bi,bi->b", grad[active], step)
+        done = (size < step_tol) | (gain < _GAIN_TOL) | (scale[active] < 1e-4) | (iteration >= caps[active])
+        active, step, size = active[~done], step[~done], size[~done]
         if active.size == 0:
             break
+        last = ((size < final_tol) & (scale[active] == 1.0)) | (iteration == caps[active] - 1)
         trial = np.clip(theta[active] + step * scale[active, None], _LOG_LO, _LOG_HI)
-        ev = _evaluate(prob.take(active), trial, jitter_rel)
+        sub = prob if active.size == theta.shape[0] else prob.take(active)
+        ev = _evaluate(sub, trial, level=0 if last.all() else 2)
         ok = ev.lml >= lml[active] - 1e-12 * (1.0 + np.abs(lml[active]))
         acc, sel = active[ok], np.flatnonzero(ok)
         theta[acc], lml[acc], grad[acc], hess[acc] = trial[sel], ev.lml[sel], ev.grad[sel], ev.hess[sel]
-        cinv[acc], alpha[acc] = ev.cinv[sel], ev.alpha[sel]
+        linv[acc], alpha[acc] = ev.linv[sel], ev.alpha[sel]
         scale[acc] = 1.0
         scale[active[~ok]] *= 0.25
-    return theta, lml, cinv, alpha
+        active = active[~(ok & last)]
+    return theta, lml, linv, alpha
 
 
-def _lml_single(log_params: NDArrayFloat, t: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat, jitter_rel: float) -> tuple[float, NDArrayFloat]:
+def _optimize_batch(
+    prob: _Problem, starts: NDArrayFloat, cold: NDArrayBool, max_iter: int, step_tol: float, final_tol: float, probe_round: int = 0, warm_max_iter: int | None = None
+) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+    """Maximize the LML of every entry of prob, keeping track of K modes per entry.
+
+    starts (B, K, 2): for a cold entry, K starting points (Newton runs from each, the best wins);
+    for a warm entry, its K cached modes, best first: Newton runs from the first, and one of the
+    others (in turn, by probe_round) is probed by value; if it beats the converged first by
+    _SWITCH_MARGIN it gets its own Newton run and, if it ends higher, becomes the optimum (so a warm
+    start does not stay in a mode that the data left).
+    Returns the optimum (B, 2), its L^-1 (B, m, m) and alpha (B, m), and the updated modes
+    (B, K, 2), best first, to cache."""
+    b, k = starts.shape[:2]
+    warm_b, cold_b = np.flatnonzero(~cold), np.flatnonzero(cold)
+    nw, nc = warm_b.size, cold_b.size
+    rows = np.concatenate([warm_b, np.repeat(cold_b, k)])
+    first = np.concatenate([starts[warm_b, 0], starts[cold_b].reshape(-1, 2)])
+    sub = prob if nc == 0 else prob.take(rows)
+    # A warm start sits next to its optimum: a few Newton steps follow the data's drift.
+    caps = np.concatenate([np.full(nw, max_iter if warm_max_iter is None else warm_max_iter), np.full(nc * k, max_iter)])
+    theta_r, lml_r, linv_r, alpha_r = _maximize_newton(sub, first, caps, step_tol, final_tol)
+    modes = starts.copy()
+    chosen = np.empty(b, dtype=np.int64)
+    chosen[warm_b] = np.arange(nw)
+    modes[warm_b, 0] = theta_r[:nw]
+    if nc:
+        order = np.argsort(-lml_r[nw:].reshape(nc, k), axis=1, kind="stable")
+        ends = np.take_along_axis(theta_r[nw:].reshape(nc, k, 2), order[..., None], axis=1)
+        # runs that ended in the best mode keep their (distinct) grid start as the alternative to probe
+        same = np.abs(ends - ends[:, :1]).max(axis=2) < 0.1
+        same[:, 0] = False
+        ends[same] = np.take_along_axis(starts[cold_b], order[..., None], axis=1)[same]
+        modes[cold_b] = ends
+        chosen[cold_b] = nw + np.arange(nc) * k + order[:, 0]
+    theta, lml, linv, alpha = theta_r[chosen], lml_r[chosen], linv_r[chosen], alpha_r[chosen]
+    if nw and k > 1:
+        slot = np.full(nw, 1 + probe_round % (k - 1))
+        probe = _lml_at(prob.take(warm_b), starts[warm_b, slot])
+        better = probe > lml[warm_b] + _SWITCH_MARGIN
+        if better.any():
+            sw, slot = warm_b[better], slot[better]
+            th2, lml2, linv2, alpha2 = _maximize_newton(prob.take(sw), starts[sw, slot], max_iter, step_tol, final_tol)
+            win = lml2 > lml[sw]
+            modes[sw, slot] = th2
+            swap, swap_slot = sw[win], slot[win]
+            modes[swap, swap_slot], modes[swap, 0] = modes[swap, 0], th2[win]
+            theta[swap], linv[swap], alpha[swap] = th2[win], linv2[win], alpha2[win]
+    return theta, linv, alpha, modes
+
+
+def _lml_single(log_params: NDArrayFloat, t: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat) -> tuple[float, NDArrayFloat]:
     """Negative LML and its gradient for one scalar GP (scipy, unbatched): the reference path."""
     length, sf2 = math.exp(log_params[0]), math.exp(log_params[1])
     s = (t[:, None] - t[None, :]) ** 2 / length**2
-    k = sf2 * (np.exp(-0.5 * s) + jitter_rel * np.eye(t.size))
+    k = sf2 * np.exp(-0.5 * s)
     factor = scipy.linalg.cho_factor(k + np.diag(noise), lower=True)
     alpha = scipy.linalg.cho_solve(factor, y)
     cinv = scipy.linalg.cho_solve(factor, np.eye(t.size))
@@ -586,21 +690,22 @@ def _lml_single(log_params: NDArrayFloat, t: NDArrayFloat, y: NDArrayFloat, nois
     return -lml, -grad
 
 
-def _maximize_exact(t: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat, jitter_rel: float) -> NDArrayFloat:
-    """Paper's procedure for one (node, coordinate): L-BFGS-B from a few deterministic starts, best LML."""
+def _maximize_exact(t: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat) -> NDArrayFloat:
+    """Paper's procedure for one (node, coordinate): L-BFGS-B with analytic gradient from the
+    deterministic grid starts (`_grid_starts`), best LML wins. Returns (log l, log sf2)."""
     if t.size == 0:
         return np.array([0.0, _LOG_LO[1]])
-    log_sf2 = float(np.clip(np.log(max(float(np.mean(y**2)), SF2_BOUNDS[0])), _LOG_LO[1], _LOG_HI[1]))
+    prob = _make_problem(t[None, :], y[None, :], noise[None, :], np.ones((1, t.size)))
     best_x, best_f = None, np.inf
-    for length in _EXACT_START_LENGTHS_S:
+    for start in _grid_starts(prob, _N_COLD_STARTS)[0]:
         res = scipy.optimize.minimize(
             _lml_single,
-            np.array([math.log(length), log_sf2]),
-            args=(t, y, noise, jitter_rel),
+            start,
+            args=(t, y, noise),
             jac=True,
             method="L-BFGS-B",
             bounds=list(zip(_LOG_LO, _LOG_HI)),
-            options={"ftol": 1e-13, "gtol": 1e-9, "maxiter": 300},
+            options={"ftol": 1e-14, "gtol": 1e-9, "maxiter": 500},
         )
         if res.fun < best_f:
             best_x, best_f = res.x, float(res.fun)
@@ -620,28 +725,40 @@ def _empty(h: int) -> tuple[NDArrayFloat, NDArrayFloat]:
 def _normalize(pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
     """Category S normalization per node and coordinate over the real samples.
 
-    Returns normalized values (N, M, 2), rescaled variances (N, M, 2), mu (N, 2), std (N, 2)."""
-    w = pooled.mask[..., None].astype(np.float64)
-    count = np.maximum(w.sum(axis=1), 1.0)
-    mu = (pooled.mean_xy_m * w).sum(axis=1) / count
-    centered = (pooled.mean_xy_m - mu[:, None, :]) * w
-    std = np.maximum(np.sqrt((centered**2).sum(axis=1) / count), STD_FLOOR_M)
-    return centered / std[:, None, :], pooled.var_xy_m2 / std[:, None, :] ** 2, mu, std
+    Returns normalized values (N, M, 2), rescaled variances (N, M, 2), mu (N, 2), std (N, 2);
+    padding entries come out as 0 (values) and arbitrary positive (variances)."""
+    w = pooled.mask.astype(np.float64)
+    count = np.maximum(w.sum(axis=1), 1.0)[:, None]
+    mu = np.einsum("nm,nmc->nc", w, pooled.mean_xy_m) / count
+    centered = (pooled.mean_xy_m - mu[:, None, :]) * w[..., None]
+    std = np.maximum(np.sqrt(np.einsum("nmc,nmc->nc", centered, centered) / count), STD_FLOOR_M)
+    inv_std = 1.0 / std[:, None, :]
+    return centered * inv_std, pooled.var_xy_m2 * inv_std**2, mu, std
 
 
 class GPFuser:
     """GP late fusion (paper). exact=False is "gp", exact=True is "gp-exact".
 
-    "gp-exact": for every node and coordinate, L-BFGS-B (analytic gradient, starts l in {0.3, 1.5, 6} s
-    with sf2 = mean residual^2) on the raw pooled samples, at every call, no cache.
+    Both fit, per node and coordinate, the model of the module docstring to the raw pooled samples
+    with their variances floored at NOISE_FLOOR (working units) so that the factorization stays
+    well conditioned. Hyperparameters start from the local maxima of a coarse (l, sf2) LML grid.
+
+    "gp-exact": for every node and coordinate, at every call and without cache, L-BFGS-B (analytic
+    gradient) from each of the _N_COLD_STARTS grid starts; the best LML wins.
 
     "gp": the same model and optimum, batched over nodes x coordinates:
-    1. samples closer in time than COINCIDENT_TOL_S are merged by inverse-variance weighting, which is
-       exact for the GP (shares from peers that tick on the same clock land on the same times);
+    1. samples closer in time than merge_tol_s are merged by inverse-variance weighting, exact for
+       equal times (shares from peers on the same tick grid land on the same times);
     2. the padded batch (padding: unit diagonal, no coupling, zero target) is optimized by projected
        Newton ascent on (log l, log sf2) with analytic gradient and Hessian from batched Cholesky;
-    3. a node starts from its cached optimum of the previous call (per node key and category), or,
-       when new, from the best point of a coarse 5 x 3 (l, sf2) grid evaluated in one batched call.
+    3. a new node runs Newton from every grid start, in the same batch, and keeps the best; its
+       modes are cached (per node key and category). A known node runs Newton from its cached
+       optimum; one cached alternative mode per call is probed by value and, if higher, optimized
+       too, so that the warm start follows the data when another mode of the LML takes over.
+    Newton stops on a step below step_tol, on a promised LML gain below _GAIN_TOL, or right after a
+    step below final_tol (quadratic convergence: the error left is about that step squared).
+    Its cost grows with m^3, m the number of distinct sample times of a node: about the horizon in
+    steps when peers share one tick grid, the raw sample count when their times are all different.
 
     Fused variances: L (fuse_local) returns ego_var * (posterior variance of the correction / sf2),
     the ego's variance scaled by the fraction of residual uncertainty left once the shares are
@@ -653,18 +770,26 @@ class GPFuser:
     """
 
     def __init__(
-        self, exact: bool = False, jitter_rel: float = JITTER_REL, step_tol: float = 1e-5, max_iter: int = 30, merge_tol_s: float = MERGE_TOL_S
+        self,
+        exact: bool = False,
+        merge_tol_s: float = COINCIDENT_TOL_S,
+        step_tol: float = 1e-5,
+        final_tol: float = 1e-2,
+        max_iter: int = 40,
+        warm_max_iter: int | None = None,
     ) -> None:
         if merge_tol_s <= 0.0:
             raise ValueError(f"merge_tol_s must be > 0, got {merge_tol_s}")
         self.exact = exact
-        self.merge_tol_s = merge_tol_s
         self.name = "gp-exact" if exact else "gp"
-        self.jitter_rel = jitter_rel
+        self.merge_tol_s = merge_tol_s
         self.step_tol = step_tol
+        self.final_tol = final_tol
         self.max_iter = max_iter
+        self.warm_max_iter = warm_max_iter  # None: warm starts iterate to convergence like cold ones
         self.last_log_params: NDArrayFloat = np.zeros((0, 2, 2))
-        self._cache: dict[str, dict[Hashable, NDArrayFloat]] = {"local": {}, "shared": {}}
+        self._cache: dict[str, dict[Hashable, NDArrayFloat]] = {"local": {}, "shared": {}}  # key -> (2, K, 2) modes
+        self._calls = 0  # picks which cached alternative mode is probed (deterministic rotation)
 
     def cached_node_keys(self) -> frozenset[Hashable]:
         """Node keys that currently hold a warm start (either category)."""
@@ -699,7 +824,9 @@ class GPFuser:
         ratio = np.clip(corr_var / sf2[:, None, :], _MIN_VAR_RATIO, 1.0)
         return ego_mean + corr, ego_var * ratio
 
-    def fuse_shared(self, node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
+    def fuse_shared(
+        self, node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, pooled: PooledSamples
+    ) -> tuple[NDArrayFloat, NDArrayFloat]:
         """Normalized GP on the pool: (N, H, 2) de-normalized posterior mean and variance."""
         tq = _check_query(query_times_s)
         _check_common(node_keys, pooled)
@@ -722,6 +849,7 @@ class GPFuser:
         tq: NDArrayFloat,
     ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
         """Fit and predict the (N, 2) scalar GPs: posterior mean and variance (N, H, 2) and sf2 (N, 2)."""
+        noise = np.maximum(noise, NOISE_FLOOR)
         if self.exact:
             return self._fit_predict_exact(times_s, y, noise, mask, tq)
         n = times_s.shape[0]
@@ -730,39 +858,42 @@ class GPFuser:
         maskf = (np.arange(m)[None, :] < merged.n_valid[:, None]).astype(np.float64)
         # batch entry b = 2 * node + coordinate
         prob = _make_problem(
-            merged.coord_times_s.transpose(0, 2, 1).reshape(2 * n, m),
-            merged.values.transpose(0, 2, 1).reshape(2 * n, m),
-            merged.variances.transpose(0, 2, 1).reshape(2 * n, m),
+            merged.coord_times_s.reshape(2 * n, m),
+            merged.values.reshape(2 * n, m),
+            merged.variances.reshape(2 * n, m),
             np.repeat(maskf, 2, axis=0),
         )
         cache = self._cache[category]
-        start = np.empty((n, 2, 2))
+        starts = np.empty((n, 2, _N_COLD_STARTS, 2))
         cold = np.zeros(n, dtype=bool)
         for i, key in enumerate(node_keys):
             hit = cache.get(key)
             if hit is None:
                 cold[i] = True
             else:
-                start[i] = hit
-        start = start.reshape(2 * n, 2)
-        rows = np.arange(2 * n)
-        if cold.any():
-            # new nodes: one Newton run per grid start, all in the same batch; the best LML wins
-            cold_b = np.flatnonzero(np.repeat(cold, 2))
-            starts = _grid_starts(prob.take(cold_b), self.jitter_rel, _N_COLD_STARTS)
-            rows = np.concatenate([np.flatnonzero(~np.repeat(cold, 2)), np.repeat(cold_b, _N_COLD_STARTS)])
-            start = np.concatenate([start[~np.repeat(cold, 2)], starts.reshape(-1, 2)])
-            theta, lml, cinv, alpha = _maximize_newton(prob.take(rows), start, self.jitter_rel, self.max_iter, self.step_tol)
-            order = np.lexsort((-lml, rows))
-            first = order[np.r_[True, rows[order][1:] != rows[order][:-1]]]
-            theta, cinv, alpha = theta[first], cinv[first], alpha[first]
-        else:
-            theta, _, cinv, alpha = _maximize_newton(prob, start, self.jitter_rel, self.max_iter, self.step_tol)
-        mean, var = _posterior(prob, theta, cinv, alpha, tq)
-        per_node = theta.reshape(n, 2, 2)
+                starts[i] = hit
+        starts = starts.reshape(2 * n, _N_COLD_STARTS, 2)
+        cold_b = np.repeat(cold, 2)
+        theta, modes = np.empty((2 * n, 2)), np.empty_like(starts)
+        mean, var = np.empty((2 * n, tq.size)), np.empty((2 * n, tq.size))
+        # nodes in chunks so that no work array grows past _MAX_BATCH_ELEMENTS (matters for large m)
+        per = max(1, _MAX_BATCH_ELEMENTS // (2 * _N_COLD_STARTS * m * m))
+        for lo in range(0, n, per):
+            rows = np.arange(2 * lo, 2 * min(n, lo + per))
+            sub = prob if rows.size == 2 * n else prob.take(rows)
+            sub_starts, sub_cold = starts[rows], cold_b[rows]
+            if sub_cold.any():
+                sub_starts[sub_cold] = _grid_starts(sub.take(np.flatnonzero(sub_cold)), _N_COLD_STARTS)
+            th, linv, alpha, modes[rows] = _optimize_batch(
+                sub, sub_starts, sub_cold, self.max_iter, self.step_tol, self.final_tol, self._calls, self.warm_max_iter
+            )
+            theta[rows] = th
+            mean[rows], var[rows] = _posterior(sub, th, linv, alpha, tq)
+        self._calls += 1
+        per_node = modes.reshape(n, 2, _N_COLD_STARTS, 2)
         for i, key in enumerate(node_keys):
             cache[key] = per_node[i].copy()
-        self.last_log_params = per_node.copy()
+        self.last_log_params = theta.reshape(n, 2, 2)
         sf2 = np.exp(theta[:, 1]).reshape(n, 2)
         return mean.reshape(n, 2, -1).transpose(0, 2, 1), var.reshape(n, 2, -1).transpose(0, 2, 1), sf2
 
@@ -775,20 +906,20 @@ class GPFuser:
             t = times_s[i, mask[i]]
             for j in range(2):
                 yj, vj = y[i, mask[i], j], noise[i, mask[i], j]
-                theta = _maximize_exact(t, yj, vj, self.jitter_rel)
+                theta = _maximize_exact(t, yj, vj)
                 params[i, j] = theta
                 sf2, length = math.exp(theta[1]), math.exp(theta[0])
                 if t.size == 0:
                     mean[i, :, j], var[i, :, j] = 0.0, sf2
                     continue
-                k = sf2 * (np.exp(-0.5 * (t[:, None] - t[None, :]) ** 2 / length**2) + self.jitter_rel * np.eye(t.size))
+                k = sf2 * np.exp(-0.5 * (t[:, None] - t[None, :]) ** 2 / length**2)
                 factor = scipy.linalg.cho_factor(k + np.diag(vj), lower=True)
                 kq = sf2 * np.exp(-0.5 * (tq[:, None] - t[None, :]) ** 2 / length**2)
                 mean[i, :, j] = kq @ scipy.linalg.cho_solve(factor, yj)
                 var[i, :, j] = sf2 - np.sum(kq * scipy.linalg.cho_solve(factor, kq.T).T, axis=1)
         self.last_log_params = params
-        var = np.maximum(var, _MIN_VAR_RATIO * np.exp(params[:, None, :, 1]))
-        return mean, var, np.exp(params[..., 1])
+        sf2_all = np.exp(params[..., 1])
+        return mean, np.maximum(var, _MIN_VAR_RATIO * sf2_all[:, None, :]), sf2_all
 
 
 def _half_steps(tq: NDArrayFloat) -> NDArrayFloat:
@@ -851,7 +982,9 @@ class IVWFuser:
         precision = 1.0 / ego_var + sum_w
         return (ego_mean / ego_var + sum_wy) / precision, 1.0 / precision
 
-    def fuse_shared(self, node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
+    def fuse_shared(
+        self, node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, pooled: PooledSamples
+    ) -> tuple[NDArrayFloat, NDArrayFloat]:
         tq = _check_query(query_times_s)
         _check_common(node_keys, pooled)
         if pooled.n_nodes == 0:
@@ -859,8 +992,8 @@ class IVWFuser:
         _check_shared_nonempty(pooled)
         sum_w, sum_wy = _binned_ivw(tq, pooled)
         merged = _merge_close(pooled.times_s, pooled.mean_xy_m, pooled.var_xy_m2, pooled.mask, COINCIDENT_TOL_S, plain=False)
-        fill_mean = _interp_rows(tq, merged.times_s, merged.values, merged.n_valid)
-        fill_var = _interp_rows(tq, merged.times_s, merged.variances, merged.n_valid)
+        fill_mean = _interp_rows(tq, merged.times_s, merged.values.transpose(0, 2, 1), merged.n_valid)
+        fill_var = _interp_rows(tq, merged.times_s, merged.variances.transpose(0, 2, 1), merged.n_valid)
         has = sum_w > 0.0
         safe = np.where(has, sum_w, 1.0)
         return np.where(has, sum_wy / safe, fill_mean), np.where(has, 1.0 / safe, fill_var)
@@ -894,14 +1027,17 @@ class NoFusionFuser:
         ego_var = _check_ego("ego_var_xy_m2", ego_var_xy_m2, (n, h, 2), positive=True)
         return ego_mean.copy(), ego_var.copy()
 
-    def fuse_shared(self, node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
+    def fuse_shared(
+        self, node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, pooled: PooledSamples
+    ) -> tuple[NDArrayFloat, NDArrayFloat]:
         tq = _check_query(query_times_s)
         _check_common(node_keys, pooled)
         if pooled.n_nodes == 0:
             return _empty(tq.size)
         _check_shared_nonempty(pooled)
         merged = _merge_close(pooled.times_s, pooled.mean_xy_m, pooled.var_xy_m2, pooled.mask, COINCIDENT_TOL_S, plain=True)
-        return _interp_rows(tq, merged.times_s, merged.values, merged.n_valid), _interp_rows(tq, merged.times_s, merged.variances, merged.n_valid)
+        mean = _interp_rows(tq, merged.times_s, merged.values.transpose(0, 2, 1), merged.n_valid)
+        return mean, _interp_rows(tq, merged.times_s, merged.variances.transpose(0, 2, 1), merged.n_valid)
 
 
 def make_fuser(kind: str) -> Fuser:

@@ -69,14 +69,20 @@ class CollaborationLayer:
         fuse_l = [n for n in nodes if n.category is Category.L and n.pool and gate_by_track.get(n.track_id, False)]
         fuse_s = [n for n in nodes if n.category is Category.S and n.pool]
         if fuse_l:
-            pooled = _pool(fuse_l)
             ego_mean = np.stack([n.local_mean_xy_m for n in fuse_l])
             ego_var = np.stack([n.local_var_xy_m2 for n in fuse_l])
+            # Paper Eq. 5 fuses Z_ki together with the ego's own forecast: its samples enter the
+            # residual GP as zero residuals with the ego's variance, so a confident ego is kept.
+            pooled = _pool(fuse_l, ego=(query_s, ego_mean, ego_var))
             mean, var = self.fuser.fuse_local([n.uid for n in fuse_l], query_s, ego_mean, ego_var, pooled)
             for row, node in enumerate(fuse_l):
                 node.fused_mean_xy_m, node.fused_var_xy_m2 = mean[row], var[row]
         if fuse_s:
-            mean, var = self.fuser.fuse_shared([n.uid for n in fuse_s], query_s, _pool(fuse_s))
+            pooled_s = _pool(fuse_s)
+            mean, var = self.fuser.fuse_shared([n.uid for n in fuse_s], query_s, pooled_s)
+            # A GP fitted to near-constant shares can report ~0 variance; never claim more
+            # certainty than all shares together (inverse-variance sum of their smallest variances).
+            var = np.maximum(var, _variance_floor(pooled_s, fuse_s)[:, None, :])
             state, state_var = _pooled_states(fuse_s)
             for row, node in enumerate(fuse_s):
                 node.fused_mean_xy_m, node.fused_var_xy_m2 = mean[row], var[row]
@@ -161,14 +167,30 @@ class CollaborationLayer:
         )
 
 
-def _pool(nodes: list[Node]) -> PooledSamples:
+def _pool(nodes: list[Node], ego: tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat] | None = None) -> PooledSamples:
+    """Pooled samples per node; with `ego` = (query_s (H,), mean (N, H, 2), var (N, H, 2)) the
+    ego forecast of each node is pooled too."""
     times, means, variances = [], [], []
-    for node in nodes:
+    for row, node in enumerate(nodes):
         shares = [node.pool[sender] for sender in sorted(node.pool)]  # deterministic order
-        times.append(np.concatenate([s.times_s for s in shares]))
-        means.append(np.concatenate([s.mean_xy_m for s in shares]))
-        variances.append(np.concatenate([s.var_xy_m2 for s in shares]))
+        node_times = [s.times_s for s in shares]
+        node_means = [s.mean_xy_m for s in shares]
+        node_vars = [s.var_xy_m2 for s in shares]
+        if ego is not None:
+            node_times.append(ego[0])
+            node_means.append(ego[1][row])
+            node_vars.append(ego[2][row])
+        times.append(np.concatenate(node_times))
+        means.append(np.concatenate(node_means))
+        variances.append(np.concatenate(node_vars))
     return PooledSamples.from_lists(times, means, variances)
+
+
+def _variance_floor(pooled: PooledSamples, nodes: list[Node]) -> NDArrayFloat:
+    """(N, 2) smallest pooled variance per node and axis divided by its number of senders."""
+    masked = np.where(pooled.mask[..., None], pooled.var_xy_m2, np.inf)
+    senders = np.array([max(len(n.pool), 1) for n in nodes], dtype=np.float64)
+    return masked.min(axis=1) / senders[:, None]
 
 
 def _pooled_states(nodes: list[Node]) -> tuple[NDArrayFloat, NDArrayFloat]:

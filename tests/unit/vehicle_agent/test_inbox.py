@@ -244,3 +244,13 @@ def test_dropping_channel_counts_loss_and_drains_nothing() -> None:
     assert inbox.received == 3  # decoded and accepted, then lost on the emulated link
     assert inbox.drain(10**15) == []
     assert channel.deliver.call_count == 3
+
+
+def test_lockstep_drain_uses_only_announced_sequences() -> None:
+    inbox = _inbox()
+    inbox.accept(_payload("iv_1", 0, send_ns=1_000), 1_000, RECEIVER_XY)
+    inbox.accept(_payload("iv_1", 1, send_ns=2_000), 2_000, RECEIVER_XY)  # a faster peer's current tick
+    first = inbox.drain(2_000, announced={"iv_1": 0})
+    assert [p.sequence for p in first] == [0]
+    # The held packet is used once a later tick announces it.
+    assert [p.sequence for p in inbox.drain(3_000, announced={"iv_1": 1})] == [1]

@@ -1,0 +1,159 @@
+"""Benchmark the late-fusion operators (vehicle_agent/collaboration/fusion.py), single thread.
+
+Workload: N targets, each seen by S senders whose 2 s forecasts at 10 Hz (H = 20 steps) are
+pooled on the receiver's timeline; fuse_local on N Category L nodes, fuse_shared on N Category S
+nodes. Prints, per fuser kind, ms per fusion step for the first call (cold cache) and the steady
+state (repeated calls with slightly perturbed inputs, warm cache), the fused ADE against the
+ground truth, and the largest fused-mean difference between "gp" and "gp-exact".
+
+By default shares are on the receiver's tick grid (lockstep peers: senders' prediction times are
+whole ticks earlier, so their samples coincide in time); --jitter-ms spreads every share's times
+by a random offset, as peers with unsynchronized clocks in realtime mode would.
+
+Usage: python tests/benchmarks/bench_fusion.py [--nodes 50] [--shares 6] [--steps 20] [--jitter-ms 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+import numpy as np  # noqa: E402
+
+from vehicle_agent.collaboration.fusion import FUSER_KINDS, Fuser, GPFuser, PooledSamples, make_fuser  # noqa: E402
+from vehicle_agent.typing import NDArrayFloat  # noqa: E402
+
+DT_S = 0.1
+
+
+def build_workload(n: int, shares: int, steps: int, jitter_s: float, seed: int) -> dict[str, NDArrayFloat | PooledSamples]:
+    """Smooth constant-turn trajectories; ego forecast with a drifting bias; shares with per-sender
+    bias and noise scaled by their stated variance, each anchored 0..3 ticks before the receiver."""
+    rng = np.random.default_rng(seed)
+    query = np.arange(1, steps + 1) * DT_S
+    speed = rng.uniform(2.0, 15.0, n)
+    heading = rng.uniform(-np.pi, np.pi, n)
+    yaw_rate = rng.normal(0.0, 0.2, n)
+    start = rng.uniform(-50.0, 50.0, (n, 2))
+
+    def position(i: int, t: NDArrayFloat) -> NDArrayFloat:
+        ang = heading[i] + yaw_rate[i] * t
+        return start[i] + np.stack([speed[i] * t * np.cos(ang), speed[i] * t * np.sin(ang)], axis=-1)
+
+    truth = np.stack([position(i, query) for i in range(n)])
+    ego_var = np.broadcast_to((0.05 + 0.3 * query**2)[None, :, None], (n, steps, 2)).copy()
+    ego = truth + rng.normal(0.0, 0.5, (n, 1, 2)) * query[None, :, None]
+    times, means, variances = [], [], []
+    for i in range(n):
+        t_i, m_i, v_i = [], [], []
+        for _ in range(shares):
+            delay_ticks = int(rng.integers(0, 4))
+            horizon = np.arange(1, steps + 1) * DT_S
+            t = horizon - delay_ticks * DT_S + rng.uniform(-jitter_s, jitter_s)
+            keep = t > 0.0  # the aligner drops samples before the receiver's prediction time
+            var = (0.02 + 0.1 * horizon**2)[:, None] * np.ones(2) * rng.uniform(0.5, 2.0)
+            bias = rng.normal(0.0, 0.3, 2) * horizon[:, None]
+            obs = position(i, t) + bias + rng.normal(0.0, 1.0, (steps, 2)) * np.sqrt(var) * 0.5
+            t_i.append(t[keep]), m_i.append(obs[keep]), v_i.append(var[keep])
+        times.append(np.concatenate(t_i)), means.append(np.concatenate(m_i)), variances.append(np.concatenate(v_i))
+    return {"query": query, "truth": truth, "ego": ego, "ego_var": ego_var, "pool": PooledSamples.from_lists(times, means, variances)}
+
+
+def perturbed(pool: PooledSamples, rng: np.random.Generator) -> PooledSamples:
+    """The pool of the next cycle, roughly: positions move by ~2 cm, variances by ~5 %."""
+    return PooledSamples(
+        times_s=pool.times_s,
+        mean_xy_m=pool.mean_xy_m + rng.normal(0.0, 0.02, pool.mean_xy_m.shape),
+        var_xy_m2=pool.var_xy_m2 * np.exp(rng.normal(0.0, 0.05, pool.var_xy_m2.shape)),
+        mask=pool.mask,
+    )
+
+
+def ade_m(mean: NDArrayFloat, truth: NDArrayFloat) -> float:
+    return float(np.linalg.norm(mean - truth, axis=-1).mean())
+
+
+def run_kind(kind: str, work: dict, category: str, pools: list[PooledSamples], merge_tol_s: float | None = None) -> dict[str, object]:
+    """Cold call on the base pool, then one call per perturbed pool (warm cache)."""
+    keys = list(range(work["pool"].n_nodes))
+
+    def call(f: Fuser, pool: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
+        if category == "local":
+            return f.fuse_local(keys, work["query"], work["ego"], work["ego_var"], pool)
+        return f.fuse_shared(keys, work["query"], pool)
+
+    fuser = GPFuser(merge_tol_s=merge_tol_s) if merge_tol_s is not None else make_fuser(kind)
+    start = time.perf_counter()
+    cold_out = call(fuser, work["pool"])
+    cold_ms = (time.perf_counter() - start) * 1e3
+    steady_ms, steady_out = [], []
+    for pool in pools:
+        start = time.perf_counter()
+        steady_out.append(call(fuser, pool))
+        steady_ms.append((time.perf_counter() - start) * 1e3)
+    return {"cold_ms": cold_ms, "steady_ms": steady_ms, "cold": cold_out, "steady": steady_out}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--nodes", type=int, default=50)
+    parser.add_argument("--shares", type=int, default=6)
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--jitter-ms", type=float, default=0.0)
+    parser.add_argument("--repeats", type=int, default=50, help="steady-state calls per kind")
+    parser.add_argument("--exact-repeats", type=int, default=3, help="steady-state calls for gp-exact (slow)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--merge-tol-ms", type=float, default=None, help="also run gp merging samples this close (approximate)")
+    args = parser.parse_args()
+
+    work = build_workload(args.nodes, args.shares, args.steps, args.jitter_ms * 1e-3, args.seed)
+    rng = np.random.default_rng(args.seed + 1)
+    pools = [perturbed(work["pool"], rng) for _ in range(args.repeats)]
+    pool = work["pool"]
+    print(
+        f"workload: {args.nodes} nodes x {args.shares} shares x {args.steps} steps, "
+        f"{int(pool.mask.sum())} samples (M = {pool.times_s.shape[1]}), "
+        f"{len(np.unique(np.round(pool.times_s[pool.mask], 9)))} distinct sample times, jitter {args.jitter_ms:g} ms"
+    )
+    header = f"{'category':<8} {'kind':<10} {'cold ms':>9} {'steady ms (median)':>19} {'steady ms (mean)':>17} {'ADE m':>8}"
+
+    def row(category: str, label: str, res: dict[str, object]) -> str:
+        steady = res["steady_ms"]
+        return (
+            f"{category:<8} {label:<10} {res['cold_ms']:9.2f} {statistics.median(steady):19.3f} "
+            f"{statistics.fmean(steady):17.3f} {ade_m(res['cold'][0], work['truth']):8.4f}"
+        )
+
+    for category in ("local", "shared"):
+        print()
+        print(header)
+        results: dict[str, dict[str, object]] = {}
+        for kind in FUSER_KINDS:
+            kind_pools = pools[: args.exact_repeats] if kind == "gp-exact" else pools
+            results[kind] = run_kind(kind, work, category, kind_pools)
+            print(row(category, kind, results[kind]))
+        if args.merge_tol_ms is not None:
+            res = run_kind("gp", work, category, pools, merge_tol_s=args.merge_tol_ms * 1e-3)
+            diff = float(np.abs(res["cold"][0] - results["gp-exact"]["cold"][0]).max())
+            print(row(category, f"gp~{args.merge_tol_ms:g}ms", res) + f"   (max |mean - gp-exact| cold {diff:.2e} m)")
+        gp, exact = results["gp"], results["gp-exact"]
+        diff_cold = float(np.abs(gp["cold"][0] - exact["cold"][0]).max())
+        diffs = [float(np.abs(g[0] - e[0]).max()) for g, e in zip(gp["steady"], exact["steady"])]
+        var_rel = float(np.max(np.abs(gp["cold"][1] - exact["cold"][1]) / exact["cold"][1]))
+        pairs = list(zip(gp["steady"], exact["steady"]))
+        ade_gap = max(abs(ade_m(g[0], work["truth"]) - ade_m(e[0], work["truth"])) for g, e in pairs)
+        print(
+            f"  gp vs gp-exact: max |mean diff| cold {diff_cold:.2e} m, steady (first {len(diffs)} calls) {max(diffs):.2e} m; "
+            f"max rel. variance diff cold {var_rel:.2e}; max ADE gap {ade_gap:.2e} m"
+        )
+
+
+if __name__ == "__main__":
+    main()
