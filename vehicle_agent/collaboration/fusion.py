@@ -811,11 +811,8 @@ class GPFuser:
     ) -> tuple[NDArrayFloat, NDArrayFloat]:
         """Residual correction: (N, H, 2) fused mean = ego + E[correction], fused variance =
         ego_var * Var[correction] / sf2 (see class docstring)."""
-        tq = _check_query(query_times_s)
-        _check_common(node_keys, pooled)
+        tq, ego_mean, ego_var = _check_local_inputs(node_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, pooled)
         n, h = pooled.n_nodes, tq.size
-        ego_mean = _check_ego("ego_mean_xy_m", ego_mean_xy_m, (n, h, 2), positive=False)
-        ego_var = _check_ego("ego_var_xy_m2", ego_var_xy_m2, (n, h, 2), positive=True)
         if n == 0:
             self.last_log_params = np.zeros((0, 2, 2))
             return _empty(h)
@@ -939,6 +936,16 @@ def _assign_to_query(tq: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFl
     return nearest, near
 
 
+def _check_local_inputs(
+    node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, ego_mean_xy_m: NDArrayFloat, ego_var_xy_m2: NDArrayFloat, pooled: PooledSamples
+) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+    """Validated query times (H,) and ego mean / variance (N, H, 2) of a fuse_local call."""
+    tq = _check_query(query_times_s)
+    _check_common(node_keys, pooled)
+    shape = (pooled.n_nodes, tq.size, 2)
+    return tq, _check_ego("ego_mean_xy_m", ego_mean_xy_m, shape, positive=False), _check_ego("ego_var_xy_m2", ego_var_xy_m2, shape, positive=True)
+
+
 def _binned_ivw(tq: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
     """Per query time, sums of weights 1/v and of weighted values over the near samples, (N, H, 2) each."""
     nearest, near = _assign_to_query(tq, pooled)
@@ -971,11 +978,8 @@ class IVWFuser:
         ego_var_xy_m2: NDArrayFloat,
         pooled: PooledSamples,
     ) -> tuple[NDArrayFloat, NDArrayFloat]:
-        tq = _check_query(query_times_s)
-        _check_common(node_keys, pooled)
+        tq, ego_mean, ego_var = _check_local_inputs(node_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, pooled)
         n, h = pooled.n_nodes, tq.size
-        ego_mean = _check_ego("ego_mean_xy_m", ego_mean_xy_m, (n, h, 2), positive=False)
-        ego_var = _check_ego("ego_var_xy_m2", ego_var_xy_m2, (n, h, 2), positive=True)
         if n == 0:
             return _empty(h)
         sum_w, sum_wy = _binned_ivw(tq, pooled)
@@ -1020,11 +1024,7 @@ class NoFusionFuser:
         ego_var_xy_m2: NDArrayFloat,
         pooled: PooledSamples,
     ) -> tuple[NDArrayFloat, NDArrayFloat]:
-        tq = _check_query(query_times_s)
-        _check_common(node_keys, pooled)
-        n, h = pooled.n_nodes, tq.size
-        ego_mean = _check_ego("ego_mean_xy_m", ego_mean_xy_m, (n, h, 2), positive=False)
-        ego_var = _check_ego("ego_var_xy_m2", ego_var_xy_m2, (n, h, 2), positive=True)
+        _, ego_mean, ego_var = _check_local_inputs(node_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, pooled)
         return ego_mean.copy(), ego_var.copy()
 
     def fuse_shared(

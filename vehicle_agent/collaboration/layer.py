@@ -12,6 +12,7 @@ import dataclasses
 import time
 
 import numpy as np
+import numpy.typing as npt
 
 from vehicle_agent.codec.packet import ForecastPacket
 from vehicle_agent.collaboration.alignment import align_packet
@@ -29,7 +30,7 @@ class CollaborativeOutput:
     """The fused map of one cycle (K nodes) and the per-node flags the evaluation needs."""
 
     forecasts: ForecastSet  # fused forecasts of every node (L: local where nothing fused)
-    category: NDArrayFloat  # (K,) Category values
+    category: npt.NDArray[np.int8]  # (K,) Category values
     pooled: NDArrayBool  # (K,) the node received shares this cycle
     gate_open: NDArrayBool  # (K,) L nodes fused by the residual GP
     local_mean_xy_m: NDArrayFloat  # (K, H, 2) local forecast (zeros for S nodes)
