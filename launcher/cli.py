@@ -24,6 +24,7 @@ def run(
     mode: RunMode = typer.Option(RunMode.LOCKSTEP, "--mode", case_sensitive=False, help="lockstep (deterministic tick barrier) or realtime (wall clock)."),
     out: Path | None = typer.Option(None, "--out", help="Run directory (default: runs/<time>_<scenario>_seed<N>_<mode>)."),
     fleet: Path | None = typer.Option(None, "--fleet", exists=True, dir_okay=False, help="Fleet file (TOML) with per-vehicle settings."),
+    fusion: str | None = typer.Option(None, "--fusion", help="Turn on collaborative fusion for every vehicle with this fuser: gp, gp-exact, ivw or none."),
     iou_threshold: float = typer.Option(0.5, "--iou-threshold", help="BEV IoU needed to match a forecast box to a ground-truth box."),
     startup_timeout_s: float = typer.Option(30.0, "--startup-timeout", help="Seconds every process gets to come up."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
@@ -35,7 +36,7 @@ def run(
 
     try:
         options = RunOptions(
-            scenario=scenario, seed=seed, mode=mode, out_dir=out, fleet_path=fleet,
+            scenario=scenario, seed=seed, mode=mode, out_dir=out, fleet_path=fleet, fusion_method=fusion,
             startup_timeout_s=startup_timeout_s, evaluation=EvaluationConfig(iou_threshold=iou_threshold), show_progress=progress,
         )
         metrics = run_scenario(options, error_console)

@@ -75,6 +75,15 @@ def fleet_vehicles(fleet: dict[str, Any] | None, scenario: Scenario) -> list[Fle
     return vehicles
 
 
+def with_fusion(fleet: dict[str, Any] | None, method: str) -> dict[str, Any]:
+    """The fleet with fusion enabled for every vehicle using `method` (the --fusion option)."""
+    fleet = dict(fleet or {})
+    defaults = dict(fleet.get("defaults", {}))
+    defaults["fusion"] = {**defaults.get("fusion", {}), "enabled": True, "method": method}
+    fleet["defaults"] = defaults
+    return fleet
+
+
 def resolve_agent_configs(
     vehicles: list[FleetVehicle],
     *,

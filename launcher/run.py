@@ -26,7 +26,7 @@ from launcher.collector import CollectorConfig
 from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, load_vehicle_outputs
 from launcher.evaluation.plots import RUNTIME_BOXPLOT_FILE, plot_runtime_boxplot
 from launcher.evaluation.report import write_reports
-from launcher.fleet import fleet_vehicles, load_fleet_file, resolve_agent_configs
+from launcher.fleet import fleet_vehicles, load_fleet_file, resolve_agent_configs, with_fusion
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
 from launcher.supervisor import Supervisor
 from vehicle_agent.config import AgentConfig, RunMode
@@ -49,6 +49,7 @@ class RunOptions:
     mode: RunMode = RunMode.LOCKSTEP
     out_dir: Path | None = None
     fleet_path: Path | None = None
+    fusion_method: str | None = None  # turn fusion on for every vehicle with this fuser
     startup_timeout_s: float = 30.0
     tick_timeout_s: float = 30.0
     evaluation: EvaluationConfig = EvaluationConfig()
@@ -121,6 +122,8 @@ class _Launcher:
         scenario_path = self.run_dir / "scenario.npz"
         scenario.save(scenario_path)
         fleet = load_fleet_file(options.fleet_path) if options.fleet_path else None
+        if options.fusion_method is not None:
+            fleet = with_fusion(fleet, options.fusion_method)
         vehicles = fleet_vehicles(fleet, scenario)
         endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         configs = resolve_agent_configs(
