@@ -92,7 +92,6 @@ def resolve_agent_configs(
     router_endpoint: str,
     mode: str,
     seed: int,
-    run_dir: Path,
 ) -> list[AgentConfig]:
     ids = tuple(v.vehicle_id for v in vehicles)
     configs = []

@@ -78,17 +78,21 @@ class _Launcher:
         if self.run_dir.exists() and any(self.run_dir.iterdir()):
             # Appending to another run's records would mix two runs in one evaluation.
             raise ValueError(f"run directory {self.run_dir} is not empty; choose another --out or remove it")
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / "configs").mkdir(exist_ok=True)
         self.run_id = f"r{os.getpid()}x{time.time_ns() % 10**12}"
         self.keys = RunKeys(self.run_id)
         self.messages: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
         self.ready: set[str] = set()
         self.last_sequences: dict[str, int] = {}  # latest acknowledged broadcast sequence per vehicle
-        (self.run_dir / "logs").mkdir(exist_ok=True)
+        self._log_file: Any = None  # opened once the inputs are valid, so bad input leaves no run dir
+
+    def _open_run_dir(self) -> None:
+        for sub in ("configs", "logs"):
+            (self.run_dir / sub).mkdir(parents=True, exist_ok=True)
         self._log_file = open(self.run_dir / "logs" / "launcher.log", "a")
 
     def log(self, event: str, **fields: Any) -> None:
+        if self._log_file is None:
+            return
         self._log_file.write(json.dumps({"t_wall": round(time.time(), 6), "event": event, **fields}, default=str) + "\n")
         self._log_file.flush()
 
@@ -113,14 +117,14 @@ class _Launcher:
             self.log("run_failed", error=str(error))
             raise
         finally:
-            self._log_file.close()
+            if self._log_file is not None:
+                self._log_file.close()
 
     def _run(self) -> dict[str, Any]:
         started = time.perf_counter()
         options = self.options
         scenario = resolve_scenario(options.scenario, options.seed)
         scenario_path = self.run_dir / "scenario.npz"
-        scenario.save(scenario_path)
         fleet = load_fleet_file(options.fleet_path) if options.fleet_path else None
         if options.fusion_method is not None:
             fleet = with_fusion(fleet, options.fusion_method)
@@ -128,8 +132,10 @@ class _Launcher:
         endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         configs = resolve_agent_configs(
             vehicles, run_id=self.run_id, scenario_path=scenario_path.resolve(), router_endpoint=endpoint,
-            mode=options.mode.value, seed=options.seed, run_dir=self.run_dir,
+            mode=options.mode.value, seed=options.seed,
         )
+        self._open_run_dir()
+        scenario.save(scenario_path)
         vehicle_ids = [c.vehicle_id for c in configs]
         self.log("run_start", pid=os.getpid(), run_id=self.run_id, scenario=scenario.name, seed=options.seed, mode=options.mode.value, router=endpoint, vehicles=vehicle_ids)
 

@@ -135,7 +135,7 @@ def test_bad_fleet_file_is_rejected_before_anything_starts(tmp_path: Path) -> No
     result = launch(["run", "--fleet", str(fleet), "--out", str(tmp_path / "run"), "--no-progress"])
     assert result.returncode == 2
     assert "frame_rate" in result.stderr
-    assert not list((tmp_path / "run" / "logs").glob("iv_*.log"))
+    assert not (tmp_path / "run").exists()  # nothing was started or written
 
 
 def test_a_used_run_directory_is_refused(tmp_path: Path) -> None:

@@ -48,7 +48,6 @@ def _resolve(vehicles: list[FleetVehicle]) -> list[AgentConfig]:
         router_endpoint="tcp/127.0.0.1:7447",
         mode="lockstep",
         seed=3,
-        run_dir=Path("/runs/run-7"),
     )
 
 
