@@ -56,9 +56,12 @@ class CollaborationLayer:
         track_var = np.stack([tracks.p[:, 0, 0], tracks.p[:, 1, 1]], axis=1) if len(tracks) else np.zeros((0, 2))
         self.map.update_by_predictor(local, track_var)
         for packet in packets:
+            if packet.forecasts.n_targets == 0:
+                self.counters["empty_packets"] += 1
+                continue
             shares = align_packet(packet, prediction_time_gps_ns)
             if shares is None:
-                self.counters["stale_packets"] += 1
+                self.counters["stale_packets"] += 1  # every sample older than t_i
                 continue
             matched, created = self.map.update_by_association(shares, ego_xy_m)
             self.counters["shares_matched"] += matched
