@@ -30,6 +30,7 @@ from launcher.fleet import fleet_vehicles, load_fleet_file, resolve_agent_config
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
 from launcher.supervisor import Supervisor
 from vehicle_agent.config import AgentConfig, RunMode
+from vehicle_agent.process import event_line
 from vehicle_agent.scenario.model import NS_PER_S, Scenario
 from vehicle_agent.transport.keys import COLLECTOR_NAME, RunKeys
 from vehicle_agent.transport.session import free_tcp_port, router_config
@@ -93,7 +94,7 @@ class _Launcher:
     def log(self, event: str, **fields: Any) -> None:
         if self._log_file is None:
             return
-        self._log_file.write(json.dumps({"t_wall": round(time.time(), 6), "event": event, **fields}, default=str) + "\n")
+        self._log_file.write(event_line(event, **fields) + "\n")
         self._log_file.flush()
 
     # Zenoh callbacks: enqueue only.
@@ -227,10 +228,14 @@ class _Launcher:
         parts = [f"{name} (exit {code}, log {supervisor.processes[name].log_path}):\n{supervisor.log_tail(name)}" for name, code in exits.items()]
         return f"{', '.join(exits)} {what}:\n" + "\n".join(parts)
 
+    def _progress(self, label: str, count_format: str) -> Progress:
+        columns = (TextColumn(label), BarColumn(), TextColumn(count_format), TimeElapsedColumn())
+        return Progress(*columns, console=self.console, transient=True, disable=not self.options.show_progress)
+
     def _drive_lockstep(self, clock: zenoh.Publisher, scenario: Scenario, vehicle_ids: list[str], supervisor: Supervisor) -> None:
         expected = self.last_sequences = {vehicle: -1 for vehicle in vehicle_ids}
         loop_started = time.perf_counter()
-        with Progress(TextColumn("lockstep"), BarColumn(), TextColumn("{task.completed}/{task.total} ticks"), TimeElapsedColumn(), console=self.console, transient=True, disable=not self.options.show_progress) as progress:
+        with self._progress("lockstep", "{task.completed}/{task.total} ticks") as progress:
             task = progress.add_task("ticks", total=scenario.n_frames)
             for tick, gps_ns in enumerate(scenario.timestamps_ns.tolist()):
                 clock.put(json.dumps({"type": "tick", "tick": tick, "gps_ns": gps_ns, "expected": expected}).encode())
@@ -257,7 +262,7 @@ class _Launcher:
         duration_s = (gps_end_ns - gps_start_ns) / NS_PER_S
         deadline = time.monotonic() + REALTIME_START_DELAY_S + duration_s + self.options.tick_timeout_s
         pending = set(vehicle_ids)
-        with Progress(TextColumn("realtime"), BarColumn(), TextColumn("{task.completed:.1f}/{task.total:.1f} s"), TimeElapsedColumn(), console=self.console, transient=True, disable=not self.options.show_progress) as progress:
+        with self._progress("realtime", "{task.completed:.1f}/{task.total:.1f} s") as progress:
             task = progress.add_task("time", total=duration_s)
             while pending:
                 message = self._handle(self._next_message(0.1))

@@ -9,10 +9,14 @@ import time
 from typing import Any
 
 
+def event_line(event: str, **fields: Any) -> str:
+    """One structured log line: a JSON object with the wall time and the event name first."""
+    return json.dumps({"t_wall": round(time.time(), 6), "event": event, **fields}, default=str)
+
+
 def log(event: str, **fields: Any) -> None:
     """One JSON line per event on stderr (the launcher keeps it as the process's log)."""
-    record = {"t_wall": round(time.time(), 6), "event": event, **fields}
-    print(json.dumps(record, default=str), file=sys.stderr, flush=True)
+    print(event_line(event, **fields), file=sys.stderr, flush=True)
 
 
 def _exit_on_sigterm(signum: int, frame: object) -> None:

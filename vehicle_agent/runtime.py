@@ -58,10 +58,9 @@ class AgentStats:
     callback_errors: int = 0
 
     def to_json(self, inbox: Inbox) -> dict[str, Any]:
-        runtime_ms = np.asarray(self.individual_runtime_s) * 1e3
-        collaborative_ms = np.asarray(self.collaborative_runtime_s) * 1e3
-        tick_ms = np.asarray(self.tick_runtime_s) * 1e3
-        wait_ms = np.asarray(self.peer_wait_s) * 1e3
+        individual = np.asarray(self.individual_runtime_s) * 1e3
+        collaborative = np.asarray(self.collaborative_runtime_s) * 1e3
+        tick = np.asarray(self.tick_runtime_s) * 1e3
         return {
             "packets": {
                 "sent": self.sent,
@@ -75,16 +74,20 @@ class AgentStats:
                 "usable": self.shares_usable,
             },
             "runtime_ms": {
-                "individual_p50": float(np.percentile(runtime_ms, 50)) if runtime_ms.size else 0.0,
-                "individual_p95": float(np.percentile(runtime_ms, 95)) if runtime_ms.size else 0.0,
-                "collaborative_p50": float(np.percentile(collaborative_ms, 50)) if collaborative_ms.size else 0.0,
-                "collaborative_p95": float(np.percentile(collaborative_ms, 95)) if collaborative_ms.size else 0.0,
-                "tick_p50": float(np.percentile(tick_ms, 50)) if tick_ms.size else 0.0,
-                "tick_p95": float(np.percentile(tick_ms, 95)) if tick_ms.size else 0.0,
-                "peer_wait_p50": float(np.percentile(wait_ms, 50)) if wait_ms.size else 0.0,
+                "individual_p50": _percentile(individual, 50),
+                "individual_p95": _percentile(individual, 95),
+                "collaborative_p50": _percentile(collaborative, 50),
+                "collaborative_p95": _percentile(collaborative, 95),
+                "tick_p50": _percentile(tick, 50),
+                "tick_p95": _percentile(tick, 95),
+                "peer_wait_p50": _percentile(np.asarray(self.peer_wait_s) * 1e3, 50),
             },
             "callback_errors": self.callback_errors,
         }
+
+
+def _percentile(values_ms: np.ndarray, q: float) -> float:
+    return float(np.percentile(values_ms, q)) if values_ms.size else 0.0
 
 
 class AgentRuntime:
