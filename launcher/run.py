@@ -23,7 +23,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from launcher.collector import CollectorConfig
-from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, load_vehicle_outputs
+from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, load_vehicle_outputs, tracking_entry
 from launcher.evaluation.plots import RUNTIME_BOXPLOT_FILE, plot_runtime_boxplot
 from launcher.evaluation.report import write_reports
 from launcher.fleet import fleet_vehicles, load_fleet_file, resolve_agent_configs, with_fusion
@@ -296,6 +296,8 @@ class _Launcher:
                 "packets": outputs.done["packets"],
                 "runtime_ms": outputs.done["runtime_ms"],
                 "collaboration": outputs.done.get("collaboration", {}),
+                "tracking": tracking_entry(outputs.done),
+                "rss_mb": outputs.done.get("rss_mb"),  # the agent's peak RSS (None from an agent that did not report it)
             }
             runtime_samples[config.vehicle_id] = {
                 "individual": outputs.done_arrays.get("individual_runtime_ms", []),

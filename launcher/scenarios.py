@@ -1,22 +1,41 @@
-"""Scenario specs the launcher understands, e.g. `builtin:urban` or `file:path/to/scene.npz`."""
+"""Scenario specs the launcher understands, e.g. `builtin:urban`, `file:path/to/scene.npz` or `av2:<log dir>?ivs=3`.
+
+A spec is `scheme:argument`, where the argument of the real-data schemes is a path that may
+end in `?name=value&...` options:
+
+    av2:<log dir>[?ivs=K]                Argoverse 2 sensor log directory
+    l5kit:<zarr dir>[?ivs=K&scene=S]     Lyft L5 zarr group (or a folder holding one .zarr group)
+    ethucy:<file.txt>                    ETH/UCY pedestrian file (no IVs: convert and evaluate only)
+
+`ivs` is K, the number of virtual IVs (the recording vehicle plus the K-1 longest-lived
+vehicles near it; default 4, fewer when the log has fewer; see vehicle_agent/scenario/virtual_ivs.py).
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import urllib.parse
 from collections.abc import Callable
 from pathlib import Path
 
+from vehicle_agent.scenario.conversion import ProgressFn, silent
 from vehicle_agent.scenario.model import Scenario
+from vehicle_agent.scenario.virtual_ivs import DEFAULT_N_IVS, IvSelection
+
+# (path or name after the scheme, run seed, options after '?', progress) -> scenario
+Loader = Callable[[str, int, dict[str, str], ProgressFn], Scenario]
 
 
 @dataclasses.dataclass(frozen=True)
 class ScenarioSource:
     scheme: str
     summary: str
-    load: Callable[[str, int], Scenario]  # (argument after the scheme, run seed) -> scenario
+    load: Loader
+    options: tuple[str, ...] = ()  # option names accepted after '?'
 
 
-def _builtin(name: str, seed: int) -> Scenario:
+def _builtin(name: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
     from vehicle_agent.scenario.procedural import generate_urban
 
     if name != "urban":
@@ -24,20 +43,61 @@ def _builtin(name: str, seed: int) -> Scenario:
     return generate_urban(seed)
 
 
-def _file(path: str, seed: int) -> Scenario:
+def _file(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
     return Scenario.load(Path(path))
+
+
+def _selection(options: dict[str, str]) -> IvSelection:
+    return IvSelection(n_ivs=_int_option(options, "ivs", DEFAULT_N_IVS, minimum=1))
+
+
+def _av2(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
+    from vehicle_agent.scenario.av2 import load_av2_sensor_log
+
+    return load_av2_sensor_log(Path(path), _selection(options), progress)
+
+
+def _l5kit(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
+    from vehicle_agent.scenario.l5kit import load_l5kit_scene
+
+    return load_l5kit_scene(Path(path), _int_option(options, "scene", 0, minimum=0), _selection(options), progress=progress)
+
+
+def _ethucy(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
+    from vehicle_agent.scenario.eth_ucy import load_eth_ucy
+
+    return load_eth_ucy(Path(path), progress=progress)
 
 
 SOURCES: dict[str, ScenarioSource] = {
     "builtin": ScenarioSource("builtin", "builtin:urban - seeded procedural signalised intersection (the default)", _builtin),
     "file": ScenarioSource("file", "file:<scene.npz> - a unified scenario written by a converter", _file),
+    "av2": ScenarioSource(
+        "av2",
+        "av2:<log dir>[?ivs=K] - Argoverse 2 sensor log (annotations.feather + city_SE3_egovehicle.feather); "
+        f"IVs: the recording vehicle + K-1 vehicles near it (default K={DEFAULT_N_IVS})",
+        _av2,
+        ("ivs",),
+    ),
+    "l5kit": ScenarioSource(
+        "l5kit",
+        "l5kit:<zarr dir>[?ivs=K&scene=S] - Lyft L5 zarr scene (a .zarr group or a folder holding one); "
+        f"IVs: the host vehicle + K-1 vehicles near it (default K={DEFAULT_N_IVS}, scene 0)",
+        _l5kit,
+        ("ivs", "scene"),
+    ),
+    "ethucy": ScenarioSource(
+        "ethucy",
+        "ethucy:<file.txt> - ETH/UCY pedestrian trajectories, pedestrians only and no IVs (for convert and predictor evaluation)",
+        _ethucy,
+    ),
 }
 
 DEFAULT_SCENARIO = "builtin:urban"
 
 
-def resolve_scenario(spec: str, seed: int) -> Scenario:
-    """Load the scenario named by `spec` ("scheme:argument"; a bare .npz path means file:)."""
+def split_spec(spec: str) -> tuple[ScenarioSource, str, dict[str, str]]:
+    """(source, argument without options, options) of `spec`; ValueError naming what is wrong."""
     scheme, sep, argument = spec.partition(":")
     if not sep and spec.endswith(".npz"):
         scheme, argument = "file", spec
@@ -45,4 +105,92 @@ def resolve_scenario(spec: str, seed: int) -> Scenario:
     if source is None or not argument:
         known = ", ".join(f"{name}:..." for name in SOURCES)
         raise ValueError(f"cannot resolve scenario {spec!r}; use one of {known}")
-    return source.load(argument, seed)
+    if not source.options:
+        return source, argument, {}
+    argument, _, query = argument.partition("?")
+    if not argument:
+        raise ValueError(f"scenario {spec!r} names no path after {scheme}:")
+    try:
+        pairs = urllib.parse.parse_qsl(query, keep_blank_values=True, strict_parsing=True) if query else []
+    except ValueError:
+        raise ValueError(f"scenario {spec!r}: options after '?' must read name=value&name=value") from None
+    options: dict[str, str] = {}
+    for name, value in pairs:
+        if name not in source.options:
+            raise ValueError(f"scenario {spec!r}: unknown option {name!r}; {scheme}: accepts {', '.join(source.options)}")
+        if name in options:
+            raise ValueError(f"scenario {spec!r}: option {name!r} is given twice")
+        options[name] = value
+    return source, argument, options
+
+
+def spec_with_option(spec: str, name: str, value: int | str) -> str:
+    """`spec` with option `name` set (e.g. convert's --ivs); ValueError if its scheme has no such option
+    or the spec already sets it to another value."""
+    source, argument, options = split_spec(spec)
+    if name not in source.options:
+        raise ValueError(
+            f"scenario {spec!r}: the {source.scheme}: scheme takes no option {name!r}"
+            + (f" (it accepts {', '.join(source.options)})" if source.options else "")
+        )
+    if name in options and options[name] != str(value):
+        raise ValueError(f"scenario {spec!r} already sets {name}={options[name]}, which conflicts with {value}")
+    options[name] = str(value)
+    return f"{source.scheme}:{argument}?{urllib.parse.urlencode(options)}"
+
+
+def resolve_scenario(spec: str, seed: int, progress: ProgressFn = silent) -> Scenario:
+    """Load the scenario named by `spec` ("scheme:argument"; a bare .npz path means file:)."""
+    source, argument, options = split_spec(spec)
+    return source.load(argument, seed, options, progress)
+
+
+def _int_option(options: dict[str, str], name: str, default: int, minimum: int) -> int:
+    if name not in options:
+        return default
+    try:
+        value = int(options[name])
+    except ValueError:
+        raise ValueError(f"scenario option {name} must be an integer, got {options[name]!r}") from None
+    if value < minimum:
+        raise ValueError(f"scenario option {name} must be at least {minimum}, got {value}")
+    return value
+
+
+def convert_scenario(spec: str, out: Path, n_ivs: int | None = None, seed: int = 0, progress: ProgressFn = silent) -> Scenario:
+    """Resolve `spec` (with `n_ivs` IVs if given) and write it to `out` (.npz), never overwriting a file.
+
+    The archive is written beside `out` under a temporary name and linked into place, so an
+    interrupted conversion leaves no half-written `out` and a file that appeared meanwhile is kept.
+
+    Raises:
+        FileExistsError: `out` exists (checked before converting and again when writing).
+        ValueError / FileNotFoundError: a bad spec, option or raw input (the message names it).
+    """
+    out = Path(out)
+    if out.suffix != ".npz":
+        raise ValueError(f"output {out} must end in .npz (the unified scenario archive)")
+    if out.exists():
+        raise FileExistsError(f"{out} already exists; choose another output file or remove it")
+    if n_ivs is not None:
+        spec = spec_with_option(spec, "ivs", n_ivs)
+    scenario = resolve_scenario(spec, seed, lambda stage, done: progress(stage, 0.9 * done))
+    progress(f"writing {out.name}", 0.9)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(f".{out.stem}.{os.getpid()}.partial.npz")
+    try:
+        scenario.save(partial)
+        try:
+            os.link(partial, out)  # fails instead of replacing a file that exists by now
+        except FileExistsError:
+            raise
+        except OSError:  # a file system without hard links: the earlier check has to do
+            if out.exists():
+                raise FileExistsError(str(out)) from None
+            os.replace(partial, out)
+    except FileExistsError:
+        raise FileExistsError(f"{out} already exists; choose another output file or remove it") from None
+    finally:
+        partial.unlink(missing_ok=True)
+    progress("done", 1.0)
+    return scenario

@@ -33,11 +33,17 @@ class LocalClock:
         return local_ns - self.stated_offset_ns(gps_ns)
 
 
+SLACK_FRACTION = 0.05  # of a RateGate period: 5 ms at 10 Hz
+
+
 @dataclasses.dataclass
 class RateGate:
     """Says when a periodic task (frames, predictions, broadcasts) is due on the local clock.
 
-    A task is due at the first clock reading at or past its next slot; slots are on the grid
+    A task is due at the first clock reading at or past its next slot, less a slack of
+    SLACK_FRACTION of the period (at least 0.5 ms, for rounding of non-integer periods): recorded
+    sensor timestamps jitter around their nominal grid (real 10 Hz logs by about +-1 ms), and a
+    frame stamped just before its slot must not be skipped. Slots are on the grid
     `first_ns + k * period`, so a run whose ticks are finer than the rate never drifts.
     """
 
@@ -48,12 +54,16 @@ class RateGate:
     def period_ns(self) -> int:
         return int(round(NS_PER_S / self.rate_hz))
 
+    @property
+    def slack_ns(self) -> int:
+        return max(500_000, int(SLACK_FRACTION * self.period_ns))
+
     def due(self, local_ns: int) -> bool:
         if self.next_due_ns is None:
             self.next_due_ns = local_ns
-        # Half a millisecond of slack absorbs rounding of non-integer periods.
-        if local_ns + 500_000 < self.next_due_ns:
+        slack_ns = self.slack_ns
+        if local_ns + slack_ns < self.next_due_ns:
             return False
-        while self.next_due_ns <= local_ns + 500_000:
+        while self.next_due_ns <= local_ns + slack_ns:
             self.next_due_ns += self.period_ns
         return True

@@ -15,12 +15,31 @@ class RunMode(str, enum.Enum):
 
 
 class DetectorKind(str, enum.Enum):
-    GT = "gt"
-    GT_OCC = "gt_occ"
+    GT = "gt"  # every box in range (paper: no occlusion)
+    GT_OCC = "gt_occ"  # boxes whose occlusion score is at most occlusion_threshold (paper 4.1.1)
+    REPLAY = "replay"  # detections read from a file (vehicle_agent/perception/replay_detections.py)
+    NOISY = "noisy"  # gt_occ degraded by distance- and occlusion-dependent noise and misses
+
+    @property
+    def provides_ids(self) -> bool:
+        """Whether detections carry ground-truth object ids (only the ground-truth detectors do)."""
+        return self in (DetectorKind.GT, DetectorKind.GT_OCC)
+
+
+class TrackerKind(str, enum.Enum):
+    GT_ID = "gt_id"  # association by ground-truth id (paper 4.1.1)
+    MOT = "mot"  # detection-based multi-object tracker (paper 4.1.2)
 
 
 class PredictorKind(str, enum.Enum):
-    KALMAN = "kf"
+    KALMAN = "kf"  # the track's CA Kalman filter rolled forward (vehicle_agent/prediction/kalman_predictor.py)
+    LSTM = "lstm"  # learned, from a checkpoint (vehicle_agent/prediction/learned.py)
+    TRANSFORMER = "transformer"
+
+    @property
+    def learned(self) -> bool:
+        """Whether the predictor runs a trained network (and so reads a checkpoint)."""
+        return self is not PredictorKind.KALMAN
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,18 +56,87 @@ class ClockConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class TrackerConfig:
-    """Ground-truth-ID tracker with a constant-acceleration Kalman filter per track."""
+class ReplayDetectorConfig:
+    """`detector = "replay"`: per-frame detections from a file (format in replay_detections.py)."""
 
-    lifetime_frames: int = 5  # a track survives this many consecutive frames without detection
-    measurement_std_m: float = 0.05
+    path: str | None = None  # .csv or .npz; "{vehicle_id}" and "{object_id}" are filled in per vehicle
+    min_score: float = 0.5  # drop detections less confident than this (paper 4.1.2: 0.5)
+
+    def __post_init__(self) -> None:
+        if self.path is not None and not str(self.path).strip():
+            raise ValueError("detectors.replay.path must be a file path or unset, got an empty string")
+        if not 0.0 <= self.min_score <= 1.0:
+            raise ValueError(f"detectors.replay.min_score must be in [0, 1], got {self.min_score}")
+
+
+@dataclasses.dataclass(frozen=True)
+class NoisyDetectorConfig:
+    """`detector = "noisy"`: the gt_occ boxes seen through a simple detector model.
+
+    For a box at distance d (m) from the sensor with occlusion score o:
+        position noise per axis  sigma_m = sigma_base_m + sigma_per_m * d
+        miss probability         p_miss  = clip(p_miss_base + p_miss_occlusion * o
+                                                + p_miss_range * d / perception_range_m, 0, 1)
+    Boxes above the occlusion threshold are never detected (as with gt_occ); clutter adds a
+    Poisson number of false boxes per frame, uniform over the perception disc.
+    """
+
+    sigma_base_m: float = 0.05
+    sigma_per_m: float = 0.003  # 0.2 m per axis at 50 m
+    yaw_std_rad: float = 0.02
+    p_miss_base: float = 0.02
+    p_miss_occlusion: float = 0.5  # a half-hidden box is missed ~27% of the time
+    p_miss_range: float = 0.1
+    false_positives_per_frame: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("sigma_base_m", "sigma_per_m", "yaw_std_rad", "p_miss_base", "p_miss_occlusion", "p_miss_range", "false_positives_per_frame"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0.0:
+                raise ValueError(f"detectors.noisy.{name} must be a non-negative number, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectorConfig:
+    """Settings of the detectors that have any; only those of the chosen `detector` are used."""
+
+    replay: ReplayDetectorConfig = ReplayDetectorConfig()
+    noisy: NoisyDetectorConfig = NoisyDetectorConfig()
+
+
+# Measurement noise the filter assumes when `measurement_std_m` is not given: the ground-truth
+# detectors give exact boxes, the detection-based tracker usually runs on noisy detections.
+DEFAULT_MEASUREMENT_STD_M = {"gt_id": 0.05, "mot": 0.2}
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerConfig:
+    """Constant-acceleration Kalman filter per track, with ground-truth-ID or detection-based
+    association (`kind`). The fields after `cov_trace_history` apply to `kind = "mot"` only."""
+
+    kind: TrackerKind = TrackerKind.GT_ID
+    lifetime_frames: int = 5  # a (confirmed) track survives this many consecutive frames without detection
+    measurement_std_m: float | None = None  # None: DEFAULT_MEASUREMENT_STD_M of the kind
     accel_noise_std_mps2: float = 1.0  # white-jerk process noise strength
     initial_velocity_std_mps: float = 5.0
     initial_accel_std_mps2: float = 2.0
     size_ema_alpha: float = 0.3
     cov_trace_history: int = 50  # frames of covariance traces kept for the running median
+    # Detection-based tracker (paper 4.1.2).
+    min_hits: int = 3  # a tentative track is confirmed (and output) at this many detections
+    tentative_lifetime_frames: int = 0  # a tentative track survives this many misses (0: dies at its first)
+    gate_vehicle_tentative_m: float = 3.0  # Euclidean gates by class group and track state
+    gate_vehicle_confirmed_m: float = 4.0
+    gate_vru_tentative_m: float = 1.5  # vulnerable road users: cyclists, pedestrians
+    gate_vru_confirmed_m: float = 2.0
+    nis_gate: float = 13.8  # NIS (squared Mahalanobis) threshold: chi-square(2) at 0.999
+    bootstrap_velocity: bool = True  # initial velocity from the nearest same-class detection of the previous frame
+    bootstrap_max_speed_mps: float = 30.0  # ... if it implies at most this speed
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "kind", TrackerKind(self.kind))
+        if self.measurement_std_m is None:
+            object.__setattr__(self, "measurement_std_m", DEFAULT_MEASUREMENT_STD_M[self.kind.value])
         if self.lifetime_frames < 0:
             raise ValueError(f"tracker.lifetime_frames must be >= 0, got {self.lifetime_frames}")
         for name in ("measurement_std_m", "accel_noise_std_mps2", "initial_velocity_std_mps", "initial_accel_std_mps2"):
@@ -58,6 +146,21 @@ class TrackerConfig:
             raise ValueError(f"tracker.size_ema_alpha must be in (0, 1], got {self.size_ema_alpha}")
         if self.cov_trace_history < 1:
             raise ValueError(f"tracker.cov_trace_history must be >= 1, got {self.cov_trace_history}")
+        if self.min_hits < 1:
+            raise ValueError(f"tracker.min_hits must be >= 1, got {self.min_hits}")
+        if self.tentative_lifetime_frames < 0:
+            raise ValueError(f"tracker.tentative_lifetime_frames must be >= 0, got {self.tentative_lifetime_frames}")
+        for name in ("gate_vehicle_tentative_m", "gate_vehicle_confirmed_m", "gate_vru_tentative_m", "gate_vru_confirmed_m", "nis_gate", "bootstrap_max_speed_mps"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"tracker.{name} must be positive, got {getattr(self, name)}")
+        if not isinstance(self.bootstrap_velocity, bool):
+            raise ValueError(f"tracker.bootstrap_velocity must be true or false, got {self.bootstrap_velocity!r}")
+
+    @property
+    def measurement_std(self) -> float:
+        """The resolved measurement noise (never None after construction)."""
+        assert self.measurement_std_m is not None
+        return float(self.measurement_std_m)
 
 
 FUSION_METHODS = ("gp", "gp-exact", "ivw", "none")
@@ -133,9 +236,13 @@ class AgentConfig:
     perception_range_m: float = 50.0
     eval_range_m: float | None = None  # ground truth scored for this vehicle; None: perception range
     detector: DetectorKind = DetectorKind.GT_OCC
-    occlusion_threshold: float = 0.75
+    occlusion_threshold: float = 0.75  # gt_occ and noisy: boxes scoring above this are not detected
+    detectors: DetectorConfig = DetectorConfig()
     n_rays: int = 16
     predictor: PredictorKind = PredictorKind.KALMAN
+    # Learned predictors: the checkpoint file (.pt, relative paths from the working directory);
+    # None: the checkpoint shipped for the kind (vehicle_agent/prediction/checkpoints/).
+    predictor_checkpoint: str | None = None
     position_quantum_m: float = 0.01
     channel_profile: str = "none"  # netem profile applied to packets this vehicle receives
     clock: ClockConfig = ClockConfig()
@@ -158,6 +265,32 @@ class AgentConfig:
             raise ValueError(f"n_rays must be >= 1, got {self.n_rays}")
         if self.vehicle_id in self.peers:
             raise ValueError(f"vehicle {self.vehicle_id!r} lists itself among its peers")
+        object.__setattr__(self, "detector", DetectorKind(self.detector))
+        object.__setattr__(self, "predictor", PredictorKind(self.predictor))
+        if self.predictor_checkpoint is not None:
+            if not isinstance(self.predictor_checkpoint, str) or not self.predictor_checkpoint.strip():
+                raise ValueError(f"predictor_checkpoint must be a file path or unset, got {self.predictor_checkpoint!r}")
+            if not self.predictor.learned:
+                learned = " or ".join(repr(kind.value) for kind in PredictorKind if kind.learned)
+                raise ValueError(
+                    f"predictor_checkpoint is set ({self.predictor_checkpoint!r}) but predictor {self.predictor.value!r} reads no checkpoint; "
+                    f"choose predictor {learned}, or remove predictor_checkpoint"
+                )
+        if self.tracker.kind is TrackerKind.GT_ID and not self.detector.provides_ids:
+            raise ValueError(
+                f"tracker.kind 'gt_id' associates by ground-truth id, which detector {self.detector.value!r} does not provide; "
+                "use tracker.kind = 'mot'"
+            )
+        if self.detector is DetectorKind.REPLAY and self.detectors.replay.path is None:
+            raise ValueError("detector 'replay' needs detectors.replay.path (the detection file)")
+
+    @property
+    def replay_path(self) -> Path | None:
+        """The replay detector's file for this vehicle, placeholders filled in."""
+        path = self.detectors.replay.path
+        if path is None:
+            return None
+        return Path(str(path).replace("{vehicle_id}", self.vehicle_id).replace("{object_id}", str(self.object_id)))
 
     @property
     def evaluation_range_m(self) -> float:
@@ -218,7 +351,7 @@ def from_mapping(cls: Any, data: dict[str, Any], where: str) -> Any:
             if dataclasses.is_dataclass(kind):
                 kwargs[name] = from_mapping(kind, value, f"{where}.{name}")
             elif isinstance(kind, type) and issubclass(kind, enum.Enum):
-                kwargs[name] = kind(value)
+                kwargs[name] = _enum_value(kind, value)
             elif name == "peers":
                 kwargs[name] = tuple(str(peer) for peer in value)
             else:
@@ -229,6 +362,14 @@ def from_mapping(cls: Any, data: dict[str, Any], where: str) -> Any:
         return cls(**kwargs)
     except TypeError as error:
         raise ValueError(f"{where}: {error}") from error
+
+
+def _enum_value(kind: type[enum.Enum], value: Any) -> enum.Enum:
+    try:
+        return kind(value)
+    except ValueError:
+        choices = ", ".join(repr(member.value) for member in kind)
+        raise ValueError(f"{value!r} is not one of {choices}") from None
 
 
 def _resolved_types(cls: Any) -> dict[str, Any]:

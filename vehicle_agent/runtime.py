@@ -12,6 +12,7 @@ import dataclasses
 import json
 import os
 import queue
+import resource
 import struct
 import threading
 import time
@@ -84,6 +85,11 @@ class AgentStats:
             },
             "callback_errors": self.callback_errors,
         }
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident set size so far, in MB (Linux reports ru_maxrss in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _percentile(values_ms: np.ndarray, q: float) -> float:
@@ -356,6 +362,8 @@ class AgentRuntime:
             "detections_seen": self.stack.detections_seen,
             "ego_missing_frames": self.stack.ego_missing_frames,
             "collaboration": self.collaboration_counters,
+            "tracking": self.stack.tracking_summary(),  # CLEAR MOT of the tracks vs the ground truth in range
+            "rss_mb": peak_rss_mb(),
             **self.stats.to_json(self.inbox),
         }
         samples = {

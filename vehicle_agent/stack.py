@@ -8,11 +8,18 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
 
 from vehicle_agent.clock import LocalClock, RateGate
-from vehicle_agent.config import AgentConfig, DetectorKind
+from vehicle_agent.config import AgentConfig, DetectorKind, PredictorKind, TrackerKind
 from vehicle_agent.perception.detections import Detections, SceneReplay, detect_gt, detect_gt_occluded
-from vehicle_agent.perception.tracker import GroundTruthIdTracker, TrackBank
+from vehicle_agent.perception.mot import MultiObjectTracker
+from vehicle_agent.perception.noisy import NoisyDetector
+from vehicle_agent.perception.replay_detections import ReplayDetector, load_detection_table
+from vehicle_agent.perception.tracker import GroundTruthIdTracker, TrackBank, Tracker
+from vehicle_agent.perception.tracking_metrics import TrackingEvaluator
 from vehicle_agent.prediction.forecast import ForecastSet
 from vehicle_agent.prediction.kalman_predictor import KalmanPredictor
 from vehicle_agent.scenario.model import Scenario
@@ -36,8 +43,11 @@ class VehicleStack:
         self.scenario = scenario
         self.ego_index = scenario.index_of(config.object_id)
         self.replay = SceneReplay(scenario, config.object_id, config.perception_range_m, config.n_rays)
-        self.tracker = GroundTruthIdTracker(config.tracker)
-        self.predictor = KalmanPredictor(config.tracker.accel_noise_std_mps2)
+        self._detect = make_detector(config, scenario, self.replay)
+        self.tracker = make_tracker(config)
+        # Scored outside the timed part of a step: evaluation is not part of the vehicle's cycle.
+        self.tracking_evaluator = TrackingEvaluator(scenario, config.object_id, config.perception_range_m)
+        self.predictor = make_predictor(config)
         self.clock = LocalClock(config.clock, int(scenario.timestamps_ns[0]))
         self.frame_gate = RateGate(config.frame_rate_hz)
         self.prediction_gate = RateGate(config.prediction_rate_hz)
@@ -55,16 +65,18 @@ class VehicleStack:
         return float(xy[0]), float(xy[1]), float(self.scenario.yaw_rad[frame_index, self.ego_index])
 
     def detect(self, frame_index: int) -> Detections:
-        view = self.replay.view(frame_index)
-        if self.config.detector is DetectorKind.GT:
-            return detect_gt(view)
-        return detect_gt_occluded(view, self.config.occlusion_threshold)
+        return self._detect(frame_index)
+
+    def tracking_summary(self) -> dict[str, Any]:
+        """CLEAR MOT scores of this vehicle's tracks so far, with the tracker and detector used."""
+        return {"tracker": self.config.tracker.kind.value, "detector": self.config.detector.value, **self.tracking_evaluator.summary()}
 
     def step(self, gps_time_ns: int) -> StackOutput:
         """Run whatever is due at GPS time `gps_time_ns` on this vehicle's local clock."""
         started = time.perf_counter()
         local_ns = self.clock.local_ns(gps_time_ns)
         frame_index: int | None = None
+        tracked_frame: int | None = None
         if self.frame_gate.due(local_ns):
             frame_index = self.scenario.frame_at(gps_time_ns)
             if frame_index != self.last_frame_index:
@@ -74,6 +86,7 @@ class VehicleStack:
                     # The frame is stamped with the local clock, as a real sensor driver would.
                     frame_local_ns = self.clock.local_ns(int(self.scenario.timestamps_ns[frame_index]))
                     self.tracker.step(detections, frame_local_ns)
+                    tracked_frame = frame_index
                     self.last_frame_index = frame_index
                     self.last_frame_local_ns = frame_local_ns
                 else:
@@ -88,12 +101,81 @@ class VehicleStack:
                 self.config.prediction_step_s,
                 self.config.horizon_steps,
             )
+        runtime_s = time.perf_counter() - started
+        if tracked_frame is not None:
+            tracks = self.tracker.tracks
+            self.tracking_evaluator.update(tracked_frame, tracks.track_id, tracks.x[:, :2])
         return StackOutput(
             gps_time_ns=gps_time_ns,
             local_time_ns=local_ns,
             frame_index=frame_index,
             forecasts=forecasts,
             forecast_frame_index=self.last_frame_index if forecasts is not None else None,
-            runtime_s=time.perf_counter() - started,
+            runtime_s=runtime_s,
         )
+
+
+def make_detector(config: AgentConfig, scenario: Scenario, replay: SceneReplay) -> Callable[[int], Detections]:
+    """The configured detector as a function of the frame index."""
+    kind = config.detector
+    if kind is DetectorKind.GT:
+        return lambda frame: detect_gt(replay.view(frame))
+    if kind is DetectorKind.GT_OCC:
+        threshold = config.occlusion_threshold
+        return lambda frame: detect_gt_occluded(replay.view(frame), threshold)
+    if kind is DetectorKind.NOISY:
+        noisy = NoisyDetector(config.detectors.noisy, config.occlusion_threshold, config.perception_range_m, config.seed, config.vehicle_id)
+        return lambda frame: noisy.detect(replay.view(frame), frame)
+    if kind is DetectorKind.REPLAY:
+        path = config.replay_path
+        assert path is not None  # AgentConfig requires it for this detector
+        detector = ReplayDetector(load_detection_table(path, scenario.timestamps_ns), config.detectors.replay.min_score, config.perception_range_m)
+        ego = replay.ego_index
+        # No ray casting here: the file already is what the detector saw.
+        return lambda frame: detector.detect(frame, scenario.xy[frame, ego])
+    raise ValueError(f"unknown detector {kind!r}")
+
+
+class Predictor(Protocol):
+    """What the stack needs of a predictor: a ForecastSet for every track, on the given step and horizon."""
+
+    def predict(self, tracks: TrackBank, prediction_time_ns: int, step_s: float, n_steps: int) -> ForecastSet: ...
+
+
+def predictor_checkpoint_path(config: AgentConfig) -> Path:
+    """The checkpoint a learned predictor reads: the configured one, else the one shipped for its kind."""
+    if config.predictor_checkpoint is not None:
+        return Path(config.predictor_checkpoint)
+    from vehicle_agent.prediction.checkpoint import shipped_checkpoint
+
+    return shipped_checkpoint(config.predictor.value)
+
+
+def make_predictor(config: AgentConfig) -> Predictor:
+    """The configured predictor; a learned one is loaded and checked against the agent's step,
+    horizon and frame rate here, so a bad checkpoint fails the agent at start-up."""
+    if config.predictor is PredictorKind.KALMAN:
+        return KalmanPredictor(config.tracker.accel_noise_std_mps2)
+    # torch is imported only for the learned predictors: a KF agent stays small and starts fast.
+    import torch
+
+    from vehicle_agent.prediction.checkpoint import load_checkpoint
+    from vehicle_agent.prediction.learned import LearnedPredictor
+
+    # One process per vehicle on a shared machine: intra-op threads would only contend.
+    torch.set_num_threads(1)
+    path = predictor_checkpoint_path(config)
+    checkpoint = load_checkpoint(path, expected_kind=config.predictor.value)
+    try:
+        predictor = LearnedPredictor(checkpoint.network(path), checkpoint.config, frame_period_s=1.0 / config.frame_rate_hz)
+        predictor.check_output(config.prediction_step_s, config.horizon_steps)
+    except ValueError as error:
+        raise ValueError(f"predictor checkpoint {path}: {error}") from None
+    return predictor
+
+
+def make_tracker(config: AgentConfig) -> Tracker:
+    if config.tracker.kind is TrackerKind.MOT:
+        return MultiObjectTracker(config.tracker)
+    return GroundTruthIdTracker(config.tracker)
 

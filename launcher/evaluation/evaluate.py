@@ -136,3 +136,39 @@ def evaluate_forecast_records(
         for setting, metrics in score_record(scenario, ego, header, arrays, eval_range_m, config).items():
             per_setting[setting].append(metrics)
     return {setting: aggregate(values) for setting, values in per_setting.items()}
+
+
+# --- tracking (CLEAR MOT, computed by each agent against the ground truth in its range) ---------
+
+
+def tracking_entry(done: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The per-vehicle `tracking` entry of metrics.json from the agent's final record:
+    {tracker, detector, mota, motp_m, id_switches, false_negatives, false_positives, gt_count,
+    matches, frames, match_threshold_m} (see vehicle_agent/perception/tracking_metrics.py);
+    None when the record has none (an agent of an older version)."""
+    tracking = (done or {}).get("tracking")
+    return dict(tracking) if isinstance(tracking, dict) else None
+
+
+def attach_tracking(metrics: dict[str, Any], run_dir: Path) -> None:
+    """Give every vehicle of `metrics` its `tracking` entry, read from its final record in
+    `<run_dir>/collected/<vehicle>.rec`, unless the scorer already put one there."""
+    for vehicle_id, vehicle in metrics.get("vehicles", {}).items():
+        if "tracking" in vehicle:
+            continue
+        path = Path(run_dir) / "collected" / f"{vehicle_id}.rec"
+        if not path.is_file():
+            continue
+        entry = tracking_entry(_last_done_header(path))
+        if entry is not None:
+            vehicle["tracking"] = entry
+
+
+def _last_done_header(path: Path) -> dict[str, Any] | None:
+    done = None
+    for record in read_records(path):
+        header, _ = decode_record(record)
+        if header.get("kind") == "done":
+            done = header
+    return done
+

@@ -9,6 +9,8 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from launcher.evaluation.evaluate import attach_tracking
+
 METRICS_FILE = "metrics.json"
 MARKDOWN_FILE = "metrics.md"
 _COLUMNS = (
@@ -48,7 +50,22 @@ def table_rows(metrics: dict[str, Any]) -> list[list[str]]:
 HEADERS = ["Vehicle"] + [title for _, title in _COLUMNS] + ["pkts sent/recv", "bytes/pkt", "p50 ind/collab [ms]"]
 
 
+def tracking_lines(metrics: dict[str, Any]) -> list[str]:
+    """One line per vehicle with its tracker's CLEAR MOT scores (empty if none were reported)."""
+    lines = []
+    for vehicle_id, vehicle in metrics["vehicles"].items():
+        tracking = vehicle.get("tracking")
+        if tracking:
+            lines.append(
+                f"{vehicle_id}: {tracking['detector']} + {tracking['tracker']}: MOTA {_fmt(tracking['mota'])}, "
+                f"ID switches {tracking['id_switches']}, FN {tracking['false_negatives']}, FP {tracking['false_positives']}, "
+                f"GT {tracking['gt_count']}, MOTP {_fmt(tracking['motp_m'])} m"
+            )
+    return lines
+
+
 def write_reports(metrics: dict[str, Any], run_dir: Path) -> None:
+    attach_tracking(metrics, run_dir)
     (run_dir / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
     lines = [
         f"# {metrics['scenario']} - seed {metrics['seed']} - {metrics['mode']}",
@@ -57,6 +74,9 @@ def write_reports(metrics: dict[str, Any], run_dir: Path) -> None:
         "|" + "---|" * len(HEADERS),
     ]
     lines += ["| " + " | ".join(row) + " |" for row in table_rows(metrics)]
+    tracking = tracking_lines(metrics)
+    if tracking:
+        lines += ["", "Tracking (CLEAR MOT vs the ground truth in perception range):", ""] + [f"- {line}" for line in tracking]
     timing = metrics["timing"]
     lines += ["", f"wall {timing['wall_s']:.2f} s, simulated {timing['sim_s']:.2f} s, start-up {timing['startup_s']:.2f} s"]
     (run_dir / MARKDOWN_FILE).write_text("\n".join(lines) + "\n")
@@ -69,6 +89,8 @@ def print_table(metrics: dict[str, Any], console: Console) -> None:
     for row in table_rows(metrics):
         table.add_row(*row)
     console.print(table)
+    for line in tracking_lines(metrics):
+        console.print(f"tracking {line}")
     timing = metrics["timing"]
     speed = timing["sim_s"] / max(timing["wall_s"] - timing["startup_s"], 1e-9)
     console.print(f"wall {timing['wall_s']:.2f} s | simulated {timing['sim_s']:.2f} s | start-up {timing['startup_s']:.2f} s | {speed:.1f}x real time")

@@ -2,9 +2,10 @@
 
 Workload: N targets, each seen by S senders whose 2 s forecasts at 10 Hz (H = 20 steps) are
 pooled on the receiver's timeline; fuse_local on N Category L nodes, fuse_shared on N Category S
-nodes. Prints, per fuser kind, ms per fusion step for the first call (cold cache) and the steady
-state (repeated calls with slightly perturbed inputs, warm cache), the fused ADE against the
-ground truth, and the largest fused-mean difference between "gp" and "gp-exact".
+nodes, and fuse_cycle on both at once (the same N pools as N Category L and N Category S nodes,
+as one collaboration cycle). Prints, per fuser kind, ms per fusion step for the first call (cold
+cache) and the steady state (repeated calls with slightly perturbed inputs, warm cache), the fused
+ADE against the ground truth, and the largest fused-mean difference between "gp" and "gp-exact".
 
 By default shares are on the receiver's tick grid (lockstep peers: senders' prediction times are
 whole ticks earlier, so their samples coincide in time); --jitter-ms spreads every share's times
@@ -101,6 +102,47 @@ def run_kind(kind: str, work: dict, category: str, pools: list[PooledSamples], m
     return {"cold_ms": cold_ms, "steady_ms": steady_ms, "cold": cold_out, "steady": steady_out}
 
 
+def run_cycle_kind(kind: str, work: dict, pools: list[PooledSamples]) -> dict[str, object]:
+    """fuse_cycle with the N pools as Category L nodes (keys 0..N-1) and as Category S nodes
+    (keys N..2N-1): a cold call on the base pool, then one call per perturbed pool."""
+    n = work["pool"].n_nodes
+    local_keys, shared_keys = list(range(n)), list(range(n, 2 * n))
+
+    def call(f: Fuser, pool: PooledSamples) -> tuple[NDArrayFloat, ...]:
+        return f.fuse_cycle(work["query"], local_keys, work["ego"], work["ego_var"], pool, shared_keys, pool)
+
+    fuser = make_fuser(kind)
+    start = time.perf_counter()
+    cold_out = call(fuser, work["pool"])
+    cold_ms = (time.perf_counter() - start) * 1e3
+    steady_ms, steady_out = [], []
+    for pool in pools:
+        start = time.perf_counter()
+        steady_out.append(call(fuser, pool))
+        steady_ms.append((time.perf_counter() - start) * 1e3)
+    return {"cold_ms": cold_ms, "steady_ms": steady_ms, "cold": cold_out, "steady": steady_out}
+
+
+def report_cycle(work: dict, pools: list[PooledSamples], exact_repeats: int) -> None:
+    """fuse_cycle of "gp" and "gp-exact": ms per cycle (cold, steady), ADE per category, gp vs gp-exact."""
+    print()
+    print(f"{'fuse_cycle':<10} {'kind':<10} {'cold ms':>9} {'steady ms (median)':>19} {'steady ms (mean)':>17} {'ADE L m':>8} {'ADE S m':>8}")
+    results = {}
+    for kind in ("gp", "gp-exact"):
+        res = run_cycle_kind(kind, work, pools[:exact_repeats] if kind == "gp-exact" else pools)
+        results[kind] = res
+        steady = res["steady_ms"]
+        print(
+            f"{'L + S':<10} {kind:<10} {res['cold_ms']:9.2f} {statistics.median(steady):19.3f} {statistics.fmean(steady):17.3f} "
+            f"{ade_m(res['cold'][0], work['truth']):8.4f} {ade_m(res['cold'][2], work['truth']):8.4f}"
+        )
+    gp, exact = results["gp"], results["gp-exact"]
+    for label, idx in (("L", 0), ("S", 2)):
+        cold = float(np.abs(gp["cold"][idx] - exact["cold"][idx]).max())
+        steady = [float(np.abs(g[idx] - e[idx]).max()) for g, e in zip(gp["steady"], exact["steady"])]
+        print(f"  gp vs gp-exact ({label}): max |mean diff| cold {cold:.2e} m, steady (first {len(steady)} cycles) {max(steady):.2e} m")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--nodes", type=int, default=50)
@@ -153,6 +195,7 @@ def main() -> None:
             f"  gp vs gp-exact: max |mean diff| cold {diff_cold:.2e} m, steady (first {len(diffs)} calls) {max(diffs):.2e} m; "
             f"max rel. variance diff cold {var_rel:.2e}; max ADE gap {ade_gap:.2e} m"
         )
+    report_cycle(work, pools, args.exact_repeats)
 
 
 if __name__ == "__main__":

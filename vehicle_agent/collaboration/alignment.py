@@ -49,22 +49,28 @@ def align_packet(packet: ForecastPacket, receiver_time_gps_ns: int) -> AlignedSh
     # Times of [state, sample_1 .. sample_H] relative to t_i, in seconds.
     relative_s = (start_gps_ns - receiver_time_gps_ns) / NS_PER_S + np.arange(forecasts.n_steps + 1) * forecasts.step_s
     keep = relative_s[1:] >= -1e-9
-    if not np.any(keep):
+    if not keep[-1]:  # sample times increase: the kept samples are a suffix
         return None
-    positions = np.concatenate([forecasts.state_xy_m[:, None, :], forecasts.mean_xy_m], axis=1)  # (K, H+1, 2)
-    variances = np.concatenate([forecasts.var_xy_m2[:, :1, :], forecasts.var_xy_m2], axis=1)
+    first = int(np.argmax(keep))
+
+    def at(index: int) -> tuple[NDArrayFloat, NDArrayFloat]:
+        """(position, variance) (K, 2) of trajectory point `index` (0 = the sender's state)."""
+        if index == 0:
+            return forecasts.state_xy_m, forecasts.var_xy_m2[:, 0]
+        return forecasts.mean_xy_m[:, index - 1], forecasts.var_xy_m2[:, index - 1]
+
     if relative_s[0] >= 0.0:
-        state, state_var = positions[:, 0], variances[:, 0]
+        state, state_var = at(0)
     else:
         # t_i lies after the state: interpolate between the bracketing samples (same tolerance
         # as for keeping samples, so a sample a hair before t_i is used as it is).
-        right = 1 + int(np.argmax(relative_s[1:] >= -1e-9))
+        right = 1 + first
         if relative_s[right] <= 0.0:
-            state, state_var = positions[:, right], variances[:, right]
+            state, state_var = at(right)
         else:
             weight = -relative_s[right - 1] / (relative_s[right] - relative_s[right - 1])
-            state = (1.0 - weight) * positions[:, right - 1] + weight * positions[:, right]
-            state_var = (1.0 - weight) * variances[:, right - 1] + weight * variances[:, right]
+            (p0, v0), (p1, v1) = at(right - 1), at(right)
+            state, state_var = (1.0 - weight) * p0 + weight * p1, (1.0 - weight) * v0 + weight * v1
     return AlignedShares(
         sender_id=packet.sender_id,
         sequence=packet.sequence,
@@ -74,7 +80,7 @@ def align_packet(packet: ForecastPacket, receiver_time_gps_ns: int) -> AlignedSh
         yaw_rad=forecasts.yaw_rad,
         state_xy_m=state,
         state_var_xy_m2=state_var,
-        times_s=np.maximum(relative_s[1:][keep], 0.0),
-        mean_xy_m=forecasts.mean_xy_m[:, keep],
-        var_xy_m2=forecasts.var_xy_m2[:, keep],
+        times_s=np.maximum(relative_s[1 + first :], 0.0),
+        mean_xy_m=forecasts.mean_xy_m[:, first:],
+        var_xy_m2=forecasts.var_xy_m2[:, first:],
     )

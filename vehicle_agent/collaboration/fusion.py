@@ -11,10 +11,12 @@ likelihood (LML) within LENGTH_BOUNDS_S x SF2_BOUNDS, in log-parameters.
   pooled sample times); the posterior mean of the correction is added to the ego forecast.
 - Category S (`fuse_shared`): GP on the pooled values normalized per node and coordinate to zero
   mean and unit variance; the posterior is de-normalized.
+- `fuse_cycle` does both for one collaboration cycle (the layer calls it exactly once per cycle).
 
 Fusers (`make_fuser`): "gp-exact" is the paper's procedure (scipy L-BFGS-B per node and coordinate,
-several starts, no cache) and serves as reference; "gp" is the same model and optimum computed in
-batch (see `GPFuser`); "ivw" and "none" are baselines.
+several starts, no cache) and serves as reference; "gp" is the same model with cached, warm-started
+hyperparameters and both categories solved in one batch (see `GPFuser`); "ivw" and "none" are
+baselines.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import scipy.optimize
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 FUSER_KINDS = ("gp", "gp-exact", "ivw", "none")
+GP_REFIT_PERIOD_CYCLES = 5  # "gp": warm hyperparameters re-optimized every 5th cycle (0.5 s at 10 Hz)
 
 LENGTH_BOUNDS_S = (0.05, 20.0)  # kernel length scale l
 SF2_BOUNDS = (1e-6, 1e4)  # kernel signal variance, in the working units (m^2 for L, normalized for S)
@@ -49,11 +52,27 @@ _N_COLD_STARTS = 3
 _GAIN_TOL = 1e-6  # Newton stops when a step promises less LML than this (nats)
 _SWITCH_MARGIN = 1e-3  # nats an alternative mode must gain before it gets a Newton run
 _MAX_BATCH_ELEMENTS = 4_000_000  # cap on the size of one (batch, m, m) work array (32 MB)
+# "gp" no-signal shortcut (see GPFuser): lengths at which d LML / d sf2 at the sf2 bound is tested
+# (on the recorded pools its maximum lies at the longest length 93 % of the time; these three miss
+# 0.01 % of the entries that a 17-length grid flags)
+_QUIET_TEST_LOG_L = np.log(np.array([0.08, 0.5, 20.0]))
+_QUIET_FIRST_ORDER_TOL = 1e-2  # first-order posterior at the sf2 bound when sf2 * sum(1 / noise) <= this
+_BOUND_TOL = 1e-6  # log sf2 within this of its lower bound counts as "at the bound"
+_PRIOR_LOG_L = np.log(np.array([0.7, 0.17, 5.6]))  # "gp" with new_from_grid=False: a new entry's modes (log l)
+_FAST_CHOL_N = 32  # LAPACK's Cholesky costs about twice as much per flop above this order (OpenBLAS)
+_BORDERED_MAX_BATCH = 12  # `_factor`: bordered Cholesky up to this batch size, Cholesky + inverse above
+_FAR_S = 1.0e4  # padded samples sit this far apart in time: their kernel values underflow to 0
 
 
 # --------------------------------------------------------------------------------------------
 # Inputs
 # --------------------------------------------------------------------------------------------
+
+
+def _all_finite(arr: NDArrayFloat) -> bool:
+    """Whether every entry is finite; one reduction in the common case (a sum of finite values is
+    finite unless it overflows, which only then costs the elementwise check)."""
+    return bool(np.isfinite(arr.sum())) or bool(np.isfinite(arr).all())
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -86,9 +105,10 @@ class PooledSamples:
         if mask.shape != (n, m) or mask.dtype != np.bool_:
             raise ValueError(f"mask must be a bool (N, M) = {(n, m)} array, got {mask.dtype} {mask.shape}")
         for name, arr in (("times_s", times), ("mean_xy_m", mean), ("var_xy_m2", var)):
-            if not np.all(np.isfinite(arr)):
+            if not _all_finite(arr):
                 raise ValueError(f"{name} must be finite everywhere (padding included)")
-        if np.any(var[mask] <= 0.0):
+        # smallest variance over the real samples (padding counts as +inf)
+        if var.size and np.min(var, axis=2, initial=np.inf, where=mask[:, :, None]).min() <= 0.0:
             raise ValueError("var_xy_m2 must be > 0 for every real (masked-in) sample")
         object.__setattr__(self, "times_s", times)
         object.__setattr__(self, "mean_xy_m", mean)
@@ -103,6 +123,11 @@ class PooledSamples:
     def n_real(self) -> NDArrayInt:
         """(N,) number of real samples per node."""
         return self.mask.sum(axis=1)
+
+    @classmethod
+    def empty(cls) -> PooledSamples:
+        """A pool of zero nodes (e.g. for a category without fusion this cycle)."""
+        return cls(times_s=np.zeros((0, 0)), mean_xy_m=np.zeros((0, 0, 2)), var_xy_m2=np.ones((0, 0, 2)), mask=np.zeros((0, 0), dtype=bool))
 
     @classmethod
     def from_lists(cls, times: list[NDArrayFloat], means: list[NDArrayFloat], variances: list[NDArrayFloat]) -> PooledSamples:
@@ -130,6 +155,23 @@ class PooledSamples:
 class Fuser(Protocol):
     name: str
 
+    def fuse_cycle(
+        self,
+        query_times_s: NDArrayFloat,
+        local_keys: Sequence[Hashable],
+        ego_mean_xy_m: NDArrayFloat,
+        ego_var_xy_m2: NDArrayFloat,
+        local_pooled: PooledSamples,
+        shared_keys: Sequence[Hashable],
+        shared_pooled: PooledSamples,
+    ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+        """One collaboration cycle, called exactly once per cycle (also when both categories are
+        empty): Category L nodes (local_keys, N_L, whose KF gate is open; ego_* (N_L, H, 2) on
+        query_times_s (H,)) and Category S nodes (shared_keys, N_S). Returns the fused L mean and
+        variance (N_L, H, 2) and the fused S mean and variance (N_S, H, 2), as `fuse_local` and
+        `fuse_shared` would."""
+        ...
+
     def fuse_local(
         self,
         node_keys: Sequence[Hashable],
@@ -139,13 +181,14 @@ class Fuser(Protocol):
         pooled: PooledSamples,
     ) -> tuple[NDArrayFloat, NDArrayFloat]:
         """Category L nodes whose KF gate is open: (N, H, 2) fused mean and variance on query_times_s (H,).
-        ego_* are (N, H, 2) on query_times_s."""
+        ego_* are (N, H, 2) on query_times_s. Same as one `fuse_cycle` without Category S nodes."""
         ...
 
     def fuse_shared(
         self, node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, pooled: PooledSamples
     ) -> tuple[NDArrayFloat, NDArrayFloat]:
-        """Category S nodes: (N, H, 2) fused mean and variance from the pool alone."""
+        """Category S nodes: (N, H, 2) fused mean and variance from the pool alone. Same as one
+        `fuse_cycle` without Category L nodes."""
         ...
 
     def forget(self, live_keys: Collection[Hashable]) -> None:
@@ -162,26 +205,61 @@ def _check_query(query_times_s: NDArrayFloat) -> NDArrayFloat:
     return tq
 
 
-def _check_common(node_keys: Sequence[Hashable], pooled: PooledSamples) -> None:
+def _check_common(node_keys: Sequence[Hashable], pooled: PooledSamples, keys_name: str = "node_keys", pooled_name: str = "pooled") -> None:
     if not isinstance(pooled, PooledSamples):
-        raise ValueError(f"pooled must be a PooledSamples, got {type(pooled).__name__}")
+        raise ValueError(f"{pooled_name} must be a PooledSamples, got {type(pooled).__name__}")
     if len(node_keys) != pooled.n_nodes:
-        raise ValueError(f"node_keys has {len(node_keys)} entries but pooled has {pooled.n_nodes} nodes")
+        raise ValueError(f"{keys_name} has {len(node_keys)} entries but {pooled_name} has {pooled.n_nodes} nodes")
 
 
 def _check_ego(name: str, arr: NDArrayFloat, shape: tuple[int, int, int], positive: bool) -> NDArrayFloat:
     out = np.asarray(arr, dtype=np.float64)
     if out.shape != shape:
         raise ValueError(f"{name} must be (N, H, 2) = {shape}, got shape {out.shape}")
-    if not np.all(np.isfinite(out)) or (positive and np.any(out <= 0.0)):
+    if not _all_finite(out) or (positive and out.size and out.min() <= 0.0):
         raise ValueError(f"{name} must be finite{' and > 0' if positive else ''}")
     return out
 
 
-def _check_shared_nonempty(pooled: PooledSamples) -> None:
-    empty = np.flatnonzero(pooled.n_real == 0)
+def _check_shared_nonempty(pooled: PooledSamples, pooled_name: str = "pooled") -> None:
+    if pooled.n_nodes == 0:
+        return
+    empty = np.flatnonzero(~pooled.mask.any(axis=1))
     if empty.size:
-        raise ValueError(f"pooled has no real sample for Category S node(s) at index {empty.tolist()}")
+        raise ValueError(f"{pooled_name} has no real sample for Category S node(s) at index {empty.tolist()}")
+
+
+def _check_local_inputs(
+    node_keys: Sequence[Hashable],
+    query_times_s: NDArrayFloat,
+    ego_mean_xy_m: NDArrayFloat,
+    ego_var_xy_m2: NDArrayFloat,
+    pooled: PooledSamples,
+    keys_name: str = "node_keys",
+    pooled_name: str = "pooled",
+) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+    """Validated query times (H,) and ego mean / variance (N, H, 2) of a fuse_local call."""
+    tq = _check_query(query_times_s)
+    _check_common(node_keys, pooled, keys_name, pooled_name)
+    shape = (pooled.n_nodes, tq.size, 2)
+    return tq, _check_ego("ego_mean_xy_m", ego_mean_xy_m, shape, positive=False), _check_ego("ego_var_xy_m2", ego_var_xy_m2, shape, positive=True)
+
+
+def _check_cycle_inputs(
+    query_times_s: NDArrayFloat,
+    local_keys: Sequence[Hashable],
+    ego_mean_xy_m: NDArrayFloat,
+    ego_var_xy_m2: NDArrayFloat,
+    local_pooled: PooledSamples,
+    shared_keys: Sequence[Hashable],
+    shared_pooled: PooledSamples,
+) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+    """Validated query times (H,) and ego mean / variance (N_L, H, 2) of a fuse_cycle call; every
+    error names the offending argument."""
+    tq, ego_mean, ego_var = _check_local_inputs(local_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, local_pooled, "local_keys", "local_pooled")
+    _check_common(shared_keys, shared_pooled, "shared_keys", "shared_pooled")
+    _check_shared_nonempty(shared_pooled, "shared_pooled")
+    return tq, ego_mean, ego_var
 
 
 # --------------------------------------------------------------------------------------------
@@ -289,6 +367,70 @@ def _merge_close(
     return _Merged(t_out, ct_out, y_out, v_out, n_groups)
 
 
+_SORT_SENTINEL = 1e300  # sort key of padding entries: after every real time, finite (no inf - inf)
+
+
+class _GPBatch(NamedTuple):
+    """Merged samples in the layout of the GP batch, entry b = 2 * node + coordinate."""
+
+    times_s: NDArrayFloat  # (B, m) precision-weighted centroid time per coordinate; padding far apart (_FAR_S)
+    values: NDArrayFloat  # (B, m); padding 0
+    variances: NDArrayFloat  # (B, m); padding 1
+    maskf: NDArrayFloat  # (B, m) 1.0 for real entries
+    n_valid: NDArrayInt  # (N,) merged samples per node
+
+
+def _merge_for_gp(times_s: NDArrayFloat, values: NDArrayFloat, variances: NDArrayFloat, mask: NDArrayBool, tol_s: float) -> _GPBatch:
+    """The IVW merge of `_merge_close` (plain=False, same groups) on (N, M) times and contiguous
+    (N, C, M) values and variances (coordinate-major, so that numpy's inner loops run over M, not
+    over C = 2), returned in the (N C, m) layout of the GP batch with far-apart padding times: padding
+    then needs no mask in any kernel. One sort and one bincount for all nodes."""
+    n, c, mm = values.shape
+    if n == 0 or mm == 0 or not mask.any():
+        return _GPBatch(np.full((n * c, 1), _FAR_S), np.zeros((n * c, 1)), np.ones((n * c, 1)), np.zeros((n * c, 1)), np.zeros(n, dtype=np.int64))
+    key = np.where(mask, times_s, _SORT_SENTINEL)
+    order = np.argsort(key, axis=1, kind="stable")
+    flat = (order + (np.arange(n) * mm)[:, None]).ravel()
+    ts = key.ravel()[flat].reshape(n, mm)  # ascending per node, padding last
+    real_sorted = np.arange(mm) < mask.sum(axis=1)[:, None]
+    gap = np.diff(ts, axis=1)
+    new = np.empty((n, mm), dtype=bool)
+    new[:, 0] = True
+    np.greater(gap, tol_s, out=new[:, 1:])
+    exact = not np.any(~new[:, 1:] & (gap > 0.0))  # every group holds samples at one and the same time
+    if not exact:  # cut runs of merely close times into windows of tol_s
+        run_start = np.maximum.accumulate(np.where(new, np.arange(mm), 0), axis=1)
+        window = np.floor((ts - np.take_along_axis(ts, run_start, axis=1)) / tol_s)
+        new[:, 1:] |= window[:, 1:] != window[:, :-1]
+    new &= real_sorted
+    n_valid = new.sum(axis=1)
+    m_out = max(1, int(n_valid.max()))
+    n_bins = n * m_out + 1  # the last bin collects the padding
+    group = np.cumsum(new, axis=1)
+    group += (np.arange(n) * m_out - 1)[:, None]
+    group[~real_sorted] = n * m_out
+    target = np.empty(n * mm, dtype=np.int64)
+    target[flat] = group.ravel()
+    n_sums = 2 if exact else 3  # weights, weighted values (, weighted times)
+    q = np.empty((n_sums, n, c, mm))
+    np.divide(1.0, np.where(mask[:, None, :], variances, 1.0), out=q[0])
+    np.multiply(q[0], values, out=q[1])
+    if not exact:
+        np.multiply(q[0], times_s[:, None, :], out=q[2])
+    idx = (np.arange(n_sums * c) * n_bins).reshape(n_sums, 1, c, 1) + target.reshape(1, n, 1, mm)
+    bins = np.bincount(idx.ravel(), weights=q.ravel(), minlength=n_sums * c * n_bins).reshape(n_sums, c, n_bins)
+    sums = bins[:, :, : n * m_out].reshape(n_sums, c, n, m_out).transpose(0, 2, 1, 3)  # (n_sums, N, C, m)
+    valid = np.arange(m_out) < n_valid[:, None]  # (N, m)
+    inv = 1.0 / np.where(valid[:, None, :], sums[0], 1.0)  # merged variance; padding 1
+    if exact:
+        times = np.broadcast_to(_FAR_S * np.arange(1.0, m_out + 1.0), (n, m_out)).copy()
+        times.ravel()[group.ravel()[new.ravel()]] = ts[new]
+        times = np.repeat(times, c, axis=0)
+    else:
+        times = np.where(valid[:, None, :], sums[2] * inv, _FAR_S * np.arange(1.0, m_out + 1.0)).reshape(n * c, m_out)
+    return _GPBatch(times, (sums[1] * inv).reshape(n * c, m_out), inv.reshape(n * c, m_out), np.repeat(valid, c, axis=0).astype(np.float64), n_valid)
+
+
 # --------------------------------------------------------------------------------------------
 # GP core, batched: a leading batch axis B (nodes x coordinates); padded entries are masked out
 # --------------------------------------------------------------------------------------------
@@ -307,19 +449,6 @@ def se_kernel(times_a_s: NDArrayFloat, times_b_s: NDArrayFloat, sf2: NDArrayFloa
     return sf2_a[..., None, None] * np.exp(-0.5 * d2 / l_a[..., None, None] ** 2)
 
 
-def _tri_inv_lower(lower: NDArrayFloat) -> NDArrayFloat:
-    """Inverse of a batch (B, m, m) of lower-triangular matrices by forward substitution, one row
-    per step (numpy's batched inv is about three times slower for the small m seen here)."""
-    b, m, _ = lower.shape
-    out = np.zeros_like(lower)
-    inv_diag = 1.0 / np.diagonal(lower, axis1=1, axis2=2)
-    out[:, 0, 0] = inv_diag[:, 0]
-    for i in range(1, m):
-        out[:, i, :i] = -(lower[:, i, None, :i] @ out[:, :i, :i])[:, 0, :] * inv_diag[:, i, None]
-        out[:, i, i] = inv_diag[:, i]
-    return out
-
-
 class _Problem(NamedTuple):
     """A batch of B scalar GP regressions with m (padded) observations each."""
 
@@ -327,10 +456,10 @@ class _Problem(NamedTuple):
     y: NDArrayFloat  # (B, m) targets, 0 at padding
     noise: NDArrayFloat  # (B, m) observation variances, 1 at padding
     maskf: NDArrayFloat  # (B, m) 1.0 for real entries
-    d2: NDArrayFloat  # (B, m, m) squared time differences, _FAR_D2 where either entry is padding
+    d2: NDArrayFloat  # (B, m, m) squared time differences, _FAR_D2 (or as large) where either entry is padding
     n_real: NDArrayFloat  # (B,)
 
-    def take(self, idx: NDArrayFloat) -> _Problem:
+    def take(self, idx: NDArrayInt) -> _Problem:
         return _Problem(*(a[idx] for a in self))
 
 
@@ -344,11 +473,114 @@ def _make_problem(times_s: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat, m
     return _Problem(times_s, y, noise, maskf, d2, maskf.sum(axis=1))
 
 
+def _problem_from_batch(batch: _GPBatch) -> _Problem:
+    """`_Problem` of a merged batch: its padding times lie _FAR_S apart, so only the padding's own
+    diagonal entry of d2 needs setting (no (B, m, m) mask)."""
+    t = batch.times_s
+    d = t[:, :, None] - t[:, None, :]
+    d2 = np.multiply(d, d, out=d)
+    diag = np.arange(t.shape[1])
+    d2[:, diag, diag] = (1.0 - batch.maskf) * _FAR_D2
+    return _Problem(t, batch.values, batch.variances, batch.maskf, d2, batch.maskf.sum(axis=1))
+
+
+def _query_d2(times_s: NDArrayFloat, maskf: NDArrayFloat, query_times_s: NDArrayFloat) -> NDArrayFloat:
+    """(B, H, m) squared distances from the query times to the samples, _FAR_D2 at padding."""
+    dq = query_times_s[None, :, None] - times_s[:, None, :]
+    dq2 = np.multiply(dq, dq, out=dq)
+    dq2 += ((1.0 - maskf) * _FAR_D2)[:, None, :]
+    return dq2
+
+
+def _kernel(d2: NDArrayFloat, log_params: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """K = sf2 exp(-S / 2) and S = d2 / l^2 for a batch (B, ..., m) of squared distances."""
+    shape = (-1,) + (1,) * (d2.ndim - 1)
+    s = d2 * np.exp(-2.0 * log_params[:, 0]).reshape(shape)
+    k = np.multiply(s, -0.5)
+    k += log_params[:, 1].reshape(shape)
+    return np.exp(k, out=k), s
+
+
+def _tri_inv_lower(lower: NDArrayFloat) -> NDArrayFloat:
+    """Inverse of a batch (B, m, m) of lower-triangular matrices by 2 x 2 blocks: both diagonal
+    halves are inverted in one stacked call, then L^-1 = [[A^-1, 0], [-D^-1 C A^-1, D^-1]]
+    (log2 m levels of batched matmuls instead of m row steps)."""
+    b, m, _ = lower.shape
+    if m <= 2:
+        out = np.zeros_like(lower)
+        d = 1.0 / np.diagonal(lower, axis1=1, axis2=2)
+        out[:, 0, 0] = d[:, 0]
+        if m == 2:
+            out[:, 1, 1] = d[:, 1]
+            out[:, 1, 0] = -lower[:, 1, 0] * d[:, 0] * d[:, 1]
+        return out
+    h = (m + 1) // 2
+    r = m - h
+    stack = np.zeros((2 * b, h, h))
+    stack[:b] = lower[:, :h, :h]
+    stack[b:, :r, :r] = lower[:, h:, h:]
+    if r < h:
+        stack[b:, r, r] = 1.0  # pads the odd half to the same size
+    inv = _tri_inv_lower(stack)
+    out = np.empty_like(lower)
+    out[:, :h, :h] = inv[:b]
+    out[:, :h, h:] = 0.0
+    d_inv = inv[b:, :r, :r]
+    out[:, h:, h:] = d_inv
+    out[:, h:, :h] = -(d_inv @ (lower[:, h:, :h] @ inv[:b]))
+    return out
+
+
+def _factor(k: NDArrayFloat, noise: NDArrayFloat, y: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+    """Cholesky L of C = K + diag(noise) (B, m, m) -> log|C| (B,), z = L^-1 y (B, m), U = L^-T (B, m, m).
+
+    Small batches: one batched Cholesky of C bordered by [y, I], whose border rows hold
+    (L^-1 [y, I])^T, so no triangular solve is needed; LAPACK's Cholesky is about twice as fast per
+    flop up to order _FAST_CHOL_N, so the border is split over matrices that stay within it. Larger
+    batches: the Cholesky of C alone and `_tri_inv_lower` (fewer flops, more numpy calls)."""
+    b, m, _ = k.shape
+    diag = np.arange(m)
+    if b > _BORDERED_MAX_BATCH:
+        c = k.copy()
+        c[:, diag, diag] += noise
+        try:
+            chol = np.linalg.cholesky(c)
+        except np.linalg.LinAlgError:  # only for absurd inputs (noise ~1e-16 of sf2): add a last-resort jitter
+            c[:, diag, diag] += 1e-9 * k[:, diag, diag]
+            chol = np.linalg.cholesky(c)
+        linv = _tri_inv_lower(np.asarray(chol, dtype=np.float64))
+        logdet = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
+        return logdet, (linv @ y[:, :, None])[:, :, 0], np.swapaxes(linv, 1, 2)
+    rows = m + 1
+    groups = 1 if m >= _FAST_CHOL_N - 1 else -(-rows // (_FAST_CHOL_N - m))
+    per = -(-rows // groups)
+    n = m + per
+    aug = np.empty((groups, b, n, n))
+    aug[:, :, :m, :m] = k
+    aug[:, :, diag, diag] += noise
+    border = np.zeros((b, groups * per, m))
+    border[:, 0] = y
+    border[:, 1 + diag, diag] = 1.0
+    aug[:, :, m:, :m] = border.reshape(b, groups, per, m).transpose(1, 0, 2, 3)
+    # any corner above the largest eigenvalue of [y, I]^T C^-1 [y, I] (<= (|y|^2 + m) / min noise)
+    # keeps the bordered matrix positive definite; the border rows of the factor do not depend on it
+    corner = ((y * y).sum(axis=1) + m) / noise.min(axis=1) + 1.0
+    aug[:, :, m:, m:] = np.eye(per) * corner[None, :, None, None]
+    try:
+        chol = np.linalg.cholesky(aug)
+    except np.linalg.LinAlgError:  # only for absurd inputs (noise ~1e-16 of sf2): add a last-resort jitter
+        aug[:, :, diag, diag] += 1e-9 * k[:, diag, diag]
+        chol = np.linalg.cholesky(aug)
+    border_rows = chol[:, :, m:, :m].transpose(1, 0, 2, 3).reshape(b, groups * per, m)
+    logdet = 2.0 * np.log(np.diagonal(chol[0, :, :m, :m], axis1=1, axis2=2)).sum(axis=1)
+    return logdet, border_rows[:, 0], border_rows[:, 1:rows]
+
+
 class _Eval(NamedTuple):
     lml: NDArrayFloat  # (B,)
     grad: NDArrayFloat  # (B, 2) d lml / d (log l, log sf2)
     hess: NDArrayFloat  # (B, 2, 2), zeros unless asked for
-    linv: NDArrayFloat  # (B, m, m) L^-1 for the Cholesky factor L of C = K + Sigma
+    linv_t: NDArrayFloat  # (B, m, m) L^-T for the Cholesky factor L of C = K + Sigma
     alpha: NDArrayFloat  # (B, m) (K + Sigma)^-1 y
 
 
@@ -359,68 +591,53 @@ def _evaluate(prob: _Problem, log_params: NDArrayFloat, level: int = 2) -> _Eval
     (C_ww = K, C_uw = K * S, C_uu = K * S * (S - 2)), the usual identities give, with a = C^-1 y,
     g_i = a^T C_i a / 2 - tr(C^-1 C_i) / 2 and
     H_ij = -a^T C_i C^-1 C_j a + a^T C_ij a / 2 + tr(C^-1 C_i C^-1 C_j) / 2 - tr(C^-1 C_ij) / 2."""
-    sf2 = np.exp(log_params[:, 1])
-    s = prob.d2 * np.exp(-2.0 * log_params[:, 0])[:, None, None]
-    k = np.multiply(s, -0.5)
-    np.exp(k, out=k)
-    k *= sf2[:, None, None]
-    diag = np.arange(k.shape[1])
-    c = k.copy()
-    c[:, diag, diag] += prob.noise
-    try:
-        chol = np.linalg.cholesky(c)
-    except np.linalg.LinAlgError:  # only for absurd inputs (noise ~1e-16 of sf2): add a last-resort jitter
-        c[:, diag, diag] += 1e-9 * sf2[:, None] * prob.maskf
-        chol = np.linalg.cholesky(c)
-    linv = _tri_inv_lower(chol)
-    linv_t = np.ascontiguousarray(np.swapaxes(linv, 1, 2))
-    z = (linv @ prob.y[:, :, None])[:, :, 0]
-    alpha = (linv_t @ z[:, :, None])[:, :, 0]
-    logdet = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
+    k, s = _kernel(prob.d2, log_params)
+    logdet, z, u = _factor(k, prob.noise, prob.y)
+    alpha = (u @ z[:, :, None])[:, :, 0]
     lml = -0.5 * np.einsum("bi,bi->b", z, z) - 0.5 * logdet - _HALF_LOG_2PI * prob.n_real
-    hess = np.zeros((lml.size, 2, 2))
+    b = lml.size
+    hess = np.zeros((b, 2, 2))
     if level == 0:
-        return _Eval(lml, np.zeros((lml.size, 2)), hess, linv, alpha)
-    cinv = linv_t @ linv
-    ku = k * s
-    vw = (k @ alpha[:, :, None])[:, :, 0]
-    vu = (ku @ alpha[:, :, None])[:, :, 0]
-    a_kw_a = np.einsum("bi,bi->b", alpha, vw)
-    a_ku_a = np.einsum("bi,bi->b", alpha, vu)
-    # tr(C^-1 K) = tr(I - C^-1 Sigma) over the real entries
+        return _Eval(lml, np.zeros((b, 2)), hess, u, alpha)
+    cinv = u @ np.swapaxes(u, 1, 2)
+    n_ks = 3 if level >= 2 else 2
+    ks = np.empty((b, n_ks) + k.shape[1:])  # C_w = K, C_u = K S (and K S^2 for C_uu = K S^2 - 2 K S)
+    ks[:, 0] = k
+    np.multiply(k, s, out=ks[:, 1])
+    if level >= 2:
+        np.multiply(ks[:, 1], s, out=ks[:, 2])
+    v = (ks @ alpha[:, None, :, None])[..., 0]  # (B, n_ks, m): K a, K S a, K S^2 a
+    quad = np.einsum("bkm,bm->bk", v, alpha)  # a^T K a, a^T K S a, a^T K S^2 a
+    # tr(C^-1 K) = tr(I - C^-1 Sigma) over the real entries; tr(C^-1 K S), tr(C^-1 K S^2) directly
     noise_real = prob.noise * prob.maskf
     tr_w = prob.n_real - np.einsum("bi,bi->b", np.diagonal(cinv, axis1=1, axis2=2), noise_real)
-    tr_u = np.einsum("bij,bij->b", cinv, ku)
-    grad = np.stack([0.5 * (a_ku_a - tr_u), 0.5 * (a_kw_a - tr_w)], axis=1)
+    tr = np.einsum("bij,bkij->bk", cinv, ks[:, 1:])
+    grad = np.empty((b, 2))
+    grad[:, 0] = 0.5 * (quad[:, 1] - tr[:, 0])
+    grad[:, 1] = 0.5 * (quad[:, 0] - tr_w)
     if level >= 2:
-        kus = ku * s  # C_uu = K S^2 - 2 K S: its terms follow from K S^2 and the K S ones
         # C^-1 K = I_real - C^-1 Sigma (zero at padding): tr((C^-1 K)^2) without a product
         cs = cinv * noise_real[:, None, :]
-        pu = cinv @ ku
+        pu = cinv @ ks[:, 1]
         tr_ww = prob.n_real - 2.0 * np.einsum("bii->b", cs) + np.einsum("bij,bji->b", cs, cs)
-        tr_wu = tr_u - np.einsum("bij,bji->b", cs, pu)
+        tr_wu = tr[:, 0] - np.einsum("bij,bji->b", cs, pu)
         tr_uu = np.einsum("bij,bji->b", pu, pu)
-        cvw = (cinv @ vw[:, :, None])[:, :, 0]
-        cvu = (cinv @ vu[:, :, None])[:, :, 0]
-        a_kuu_a = np.einsum("bi,bi->b", alpha, (kus @ alpha[:, :, None])[:, :, 0]) - 2.0 * a_ku_a
-        tr_kuu = np.einsum("bij,bij->b", cinv, kus) - 2.0 * tr_u
-        h_ww = -np.einsum("bi,bi->b", vw, cvw) + 0.5 * (a_kw_a + tr_ww - tr_w)
-        h_wu = -np.einsum("bi,bi->b", vw, cvu) + 0.5 * (a_ku_a + tr_wu - tr_u)
-        h_uu = -np.einsum("bi,bi->b", vu, cvu) + 0.5 * (a_kuu_a + tr_uu - tr_kuu)
-        hess[:, 0, 0], hess[:, 0, 1], hess[:, 1, 0], hess[:, 1, 1] = h_uu, h_wu, h_wu, h_ww
-    return _Eval(lml, grad, hess, linv, alpha)
+        vcv = np.einsum("bkm,bml->bkl", v[:, :2], cinv @ np.swapaxes(v[:, :2], 1, 2))  # a^T C_i C^-1 C_j a
+        hess[:, 1, 1] = -vcv[:, 0, 0] + 0.5 * (quad[:, 0] + tr_ww - tr_w)
+        hess[:, 0, 1] = hess[:, 1, 0] = -vcv[:, 0, 1] + 0.5 * (quad[:, 1] + tr_wu - tr[:, 0])
+        hess[:, 0, 0] = -vcv[:, 1, 1] + 0.5 * (quad[:, 2] - 2.0 * quad[:, 1] + tr_uu - (tr[:, 1] - 2.0 * tr[:, 0]))
+    return _Eval(lml, grad, hess, u, alpha)
 
 
 def _posterior(
-    prob: _Problem, log_params: NDArrayFloat, linv: NDArrayFloat, alpha: NDArrayFloat, query_times_s: NDArrayFloat
+    log_params: NDArrayFloat, linv_t: NDArrayFloat, alpha: NDArrayFloat, query_d2: NDArrayFloat
 ) -> tuple[NDArrayFloat, NDArrayFloat]:
-    """Posterior mean and variance of the latent f at query_times_s (H,) -> (B, H) each."""
-    sf2 = np.exp(log_params[:, 1])
-    inv_l2 = np.exp(-2.0 * log_params[:, 0])
-    dq = query_times_s[None, :, None] - prob.times_s[:, None, :]
-    kq = sf2[:, None, None] * np.exp(-0.5 * dq * dq * inv_l2[:, None, None]) * prob.maskf[:, None, :]
+    """Posterior mean and variance of the latent f at the query times, (B, H) each, from the
+    factor of `_evaluate` and the (B, H, m) squared query distances of `_query_d2`."""
+    kq, _ = _kernel(query_d2, log_params)
     mean = (kq @ alpha[:, :, None])[:, :, 0]
-    proj = kq @ np.swapaxes(linv, 1, 2)  # rows: (L^-1 k*)^T, so diag(K*^T C^-1 K*) = |row|^2
+    proj = kq @ linv_t  # rows: (L^-1 k*)^T, so diag(K*^T C^-1 K*) = |row|^2
+    sf2 = np.exp(log_params[:, 1])
     var = sf2[:, None] - np.einsum("bhm,bhm->bh", proj, proj)
     return mean, np.maximum(var, _MIN_VAR_RATIO * sf2[:, None])
 
@@ -462,7 +679,7 @@ def gp_posterior(
     b = prob.y.shape[0]
     log_params = np.stack([np.broadcast_to(np.log(length_s), batch).reshape(b), np.broadcast_to(np.log(sf2), batch).reshape(b)], axis=1)
     ev = _evaluate(prob, log_params, level=0)
-    mean, var = _posterior(prob, log_params, ev.linv, ev.alpha, tq)
+    mean, var = _posterior(log_params, ev.linv_t, ev.alpha, _query_d2(prob.times_s, prob.maskf, tq))
     return mean.reshape(*batch, tq.size), var.reshape(*batch, tq.size)
 
 
@@ -585,57 +802,81 @@ def _newton_direction(log_params: NDArrayFloat, grad: NDArrayFloat, hess: NDArra
 
 
 def _maximize_newton(
-    prob: _Problem, start: NDArrayFloat, max_iter: int | NDArrayInt, step_tol: float, final_tol: float
+    prob: _Problem,
+    start: NDArrayFloat,
+    max_iter: int | NDArrayInt,
+    step_tol: float,
+    final_tol: float,
+    extend_step: float = math.inf,
+    hard_max_iter: int = 0,
 ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
     """Batched projected Newton ascent of the LML from start (B, 2), step shortened on failure.
 
     An entry stops when its Newton step is below step_tol in every log-parameter or promises less
     than _GAIN_TOL in LML; once the step is below final_tol, right after taking it (quadratic
     convergence leaves an error of the order of that step squared, so no Hessian is needed there);
-    or after max_iter steps (a scalar, or (B,) per entry). Returns the log-parameters (B, 2), their
-    LML (B,) and the matching L^-1 (B, m, m) and alpha (B, m) of the last accepted point."""
+    or after max_iter steps (a scalar, or (B,) per entry), unless its last step was longer than
+    extend_step (still far from the optimum), then after hard_max_iter steps. Returns the
+    log-parameters (B, 2), their LML (B,) and the matching L^-T (B, m, m) and alpha (B, m) of the
+    last accepted point."""
     caps = np.broadcast_to(np.asarray(max_iter, dtype=np.int64), (start.shape[0],))
-    max_iter = int(caps.max()) if caps.size else 0
+    max_iter = max(int(caps.max()) if caps.size else 0, hard_max_iter)
     theta = np.clip(start, _LOG_LO, _LOG_HI)
     ev = _evaluate(prob, theta)
-    lml, grad, hess, linv, alpha = ev.lml, ev.grad, ev.hess, ev.linv, ev.alpha
+    lml, grad, hess, linv_t, alpha = ev.lml, ev.grad, ev.hess, ev.linv_t, ev.alpha
     scale = np.ones(theta.shape[0])
+    last_size = np.zeros(theta.shape[0])
     active = np.arange(theta.shape[0])
     for iteration in range(max_iter):
+        active = active[(caps[active] > iteration) | ((last_size[active] > extend_step) & (iteration < hard_max_iter))]
+        if active.size == 0:
+            break
         step = _newton_direction(theta[active], grad[active], hess[active], max_step=2.0)
         size = np.abs(step).max(axis=1)
         # flat directions (e.g. sf2 -> 0 when the shares carry no signal) creep for ever: stop once
         # the step promises less than _GAIN_TOL in LML
         gain = np.einsum("bi,bi->b", grad[active], step)
-        done = (size < step_tol) | (gain < _GAIN_TOL) | (scale[active] < 1e-4) | (iteration >= caps[active])
+        done = (size < step_tol) | (gain < _GAIN_TOL) | (scale[active] < 1e-4)
         active, step, size = active[~done], step[~done], size[~done]
         if active.size == 0:
             break
-        last = ((size < final_tol) & (scale[active] == 1.0)) | (iteration == caps[active] - 1)
+        last_size[active] = size
+        at_cap = (iteration >= caps[active] - 1) & ((size <= extend_step) | (iteration >= hard_max_iter - 1))
+        last = ((size < final_tol) & (scale[active] == 1.0)) | at_cap
         trial = np.clip(theta[active] + step * scale[active, None], _LOG_LO, _LOG_HI)
         sub = prob if active.size == theta.shape[0] else prob.take(active)
         ev = _evaluate(sub, trial, level=0 if last.all() else 2)
         ok = ev.lml >= lml[active] - 1e-12 * (1.0 + np.abs(lml[active]))
         acc, sel = active[ok], np.flatnonzero(ok)
         theta[acc], lml[acc], grad[acc], hess[acc] = trial[sel], ev.lml[sel], ev.grad[sel], ev.hess[sel]
-        linv[acc], alpha[acc] = ev.linv[sel], ev.alpha[sel]
+        linv_t[acc], alpha[acc] = ev.linv_t[sel], ev.alpha[sel]
         scale[acc] = 1.0
         scale[active[~ok]] *= 0.25
         active = active[~(ok & last)]
-    return theta, lml, linv, alpha
+    return theta, lml, linv_t, alpha
 
 
 def _optimize_batch(
-    prob: _Problem, starts: NDArrayFloat, cold: NDArrayBool, max_iter: int, step_tol: float, final_tol: float, probe_round: int = 0, warm_max_iter: int | None = None
-) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+    prob: _Problem,
+    starts: NDArrayFloat,
+    cold: NDArrayBool,
+    max_iter: int,
+    step_tol: float,
+    final_tol: float,
+    probe_slot: int | None = 0,
+    warm_max_iter: int | None = None,
+    extend_step: float = math.inf,
+) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
     """Maximize the LML of every entry of prob, keeping track of K modes per entry.
 
     starts (B, K, 2): for a cold entry, K starting points (Newton runs from each, the best wins);
-    for a warm entry, its K cached modes, best first: Newton runs from the first, and one of the
-    others (in turn, by probe_round) is probed by value; if it beats the converged first by
-    _SWITCH_MARGIN it gets its own Newton run and, if it ends higher, becomes the optimum (so a warm
-    start does not stay in a mode that the data left).
-    Returns the optimum (B, 2), its L^-1 (B, m, m) and alpha (B, m), and the updated modes
+    for a warm entry, its K cached modes, best first: Newton runs from the first (at most
+    warm_max_iter steps, more while a step is longer than extend_step; None: to convergence) and,
+    unless probe_slot is None, the cached mode in
+    slot 1 + probe_slot % (K - 1) is probed by value; if it beats the first by _SWITCH_MARGIN it gets
+    its own Newton run and, if it ends higher, becomes the optimum (so a warm start does not stay in
+    a mode that the data left).
+    Returns the optimum (B, 2), its LML (B,), L^-T (B, m, m) and alpha (B, m), and the updated modes
     (B, K, 2), best first, to cache."""
     b, k = starts.shape[:2]
     warm_b, cold_b = np.flatnonzero(~cold), np.flatnonzero(cold)
@@ -645,7 +886,7 @@ def _optimize_batch(
     sub = prob if nc == 0 else prob.take(rows)
     # A warm start sits next to its optimum: a few Newton steps follow the data's drift.
     caps = np.concatenate([np.full(nw, max_iter if warm_max_iter is None else warm_max_iter), np.full(nc * k, max_iter)])
-    theta_r, lml_r, linv_r, alpha_r = _maximize_newton(sub, first, caps, step_tol, final_tol)
+    theta_r, lml_r, linv_r, alpha_r = _maximize_newton(sub, first, caps, step_tol, final_tol, extend_step, max_iter)
     modes = starts.copy()
     chosen = np.empty(b, dtype=np.int64)
     chosen[warm_b] = np.arange(nw)
@@ -659,9 +900,9 @@ def _optimize_batch(
         ends[same] = np.take_along_axis(starts[cold_b], order[..., None], axis=1)[same]
         modes[cold_b] = ends
         chosen[cold_b] = nw + np.arange(nc) * k + order[:, 0]
-    theta, lml, linv, alpha = theta_r[chosen], lml_r[chosen], linv_r[chosen], alpha_r[chosen]
-    if nw and k > 1:
-        slot = np.full(nw, 1 + probe_round % (k - 1))
+    theta, lml, linv_t, alpha = theta_r[chosen], lml_r[chosen], linv_r[chosen], alpha_r[chosen]
+    if nw and k > 1 and probe_slot is not None:
+        slot = np.full(nw, 1 + probe_slot % (k - 1))
         probe = _lml_at(prob.take(warm_b), starts[warm_b, slot])
         better = probe > lml[warm_b] + _SWITCH_MARGIN
         if better.any():
@@ -671,8 +912,53 @@ def _optimize_batch(
             modes[sw, slot] = th2
             swap, swap_slot = sw[win], slot[win]
             modes[swap, swap_slot], modes[swap, 0] = modes[swap, 0], th2[win]
-            theta[swap], linv[swap], alpha[swap] = th2[win], linv2[win], alpha2[win]
-    return theta, linv, alpha, modes
+            theta[swap], lml[swap], linv_t[swap], alpha[swap] = th2[win], lml2[win], linv2[win], alpha2[win]
+    return theta, lml, linv_t, alpha, modes
+
+
+# --------------------------------------------------------------------------------------------
+# "gp" shortcut for pools without signal: the optimum at the sf2 bound, in closed form
+# --------------------------------------------------------------------------------------------
+
+
+def _quiet_lml(y: NDArrayFloat, noise: NDArrayFloat, maskf: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """LML in the limit sf2 -> 0 (pure noise, closed form) (B,), and sum of 1 / noise (B,), for
+    (B, m) targets, noise and mask as in `_Problem`."""
+    inv_noise = maskf / noise
+    lml0 = -0.5 * np.einsum("bi,bi->b", y * y, inv_noise) - 0.5 * np.einsum("bi,bi->b", np.log(noise), maskf)
+    return lml0 - _HALF_LOG_2PI * maskf.sum(axis=1), inv_noise.sum(axis=1)
+
+
+def _quiet_test(d2: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat, maskf: NDArrayFloat) -> tuple[NDArrayBool, NDArrayFloat]:
+    """Whether the LML rises when sf2 leaves its lower bound at any of _QUIET_TEST_LOG_L, and the
+    length (log) where it rises fastest; d2 (G, m, m) shared by the (G, E, m) targets, noise and
+    mask of E entries each (the coordinates of a node share their times) -> (G, E) each.
+
+    At sf2 -> 0, d LML / d sf2 = (u^T R u - sum(1 / noise)) / 2 with u = y / noise and R the unit
+    kernel: where that is <= 0 at every length, the sf2 bound is a local optimum (no signal)."""
+    inv_noise = maskf / noise
+    u = y * inv_noise  # (G, E, m)
+    log_l = _QUIET_TEST_LOG_L
+    r = np.exp(d2[:, None] * (-0.5 * np.exp(-2.0 * log_l))[None, :, None, None])  # (G, L, m, m)
+    ru = r @ np.swapaxes(u, 1, 2)[:, None]  # (G, L, m, E)
+    slope = np.einsum("glme,gem->gel", ru, u) - inv_noise.sum(axis=2)[:, :, None]  # (G, E, L)
+    best = np.argmax(slope, axis=2)
+    return np.take_along_axis(slope, best[..., None], axis=2)[..., 0] > 0.0, log_l[best]
+
+
+def _quiet_posterior(
+    y: NDArrayFloat, noise: NDArrayFloat, maskf: NDArrayFloat, log_l: NDArrayFloat, query_d2: NDArrayFloat
+) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """Posterior mean and variance (B, H) at sf2 = its lower bound, to first order in sf2:
+    mean = sf2 r*^T Sigma^-1 y, var = sf2 - sf2^2 r*^T Sigma^-1 r* (relative error about
+    sf2 * sum(1 / noise) <= _QUIET_FIRST_ORDER_TOL where used)."""
+    sf2 = SF2_BOUNDS[0]
+    rq = np.exp(query_d2 * (-0.5 * np.exp(-2.0 * log_l))[:, None, None])
+    inv_noise = maskf / noise
+    mean = sf2 * (rq @ (y * inv_noise)[:, :, None])[:, :, 0]
+    rq *= rq
+    var = sf2 - sf2 * sf2 * (rq @ inv_noise[:, :, None])[:, :, 0]
+    return mean, np.maximum(var, _MIN_VAR_RATIO * sf2)
 
 
 def _lml_single(log_params: NDArrayFloat, t: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat) -> tuple[float, NDArrayFloat]:
@@ -722,6 +1008,9 @@ def _empty(h: int) -> tuple[NDArrayFloat, NDArrayFloat]:
     return np.zeros((0, h, 2)), np.ones((0, h, 2))
 
 
+_EMPTY_POOL = PooledSamples.empty()
+
+
 def _normalize(pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
     """Category S normalization per node and coordinate over the real samples.
 
@@ -736,37 +1025,118 @@ def _normalize(pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat, NDArr
     return centered * inv_std, pooled.var_xy_m2 * inv_std**2, mu, std
 
 
+def _coordinate_major(arr: NDArrayFloat) -> NDArrayFloat:
+    """(N, M, C) -> contiguous (N, C, M): numpy's elementwise loops then run over M, not over C = 2."""
+    return np.ascontiguousarray(arr.transpose(0, 2, 1))
+
+
+def _normalize_cm(pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+    """`_normalize` in the (N, C, M) layout: normalized values and floored rescaled variances
+    (N, C, M), mu and std (N, C)."""
+    maskf = pooled.mask.astype(np.float64)[:, None, :]
+    count = np.maximum(pooled.mask.sum(axis=1), 1)[:, None]
+    values = _coordinate_major(pooled.mean_xy_m)
+    mu = (values * maskf).sum(axis=2) / count
+    centered = (values - mu[:, :, None]) * maskf
+    std = np.maximum(np.sqrt((centered * centered).sum(axis=2) / count), STD_FLOOR_M)
+    inv_std = 1.0 / std[:, :, None]
+    noise = _coordinate_major(pooled.var_xy_m2) * (inv_std * inv_std)
+    return centered * inv_std, np.maximum(noise, NOISE_FLOOR, out=noise), mu, std
+
+
+def _residual_cm(query_times_s: NDArrayFloat, ego_mean_xy_m: NDArrayFloat, pooled: PooledSamples) -> NDArrayFloat:
+    """Category L residuals pooled - ego (ego linearly interpolated at the pooled times, clamped
+    to its end values as in `_interp_on_query`), (N, C, M)."""
+    h = ego_mean_xy_m.shape[1]
+    values = _coordinate_major(pooled.mean_xy_m)
+    ego = _coordinate_major(ego_mean_xy_m)  # (N, C, H)
+    if h == 1:
+        return values - ego
+    times = pooled.times_s
+    hi = np.clip(np.searchsorted(query_times_s, times, side="right"), 1, h - 1)
+    t0 = query_times_s[hi - 1]
+    w = np.clip((times - t0) / (query_times_s[hi] - t0), 0.0, 1.0)[:, None, :]
+    idx = np.broadcast_to(hi[:, None, :], values.shape)
+    f1 = np.take_along_axis(ego, idx, axis=2)
+    f0 = np.take_along_axis(ego, idx - 1, axis=2)
+    return values - (f0 * (1.0 - w) + f1 * w)
+
+
+def _stack_pools(parts: list[tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayBool]]) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayBool]:
+    """Concatenate (times (N, M), values (N, C, M), noise (N, C, M), mask (N, M)) along the nodes,
+    padding M to the widest part."""
+    if len(parts) == 1:
+        return parts[0]
+    n = sum(p[0].shape[0] for p in parts)
+    mm = max(p[0].shape[1] for p in parts)
+    c = parts[0][1].shape[1]
+    times, values, noise, mask = np.zeros((n, mm)), np.zeros((n, c, mm)), np.ones((n, c, mm)), np.zeros((n, mm), dtype=bool)
+    lo = 0
+    for t, y, v, mk in parts:
+        hi, w = lo + t.shape[0], t.shape[1]
+        times[lo:hi, :w], values[lo:hi, :, :w], noise[lo:hi, :, :w], mask[lo:hi, :w] = t, y, v, mk
+        lo = hi
+    return times, values, noise, mask
+
+
 class GPFuser:
     """GP late fusion (paper). exact=False is "gp", exact=True is "gp-exact".
 
-    Both fit, per node and coordinate, the model of the module docstring to the raw pooled samples
-    with their variances floored at NOISE_FLOOR (working units) so that the factorization stays
-    well conditioned. Hyperparameters start from the local maxima of a coarse (l, sf2) LML grid.
+    Both fit, per node and coordinate, the model of the module docstring to the pooled samples with
+    their variances floored at NOISE_FLOOR (working units) so that the factorization stays well
+    conditioned. Hyperparameters start from the local maxima of a coarse (l, sf2) LML grid.
 
     "gp-exact": for every node and coordinate, at every call and without cache, L-BFGS-B (analytic
-    gradient) from each of the _N_COLD_STARTS grid starts; the best LML wins.
+    gradient) from each of the _N_COLD_STARTS grid starts; the best LML wins. `fuse_cycle` runs
+    `fuse_local` and `fuse_shared`.
 
-    "gp": the same model and optimum, batched over nodes x coordinates:
-    1. samples closer in time than merge_tol_s are merged by inverse-variance weighting, exact for
-       equal times (shares from peers on the same tick grid land on the same times);
-    2. the padded batch (padding: unit diagonal, no coupling, zero target) is optimized by projected
-       Newton ascent on (log l, log sf2) with analytic gradient and Hessian from batched Cholesky;
-    3. a new node runs Newton from every grid start, in the same batch, and keeps the best; its
-       modes are cached (per node key and category). A known node runs Newton from its cached
-       optimum; one cached alternative mode per call is probed by value and, if higher, optimized
-       too, so that the warm start follows the data when another mode of the LML takes over.
+    "gp": the same model, one batch per collaboration cycle for both categories (`fuse_cycle`; the
+    L residual GP and the S normalized GP differ only in their working values); every (node,
+    coordinate) is one entry of the batch. Samples closer in time than merge_tol_s are merged by
+    inverse-variance weighting (exact for equal times: shares from peers on the same tick grid land
+    on the same times). Hyperparameters are cached per category and node key: K = _N_COLD_STARTS
+    modes (log l, log sf2) per coordinate, best first. Caching policy, applied at every cycle to
+    every entry; deterministic (it depends only on the sequence of calls, never on timing):
+    1. Quiet (no signal): an entry whose cached optimum has sf2 at its lower bound, or a new entry,
+       is tested in closed form: at sf2 -> 0, d LML / d sf2 = (u^T R(l) u - sum(1 / noise)) / 2
+       (u = y / noise, R the unit kernel), at l = 0.08, 0.5 and 20 s. If that is <= 0 at each
+       length, the bound is still the optimum: no factorization, the posterior at sf2's bound to
+       first order in sf2 (only where sf2 * sum(1 / noise) <= _QUIET_FIRST_ORDER_TOL; else the
+       entry counts as warm). About 55 % of the entries of the recorded cycles are quiet.
+    2. New (first sight, or cached at the bound but with signal now): fitted in this cycle from the
+       grid starts as in "gp-exact" (batched projected Newton from each start, at most max_iter
+       steps, the best wins; its K modes are cached). With new_from_grid=False they start instead
+       from a fixed prior (l = 0.7 s, alternatives 0.17 s and 5.6 s, sf2 = mean square of the
+       entry's targets) and are then handled as warm entries: no grid, no long Newton runs, the fit
+       completes over the next cycles (cheaper cycles with new nodes, a few mm less parity).
+    3. Warm (cached optimum with signal): on every refit_period_cycles-th cycle, re-optimized by at
+       most warm_max_iter projected Newton steps (analytic gradient and Hessian) from the cached
+       optimum, in the same batch as the new ones, and the result is cached; on the cycles between,
+       the cached optimum is used as it is (one factorization, no derivatives). refit_period_cycles
+       = 1 re-optimizes at every cycle. Holding the optimum moves single fused forecasts by a few
+       cm on recorded cycles, but not the aggregate: `make_fuser("gp")` (new entries from the prior,
+       refit every GP_REFIT_PERIOD_CYCLES = 5 cycles) gives a fused ADE within 0.001 m of gp-exact
+       for every vehicle of the default scenario (seed 0), at about half the per-cycle cost of
+       re-optimizing every cycle. Every probe_period_cycles-th cycle one cached alternative mode
+       per warm entry (in turn) is probed by value and, if higher, optimized too, so that a warm
+       start does not stay in a mode that the data left.
+    4. An entry whose optimized LML falls below the closed-form LML at the sf2 bound turns quiet.
     Newton stops on a step below step_tol, on a promised LML gain below _GAIN_TOL, or right after a
-    step below final_tol (quadratic convergence: the error left is about that step squared).
-    Its cost grows with m^3, m the number of distinct sample times of a node: about the horizon in
-    steps when peers share one tick grid, the raw sample count when their times are all different.
+    step below final_tol (quadratic convergence: the error left is about that step squared). Each
+    evaluation is one batched Cholesky (`_factor`); the posterior comes from the last accepted one.
+    Cost grows with m^3, m the number of distinct sample times of a node. `fuse_local` and
+    `fuse_shared` are `fuse_cycle` with the other category empty (each counts as one cycle);
+    `forget` drops the cache entries of nodes no longer live.
 
-    Fused variances: L (fuse_local) returns ego_var * (posterior variance of the correction / sf2),
-    the ego's variance scaled by the fraction of residual uncertainty left once the shares are
-    conditioned on (<= ego_var; = ego_var where no share informs). S (fuse_shared) returns the
-    de-normalized posterior variance of the latent trajectory.
+    Fused variances: L returns ego_var * (posterior variance of the correction / sf2), the ego's
+    variance scaled by the fraction of residual uncertainty left once the shares are conditioned on
+    (<= ego_var; = ego_var where no share informs). S returns the de-normalized posterior variance
+    of the latent trajectory.
 
     After each call, `last_log_params` holds the chosen (N, 2, 2) hyperparameters
-    [node, coordinate x/y, (log l_s, log sf2)] in the working units (m^2 for L, normalized for S).
+    [node, coordinate x/y, (log l_s, log sf2)] in the working units (m^2 for L, normalized for S),
+    L nodes first for `fuse_cycle`; for "gp", `last_counts` holds the cycle's numbers of quiet,
+    warm and new ("cold") entries.
     """
 
     def __init__(
@@ -776,10 +1146,22 @@ class GPFuser:
         step_tol: float = 1e-5,
         final_tol: float = 1e-2,
         max_iter: int = 40,
-        warm_max_iter: int | None = None,
+        warm_max_iter: int | None = 2,
+        probe_period_cycles: int = 5,
+        new_from_grid: bool = True,
+        warm_extend_step: float = 1.0,
+        refit_period_cycles: int = 1,
     ) -> None:
         if merge_tol_s <= 0.0:
             raise ValueError(f"merge_tol_s must be > 0, got {merge_tol_s}")
+        if probe_period_cycles < 1:
+            raise ValueError(f"probe_period_cycles must be >= 1, got {probe_period_cycles}")
+        if refit_period_cycles < 1:
+            raise ValueError(f"refit_period_cycles must be >= 1, got {refit_period_cycles}")
+        if warm_max_iter is not None and warm_max_iter < 0:
+            raise ValueError(f"warm_max_iter must be >= 0 or None, got {warm_max_iter}")
+        if not warm_extend_step > 0.0:
+            raise ValueError(f"warm_extend_step must be > 0, got {warm_extend_step}")
         self.exact = exact
         self.name = "gp-exact" if exact else "gp"
         self.merge_tol_s = merge_tol_s
@@ -787,19 +1169,55 @@ class GPFuser:
         self.final_tol = final_tol
         self.max_iter = max_iter
         self.warm_max_iter = warm_max_iter  # None: warm starts iterate to convergence like cold ones
+        self.probe_period_cycles = probe_period_cycles
+        self.refit_period_cycles = refit_period_cycles  # 1: warm entries take Newton steps every cycle
+        self.new_from_grid = new_from_grid
+        self.warm_extend_step = warm_extend_step  # a warm entry still stepping further than this goes on, to max_iter
         self.last_log_params: NDArrayFloat = np.zeros((0, 2, 2))
+        self.last_counts: dict[str, int] = {"quiet": 0, "warm": 0, "cold": 0}
         self._cache: dict[str, dict[Hashable, NDArrayFloat]] = {"local": {}, "shared": {}}  # key -> (2, K, 2) modes
-        self._calls = 0  # picks which cached alternative mode is probed (deterministic rotation)
+        self._cycles = 0  # collaboration cycles so far: schedules the mode probe (deterministic)
+
+    @property
+    def cycles(self) -> int:
+        """Collaboration cycles fused so far (fuse_cycle, fuse_local and fuse_shared calls)."""
+        return self._cycles
 
     def cached_node_keys(self) -> frozenset[Hashable]:
         """Node keys that currently hold a warm start (either category)."""
         return frozenset(self._cache["local"]) | frozenset(self._cache["shared"])
+
+    def cached_log_params(self, category: str, key: Hashable) -> NDArrayFloat | None:
+        """The cached optimum (2, 2) [coordinate, (log l, log sf2)] of a node, or None."""
+        hit = self._cache[category].get(key)
+        return None if hit is None else hit[:, 0].copy()
 
     def forget(self, live_keys: Collection[Hashable]) -> None:
         live = set(live_keys)
         for cache in self._cache.values():
             for key in [k for k in cache if k not in live]:
                 del cache[key]
+
+    def fuse_cycle(
+        self,
+        query_times_s: NDArrayFloat,
+        local_keys: Sequence[Hashable],
+        ego_mean_xy_m: NDArrayFloat,
+        ego_var_xy_m2: NDArrayFloat,
+        local_pooled: PooledSamples,
+        shared_keys: Sequence[Hashable],
+        shared_pooled: PooledSamples,
+    ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+        """Both categories of one collaboration cycle (see `Fuser.fuse_cycle`): L mean and variance
+        (N_L, H, 2), S mean and variance (N_S, H, 2)."""
+        tq, ego_mean, ego_var = _check_cycle_inputs(query_times_s, local_keys, ego_mean_xy_m, ego_var_xy_m2, local_pooled, shared_keys, shared_pooled)
+        if not self.exact:
+            return self._cycle_fast(tq, local_keys, ego_mean, ego_var, local_pooled, shared_keys, shared_pooled)
+        self._cycles += 1
+        l_mean, l_var, l_params = self._local_exact(tq, ego_mean, ego_var, local_pooled)
+        s_mean, s_var, s_params = self._shared_exact(tq, shared_pooled)
+        self.last_log_params = np.concatenate([l_params, s_params])
+        return l_mean, l_var, s_mean, s_var
 
     def fuse_local(
         self,
@@ -812,14 +1230,11 @@ class GPFuser:
         """Residual correction: (N, H, 2) fused mean = ego + E[correction], fused variance =
         ego_var * Var[correction] / sf2 (see class docstring)."""
         tq, ego_mean, ego_var = _check_local_inputs(node_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, pooled)
-        n, h = pooled.n_nodes, tq.size
-        if n == 0:
-            self.last_log_params = np.zeros((0, 2, 2))
-            return _empty(h)
-        residual = pooled.mean_xy_m - _interp_on_query(tq, ego_mean, pooled.times_s)
-        corr, corr_var, sf2 = self._fit_predict("local", node_keys, pooled.times_s, residual, pooled.var_xy_m2, pooled.mask, tq)
-        ratio = np.clip(corr_var / sf2[:, None, :], _MIN_VAR_RATIO, 1.0)
-        return ego_mean + corr, ego_var * ratio
+        if not self.exact:
+            return self._cycle_fast(tq, node_keys, ego_mean, ego_var, pooled, (), _EMPTY_POOL)[:2]
+        self._cycles += 1
+        mean, var, self.last_log_params = self._local_exact(tq, ego_mean, ego_var, pooled)
+        return mean, var
 
     def fuse_shared(
         self, node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, pooled: PooledSamples
@@ -827,76 +1242,39 @@ class GPFuser:
         """Normalized GP on the pool: (N, H, 2) de-normalized posterior mean and variance."""
         tq = _check_query(query_times_s)
         _check_common(node_keys, pooled)
-        if pooled.n_nodes == 0:
-            self.last_log_params = np.zeros((0, 2, 2))
-            return _empty(tq.size)
         _check_shared_nonempty(pooled)
-        y, noise, mu, std = _normalize(pooled)
-        mean_n, var_n, _ = self._fit_predict("shared", node_keys, pooled.times_s, y, noise, pooled.mask, tq)
-        return mean_n * std[:, None, :] + mu[:, None, :], var_n * std[:, None, :] ** 2
+        h = tq.size
+        if not self.exact:
+            return self._cycle_fast(tq, (), np.zeros((0, h, 2)), np.ones((0, h, 2)), _EMPTY_POOL, node_keys, pooled)[2:]
+        self._cycles += 1
+        mean, var, self.last_log_params = self._shared_exact(tq, pooled)
+        return mean, var
 
-    def _fit_predict(
-        self,
-        category: str,
-        node_keys: Sequence[Hashable],
-        times_s: NDArrayFloat,
-        y: NDArrayFloat,
-        noise: NDArrayFloat,
-        mask: NDArrayBool,
-        tq: NDArrayFloat,
+    # ---- "gp-exact" -------------------------------------------------------------------------
+
+    def _local_exact(
+        self, tq: NDArrayFloat, ego_mean: NDArrayFloat, ego_var: NDArrayFloat, pooled: PooledSamples
     ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-        """Fit and predict the (N, 2) scalar GPs: posterior mean and variance (N, H, 2) and sf2 (N, 2)."""
-        noise = np.maximum(noise, NOISE_FLOOR)
-        if self.exact:
-            return self._fit_predict_exact(times_s, y, noise, mask, tq)
-        n = times_s.shape[0]
-        merged = _merge_close(times_s, y, noise, mask, self.merge_tol_s, plain=False)
-        m = merged.times_s.shape[1]
-        maskf = (np.arange(m)[None, :] < merged.n_valid[:, None]).astype(np.float64)
-        # batch entry b = 2 * node + coordinate
-        prob = _make_problem(
-            merged.coord_times_s.reshape(2 * n, m),
-            merged.values.reshape(2 * n, m),
-            merged.variances.reshape(2 * n, m),
-            np.repeat(maskf, 2, axis=0),
-        )
-        cache = self._cache[category]
-        starts = np.empty((n, 2, _N_COLD_STARTS, 2))
-        cold = np.zeros(n, dtype=bool)
-        for i, key in enumerate(node_keys):
-            hit = cache.get(key)
-            if hit is None:
-                cold[i] = True
-            else:
-                starts[i] = hit
-        starts = starts.reshape(2 * n, _N_COLD_STARTS, 2)
-        cold_b = np.repeat(cold, 2)
-        theta, modes = np.empty((2 * n, 2)), np.empty_like(starts)
-        mean, var = np.empty((2 * n, tq.size)), np.empty((2 * n, tq.size))
-        # nodes in chunks so that no work array grows past _MAX_BATCH_ELEMENTS (matters for large m)
-        per = max(1, _MAX_BATCH_ELEMENTS // (2 * _N_COLD_STARTS * m * m))
-        for lo in range(0, n, per):
-            rows = np.arange(2 * lo, 2 * min(n, lo + per))
-            sub = prob if rows.size == 2 * n else prob.take(rows)
-            sub_starts, sub_cold = starts[rows], cold_b[rows]
-            if sub_cold.any():
-                sub_starts[sub_cold] = _grid_starts(sub.take(np.flatnonzero(sub_cold)), _N_COLD_STARTS)
-            th, linv, alpha, modes[rows] = _optimize_batch(
-                sub, sub_starts, sub_cold, self.max_iter, self.step_tol, self.final_tol, self._calls, self.warm_max_iter
-            )
-            theta[rows] = th
-            mean[rows], var[rows] = _posterior(sub, th, linv, alpha, tq)
-        self._calls += 1
-        per_node = modes.reshape(n, 2, _N_COLD_STARTS, 2)
-        for i, key in enumerate(node_keys):
-            cache[key] = per_node[i].copy()
-        self.last_log_params = theta.reshape(n, 2, 2)
-        sf2 = np.exp(theta[:, 1]).reshape(n, 2)
-        return mean.reshape(n, 2, -1).transpose(0, 2, 1), var.reshape(n, 2, -1).transpose(0, 2, 1), sf2
+        if pooled.n_nodes == 0:
+            return (*_empty(tq.size), np.zeros((0, 2, 2)))
+        residual = pooled.mean_xy_m - _interp_on_query(tq, ego_mean, pooled.times_s)
+        corr, corr_var, params = self._fit_predict_exact(pooled.times_s, residual, pooled.var_xy_m2, pooled.mask, tq)
+        ratio = np.clip(corr_var / np.exp(params[..., 1])[:, None, :], _MIN_VAR_RATIO, 1.0)
+        return ego_mean + corr, ego_var * ratio, params
+
+    def _shared_exact(self, tq: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+        if pooled.n_nodes == 0:
+            return (*_empty(tq.size), np.zeros((0, 2, 2)))
+        y, noise, mu, std = _normalize(pooled)
+        mean_n, var_n, params = self._fit_predict_exact(pooled.times_s, y, noise, pooled.mask, tq)
+        return mean_n * std[:, None, :] + mu[:, None, :], var_n * std[:, None, :] ** 2, params
 
     def _fit_predict_exact(
         self, times_s: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat, mask: NDArrayBool, tq: NDArrayFloat
     ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+        """Posterior mean and variance (N, H, 2) and hyperparameters (N, 2, 2), one scipy fit per
+        node and coordinate."""
+        noise = np.maximum(noise, NOISE_FLOOR)
         n, h = times_s.shape[0], tq.size
         mean, var, params = np.zeros((n, h, 2)), np.zeros((n, h, 2)), np.zeros((n, 2, 2))
         for i in range(n):
@@ -914,9 +1292,139 @@ class GPFuser:
                 kq = sf2 * np.exp(-0.5 * (tq[:, None] - t[None, :]) ** 2 / length**2)
                 mean[i, :, j] = kq @ scipy.linalg.cho_solve(factor, yj)
                 var[i, :, j] = sf2 - np.sum(kq * scipy.linalg.cho_solve(factor, kq.T).T, axis=1)
-        self.last_log_params = params
         sf2_all = np.exp(params[..., 1])
-        return mean, np.maximum(var, _MIN_VAR_RATIO * sf2_all[:, None, :]), sf2_all
+        return mean, np.maximum(var, _MIN_VAR_RATIO * sf2_all[:, None, :]), params
+
+    # ---- "gp" -------------------------------------------------------------------------------
+
+    def _cycle_fast(
+        self,
+        tq: NDArrayFloat,
+        local_keys: Sequence[Hashable],
+        ego_mean: NDArrayFloat,
+        ego_var: NDArrayFloat,
+        local_pooled: PooledSamples,
+        shared_keys: Sequence[Hashable],
+        shared_pooled: PooledSamples,
+    ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+        """One batch for both categories (validated inputs)."""
+        self._cycles += 1
+        nl, ns, h = local_pooled.n_nodes, shared_pooled.n_nodes, tq.size
+        n = nl + ns
+        if n == 0:
+            self.last_log_params = np.zeros((0, 2, 2))
+            self.last_counts = {"quiet": 0, "warm": 0, "cold": 0}
+            return (*_empty(h), *_empty(h))
+        parts = []
+        if nl:
+            noise_l = _coordinate_major(local_pooled.var_xy_m2)
+            parts.append((local_pooled.times_s, _residual_cm(tq, ego_mean, local_pooled), np.maximum(noise_l, NOISE_FLOOR, out=noise_l), local_pooled.mask))
+        if ns:
+            y_s, noise_s, mu_s, std_s = _normalize_cm(shared_pooled)
+            parts.append((shared_pooled.times_s, y_s, noise_s, shared_pooled.mask))
+        times, y, noise, mask = _stack_pools(parts)
+        prob = _problem_from_batch(_merge_for_gp(times, y, noise, mask, self.merge_tol_s))
+        caches = [self._cache["local"]] * nl + [self._cache["shared"]] * ns
+        mean_b, var_b, theta = self._solve(prob, _query_d2(prob.times_s, prob.maskf, tq), caches, [*local_keys, *shared_keys])
+        self.last_log_params = theta.reshape(n, 2, 2)
+        mean = mean_b.reshape(n, 2, h).transpose(0, 2, 1)
+        var = var_b.reshape(n, 2, h).transpose(0, 2, 1)
+        if nl:
+            ratio = np.clip(var[:nl] / np.exp(theta[: 2 * nl, 1]).reshape(nl, 1, 2), _MIN_VAR_RATIO, 1.0)
+            l_mean, l_var = ego_mean + mean[:nl], ego_var * ratio
+        else:
+            l_mean, l_var = _empty(h)
+        if ns:
+            s_mean, s_var = mean[nl:] * std_s[:, None, :] + mu_s[:, None, :], var[nl:] * (std_s * std_s)[:, None, :]
+        else:
+            s_mean, s_var = _empty(h)
+        return l_mean, l_var, s_mean, s_var
+
+    def _solve(
+        self, prob: _Problem, query_d2: NDArrayFloat, caches: list[dict[Hashable, NDArrayFloat]], keys: list[Hashable]
+    ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+        """The policy of the class docstring on a batch of B = 2 N entries (entry 2 node + coordinate):
+        posterior mean and variance (B, H) and hyperparameters (B, 2); updates the caches."""
+        b, n, k = prob.y.shape[0], prob.y.shape[0] // 2, _N_COLD_STARTS
+        modes = np.zeros((n, 2, k, 2))
+        known = np.zeros(n, dtype=bool)
+        for i, (cache, key) in enumerate(zip(caches, keys)):
+            hit = cache.get(key)
+            if hit is not None:
+                modes[i], known[i] = hit, True
+        modes = modes.reshape(b, k, 2)
+        lml0, inv_noise_sum = _quiet_lml(prob.y, prob.noise, prob.maskf)
+        first_order = SF2_BOUNDS[0] * inv_noise_sum <= _QUIET_FIRST_ORDER_TOL
+        known_b = np.repeat(known, 2)
+        test = ~known_b | (modes[:, 0, 1] <= _LOG_LO[1] + _BOUND_TOL)  # new, or cached at the sf2 bound
+        signal = np.zeros(b, dtype=bool)
+        theta = np.empty((b, 2))
+        theta[:, 1] = _LOG_LO[1]
+        if test.any():
+            nodes = np.flatnonzero(test.reshape(n, 2).any(axis=1))
+            if np.array_equal(prob.times_s[2 * nodes], prob.times_s[2 * nodes + 1]):  # exact merges: one d2 per node
+                rows = 2 * nodes
+                sig, log_l = _quiet_test(prob.d2[rows], *(a.reshape(n, 2, -1)[nodes] for a in (prob.y, prob.noise, prob.maskf)))
+                sig, log_l, rows = sig.ravel(), log_l.ravel(), np.stack([rows, rows + 1], axis=1).ravel()
+            else:  # coordinates merged to different centroid times: one entry per group
+                rows = np.flatnonzero(test)
+                sig, log_l = _quiet_test(prob.d2[rows], *(a[rows, None] for a in (prob.y, prob.noise, prob.maskf)))
+                sig, log_l = sig[:, 0], log_l[:, 0]
+            theta[rows, 0], signal[rows] = log_l, sig
+        quiet = test & ~signal & first_order
+        cold = test & signal
+        self.last_counts = {"quiet": int(quiet.sum()), "warm": int((~quiet & ~cold).sum()), "cold": int(cold.sum())}
+        # entries at the bound keep their alternative modes; a new one has none yet
+        bound = test & ~signal
+        modes[bound & ~known_b] = theta[bound & ~known_b, None, :]
+        modes[bound & known_b, 0] = theta[bound & known_b]
+        mean, var = np.empty((b, query_d2.shape[1])), np.empty((b, query_d2.shape[1]))
+        active = np.flatnonzero(~quiet)
+        # Between refit cycles, warm entries keep their cached optimum: one factorization, no Newton.
+        hold_cycle = self._cycles % self.refit_period_cycles != 0
+        held = active[~cold[active]] if hold_cycle else active[:0]
+        fit = active[cold[active]] if hold_cycle else active
+        lml = np.full(b, -np.inf)
+        if held.size:
+            theta[held] = modes[held, 0]
+            ev = _evaluate(prob.take(held), theta[held], level=0)
+            mean[held], var[held] = _posterior(theta[held], ev.linv_t, ev.alpha, query_d2[held])
+            lml[held] = ev.lml
+        if fit.size:
+            sub = prob.take(fit)
+            starts, cold_a = modes[fit], cold[fit]
+            if cold_a.any():
+                if self.new_from_grid:
+                    starts[cold_a] = _grid_starts(sub.take(np.flatnonzero(cold_a)), k)
+                else:
+                    # a fixed prior instead of the grid: warm-started like a cached entry from length
+                    # 0.7 s (alternatives 0.17 s and 5.6 s) and sf2 = the entry's mean square
+                    ci = np.flatnonzero(cold_a)
+                    starts[ci, :, 0] = _PRIOR_LOG_L
+                    starts[ci, :, 1] = np.log(_second_moment(sub.take(ci)))[:, None]
+                    cold_a = np.zeros_like(cold_a)
+            probe = None if self._cycles % self.probe_period_cycles else self._cycles // self.probe_period_cycles
+            th, lml_fit, linv_t, alpha, new_modes = _optimize_batch(
+                sub, starts, cold_a, self.max_iter, self.step_tol, self.final_tol, probe, self.warm_max_iter, self.warm_extend_step
+            )
+            mean[fit], var[fit] = _posterior(th, linv_t, alpha, query_d2[fit])
+            theta[fit], lml[fit] = th, lml_fit
+            modes[fit] = new_modes
+        if active.size:
+            # the pure-noise optimum at the bound is higher: the entry turns quiet, its mode kept second
+            down = active[first_order[active] & (lml0[active] > lml[active])]
+            if down.size:
+                modes[down, 1:] = modes[down, :-1]
+                modes[down, 0, 1] = _LOG_LO[1]
+                theta[down] = modes[down, 0]
+                quiet[down] = True
+        turned = np.flatnonzero(quiet)
+        if turned.size:
+            mean[turned], var[turned] = _quiet_posterior(prob.y[turned], prob.noise[turned], prob.maskf[turned], theta[turned, 0], query_d2[turned])
+        per_node = modes.reshape(n, 2, k, 2)
+        for i, (cache, key) in enumerate(zip(caches, keys)):
+            cache[key] = per_node[i]
+        return mean, var, theta
 
 
 def _half_steps(tq: NDArrayFloat) -> NDArrayFloat:
@@ -934,16 +1442,6 @@ def _assign_to_query(tq: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFl
     nearest = np.where(np.abs(pooled.times_s - tq[lo]) <= np.abs(pooled.times_s - tq[hi]), lo, hi)
     near = (np.abs(pooled.times_s - tq[nearest]) <= _half_steps(tq)[nearest] + 1e-9) & pooled.mask
     return nearest, near
-
-
-def _check_local_inputs(
-    node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, ego_mean_xy_m: NDArrayFloat, ego_var_xy_m2: NDArrayFloat, pooled: PooledSamples
-) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-    """Validated query times (H,) and ego mean / variance (N, H, 2) of a fuse_local call."""
-    tq = _check_query(query_times_s)
-    _check_common(node_keys, pooled)
-    shape = (pooled.n_nodes, tq.size, 2)
-    return tq, _check_ego("ego_mean_xy_m", ego_mean_xy_m, shape, positive=False), _check_ego("ego_var_xy_m2", ego_var_xy_m2, shape, positive=True)
 
 
 def _binned_ivw(tq: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
@@ -969,6 +1467,23 @@ class IVWFuser:
 
     def forget(self, live_keys: Collection[Hashable]) -> None:
         """Stateless: nothing to drop."""
+
+    def fuse_cycle(
+        self,
+        query_times_s: NDArrayFloat,
+        local_keys: Sequence[Hashable],
+        ego_mean_xy_m: NDArrayFloat,
+        ego_var_xy_m2: NDArrayFloat,
+        local_pooled: PooledSamples,
+        shared_keys: Sequence[Hashable],
+        shared_pooled: PooledSamples,
+    ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+        """`fuse_local` and `fuse_shared` (stateless: nothing couples the categories)."""
+        _check_cycle_inputs(query_times_s, local_keys, ego_mean_xy_m, ego_var_xy_m2, local_pooled, shared_keys, shared_pooled)
+        return (
+            *self.fuse_local(local_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, local_pooled),
+            *self.fuse_shared(shared_keys, query_times_s, shared_pooled),
+        )
 
     def fuse_local(
         self,
@@ -1016,6 +1531,23 @@ class NoFusionFuser:
     def forget(self, live_keys: Collection[Hashable]) -> None:
         """Stateless: nothing to drop."""
 
+    def fuse_cycle(
+        self,
+        query_times_s: NDArrayFloat,
+        local_keys: Sequence[Hashable],
+        ego_mean_xy_m: NDArrayFloat,
+        ego_var_xy_m2: NDArrayFloat,
+        local_pooled: PooledSamples,
+        shared_keys: Sequence[Hashable],
+        shared_pooled: PooledSamples,
+    ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+        """`fuse_local` and `fuse_shared` (stateless: nothing couples the categories)."""
+        _check_cycle_inputs(query_times_s, local_keys, ego_mean_xy_m, ego_var_xy_m2, local_pooled, shared_keys, shared_pooled)
+        return (
+            *self.fuse_local(local_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, local_pooled),
+            *self.fuse_shared(shared_keys, query_times_s, shared_pooled),
+        )
+
     def fuse_local(
         self,
         node_keys: Sequence[Hashable],
@@ -1043,7 +1575,8 @@ class NoFusionFuser:
 def make_fuser(kind: str) -> Fuser:
     """A fresh fuser of the given kind, one of FUSER_KINDS."""
     if kind == "gp":
-        return GPFuser(exact=False)
+        # measured on the default scenario: fused ADE within 0.001 m of gp-exact (see the class docstring)
+        return GPFuser(exact=False, refit_period_cycles=GP_REFIT_PERIOD_CYCLES, new_from_grid=False)
     if kind == "gp-exact":
         return GPFuser(exact=True)
     if kind == "ivw":

@@ -1,8 +1,9 @@
 """The collaboration layer of one aggregating vehicle: one cycle per local prediction.
 
 cycle = advance S nodes to t_i -> Algorithm 1 (local forecasts) -> for each received packet:
-align + associate + Algorithm 2 -> fuse (KF gate + residual GP for L, GP for S) -> reset pools.
-The fused map is returned on the receiver's own prediction timeline.
+align + associate + Algorithm 2 -> fuse (KF gate + residual GP for L, GP for S, one fuser call)
+-> reset pools. The fused map is returned on the receiver's own prediction timeline. Every step
+works on the map's node table as a whole (numpy over nodes), none loops over nodes in Python.
 """
 
 from __future__ import annotations
@@ -17,12 +18,12 @@ import numpy.typing as npt
 from vehicle_agent.codec.packet import ForecastPacket
 from vehicle_agent.collaboration.alignment import align_packet
 from vehicle_agent.collaboration.fusion import PooledSamples, make_fuser
-from vehicle_agent.collaboration.prediction_map import Category, Node, PredictionMap
+from vehicle_agent.collaboration.prediction_map import Category, GatheredPools, NodeTable, PredictionMap
 from vehicle_agent.config import FusionConfig
 from vehicle_agent.perception.tracker import TrackBank
 from vehicle_agent.prediction.forecast import ForecastSet
 from vehicle_agent.scenario.model import NS_PER_S
-from vehicle_agent.typing import NDArrayBool, NDArrayFloat
+from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -68,50 +69,50 @@ class CollaborationLayer:
             self.counters["s_nodes_created"] += created
             self.counters["shares_unused"] += shares.n_targets - matched - created
 
-        gate_by_track = self._gate(tracks)
-        nodes = list(self.map.nodes.values())
-        fuse_l = [n for n in nodes if n.category is Category.L and n.pool and gate_by_track.get(n.track_id, False)]
-        fuse_s = [n for n in nodes if n.category is Category.S and n.pool]
-        if fuse_l:
-            ego_mean = np.stack([n.local_mean_xy_m for n in fuse_l])
-            ego_var = np.stack([n.local_var_xy_m2 for n in fuse_l])
-            # Paper Eq. 5 fuses Z_ki together with the ego's own forecast: its samples enter the
-            # residual GP as zero residuals with the ego's variance, so a confident ego is kept.
-            pooled = _pool(fuse_l, ego=(query_s, ego_mean, ego_var))
-            mean, var = self.fuser.fuse_local([n.uid for n in fuse_l], query_s, ego_mean, ego_var, pooled)
-            for row, node in enumerate(fuse_l):
-                node.fused_mean_xy_m, node.fused_var_xy_m2 = mean[row], var[row]
-        if fuse_s:
-            pooled_s = _pool(fuse_s)
-            mean, var = self.fuser.fuse_shared([n.uid for n in fuse_s], query_s, pooled_s)
-            # A GP fitted to near-constant shares can report ~0 variance; never claim more
-            # certainty than all shares together (inverse-variance sum of their smallest variances).
-            var = np.maximum(var, _variance_floor(pooled_s, fuse_s)[:, None, :])
-            state, state_var = _pooled_states(fuse_s)
-            for row, node in enumerate(fuse_s):
-                node.fused_mean_xy_m, node.fused_var_xy_m2 = mean[row], var[row]
-                node.state_xy_m, node.state_var_xy_m2 = state[row], state_var[row]
-        fused_uids = {n.uid for n in fuse_l}
-        for node in nodes:
-            if node.category is Category.L and node.uid not in fused_uids:
-                node.fused_mean_xy_m, node.fused_var_xy_m2 = node.local_mean_xy_m, node.local_var_xy_m2
-            if node.fused_mean_xy_m is not None and (node.category is Category.L or node.pool):
-                node.fused_time_ns = prediction_time_gps_ns
-        self.counters["fused_l"] += len(fuse_l)
-        self.counters["fused_s"] += len(fuse_s)
+        rows = self.map.rows
+        is_l = rows.category == int(Category.L)
+        fuse_l = np.flatnonzero(is_l & rows.pooled & self._gate(tracks, rows.track_id))
+        fuse_s = np.flatnonzero(~is_l & rows.pooled)
+        pools = self.map.gather_pools(np.concatenate([fuse_l, fuse_s]))
+        pools_l, pools_s = pools.take(slice(0, fuse_l.size)), pools.take(slice(fuse_l.size, None))
+        ego_mean, ego_var = rows.local_mean_xy_m[fuse_l], rows.local_var_xy_m2[fuse_l]
+        # Paper Eq. 5 fuses Z_ki together with the ego's own forecast: its samples enter the
+        # residual GP as zero residuals with the ego's variance, so a confident ego is kept.
+        pooled_l = _pooled(pools_l, ego=(query_s, ego_mean, ego_var))
+        pooled_s = _pooled(pools_s)
+        mean_l, var_l, mean_s, var_s = self.fuser.fuse_cycle(query_s, rows.uid[fuse_l].tolist(), ego_mean, ego_var, pooled_l, rows.uid[fuse_s].tolist(), pooled_s)
+        # A GP fitted to near-constant shares can report ~0 variance; never claim more certainty
+        # than all shares together (inverse-variance sum of their smallest variances).
+        var_s = np.maximum(var_s, _variance_floor(pools_s)[:, None, :])
 
-        output = self._output(nodes, local, fused_uids, started)
+        l_rows = np.flatnonzero(is_l)
+        rows.fused_mean_xy_m[l_rows], rows.fused_var_xy_m2[l_rows] = rows.local_mean_xy_m[l_rows], rows.local_var_xy_m2[l_rows]
+        rows.fused_mean_xy_m[fuse_l], rows.fused_var_xy_m2[fuse_l] = mean_l, var_l
+        rows.fused_mean_xy_m[fuse_s], rows.fused_var_xy_m2[fuse_s] = mean_s, var_s
+        rows.state_xy_m[fuse_s], rows.state_var_xy_m2[fuse_s] = pools_s.state_xy_m, pools_s.state_var_xy_m2
+        rows.has_fused[l_rows] = True
+        rows.has_fused[fuse_s] = True
+        rows.fused_time_ns[is_l | (rows.has_fused & rows.pooled)] = prediction_time_gps_ns
+        self.counters["fused_l"] += fuse_l.size
+        self.counters["fused_s"] += fuse_s.size
+
+        gate_open = np.zeros(len(rows), dtype=bool)
+        gate_open[fuse_l] = True
+        output = self._output(rows, gate_open, local, started)
         self.map.reset_pools()
-        self.fuser.forget(set(self.map.nodes))
+        self.fuser.forget(set(self.map.rows.uid.tolist()))
         return output
 
-    def _gate(self, tracks: TrackBank) -> dict[int, bool]:
-        """KF gate per track: streak >= lambda_min_streak or trace/median >= lambda_cov_ratio."""
+    def _gate(self, tracks: TrackBank, track_id: NDArrayInt) -> NDArrayBool:
+        """KF gate of the tracks `track_id` (NO_TRACK: closed): streak >= lambda_min_streak or
+        trace / running median >= lambda_cov_ratio."""
         if not len(tracks):
-            return {}
+            return np.zeros(track_id.shape, dtype=bool)
         ratio = tracks.cov_trace / np.maximum(tracks.cov_trace_median, 1e-12)
         open_ = (tracks.streak >= self.config.min_streak) | (ratio >= self.config.cov_ratio)
-        return dict(zip(tracks.track_id.tolist(), open_.tolist()))
+        order = np.argsort(tracks.track_id, kind="stable")
+        pos = np.minimum(np.searchsorted(tracks.track_id[order], track_id), len(tracks) - 1)
+        return (tracks.track_id[order][pos] == track_id) & open_[order][pos]
 
     def _advance_shared_nodes(self, now_gps_ns: int, step_s: float) -> None:
         """Move S nodes' fused forecasts onto the new prediction time (for association and output).
@@ -120,96 +121,71 @@ class CollaborationLayer:
         one vectorized interpolation on that uniform grid serves every S node; past the last
         sample the forecast is extended with its final velocity.
         """
-        nodes = [n for n in self.map.nodes_of(Category.S) if n.fused_mean_xy_m is not None and n.fused_time_ns is not None and n.fused_time_ns != now_gps_ns]
-        if not nodes:
+        r = self.map.rows
+        moving = np.flatnonzero((r.category == int(Category.S)) & r.has_fused & (r.fused_time_ns != now_gps_ns))
+        if not moving.size or self.map.n_steps == 0:
             return
-        shift_s = np.array([(now_gps_ns - n.fused_time_ns) / NS_PER_S for n in nodes])  # type: ignore[operator]
-        origin = np.array([n.state_xy_m for n in nodes])[:, None, :]  # (N, 1, 2) at old t = 0
-        track = np.concatenate([origin, np.array([n.fused_mean_xy_m for n in nodes])], axis=1)  # (N, H + 1, 2)
+        shift_s = (now_gps_ns - r.fused_time_ns[moving]) / NS_PER_S
+        track = np.concatenate([r.state_xy_m[moving][:, None, :], r.fused_mean_xy_m[moving]], axis=1)  # (N, H + 1, 2), old t = 0 first
         h = track.shape[1] - 1
-        query = np.arange(0, h + 1)[None, :] * step_s + shift_s[:, None]  # new t = 0 .. H, in old time
-        position = query / step_s
+        position = (np.arange(0, h + 1)[None, :] * step_s + shift_s[:, None]) / step_s  # new t = 0 .. H, in old steps
         left = np.clip(np.floor(position).astype(np.int64), 0, h - 1)
         weight = (position - left)[..., None]  # > 1 past the end: linear extrapolation
-        rows = np.arange(len(nodes))[:, None]
-        moved = (1.0 - weight) * track[rows, left] + weight * track[rows, left + 1]
-        for row, node in enumerate(nodes):
-            node.state_xy_m = moved[row, 0]
-            node.fused_mean_xy_m = moved[row, 1:]
-            node.fused_time_ns = now_gps_ns
+        index = np.arange(moving.size)[:, None]
+        moved = (1.0 - weight) * track[index, left] + weight * track[index, left + 1]
+        r.state_xy_m[moving] = moved[:, 0]
+        r.fused_mean_xy_m[moving] = moved[:, 1:]
+        r.fused_time_ns[moving] = now_gps_ns
 
-    def _output(self, nodes: list[Node], local: ForecastSet, fused_uids: set[int], started: float) -> CollaborativeOutput:
-        live = [n for n in nodes if n.fused_mean_xy_m is not None]
-        k, h = len(live), local.n_steps
-        if k == 0:
+    def _output(self, rows: NodeTable, gate_open: NDArrayBool, local: ForecastSet, started: float) -> CollaborativeOutput:
+        live = np.flatnonzero(rows.has_fused)
+        is_l = rows.category[live] == int(Category.L)
+        h = local.n_steps
+        if live.size == 0:
             forecasts = ForecastSet.empty(local.prediction_time_ns, local.step_s, h)
         else:
+            mean = rows.fused_mean_xy_m[live]
+            state = rows.state_xy_m[live]
             forecasts = ForecastSet(
                 prediction_time_ns=local.prediction_time_ns,
                 step_s=local.step_s,
-                target_id=np.array([n.track_id if n.category is Category.L else -n.uid for n in live], dtype=np.int64),
-                target_class=np.array([n.object_class for n in live], dtype=np.int64),
-                size_m=np.array([n.size_m for n in live]),
-                state_xy_m=np.array([n.state_xy_m for n in live]),
-                velocity_mps=np.array([_velocity(n, local.step_s) for n in live]),
-                yaw_rad=np.array([n.yaw_rad for n in live]),
-                mean_xy_m=np.array([n.fused_mean_xy_m for n in live]),
-                var_xy_m2=np.array([n.fused_var_xy_m2 for n in live]),
+                target_id=np.where(is_l, rows.track_id[live], -rows.uid[live]),
+                target_class=rows.object_class[live].copy(),
+                size_m=rows.size_m[live],
+                state_xy_m=state,
+                velocity_mps=(mean[:, 0] - state) / local.step_s,
+                yaw_rad=rows.yaw_rad[live],
+                mean_xy_m=mean,
+                var_xy_m2=rows.fused_var_xy_m2[live],
             )
-        local_mean = np.zeros((k, h, 2))
-        for row, node in enumerate(live):
-            if node.local_mean_xy_m is not None:
-                local_mean[row] = node.local_mean_xy_m
         return CollaborativeOutput(
             forecasts=forecasts,
-            category=np.array([int(n.category) for n in live], dtype=np.int8),
-            pooled=np.array([bool(n.pool) for n in live], dtype=bool),
-            gate_open=np.array([n.uid in fused_uids for n in live], dtype=bool),
-            local_mean_xy_m=local_mean,
+            category=rows.category[live].astype(np.int8),
+            pooled=rows.pooled[live].copy(),
+            gate_open=gate_open[live],
+            local_mean_xy_m=np.where(rows.has_local[live][:, None, None], rows.local_mean_xy_m[live], 0.0),
             runtime_s=time.perf_counter() - started,
             counters=dict(self.counters),
         )
 
 
-def _pool(nodes: list[Node], ego: tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat] | None = None) -> PooledSamples:
-    """Pooled samples per node; with `ego` = (query_s (H,), mean (N, H, 2), var (N, H, 2)) the
-    ego forecast of each node is pooled too."""
-    times, means, variances = [], [], []
-    for row, node in enumerate(nodes):
-        shares = [node.pool[sender] for sender in sorted(node.pool)]  # deterministic order
-        node_times = [s.times_s for s in shares]
-        node_means = [s.mean_xy_m for s in shares]
-        node_vars = [s.var_xy_m2 for s in shares]
-        if ego is not None:
-            node_times.append(ego[0])
-            node_means.append(ego[1][row])
-            node_vars.append(ego[2][row])
-        times.append(np.concatenate(node_times))
-        means.append(np.concatenate(node_means))
-        variances.append(np.concatenate(node_vars))
-    return PooledSamples.from_lists(times, means, variances)
+def _pooled(pools: GatheredPools, ego: tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat] | None = None) -> PooledSamples:
+    """Fuser input from gathered pools; with `ego` = (query_s (H,), mean (N, H, 2), var (N, H, 2))
+    the ego forecast of each node is pooled too, after the shares."""
+    if ego is None:
+        return PooledSamples(times_s=pools.times_s, mean_xy_m=pools.mean_xy_m, var_xy_m2=pools.var_xy_m2, mask=pools.mask)
+    query_s, mean, var = ego
+    n = pools.times_s.shape[0]
+    return PooledSamples(
+        times_s=np.concatenate([pools.times_s, np.broadcast_to(query_s, (n, query_s.size))], axis=1),
+        mean_xy_m=np.concatenate([pools.mean_xy_m, mean], axis=1),
+        var_xy_m2=np.concatenate([pools.var_xy_m2, var], axis=1),
+        mask=np.concatenate([pools.mask, np.ones((n, query_s.size), dtype=bool)], axis=1),
+    )
 
 
-def _variance_floor(pooled: PooledSamples, nodes: list[Node]) -> NDArrayFloat:
+def _variance_floor(pools: GatheredPools) -> NDArrayFloat:
     """(N, 2) smallest pooled variance per node and axis divided by its number of senders."""
-    masked = np.where(pooled.mask[..., None], pooled.var_xy_m2, np.inf)
-    senders = np.array([max(len(n.pool), 1) for n in nodes], dtype=np.float64)
-    return masked.min(axis=1) / senders[:, None]
-
-
-def _pooled_states(nodes: list[Node]) -> tuple[NDArrayFloat, NDArrayFloat]:
-    """(N, 2) inverse-variance combination of each node's pooled current states, and its variance."""
-    owner = np.concatenate([np.full(len(n.pool), row) for row, n in enumerate(nodes)])
-    states = np.array([s.state_xy_m for n in nodes for s in n.pool.values()])
-    weights = 1.0 / np.maximum(np.array([s.state_var_xy_m2 for n in nodes for s in n.pool.values()]), 1e-9)
-    weight_sum = np.zeros((len(nodes), 2))
-    weighted = np.zeros((len(nodes), 2))
-    np.add.at(weight_sum, owner, weights)
-    np.add.at(weighted, owner, weights * states)
-    return weighted / weight_sum, 1.0 / weight_sum
-
-
-def _velocity(node: Node, step_s: float) -> NDArrayFloat:
-    mean = node.fused_mean_xy_m
-    assert mean is not None
-    return (mean[0] - node.state_xy_m) / step_s
+    masked = np.where(pools.mask[..., None], pools.var_xy_m2, np.inf)
+    floor = masked.min(axis=1, initial=np.inf) / np.maximum(pools.n_senders, 1)[:, None]
+    return np.where(np.isfinite(floor), floor, 0.0)

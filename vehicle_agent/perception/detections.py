@@ -10,10 +10,18 @@ from vehicle_agent.perception.occlusion import occlusion_scores
 from vehicle_agent.scenario.model import Scenario
 from vehicle_agent.typing import NDArrayFloat, NDArrayInt
 
+# object_id of detections that do not come with a ground-truth identity (replay, noisy): the
+# detection-based tracker must work from positions and classes alone.
+UNKNOWN_ID = -1
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Detections:
-    """D boxes of one frame (ids are ground-truth ids for the replay detectors)."""
+    """D boxes of one frame in the scenario's global frame.
+
+    object_id holds ground-truth ids for the gt and gt_occ detectors and UNKNOWN_ID otherwise;
+    occlusion is NaN where the detector does not know it.
+    """
 
     object_id: NDArrayInt  # (D,)
     object_class: NDArrayInt  # (D,)
@@ -24,6 +32,21 @@ class Detections:
 
     def __len__(self) -> int:
         return int(self.object_id.shape[0])
+
+    def select(self, keep: np.ndarray) -> Detections:
+        """The detections at a boolean mask or index array."""
+        return Detections(**{f.name: getattr(self, f.name)[keep] for f in dataclasses.fields(self)})
+
+    @classmethod
+    def empty(cls) -> Detections:
+        return cls(
+            object_id=np.zeros(0, dtype=np.int64),
+            object_class=np.zeros(0, dtype=np.int64),
+            xy_m=np.zeros((0, 2)),
+            size_m=np.zeros((0, 3)),
+            yaw_rad=np.zeros(0),
+            occlusion=np.zeros(0),
+        )
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -86,6 +109,6 @@ def detect_gt(view: FrameView) -> Detections:
 
 def detect_gt_occluded(view: FrameView, occlusion_threshold: float) -> Detections:
     """Boxes in range whose occlusion score is at most the threshold (paper: drop > 0.75)."""
-    boxes = view.in_range
-    keep = boxes.occlusion <= occlusion_threshold
-    return Detections(**{f.name: getattr(boxes, f.name)[keep] for f in dataclasses.fields(boxes)})
+    if not 0.0 <= occlusion_threshold <= 1.0:
+        raise ValueError(f"occlusion_threshold must be in [0, 1], got {occlusion_threshold}")
+    return view.in_range.select(view.in_range.occlusion <= occlusion_threshold)

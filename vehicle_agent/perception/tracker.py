@@ -3,12 +3,14 @@ filter per track, tracklet management by a miss lifetime, and the two signals th
 reads: the prediction-only streak and the running median of the covariance trace.
 
 All tracks live in one set of arrays (the filter bank), so a frame costs a handful of
-vectorized operations whatever the number of targets.
+vectorized operations whatever the number of targets. The filter-bank steps at the end of the
+module are shared with the detection-based tracker (perception/mot.py).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import Protocol
 
 import numpy as np
 
@@ -71,7 +73,7 @@ class TrackBank:
     @property
     def cov_trace(self) -> NDArrayFloat:
         """(K,) trace of the current filter covariance (paper's u)."""
-        return np.trace(self.p, axis1=1, axis2=2)
+        return np.einsum("kii->k", self.p)
 
     @property
     def cov_trace_median(self) -> NDArrayFloat:
@@ -85,6 +87,17 @@ class TrackBank:
         return 0.5 * (ordered[rows, (count - 1) // 2] + ordered[rows, count // 2])
 
 
+class Tracker(Protocol):
+    """What the stack needs of a tracker: one step per sensor frame, and the output tracks."""
+
+    @property
+    def tracks(self) -> TrackBank:
+        """The tracks handed to the predictor (and read by the fusion gate) after the last step."""
+        ...
+
+    def step(self, detections: Detections, frame_time_ns: int) -> TrackBank: ...
+
+
 class GroundTruthIdTracker:
     """Associates detections to tracks by ground-truth id; see the module docstring."""
 
@@ -96,11 +109,7 @@ class GroundTruthIdTracker:
         """Advance every track to `frame_time_ns`, correct the detected ones, manage the set."""
         cfg = self.config
         tracks = self.tracks
-        if len(tracks):
-            dt_s = (frame_time_ns - tracks.last_update_ns) / NS_PER_S
-            tracks.x, tracks.p = kalman.predict(tracks.x, tracks.p, dt_s, cfg.accel_noise_std_mps2)
-            tracks.last_update_ns = np.full(len(tracks), frame_time_ns, dtype=np.int64)
-            tracks.age_frames = tracks.age_frames + 1
+        predict_tracks(tracks, frame_time_ns, cfg.accel_noise_std_mps2)
 
         # Association by id: which detections belong to which existing track.
         if len(tracks):
@@ -113,27 +122,8 @@ class GroundTruthIdTracker:
             known = np.zeros(len(detections), dtype=bool)
             det_rows = track_rows = np.zeros(0, dtype=np.int64)
 
-        if det_rows.size:
-            x_upd, p_upd = kalman.update(tracks.x[track_rows], tracks.p[track_rows], detections.xy_m[det_rows], cfg.measurement_std_m)
-            tracks.x[track_rows] = x_upd
-            tracks.p[track_rows] = p_upd
-            alpha = cfg.size_ema_alpha
-            tracks.size_m[track_rows] = (1 - alpha) * tracks.size_m[track_rows] + alpha * detections.size_m[det_rows]
-            tracks.yaw_rad[track_rows] = detections.yaw_rad[det_rows]
-            tracks.hits[track_rows] += 1
-            tracks.object_class[track_rows] = detections.object_class[det_rows]
-
-        updated = np.zeros(len(tracks), dtype=bool)
-        updated[track_rows] = True
-        tracks.streak = np.where(updated, 0, tracks.streak + 1)
-        coasting = ~updated
-        if np.any(coasting):
-            # Without a detection the heading follows the estimated velocity when moving.
-            velocity = tracks.x[coasting, 2:4]
-            moving = np.linalg.norm(velocity, axis=1) > _MIN_SPEED_FOR_YAW_MPS
-            coast_yaw = tracks.yaw_rad[coasting]
-            coast_yaw[moving] = np.arctan2(velocity[moving, 1], velocity[moving, 0])
-            tracks.yaw_rad[coasting] = coast_yaw
+        correct_tracks(tracks, track_rows, detections, det_rows, cfg)
+        coast_tracks(tracks, track_rows)
 
         # Drop tracks that coasted past their lifetime.
         tracks = tracks.select(tracks.streak <= cfg.lifetime_frames)
@@ -141,39 +131,98 @@ class GroundTruthIdTracker:
         # New tracks for detections with unseen ids.
         new_rows = np.flatnonzero(~known)
         if new_rows.size:
-            tracks = TrackBank.concat(tracks, self._new_tracks(detections, new_rows, frame_time_ns))
+            tracks = TrackBank.concat(tracks, new_tracks(detections.object_id[new_rows], detections, new_rows, frame_time_ns, cfg))
 
-        self._record_history(tracks)
+        record_history(tracks)
         self.tracks = tracks
         return tracks
 
-    def _new_tracks(self, detections: Detections, rows: NDArrayInt, frame_time_ns: int) -> TrackBank:
-        cfg = self.config
-        n = rows.size
-        x = np.zeros((n, 6))
-        x[:, :2] = detections.xy_m[rows]
-        return TrackBank(
-            track_id=detections.object_id[rows].copy(),
-            object_class=detections.object_class[rows].copy(),
-            x=x,
-            p=kalman.initial_covariance(n, cfg.measurement_std_m, cfg.initial_velocity_std_mps, cfg.initial_accel_std_mps2),
-            last_update_ns=np.full(n, frame_time_ns, dtype=np.int64),
-            size_m=detections.size_m[rows].copy(),
-            yaw_rad=detections.yaw_rad[rows].copy(),
-            hits=np.ones(n, dtype=np.int64),
-            age_frames=np.zeros(n, dtype=np.int64),
-            streak=np.zeros(n, dtype=np.int64),
-            cov_trace_history=np.full((n, cfg.cov_trace_history), np.nan),
-            history_xy_m=np.zeros((n, HISTORY_FRAMES, 2)),
-            history_valid=np.zeros(n, dtype=np.int64),
-        )
 
-    @staticmethod
-    def _record_history(tracks: TrackBank) -> None:
-        if not len(tracks):
-            return
-        tracks.cov_trace_history = np.roll(tracks.cov_trace_history, -1, axis=1)
-        tracks.cov_trace_history[:, -1] = tracks.cov_trace
-        tracks.history_xy_m = np.roll(tracks.history_xy_m, -1, axis=1)
-        tracks.history_xy_m[:, -1] = tracks.x[:, :2]
-        tracks.history_valid = np.minimum(tracks.history_valid + 1, HISTORY_FRAMES)
+# --- steps shared by the trackers (in place on the bank, vectorized over tracks) ---------------
+
+
+def predict_tracks(tracks: TrackBank, frame_time_ns: int, accel_noise_std_mps2: float) -> None:
+    """Propagate every track to `frame_time_ns` and age it by one frame."""
+    if not len(tracks):
+        return
+    dt_s = (frame_time_ns - tracks.last_update_ns) / NS_PER_S
+    tracks.x, tracks.p = kalman.predict(tracks.x, tracks.p, dt_s, accel_noise_std_mps2)
+    tracks.last_update_ns = np.full(len(tracks), frame_time_ns, dtype=np.int64)
+    tracks.age_frames = tracks.age_frames + 1
+
+
+def correct_tracks(tracks: TrackBank, track_rows: NDArrayInt, detections: Detections, det_rows: NDArrayInt, config: TrackerConfig) -> None:
+    """Kalman update of tracks `track_rows` with detections `det_rows` (pairs), box EMA, hits."""
+    if not det_rows.size:
+        return
+    x_upd, p_upd = kalman.update(tracks.x[track_rows], tracks.p[track_rows], detections.xy_m[det_rows], config.measurement_std)
+    tracks.x[track_rows] = x_upd
+    tracks.p[track_rows] = p_upd
+    alpha = config.size_ema_alpha
+    tracks.size_m[track_rows] = (1 - alpha) * tracks.size_m[track_rows] + alpha * detections.size_m[det_rows]
+    tracks.yaw_rad[track_rows] = detections.yaw_rad[det_rows]
+    tracks.hits[track_rows] += 1
+    tracks.object_class[track_rows] = detections.object_class[det_rows]
+
+
+def coast_tracks(tracks: TrackBank, updated_rows: NDArrayInt) -> None:
+    """Streak bookkeeping: reset for updated tracks, +1 for the others, whose heading then
+    follows the estimated velocity when they move."""
+    updated = np.zeros(len(tracks), dtype=bool)
+    updated[updated_rows] = True
+    tracks.streak = np.where(updated, 0, tracks.streak + 1)
+    coasting = ~updated
+    if np.any(coasting):
+        velocity = tracks.x[coasting, 2:4]
+        moving = np.linalg.norm(velocity, axis=1) > _MIN_SPEED_FOR_YAW_MPS
+        coast_yaw = tracks.yaw_rad[coasting]
+        coast_yaw[moving] = np.arctan2(velocity[moving, 1], velocity[moving, 0])
+        tracks.yaw_rad[coasting] = coast_yaw
+
+
+def new_tracks(
+    track_id: NDArrayInt,
+    detections: Detections,
+    rows: NDArrayInt,
+    frame_time_ns: int,
+    config: TrackerConfig,
+    velocity_mps: NDArrayFloat | None = None,
+    velocity_var_mps2: NDArrayFloat | None = None,
+) -> TrackBank:
+    """Tracks born at detections `rows`, with ids `track_id`; position from the detection and,
+    where given, (n, 2) initial velocities with (n,) per-axis variances (else zero, prior variance)."""
+    n = rows.size
+    x = np.zeros((n, 6))
+    x[:, :2] = detections.xy_m[rows]
+    p = kalman.initial_covariance(n, config.measurement_std, config.initial_velocity_std_mps, config.initial_accel_std_mps2)
+    if velocity_mps is not None:
+        x[:, 2:4] = velocity_mps
+    if velocity_var_mps2 is not None:
+        p[:, 2, 2] = velocity_var_mps2
+        p[:, 3, 3] = velocity_var_mps2
+    return TrackBank(
+        track_id=np.asarray(track_id, dtype=np.int64).copy(),
+        object_class=detections.object_class[rows].copy(),
+        x=x,
+        p=p,
+        last_update_ns=np.full(n, frame_time_ns, dtype=np.int64),
+        size_m=detections.size_m[rows].copy(),
+        yaw_rad=detections.yaw_rad[rows].copy(),
+        hits=np.ones(n, dtype=np.int64),
+        age_frames=np.zeros(n, dtype=np.int64),
+        streak=np.zeros(n, dtype=np.int64),
+        cov_trace_history=np.full((n, config.cov_trace_history), np.nan),
+        history_xy_m=np.zeros((n, HISTORY_FRAMES, 2)),
+        history_valid=np.zeros(n, dtype=np.int64),
+    )
+
+
+def record_history(tracks: TrackBank) -> None:
+    """Append the current covariance trace and position to every track's history."""
+    if not len(tracks):
+        return
+    tracks.cov_trace_history = np.roll(tracks.cov_trace_history, -1, axis=1)
+    tracks.cov_trace_history[:, -1] = tracks.cov_trace
+    tracks.history_xy_m = np.roll(tracks.history_xy_m, -1, axis=1)
+    tracks.history_xy_m[:, -1] = tracks.x[:, :2]
+    tracks.history_valid = np.minimum(tracks.history_valid + 1, HISTORY_FRAMES)

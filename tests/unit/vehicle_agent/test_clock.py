@@ -67,12 +67,13 @@ def test_non_divisor_rate_stays_on_its_grid() -> None:
     assert due == [10 * second + r for second in range(100) for r in (0, 4, 7)]
 
 
-def test_reading_within_half_a_millisecond_early_counts_as_due() -> None:
-    gate = RateGate(10.0)
+def test_reading_within_the_slack_early_counts_as_due() -> None:
+    gate = RateGate(10.0)  # slack 5% of 100 ms = 5 ms
     assert gate.due(0)
-    assert gate.due(TICK_NS - 400_000)  # 0.4 ms early: within the slack
-    assert not gate.due(2 * TICK_NS - 600_000)  # 0.6 ms early: not yet
+    assert gate.due(TICK_NS - 4_900_000)  # 4.9 ms early: within the slack
+    assert not gate.due(2 * TICK_NS - 5_100_000)  # 5.1 ms early: not yet
     assert gate.due(2 * TICK_NS)
+    assert RateGate(1000.0).slack_ns == 500_000  # fast rates keep the 0.5 ms rounding slack
 
 
 def test_gap_in_ticks_fires_once_and_resumes_on_grid() -> None:
@@ -94,3 +95,13 @@ def test_same_reading_twice_is_due_once() -> None:
 )
 def test_period_ns(rate_hz: float, period_ns: int) -> None:
     assert RateGate(rate_hz).period_ns == period_ns
+
+
+def test_rate_gate_takes_frames_stamped_up_to_the_slack_before_their_slot() -> None:
+    # Real 10 Hz logs stamp sweeps about +-1 ms off the grid: none of them may be skipped.
+    gate = RateGate(10.0)
+    jitter_ns = [0, -1_050_000, 300_000, -900_000, 600_000, -4_000_000]
+    stamps = [k * 100_000_000 + j for k, j in enumerate(jitter_ns)]
+    assert [gate.due(t) for t in stamps] == [True] * len(stamps)
+    assert not gate.due(stamps[-1] + 50_000_000)  # half a period later: not due
+    assert not RateGate(10.0, next_due_ns=100_000_000).due(100_000_000 - 5_100_000)  # beyond the 5 ms slack

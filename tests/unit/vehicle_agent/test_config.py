@@ -7,9 +7,21 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
-from vehicle_agent.config import AgentConfig, ClockConfig, DetectorKind, PredictorKind, RunMode, TrackerConfig
+from vehicle_agent.config import (
+    AgentConfig,
+    ClockConfig,
+    DetectorConfig,
+    DetectorKind,
+    NoisyDetectorConfig,
+    PredictorKind,
+    ReplayDetectorConfig,
+    RunMode,
+    TrackerConfig,
+    TrackerKind,
+)
 
 
 def _base(**overrides: Any) -> dict[str, Any]:
@@ -129,7 +141,7 @@ def test_unknown_nested_key_rejected_with_its_path() -> None:
 
 
 @pytest.mark.parametrize(
-    ("field", "value"), [("mode", "fast"), ("detector", "yolo"), ("predictor", "lstm")], ids=["mode", "detector", "predictor"]
+    ("field", "value"), [("mode", "fast"), ("detector", "yolo"), ("predictor", "gru")], ids=["mode", "detector", "predictor"]
 )
 def test_bad_enum_value_rejected_with_field_name(field: str, value: str) -> None:
     with pytest.raises(ValueError, match=field):
@@ -198,3 +210,202 @@ def test_evaluation_range_defaults_to_perception_range() -> None:
 def test_config_is_frozen() -> None:
     with pytest.raises(dataclasses.FrozenInstanceError):
         _config().seed = 3  # type: ignore[misc]
+
+
+# --- detectors and trackers ----------------------------------------------------------------------
+
+
+def test_detector_and_tracker_choices_round_trip(tmp_path: Path) -> None:
+    config = _config(
+        detector=DetectorKind.NOISY,
+        occlusion_threshold=0.6,
+        detectors=DetectorConfig(noisy=NoisyDetectorConfig(sigma_per_m=0.01, false_positives_per_frame=0.5), replay=ReplayDetectorConfig(path="d/{vehicle_id}.csv", min_score=0.3)),
+        tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=2, gate_vru_confirmed_m=2.5, bootstrap_velocity=False),
+    )
+    path = tmp_path / "iv_0.json"
+    config.save(path)
+    data = json.loads(path.read_text())
+    assert data["detector"] == "noisy" and data["tracker"]["kind"] == "mot"
+    assert data["detectors"]["noisy"]["sigma_per_m"] == 0.01 and data["detectors"]["replay"]["min_score"] == 0.3
+    assert AgentConfig.load(path) == config
+
+
+def test_defaults_are_the_papers_controlled_setup() -> None:
+    config = _config()
+    assert config.detector is DetectorKind.GT_OCC and config.occlusion_threshold == 0.75
+    assert config.tracker.kind is TrackerKind.GT_ID and config.tracker.measurement_std_m == 0.05
+    assert config.detectors == DetectorConfig()
+
+
+@pytest.mark.parametrize(
+    ("tracker", "expected_m"),
+    [({"kind": "gt_id"}, 0.05), ({"kind": "mot"}, 0.2), ({"kind": "mot", "measurement_std_m": 0.4}, 0.4), ({"measurement_std_m": 0.1}, 0.1)],
+    ids=["gt-id-default", "mot-default", "mot-explicit", "gt-id-explicit"],
+)
+def test_measurement_noise_defaults_by_tracker_kind(tracker: dict[str, Any], expected_m: float) -> None:
+    config = AgentConfig.from_json({**_base(peers=["iv_1"]), "tracker": tracker, "detector": "gt"})
+    assert config.tracker.measurement_std_m == expected_m
+
+
+@pytest.mark.parametrize("detector", ["noisy", "replay"])
+def test_ground_truth_id_tracker_needs_ground_truth_ids(detector: str) -> None:
+    data = {**_base(peers=["iv_1"]), "detector": detector, "detectors": {"replay": {"path": "x.csv"}}}
+    with pytest.raises(ValueError, match=rf"tracker.kind 'gt_id'.*{detector!r}.*'mot'"):
+        AgentConfig.from_json(data)
+    assert AgentConfig.from_json({**data, "tracker": {"kind": "mot"}}).detector.value == detector
+
+
+def test_replay_detector_needs_a_path() -> None:
+    with pytest.raises(ValueError, match="detectors.replay.path"):
+        AgentConfig.from_json({**_base(peers=["iv_1"]), "detector": "replay", "tracker": {"kind": "mot"}})
+
+
+def test_replay_path_placeholders_are_filled_per_vehicle() -> None:
+    config = _config(detector=DetectorKind.REPLAY, tracker=TrackerConfig(kind=TrackerKind.MOT), detectors=DetectorConfig(replay=ReplayDetectorConfig(path="dets/{vehicle_id}_{object_id}.npz")))
+    assert config.replay_path == Path("dets/iv_0_7.npz")
+    assert _config().replay_path is None
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"detector": "lidar"}, r"detector: 'lidar' is not one of 'gt', 'gt_occ', 'replay', 'noisy'"),
+        ({"tracker": {"kind": "sort"}}, r"tracker.kind: 'sort' is not one of 'gt_id', 'mot'"),
+        ({"detectors": {"noisy": {"sigma": 0.1}}}, r"detectors.noisy: unknown keys \['sigma'\]"),
+        ({"detectors": {"noisy": {"p_miss_base": -0.1}}}, "detectors.noisy.p_miss_base must be a non-negative number"),
+        ({"detectors": {"replay": {"min_score": 2.0}}}, r"detectors.replay.min_score must be in \[0, 1\]"),
+        ({"detectors": {"replay": {"path": " "}}}, "detectors.replay.path must be a file path"),
+        ({"detectors": {"lidar": {}}}, r"detectors: unknown keys \['lidar'\]"),
+    ],
+    ids=["detector-kind", "tracker-kind", "noisy-unknown-key", "noisy-negative", "replay-score", "replay-empty-path", "detectors-unknown"],
+)
+def test_detector_and_tracker_errors_name_the_field(data: dict[str, Any], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        AgentConfig.from_json({**_base(peers=["iv_1"]), **data})
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("min_hits", 0),
+        ("tentative_lifetime_frames", -1),
+        ("gate_vehicle_tentative_m", 0.0),
+        ("gate_vehicle_confirmed_m", -1.0),
+        ("gate_vru_tentative_m", 0.0),
+        ("gate_vru_confirmed_m", 0.0),
+        ("nis_gate", 0.0),
+        ("bootstrap_max_speed_mps", 0.0),
+        ("bootstrap_velocity", "yes"),
+        ("measurement_std_m", 0.0),
+    ],
+    ids=["min-hits", "tentative-lifetime", "gate-vehicle-tentative", "gate-vehicle-confirmed", "gate-vru-tentative", "gate-vru-confirmed", "nis", "bootstrap-speed", "bootstrap-flag", "meas-std"],
+)
+def test_mot_tracker_config_validation(field: str, value: Any) -> None:
+    with pytest.raises(ValueError, match=f"tracker.{field}"):
+        TrackerConfig(kind=TrackerKind.MOT, **{field: value})
+
+
+def test_fleet_file_chooses_detector_and_tracker_per_vehicle() -> None:
+    import tomllib
+
+    from launcher.fleet import fleet_vehicles, resolve_agent_configs
+    from vehicle_agent.scenario.model import Scenario
+
+    fleet = tomllib.loads(
+        """
+        [defaults]
+        detector = "noisy"
+        occlusion_threshold = 0.6
+        tracker = { kind = "mot", min_hits = 2 }
+        detectors = { noisy = { sigma_per_m = 0.005 } }
+
+        [[vehicle]]
+        id = "a"
+        iv_index = 0
+
+        [[vehicle]]
+        id = "b"
+        iv_index = 1
+        detector = "gt_occ"
+        tracker = { kind = "gt_id" }
+        """
+    )
+    n = 3
+    scenario = Scenario(
+        name="test:fleet", timestamps_ns=np.array([0, 100_000_000], dtype=np.int64), object_ids=np.arange(n, dtype=np.int64),
+        object_class=np.zeros(n, dtype=np.int64), size_m=np.tile([4.5, 1.9, 1.5], (n, 1)), position_m=np.zeros((2, n, 3)),
+        yaw_rad=np.zeros((2, n)), velocity_mps=np.zeros((2, n, 2)), valid=np.ones((2, n), dtype=bool), iv_ids=(0, 1),
+    )
+    a, b = resolve_agent_configs(fleet_vehicles(fleet, scenario), run_id="r", scenario_path=Path("/s.npz"), router_endpoint="tcp/127.0.0.1:1", mode="lockstep", seed=4)
+    assert a.detector is DetectorKind.NOISY and a.tracker.kind is TrackerKind.MOT and a.tracker.min_hits == 2
+    assert a.detectors.noisy.sigma_per_m == 0.005 and a.occlusion_threshold == 0.6 and a.seed == 4
+    # A vehicle's table is merged key by key over the defaults' table.
+    assert b.detector is DetectorKind.GT_OCC and b.tracker == TrackerConfig(kind=TrackerKind.GT_ID, min_hits=2)
+
+
+# --- predictor choice ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["kf", "lstm", "transformer"])
+def test_predictor_kinds_parse_and_round_trip(tmp_path: Path, kind: str) -> None:
+    config = AgentConfig.from_json({**_base(peers=["iv_1"]), "predictor": kind})
+    assert config.predictor is PredictorKind(kind) and config.predictor_checkpoint is None
+    assert config.predictor.learned == (kind != "kf")
+    path = tmp_path / "cfg.json"
+    config.save(path)
+    assert AgentConfig.load(path) == config
+
+
+def test_kalman_predictor_is_the_default() -> None:
+    assert _config().predictor is PredictorKind.KALMAN
+
+
+def test_learned_predictor_with_a_checkpoint_round_trips(tmp_path: Path) -> None:
+    config = AgentConfig.from_json({**_base(peers=["iv_1"]), "predictor": "lstm", "predictor_checkpoint": "models/lstm_23.pt"})
+    assert config.predictor is PredictorKind.LSTM and config.predictor_checkpoint == "models/lstm_23.pt"
+    path = tmp_path / "cfg.json"
+    config.save(path)
+    assert json.loads(path.read_text())["predictor_checkpoint"] == "models/lstm_23.pt"
+    assert AgentConfig.load(path) == config
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"predictor": "kf", "predictor_checkpoint": "lstm.pt"}, r"predictor_checkpoint is set \('lstm.pt'\) but predictor 'kf' reads no checkpoint"),
+        ({"predictor_checkpoint": "x.pt"}, "predictor 'kf' reads no checkpoint"),
+        ({"predictor": "lstm", "predictor_checkpoint": " "}, "predictor_checkpoint must be a file path"),
+        ({"predictor": "lstm", "predictor_checkpoint": 3}, "predictor_checkpoint must be a file path"),
+        ({"predictor": "rnn"}, r"predictor: 'rnn' is not one of 'kf', 'lstm', 'transformer'"),
+    ],
+    ids=["kf-with-checkpoint", "default-kf-with-checkpoint", "empty-path", "not-a-string", "unknown-kind"],
+)
+def test_predictor_errors_name_the_field(data: dict[str, Any], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        AgentConfig.from_json({**_base(peers=["iv_1"]), **data})
+
+
+def test_fleet_file_chooses_the_predictor() -> None:
+    import tomllib
+
+    from launcher.fleet import fleet_vehicles, resolve_agent_configs
+    from vehicle_agent.scenario.procedural import generate_urban
+
+    fleet = tomllib.loads(
+        """
+        [defaults]
+        predictor = "lstm"
+
+        [[vehicle]]
+        id = "a"
+        iv_index = 0
+
+        [[vehicle]]
+        id = "b"
+        iv_index = 1
+        predictor = "kf"
+        """
+    )
+    scenario = generate_urban(0)
+    configs = resolve_agent_configs(fleet_vehicles(fleet, scenario), run_id="r", scenario_path=Path("s.npz"), router_endpoint="tcp/127.0.0.1:1", mode="lockstep", seed=0)
+    assert [c.predictor for c in configs] == [PredictorKind.LSTM, PredictorKind.KALMAN]

@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from vehicle_agent.config import AgentConfig, ClockConfig
+from vehicle_agent.config import AgentConfig, ClockConfig, DetectorConfig, DetectorKind, ReplayDetectorConfig, TrackerConfig, TrackerKind
+from vehicle_agent.perception.detections import UNKNOWN_ID
+from vehicle_agent.perception.mot import MultiObjectTracker
+from vehicle_agent.perception.replay_detections import save_detection_table_csv
+from vehicle_agent.perception.tracker import GroundTruthIdTracker
 from vehicle_agent.scenario.model import Scenario
 from vehicle_agent.stack import VehicleStack
 
@@ -75,3 +81,201 @@ def test_ego_missing_from_a_frame_skips_perception() -> None:
     outputs = [stack.step(int(t)) for t in broken.timestamps_ns[:4]]
     assert outputs[2].frame_index is None and stack.ego_missing_frames == 1
     assert outputs[3].frame_index == 3
+
+
+# --- detector and tracker choices ------------------------------------------------------------------
+
+
+def _occluded_scene(t: int = 5) -> Scenario:
+    """Ego IV 0 at the origin, IV 2 (bus-sized) 10 m ahead, target 1 hidden 20 m behind it."""
+    xy = np.array([[0.0, 0.0], [20.0, 0.0], [10.0, 0.0]])
+    n = xy.shape[0]
+    position = np.zeros((t, n, 3))
+    position[:, :, :2] = xy
+    size = np.array([[4.5, 1.9, 1.5], [4.5, 1.9, 1.5], [12.0, 2.6, 3.2]])
+    return Scenario(
+        name="test:occluded", timestamps_ns=np.arange(t, dtype=np.int64) * DT_NS, object_ids=np.array([0, 1, 2], dtype=np.int64),
+        object_class=np.zeros(n, dtype=np.int64), size_m=size, position_m=position, yaw_rad=np.zeros((t, n)),
+        velocity_mps=np.zeros((t, n, 2)), valid=np.ones((t, n), dtype=bool), iv_ids=(0, 2),
+    )
+
+
+@pytest.mark.parametrize(("threshold", "seen"), [(0.75, []), (1.0, [1])], ids=["default-drops-hidden", "one-keeps-all"])
+def test_gt_occ_threshold_comes_from_the_config(threshold: float, seen: list[int]) -> None:
+    stack = VehicleStack(_config(occlusion_threshold=threshold), _occluded_scene())
+    assert stack.detect(0).object_id.tolist() == seen
+
+
+def test_gt_detector_ignores_occlusion() -> None:
+    stack = VehicleStack(_config(detector=DetectorKind.GT), _occluded_scene())
+    assert stack.detect(0).object_id.tolist() == [1]
+
+
+def test_noisy_detector_with_mot_tracker_tracks_without_ground_truth_ids() -> None:
+    scene = _scene()
+    config = _config(detector=DetectorKind.NOISY, tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=3), seed=3)
+    stack = VehicleStack(config, scene)
+    assert isinstance(stack.tracker, MultiObjectTracker)
+    assert stack.detect(0).object_id.tolist() in ([UNKNOWN_ID], [])
+    outputs = [stack.step(int(t)) for t in scene.timestamps_ns]
+    counts = [o.forecasts.n_targets for o in outputs if o.forecasts is not None]
+    assert counts[:2] == [0, 0]  # tentative for two frames
+    assert outputs[-1].forecasts is not None and outputs[-1].forecasts.n_targets == 1
+    assert outputs[-1].forecasts.target_id.tolist() == stack.tracker.tracks.track_id.tolist()
+    summary = stack.tracking_summary()
+    assert summary["tracker"] == "mot" and summary["detector"] == "noisy"
+    assert summary["gt_count"] == scene.n_frames and summary["false_positives"] == 0
+
+
+def test_noisy_stacks_are_reproducible_per_seed() -> None:
+    scene = _scene()
+
+    def run(seed: int) -> np.ndarray:
+        stack = VehicleStack(_config(detector=DetectorKind.NOISY, tracker=TrackerConfig(kind=TrackerKind.MOT), seed=seed), scene)
+        states = []
+        for t in scene.timestamps_ns:
+            forecasts = stack.step(int(t)).forecasts
+            assert forecasts is not None
+            states.append(forecasts.state_xy_m.ravel())
+        return np.concatenate(states)
+
+    np.testing.assert_array_equal(run(1), run(1))
+    assert not np.array_equal(run(1), run(2))
+
+
+def test_replay_detector_reads_the_vehicles_file(tmp_path: Path) -> None:
+    scene = _scene()
+    frames = np.arange(scene.n_frames)
+    save_detection_table_csv(
+        tmp_path / "iv_0.csv", frames, scene.xy[:, 1], np.zeros(scene.n_frames), np.tile([4.5, 1.9, 1.5], (scene.n_frames, 1)),
+        np.zeros(scene.n_frames, dtype=np.int64), np.full(scene.n_frames, 0.9),
+    )
+    config = _config(
+        detector=DetectorKind.REPLAY, tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=2),
+        detectors=DetectorConfig(replay=ReplayDetectorConfig(path=str(tmp_path / "{vehicle_id}.csv"))),
+    )
+    stack = VehicleStack(config, scene)
+    detections = stack.detect(4)
+    np.testing.assert_array_equal(detections.xy_m, scene.xy[4, 1:2])
+    assert detections.object_id.tolist() == [UNKNOWN_ID]
+    for t in scene.timestamps_ns:
+        stack.step(int(t))
+    summary = stack.tracking_summary()
+    # One missed frame while the track is tentative, then perfect.
+    assert (summary["false_negatives"], summary["false_positives"], summary["id_switches"]) == (1, 0, 0)
+    assert summary["mota"] == pytest.approx(1 - 1 / scene.n_frames)
+
+
+def test_replay_detector_with_a_bad_file_fails_at_start(tmp_path: Path) -> None:
+    (tmp_path / "bad.csv").write_text("frame,x_m\n0,1\n")
+    config = _config(detector=DetectorKind.REPLAY, tracker=TrackerConfig(kind=TrackerKind.MOT), detectors=DetectorConfig(replay=ReplayDetectorConfig(path=str(tmp_path / "bad.csv"))))
+    with pytest.raises(ValueError, match="missing columns"):
+        VehicleStack(config, _scene())
+
+
+def test_ground_truth_tracker_scores_its_tracks_too() -> None:
+    scene = _scene()
+    stack = VehicleStack(_config(), scene)
+    assert isinstance(stack.tracker, GroundTruthIdTracker)
+    for t in scene.timestamps_ns:
+        stack.step(int(t))
+    summary = stack.tracking_summary()
+    assert summary["tracker"] == "gt_id" and summary["detector"] == "gt_occ"
+    assert summary["mota"] == 1.0 and summary["gt_count"] == scene.n_frames and summary["frames"] == scene.n_frames
+
+
+# --- predictor choice --------------------------------------------------------------------------------
+
+
+def _scene_with_a_newcomer(t: int = 30, born: int = 27) -> Scenario:
+    """_scene() plus target 2, a pedestrian walking +y from (5, -5) that appears at frame `born`."""
+    base = _scene(t)
+    position = np.concatenate([base.position_m, np.zeros((t, 1, 3))], axis=1)
+    position[:, 2, 0] = 5.0
+    position[:, 2, 1] = -5.0 + 1.2 * np.arange(t) * 0.1
+    valid = np.concatenate([base.valid, (np.arange(t) >= born)[:, None]], axis=1)
+    return Scenario(
+        name="test:newcomer", timestamps_ns=base.timestamps_ns, object_ids=np.array([0, 1, 2], dtype=np.int64),
+        object_class=np.array([0, 0, 5], dtype=np.int64), size_m=np.array([[4.5, 1.9, 1.5], [4.5, 1.9, 1.5], [0.5, 0.5, 1.75]]),
+        position_m=position, yaw_rad=np.zeros((t, 3)), velocity_mps=np.zeros((t, 3, 2)), valid=valid, iv_ids=(0,),
+    )
+
+
+def _random_checkpoint(path: Path, kind: str = "lstm", horizon_steps: int = 20) -> Path:
+    import torch
+
+    from vehicle_agent.prediction.checkpoint import Checkpoint, save_checkpoint
+    from vehicle_agent.prediction.learned import ModelConfig, build_network
+
+    config = ModelConfig(kind=kind, history_steps=10, horizon_steps=horizon_steps, step_s=0.1, hidden_size=8, num_heads=2, feedforward_size=16)
+    torch.manual_seed(0)
+    save_checkpoint(path, Checkpoint(config, build_network(config).state_dict(), {}))
+    return path
+
+
+def test_kalman_predictor_is_the_default() -> None:
+    from vehicle_agent.prediction.kalman_predictor import KalmanPredictor
+
+    assert isinstance(VehicleStack(_config(), _scene()).predictor, KalmanPredictor)
+
+
+@pytest.mark.parametrize("kind", ["lstm", "transformer"])
+def test_learned_stack_forecasts_every_track_including_short_histories(kind: str) -> None:
+    from vehicle_agent.prediction.learned import LearnedPredictor
+
+    scene = _scene_with_a_newcomer()
+    stack = VehicleStack(_config(predictor=kind), scene)  # the shipped checkpoint
+    assert isinstance(stack.predictor, LearnedPredictor) and stack.predictor.config.kind == kind
+    outputs = [stack.step(int(t)) for t in scene.timestamps_ns]
+    assert all(o.forecasts is not None for o in outputs)
+    for k, output in enumerate(outputs):
+        forecasts = output.forecasts
+        assert forecasts is not None
+        assert forecasts.n_targets == (2 if k >= 27 else 1)
+        assert forecasts.n_steps == 20 and np.all(np.isfinite(forecasts.mean_xy_m)) and np.all(forecasts.var_xy_m2 > 0)
+    last = outputs[-1].forecasts
+    assert last is not None and last.target_id.tolist() == stack.tracks.track_id.tolist()
+    assert stack.tracks.history_valid.tolist() == [30, 3]  # the pedestrian has three positions of a ten-step history
+    # A trained model continues a 5 m/s straight drive, and the newcomer's forecast starts where it is.
+    car, walker = (list(last.target_id).index(i) for i in (1, 2))
+    truth_end = 10.0 + 5.0 * (29 * 0.1 + 2.0)
+    assert last.mean_xy_m[car, -1, 0] == pytest.approx(truth_end, abs=1.0)
+    assert np.linalg.norm(last.mean_xy_m[walker, 0] - scene.xy[29, 2]) < 0.5
+
+
+def test_learned_stack_with_the_mot_tracker_forecasts_its_confirmed_tracks(tmp_path: Path) -> None:
+    scene = _scene_with_a_newcomer()
+    config = _config(
+        predictor="lstm", predictor_checkpoint=str(_random_checkpoint(tmp_path / "tiny.pt")), detector=DetectorKind.NOISY,
+        tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=2), seed=1,
+    )
+    stack = VehicleStack(config, scene)
+    for t in scene.timestamps_ns:
+        forecasts = stack.step(int(t)).forecasts
+        assert forecasts is not None
+        assert forecasts.target_id.tolist() == stack.tracker.tracks.track_id.tolist()  # confirmed tracks only, every one
+        assert np.all(forecasts.var_xy_m2 > 0)
+
+
+def test_missing_checkpoint_fails_the_stack_naming_the_path(tmp_path: Path) -> None:
+    path = tmp_path / "absent.pt"
+    with pytest.raises(FileNotFoundError, match=f"predictor checkpoint {path} does not exist"):
+        VehicleStack(_config(predictor="lstm", predictor_checkpoint=str(path)), _scene())
+
+
+def test_corrupt_or_wrong_kind_checkpoint_fails_the_stack_naming_the_path(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.pt"
+    bad.write_text("not a checkpoint")
+    with pytest.raises(ValueError, match=f"predictor checkpoint {bad} is not a readable checkpoint"):
+        VehicleStack(_config(predictor="lstm", predictor_checkpoint=str(bad)), _scene())
+    lstm = _random_checkpoint(tmp_path / "lstm.pt")
+    with pytest.raises(ValueError, match=f"predictor checkpoint {lstm} holds a 'lstm' model"):
+        VehicleStack(_config(predictor="transformer", predictor_checkpoint=str(lstm)), _scene())
+
+
+def test_checkpoint_that_cannot_serve_the_agents_step_or_horizon_fails_at_start(tmp_path: Path) -> None:
+    short = _random_checkpoint(tmp_path / "short.pt", horizon_steps=10)
+    with pytest.raises(ValueError, match=f"predictor checkpoint {short}: prediction horizon of 20 steps"):
+        VehicleStack(_config(predictor="lstm", predictor_checkpoint=str(short)), _scene())
+    with pytest.raises(ValueError, match="differs from the lstm checkpoint's step"):
+        VehicleStack(_config(predictor="lstm", predictor_checkpoint=str(short), prediction_step_s=0.2), _scene())

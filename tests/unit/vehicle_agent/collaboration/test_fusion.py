@@ -1,6 +1,7 @@
 """GP late fusion (vehicle_agent/collaboration/fusion.py): closed forms checked by hand, the LML
 and its derivatives against numpy and finite differences, fusion semantics per kind, the batched
-"gp" against the reference "gp-exact", padding invariance and edge cases."""
+"gp" against the reference "gp-exact", `fuse_cycle` against the per-category calls, the "gp"
+caching policy, padding invariance and edge cases."""
 
 from __future__ import annotations
 
@@ -318,6 +319,234 @@ def test_node_result_independent_of_batch(kind: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
+# fuse_cycle and the "gp" caching policy
+# ---------------------------------------------------------------------------------------------
+
+
+def _cycle_inputs(seed: int) -> dict[str, object]:
+    """Two Category L nodes and three Category S nodes with realistic pools."""
+    local, shared = _realistic(2, 4, seed=seed), _realistic(3, 5, seed=seed + 100)
+    return {
+        "local_keys": [1, 2],
+        "ego": local["ego"],
+        "ego_var": local["ego_var"],
+        "local_pool": local["pool"],
+        "shared_keys": [11, 12, 13],
+        "shared_pool": shared["pool"],
+    }
+
+
+def _fuse_cycle(fuser: object, d: dict[str, object]) -> tuple[np.ndarray, ...]:
+    return fuser.fuse_cycle(QUERY_S, d["local_keys"], d["ego"], d["ego_var"], d["local_pool"], d["shared_keys"], d["shared_pool"])
+
+
+@pytest.mark.parametrize("kind", ["ivw", "none", "gp-exact"])
+def test_fuse_cycle_equals_separate_calls(kind: str) -> None:
+    d = _cycle_inputs(seed=20)
+    l_mean, l_var, s_mean, s_var = _fuse_cycle(make_fuser(kind), d)
+    fuser = make_fuser(kind)
+    sep_l = fuser.fuse_local(d["local_keys"], QUERY_S, d["ego"], d["ego_var"], d["local_pool"])
+    sep_s = fuser.fuse_shared(d["shared_keys"], QUERY_S, d["shared_pool"])
+    for got, want in zip((l_mean, l_var, s_mean, s_var), (*sep_l, *sep_s)):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_fuse_cycle_gp_agrees_with_separate_fresh_calls() -> None:
+    # one batch for both categories: each entry's fit and posterior must not depend on the other category
+    d = _cycle_inputs(seed=21)
+    fuser = GPFuser()
+    l_mean, l_var, s_mean, s_var = _fuse_cycle(fuser, d)
+    sep_l = GPFuser().fuse_local(d["local_keys"], QUERY_S, d["ego"], d["ego_var"], d["local_pool"])
+    sep_s = GPFuser().fuse_shared(d["shared_keys"], QUERY_S, d["shared_pool"])
+    np.testing.assert_allclose(l_mean, sep_l[0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(s_mean, sep_s[0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(l_var, sep_l[1], rtol=1e-9)
+    np.testing.assert_allclose(s_var, sep_s[1], rtol=1e-9)
+    assert fuser.last_log_params.shape == (5, 2, 2)
+    assert fuser.cached_log_params("local", 1) is not None and fuser.cached_log_params("shared", 1) is None
+
+
+@pytest.mark.parametrize("kind", FUSER_KINDS)
+def test_fuse_cycle_with_both_categories_empty(kind: str) -> None:
+    fuser = make_fuser(kind)
+    empty = PooledSamples.empty()
+    out = fuser.fuse_cycle(QUERY_S, [], np.zeros((0, 20, 2)), np.ones((0, 20, 2)), empty, [], empty)
+    assert [a.shape for a in out] == [(0, 20, 2)] * 4
+
+
+def test_gp_counts_one_cycle_per_call() -> None:
+    d = _cycle_inputs(seed=22)
+    fuser = GPFuser()
+    empty = PooledSamples.empty()
+    fuser.fuse_cycle(QUERY_S, [], np.zeros((0, 20, 2)), np.ones((0, 20, 2)), empty, [], empty)
+    _fuse_cycle(fuser, d)
+    fuser.fuse_shared(d["shared_keys"], QUERY_S, d["shared_pool"])
+    fuser.fuse_local(d["local_keys"], QUERY_S, d["ego"], d["ego_var"], d["local_pool"])
+    assert fuser.cycles == 4
+
+
+def test_gp_new_node_is_fitted_and_cached() -> None:
+    data = _realistic(4, 4, seed=23)
+    fuser, exact = GPFuser(), GPFuser(exact=True)
+    mean, _ = fuser.fuse_shared([5, 6, 7, 8], QUERY_S, data["pool"])
+    assert fuser.last_counts["cold"] > 0 and fuser.last_counts["warm"] == 0
+    for i, key in enumerate([5, 6, 7, 8]):
+        np.testing.assert_array_equal(fuser.cached_log_params("shared", key), fuser.last_log_params[i])
+    np.testing.assert_allclose(mean, exact.fuse_shared([5, 6, 7, 8], QUERY_S, data["pool"])[0], rtol=0, atol=1e-3)
+
+
+def test_gp_warm_node_reuses_its_hyperparameters() -> None:
+    data = _realistic(4, 4, seed=24)
+    keys = [1, 2, 3, 4]
+    fuser = GPFuser()
+    first = fuser.fuse_shared(keys, QUERY_S, data["pool"])
+    fitted = fuser.last_log_params.copy()
+    cold = fuser.last_counts["cold"]
+    # same data: the cached optimum is already the optimum, no new fit
+    again = fuser.fuse_shared(keys, QUERY_S, data["pool"])
+    assert fuser.last_counts == {"quiet": fuser.last_counts["quiet"], "warm": cold, "cold": 0}
+    np.testing.assert_allclose(fuser.last_log_params, fitted, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(again[0], first[0], rtol=0, atol=1e-9)
+    # without Newton steps for warm entries the cached hyperparameters are reused as they are
+    frozen = GPFuser(warm_max_iter=0)
+    frozen.fuse_shared(keys, QUERY_S, data["pool"])
+    cached = frozen.last_log_params.copy()
+    rng = np.random.default_rng(0)
+    pool = data["pool"]
+    moved = PooledSamples(pool.times_s, pool.mean_xy_m + rng.normal(0, 0.05, pool.mean_xy_m.shape), pool.var_xy_m2, pool.mask)
+    frozen.fuse_shared(keys, QUERY_S, moved)
+    signal = cached[..., 1] > math.log(1e-6) + 1e-6
+    np.testing.assert_array_equal(frozen.last_log_params[signal], cached[signal])
+
+
+def test_gp_quiet_entry_is_refitted_when_signal_appears() -> None:
+    ego, ego_var = _ego_track()
+    agree = _pool_one(QUERY_S, ego[0], np.full((20, 2), 0.05))
+    fuser = GPFuser()
+    mean, _ = fuser.fuse_local([7], QUERY_S, ego, ego_var, agree)
+    assert fuser.last_counts == {"quiet": 2, "warm": 0, "cold": 0}  # zero residuals: no signal, no factorization
+    np.testing.assert_allclose(mean, ego, rtol=0, atol=1e-9)
+    assert np.all(fuser.cached_log_params("local", 7)[:, 1] <= math.log(1e-6) + 1e-9)
+    # a confident share 2 m off: the closed-form test sees signal, the entry is fitted again at once
+    offset = _pool_one(QUERY_S, ego[0] + np.array([2.0, -1.0]), np.full((20, 2), 1e-3))
+    mean, _ = fuser.fuse_local([7], QUERY_S, ego, ego_var, offset)
+    assert fuser.last_counts["cold"] == 2
+    assert np.all(fuser.cached_log_params("local", 7)[:, 1] > math.log(1e-6) + 5.0)
+    exact = GPFuser(exact=True).fuse_local([7], QUERY_S, ego, ego_var, offset)[0]
+    np.testing.assert_allclose(mean, exact, rtol=0, atol=1e-3)
+    # and back: shares that agree again turn the entries quiet
+    mean, _ = fuser.fuse_local([7], QUERY_S, ego, ego_var, agree)
+    np.testing.assert_allclose(mean, ego, rtol=0, atol=1e-6)
+    assert np.all(fuser.cached_log_params("local", 7)[:, 1] <= math.log(1e-6) + 1e-9)
+
+
+def test_gp_alternative_mode_is_probed_on_schedule() -> None:
+    data = _realistic(1, 4, seed=25)
+    fuser = GPFuser(warm_max_iter=0, probe_period_cycles=3)
+    fuser.fuse_shared([9], QUERY_S, data["pool"])  # cycle 1: fitted from the grid
+    best = fuser.last_log_params[0].copy()
+    assert np.all(best[:, 1] > math.log(1e-6) + 1e-6)
+    # plant a poor cached optimum; the true one becomes the alternative modes
+    modes = fuser._cache["shared"][9]
+    modes[:, 1:] = best[:, None, :]
+    modes[:, 0] = best + np.array([-1.0, 1.0])
+    fuser.fuse_shared([9], QUERY_S, data["pool"])  # cycle 2: no probe, no Newton step: the poor mode stays
+    np.testing.assert_allclose(fuser.last_log_params[0], best + np.array([-1.0, 1.0]), rtol=0, atol=1e-12)
+    fuser.fuse_shared([9], QUERY_S, data["pool"])  # cycle 3: probe finds the better mode and switches
+    np.testing.assert_allclose(fuser.last_log_params[0], best, rtol=0, atol=1e-4)
+    np.testing.assert_allclose(fuser.cached_log_params("shared", 9), best, rtol=0, atol=1e-4)
+
+
+def _drifting_sequence(n: int, shares: int, cycles: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, PooledSamples]]:
+    """Fixed targets and senders whose biases drift slowly from cycle to cycle (fresh noise every
+    cycle): per cycle the ego (n, H, 2), its variance and the pool."""
+    rng = np.random.default_rng(seed)
+    q = QUERY_S
+    speed, heading, yaw = rng.uniform(2, 15, n), rng.uniform(-np.pi, np.pi, n), rng.normal(0, 0.2, n)
+    start = rng.uniform(-50, 50, (n, 2))
+
+    def pos(i: int, t: np.ndarray) -> np.ndarray:
+        ang = heading[i] + yaw[i] * t
+        return start[i] + np.stack([speed[i] * t * np.cos(ang), speed[i] * t * np.sin(ang)], axis=-1)
+
+    ego_var = np.broadcast_to((0.05 + 0.3 * q**2)[None, :, None], (n, q.size, 2)).copy()
+    ego = np.stack([pos(i, q) for i in range(n)]) + rng.normal(0, 0.5, (n, 1, 2)) * q[None, :, None]
+    bias0, drift = rng.normal(0, 0.3, (n, shares, 2)), rng.normal(0, 0.01, (n, shares, 2))
+    delay, scale = rng.integers(0, 4, (n, shares)), rng.uniform(0.5, 2.0, (n, shares))
+    out = []
+    for c in range(cycles):
+        times, means, variances = [], [], []
+        for i in range(n):
+            t_i, m_i, v_i = [], [], []
+            for j in range(shares):
+                t = q - delay[i, j] * 0.1
+                keep = t > 0
+                var = (0.02 + 0.1 * q**2)[:, None] * np.ones(2) * scale[i, j]
+                obs = pos(i, t) + (bias0[i, j] + c * drift[i, j]) * q[:, None] + rng.normal(0, 1, (q.size, 2)) * np.sqrt(var) * 0.5
+                t_i.append(t[keep]), m_i.append(obs[keep]), v_i.append(var[keep])
+            times.append(np.concatenate(t_i)), means.append(np.concatenate(m_i)), variances.append(np.concatenate(v_i))
+        out.append((ego, ego_var, PooledSamples.from_lists(times, means, variances)))
+    return out
+
+
+def test_gp_tracks_gp_exact_over_a_drifting_sequence() -> None:
+    seq = _drifting_sequence(3, 4, cycles=12, seed=26)
+    fuser = GPFuser()
+    diffs: dict[str, list[float]] = {"local": [], "shared": []}
+    for c, (ego, ego_var, pool) in enumerate(seq):
+        out = fuser.fuse_cycle(QUERY_S, [0, 1, 2], ego, ego_var, pool, [10, 11, 12], pool)
+        if c % 4 == 3:  # the reference is slow: every 4th cycle
+            ref = GPFuser(exact=True).fuse_cycle(QUERY_S, [0, 1, 2], ego, ego_var, pool, [10, 11, 12], pool)
+            diffs["local"].append(float(np.linalg.norm(out[0] - ref[0], axis=-1).mean()))
+            diffs["shared"].append(float(np.linalg.norm(out[2] - ref[2], axis=-1).mean()))
+    print({k: f"{np.mean(v):.2e} m" for k, v in diffs.items()})
+    assert fuser.last_counts["cold"] == 0  # all entries warm (or quiet) after the first cycle
+    for category, d in diffs.items():
+        assert np.mean(d) <= 0.005, (category, d)
+
+
+def test_refit_schedule_holds_warm_hyperparameters_between_refit_cycles() -> None:
+    seq = _drifting_sequence(3, 4, cycles=7, seed=31)
+    fuser = GPFuser(refit_period_cycles=3, new_from_grid=False)
+    keys = [10, 11, 12]
+    cached = []
+    for ego, ego_var, pool in seq:
+        fuser.fuse_cycle(QUERY_S, [], np.zeros((0, QUERY_S.size, 2)), np.ones((0, QUERY_S.size, 2)), PooledSamples.empty(), keys, pool)
+        cached.append(np.stack([fuser.cached_log_params("shared", k) for k in keys]))
+    warm = cached[0][:, :, 1] > np.log(1e-6) + 1e-3  # entries with signal (not quiet at the sf2 bound)
+    assert warm.any()
+    # cycles 1, 2 | 3 | 4, 5 | 6 | 7: only the refit cycles 3 and 6 move a warm entry's optimum
+    for c in (1, 3, 4, 6):  # 0-based index of the cycle after a hold cycle
+        held = cached[c][warm] if c in (1, 4) else None
+        if held is not None:
+            np.testing.assert_array_equal(held, cached[c - 1][warm])
+    assert not np.array_equal(cached[2][warm], cached[1][warm])  # refit at cycle 3: the data drifted
+    assert not np.array_equal(cached[5][warm], cached[4][warm])
+
+
+def test_default_gp_stays_within_parity_of_gp_exact_over_a_drifting_sequence() -> None:
+    # make_fuser("gp"): prior starts for new entries, warm hyperparameters refit every 5th cycle.
+    # This sequence is harsh (fresh noise at every cycle moves each optimum); on the default
+    # scenario the fused ADE of gp and gp-exact differ by <= 0.001 m (closing note of issue 3).
+    seq = _drifting_sequence(3, 4, cycles=10, seed=26)
+    fuser = make_fuser("gp")
+    assert isinstance(fuser, GPFuser) and fuser.refit_period_cycles == 5 and not fuser.new_from_grid
+    diffs = []
+    for c, (ego, ego_var, pool) in enumerate(seq):
+        out = fuser.fuse_cycle(QUERY_S, [0, 1, 2], ego, ego_var, pool, [10, 11, 12], pool)
+        if c in (1, 3, 8):  # hold cycles (the reference is slow)
+            ref = GPFuser(exact=True).fuse_cycle(QUERY_S, [0, 1, 2], ego, ego_var, pool, [10, 11, 12], pool)
+            diffs += [float(np.linalg.norm(out[0] - ref[0], axis=-1).mean()), float(np.linalg.norm(out[2] - ref[2], axis=-1).mean())]
+    print(f"max mean |gp - gp-exact| {max(diffs):.2e} m")
+    assert max(diffs) <= 0.03 and np.mean(diffs) <= 0.02, diffs
+
+
+def test_refit_period_must_be_positive() -> None:
+    with pytest.raises(ValueError, match="refit_period_cycles"):
+        GPFuser(refit_period_cycles=0)
+
+
+# ---------------------------------------------------------------------------------------------
 # Edge cases and validation
 # ---------------------------------------------------------------------------------------------
 
@@ -444,3 +673,38 @@ def test_fuse_argument_validation() -> None:
     empty_node = PooledSamples(np.zeros((1, 1)), np.zeros((1, 1, 2)), np.ones((1, 1, 2)), np.zeros((1, 1), dtype=bool))
     with pytest.raises(ValueError, match="no real sample"):
         fuser.fuse_shared([0], QUERY_S, empty_node)
+
+
+def _cycle_validation_cases() -> list[tuple[str, dict[str, object]]]:
+    ego, ego_var = _ego_track()
+    no_sample = PooledSamples(np.zeros((1, 1)), np.zeros((1, 1, 2)), np.ones((1, 1, 2)), np.zeros((1, 1), dtype=bool))
+    return [
+        ("query_times_s", {"query_times_s": QUERY_S[::-1]}),
+        ("local_keys", {"local_keys": [0, 1]}),
+        ("local_pooled", {"local_pooled": "pool"}),
+        ("ego_mean_xy_m", {"ego_mean_xy_m": ego[:, :5]}),
+        ("ego_var_xy_m2", {"ego_var_xy_m2": -ego_var}),
+        ("ego_mean_xy_m", {"ego_mean_xy_m": np.full(ego.shape, np.nan)}),
+        ("shared_keys", {"shared_keys": []}),
+        ("shared_pooled", {"shared_pooled": None}),
+        ("shared_pooled", {"shared_keys": [5], "shared_pooled": no_sample}),
+    ]
+
+
+@pytest.mark.parametrize("kind", FUSER_KINDS)
+@pytest.mark.parametrize("argument, change", _cycle_validation_cases(), ids=[c[0] + str(i) for i, c in enumerate(_cycle_validation_cases())])
+def test_fuse_cycle_argument_validation(kind: str, argument: str, change: dict[str, object]) -> None:
+    ego, ego_var = _ego_track()
+    pooled = _pool_one(QUERY_S, ego[0], np.ones((20, 2)))
+    args = {
+        "query_times_s": QUERY_S,
+        "local_keys": [0],
+        "ego_mean_xy_m": ego,
+        "ego_var_xy_m2": ego_var,
+        "local_pooled": pooled,
+        "shared_keys": [1],
+        "shared_pooled": pooled,
+    }
+    args.update(change)
+    with pytest.raises(ValueError, match=argument):
+        make_fuser(kind).fuse_cycle(**args)

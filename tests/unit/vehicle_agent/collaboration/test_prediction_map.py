@@ -88,7 +88,7 @@ def test_l_create_from_new_track() -> None:
     pmap.update_by_predictor(local, var)
 
     node = _only(pmap, Category.L)
-    assert len(pmap.nodes) == 1 and pmap.nodes[node.uid] is node
+    assert len(pmap.nodes) == 1 and pmap.nodes[node.uid].uid == node.uid
     assert node.track_id == 7 and node.object_class == CAR
     np.testing.assert_array_equal(node.state_xy_m, [10.0, 2.0])
     np.testing.assert_array_equal(node.state_var_xy_m2, [0.02, 0.02])
@@ -387,3 +387,37 @@ def test_shares_of_one_packet_split_between_l_pool_and_new_s_nodes() -> None:
 
     assert list(_only(pmap, Category.L).pool) == ["iv_1"]
     np.testing.assert_array_equal(_only(pmap, Category.S).state_xy_m, [30.0, 0.0])
+
+
+def test_pools_follow_their_nodes_when_rows_are_removed_before_reset() -> None:
+    # Pools gathered before an update by predictor that removes rows stay with their own nodes.
+    pmap = PredictionMap(CONFIG)
+    _update_local(pmap, (7, (10.0, 2.0), CAR), (8, (30.0, 2.0), CAR))
+    pmap.update_by_association(_shares("iv_1", (31, (30.2, 2.0), CAR)), EGO)
+
+    _update_local(pmap, (8, (30.1, 2.0), CAR))  # track 7 (row 0) leaves: track 8 moves up a row
+
+    node = _only(pmap, Category.L)
+    assert node.track_id == 8 and list(node.pool) == ["iv_1"]
+    np.testing.assert_array_equal(node.pool["iv_1"].state_xy_m, [30.2, 2.0])
+    pools = pmap.gather_pools(np.array([0]))
+    assert pools.mask.sum() == N_STEPS and pools.n_senders.tolist() == [1]
+    np.testing.assert_allclose(pools.state_xy_m, [[30.2, 2.0]])
+
+
+def test_gather_pools_keeps_the_latest_share_per_sender_and_a_block_per_sender() -> None:
+    pmap = PredictionMap(CONFIG)
+    _update_local(pmap, (7, (10.0, 2.0), CAR), (8, (30.0, 2.0), CAR))
+    pmap.update_by_association(_shares("iv_1", (31, (10.2, 2.0), CAR), (32, (30.2, 2.0), CAR), sequence=1), EGO)
+    pmap.update_by_association(_shares("iv_2", (4, (9.9, 2.0), CAR)), EGO)
+    latest = _shares("iv_1", (31, (10.4, 2.0), CAR), sequence=2)  # iv_1 again, only target 31
+    pmap.update_by_association(latest, EGO)
+
+    pools = pmap.gather_pools(np.array([1, 0]))  # requested order: track 8, then track 7
+    assert pools.times_s.shape == (2, 2 * N_STEPS)  # one block of N_STEPS per sender, sorted ids
+    assert pools.n_senders.tolist() == [1, 2]
+    np.testing.assert_array_equal(pools.mask[0], [True] * N_STEPS + [False] * N_STEPS)  # iv_1's first packet
+    np.testing.assert_array_equal(pools.mean_xy_m[1, :N_STEPS], latest.mean_xy_m[0])  # iv_1's latest
+    # current state: inverse-variance mean of the shares' states (equal variances: plain mean)
+    np.testing.assert_allclose(pools.state_xy_m[1], [(10.4 + 9.9) / 2, 2.0])
+    np.testing.assert_allclose(pools.state_var_xy_m2[1], [0.05, 0.05])

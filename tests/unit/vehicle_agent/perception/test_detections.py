@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-import numpy as np
+import dataclasses
 
-from vehicle_agent.perception.detections import SceneReplay, detect_gt, detect_gt_occluded
+import numpy as np
+import pytest
+
+from vehicle_agent.perception.detections import Detections, SceneReplay, detect_gt, detect_gt_occluded
 from vehicle_agent.scenario.model import ObjectClass, Scenario
 
 
@@ -46,3 +49,35 @@ def test_another_vantage_point_sees_the_hidden_car() -> None:
     view = SceneReplay(_scene(), ego_object_id=11, perception_range_m=50.0, n_rays=16).view(0)
     visible = detect_gt_occluded(view, 0.75).object_id.tolist()
     assert 12 in visible
+
+
+@pytest.mark.parametrize(
+    ("threshold", "expected"),
+    [(0.0, [13]), (0.75, [13]), (0.99, [13]), (1.0, [12, 13])],
+    ids=["zero", "paper-default", "just-below-full", "one"],
+)
+def test_gt_occ_threshold_keeps_boxes_scoring_at_most_it(threshold: float, expected: list[int]) -> None:
+    view = SceneReplay(_scene(), ego_object_id=10, perception_range_m=50.0, n_rays=16).view(0)
+    assert detect_gt_occluded(view, threshold).object_id.tolist() == expected
+
+
+def test_partially_hidden_box_flips_at_its_score() -> None:
+    view = SceneReplay(_scene(), ego_object_id=10, perception_range_m=50.0, n_rays=16).view(0)
+    occlusion = np.array([0.5, 0.0])
+    partial = dataclasses.replace(view, in_range=dataclasses.replace(view.in_range, occlusion=occlusion))
+    assert detect_gt_occluded(partial, 0.49).object_id.tolist() == [13]
+    assert detect_gt_occluded(partial, 0.5).object_id.tolist() == [12, 13]
+
+
+@pytest.mark.parametrize("threshold", [-0.1, 1.1], ids=["negative", "above-one"])
+def test_gt_occ_rejects_thresholds_outside_the_unit_interval(threshold: float) -> None:
+    view = SceneReplay(_scene(), ego_object_id=10, perception_range_m=50.0, n_rays=16).view(0)
+    with pytest.raises(ValueError, match="occlusion_threshold"):
+        detect_gt_occluded(view, threshold)
+
+
+def test_select_and_empty() -> None:
+    view = SceneReplay(_scene(), ego_object_id=10, perception_range_m=50.0, n_rays=16).view(0)
+    assert view.in_range.select(np.array([1])).object_id.tolist() == [13]
+    empty = Detections.empty()
+    assert len(empty) == 0 and empty.xy_m.shape == (0, 2) and empty.size_m.shape == (0, 3)

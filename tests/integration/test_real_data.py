@@ -1,0 +1,91 @@
+"""End to end on the real excerpts (../shared/datasets): `launch-scenario run` on an Argoverse 2 log
+and a Lyft L5 scene in lockstep with virtual IVs, and `convert` then `file:`. Skipped when the
+excerpts are not on this machine."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.integration.support import launch, read_metrics
+from vehicle_agent.scenario.model import Scenario
+from vehicle_agent.scenario.virtual_ivs import iv_occlusion
+
+pytestmark = pytest.mark.integration
+
+REAL_DATASETS = (Path(__file__).resolve().parents[2] / ".." / "shared" / "datasets").resolve()
+RECORDINGS = {
+    "av2": REAL_DATASETS / "av2" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede",
+    "l5kit": REAL_DATASETS / "lyft_l5kit_single_scene",
+}
+MIN_IVS = 3
+MIN_OCCLUDED_FRACTION = 0.10  # of each IV's in-range ground truth (occlusion score > 0.75)
+
+
+def _recording(scheme: str) -> Path:
+    path = RECORDINGS[scheme]
+    if not path.exists():
+        pytest.skip(f"real dataset excerpt {path} is not on this machine")
+    return path
+
+
+@pytest.fixture(scope="module")
+def real_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[subprocess.CompletedProcess[str], Path, float]]:
+    """One lockstep run per recording (fusion off, the default), with its wall time in seconds."""
+    runs = {}
+    for scheme, path in RECORDINGS.items():
+        if not path.exists():
+            continue
+        out = tmp_path_factory.mktemp(f"real_{scheme}")
+        started = time.perf_counter()
+        result = launch(["run", "--scenario", f"{scheme}:{path}", "--mode", "lockstep", "--out", str(out), "--no-progress"])
+        runs[scheme] = (result, out, time.perf_counter() - started)
+    return runs
+
+
+@pytest.mark.parametrize("scheme", list(RECORDINGS))
+def test_real_recording_runs_with_every_virtual_iv(real_runs, scheme: str) -> None:
+    _recording(scheme)
+    result, out, wall_s = real_runs[scheme]
+    assert result.returncode == 0, result.stderr[-3000:]
+    scenario = Scenario.load(out / "scenario.npz")
+    metrics = read_metrics(out)
+    assert metrics["scenario"] == scenario.name and metrics["scenario"].startswith(f"{scheme}:") and metrics["mode"] == "lockstep"
+    vehicles = metrics["vehicles"]
+    assert len(scenario.iv_ids) >= MIN_IVS
+    assert sorted(v["object_id"] for v in vehicles.values()) == sorted(scenario.iv_ids)  # every IV ran and was scored
+    for name, vehicle in vehicles.items():
+        individual = vehicle["settings"]["individual"]
+        assert individual["n_gt"] > 0 and individual["n_matched"] > 0, name
+        assert vehicle["packets"]["sent"] > 0 and set(vehicle["packets"]["received_by_sender"]) == set(vehicles) - {name}
+    print(f"\n{scenario.name}: {len(vehicles)} IVs, run wall {wall_s:.1f} s (launcher timing {metrics['timing']})")
+
+
+@pytest.mark.parametrize("scheme", list(RECORDINGS))
+def test_every_real_iv_has_occluded_ground_truth(real_runs, scheme: str) -> None:
+    _recording(scheme)
+    result, out, _ = real_runs[scheme]
+    assert result.returncode == 0, result.stderr[-3000:]
+    scenario = Scenario.load(out / "scenario.npz")
+    # The run's own perception settings (every vehicle has the defaults: 50 m, 16 rays, > 0.75 missed).
+    config = json.loads((out / "configs" / "iv_0.json").read_text())
+    for summary in iv_occlusion(scenario, config["perception_range_m"], config["n_rays"], config["occlusion_threshold"]):
+        print(f"{scenario.name} IV {summary.object_id}: {summary.occluded_fraction:.1%} of {summary.n_in_range} in-range boxes occluded")
+        assert summary.occluded_fraction >= MIN_OCCLUDED_FRACTION, summary
+
+
+def test_converted_log_runs_from_its_file(tmp_path: Path) -> None:
+    path = _recording("av2")
+    scene = tmp_path / "av2.npz"
+    converted = launch(["convert", f"av2:{path}", str(scene), "--ivs", "3"])
+    assert converted.returncode == 0, converted.stderr[-3000:]
+    assert "occluded" in converted.stdout and scene.is_file()
+    refused = launch(["convert", f"av2:{path}", str(scene)])
+    assert refused.returncode == 1 and "already exists" in refused.stderr
+    result = launch(["run", "--scenario", f"file:{scene}", "--out", str(tmp_path / "run"), "--no-progress"])
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert len(read_metrics(tmp_path / "run")["vehicles"]) == 3
