@@ -151,6 +151,14 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def _require_real_data(specs: list[str], specs_given: bool, datasets_dir: Path, alternative: str) -> None:
+    """FileNotFoundError naming the real-data excerpts among `specs` that are not on this machine."""
+    missing = _missing_real_data(specs)
+    if missing:
+        hint = f" (expected under {datasets_dir}, relative to {Path.cwd()}); pass --datasets-dir, or {alternative}, e.g. --data builtin:urban"
+        raise FileNotFoundError("the real-data excerpts are not on this machine: " + ", ".join(missing) + ("" if specs_given else hint))
+
+
 def _missing_real_data(specs: list[str]) -> list[str]:
     """The paths of real-data specs that are not on this machine."""
     from launcher.scenarios import split_spec
@@ -238,7 +246,6 @@ def train_predictor_command(
 ) -> None:
     """Train an LSTM or Transformer predictor (Gaussian NLL + FGSM term, early stopping) and write its checkpoint."""
     from rich.markup import escape
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from vehicle_agent.prediction.training import TrainingRecipe
 
@@ -255,12 +262,7 @@ def train_predictor_command(
         if out.exists() and not overwrite:
             raise FileExistsError(f"{out} already exists; choose another --out or pass --overwrite")
         specs = list(data) if data else default_training_specs(datasets_dir)
-        missing = _missing_real_data(specs)
-        if missing:
-            raise FileNotFoundError(
-                "the real-data excerpts are not on this machine: " + ", ".join(missing)
-                + (f" (expected under {datasets_dir}, relative to {Path.cwd()}); pass --datasets-dir, or --data specs to train on other data, e.g. --data builtin:urban" if not data else "")
-            )
+        _require_real_data(specs, bool(data), datasets_dir, "--data specs to train on other data")
         runs = _spec_runs(specs, parse_seeds(seeds))
         loaded = _load_windows(runs, recipe.step_s, recipe.history_steps, recipe.horizon_steps, recipe.stride_steps, show)
     except FileExistsError as error:
@@ -341,12 +343,7 @@ def evaluate_predictor_command(
             raise ValueError(f"the checkpoints differ in (step_s, history steps, horizon steps): {sorted(shapes)}; evaluate them separately")
         step_s, history_steps, horizon_steps = shapes.pop()
         specs = list(data) if data else default_evaluation_specs(datasets_dir)
-        missing = _missing_real_data(specs)
-        if missing:
-            raise FileNotFoundError(
-                "the real-data excerpts are not on this machine: " + ", ".join(missing)
-                + (f" (expected under {datasets_dir}, relative to {Path.cwd()}); pass --datasets-dir, or --data specs, e.g. --data builtin:urban" if not data else "")
-            )
+        _require_real_data(specs, bool(data), datasets_dir, "--data specs")
         runs = _spec_runs(specs, parse_seeds(seeds))
         loaded = _load_windows(runs, step_s, history_steps, horizon_steps, stride_steps, show)
     except (ValueError, FileNotFoundError) as error:

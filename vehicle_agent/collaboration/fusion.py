@@ -1452,18 +1452,8 @@ def _binned_ivw(tq: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, 
     return np.einsum("nmh,nmc->nhc", onehot, w), np.einsum("nmh,nmc->nhc", onehot, w * pooled.mean_xy_m)
 
 
-class IVWFuser:
-    """Baseline: inverse-variance weighting per query time, no GP.
-
-    Each pooled sample counts as one point and goes to its nearest query time if it lies within half
-    a query step of it (DEFAULT_HALF_STEP_S when H = 1). Per query time:
-    L: mean = (ego / ego_var + sum y / v) / (1 / ego_var + sum 1 / v), var = 1 / (1 / ego_var + sum 1 / v);
-       with no near sample that is the ego itself.
-    S: mean = sum(y / v) / sum(1 / v), var = 1 / sum(1 / v) over the near samples; a query time with no
-       near sample takes the linear interpolation (clamped at the ends) of the per-time IVW means and
-       variances of all pooled samples (samples at one time merged by IVW)."""
-
-    name = "ivw"
+class _StatelessFuser:
+    """Shared part of the baselines: no cache, and a cycle is just both categories' calls."""
 
     def forget(self, live_keys: Collection[Hashable]) -> None:
         """Stateless: nothing to drop."""
@@ -1481,9 +1471,23 @@ class IVWFuser:
         """`fuse_local` and `fuse_shared` (stateless: nothing couples the categories)."""
         _check_cycle_inputs(query_times_s, local_keys, ego_mean_xy_m, ego_var_xy_m2, local_pooled, shared_keys, shared_pooled)
         return (
-            *self.fuse_local(local_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, local_pooled),
-            *self.fuse_shared(shared_keys, query_times_s, shared_pooled),
+            *self.fuse_local(local_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, local_pooled),  # type: ignore[attr-defined]
+            *self.fuse_shared(shared_keys, query_times_s, shared_pooled),  # type: ignore[attr-defined]
         )
+
+
+class IVWFuser(_StatelessFuser):
+    """Baseline: inverse-variance weighting per query time, no GP.
+
+    Each pooled sample counts as one point and goes to its nearest query time if it lies within half
+    a query step of it (DEFAULT_HALF_STEP_S when H = 1). Per query time:
+    L: mean = (ego / ego_var + sum y / v) / (1 / ego_var + sum 1 / v), var = 1 / (1 / ego_var + sum 1 / v);
+       with no near sample that is the ego itself.
+    S: mean = sum(y / v) / sum(1 / v), var = 1 / sum(1 / v) over the near samples; a query time with no
+       near sample takes the linear interpolation (clamped at the ends) of the per-time IVW means and
+       variances of all pooled samples (samples at one time merged by IVW)."""
+
+    name = "ivw"
 
     def fuse_local(
         self,
@@ -1518,7 +1522,7 @@ class IVWFuser:
         return np.where(has, sum_wy / safe, fill_mean), np.where(has, 1.0 / safe, fill_var)
 
 
-class NoFusionFuser:
+class NoFusionFuser(_StatelessFuser):
     """Baseline without fusion.
 
     L: the ego mean and variance unchanged.
@@ -1527,26 +1531,6 @@ class NoFusionFuser:
        the variances are interpolated the same way. No weighting, no GP."""
 
     name = "none"
-
-    def forget(self, live_keys: Collection[Hashable]) -> None:
-        """Stateless: nothing to drop."""
-
-    def fuse_cycle(
-        self,
-        query_times_s: NDArrayFloat,
-        local_keys: Sequence[Hashable],
-        ego_mean_xy_m: NDArrayFloat,
-        ego_var_xy_m2: NDArrayFloat,
-        local_pooled: PooledSamples,
-        shared_keys: Sequence[Hashable],
-        shared_pooled: PooledSamples,
-    ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-        """`fuse_local` and `fuse_shared` (stateless: nothing couples the categories)."""
-        _check_cycle_inputs(query_times_s, local_keys, ego_mean_xy_m, ego_var_xy_m2, local_pooled, shared_keys, shared_pooled)
-        return (
-            *self.fuse_local(local_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, local_pooled),
-            *self.fuse_shared(shared_keys, query_times_s, shared_pooled),
-        )
 
     def fuse_local(
         self,

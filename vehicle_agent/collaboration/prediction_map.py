@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+
 import numpy as np
 import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment

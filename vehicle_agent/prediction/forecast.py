@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vehicle_agent.typing import NDArrayFloat, NDArrayInt
+
+if TYPE_CHECKING:
+    from vehicle_agent.perception.tracker import TrackBank
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -67,6 +71,22 @@ class ForecastSet:
         """(H,) times of the forecast samples."""
         steps = np.arange(1, self.n_steps + 1, dtype=np.float64) * self.step_s * 1e9
         return self.prediction_time_ns + np.round(steps).astype(np.int64)
+
+    @classmethod
+    def of_tracks(cls, tracks: TrackBank, prediction_time_ns: int, step_s: float, mean_xy_m: NDArrayFloat, var_xy_m2: NDArrayFloat) -> ForecastSet:
+        """Forecasts (K, H, 2) of the K tracks, with each track's identity and current state."""
+        return cls(
+            prediction_time_ns=prediction_time_ns,
+            step_s=step_s,
+            target_id=tracks.track_id.copy(),
+            target_class=tracks.object_class.copy(),
+            size_m=tracks.size_m.copy(),
+            state_xy_m=tracks.x[:, :2].copy(),
+            velocity_mps=tracks.x[:, 2:4].copy(),
+            yaw_rad=tracks.yaw_rad.copy(),
+            mean_xy_m=mean_xy_m,
+            var_xy_m2=var_xy_m2,
+        )
 
     @classmethod
     def empty(cls, prediction_time_ns: int, step_s: float, n_steps: int) -> ForecastSet:

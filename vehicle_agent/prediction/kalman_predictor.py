@@ -22,15 +22,4 @@ class KalmanPredictor:
         if len(tracks) == 0:
             return ForecastSet.empty(prediction_time_ns, step_s, n_steps)
         mean_xy, var_xy = kalman.rollout(tracks.x, tracks.p, step_s, n_steps, self.accel_noise_std_mps2)
-        return ForecastSet(
-            prediction_time_ns=prediction_time_ns,
-            step_s=step_s,
-            target_id=tracks.track_id.copy(),
-            target_class=tracks.object_class.copy(),
-            size_m=tracks.size_m.copy(),
-            state_xy_m=tracks.x[:, :2].copy(),
-            velocity_mps=tracks.x[:, 2:4].copy(),
-            yaw_rad=tracks.yaw_rad.copy(),
-            mean_xy_m=mean_xy,
-            var_xy_m2=np.maximum(var_xy, 0.0),
-        )
+        return ForecastSet.of_tracks(tracks, prediction_time_ns, step_s, mean_xy, np.maximum(var_xy, 0.0))

@@ -329,15 +329,6 @@ class LearnedPredictor:
         valid = self._oldest_row[None, :] >= first_filled[:, None]
         valid[:, -1] = True  # the current position always exists
         mean_xy, var_xy = forecast_windows(self.network, self.config, history, valid, tracks.yaw_rad, tracks.object_class)
-        return ForecastSet(
-            prediction_time_ns=prediction_time_ns,
-            step_s=step_s,
-            target_id=tracks.track_id.copy(),
-            target_class=tracks.object_class.copy(),
-            size_m=tracks.size_m.copy(),
-            state_xy_m=tracks.x[:, :2].copy(),
-            velocity_mps=tracks.x[:, 2:4].copy(),
-            yaw_rad=tracks.yaw_rad.copy(),
-            mean_xy_m=np.ascontiguousarray(mean_xy[:, :n_steps]),
-            var_xy_m2=np.ascontiguousarray(var_xy[:, :n_steps]),
+        return ForecastSet.of_tracks(
+            tracks, prediction_time_ns, step_s, np.ascontiguousarray(mean_xy[:, :n_steps]), np.ascontiguousarray(var_xy[:, :n_steps])
         )

@@ -26,7 +26,7 @@ import torch
 
 from vehicle_agent.prediction.checkpoint import Checkpoint
 from vehicle_agent.prediction.encoding import encode_history, rotate_xy
-from vehicle_agent.prediction.learned import KINEMATIC_SKIPS, LEARNED_KINDS, ModelConfig, build_network, base_features, gaussian_steps
+from vehicle_agent.prediction.learned import KINEMATIC_SKIPS, LEARNED_KINDS, ModelConfig, base_features, build_network, gaussian_steps
 from vehicle_agent.prediction.losses import NLL_TARGETS, prediction_nll, training_loss
 from vehicle_agent.prediction.windows import Windows, split_by_group
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat
