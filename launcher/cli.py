@@ -18,7 +18,7 @@ from vehicle_agent.scenario.model import ObjectClass, Scenario
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Launch a fleet of vehicle-agent processes on a scenario and evaluate it.")
 # A pipe or CI log gets a wide fixed width, so the results table is not squeezed to 80 columns.
 console = Console() if sys.stdout.isatty() else Console(width=160)
-error_console = Console(stderr=True)
+error_console = Console(stderr=True, soft_wrap=True)  # error messages hold paths: never break them across lines
 
 
 @app.command()
@@ -29,6 +29,11 @@ def run(
     out: Path | None = typer.Option(None, "--out", help="Run directory (default: runs/<time>_<scenario>_seed<N>_<mode>)."),
     fleet: Path | None = typer.Option(None, "--fleet", exists=True, dir_okay=False, help="Fleet file (TOML) with per-vehicle settings."),
     fusion: str | None = typer.Option(None, "--fusion", help="Turn on collaborative fusion for every vehicle with this fuser: gp, gp-exact, ivw or none."),
+    netem: str | None = typer.Option(
+        None, "--netem",
+        help="V2V channel for every vehicle: none, paper-delay, paper-delay-drop or a profile file (TOML). "
+        "Several, comma-separated (e.g. none,paper-delay,paper-delay-drop), run once each and merge into one table (paper Table 6).",
+    ),
     iou_threshold: float = typer.Option(0.5, "--iou-threshold", help="BEV IoU needed to match a forecast box to a ground-truth box."),
     startup_timeout_s: float = typer.Option(30.0, "--startup-timeout", help="Seconds every process gets to come up."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
@@ -36,14 +41,20 @@ def run(
     """Run one scenario with one OS process per intelligent vehicle, then print its results table."""
     from launcher.evaluation.evaluate import EvaluationConfig
     from launcher.evaluation.report import print_table
-    from launcher.run import RunFailure, RunOptions, run_scenario
+    from launcher.run import RunFailure, RunOptions, run_netem_comparison, run_scenario
 
     try:
         options = RunOptions(
             scenario=scenario, seed=seed, mode=mode, out_dir=out, fleet_path=fleet, fusion_method=fusion,
             startup_timeout_s=startup_timeout_s, evaluation=EvaluationConfig(iou_threshold=iou_threshold), show_progress=progress,
         )
-        metrics = run_scenario(options, error_console)
+        profiles = [name.strip() for name in netem.split(",")] if netem else []
+        if any(not name for name in profiles):
+            raise ValueError(f"--netem {netem!r}: empty profile name in the list")
+        if len(profiles) > 1:
+            metrics = run_netem_comparison(options, profiles, error_console)
+        else:
+            metrics = run_scenario(dataclasses.replace(options, netem_profile=profiles[0] if profiles else None), error_console)
     except (ValueError, FileNotFoundError) as error:
         error_console.print(f"[red]error:[/red] {error}")
         raise typer.Exit(2) from error

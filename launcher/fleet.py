@@ -10,6 +10,11 @@ A fleet file is TOML:
     iv_index = 0                  # the scenario's first IV (or: object_id = 17)
     prediction_horizon_s = 3.0
     clock = { offset_s = 0.05, drift_ppm = 20.0 }
+    link = { signing_key_hex = "<64 hex digits>" }   # this vehicle's Ed25519 private key
+
+Every vehicle signs its packets with its own Ed25519 key: the one its [[vehicle]] table (or
+[defaults], for a one-vehicle fleet) names in `link.signing_key_hex`, otherwise one derived from
+the run seed and the vehicle id. Each vehicle is given the public keys of all its peers.
 
 Without a fleet file (or without [[vehicle]] tables) every IV of the scenario runs as
 `iv_<k>` with the defaults.
@@ -22,6 +27,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from vehicle_agent.codec.signing import derive_private_key, public_key_of
 from vehicle_agent.config import AgentConfig, from_mapping
 from vehicle_agent.scenario.model import Scenario
 
@@ -84,6 +90,20 @@ def with_fusion(fleet: dict[str, Any] | None, method: str) -> dict[str, Any]:
     return fleet
 
 
+def with_channel(fleet: dict[str, Any] | None, profile: str) -> dict[str, Any]:
+    """The fleet with every vehicle receiving through channel `profile` (the --netem option)."""
+    fleet = dict(fleet or {})
+    if Path(profile).is_file():
+        profile = str(Path(profile).resolve())  # agents may run from another directory
+    fleet["defaults"] = {**fleet.get("defaults", {}), "channel_profile": profile}
+    vehicles = [dict(entry) for entry in fleet.get("vehicle", [])]
+    for entry in vehicles:
+        entry.pop("channel_profile", None)  # the command line wins over per-vehicle profiles
+    if vehicles:
+        fleet["vehicle"] = vehicles
+    return fleet
+
+
 def resolve_agent_configs(
     vehicles: list[FleetVehicle],
     *,
@@ -108,7 +128,21 @@ def resolve_agent_configs(
             "seed": seed,
         }
         configs.append(from_mapping(AgentConfig, data, f"vehicle {vehicle.vehicle_id!r}"))
-    return configs
+    return _with_fleet_keys(configs, seed)
+
+
+def _with_fleet_keys(configs: list[AgentConfig], seed: int) -> list[AgentConfig]:
+    """Give every vehicle a signing key (its own or a derived one) and all its peers' public keys."""
+    private = {c.vehicle_id: c.link.signing_key_hex or derive_private_key(seed, c.vehicle_id).hex() for c in configs}
+    if len(set(private.values())) != len(private):
+        raise ValueError("fleet file: two vehicles share a signing key (link.signing_key_hex); every vehicle needs its own")
+    public = {vehicle: public_key_of(bytes.fromhex(key)).hex() for vehicle, key in private.items()}
+    keyed = []
+    for config in configs:
+        peers_public = {peer: public[peer] for peer in config.peers}
+        link = dataclasses.replace(config.link, signing_key_hex=private[config.vehicle_id], peer_public_keys=peers_public)
+        keyed.append(dataclasses.replace(config, link=link))
+    return keyed
 
 
 def _object_id(entry: dict[str, Any], scenario: Scenario, where: str) -> int:
@@ -129,6 +163,9 @@ def _check_reserved(settings: dict[str, Any], where: str) -> None:
     reserved = RESERVED_FIELDS & set(settings)
     if reserved:
         raise ValueError(f"fleet file {where}: {sorted(reserved)} are set by the launcher, not the fleet file")
+    link = settings.get("link")
+    if isinstance(link, dict) and "peer_public_keys" in link:
+        raise ValueError(f"fleet file {where}: link.peer_public_keys is set by the launcher from the vehicles' signing keys")
 
 
 def _merge(defaults: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -26,7 +27,10 @@ from launcher.collector import CollectorConfig
 from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, load_vehicle_outputs, tracking_entry
 from launcher.evaluation.plots import RUNTIME_BOXPLOT_FILE, plot_runtime_boxplot
 from launcher.evaluation.report import write_reports
-from launcher.fleet import fleet_vehicles, load_fleet_file, resolve_agent_configs, with_fusion
+from launcher.fleet import fleet_vehicles, load_fleet_file, resolve_agent_configs, with_channel, with_fusion
+from netem.channel import make_channel
+from netem.plots import DELAY_BY_SIZE_CLASS_FILE, DELAY_VS_SIZE_FILE, PACKET_SIZES_FILE, plot_delay_by_size_class, plot_delay_vs_size, plot_packet_sizes
+from netem.validation import compare_with_model
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
 from launcher.supervisor import Supervisor
 from vehicle_agent.config import AgentConfig, RunMode
@@ -51,6 +55,7 @@ class RunOptions:
     out_dir: Path | None = None
     fleet_path: Path | None = None
     fusion_method: str | None = None  # turn fusion on for every vehicle with this fuser
+    netem_profile: str | None = None  # channel profile for every vehicle (none, paper-delay, paper-delay-drop or a file)
     startup_timeout_s: float = 30.0
     tick_timeout_s: float = 30.0
     evaluation: EvaluationConfig = EvaluationConfig()
@@ -129,6 +134,9 @@ class _Launcher:
         fleet = load_fleet_file(options.fleet_path) if options.fleet_path else None
         if options.fusion_method is not None:
             fleet = with_fusion(fleet, options.fusion_method)
+        if options.netem_profile is not None:
+            make_channel(options.netem_profile, options.seed)  # a bad profile fails here, before any process starts
+            fleet = with_channel(fleet, options.netem_profile)
         vehicles = fleet_vehicles(fleet, scenario)
         endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         configs = resolve_agent_configs(
@@ -180,9 +188,11 @@ class _Launcher:
             self.log("processes_reaped", exit_codes=final_codes)
         wall_s = time.perf_counter() - started
         timing = {"wall_s": wall_s, "sim_s": scenario.n_frames * scenario.dt_s, "startup_s": startup_s}
-        metrics, runtime_samples = self._score(scenario, configs, supervisor, timing)
+        metrics, runtime_samples, channel_samples = self._score(scenario, configs, supervisor, timing)
+        metrics["channel"] = self._channel_report(configs, channel_samples)
         write_reports(metrics, self.run_dir)
         plot_runtime_boxplot(runtime_samples, self.run_dir / RUNTIME_BOXPLOT_FILE)
+        self._plot_channel(configs, channel_samples)
         self.log("run_end", **timing)
         return metrics
 
@@ -275,9 +285,42 @@ class _Launcher:
                     raise RunFailure(f"realtime run: {sorted(pending)} did not finish within {duration_s + self.options.tick_timeout_s:.0f} s")
                 progress.update(task, completed=min(max((time.time_ns() - wall_start_ns) / NS_PER_S, 0.0), duration_s))
 
-    def _score(self, scenario: Scenario, configs: list[AgentConfig], supervisor: Supervisor, timing: dict[str, float]) -> tuple[dict[str, Any], dict[str, Any]]:
+    def _channel_report(self, configs: list[AgentConfig], samples: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+        """The run's channel profiles and, for a single model, its measured delays and drops against the model."""
+        profiles = sorted({config.channel_profile for config in configs})
+        report: dict[str, Any] = {"profiles": profiles}
+        pooled = {key: np.concatenate([s[key] for s in samples.values()]) if samples else np.zeros(0) for key in CHANNEL_COLUMNS}
+        delivered = pooled["channel_delay_ms"] >= 0
+        report["packets"] = int(pooled["channel_size_bytes"].size)
+        report["delivered"] = int(delivered.sum())
+        report["dropped"] = int(pooled["channel_dropped"].sum())
+        report["out_of_range"] = int(pooled["channel_out_of_range"].sum())
+        if len(profiles) == 1 and profiles[0] != "none":
+            # Range losses are not part of the delay/drop model: compare what reached the model's draws.
+            in_range = ~pooled["channel_out_of_range"]
+            channel = make_channel(profiles[0], self.options.seed)
+            report["model_check"] = compare_with_model(
+                pooled["channel_size_bytes"][in_range], pooled["channel_delay_ms"][in_range], pooled["channel_dropped"][in_range], channel.params
+            )
+        return report
+
+    def _plot_channel(self, configs: list[AgentConfig], samples: dict[str, dict[str, np.ndarray]]) -> None:
+        profiles = {config.channel_profile for config in configs}
+        params = make_channel(profiles.pop(), self.options.seed).params if len(profiles) == 1 else None  # the model's lines
+        sizes_by_vehicle = {vehicle: s["sent_bytes"] for vehicle, s in samples.items()}
+        plot_packet_sizes(sizes_by_vehicle, self.run_dir / PACKET_SIZES_FILE)
+        sizes = np.concatenate([s["channel_size_bytes"] for s in samples.values()]) if samples else np.zeros(0)
+        delays = np.concatenate([s["channel_delay_ms"] for s in samples.values()]) if samples else np.zeros(0)
+        delivered = delays >= 0
+        plot_delay_vs_size(sizes[delivered], delays[delivered], self.run_dir / DELAY_VS_SIZE_FILE, params)
+        plot_delay_by_size_class(sizes[delivered], delays[delivered], self.run_dir / DELAY_BY_SIZE_CLASS_FILE, params)
+
+    def _score(
+        self, scenario: Scenario, configs: list[AgentConfig], supervisor: Supervisor, timing: dict[str, float]
+    ) -> tuple[dict[str, Any], dict[str, Any], dict[str, dict[str, np.ndarray]]]:
         vehicles: dict[str, Any] = {}
         runtime_samples: dict[str, Any] = {}
+        channel_samples: dict[str, dict[str, np.ndarray]] = {}
         for config in configs:
             outputs = load_vehicle_outputs(self.run_dir / "collected" / f"{config.vehicle_id}.rec")
             if outputs.done is None:
@@ -289,6 +332,9 @@ class _Launcher:
             for setting, records in outputs.forecasts.items():
                 scored |= evaluate_forecast_records(scenario, config.object_id, records, config.evaluation_range_m, self.options.evaluation)
             settings = {name: scored[name].to_json() for name in sorted(scored, key=_setting_order)}
+            alias = NETEM_SETTING.get(config.channel_profile)
+            if alias is not None and "fusion" in settings:
+                settings[alias] = settings["fusion"]  # paper Table 6: the fused map under this channel
             vehicles[config.vehicle_id] = {
                 "pid": pid,
                 "object_id": config.object_id,
@@ -298,6 +344,9 @@ class _Launcher:
                 "collaboration": outputs.done.get("collaboration", {}),
                 "tracking": tracking_entry(outputs.done),
                 "rss_mb": outputs.done.get("rss_mb"),  # the agent's peak RSS (None from an agent that did not report it)
+            }
+            channel_samples[config.vehicle_id] = {
+                key: np.asarray(outputs.done_arrays.get(key, np.zeros(0, dtype=dtype)), dtype=dtype) for key, dtype in CHANNEL_COLUMNS.items()
             }
             runtime_samples[config.vehicle_id] = {
                 "individual": outputs.done_arrays.get("individual_runtime_ms", []),
@@ -312,10 +361,20 @@ class _Launcher:
             "timing": timing,
             "vehicles": vehicles,
         }
-        return metrics, runtime_samples
+        return metrics, runtime_samples, channel_samples
 
 
-_SETTING_ORDER = ("individual", "fusion", "fusion_L_ego", "fusion_L_fused", "fusion_S")
+_SETTING_ORDER = ("individual", "fusion", "fusion_delay", "fusion_delay_drop", "fusion_L_ego", "fusion_L_fused", "fusion_S")
+# The fused setting of a run under a paper channel profile is also reported under its Table 6 name.
+NETEM_SETTING = {"paper-delay": "fusion_delay", "paper-delay-drop": "fusion_delay_drop"}
+# Per-vehicle arrays of the agents' final records that the channel report and plots pool.
+CHANNEL_COLUMNS = {
+    "sent_bytes": np.int32,
+    "channel_size_bytes": np.int32,
+    "channel_delay_ms": np.float64,
+    "channel_dropped": bool,
+    "channel_out_of_range": bool,
+}
 
 
 def _setting_order(name: str) -> tuple[int, str]:
@@ -325,3 +384,46 @@ def _setting_order(name: str) -> tuple[int, str]:
 def run_scenario(options: RunOptions, console: Console | None = None) -> dict[str, Any]:
     """Run one scenario end to end and return its metrics (also written to the run directory)."""
     return _Launcher(options, console or Console(stderr=True)).run()
+
+
+def run_netem_comparison(options: RunOptions, profiles: list[str], console: Console | None = None) -> dict[str, Any]:
+    """Run the same scenario and seed once per channel profile and merge the fused settings (paper Table 6).
+
+    Each run goes to `<run dir>/<profile>/`; the merged metrics.json in `<run dir>` has, per
+    vehicle, the first run's entry (its packets and runtimes) with every other run's fused setting
+    added under its Table 6 name (`fusion_delay`, `fusion_delay_drop`, or `fusion@<profile>`), and
+    `runs` naming each run's directory. Fusion must be on: the comparison is about fused forecasts.
+    """
+    if len(set(profiles)) != len(profiles):
+        raise ValueError(f"--netem lists a profile twice: {profiles}")
+    if options.fusion_method is None and options.fleet_path is None:
+        raise ValueError("comparing channel profiles needs fusion: add --fusion gp (or a fleet file that enables it)")
+    for profile in profiles:
+        make_channel(profile, options.seed)  # fail on a bad profile before running anything
+    base = Path(options.out_dir) if options.out_dir else default_run_dir(options)
+    if base.exists() and any(base.iterdir()):
+        raise ValueError(f"run directory {base} is not empty; choose another --out or remove it")
+    console = console or Console(stderr=True)
+    runs: dict[str, dict[str, Any]] = {}
+    for profile in profiles:
+        sub = base / _profile_slug(profile)
+        console.print(f"channel profile {profile}: {sub}", markup=False, highlight=False)
+        runs[profile] = run_scenario(dataclasses.replace(options, netem_profile=profile, out_dir=sub), console)
+    first = runs[profiles[0]]
+    merged = {**first, "run_dir": str(base), "runs": {profile: metrics["run_dir"] for profile, metrics in runs.items()}}
+    merged["channel"] = {profile: metrics.get("channel") for profile, metrics in runs.items()}
+    merged["vehicles"] = {}
+    for vehicle_id, entry in first["vehicles"].items():
+        settings = dict(entry["settings"])
+        for profile, metrics in runs.items():
+            fused = metrics["vehicles"].get(vehicle_id, {}).get("settings", {}).get("fusion")
+            if fused is not None:
+                settings[NETEM_SETTING.get(profile, "fusion" if profile == "none" else f"fusion@{profile}")] = fused
+        merged["vehicles"][vehicle_id] = {**entry, "settings": {name: settings[name] for name in sorted(settings, key=_setting_order)}}
+    write_reports(merged, base)
+    return merged
+
+
+def _profile_slug(profile: str) -> str:
+    name = Path(profile).stem if profile not in NETEM_SETTING and profile != "none" else profile
+    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name) or "profile"

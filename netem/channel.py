@@ -3,20 +3,53 @@
 A model decides the emulated arrival time or the loss of every packet from the run seed and the
 link's stable key, so lockstep runs deliver identically whatever the OS scheduling. Times are
 GPS nanoseconds in lockstep and wall-derived GPS nanoseconds in realtime.
+
+The V2V model (paper section 5.3), per packet of b bytes on a link within range:
+
+* dropped with probability p_drop(b): 0 for b <= 400, 0.08 for 400 < b <= 900, 0.10 above;
+* otherwise delayed by  delay_ms = k * b + X,  ln X ~ N(mu, sigma^2),  k = 0.0197 ms/B,
+  mu = 3.135, sigma = 0.182 (X in ms);
+* beyond the communication range (default 300 m) the packet is lost as `out_of_range`.
+
+Every parameter can be overridden per (sender, receiver) link (`LinkOverride`, glob patterns,
+`*` = any vehicle). Profiles: `make_channel(profile, seed)`; TOML profile files: netem/profile.py.
+
+Randomness: the draws of packet `sequence` on link (sender -> receiver) are the output words of
+`np.random.SeedSequence([seed, stable_hash(sender), stable_hash(receiver), sequence])`:
+word 0 decides the drop, words 1 and 2 give the delay's normal variate (Box-Muller), so the
+two are independent streams and a packet gets the same delay whether drops are on or off.
+SeedSequence is numpy's hash-based seed generator; its words are used directly because
+building a PCG64 Generator per packet costs about 3x more (the receive path calls `deliver`
+for every packet on Zenoh's threads).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Protocol
+import fnmatch
+import functools
+import hashlib
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from statistics import NormalDist  # inverse normal CDF without importing scipy on the receive path
+from typing import Any, Protocol
+
+import numpy as np
+
+INF = math.inf
+_U53 = 2.0**-53  # one unit of a 53-bit uniform
+_TWO_PI = 2.0 * math.pi
+_NS_PER_MS = 1_000_000
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, slots=True)
 class Delivery:
     """Outcome of one packet on one link."""
 
-    arrival_ns: int | None  # None: lost on the channel
+    arrival_ns: int | None  # None: lost on the channel; else send_ns + delay_ns
     reason: str | None = None  # why it was lost ("out_of_range", "dropped", ...)
+    delay_ns: int | None = None  # emulated channel delay; None when lost
 
     @property
     def lost(self) -> bool:
@@ -31,21 +64,287 @@ class ChannelModel(Protocol):
         ...
 
 
+# --- parameters -------------------------------------------------------------------------------
+
+PAPER_DROP_CLASSES: tuple[tuple[float, float], ...] = ((400.0, 0.0), (900.0, 0.08), (INF, 0.10))
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+def _check_bool(value: Any) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"must be true or false, got {value!r}")
+    return bool(value)
+
+
+def _check_finite(value: Any, minimum: float | None = None, strict: bool = False) -> float:
+    if not _is_number(value) or not math.isfinite(float(value)):
+        raise ValueError(f"must be a finite number, got {value!r}")
+    value = float(value)
+    if minimum is not None and (value <= minimum if strict else value < minimum):
+        raise ValueError(f"must be {'>' if strict else '>='} {minimum:g}, got {value:g}")
+    return value
+
+
+def _check_range(value: Any) -> float:
+    if not _is_number(value) or math.isnan(float(value)) or float(value) <= 0:
+        raise ValueError(f"must be a positive number of metres (inf for unlimited), got {value!r}")
+    return float(value)
+
+
+def _check_drop_classes(value: Any) -> tuple[tuple[float, float], ...]:
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) == 0:
+        raise ValueError(f"must be a non-empty list of [max_bytes, probability] pairs, got {value!r}")
+    classes: list[tuple[float, float]] = []
+    for index, item in enumerate(value):
+        if isinstance(item, (str, bytes)) or not isinstance(item, Sequence) or len(item) != 2:
+            raise ValueError(f"class {index} must be a [max_bytes, probability] pair, got {item!r}")
+        max_bytes, probability = item
+        if not _is_number(max_bytes) or math.isnan(float(max_bytes)) or float(max_bytes) <= 0:
+            raise ValueError(f"class {index}: max_bytes must be a positive number (inf for the last class), got {max_bytes!r}")
+        if not _is_number(probability) or not 0.0 <= float(probability) <= 1.0:
+            raise ValueError(f"class {index}: probability must be a number in [0, 1], got {probability!r}")
+        if classes and float(max_bytes) <= classes[-1][0]:
+            raise ValueError(f"class {index}: max_bytes must increase from class to class, got {max_bytes!r} after {classes[-1][0]:g}")
+        classes.append((float(max_bytes), float(probability)))
+    if classes[-1][0] != INF:
+        raise ValueError(f"the last class must have max_bytes = inf so that every packet size has a class, got {classes[-1][0]:g}")
+    return tuple(classes)
+
+
+# field -> validator returning the normalised value (raises ValueError with a message without context)
+_VALIDATORS = {
+    "delay_enabled": _check_bool,
+    "k_ms_per_byte": lambda v: _check_finite(v, minimum=0.0),
+    "lognormal_mu": _check_finite,
+    "lognormal_sigma": lambda v: _check_finite(v, minimum=0.0, strict=True),
+    "drop_enabled": _check_bool,
+    "drop_classes": _check_drop_classes,
+    "range_m": _check_range,
+}
+
+
+def validate_param(field: str, value: Any) -> Any:
+    """The normalised value of one ChannelParams field; ValueError (message without the field
+    name) when it is invalid, KeyError for an unknown field."""
+    return _VALIDATORS[field](value)
+
+
+@dataclasses.dataclass(frozen=True)
+class ChannelParams:
+    """Parameters of the V2V model of one link (defaults: the paper's `paper-delay-drop`)."""
+
+    delay_enabled: bool = True
+    k_ms_per_byte: float = 0.0197  # size-proportional delay
+    lognormal_mu: float = 3.135  # ln X ~ N(mu, sigma^2), X in ms
+    lognormal_sigma: float = 0.182
+    drop_enabled: bool = True
+    drop_classes: tuple[tuple[float, float], ...] = PAPER_DROP_CLASSES  # (max_bytes, p_drop), sizes <= max_bytes
+    range_m: float = 300.0  # beyond: lost as out_of_range; inf: unlimited
+
+    def __post_init__(self) -> None:
+        for field in _VALIDATORS:
+            try:
+                value = validate_param(field, getattr(self, field))
+            except ValueError as error:
+                raise ValueError(f"ChannelParams.{field}: {error}") from None
+            object.__setattr__(self, field, value)
+        object.__setattr__(self, "_drop_bounds", tuple(c[0] for c in self.drop_classes))
+        object.__setattr__(self, "_drop_probabilities", tuple(c[1] for c in self.drop_classes))
+
+    def drop_probability(self, size_bytes: float) -> float:
+        """Probability that a packet of `size_bytes` is dropped (0 when drops are off)."""
+        if not self.drop_enabled:
+            return 0.0
+        for bound, probability in zip(self._drop_bounds, self._drop_probabilities):  # type: ignore[attr-defined]
+            if size_bytes <= bound:
+                return probability
+        return self._drop_probabilities[-1]  # type: ignore[attr-defined]  # unreachable: last bound is inf
+
+    def delay_quantile_ms(self, size_bytes: float, q: float) -> float:
+        """Quantile q of the delay of one packet size: k*b + exp(mu + sigma*z_q) (0 when delay is off)."""
+        if not self.delay_enabled:
+            return 0.0
+        return self.k_ms_per_byte * size_bytes + math.exp(self.lognormal_mu + self.lognormal_sigma * NormalDist().inv_cdf(q))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly form (inf written as the string "inf")."""
+
+        def plain(x: float) -> float | str:
+            return "inf" if x == INF else x
+
+        return {
+            "delay_enabled": self.delay_enabled,
+            "k_ms_per_byte": self.k_ms_per_byte,
+            "lognormal_mu": self.lognormal_mu,
+            "lognormal_sigma": self.lognormal_sigma,
+            "drop_enabled": self.drop_enabled,
+            "drop_classes": [[plain(b), p] for b, p in self.drop_classes],
+            "range_m": plain(self.range_m),
+        }
+
+
+PARAM_FIELDS = tuple(_VALIDATORS)
+IDEAL_PARAMS = ChannelParams(delay_enabled=False, drop_enabled=False, range_m=INF)
+
+
+@dataclasses.dataclass(frozen=True)
+class LinkOverride:
+    """Parameters that replace the model's on links whose sender and receiver match the glob
+    patterns (`*` = any vehicle). Where several match, the more specific one wins (fewer `*`
+    sides), then the later one."""
+
+    sender: str
+    receiver: str
+    overrides: Mapping[str, Any]
+
+    def __post_init__(self) -> None:
+        for side in ("sender", "receiver"):
+            if not isinstance(getattr(self, side), str) or not getattr(self, side):
+                raise ValueError(
+                    f"LinkOverride.{side} must be a non-empty string (a vehicle id or a glob such as '*'), got {getattr(self, side)!r}"
+                )
+        unknown = sorted(set(self.overrides) - set(PARAM_FIELDS))
+        if unknown:
+            raise ValueError(f"LinkOverride: unknown parameter(s) {', '.join(unknown)}; allowed: {', '.join(PARAM_FIELDS)}")
+        object.__setattr__(self, "overrides", dict(self.overrides))
+
+    def matches(self, sender: str, receiver: str) -> bool:
+        return fnmatch.fnmatchcase(sender, self.sender) and fnmatch.fnmatchcase(receiver, self.receiver)
+
+    @property
+    def specificity(self) -> int:
+        return (self.sender != "*") + (self.receiver != "*")
+
+
+# --- seeding ------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=4096)
+def stable_hash(text: str) -> int:
+    """A 64-bit hash of `text`, the same in every process and Python version (the built-in
+    hash is salted per process)."""
+    return int.from_bytes(hashlib.blake2b(text.encode("utf-8"), digest_size=8).digest(), "little")
+
+
+def _uint32_words(value: int) -> list[int]:
+    """`value` as little-endian 32-bit words, the way SeedSequence splits an int of its entropy
+    list, so a pre-split entropy array seeds exactly like [seed, hash, hash, sequence]."""
+    words = [value & 0xFFFFFFFF]
+    value >>= 32
+    while value:
+        words.append(value & 0xFFFFFFFF)
+        value >>= 32
+    return words
+
+
+def packet_seed_sequence(seed: int, sender: str, receiver: str, sequence: int) -> np.random.SeedSequence:
+    """The seed of the draws of one packet on one link (the reference form; `deliver` builds
+    the same sequence from pre-split words)."""
+    return np.random.SeedSequence([int(seed), stable_hash(sender), stable_hash(receiver), int(sequence)])
+
+
+# --- models -------------------------------------------------------------------------------------
+
+
 @dataclasses.dataclass(frozen=True)
 class IdealChannel:
     """No delay, no loss, unlimited range: the profile `none`."""
 
     name: str = "none"
 
+    @property
+    def params(self) -> ChannelParams:
+        return IDEAL_PARAMS
+
+    def link_params(self, sender: str, receiver: str) -> ChannelParams:
+        return IDEAL_PARAMS
+
     def deliver(self, sender: str, receiver: str, sequence: int, size_bytes: int, send_ns: int, distance_m: float) -> Delivery:
-        return Delivery(arrival_ns=send_ns)
+        return Delivery(arrival_ns=send_ns, delay_ns=0)
 
 
-PROFILES = ("none",)
+class NetemChannel:
+    """The V2V model of paper section 5.3 with a range cut-off and per-link overrides.
+
+    Thread-safe: the only state is a cache of resolved links (a dict; resolving twice is harmless).
+    A distance that is NaN counts as out of range when the link's range is finite.
+    """
+
+    def __init__(self, params: ChannelParams, seed: int, links: Sequence[LinkOverride] = (), name: str = "netem") -> None:
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"channel seed must be a non-negative integer, got {seed!r}")
+        self.name = name
+        self.params = params
+        self.seed = int(seed)
+        self.links = tuple(links)
+        self._seed_words = _uint32_words(self.seed)
+        self._link_cache: dict[tuple[str, str], tuple[ChannelParams, list[int]]] = {}
+
+    def __repr__(self) -> str:
+        return f"NetemChannel(name={self.name!r}, seed={self.seed}, params={self.params!r}, links={len(self.links)})"
+
+    def link_params(self, sender: str, receiver: str) -> ChannelParams:
+        """The parameters in force on the link sender -> receiver."""
+        matching = sorted(
+            ((link.specificity, index, link) for index, link in enumerate(self.links) if link.matches(sender, receiver)),
+            key=lambda item: item[:2],
+        )
+        overrides: dict[str, Any] = {}
+        for _, _, link in matching:  # least specific first, so the most specific is applied last
+            overrides.update(link.overrides)
+        return dataclasses.replace(self.params, **overrides) if overrides else self.params
+
+    def _link(self, sender: str, receiver: str) -> tuple[ChannelParams, list[int]]:
+        key = (sender, receiver)
+        link = self._link_cache.get(key)
+        if link is None:
+            prefix = self._seed_words + _uint32_words(stable_hash(sender)) + _uint32_words(stable_hash(receiver))
+            link = (self.link_params(sender, receiver), prefix)
+            self._link_cache[key] = link
+        return link
+
+    def deliver(self, sender: str, receiver: str, sequence: int, size_bytes: int, send_ns: int, distance_m: float) -> Delivery:
+        params, prefix = self._link(sender, receiver)
+        if params.range_m != INF and not distance_m <= params.range_m:
+            return Delivery(arrival_ns=None, reason="out_of_range")
+        if not (params.delay_enabled or params.drop_enabled):
+            return Delivery(arrival_ns=send_ns, delay_ns=0)
+        if sequence < 0:
+            raise ValueError(f"packet sequence must be non-negative, got {sequence}")
+        entropy = np.array(prefix + _uint32_words(int(sequence)), dtype=np.uint32)
+        w_drop, w_normal_1, w_normal_2 = np.random.SeedSequence(entropy).generate_state(3, np.uint64).tolist()
+        if params.drop_enabled and (w_drop >> 11) * _U53 < params.drop_probability(size_bytes):
+            return Delivery(arrival_ns=None, reason="dropped")
+        if not params.delay_enabled:
+            return Delivery(arrival_ns=send_ns, delay_ns=0)
+        u1 = ((w_normal_1 >> 11) + 1) * _U53  # (0, 1]: log never sees 0
+        u2 = (w_normal_2 >> 11) * _U53
+        z = math.sqrt(-2.0 * math.log(u1)) * math.cos(_TWO_PI * u2)
+        delay_ms = params.k_ms_per_byte * size_bytes + math.exp(params.lognormal_mu + params.lognormal_sigma * z)
+        delay_ns = round(delay_ms * _NS_PER_MS)
+        return Delivery(arrival_ns=send_ns + delay_ns, delay_ns=delay_ns)
+
+
+# --- profiles -----------------------------------------------------------------------------------
+
+PROFILES = ("none", "paper-delay", "paper-delay-drop")
 
 
 def make_channel(profile: str, seed: int) -> ChannelModel:
-    """The channel model of a run profile."""
+    """The channel model of a run profile: a built-in name (PROFILES) or a TOML profile file."""
     if profile == "none":
         return IdealChannel()
-    raise ValueError(f"unknown channel profile {profile!r}; available: {', '.join(PROFILES)}")
+    if profile == "paper-delay":
+        return NetemChannel(ChannelParams(drop_enabled=False), seed, name=profile)
+    if profile == "paper-delay-drop":
+        return NetemChannel(ChannelParams(), seed, name=profile)
+    path = Path(profile)
+    if path.suffix == ".toml" or path.exists():
+        from netem.profile import load_profile
+
+        loaded = load_profile(path)
+        return NetemChannel(loaded.params, seed, loaded.links, name=loaded.name)
+    raise ValueError(f"unknown channel profile {profile!r}; available: {', '.join(PROFILES)}, or the path of a .toml profile file")

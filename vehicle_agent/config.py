@@ -217,6 +217,45 @@ class FusionConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class LinkConfig:
+    """The V2V link as one vehicle sees it: packet budget, signing keys and freshness limits.
+
+    Keys are Ed25519, hex-encoded: `signing_key_hex` is the 32-byte private seed of this vehicle
+    (from the fleet file, or derived by the launcher from the run seed and the vehicle id when
+    the fleet file names none) and `peer_public_keys` the 32-byte public keys of its peers (set by
+    the launcher from the fleet's keys). Packets from senders without a key are rejected.
+    """
+
+    max_packet_bytes: int = 1500  # every broadcast, signature included
+    signing_key_hex: str | None = None
+    peer_public_keys: dict[str, str] = dataclasses.field(default_factory=dict)
+    max_packet_age_s: float = 1.0  # older than this (GPS time) when usable: rejected as stale
+    future_tolerance_s: float = 0.2  # dated further ahead than this: rejected as future
+
+    def __post_init__(self) -> None:
+        if self.max_packet_bytes < 256:
+            raise ValueError(f"link.max_packet_bytes must be at least 256 (header and signature), got {self.max_packet_bytes}")
+        if self.max_packet_age_s <= 0 or self.future_tolerance_s < 0:
+            raise ValueError("link.max_packet_age_s must be positive and link.future_tolerance_s >= 0")
+        if self.signing_key_hex is not None:
+            _check_key_hex(self.signing_key_hex, "link.signing_key_hex")
+        if not isinstance(self.peer_public_keys, dict):
+            raise ValueError(f"link.peer_public_keys must be a mapping of peer id to hex key, got {type(self.peer_public_keys).__name__}")
+        for peer, key in self.peer_public_keys.items():
+            _check_key_hex(key, f"link.peer_public_keys[{peer!r}]")
+
+
+def _check_key_hex(value: object, name: str) -> None:
+    """An Ed25519 key (private seed or public key) is 32 bytes: 64 hex digits."""
+    try:
+        ok = isinstance(value, str) and len(bytes.fromhex(value)) == 32
+    except ValueError:
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} must be 64 hex digits (a 32-byte Ed25519 key)")
+
+
+@dataclasses.dataclass(frozen=True)
 class AgentConfig:
     """Everything one `vehicle-agent` process needs; the launcher resolves it from the fleet file."""
 
@@ -243,8 +282,9 @@ class AgentConfig:
     # Learned predictors: the checkpoint file (.pt, relative paths from the working directory);
     # None: the checkpoint shipped for the kind (vehicle_agent/prediction/checkpoints/).
     predictor_checkpoint: str | None = None
-    position_quantum_m: float = 0.01
+    position_quantum_m: float = 0.08  # forecast offsets on the wire: max reconstruction error = quantum / 2 = 0.04 m
     channel_profile: str = "none"  # netem profile applied to packets this vehicle receives
+    link: LinkConfig = LinkConfig()
     clock: ClockConfig = ClockConfig()
     tracker: TrackerConfig = TrackerConfig()
     fusion: FusionConfig = FusionConfig()

@@ -1,8 +1,18 @@
-"""The receive path: raw packets from Zenoh callbacks -> decoded, counted, channel-delayed inbox.
+"""The receive path: raw packets from Zenoh callbacks -> verified, counted, channel-delayed inbox.
 
 `accept` runs on Zenoh's threads and never raises: a bad buffer is counted by reason. The
 agent's thread asks `wait_for` whether everything its peers announced has arrived (lockstep)
 and `drain` for the packets usable at its current time.
+
+Checks, in order, each rejection counted under its reason (REJECTION_REASONS):
+  on accept   decode + signature (`undecodable`, `unknown_schema_version`, `unknown_sender`,
+              `bad_signature`, `out_of_range`, ...; see vehicle_agent.codec), then a sequence
+              number not above the sender's highest seen (`replayed`);
+  on drain    freshness against the receiver's GPS time when the packet becomes usable: older
+              than `max_age_ns` (`stale`), or dated later than `future_tolerance_ns` ahead
+              (`future`). The packet's GPS time is its stamp less its stated clock offset.
+Every packet that passes accept goes through the channel model, which decides when it becomes
+usable or whether it is lost; each outcome is recorded (size, delay or loss reason) for metrics.
 """
 
 from __future__ import annotations
@@ -18,6 +28,33 @@ import numpy as np
 from netem.channel import ChannelModel
 from vehicle_agent.codec.packet import ForecastPacket, PacketError, decode_packet
 
+# Every reason the receive path can count, so metrics.json lists them all (zeros included).
+REJECTION_REASONS = (
+    "undecodable",
+    "unknown_schema_version",
+    "unknown_dictionary",
+    "inconsistent_lengths",
+    "unknown_sender",
+    "bad_signature",
+    "out_of_range",
+    "replayed",
+    "stale",
+    "future",
+    "decoder_error",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Freshness:
+    """How old, or how far in the future, a packet's GPS time may be when it becomes usable."""
+
+    max_age_ns: int = 1_000_000_000
+    future_tolerance_ns: int = 200_000_000
+
+    def __post_init__(self) -> None:
+        if self.max_age_ns <= 0 or self.future_tolerance_ns < 0:
+            raise ValueError(f"max_age_ns must be positive and future_tolerance_ns >= 0, got {self.max_age_ns}, {self.future_tolerance_ns}")
+
 
 @dataclasses.dataclass(order=True)
 class _Pending:
@@ -27,11 +64,55 @@ class _Pending:
     packet: ForecastPacket = dataclasses.field(compare=False)
 
 
+@dataclasses.dataclass
+class ChannelLog:
+    """One entry per packet that reached the channel model: its size and delay, or why it was lost."""
+
+    sender: list[str] = dataclasses.field(default_factory=list)
+    size_bytes: list[int] = dataclasses.field(default_factory=list)
+    delay_ns: list[int] = dataclasses.field(default_factory=list)  # -1 when lost
+    lost_reason: list[str] = dataclasses.field(default_factory=list)  # "" when delivered
+
+    def append(self, sender: str, size_bytes: int, delay_ns: int | None, reason: str | None) -> None:
+        self.sender.append(sender)
+        self.size_bytes.append(size_bytes)
+        self.delay_ns.append(-1 if delay_ns is None else int(delay_ns))
+        self.lost_reason.append("" if delay_ns is not None else (reason or "lost"))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Columns for the agent's final record (the launcher pools them over the run)."""
+        return {
+            "channel_size_bytes": np.asarray(self.size_bytes, dtype=np.int32),
+            "channel_delay_ms": np.asarray(self.delay_ns, dtype=np.float64) / 1e6,  # -1e-6 where lost
+            "channel_dropped": np.asarray([reason == "dropped" for reason in self.lost_reason], dtype=bool),
+            "channel_out_of_range": np.asarray([reason == "out_of_range" for reason in self.lost_reason], dtype=bool),
+        }
+
+    def delay_percentiles_ms(self) -> tuple[float, float]:
+        delays = np.asarray(self.delay_ns, dtype=np.float64)
+        delays = delays[delays >= 0] / 1e6
+        if not delays.size:
+            return 0.0, 0.0
+        p50, p95 = np.percentile(delays, [50, 95])
+        return float(p50), float(p95)
+
+
 class Inbox:
-    def __init__(self, receiver_id: str, peers: tuple[str, ...], channel: ChannelModel) -> None:
+    def __init__(
+        self,
+        receiver_id: str,
+        peers: tuple[str, ...],
+        channel: ChannelModel,
+        verifier: object | None = None,
+        freshness: Freshness = Freshness(),
+    ) -> None:
+        """verifier: a vehicle_agent.codec.signing.PacketVerifier of the peers' public keys; None
+        accepts unsigned packets (unit tests and tools only: the agent always passes one)."""
         self.receiver_id = receiver_id
         self.peers = set(peers)
         self.channel = channel
+        self.verifier = verifier
+        self.freshness = freshness
         self._cond = threading.Condition()
         self._pending: list[_Pending] = []
         self._last_sequence: dict[str, int] = {peer: -1 for peer in peers}  # highest seen, delivered or lost
@@ -40,11 +121,17 @@ class Inbox:
         self.rejected: collections.Counter[str] = collections.Counter()
         self.lost_on_channel: collections.Counter[str] = collections.Counter()
         self.received_by_sender: collections.Counter[str] = collections.Counter()
+        self.channel_log = ChannelLog()
+        self.peer_xy: dict[str, tuple[float, float]] = {}  # latest verified pose of each peer
 
-    def accept(self, payload: bytes, send_ns: int, receiver_xy: tuple[float, float]) -> None:
-        """Take one raw packet that left its sender at (true) time `send_ns`; never raises."""
+    def accept(self, payload: bytes, send_ns: int, receiver_xy: tuple[float, float], received_ns: int | None = None) -> None:
+        """Take one raw packet that left its sender at (true) time `send_ns`; never raises.
+
+        received_ns: in realtime, when it really arrived: it is usable from the later of that
+        and the channel model's arrival time (the real link's own delay is never hidden).
+        """
         try:
-            packet = decode_packet(payload)
+            packet = decode_packet(payload) if self.verifier is None else decode_packet(payload, verifier=self.verifier)
         except PacketError as error:
             with self._cond:
                 self.rejected[error.reason] += 1
@@ -64,13 +151,17 @@ class Inbox:
             self.received += 1
             self.received_bytes += len(payload)
             self.received_by_sender[packet.sender_id] += 1
-            sender_xy = np.asarray(packet.sender_pose[:2])
-            distance_m = float(np.hypot(*(sender_xy - np.asarray(receiver_xy))))
+            sender_xy = (float(packet.sender_pose[0]), float(packet.sender_pose[1]))
+            self.peer_xy[packet.sender_id] = sender_xy
+            distance_m = float(np.hypot(sender_xy[0] - receiver_xy[0], sender_xy[1] - receiver_xy[1]))
             delivery = self.channel.deliver(packet.sender_id, self.receiver_id, packet.sequence, len(payload), send_ns, distance_m)
             if delivery.arrival_ns is None:
                 self.lost_on_channel[delivery.reason or "lost"] += 1
+                self.channel_log.append(packet.sender_id, len(payload), None, delivery.reason)
             else:
-                heapq.heappush(self._pending, _Pending(delivery.arrival_ns, packet.sender_id, packet.sequence, packet))
+                arrival_ns = delivery.arrival_ns if received_ns is None else max(delivery.arrival_ns, received_ns)
+                self.channel_log.append(packet.sender_id, len(payload), arrival_ns - send_ns, None)
+                heapq.heappush(self._pending, _Pending(arrival_ns, packet.sender_id, packet.sequence, packet))
             self._cond.notify_all()
 
     def wait_for(self, expected_sequence: dict[str, int], timeout_s: float) -> dict[str, int]:
@@ -88,7 +179,7 @@ class Inbox:
                 self._cond.wait(remaining)
 
     def drain(self, now_ns: int, announced: dict[str, int] | None = None) -> list[ForecastPacket]:
-        """Packets whose emulated arrival is at or before `now_ns`, in arrival order.
+        """Fresh packets whose emulated arrival is at or before `now_ns`, in arrival order.
 
         announced: in lockstep, the highest sequence per sender that this tick may use (what the
         tick announced); a faster peer's packet from the current tick stays pending, so what a
@@ -96,13 +187,27 @@ class Inbox:
         """
         usable: list[ForecastPacket] = []
         held: list[_Pending] = []
+        max_age_ns, tolerance_ns = self.freshness.max_age_ns, self.freshness.future_tolerance_ns
         with self._cond:
             while self._pending and self._pending[0].arrival_ns <= now_ns:
                 item = heapq.heappop(self._pending)
                 if announced is not None and item.sequence > announced.get(item.sender, -1):
                     held.append(item)
+                    continue
+                packet_gps_ns = item.packet.gps_send_time_ns - item.packet.clock_offset_ns
+                if now_ns - packet_gps_ns > max_age_ns:
+                    self.rejected["stale"] += 1
+                elif packet_gps_ns - now_ns > tolerance_ns:
+                    self.rejected["future"] += 1
                 else:
                     usable.append(item.packet)
             for item in held:
                 heapq.heappush(self._pending, item)
         return usable
+
+    def rejected_by_reason(self) -> dict[str, int]:
+        """Every reason with its count, zeros included (unexpected reasons appended)."""
+        with self._cond:
+            counts = {reason: int(self.rejected.get(reason, 0)) for reason in REJECTION_REASONS}
+            counts |= {reason: int(n) for reason, n in self.rejected.items() if reason not in counts}
+        return counts

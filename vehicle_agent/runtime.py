@@ -23,10 +23,12 @@ import zenoh
 
 from netem.channel import make_channel
 from vehicle_agent.clock import RateGate
-from vehicle_agent.codec.packet import ForecastPacket, encode_packet
+from vehicle_agent.codec.packet import ForecastPacket, encode_within_budget
+from vehicle_agent.codec.priority import LeftOutTracker, priority_order
+from vehicle_agent.codec.signing import PacketSigner, PacketVerifier
 from vehicle_agent.collaboration.layer import CollaborationLayer, CollaborativeOutput
 from vehicle_agent.config import AgentConfig, RunMode
-from vehicle_agent.inbox import Inbox
+from vehicle_agent.inbox import Freshness, Inbox
 from vehicle_agent.process import log
 from vehicle_agent.prediction.forecast import ForecastSet
 from vehicle_agent.scenario.model import Scenario
@@ -49,7 +51,9 @@ class AgentFailure(RuntimeError):
 class AgentStats:
     sent: int = 0
     sent_bytes: list[int] = dataclasses.field(default_factory=list)
-    sent_targets: list[int] = dataclasses.field(default_factory=list)
+    sent_targets: list[int] = dataclasses.field(default_factory=list)  # targets that went out, per broadcast
+    left_out_targets: int = 0  # targets the packet budget kept out of a broadcast (summed)
+    budget_limited: int = 0  # broadcasts whose targets did not all fit
     individual_runtime_s: list[float] = dataclasses.field(default_factory=list)
     collaborative_runtime_s: list[float] = dataclasses.field(default_factory=list)  # local stack + collaboration layer
     tick_runtime_s: list[float] = dataclasses.field(default_factory=list)  # whole tick, I/O included
@@ -62,6 +66,7 @@ class AgentStats:
         individual = np.asarray(self.individual_runtime_s) * 1e3
         collaborative = np.asarray(self.collaborative_runtime_s) * 1e3
         tick = np.asarray(self.tick_runtime_s) * 1e3
+        delay_p50, delay_p95 = inbox.channel_log.delay_percentiles_ms()
         return {
             "packets": {
                 "sent": self.sent,
@@ -70,8 +75,14 @@ class AgentStats:
                 "bytes_max": int(max(self.sent_bytes, default=0)),
                 "targets_mean": float(np.mean(self.sent_targets)) if self.sent_targets else 0.0,
                 "received_by_sender": dict(inbox.received_by_sender),
-                "rejected": dict(inbox.rejected),
+                "rejected": inbox.rejected_by_reason(),
                 "lost_on_channel": dict(inbox.lost_on_channel),
+                "dropped": int(inbox.lost_on_channel.get("dropped", 0)),
+                "out_of_range": int(inbox.lost_on_channel.get("out_of_range", 0)),
+                "delay_ms_p50": delay_p50,
+                "delay_ms_p95": delay_p95,
+                "left_out_targets": self.left_out_targets,
+                "budget_limited": self.budget_limited,
                 "usable": self.shares_usable,
             },
             "runtime_ms": {
@@ -102,7 +113,17 @@ class AgentRuntime:
         self.keys = RunKeys(config.run_id)
         self.scenario = Scenario.load(config.scenario_path)
         self.stack = VehicleStack(config, self.scenario)
-        self.inbox = Inbox(config.vehicle_id, config.peers, make_channel(config.channel_profile, config.seed))
+        link = config.link
+        if link.signing_key_hex is None:
+            raise AgentFailure(f"vehicle {config.vehicle_id!r} has no signing key (link.signing_key_hex); the launcher sets one for every vehicle")
+        unkeyed = sorted(set(config.peers) - set(link.peer_public_keys))
+        if unkeyed:
+            raise AgentFailure(f"vehicle {config.vehicle_id!r} has no public key for peers {unkeyed} (link.peer_public_keys)")
+        self.signer = PacketSigner(bytes.fromhex(link.signing_key_hex))
+        verifier = PacketVerifier({peer: bytes.fromhex(key) for peer, key in link.peer_public_keys.items() if peer in config.peers})
+        freshness = Freshness(max_age_ns=int(link.max_packet_age_s * 1e9), future_tolerance_ns=int(link.future_tolerance_s * 1e9))
+        self.inbox = Inbox(config.vehicle_id, config.peers, make_channel(config.channel_profile, config.seed), verifier, freshness)
+        self.left_out = LeftOutTracker()
         self.broadcast_gate = RateGate(config.broadcast_rate_hz)
         self.control: queue.Queue[dict[str, Any]] = queue.Queue()
         self.stats = AgentStats()
@@ -132,12 +153,12 @@ class AgentRuntime:
             sender = RunKeys.last_segment(sample.key_expr)
             if sender == self.config.vehicle_id:
                 return
-            if self.config.mode is RunMode.LOCKSTEP:
-                attachment = sample.attachment
-                send_ns = _SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else self.gps_now_ns
-            else:
-                send_ns = self._realtime_gps_ns()  # real delay already happened; netem adds its own
-            self.inbox.accept(sample.payload.to_bytes(), send_ns, self.ego_xy)
+            # The channel model delays from the true send time; in realtime a packet is also never
+            # usable before it really arrived.
+            attachment = sample.attachment
+            received_ns = self._realtime_gps_ns() if self.config.mode is RunMode.REALTIME else None
+            send_ns = _SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else (received_ns or self.gps_now_ns)
+            self.inbox.accept(sample.payload.to_bytes(), send_ns, self.ego_xy, received_ns=received_ns)
         except Exception as error:
             self.stats.callback_errors += 1
             log("packet_callback_error", error=repr(error))
@@ -315,12 +336,17 @@ class AgentRuntime:
             position_quantum_m=self.config.position_quantum_m,
             clock_offset_ns=self.stack.clock.stated_offset_ns(output.gps_time_ns),  # ... and its stated offset
         )
-        payload = encode_packet(packet)
-        self._pred_pub.put(payload, attachment=_SEND_TIME.pack(output.gps_time_ns))
+        peers_xy = np.array(list(self.inbox.peer_xy.values()), dtype=np.float64).reshape(-1, 2)
+        order = priority_order(forecasts, peers_xy, self.left_out.packets_since_sent(forecasts.target_id))
+        encoded = encode_within_budget(packet, self.signer, self.config.link.max_packet_bytes, order)
+        self.left_out.record(forecasts.target_id, encoded.included)
+        self._pred_pub.put(encoded.payload, attachment=_SEND_TIME.pack(output.gps_time_ns))
         self.sequence += 1
         self.stats.sent += 1
-        self.stats.sent_bytes.append(len(payload))
-        self.stats.sent_targets.append(forecasts.n_targets)
+        self.stats.sent_bytes.append(len(encoded.payload))
+        self.stats.sent_targets.append(int(len(encoded.included)))
+        self.stats.left_out_targets += int(encoded.left_out)
+        self.stats.budget_limited += int(encoded.left_out > 0)
 
     def _publish_forecasts(self, output: StackOutput, tick: int, setting: str, forecasts: ForecastSet, fused: CollaborativeOutput | None = None) -> None:
         assert output.forecast_frame_index is not None
@@ -369,6 +395,8 @@ class AgentRuntime:
         samples = {
             "individual_runtime_ms": np.asarray(self.stats.individual_runtime_s) * 1e3,
             "collaborative_runtime_ms": np.asarray(self.stats.collaborative_runtime_s) * 1e3,
+            "sent_bytes": np.asarray(self.stats.sent_bytes, dtype=np.int32),  # per broadcast
+            **self.inbox.channel_log.arrays(),  # per received packet: size, delay, loss
         }
         record = encode_record(header, samples)
         deadline = time.monotonic() + DONE_TIMEOUT_S

@@ -64,6 +64,38 @@ def tracking_lines(metrics: dict[str, Any]) -> list[str]:
     return lines
 
 
+def channel_lines(metrics: dict[str, Any]) -> list[str]:
+    """One line per vehicle with its packet budget and channel figures, and the model check per size class."""
+    lines = []
+    for vehicle_id, vehicle in metrics["vehicles"].items():
+        packets = vehicle["packets"]
+        rejected = {reason: n for reason, n in packets.get("rejected", {}).items() if n}
+        targets = packets.get("targets_mean", 0.0)
+        per_target = packets["bytes_mean"] / targets if targets else 0.0
+        lines.append(
+            f"{vehicle_id}: {packets['bytes_mean']:.0f} B/packet (max {packets.get('bytes_max', 0)}), {per_target:.1f} B/target, "
+            f"left out {packets.get('left_out_targets', 0)} targets; received {packets.get('received', 0)}, "
+            f"dropped {packets.get('dropped', 0)}, out of range {packets.get('out_of_range', 0)}, "
+            f"delay p50/p95 {packets.get('delay_ms_p50', 0.0):.1f}/{packets.get('delay_ms_p95', 0.0):.1f} ms, "
+            f"rejected {rejected or 0}"
+        )
+    channels = metrics.get("channel") or {}
+    # A comparison run holds one channel report per profile; a single run holds one report.
+    reports = channels.items() if channels and "profiles" not in channels else [(", ".join(channels.get("profiles", [])), channels)]
+    for name, report in reports:
+        check = (report or {}).get("model_check") or {}
+        for size_class, entry in check.get("classes", {}).items():
+            if not entry.get("n"):
+                continue
+            lines.append(
+                f"channel {name} {size_class} B: n {entry['n']}, delay p50 {_fmt(entry['measured_p50_ms'])} (model {_fmt(entry['model_p50_ms'])}), "
+                f"p95 {_fmt(entry['measured_p95_ms'])} (model {_fmt(entry['model_p95_ms'])}) ms, "
+                f"drop rate {_fmt(entry['measured_drop_rate'])} (model {_fmt(entry['model_drop_rate'])}); "
+                f"within the model: p50 {entry['p50_pass']}, p95 {entry['p95_pass']}, drops {entry['drop_pass']}"
+            )
+    return lines
+
+
 def write_reports(metrics: dict[str, Any], run_dir: Path) -> None:
     attach_tracking(metrics, run_dir)
     (run_dir / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
@@ -77,6 +109,9 @@ def write_reports(metrics: dict[str, Any], run_dir: Path) -> None:
     tracking = tracking_lines(metrics)
     if tracking:
         lines += ["", "Tracking (CLEAR MOT vs the ground truth in perception range):", ""] + [f"- {line}" for line in tracking]
+    channel = channel_lines(metrics)
+    if channel:
+        lines += ["", "Packets and channel:", ""] + [f"- {line}" for line in channel]
     timing = metrics["timing"]
     lines += ["", f"wall {timing['wall_s']:.2f} s, simulated {timing['sim_s']:.2f} s, start-up {timing['startup_s']:.2f} s"]
     (run_dir / MARKDOWN_FILE).write_text("\n".join(lines) + "\n")
@@ -91,6 +126,8 @@ def print_table(metrics: dict[str, Any], console: Console) -> None:
     console.print(table)
     for line in tracking_lines(metrics):
         console.print(f"tracking {line}")
+    for line in channel_lines(metrics):
+        console.print(line, markup=False, highlight=False)
     timing = metrics["timing"]
     speed = timing["sim_s"] / max(timing["wall_s"] - timing["startup_s"], 1e-9)
     console.print(f"wall {timing['wall_s']:.2f} s | simulated {timing['sim_s']:.2f} s | start-up {timing['startup_s']:.2f} s | {speed:.1f}x real time")

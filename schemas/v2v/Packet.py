@@ -36,304 +36,52 @@ class Packet(object):
         return 0
 
     # Packet
-    def SenderId(self):
+    def Header(self):
         o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(6))
         if o != 0:
-            return self._tab.String(o + self._tab.Pos)
-        return None
-
-    # Packet
-    def Sequence(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(8))
-        if o != 0:
-            return self._tab.Get(flatbuffers.number_types.Uint32Flags, o + self._tab.Pos)
-        return 0
-
-    # Packet
-    def GpsSendTimeNs(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(10))
-        if o != 0:
-            return self._tab.Get(flatbuffers.number_types.Int64Flags, o + self._tab.Pos)
-        return 0
-
-    # Packet
-    def PredictionTimeNs(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(12))
-        if o != 0:
-            return self._tab.Get(flatbuffers.number_types.Int64Flags, o + self._tab.Pos)
-        return 0
-
-    # Packet
-    def ClockOffsetNs(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(14))
-        if o != 0:
-            return self._tab.Get(flatbuffers.number_types.Int64Flags, o + self._tab.Pos)
-        return 0
-
-    # Packet
-    def SenderPose(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(16))
-        if o != 0:
             x = o + self._tab.Pos
-            from schemas.v2v.Pose import Pose
-            obj = Pose()
+            from schemas.v2v.Header import Header
+            obj = Header()
             obj.Init(self._tab.Bytes, x)
             return obj
         return None
 
     # Packet
-    def StepS(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(18))
+    def SenderId(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(8))
         if o != 0:
-            return self._tab.Get(flatbuffers.number_types.Float32Flags, o + self._tab.Pos)
-        return 0.0
+            return self._tab.String(o + self._tab.Pos)
+        return None
 
     # Packet
-    def NSteps(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(20))
-        if o != 0:
-            return self._tab.Get(flatbuffers.number_types.Uint16Flags, o + self._tab.Pos)
-        return 0
-
-    # Packet
-    def PositionQuantumM(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(22))
-        if o != 0:
-            return self._tab.Get(flatbuffers.number_types.Float32Flags, o + self._tab.Pos)
-        return 0.0
-
-    # Packet
-    def VarianceMinM2(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(24))
-        if o != 0:
-            return self._tab.Get(flatbuffers.number_types.Float32Flags, o + self._tab.Pos)
-        return 0.0
-
-    # Packet
-    def VarianceLogStep(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(26))
-        if o != 0:
-            return self._tab.Get(flatbuffers.number_types.Float32Flags, o + self._tab.Pos)
-        return 0.0
-
-    # Packet
-    def TargetId(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
-        if o != 0:
-            a = self._tab.Vector(o)
-            return self._tab.Get(flatbuffers.number_types.Uint32Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 4))
-        return 0
-
-    # Packet
-    def TargetIdAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
-        if o != 0:
-            return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Uint32Flags, o)
-        return 0
-
-    # Packet
-    def TargetIdLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
-        if o != 0:
-            return self._tab.VectorLen(o)
-        return 0
-
-    # Packet
-    def TargetIdIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
-        return o == 0
-
-    # Packet
-    def TargetClass(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
+    def TargetsZstd(self, j):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(10))
         if o != 0:
             a = self._tab.Vector(o)
             return self._tab.Get(flatbuffers.number_types.Uint8Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 1))
         return 0
 
     # Packet
-    def TargetClassAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
+    def TargetsZstdAsNumpy(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(10))
         if o != 0:
             return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Uint8Flags, o)
         return 0
 
     # Packet
-    def TargetClassLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
+    def TargetsZstdLength(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(10))
         if o != 0:
             return self._tab.VectorLen(o)
         return 0
 
     # Packet
-    def TargetClassIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
-        return o == 0
-
-    # Packet
-    def SizeCm(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
-        if o != 0:
-            a = self._tab.Vector(o)
-            return self._tab.Get(flatbuffers.number_types.Uint16Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 2))
-        return 0
-
-    # Packet
-    def SizeCmAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
-        if o != 0:
-            return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Uint16Flags, o)
-        return 0
-
-    # Packet
-    def SizeCmLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
-        if o != 0:
-            return self._tab.VectorLen(o)
-        return 0
-
-    # Packet
-    def SizeCmIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
-        return o == 0
-
-    # Packet
-    def StateXyM(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(34))
-        if o != 0:
-            a = self._tab.Vector(o)
-            return self._tab.Get(flatbuffers.number_types.Float64Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 8))
-        return 0
-
-    # Packet
-    def StateXyMAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(34))
-        if o != 0:
-            return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Float64Flags, o)
-        return 0
-
-    # Packet
-    def StateXyMLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(34))
-        if o != 0:
-            return self._tab.VectorLen(o)
-        return 0
-
-    # Packet
-    def StateXyMIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(34))
-        return o == 0
-
-    # Packet
-    def VelocityMps(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(36))
-        if o != 0:
-            a = self._tab.Vector(o)
-            return self._tab.Get(flatbuffers.number_types.Float32Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 4))
-        return 0
-
-    # Packet
-    def VelocityMpsAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(36))
-        if o != 0:
-            return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Float32Flags, o)
-        return 0
-
-    # Packet
-    def VelocityMpsLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(36))
-        if o != 0:
-            return self._tab.VectorLen(o)
-        return 0
-
-    # Packet
-    def VelocityMpsIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(36))
-        return o == 0
-
-    # Packet
-    def YawRad(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(38))
-        if o != 0:
-            a = self._tab.Vector(o)
-            return self._tab.Get(flatbuffers.number_types.Float32Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 4))
-        return 0
-
-    # Packet
-    def YawRadAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(38))
-        if o != 0:
-            return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Float32Flags, o)
-        return 0
-
-    # Packet
-    def YawRadLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(38))
-        if o != 0:
-            return self._tab.VectorLen(o)
-        return 0
-
-    # Packet
-    def YawRadIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(38))
-        return o == 0
-
-    # Packet
-    def OffsetQ(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(40))
-        if o != 0:
-            a = self._tab.Vector(o)
-            return self._tab.Get(flatbuffers.number_types.Int16Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 2))
-        return 0
-
-    # Packet
-    def OffsetQAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(40))
-        if o != 0:
-            return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Int16Flags, o)
-        return 0
-
-    # Packet
-    def OffsetQLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(40))
-        if o != 0:
-            return self._tab.VectorLen(o)
-        return 0
-
-    # Packet
-    def OffsetQIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(40))
-        return o == 0
-
-    # Packet
-    def VarianceQ(self, j):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(42))
-        if o != 0:
-            a = self._tab.Vector(o)
-            return self._tab.Get(flatbuffers.number_types.Uint8Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 1))
-        return 0
-
-    # Packet
-    def VarianceQAsNumpy(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(42))
-        if o != 0:
-            return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Uint8Flags, o)
-        return 0
-
-    # Packet
-    def VarianceQLength(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(42))
-        if o != 0:
-            return self._tab.VectorLen(o)
-        return 0
-
-    # Packet
-    def VarianceQIsNone(self):
-        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(42))
+    def TargetsZstdIsNone(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(10))
         return o == 0
 
 def PacketStart(builder):
-    builder.StartObject(20)
+    builder.StartObject(4)
 
 def Start(builder):
     PacketStart(builder)
@@ -344,167 +92,29 @@ def PacketAddSchemaVersion(builder, schemaVersion):
 def AddSchemaVersion(builder, schemaVersion):
     PacketAddSchemaVersion(builder, schemaVersion)
 
+def PacketAddHeader(builder, header):
+    builder.PrependStructSlot(1, flatbuffers.number_types.UOffsetTFlags.py_type(header), 0)
+
+def AddHeader(builder, header):
+    PacketAddHeader(builder, header)
+
 def PacketAddSenderId(builder, senderId):
-    builder.PrependUOffsetTRelativeSlot(1, flatbuffers.number_types.UOffsetTFlags.py_type(senderId), 0)
+    builder.PrependUOffsetTRelativeSlot(2, flatbuffers.number_types.UOffsetTFlags.py_type(senderId), 0)
 
 def AddSenderId(builder, senderId):
     PacketAddSenderId(builder, senderId)
 
-def PacketAddSequence(builder, sequence):
-    builder.PrependUint32Slot(2, sequence, 0)
+def PacketAddTargetsZstd(builder, targetsZstd):
+    builder.PrependUOffsetTRelativeSlot(3, flatbuffers.number_types.UOffsetTFlags.py_type(targetsZstd), 0)
 
-def AddSequence(builder, sequence):
-    PacketAddSequence(builder, sequence)
+def AddTargetsZstd(builder, targetsZstd):
+    PacketAddTargetsZstd(builder, targetsZstd)
 
-def PacketAddGpsSendTimeNs(builder, gpsSendTimeNs):
-    builder.PrependInt64Slot(3, gpsSendTimeNs, 0)
-
-def AddGpsSendTimeNs(builder, gpsSendTimeNs):
-    PacketAddGpsSendTimeNs(builder, gpsSendTimeNs)
-
-def PacketAddPredictionTimeNs(builder, predictionTimeNs):
-    builder.PrependInt64Slot(4, predictionTimeNs, 0)
-
-def AddPredictionTimeNs(builder, predictionTimeNs):
-    PacketAddPredictionTimeNs(builder, predictionTimeNs)
-
-def PacketAddClockOffsetNs(builder, clockOffsetNs):
-    builder.PrependInt64Slot(5, clockOffsetNs, 0)
-
-def AddClockOffsetNs(builder, clockOffsetNs):
-    PacketAddClockOffsetNs(builder, clockOffsetNs)
-
-def PacketAddSenderPose(builder, senderPose):
-    builder.PrependStructSlot(6, flatbuffers.number_types.UOffsetTFlags.py_type(senderPose), 0)
-
-def AddSenderPose(builder, senderPose):
-    PacketAddSenderPose(builder, senderPose)
-
-def PacketAddStepS(builder, stepS):
-    builder.PrependFloat32Slot(7, stepS, 0.0)
-
-def AddStepS(builder, stepS):
-    PacketAddStepS(builder, stepS)
-
-def PacketAddNSteps(builder, nSteps):
-    builder.PrependUint16Slot(8, nSteps, 0)
-
-def AddNSteps(builder, nSteps):
-    PacketAddNSteps(builder, nSteps)
-
-def PacketAddPositionQuantumM(builder, positionQuantumM):
-    builder.PrependFloat32Slot(9, positionQuantumM, 0.0)
-
-def AddPositionQuantumM(builder, positionQuantumM):
-    PacketAddPositionQuantumM(builder, positionQuantumM)
-
-def PacketAddVarianceMinM2(builder, varianceMinM2):
-    builder.PrependFloat32Slot(10, varianceMinM2, 0.0)
-
-def AddVarianceMinM2(builder, varianceMinM2):
-    PacketAddVarianceMinM2(builder, varianceMinM2)
-
-def PacketAddVarianceLogStep(builder, varianceLogStep):
-    builder.PrependFloat32Slot(11, varianceLogStep, 0.0)
-
-def AddVarianceLogStep(builder, varianceLogStep):
-    PacketAddVarianceLogStep(builder, varianceLogStep)
-
-def PacketAddTargetId(builder, targetId):
-    builder.PrependUOffsetTRelativeSlot(12, flatbuffers.number_types.UOffsetTFlags.py_type(targetId), 0)
-
-def AddTargetId(builder, targetId):
-    PacketAddTargetId(builder, targetId)
-
-def PacketStartTargetIdVector(builder, numElems):
-    return builder.StartVector(4, numElems, 4)
-
-def StartTargetIdVector(builder, numElems):
-    return PacketStartTargetIdVector(builder, numElems)
-
-def PacketAddTargetClass(builder, targetClass):
-    builder.PrependUOffsetTRelativeSlot(13, flatbuffers.number_types.UOffsetTFlags.py_type(targetClass), 0)
-
-def AddTargetClass(builder, targetClass):
-    PacketAddTargetClass(builder, targetClass)
-
-def PacketStartTargetClassVector(builder, numElems):
+def PacketStartTargetsZstdVector(builder, numElems):
     return builder.StartVector(1, numElems, 1)
 
-def StartTargetClassVector(builder, numElems):
-    return PacketStartTargetClassVector(builder, numElems)
-
-def PacketAddSizeCm(builder, sizeCm):
-    builder.PrependUOffsetTRelativeSlot(14, flatbuffers.number_types.UOffsetTFlags.py_type(sizeCm), 0)
-
-def AddSizeCm(builder, sizeCm):
-    PacketAddSizeCm(builder, sizeCm)
-
-def PacketStartSizeCmVector(builder, numElems):
-    return builder.StartVector(2, numElems, 2)
-
-def StartSizeCmVector(builder, numElems):
-    return PacketStartSizeCmVector(builder, numElems)
-
-def PacketAddStateXyM(builder, stateXyM):
-    builder.PrependUOffsetTRelativeSlot(15, flatbuffers.number_types.UOffsetTFlags.py_type(stateXyM), 0)
-
-def AddStateXyM(builder, stateXyM):
-    PacketAddStateXyM(builder, stateXyM)
-
-def PacketStartStateXyMVector(builder, numElems):
-    return builder.StartVector(8, numElems, 8)
-
-def StartStateXyMVector(builder, numElems):
-    return PacketStartStateXyMVector(builder, numElems)
-
-def PacketAddVelocityMps(builder, velocityMps):
-    builder.PrependUOffsetTRelativeSlot(16, flatbuffers.number_types.UOffsetTFlags.py_type(velocityMps), 0)
-
-def AddVelocityMps(builder, velocityMps):
-    PacketAddVelocityMps(builder, velocityMps)
-
-def PacketStartVelocityMpsVector(builder, numElems):
-    return builder.StartVector(4, numElems, 4)
-
-def StartVelocityMpsVector(builder, numElems):
-    return PacketStartVelocityMpsVector(builder, numElems)
-
-def PacketAddYawRad(builder, yawRad):
-    builder.PrependUOffsetTRelativeSlot(17, flatbuffers.number_types.UOffsetTFlags.py_type(yawRad), 0)
-
-def AddYawRad(builder, yawRad):
-    PacketAddYawRad(builder, yawRad)
-
-def PacketStartYawRadVector(builder, numElems):
-    return builder.StartVector(4, numElems, 4)
-
-def StartYawRadVector(builder, numElems):
-    return PacketStartYawRadVector(builder, numElems)
-
-def PacketAddOffsetQ(builder, offsetQ):
-    builder.PrependUOffsetTRelativeSlot(18, flatbuffers.number_types.UOffsetTFlags.py_type(offsetQ), 0)
-
-def AddOffsetQ(builder, offsetQ):
-    PacketAddOffsetQ(builder, offsetQ)
-
-def PacketStartOffsetQVector(builder, numElems):
-    return builder.StartVector(2, numElems, 2)
-
-def StartOffsetQVector(builder, numElems):
-    return PacketStartOffsetQVector(builder, numElems)
-
-def PacketAddVarianceQ(builder, varianceQ):
-    builder.PrependUOffsetTRelativeSlot(19, flatbuffers.number_types.UOffsetTFlags.py_type(varianceQ), 0)
-
-def AddVarianceQ(builder, varianceQ):
-    PacketAddVarianceQ(builder, varianceQ)
-
-def PacketStartVarianceQVector(builder, numElems):
-    return builder.StartVector(1, numElems, 1)
-
-def StartVarianceQVector(builder, numElems):
-    return PacketStartVarianceQVector(builder, numElems)
+def StartTargetsZstdVector(builder, numElems):
+    return PacketStartTargetsZstdVector(builder, numElems)
 
 def PacketEnd(builder):
     return builder.EndObject()

@@ -1,36 +1,79 @@
-"""Encode and decode V2V forecast packets (schemas/v2v_packet.fbs) with numpy vector copies.
+"""Encode and decode V2V forecast packets (schemas/v2v_packet.fbs, schema version 2).
 
-Quantization: forecast positions travel as int16 offsets from the target's current position in
-units of `position_quantum_m` (max reconstruction error = quantum / 2); variances travel as
-uint8 log-quantized codes (max relative error = exp(step / 2) - 1). Decoding never raises
-anything but `PacketError`, whose `reason` the receiver counts.
+A packet is a FlatBuffers `Packet` (the body: header fields plus the targets as one zstd frame
+of quantized struct-of-arrays planes, see vehicle_agent/codec/planes.py), optionally followed by
+the Ed25519 signature of the body. Every packet fits `max_bytes` (default 1500, signature
+included): when the targets do not fit, a priority order (vehicle_agent/codec/priority.py)
+chooses which go out, and the rest are counted as left out; no buffer is ever truncated.
+
+Stated reconstruction bounds: forecast positions within position_quantum_m / 2 (default
+0.08 m quantum: 0.04 m; the quantum may not exceed 0.1 m, so the bound is at most 0.05 m);
+variances within 9.97 % relative error (clamped to 1e-4 .. 9.6e5 m^2); current position within
+0.005 m, velocity within 0.005 m/s, yaw within pi / 65536, box size within 0.05 m (0.1 .. 25.5 m);
+ids, classes and the header exact (step_s, position_quantum_m and the pose yaw as float32).
+
+Decoding raises only PacketError, whose `reason` is one of REASONS. Freshness (replay, stale,
+future packets) is the receiver inbox's business, not the codec's.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import struct
 
 import flatbuffers
 import numpy as np
 
 from schemas.v2v import Packet as fb_packet
+from schemas.v2v.Header import Header
 from schemas.v2v.Packet import Packet
-from schemas.v2v.Pose import CreatePose
+from schemas.v2v.SignatureScheme import SignatureScheme
+from vehicle_agent.codec import compression, planes
+from vehicle_agent.codec.priority import priority_order as default_priority_order
+from vehicle_agent.codec.signing import SIGNATURE_BYTES, PacketSigner, PacketVerifier
 from vehicle_agent.prediction.forecast import ForecastSet
-from vehicle_agent.scenario.model import ObjectClass
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 FILE_IDENTIFIER = b"V2VP"
-VARIANCE_MIN_M2 = 1e-4
-VARIANCE_LOG_STEP = 0.08  # 255 codes span 1e-4 .. ~7e4 m^2 with <= 4.1% relative error
-_INT16_MAX = np.iinfo(np.int16).max
-_N_CLASSES = len(ObjectClass)
+DEFAULT_MAX_BYTES = 1500
+DEFAULT_POSITION_QUANTUM_M = 0.08  # forecast positions within 0.04 m
+MAX_POSITION_QUANTUM_M = 0.1  # keeps the stated bound quantum / 2 <= 0.05 m
+MAX_STEP_S = 60.0
+MAX_PLANES_BYTES = 1 << 20  # decompression bound: no packet may expand beyond 1 MiB
+MAX_TARGETS = 0xFFFF
+MAX_SENDER_ID_BYTES = 255
+# Re-exported quantization constants (the schema states them too).
+VARIANCE_MIN_M2 = planes.VARIANCE_MIN_M2
+VARIANCE_LOG_STEP = planes.VARIANCE_LOG_STEP
+VARIANCE_MAX_M2 = planes.VARIANCE_MAX_M2
+VARIANCE_REL_ERROR = float(np.expm1(VARIANCE_LOG_STEP / 2))
+SIZE_QUANTUM_M = planes.SIZE_QUANTUM_M
+STATE_QUANTUM_M = planes.STATE_QUANTUM_M
+REASONS = (
+    "undecodable",
+    "unknown_schema_version",
+    "unknown_dictionary",
+    "unknown_sender",
+    "bad_signature",
+    "out_of_range",
+    "inconsistent_lengths",
+)
+MIN_POSITION_QUANTUM_M = 0.001  # keeps the velocity lead prediction (in quanta) small
+# schemas.v2v.Header in one struct call: the same bytes as the generated CreateHeader and
+# accessors (tests/unit/schemas checks both ways) at a fraction of their 13 calls each.
+HEADER_STRUCT = struct.Struct("<qqqddf4xIffIHHB3x")
+assert HEADER_STRUCT.size == Header.SizeOf()
+_MIN_BODY_BYTES = 12
+_PROPORTIONAL_STEPS = 3  # budget fitting: encodes guided by the size per target, then bisection
+_MAX_FIT_ENCODES = 8  # root offset, file identifier, a table offset: anything shorter is noise
 
 
 class PacketError(ValueError):
-    """A received buffer that cannot be used; `reason` is a short counter key."""
+    """A received buffer that cannot be used; `reason` (one of REASONS) is a short counter key."""
 
     def __init__(self, reason: str, detail: str) -> None:
+        assert reason in REASONS, reason
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
 
@@ -44,134 +87,283 @@ class ForecastPacket:
     gps_send_time_ns: int
     sender_pose: tuple[float, float, float]  # x_m, y_m, yaw_rad
     forecasts: ForecastSet
-    position_quantum_m: float = 0.01
+    position_quantum_m: float = DEFAULT_POSITION_QUANTUM_M
     clock_offset_ns: int = 0  # sender's stated (local - GPS) offset: GPS time = stamp - offset
     schema_version: int = SCHEMA_VERSION
+    authenticated: bool = False  # decoded: the signature was checked by a PacketVerifier
 
 
-def encode_packet(packet: ForecastPacket) -> bytes:
-    """Serialize `packet`; raises ValueError when a forecast offset does not fit in int16 quanta."""
+@dataclasses.dataclass(frozen=True, eq=False)
+class EncodedPacket:
+    """The wire bytes and which targets they carry: `included` are indices into the forecasts,
+    ascending (the decoded targets come in that order); `left_out` counts the others."""
+
+    payload: bytes
+    included: np.ndarray
+    left_out: int
+
+
+def encode_packet(
+    packet: ForecastPacket,
+    signer: PacketSigner | None = None,
+    *,
+    max_bytes: int | None = DEFAULT_MAX_BYTES,
+    priority_order: np.ndarray | None = None,
+) -> bytes:
+    """The wire bytes of `packet` within `max_bytes` (see encode_within_budget); None: no budget."""
+    return encode_within_budget(packet, signer, max_bytes, priority_order).payload
+
+
+def encode_within_budget(
+    packet: ForecastPacket,
+    signer: PacketSigner | None = None,
+    max_bytes: int | None = DEFAULT_MAX_BYTES,
+    priority_order: np.ndarray | None = None,
+) -> EncodedPacket:
+    """Serialize (and sign) `packet` in at most `max_bytes`, signature included.
+
+    All targets go out when they fit. Otherwise the first targets of `priority_order` (indices,
+    highest priority first; by default the nearest to the sender first, see
+    vehicle_agent/codec/priority.py) that fit: the size of a first encode gives a proportional
+    estimate, refined by a step or two, since compressed sizes are not additive.
+    Raises ValueError when the packet cannot be represented, or when `max_bytes` cannot hold
+    even a packet without targets.
+    """
     forecasts = packet.forecasts
-    # The quantum travels as float32: quantize with that very value so the error bound is exact.
-    quantum = float(np.float32(packet.position_quantum_m))
-    offsets = (forecasts.mean_xy_m - forecasts.state_xy_m[:, None, :]) / quantum
-    if not (np.all(np.isfinite(offsets)) and np.all(np.isfinite(forecasts.var_xy_m2))):
-        raise ValueError("forecast positions and variances must be finite to be encoded")
-    if offsets.size and np.max(np.abs(offsets)) > _INT16_MAX:
-        raise ValueError(f"a forecast offset exceeds {_INT16_MAX * quantum:.1f} m; raise position_quantum_m")
-    offset_q = np.round(offsets).astype(np.int16)
-    variance = np.maximum(forecasts.var_xy_m2, VARIANCE_MIN_M2)
-    variance_q = np.clip(np.round(np.log(variance / VARIANCE_MIN_M2) / VARIANCE_LOG_STEP), 0, 255).astype(np.uint8)
-    size_cm = np.clip(np.round(forecasts.size_m * 100.0), 1, np.iinfo(np.uint16).max).astype(np.uint16)
-
-    builder = flatbuffers.Builder(256 + 120 * forecasts.n_targets * max(forecasts.n_steps, 1) // 10)
-    sender = builder.CreateString(packet.sender_id)
-    vectors = {
-        "TargetId": builder.CreateNumpyVector(forecasts.target_id.astype(np.uint32)),
-        "TargetClass": builder.CreateNumpyVector(forecasts.target_class.astype(np.uint8)),
-        "SizeCm": builder.CreateNumpyVector(size_cm.ravel()),
-        "StateXyM": builder.CreateNumpyVector(forecasts.state_xy_m.astype(np.float64).ravel()),
-        "VelocityMps": builder.CreateNumpyVector(forecasts.velocity_mps.astype(np.float32).ravel()),
-        "YawRad": builder.CreateNumpyVector(forecasts.yaw_rad.astype(np.float32)),
-        "OffsetQ": builder.CreateNumpyVector(offset_q.ravel()),
-        "VarianceQ": builder.CreateNumpyVector(variance_q.ravel()),
-    }
-    fb_packet.Start(builder)
-    fb_packet.AddSchemaVersion(builder, packet.schema_version)
-    fb_packet.AddSenderId(builder, sender)
-    fb_packet.AddSequence(builder, packet.sequence)
-    fb_packet.AddGpsSendTimeNs(builder, packet.gps_send_time_ns)
-    fb_packet.AddPredictionTimeNs(builder, forecasts.prediction_time_ns)
-    fb_packet.AddClockOffsetNs(builder, packet.clock_offset_ns)
+    n = forecasts.n_targets
+    quantum_m = _wire_quantum(packet.position_quantum_m)
+    if not MIN_POSITION_QUANTUM_M <= quantum_m <= MAX_POSITION_QUANTUM_M:
+        raise ValueError(
+            f"position_quantum_m must be in [{MIN_POSITION_QUANTUM_M}, {MAX_POSITION_QUANTUM_M}] m, got {packet.position_quantum_m}"
+        )
+    if not 0.0 < forecasts.step_s <= MAX_STEP_S or not 1 <= forecasts.n_steps <= planes.MAX_STEPS:
+        raise ValueError(f"cannot encode {forecasts.n_steps} steps of {forecasts.step_s} s")
+    if n > MAX_TARGETS or planes.planes_size(n, forecasts.n_steps) > MAX_PLANES_BYTES:
+        raise ValueError(f"{n} targets x {forecasts.n_steps} steps exceed the packet format's limits")
     x_m, y_m, yaw_rad = packet.sender_pose
-    fb_packet.AddSenderPose(builder, CreatePose(builder, x_m, y_m, yaw_rad))
-    fb_packet.AddStepS(builder, forecasts.step_s)
-    fb_packet.AddNSteps(builder, forecasts.n_steps)
-    fb_packet.AddPositionQuantumM(builder, quantum)
-    fb_packet.AddVarianceMinM2(builder, VARIANCE_MIN_M2)
-    fb_packet.AddVarianceLogStep(builder, VARIANCE_LOG_STEP)
-    for name, vector in vectors.items():
-        getattr(fb_packet, f"Add{name}")(builder, vector)
+    if not (abs(x_m) <= planes.MAX_ABS_POSITION_M and abs(y_m) <= planes.MAX_ABS_POSITION_M and math.isfinite(yaw_rad)):  # NaN fails too
+        raise ValueError(f"sender pose {packet.sender_pose} is not finite or beyond {planes.MAX_ABS_POSITION_M:.0e} m")
+    sender = packet.sender_id.encode("utf-8")
+    if not 1 <= len(sender) <= MAX_SENDER_ID_BYTES:
+        raise ValueError(f"sender id must be 1 to {MAX_SENDER_ID_BYTES} UTF-8 bytes")
+    step_s = float(np.float32(forecasts.step_s))
+    origin_xy_m = np.array(packet.sender_pose[:2], dtype=np.float64)
+    signature_bytes = 0 if signer is None else SIGNATURE_BYTES
+
+    def body_of(rows: np.ndarray | None) -> bytes:
+        return _serialize(
+            packet,
+            sender,
+            planes.pack(forecasts, rows, origin_xy_m, step_s, quantum_m),
+            n if rows is None else rows.shape[0],
+            step_s,
+            quantum_m,
+            signer is not None,
+        )
+
+    all_rows = np.arange(n, dtype=np.int64)
+    order = None if priority_order is None else _checked_order(priority_order, n)
+    first_rows = all_rows if order is None or order.shape[0] == n else np.sort(order)
+    body = body_of(None if first_rows.shape[0] == n else first_rows)
+    if max_bytes is None or len(body) + signature_bytes <= max_bytes:
+        return _finish(body, signer, first_rows, n)
+
+    limit = max_bytes - signature_bytes
+    empty_body = body_of(all_rows[:0])
+    header = len(empty_body)
+    if header > limit:
+        raise ValueError(f"max_bytes={max_bytes} cannot hold even a packet without targets ({header + signature_bytes} bytes)")
+    if order is None:
+        order = default_priority_order(forecasts, np.zeros((0, 2)), sender_xy_m=origin_xy_m)
+    # The first `fit` targets of `order` fit, the first `misfit` do not; proportional estimates
+    # from the last size first, then bisection, so the number of encodes stays bounded.
+    fit, fit_body, misfit = 0, empty_body, order.shape[0]
+    k = _estimate(misfit, len(body), header, limit)
+    for attempt in range(_MAX_FIT_ENCODES):
+        if misfit - fit <= 1:
+            break
+        if attempt >= _PROPORTIONAL_STEPS:
+            k = (fit + misfit) // 2
+        k = min(max(k, fit + 1), misfit - 1)
+        candidate = body_of(np.sort(order[:k]))
+        if len(candidate) <= limit:
+            fit, fit_body = k, candidate
+        else:
+            misfit = k
+        k = _estimate(k, len(candidate), header, limit)
+    return _finish(fit_body, signer, np.sort(order[:fit]), n)
+
+
+def _wire_quantum(quantum_m: float) -> float:
+    """The float32 quantum that travels: the nearest one not above `quantum_m`, so the stated
+    bound quantum / 2 holds for the requested value too (float32(0.1) is above 0.1)."""
+    wire = np.float32(quantum_m)
+    if float(wire) > quantum_m:  # compared in float64 (a float32 comparison would round 0.1 too)
+        wire = np.nextafter(wire, np.float32(0.0))
+    return float(wire)
+
+
+def _estimate(k: int, size: int, header: int, limit: int) -> int:
+    """Targets that fit `limit` if each costs what the k targets of a `size`-byte body cost."""
+    if k <= 0 or size <= header:
+        return k
+    return int((limit - header) * k // (size - header))
+
+
+def _checked_order(order: np.ndarray, n: int) -> np.ndarray:
+    order = np.asarray(order, dtype=np.int64).reshape(-1)
+    if order.size and (order.min() < 0 or order.max() >= n or np.unique(order).size != order.size):
+        raise ValueError(f"priority_order must hold distinct target indices in [0, {n})")
+    return order
+
+
+def _finish(body: bytes, signer: PacketSigner | None, rows: np.ndarray, n: int) -> EncodedPacket:
+    payload = body if signer is None else body + signer.sign(body)
+    return EncodedPacket(payload=payload, included=rows, left_out=n - int(rows.shape[0]))
+
+
+def _serialize(packet: ForecastPacket, sender: bytes, raw_planes: bytes, n: int, step_s: float, quantum_m: float, signed: bool) -> bytes:
+    frame, dictionary_id = compression.compress(raw_planes) if n else (b"", 0)
+    builder = flatbuffers.Builder(len(frame) + 160)
+    frame_vector = builder.CreateNumpyVector(np.frombuffer(frame, dtype=np.uint8)) if n else None
+    sender_offset = builder.CreateString(sender)
+    forecasts = packet.forecasts
+    x_m, y_m, yaw_rad = packet.sender_pose
+    fb_packet.Start(builder)
+    # The struct first: it is the widest-aligned field, so the builder pads the least.
+    fb_packet.AddHeader(
+        builder,
+        create_header(
+            builder,
+            packet.gps_send_time_ns,
+            forecasts.prediction_time_ns,
+            packet.clock_offset_ns,
+            x_m,
+            y_m,
+            yaw_rad,
+            packet.sequence,
+            step_s,
+            quantum_m,
+            dictionary_id,
+            forecasts.n_steps,
+            n,
+            SignatureScheme.Ed25519 if signed else SignatureScheme.None_,
+        ),
+    )
+    fb_packet.AddSenderId(builder, sender_offset)
+    if frame_vector is not None:
+        fb_packet.AddTargetsZstd(builder, frame_vector)
+    fb_packet.AddSchemaVersion(builder, packet.schema_version)
     builder.Finish(fb_packet.End(builder), file_identifier=FILE_IDENTIFIER)
     return bytes(builder.Output())
 
 
-def decode_packet(buffer: bytes) -> ForecastPacket:
-    """Parse and validate a packet; any defect raises PacketError with a counted reason."""
-    if len(buffer) < 8 or not Packet.PacketBufferHasIdentifier(buffer, 0):
-        raise PacketError("undecodable", f"{len(buffer)} bytes without the {FILE_IDENTIFIER!r} identifier")
+def create_header(builder: flatbuffers.Builder, *fields: object) -> int:
+    """Write a schemas.v2v.Header struct inline, as the generated CreateHeader(builder, *fields) does."""
+    builder.Prep(8, HEADER_STRUCT.size)
+    builder.head -= HEADER_STRUCT.size
     try:
-        root = Packet.GetRootAs(buffer, 0)
-        version = root.SchemaVersion()
-        if version != SCHEMA_VERSION:
-            raise PacketError("unknown_schema_version", f"schema version {version}, expected {SCHEMA_VERSION}")
-        sender = root.SenderId()
-        pose_table = root.SenderPose()
-        # Struct fields are read lazily: read them here so a corrupt offset is caught below.
-        pose = None if pose_table is None else (float(pose_table.XM()), float(pose_table.YM()), float(pose_table.YawRad()))
-        n_steps = root.NSteps()
-        ids = _vector(root.TargetIdAsNumpy(), root.TargetIdIsNone())
-        n = ids.shape[0]
-        classes = _vector(root.TargetClassAsNumpy(), root.TargetClassIsNone())
-        size_cm = _vector(root.SizeCmAsNumpy(), root.SizeCmIsNone())
-        state = _vector(root.StateXyMAsNumpy(), root.StateXyMIsNone())
-        velocity = _vector(root.VelocityMpsAsNumpy(), root.VelocityMpsIsNone())
-        yaw = _vector(root.YawRadAsNumpy(), root.YawRadIsNone())
-        offset_q = _vector(root.OffsetQAsNumpy(), root.OffsetQIsNone())
-        variance_q = _vector(root.VarianceQAsNumpy(), root.VarianceQIsNone())
-        expected = {"target_class": (classes, n), "size_cm": (size_cm, 3 * n), "state_xy_m": (state, 2 * n), "velocity_mps": (velocity, 2 * n), "yaw_rad": (yaw, n), "offset_q": (offset_q, 2 * n * n_steps), "variance_q": (variance_q, 2 * n * n_steps)}
-        for name, (vector, length) in expected.items():
-            if vector.shape[0] != length:
-                raise PacketError("inconsistent_lengths", f"{name} has {vector.shape[0]} values, expected {length}")
-        quantum = root.PositionQuantumM()
-        step_s = root.StepS()
-        header = (root.Sequence(), root.GpsSendTimeNs(), root.PredictionTimeNs(), root.VarianceMinM2(), root.VarianceLogStep(), root.ClockOffsetNs())
+        HEADER_STRUCT.pack_into(builder.Bytes, builder.head, *fields)
+    except struct.error as error:
+        raise ValueError(f"a header field does not fit its type: {error}") from error
+    return builder.Offset()
+
+
+def decode_packet(buffer: bytes, verifier: PacketVerifier | None = None) -> ForecastPacket:
+    """Parse, authenticate (when `verifier` is given) and validate one packet.
+
+    With a verifier, only signed packets from its known senders pass. Any defect raises
+    PacketError with a reason from REASONS; nothing else is ever raised.
+    """
+    try:
+        return _decode(bytes(buffer), verifier)
     except PacketError:
         raise
-    except Exception as error:  # flatbuffers raises assorted errors on corrupt offsets
+    except planes.PlaneError as error:
+        raise PacketError(error.reason, str(error)) from error
+    except Exception as error:  # flatbuffers and zstd raise assorted errors on corrupt input
         raise PacketError("undecodable", f"{type(error).__name__}: {error}") from error
 
-    sequence, gps_send_time_ns, prediction_time_ns, variance_min, variance_step, clock_offset_ns = header
-    if sender is None or not sender:
-        raise PacketError("undecodable", "empty sender id")
-    if pose is None:
-        raise PacketError("undecodable", "missing sender pose")
-    scales = np.array([quantum, step_s, variance_min, variance_step])
-    if not (np.all(np.isfinite(scales)) and np.all(scales > 0)) or n_steps == 0:
-        raise PacketError("out_of_range", "non-positive or non-finite quantum, step, variance scale or step count")
-    if quantum > 1.0 or step_s > 10.0 or variance_step > 1.0 or not np.all(np.isfinite(pose)):
-        raise PacketError("out_of_range", f"implausible quantum {quantum} m, step {step_s} s, variance step {variance_step} or pose {pose}")
-    if n and np.any(classes >= _N_CLASSES):
-        raise PacketError("out_of_range", "unknown object class")
-    state_xy = state.reshape(n, 2)
-    if not (np.all(np.isfinite(state_xy)) and np.all(np.isfinite(velocity)) and np.all(np.isfinite(yaw))):
-        raise PacketError("out_of_range", "non-finite target state")
-    mean = state_xy[:, None, :] + offset_q.reshape(n, n_steps, 2).astype(np.float64) * quantum
-    variance = variance_min * np.exp(variance_q.reshape(n, n_steps, 2).astype(np.float64) * variance_step)
-    forecasts = ForecastSet(
-        prediction_time_ns=int(prediction_time_ns),
-        step_s=float(step_s),
-        target_id=ids.astype(np.int64),
-        target_class=classes.astype(np.int64),
-        size_m=size_cm.reshape(n, 3).astype(np.float64) / 100.0,
-        state_xy_m=state_xy.astype(np.float64),
-        velocity_mps=velocity.reshape(n, 2).astype(np.float64),
-        yaw_rad=yaw.astype(np.float64),
-        mean_xy_m=mean,
-        var_xy_m2=variance,
+
+def _decode(buffer: bytes, verifier: PacketVerifier | None) -> ForecastPacket:
+    if len(buffer) < _MIN_BODY_BYTES or buffer[4:8] != FILE_IDENTIFIER:
+        raise PacketError("undecodable", f"{len(buffer)} bytes without the {FILE_IDENTIFIER!r} identifier")
+    root = Packet.GetRootAs(buffer, 0)
+    version = root.SchemaVersion()
+    if version != SCHEMA_VERSION:
+        raise PacketError("unknown_schema_version", f"schema version {version}, expected {SCHEMA_VERSION}")
+    fields = _header_fields(root)
+    scheme = fields[12]
+    body, signature = buffer, b""
+    if scheme == SignatureScheme.Ed25519:
+        if len(buffer) < _MIN_BODY_BYTES + SIGNATURE_BYTES:
+            raise PacketError("undecodable", f"{len(buffer)} bytes cannot hold a body and a signature")
+        body, signature = buffer[:-SIGNATURE_BYTES], buffer[-SIGNATURE_BYTES:]
+        # Parse again from the body alone: no field may be read from outside the signed bytes.
+        root = Packet.GetRootAs(body, 0)
+        fields = _header_fields(root)
+        if root.SchemaVersion() != version or fields[12] != SignatureScheme.Ed25519:
+            raise PacketError("undecodable", "the header reads differently without the signature")
+    elif scheme != SignatureScheme.None_:
+        raise PacketError("undecodable", f"unknown signature scheme {scheme}")
+    sender_bytes = root.SenderId()
+    if not sender_bytes or len(sender_bytes) > MAX_SENDER_ID_BYTES:
+        raise PacketError("undecodable", "missing or over-long sender id")
+    sender_id = sender_bytes.decode("utf-8")
+    if verifier is not None:
+        if not verifier.knows(sender_id):
+            raise PacketError("unknown_sender", f"no public key for sender {sender_id!r}")
+        if scheme != SignatureScheme.Ed25519:
+            raise PacketError("bad_signature", f"unsigned packet from {sender_id!r}; a signature is required")
+        if not verifier.verify(sender_id, body, signature):
+            raise PacketError("bad_signature", f"the signature does not match {sender_id!r}'s key")
+
+    gps_send_time_ns, prediction_time_ns, clock_offset_ns, x_m, y_m, yaw_rad, sequence, step_s, quantum_m, dictionary_id, n_steps, n, _ = (
+        fields
     )
+    pose = (x_m, y_m, yaw_rad)
+    if not (
+        abs(pose[0]) <= planes.MAX_ABS_POSITION_M and abs(pose[1]) <= planes.MAX_ABS_POSITION_M and math.isfinite(pose[2])
+    ):  # NaN fails too
+        raise PacketError("out_of_range", f"implausible sender pose {pose}")
+    if not (
+        0.0 < step_s <= MAX_STEP_S and MIN_POSITION_QUANTUM_M <= quantum_m <= MAX_POSITION_QUANTUM_M and 0 < n_steps <= planes.MAX_STEPS
+    ):
+        raise PacketError("out_of_range", f"step {step_s} s, quantum {quantum_m} m or {n_steps} steps outside the format's ranges")
+    expected = planes.planes_size(n, n_steps)
+    if expected > MAX_PLANES_BYTES:
+        raise PacketError("out_of_range", f"{n} targets x {n_steps} steps exceed the decompression bound")
+    if dictionary_id and not compression.known_dictionary(dictionary_id):
+        raise PacketError("unknown_dictionary", f"targets compressed with unknown dictionary {dictionary_id}")
+    frame = root.TargetsZstdAsNumpy()
+    frame = frame.tobytes() if isinstance(frame, np.ndarray) else b""
+    if n == 0:
+        if frame:
+            raise PacketError("inconsistent_lengths", "target planes in a packet of zero targets")
+        raw = b""
+    elif not frame:
+        raise PacketError("inconsistent_lengths", f"{n} targets announced, no target planes")
+    else:
+        # Room beyond the announced size, so a moderately longer frame shows as a length mismatch;
+        # still bounded, so no frame can make the decoder allocate or inflate much.
+        raw = compression.decompress(frame, dictionary_id, 2 * expected + 1024)
+    forecasts = planes.unpack(raw, n, n_steps, np.array(pose[:2]), step_s, quantum_m, prediction_time_ns)
     return ForecastPacket(
-        sender_id=sender.decode("utf-8", errors="replace"),
-        sequence=int(sequence),
-        gps_send_time_ns=int(gps_send_time_ns),
+        sender_id=sender_id,
+        sequence=sequence,
+        gps_send_time_ns=gps_send_time_ns,
         sender_pose=pose,
         forecasts=forecasts,
-        position_quantum_m=float(quantum),
-        clock_offset_ns=int(clock_offset_ns),
-        schema_version=int(version),
+        position_quantum_m=quantum_m,
+        clock_offset_ns=clock_offset_ns,
+        schema_version=version,
+        authenticated=verifier is not None,
     )
 
 
-def _vector(values: object, is_none: bool) -> np.ndarray:
-    # An absent vector reads as the int 0 from the generated accessors; treat it as empty.
-    return np.zeros(0) if is_none or not isinstance(values, np.ndarray) else values
+def _header_fields(root: Packet) -> tuple:
+    """The header's fields in schema order, as the generated Header accessors read them."""
+    header = root.Header()
+    if header is None:
+        raise PacketError("undecodable", "missing header")
+    return HEADER_STRUCT.unpack_from(header._tab.Bytes, header._tab.Pos)

@@ -205,3 +205,39 @@ def test_load_fleet_file_invalid_toml(tmp_path: Path) -> None:
 def test_load_fleet_file_missing(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_fleet_file(tmp_path / "missing.toml")
+
+
+def test_every_vehicle_gets_its_own_key_and_its_peers_public_keys(scenario: Scenario) -> None:
+    from vehicle_agent.codec.signing import public_key_of
+
+    configs = _resolve(fleet_vehicles(None, scenario))
+    private = {c.vehicle_id: c.link.signing_key_hex for c in configs}
+    assert all(private.values()) and len(set(private.values())) == len(configs)
+    for config in configs:
+        assert set(config.link.peer_public_keys) == set(config.peers)
+        for peer, public_hex in config.link.peer_public_keys.items():
+            assert public_hex == public_key_of(bytes.fromhex(private[peer])).hex()
+    # Derived keys are a function of (seed, vehicle id): the same fleet resolves to the same keys.
+    assert [c.link.signing_key_hex for c in _resolve(fleet_vehicles(None, scenario))] == list(private.values())
+
+
+def test_fleet_file_key_is_used_and_a_shared_key_is_refused(scenario: Scenario) -> None:
+    key = "11" * 32
+    fleet = {"vehicle": [{"id": "a", "iv_index": 0, "link": {"signing_key_hex": key}}, {"id": "b", "iv_index": 1}]}
+    a, b = _resolve(fleet_vehicles(fleet, scenario))
+    assert a.link.signing_key_hex == key and b.link.signing_key_hex != key
+    with pytest.raises(ValueError, match="share a signing key"):
+        _resolve(fleet_vehicles({"defaults": {"link": {"signing_key_hex": key}}}, scenario))
+    with pytest.raises(ValueError, match="peer_public_keys is set by the launcher"):
+        fleet_vehicles({"vehicle": [{"id": "a", "iv_index": 0, "link": {"peer_public_keys": {}}}]}, scenario)
+    with pytest.raises(ValueError, match="64 hex digits"):
+        _resolve(fleet_vehicles({"vehicle": [{"id": "a", "iv_index": 0, "link": {"signing_key_hex": "abc"}}]}, scenario))
+
+
+def test_with_channel_sets_every_vehicle_profile(scenario: Scenario) -> None:
+    from launcher.fleet import with_channel
+
+    fleet = {"vehicle": [{"id": "a", "iv_index": 0, "channel_profile": "none"}, {"id": "b", "iv_index": 1}]}
+    configs = _resolve(fleet_vehicles(with_channel(fleet, "paper-delay"), scenario))
+    assert [c.channel_profile for c in configs] == ["paper-delay", "paper-delay"]
+    assert fleet["vehicle"][0]["channel_profile"] == "none"  # the caller's fleet is not modified

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from unittest import mock
@@ -11,7 +12,7 @@ import pytest
 
 from netem.channel import ChannelModel, Delivery, IdealChannel
 from vehicle_agent.codec.packet import ForecastPacket, encode_packet
-from vehicle_agent.inbox import Inbox
+from vehicle_agent.inbox import REJECTION_REASONS, Freshness, Inbox
 from vehicle_agent.prediction.forecast import ForecastSet
 
 RECEIVER_XY = (0.0, 0.0)
@@ -105,7 +106,7 @@ def test_replayed_or_older_sequence_rejected(second_sequence: int) -> None:
     inbox.accept(_payload("iv_1", second_sequence), send_ns=0, receiver_xy=RECEIVER_XY)
     assert inbox.rejected == {"replayed": 1}
     assert inbox.received == 1
-    assert len(inbox.drain(10**12)) == 1
+    assert len(inbox.drain(1_100_000_000)) == 1
 
 
 def test_sequences_are_tracked_per_sender() -> None:
@@ -227,7 +228,7 @@ def test_concurrent_accepts_are_all_counted() -> None:
         assert not thread.is_alive()
     assert inbox.received == 100 and not inbox.rejected
     assert inbox.wait_for({"iv_1": 49, "iv_2": 49}, timeout_s=0.05) == {}
-    assert len(inbox.drain(1)) == 100
+    assert len(inbox.drain(1_000_000_000)) == 100
 
 
 def test_dropping_channel_counts_loss_and_drains_nothing() -> None:
@@ -254,3 +255,119 @@ def test_lockstep_drain_uses_only_announced_sequences() -> None:
     assert [p.sequence for p in first] == [0]
     # The held packet is used once a later tick announces it.
     assert [p.sequence for p in inbox.drain(3_000, announced={"iv_1": 1})] == [1]
+
+
+def test_stale_packet_rejected_when_it_becomes_usable() -> None:
+    inbox = Inbox("iv_0", ("iv_1",), IdealChannel(), freshness=Freshness(max_age_ns=500_000_000, future_tolerance_ns=0))
+    inbox.accept(_payload("iv_1", 0, send_ns=1_000_000_000), 1_000_000_000, RECEIVER_XY)
+    inbox.accept(_payload("iv_1", 1, send_ns=1_400_000_000), 1_400_000_000, RECEIVER_XY)
+    assert [p.sequence for p in inbox.drain(1_500_000_001)] == [1]  # 0 is 500 ms + 1 ns old by now
+    assert inbox.rejected == {"stale": 1}
+
+
+def test_future_dated_packet_rejected_beyond_the_clock_tolerance() -> None:
+    inbox = Inbox("iv_0", ("iv_1",), IdealChannel(), freshness=Freshness(max_age_ns=10**9, future_tolerance_ns=100_000_000))
+    # Stamped 150 ms and 50 ms ahead of the true send time (a sender clock running fast).
+    inbox.accept(_payload("iv_1", 0, send_ns=1_150_000_000), 1_000_000_000, RECEIVER_XY)
+    inbox.accept(_payload("iv_1", 1, send_ns=1_050_000_000), 1_000_000_000, RECEIVER_XY)
+    assert [p.sequence for p in inbox.drain(1_000_000_000)] == [1]
+    assert inbox.rejected == {"future": 1}
+
+
+def test_stated_clock_offset_is_removed_before_the_freshness_check() -> None:
+    forecasts_packet = _payload("iv_1", 0, send_ns=1_300_000_000)
+    inbox = Inbox("iv_0", ("iv_1",), IdealChannel(), freshness=Freshness(max_age_ns=10**9, future_tolerance_ns=100_000_000))
+    with mock.patch("vehicle_agent.inbox.decode_packet") as decode:
+        from vehicle_agent.codec.packet import decode_packet
+
+        packet = decode_packet(forecasts_packet)
+        decode.return_value = dataclasses.replace(packet, clock_offset_ns=300_000_000)  # stamp is 300 ms ahead, and says so
+        inbox.accept(forecasts_packet, 1_000_000_000, RECEIVER_XY)
+    assert len(inbox.drain(1_000_000_000)) == 1 and not inbox.rejected
+
+
+def test_realtime_packet_never_usable_before_it_really_arrived() -> None:
+    inbox = _inbox(_FixedDelay({0: 20_000_000}))
+    inbox.accept(_payload("iv_1", 0, send_ns=1_000_000_000), 1_000_000_000, RECEIVER_XY, received_ns=1_050_000_000)
+    assert inbox.drain(1_049_999_999) == []
+    assert len(inbox.drain(1_050_000_000)) == 1
+    assert inbox.channel_log.delay_ns == [50_000_000]
+
+
+def test_channel_log_records_delays_and_losses() -> None:
+    channel = mock.Mock(spec=["name", "deliver"])
+    channel.deliver.side_effect = [Delivery(arrival_ns=1_030_000_000), Delivery(arrival_ns=None, reason="dropped")]
+    inbox = _inbox(channel)
+    sizes = []
+    for sequence in range(2):
+        payload = _payload("iv_1", sequence)
+        sizes.append(len(payload))
+        inbox.accept(payload, 1_000_000_000, RECEIVER_XY)
+    arrays = inbox.channel_log.arrays()
+    assert arrays["channel_size_bytes"].tolist() == sizes
+    assert arrays["channel_delay_ms"][0] == pytest.approx(30.0) and arrays["channel_delay_ms"][1] < 0
+    assert arrays["channel_dropped"].tolist() == [False, True]
+    assert inbox.channel_log.delay_percentiles_ms() == (pytest.approx(30.0), pytest.approx(30.0))
+
+
+def test_rejected_by_reason_lists_every_reason() -> None:
+    inbox = _inbox()
+    inbox.accept(b"junk", 0, RECEIVER_XY)
+    counts = inbox.rejected_by_reason()
+    assert set(REJECTION_REASONS) <= set(counts) and counts["undecodable"] == 1 and sum(counts.values()) == 1
+
+
+# --- signed packets: the receive path as the agent runs it -------------------------------------
+
+
+def _signed_inbox(max_age_ns: int = 500_000_000, tolerance_ns: int = 100_000_000):
+    from vehicle_agent.codec.signing import PacketVerifier, derive_keypair
+
+    keys = {vehicle: derive_keypair(7, vehicle) for vehicle in ("iv_1", "iv_2", "intruder")}
+    verifier = PacketVerifier({vehicle: keys[vehicle][1] for vehicle in ("iv_1", "iv_2")})
+    inbox = Inbox("iv_0", ("iv_1", "iv_2"), IdealChannel(), verifier, Freshness(max_age_ns, tolerance_ns))
+    return inbox, {vehicle: private for vehicle, (private, _) in keys.items()}
+
+
+def _signed(sender: str, sequence: int, private: bytes, send_ns: int = 1_000_000_000) -> bytes:
+    from vehicle_agent.codec.packet import decode_packet, encode_within_budget
+    from vehicle_agent.codec.signing import PacketSigner
+
+    packet = dataclasses.replace(decode_packet(_payload(sender, sequence, send_ns)), sender_id=sender)
+    return encode_within_budget(packet, PacketSigner(private), 1500).payload
+
+
+def test_signed_packet_from_a_known_peer_is_accepted() -> None:
+    inbox, keys = _signed_inbox()
+    inbox.accept(_signed("iv_1", 0, keys["iv_1"]), 1_000_000_000, RECEIVER_XY)
+    assert [p.sender_id for p in inbox.drain(1_000_000_000)] == ["iv_1"] and not inbox.rejected
+
+
+def test_each_attack_is_rejected_under_its_reason() -> None:
+    inbox, keys = _signed_inbox()
+    good = _signed("iv_1", 5, keys["iv_1"])
+    forged = bytearray(good)
+    forged[len(forged) // 2] ^= 0x01  # one flipped bit in the signed body
+    attacks = [
+        (_signed("intruder", 0, keys["intruder"]), "unknown_sender"),  # a vehicle nobody gave a key
+        (_signed("iv_2", 0, keys["intruder"]), "bad_signature"),  # claims to be iv_2, signed with another key
+        (bytes(forged), None),  # rejected under a reason that depends on the byte hit
+        (_payload("iv_1", 9), "bad_signature"),  # unsigned: a verifier-carrying inbox refuses it
+    ]
+    inbox.accept(good, 1_000_000_000, RECEIVER_XY)
+    inbox.accept(good, 1_000_000_000, RECEIVER_XY)  # the same packet again: a replay
+    for payload, _ in attacks:
+        inbox.accept(payload, 1_000_000_000, RECEIVER_XY)
+    counts = inbox.rejected_by_reason()
+    # The flipped bit may land in the signature, the body or the sender id: some reason, never acceptance.
+    assert counts["replayed"] == 1 and counts["unknown_sender"] >= 1 and counts["bad_signature"] >= 2
+    assert sum(counts.values()) == 1 + len(attacks)
+    assert [p.sequence for p in inbox.drain(1_000_000_000)] == [5]  # only the genuine packet, once
+
+
+def test_signed_stale_and_future_packets_are_rejected_at_drain() -> None:
+    inbox, keys = _signed_inbox(max_age_ns=300_000_000, tolerance_ns=100_000_000)
+    inbox.accept(_signed("iv_1", 0, keys["iv_1"], send_ns=1_000_000_000), 1_000_000_000, RECEIVER_XY)
+    inbox.accept(_signed("iv_2", 0, keys["iv_2"], send_ns=1_700_000_000), 1_400_000_000, RECEIVER_XY)  # 300 ms ahead
+    assert inbox.drain(1_400_000_000) == []
+    assert inbox.rejected == {"stale": 1, "future": 1}

@@ -1,240 +1,458 @@
-"""V2V packet codec: quantization bounds of the round trip, and rejection of malformed buffers."""
+"""V2V packet codec: stated reconstruction bounds, rejection of malformed buffers with a reason, the budget."""
 
 from __future__ import annotations
 
-import struct
+import dataclasses
+import threading
 import warnings
 
 import numpy as np
 import pytest
+import zstandard
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+from schemas.v2v.Packet import Packet
+from tests.unit.vehicle_agent.codec.support import SENDER_POSE, make_packet, random_forecasts
+from vehicle_agent.codec import compression, planes
+from vehicle_agent.codec import packet as packet_module
 from vehicle_agent.codec.packet import (
+    DEFAULT_MAX_BYTES,
+    HEADER_STRUCT,
+    REASONS,
     SCHEMA_VERSION,
-    VARIANCE_LOG_STEP,
+    SIZE_QUANTUM_M,
+    STATE_QUANTUM_M,
+    VARIANCE_MAX_M2,
     VARIANCE_MIN_M2,
+    VARIANCE_REL_ERROR,
     ForecastPacket,
     PacketError,
     decode_packet,
     encode_packet,
+    encode_within_budget,
 )
+from vehicle_agent.codec.priority import priority_order
+from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, derive_keypair
 from vehicle_agent.prediction.forecast import ForecastSet
 from vehicle_agent.scenario.model import ObjectClass
 
-# Documented bound of the log-quantized variances, plus float32 storage of the scale fields.
-VARIANCE_REL_ERROR = np.exp(VARIANCE_LOG_STEP / 2) - 1 + 1e-6
-F32_REL = 1e-6
+F32_REL = 2.0**-23
+POSITION_BOUND_M = 0.05  # the issue's requirement; the stated bound is quantum / 2 <= this
+EPS_M = 1e-8  # float rounding on coordinates of ~1e3 m
+PRIVATE, PUBLIC = derive_keypair(0, "iv_0")
+SIGNER = PacketSigner(PRIVATE)
+VERIFIER = PacketVerifier({"iv_0": PUBLIC})
+FAST = settings(deadline=None, max_examples=200, database=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-def _random_forecasts(rng: np.random.Generator, n_targets: int, n_steps: int, step_s: float = 0.1, spread_m: float = 40.0) -> ForecastSet:
-    state = rng.uniform(-500.0, 500.0, size=(n_targets, 2))
-    return ForecastSet(
-        prediction_time_ns=int(rng.integers(0, 2**62)),
-        step_s=step_s,
-        target_id=rng.integers(0, 2**32, size=n_targets, dtype=np.int64),
-        target_class=rng.integers(0, len(ObjectClass), size=n_targets, dtype=np.int64),
-        size_m=np.round(rng.uniform(0.3, 15.0, size=(n_targets, 3)), 2),  # on the 1 cm wire grid
-        state_xy_m=state,
-        velocity_mps=rng.normal(scale=10.0, size=(n_targets, 2)),
-        yaw_rad=rng.uniform(-np.pi, np.pi, size=n_targets),
-        mean_xy_m=state[:, None, :] + rng.uniform(-spread_m, spread_m, size=(n_targets, n_steps, 2)),
-        # Log-uniform over the representable range 1e-4 .. 1e-4 * exp(255 * 0.08) ~ 7e4 m^2.
-        var_xy_m2=VARIANCE_MIN_M2 * np.exp(rng.uniform(0.0, 255 * VARIANCE_LOG_STEP, size=(n_targets, n_steps, 2))),
+def _with(forecasts: ForecastSet, **fields: object) -> ForecastSet:
+    return dataclasses.replace(forecasts, **fields)
+
+
+def _reason(buffer: bytes, verifier: PacketVerifier | None = None) -> str:
+    with pytest.raises(PacketError) as info:
+        decode_packet(buffer, verifier)
+    assert info.value.reason in REASONS
+    return info.value.reason
+
+
+def _patch_header(buffer: bytes, **fields: object) -> bytes:
+    """`buffer` with header struct fields replaced (by schema name, e.g. n_targets=3)."""
+    names = [
+        "gps_send_time_ns",
+        "prediction_time_ns",
+        "clock_offset_ns",
+        "x_m",
+        "y_m",
+        "yaw_rad",
+        "sequence",
+        "step_s",
+        "position_quantum_m",
+        "dictionary_id",
+        "n_steps",
+        "n_targets",
+        "signature",
+    ]
+    position = Packet.GetRootAs(buffer, 0).Header()._tab.Pos
+    values = list(HEADER_STRUCT.unpack_from(buffer, position))
+    for name, value in fields.items():
+        values[names.index(name)] = value
+    patched = bytearray(buffer)
+    HEADER_STRUCT.pack_into(patched, position, *values)
+    return bytes(patched)
+
+
+def _decodes_or_packet_error(buffer: bytes, verifier: PacketVerifier | None = None) -> ForecastPacket | None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a decoder that warns on garbage is computing on garbage
+        try:
+            return decode_packet(buffer, verifier)
+        except PacketError as error:
+            assert error.reason in REASONS
+            return None
+
+
+def assert_round_trip(sent: ForecastPacket, got: ForecastPacket, rows: np.ndarray | None = None) -> None:
+    """Every field within its stated bound (see vehicle_agent/codec/packet.py)."""
+    f = sent.forecasts if rows is None else _take(sent.forecasts, rows)
+    out = got.forecasts
+    quantum = got.position_quantum_m
+    assert quantum <= sent.position_quantum_m
+    assert quantum / 2 <= POSITION_BOUND_M
+    assert (got.sender_id, got.sequence, got.gps_send_time_ns, got.clock_offset_ns) == (
+        sent.sender_id,
+        sent.sequence,
+        sent.gps_send_time_ns,
+        sent.clock_offset_ns,
     )
+    assert got.schema_version == SCHEMA_VERSION
+    assert got.sender_pose[:2] == sent.sender_pose[:2]  # doubles on the wire
+    assert got.sender_pose[2] == pytest.approx(sent.sender_pose[2], rel=F32_REL)
+    assert got.position_quantum_m == quantum
+    assert out.prediction_time_ns == f.prediction_time_ns
+    assert out.step_s == pytest.approx(f.step_s, rel=F32_REL)
+    assert (out.n_targets, out.n_steps) == (f.n_targets, f.n_steps)
+    assert out.mean_xy_m.shape == f.mean_xy_m.shape and out.var_xy_m2.shape == f.var_xy_m2.shape
+    np.testing.assert_array_equal(out.target_id, f.target_id)
+    np.testing.assert_array_equal(out.target_class, f.target_class)
+    if f.n_targets == 0:
+        return
+    assert np.abs(out.mean_xy_m - f.mean_xy_m).max() <= quantum / 2 + EPS_M
+    assert np.abs(out.state_xy_m - f.state_xy_m).max() <= STATE_QUANTUM_M / 2 + EPS_M
+    assert np.abs(out.velocity_mps - np.clip(f.velocity_mps, -327.67, 327.67)).max() <= 0.005 + 1e-9
+    yaw_error = np.abs(np.angle(np.exp(1j * (out.yaw_rad - f.yaw_rad))))
+    assert yaw_error.max() <= np.pi / 65536 + 1e-9
+    assert np.all((-np.pi <= out.yaw_rad) & (out.yaw_rad < np.pi))
+    assert np.abs(out.size_m - np.clip(f.size_m, 0.1, 25.5)).max() <= SIZE_QUANTUM_M / 2 + 1e-9
+    clamped = np.clip(f.var_xy_m2, VARIANCE_MIN_M2, VARIANCE_MAX_M2)
+    assert np.abs(out.var_xy_m2 / clamped - 1.0).max() <= VARIANCE_REL_ERROR + 1e-9
+    assert VARIANCE_REL_ERROR <= 0.10
 
 
-def _packet(forecasts: ForecastSet, **overrides: object) -> ForecastPacket:
-    fields: dict[str, object] = dict(
-        sender_id="iv_0", sequence=17, gps_send_time_ns=1_700_000_000_123_456_789, sender_pose=(123.25, -45.5, 0.75), forecasts=forecasts
-    )
-    fields.update(overrides)
-    return ForecastPacket(**fields)  # type: ignore[arg-type]
+def _take(forecasts: ForecastSet, rows: np.ndarray) -> ForecastSet:
+    fields = {f.name: getattr(forecasts, f.name) for f in dataclasses.fields(forecasts)}
+    return ForecastSet(**{name: value[rows] if isinstance(value, np.ndarray) else value for name, value in fields.items()})
+
+
+packets = st.builds(
+    lambda seed, n, h, step_s, quantum, signed: (
+        make_packet(
+            random_forecasts(np.random.default_rng(seed), n, h, step_s),
+            position_quantum_m=quantum,
+            sequence=seed % 2**32,
+            clock_offset_ns=seed - 2**40,
+        ),
+        signed,
+    ),
+    seed=st.integers(0, 2**48),
+    n=st.integers(0, 60),
+    h=st.integers(1, 30),
+    step_s=st.sampled_from([0.1, 0.2, 0.4, 0.05, 1.0]),
+    quantum=st.sampled_from([0.08, 0.1, 0.05, 0.01]),
+    signed=st.booleans(),
+)
+
+
+@FAST
+@given(packets)
+def test_random_packets_round_trip_within_stated_bounds(case: tuple[ForecastPacket, bool]) -> None:
+    sent, signed = case
+    payload = encode_packet(sent, SIGNER if signed else None, max_bytes=None)
+    got = decode_packet(payload, VERIFIER if signed else None)
+    assert got.authenticated == signed
+    assert_round_trip(sent, got)
+
+
+@pytest.mark.parametrize("quanta", [32766.9, -32766.9], ids=["max-positive", "max-negative"])
+def test_largest_offset_fits(quanta: float) -> None:
+    forecasts = random_forecasts(np.random.default_rng(8), 2, 3)
+    # Offsets from the state as the decoder rebuilds it (1 cm grid relative to the sender).
+    state = np.round((forecasts.state_xy_m - np.array(SENDER_POSE[:2])) / 0.01) * 0.01 + np.array(SENDER_POSE[:2])
+    mean = state[:, None, :] + quanta * float(np.nextafter(np.float32(0.08), np.float32(0)))
+    sent = make_packet(_with(forecasts, state_xy_m=state, mean_xy_m=np.repeat(mean, 3, axis=1)))
+    assert_round_trip(sent, decode_packet(encode_packet(sent)))
+
+
+@pytest.mark.parametrize(
+    ("offset_m", "quantum"), [(2622.0, 0.08), (-400.0, 0.01), (3300.0, 0.1)], ids=["just-over", "negative", "coarsest"]
+)
+def test_offset_too_large_raises_on_encode(offset_m: float, quantum: float) -> None:
+    forecasts = random_forecasts(np.random.default_rng(9), 2, 4)
+    mean = forecasts.mean_xy_m.copy()
+    mean[1, 3, 0] = forecasts.state_xy_m[1, 0] + offset_m
+    with pytest.raises(ValueError, match="position_quantum_m"):
+        encode_packet(make_packet(_with(forecasts, mean_xy_m=mean), position_quantum_m=quantum))
+
+
+@pytest.mark.parametrize("quantum", [0.11, 0.0, -0.05, 0.0005])
+def test_quantum_outside_the_stated_bound_is_refused(quantum: float) -> None:
+    with pytest.raises(ValueError, match="position_quantum_m"):
+        encode_packet(make_packet(random_forecasts(np.random.default_rng(1), 1, 2), position_quantum_m=quantum))
+
+
+def test_non_finite_values_are_refused_on_encode() -> None:
+    forecasts = random_forecasts(np.random.default_rng(4), 3, 5)
+    for name in ("state_xy_m", "velocity_mps", "mean_xy_m", "var_xy_m2", "size_m"):
+        values = getattr(forecasts, name).copy()
+        values.flat[1] = np.nan
+        with pytest.raises(ValueError):
+            encode_packet(make_packet(_with(forecasts, **{name: values})))
+
+
+def test_sizes_quantized_to_decimetres_and_clamped() -> None:
+    forecasts = random_forecasts(np.random.default_rng(5), 3, 3)
+    sizes = np.array([[4.53, 1.86, 1.5049], [0.004, 2.0, 30.0], [12.346, 2.55, 3.9951]])
+    out = decode_packet(encode_packet(make_packet(_with(forecasts, size_m=sizes)))).forecasts
+    np.testing.assert_allclose(out.size_m, [[4.5, 1.9, 1.5], [0.1, 2.0, 25.5], [12.3, 2.6, 4.0]], atol=1e-9)
+
+
+def test_variance_clamped_to_representable_range() -> None:
+    forecasts = random_forecasts(np.random.default_rng(6), 1, 2)
+    var = np.array([[[1e-8, 0.0], [1e9, np.inf]]])
+    out = decode_packet(encode_packet(make_packet(_with(forecasts, var_xy_m2=var)))).forecasts
+    np.testing.assert_allclose(out.var_xy_m2, [[[VARIANCE_MIN_M2, VARIANCE_MIN_M2], [VARIANCE_MAX_M2, VARIANCE_MAX_M2]]], rtol=1e-9)
+
+
+def test_empty_forecast_set_round_trip_and_fits() -> None:
+    sent = make_packet(ForecastSet.empty(prediction_time_ns=5_000_000_000, step_s=0.1, n_steps=20))
+    encoded = encode_within_budget(sent, SIGNER)
+    assert len(encoded.payload) <= DEFAULT_MAX_BYTES and encoded.left_out == 0 and encoded.included.shape == (0,)
+    got = decode_packet(encoded.payload, VERIFIER)
+    assert_round_trip(sent, got)
+    assert got.forecasts.mean_xy_m.shape == (0, 20, 2)
+
+
+def test_decoding_is_thread_safe() -> None:
+    payloads = [encode_packet(make_packet(random_forecasts(np.random.default_rng(seed), 30, 20), sequence=seed)) for seed in range(8)]
+    expected = [decode_packet(p).forecasts.mean_xy_m for p in payloads]
+    failures: list[str] = []
+
+    def work(offset: int) -> None:
+        for i in range(40):
+            k = (i + offset) % len(payloads)
+            if not np.array_equal(decode_packet(payloads[k]).forecasts.mean_xy_m, expected[k]):
+                failures.append(f"thread {offset}, packet {k}")
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not failures
+
+
+def test_packets_use_the_shipped_dictionary() -> None:
+    payload = encode_packet(make_packet(random_forecasts(np.random.default_rng(2), 5, 20)))
+    assert compression.shipped_dictionary() is not None
+    assert HEADER_STRUCT.unpack_from(payload, Packet.GetRootAs(payload, 0).Header()._tab.Pos)[9] == compression.shipped_dictionary_id() != 0
+
+
+# --- rejection, with a reason --------------------------------------------------------------
 
 
 @pytest.fixture(scope="module")
 def valid_buffer() -> bytes:
-    return encode_packet(_packet(_random_forecasts(np.random.default_rng(0), n_targets=3, n_steps=5)))
+    return encode_packet(make_packet(random_forecasts(np.random.default_rng(0), 3, 5)))
 
 
-@pytest.mark.parametrize(
-    ("seed", "n_targets", "n_steps", "quantum"),
-    [(0, 1, 1, 0.01), (1, 5, 20, 0.01), (2, 12, 30, 0.02), (3, 3, 50, 0.005)],
-    ids=["one-target-one-step", "five-targets-2s", "twelve-targets-coarse", "fine-quantum"],
-)
-def test_round_trip_within_quantization_bounds(seed: int, n_targets: int, n_steps: int, quantum: float) -> None:
-    rng = np.random.default_rng(seed)
-    forecasts = _random_forecasts(rng, n_targets, n_steps, spread_m=0.9 * 32767 * quantum)
-    sent = _packet(forecasts, position_quantum_m=quantum, sequence=int(rng.integers(0, 2**32)))
-    got = decode_packet(encode_packet(sent))
-    out = got.forecasts
-
-    assert got.sender_id == sent.sender_id
-    assert got.sequence == sent.sequence
-    assert got.gps_send_time_ns == sent.gps_send_time_ns
-    assert got.schema_version == SCHEMA_VERSION
-    assert got.sender_pose[:2] == sent.sender_pose[:2]  # doubles on the wire
-    assert got.sender_pose[2] == pytest.approx(sent.sender_pose[2], rel=F32_REL)
-    assert got.position_quantum_m == pytest.approx(quantum, rel=F32_REL)
-    assert out.prediction_time_ns == forecasts.prediction_time_ns
-    assert out.step_s == pytest.approx(forecasts.step_s, rel=F32_REL)
-    assert out.n_targets == n_targets and out.n_steps == n_steps
-
-    np.testing.assert_array_equal(out.target_id, forecasts.target_id)
-    np.testing.assert_array_equal(out.target_class, forecasts.target_class)
-    np.testing.assert_allclose(out.size_m, forecasts.size_m, rtol=0, atol=1e-9)
-    np.testing.assert_array_equal(out.state_xy_m, forecasts.state_xy_m)
-    np.testing.assert_allclose(out.velocity_mps, forecasts.velocity_mps, rtol=F32_REL)
-    np.testing.assert_allclose(out.yaw_rad, forecasts.yaw_rad, rtol=F32_REL)
-    # Offsets are rounded to the quantum; the quantum travels as float32, which adds up to one
-    # float32 rounding (2^-24 relative) of the offset on top of quantum / 2.
-    position_error = np.abs(out.mean_xy_m - forecasts.mean_xy_m)
-    offset_m = np.abs(forecasts.mean_xy_m - forecasts.state_xy_m[:, None, :])
-    assert np.all(position_error <= quantum / 2 + 2.0**-24 * offset_m + 1e-9)
-    relative = np.abs(out.var_xy_m2 / forecasts.var_xy_m2 - 1.0)
-    assert relative.max() <= VARIANCE_REL_ERROR
-
-
-def test_sizes_are_rounded_to_centimetres() -> None:
-    forecasts = _random_forecasts(np.random.default_rng(5), 4, 3)
-    sizes = np.array([[4.123, 1.806, 1.5049], [0.004, 2.0, 3.0], [12.346, 2.556, 3.9951], [1.0, 1.0, 1.0]])
-    forecasts = ForecastSet(**{**forecasts.__dict__, "size_m": sizes})
-    out = decode_packet(encode_packet(_packet(forecasts))).forecasts
-    # 0.004 m clamps to the 1 cm minimum: a box is never sent with a zero dimension.
-    expected = np.array([[4.12, 1.81, 1.50], [0.01, 2.0, 3.0], [12.35, 2.56, 4.00], [1.0, 1.0, 1.0]])
-    np.testing.assert_allclose(out.size_m, expected, rtol=0, atol=1e-9)
-
-
-def test_variance_clamped_to_representable_range() -> None:
-    forecasts = _random_forecasts(np.random.default_rng(6), 1, 2)
-    var = np.array([[[1e-8, 0.0], [1e9, VARIANCE_MIN_M2]]])
-    forecasts = ForecastSet(**{**forecasts.__dict__, "var_xy_m2": var})
-    out = decode_packet(encode_packet(_packet(forecasts))).forecasts
-    top = VARIANCE_MIN_M2 * np.exp(255 * VARIANCE_LOG_STEP)
-    np.testing.assert_allclose(out.var_xy_m2, [[[VARIANCE_MIN_M2, VARIANCE_MIN_M2], [top, VARIANCE_MIN_M2]]], rtol=1e-5)
-
-
-def test_empty_forecast_set_round_trip() -> None:
-    sent = _packet(ForecastSet.empty(prediction_time_ns=5_000_000_000, step_s=0.1, n_steps=20))
-    got = decode_packet(encode_packet(sent))
-    assert got.sender_id == "iv_0" and got.sequence == 17
-    assert got.forecasts.n_targets == 0 and got.forecasts.n_steps == 20
-    assert got.forecasts.mean_xy_m.shape == (0, 20, 2)
-    assert got.forecasts.var_xy_m2.shape == (0, 20, 2)
-    assert got.forecasts.prediction_time_ns == 5_000_000_000
-
-
-# Just under the int16 limit (exactly 32767 quanta may land a float rounding above it).
-@pytest.mark.parametrize("quanta", [32766.9, -32766.9], ids=["max-positive", "max-negative"])
-def test_largest_offset_fits(quanta: float) -> None:
-    forecasts = _random_forecasts(np.random.default_rng(8), 1, 1)
-    mean = forecasts.state_xy_m[:, None, :] + quanta * 0.01
-    out = decode_packet(encode_packet(_packet(ForecastSet(**{**forecasts.__dict__, "mean_xy_m": mean})))).forecasts
-    np.testing.assert_allclose(out.mean_xy_m, mean, atol=0.005 + 1e-5)
-
-
-@pytest.mark.parametrize(("offset_m", "quantum"), [(327.7, 0.01), (-400.0, 0.01), (700.0, 0.02)], ids=["just-over", "negative", "coarse"])
-def test_offset_too_large_raises_on_encode(offset_m: float, quantum: float) -> None:
-    forecasts = _random_forecasts(np.random.default_rng(9), 2, 4)
-    mean = forecasts.mean_xy_m.copy()
-    mean[1, 3, 0] = forecasts.state_xy_m[1, 0] + offset_m
-    with pytest.raises(ValueError, match="position_quantum_m"):
-        encode_packet(_packet(ForecastSet(**{**forecasts.__dict__, "mean_xy_m": mean}), position_quantum_m=quantum))
-
-
-def _reason(buffer: bytes) -> str:
-    with pytest.raises(PacketError) as info:
-        decode_packet(buffer)
-    return info.value.reason
+@pytest.fixture(scope="module")
+def signed_buffer() -> bytes:
+    return encode_packet(make_packet(random_forecasts(np.random.default_rng(0), 3, 5)), SIGNER)
 
 
 def test_empty_buffer_is_undecodable() -> None:
     assert _reason(b"") == "undecodable"
 
 
-@pytest.mark.parametrize("length", [1, 7, 8, 64, 1500], ids=["1B", "7B", "8B", "64B", "1500B"])
-def test_random_bytes_are_undecodable(length: int) -> None:
-    buffer = np.random.default_rng(length).integers(0, 256, size=length, dtype=np.uint8).tobytes()
-    assert _reason(buffer) == "undecodable"
+@FAST
+@given(st.binary(max_size=1600), st.booleans())
+def test_random_bytes_are_rejected(buffer: bytes, with_identifier: bool) -> None:
+    if with_identifier and len(buffer) >= 8:
+        buffer = buffer[:4] + b"V2VP" + buffer[8:]
+    assert _decodes_or_packet_error(buffer) is None
+    assert _decodes_or_packet_error(buffer, VERIFIER) is None
 
 
-def test_random_bytes_with_identifier_raise_packet_error_only() -> None:
-    rng = np.random.default_rng(99)
-    for _ in range(300):
-        body = bytearray(rng.integers(0, 256, size=int(rng.integers(8, 200)), dtype=np.uint8).tobytes())
-        body[4:8] = b"V2VP"
-        with pytest.raises(PacketError):
-            decode_packet(bytes(body))
+def test_every_truncation_is_rejected(valid_buffer: bytes, signed_buffer: bytes) -> None:
+    for length in range(len(valid_buffer)):
+        _decodes_or_packet_error(valid_buffer[:length])  # unsigned: any outcome but a crash
+    for length in range(len(signed_buffer)):
+        assert _decodes_or_packet_error(signed_buffer[:length], VERIFIER) is None
+
+
+@settings(deadline=None, max_examples=400, database=None)
+@given(st.data())
+def test_mutated_buffers_raise_packet_error_only(data: st.DataObject) -> None:
+    signed = data.draw(st.booleans())
+    original = encode_packet(
+        make_packet(random_forecasts(np.random.default_rng(data.draw(st.integers(0, 3))), 4, 6)), SIGNER if signed else None
+    )
+    buffer = bytearray(original)
+    for _ in range(data.draw(st.integers(1, 3))):
+        index = data.draw(st.integers(0, len(buffer) - 1))
+        if data.draw(st.booleans()):
+            buffer[index] ^= 1 << data.draw(st.integers(0, 7))
+        else:
+            buffer[index] = data.draw(st.integers(0, 255))
+    _decodes_or_packet_error(bytes(buffer))
+    if signed and bytes(buffer) != original:  # every byte is signed: no mutation gets through a verifier
+        assert _decodes_or_packet_error(bytes(buffer), VERIFIER) is None
+
+
+def test_single_byte_mutations_everywhere_raise_packet_error_only(valid_buffer: bytes) -> None:
+    for index in range(len(valid_buffer)):
+        for value in {valid_buffer[index] ^ 0x01, valid_buffer[index] ^ 0x80, 0x00, 0xFF}:
+            mutated = bytearray(valid_buffer)
+            mutated[index] = value
+            _decodes_or_packet_error(bytes(mutated))
 
 
 def test_wrong_schema_version_rejected() -> None:
-    buffer = encode_packet(_packet(_random_forecasts(np.random.default_rng(1), 2, 3), schema_version=2))
+    buffer = encode_packet(make_packet(random_forecasts(np.random.default_rng(1), 2, 3), schema_version=1))
     assert _reason(buffer) == "unknown_schema_version"
 
 
+def test_unknown_dictionary_rejected(valid_buffer: bytes) -> None:
+    assert _reason(_patch_header(valid_buffer, dictionary_id=12345)) == "unknown_dictionary"
+
+
 def test_unknown_object_class_rejected() -> None:
-    forecasts = _random_forecasts(np.random.default_rng(4), 2, 3)
-    forecasts = ForecastSet(**{**forecasts.__dict__, "target_class": np.array([0, len(ObjectClass)])})
-    assert _reason(encode_packet(_packet(forecasts))) == "out_of_range"
+    forecasts = random_forecasts(np.random.default_rng(4), 2, 3)
+    assert _reason(encode_packet(make_packet(_with(forecasts, target_class=np.array([0, len(ObjectClass)]))))) == "out_of_range"
 
 
-def test_non_finite_state_rejected() -> None:
-    forecasts = _random_forecasts(np.random.default_rng(4), 2, 3)
-    velocity = forecasts.velocity_mps.copy()
-    velocity[0, 1] = np.inf
-    forecasts = ForecastSet(**{**forecasts.__dict__, "velocity_mps": velocity})
-    assert _reason(encode_packet(_packet(forecasts))) == "out_of_range"
+@pytest.mark.parametrize(
+    "fields",
+    [
+        {"step_s": float("nan")},
+        {"step_s": -0.1},
+        {"step_s": 0.0},
+        {"step_s": 1e9},
+        {"n_steps": 0},
+        {"position_quantum_m": 0.5},
+        {"x_m": 2e7},
+        {"y_m": float("inf")},
+        {"yaw_rad": float("nan")},
+    ],
+    ids=["nan-step", "negative-step", "zero-step", "huge-step", "no-steps", "coarse-quantum", "far-pose", "inf-pose", "nan-yaw"],
+)
+def test_absurd_header_values_are_out_of_range(valid_buffer: bytes, fields: dict[str, float]) -> None:
+    assert _reason(_patch_header(valid_buffer, **fields)) == "out_of_range"
 
 
-def test_every_truncation_raises_packet_error_or_decodes(valid_buffer: bytes) -> None:
-    for length in range(len(valid_buffer)):
-        try:
-            decode_packet(valid_buffer[:length])
-        except PacketError:
-            pass  # any other exception type fails the test
+def test_absurd_target_position_is_out_of_range() -> None:
+    pose = (9.99e6, 0.0, 0.0)
+    forecasts = random_forecasts(np.random.default_rng(3), 2, 3, origin_xy_m=pose[:2])
+    state = forecasts.state_xy_m.copy()
+    state[0, 0] = 1.0001e7 + 300.0
+    buffer = encode_packet(
+        make_packet(
+            _with(forecasts, state_xy_m=state, mean_xy_m=forecasts.mean_xy_m + (state - forecasts.state_xy_m)[:, None, :]), sender_pose=pose
+        )
+    )
+    assert _reason(buffer) == "out_of_range"
 
 
-def _mutations(buffer: bytes, skip: range = range(0)) -> list[bytes]:
-    """Each byte set to a few values: single-bit flips, all-bits flip and the extremes."""
-    out = []
-    for index, byte in enumerate(buffer):
-        if index in skip:
-            continue
-        for value in {byte ^ 0x01, byte ^ 0x10, byte ^ 0x80, byte ^ 0xFF, 0x00, 0x7F, 0xFF} - {byte}:
-            mutated = bytearray(buffer)
-            mutated[index] = value
-            out.append(bytes(mutated))
-    return out
+@pytest.mark.parametrize("n_targets", [2, 4, 0, 1000], ids=["fewer", "more", "zero", "many"])
+def test_announced_target_count_must_match_the_planes(valid_buffer: bytes, n_targets: int) -> None:
+    assert _reason(_patch_header(valid_buffer, n_targets=n_targets)) == "inconsistent_lengths"
 
 
-def _decode_all(buffers: list[bytes]) -> None:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # nonsense scale fields may overflow exp()
-        for buffer in buffers:
-            try:
-                decode_packet(buffer)
-            except PacketError:
-                pass
+def test_decompression_bombs_rejected(valid_buffer: bytes) -> None:
+    # A frame declaring a huge content size, and one that simply expands far beyond the planes.
+    declared = zstandard.ZstdCompressor(
+        compression_params=zstandard.ZstdCompressionParameters.from_level(3, format=compression.FRAME_FORMAT, write_content_size=1)
+    ).compress(b"\0" * (64 << 20))
+    undeclared = compression.compress(b"\0" * (64 << 20))[0]
+    for frame in (declared, undeclared):
+        assert len(frame) < 1 << 16
+        with pytest.raises(zstandard.ZstdError):
+            compression.decompress(frame, compression.shipped_dictionary_id(), planes.planes_size(3, 5) + 1)
+    # Through the packet: planes announced for 3 targets x 5 steps, a frame of 64 MiB of zeros.
+    packet = make_packet(random_forecasts(np.random.default_rng(0), 3, 5))
+    bomb = packet_module._serialize(packet, b"iv_0", b"\0" * (64 << 20), 3, 0.1, float(np.float32(0.08)), False)
+    assert len(bomb) < 1 << 16
+    assert _reason(bomb) == "undecodable"
 
 
-def _vtable_span(buffer: bytes) -> range:
-    """Bytes of the root table's vtable (FlatBuffers layout: root uoffset, table soffset to vtable)."""
-    (table,) = struct.unpack_from("<I", buffer, 0)
-    (soffset,) = struct.unpack_from("<i", buffer, table)
-    vtable = table - soffset
-    (vtable_size,) = struct.unpack_from("<H", buffer, vtable)
-    return range(vtable, vtable + vtable_size)
+def test_signed_packet_round_trip_and_flags(signed_buffer: bytes) -> None:
+    assert decode_packet(signed_buffer, VERIFIER).authenticated
+    assert not decode_packet(signed_buffer).authenticated  # no verifier: signature not checked
 
 
-def test_single_byte_mutations_outside_vtable_raise_packet_error_only(valid_buffer: bytes) -> None:
-    _decode_all(_mutations(valid_buffer, skip=_vtable_span(valid_buffer)))
+def test_flipped_body_byte_and_rewrapped_is_bad_signature(signed_buffer: bytes) -> None:
+    body, signature = signed_buffer[:-64], signed_buffer[-64:]
+    sequence_field = Packet.GetRootAs(body, 0).Header()._tab.Pos + 48  # Header.sequence
+    tampered = bytearray(body)
+    tampered[sequence_field] ^= 0x01
+    assert _reason(bytes(tampered) + signature, VERIFIER) == "bad_signature"
+    assert decode_packet(bytes(tampered) + signature).sequence != decode_packet(signed_buffer).sequence  # it did change a used field
 
 
-def test_single_byte_mutations_anywhere_raise_packet_error_only(valid_buffer: bytes) -> None:
-    _decode_all(_mutations(valid_buffer))
+def test_wrong_key_is_bad_signature() -> None:
+    other = PacketSigner(derive_keypair(1, "iv_0")[0])
+    buffer = encode_packet(make_packet(random_forecasts(np.random.default_rng(1), 2, 3)), other)
+    assert _reason(buffer, VERIFIER) == "bad_signature"
 
 
-def test_sender_pose_offset_past_buffer_end_is_packet_error(valid_buffer: bytes) -> None:
-    # sender_pose is field 5 of Packet: its uint16 offset sits at vtable + 4 + 2 * 5.
-    mutated = bytearray(valid_buffer)
-    struct.pack_into("<H", mutated, _vtable_span(valid_buffer).start + 14, 0xFFF0)
-    with pytest.raises(PacketError):
-        decode_packet(bytes(mutated))
+def test_unsigned_packet_with_verifier_is_bad_signature(valid_buffer: bytes) -> None:
+    assert _reason(valid_buffer, VERIFIER) == "bad_signature"
+
+
+def test_unknown_sender_rejected(signed_buffer: bytes) -> None:
+    assert _reason(signed_buffer, PacketVerifier({"iv_9": PUBLIC})) == "unknown_sender"
+
+
+# --- the budget ----------------------------------------------------------------------------
+
+
+@settings(deadline=None, max_examples=100, database=None)
+@given(seed=st.integers(0, 2**32), n=st.integers(0, 60), h=st.integers(1, 30), max_bytes=st.integers(260, 3000), signed=st.booleans())
+def test_budget_keeps_the_highest_priority_targets(seed: int, n: int, h: int, max_bytes: int, signed: bool) -> None:
+    rng = np.random.default_rng(seed)
+    sent = make_packet(random_forecasts(rng, n, h))
+    peers = rng.uniform(-500, 500, size=(int(rng.integers(0, 4)), 2)) + np.array(SENDER_POSE[:2])
+    order = priority_order(sent.forecasts, peers, rng.integers(0, 5, size=n))
+    encoded = encode_within_budget(sent, SIGNER if signed else None, max_bytes, order)
+    assert len(encoded.payload) <= max_bytes
+    k = encoded.included.shape[0]
+    np.testing.assert_array_equal(encoded.included, np.sort(order[:k]))  # a prefix of the order
+    assert encoded.left_out == n - k
+    got = decode_packet(encoded.payload, VERIFIER if signed else None)
+    assert_round_trip(sent, got, encoded.included)
+
+
+def test_budget_fills_the_packet_tightly() -> None:
+    sent = make_packet(random_forecasts(np.random.default_rng(3), 60, 20))
+    for max_bytes in (400, 700, 1000, 1500):
+        encoded = encode_within_budget(sent, SIGNER, max_bytes)
+        k = encoded.included.shape[0]
+        assert len(encoded.payload) <= max_bytes and 0 < k < 60
+        order = priority_order(sent.forecasts, np.zeros((0, 2)), sender_xy_m=np.array(SENDER_POSE[:2]))
+        assert len(encode_within_budget(sent, SIGNER, None, order[: k + 1]).payload) > max_bytes
+        np.testing.assert_array_equal(encoded.included, np.sort(order[:k]))  # default: nearest the sender
+
+
+def test_zero_target_packet_fits_a_tight_budget_and_smaller_is_refused() -> None:
+    sent = make_packet(random_forecasts(np.random.default_rng(3), 20, 20))
+    header_bytes = len(encode_packet(make_packet(ForecastSet.empty(0, 0.1, 20)), SIGNER))
+    encoded = encode_within_budget(sent, SIGNER, header_bytes)
+    assert len(encoded.payload) <= header_bytes and encoded.left_out == 20 and encoded.included.shape == (0,)
+    assert decode_packet(encoded.payload, VERIFIER).forecasts.n_targets == 0
+    with pytest.raises(ValueError, match="max_bytes"):
+        encode_within_budget(sent, SIGNER, header_bytes - 1)
+
+
+def test_legacy_encode_packet_returns_bytes_within_the_default_budget() -> None:
+    sent = make_packet(random_forecasts(np.random.default_rng(4), 120, 20))
+    payload = encode_packet(sent)
+    assert isinstance(payload, bytes) and len(payload) <= DEFAULT_MAX_BYTES
+    assert 0 < decode_packet(payload).forecasts.n_targets < 120
+
+
+def test_bad_priority_order_is_refused() -> None:
+    sent = make_packet(random_forecasts(np.random.default_rng(4), 5, 3))
+    for order in ([0, 0, 1], [5], [-1]):
+        with pytest.raises(ValueError, match="priority_order"):
+            encode_within_budget(sent, None, 1500, np.array(order))

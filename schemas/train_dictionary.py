@@ -1,0 +1,101 @@
+"""Train the zstd dictionary of the V2V target planes (schemas/v2v_targets.zdict), reproducibly.
+
+Replays the builtin scenario (seeds 1, 2 and 3: seed 0, the default scenario, stays out of the
+training set so the benchmark on it is out-of-sample), takes every vehicle's forecasts at every
+tick as the codec packs them, and trains a fastCOVER dictionary with fixed parameters (no
+randomised search, one thread), so the same code and scenario give the same bytes. The
+dictionary's id (in its header, derived from its content) travels in every packet, so a
+receiver with another dictionary rejects the packet (`unknown_dictionary`) instead of
+misreading it. Retrain whenever the plane layout in vehicle_agent/codec/planes.py changes.
+
+Run from the repository root: `python -m schemas.train_dictionary` (about a minute).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import zstandard  # noqa: E402
+
+DEFAULT_SEEDS = (1, 2, 3)
+DICTIONARY_BYTES = 8192
+# fastCOVER parameters, fixed so training is deterministic (chosen once by a search on seeds 1-3).
+COVER_K = 512
+COVER_D = 8
+OUTPUT = Path(__file__).resolve().parent / "v2v_targets.zdict"
+
+
+def replay_forecasts(spec: str, seed: int) -> Iterator[tuple[str, int, int, tuple[float, float, float], object]]:
+    """(vehicle, tick, gps_ns, sender pose, ForecastSet) of every vehicle at every tick of a scenario."""
+    from launcher.scenarios import resolve_scenario
+    from vehicle_agent.config import AgentConfig
+    from vehicle_agent.stack import VehicleStack
+
+    scenario = resolve_scenario(spec, seed)
+    ids = [f"iv_{k}" for k in range(len(scenario.iv_ids))]
+    stacks = {}
+    for vehicle, object_id in zip(ids, scenario.iv_ids):
+        config = AgentConfig(
+            run_id="codec",
+            vehicle_id=vehicle,
+            object_id=object_id,
+            scenario_path="-",
+            router_endpoint="-",
+            peers=tuple(v for v in ids if v != vehicle),
+        )
+        stacks[vehicle] = VehicleStack(config, scenario)
+    for tick, gps_ns in enumerate(scenario.timestamps_ns.tolist()):
+        for vehicle in ids:
+            stack = stacks[vehicle]
+            output = stack.step(gps_ns)
+            if output.forecasts is not None and output.forecast_frame_index is not None:
+                yield vehicle, tick, gps_ns, stack.ego_pose(output.forecast_frame_index), output.forecasts
+
+
+def training_samples(seeds: tuple[int, ...] = DEFAULT_SEEDS) -> list[bytes]:
+    """The uncompressed target planes of every packet of the builtin scenario at `seeds`."""
+    from vehicle_agent.codec import planes
+    from vehicle_agent.codec.packet import DEFAULT_POSITION_QUANTUM_M
+
+    quantum_m = float(np.float32(DEFAULT_POSITION_QUANTUM_M))
+    samples = []
+    for seed in seeds:
+        for _, _, _, pose, forecasts in replay_forecasts("builtin:urban", seed):
+            if forecasts.n_targets:
+                step_s = float(np.float32(forecasts.step_s))
+                samples.append(planes.pack(forecasts, None, np.array(pose[:2]), step_s, quantum_m))
+    return samples
+
+
+def train(samples: list[bytes], size: int = DICTIONARY_BYTES) -> zstandard.ZstdCompressionDict:
+    from vehicle_agent.codec.compression import COMPRESSION_LEVEL
+
+    return zstandard.train_dictionary(size, samples, k=COVER_K, d=COVER_D, level=COMPRESSION_LEVEL, threads=1)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(DEFAULT_SEEDS))
+    parser.add_argument("--size", type=int, default=DICTIONARY_BYTES)
+    parser.add_argument("--out", type=Path, default=OUTPUT)
+    args = parser.parse_args()
+    samples = training_samples(tuple(args.seeds))
+    dictionary = train(samples, args.size)
+    data = dictionary.as_bytes()
+    args.out.write_bytes(data)
+    print(
+        f"{args.out}: {len(data)} bytes, dictionary id {dictionary.dict_id()}, sha256 {hashlib.sha256(data).hexdigest()[:16]}, from {len(samples)} packets"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
