@@ -3,8 +3,10 @@
 The layout is documented in schemas/v2v_packet.fbs. Everything here is vectorised numpy: a
 packet of 50 targets x 20 steps is a few dozen array operations each way, no per-target loop.
 
-The pre-transform is chosen for smooth trajectories: forecast offsets become second differences
-along time (a constant-acceleration rollout leaves only rounding noise), variance log codes
+The pre-transform is chosen for smooth trajectories: each forecast is predicted by a kinematic
+curve, the sent velocity plus one least-squares acceleration per axis (itself sent, in 1 cm/s^2),
+and only the residuals travel, quantized: a constant-acceleration rollout (the Kalman
+predictor's) leaves residuals of zero, a learned forecast small ones. Variance log codes become
 first differences along time and y relative to x; signed values are zigzagged so small
 magnitudes of either sign are small bytes, and multi-byte values are split into byte planes so
 the (mostly zero) high bytes form long runs that zstd codes for almost nothing.
@@ -22,6 +24,7 @@ from vehicle_agent.scenario.model import ObjectClass
 
 STATE_QUANTUM_M = 0.01  # current position, relative to the sender pose
 VELOCITY_QUANTUM_MPS = 0.01
+ACCELERATION_QUANTUM_MPS2 = 0.01  # of the kinematic curve; its error only moves the residuals
 YAW_CODES = 65536  # heading in units of 2 pi / 65536
 SIZE_QUANTUM_M = 0.1
 SIZE_CODE_MAX = 255  # 25.5 m
@@ -31,13 +34,14 @@ VARIANCE_CODE_MAX = 121  # 1e-4 * exp(121 * 0.19) ~ 9.6e5 m^2, i.e. sigma ~ 1 km
 VARIANCE_MAX_M2 = VARIANCE_MIN_M2 * math.exp(VARIANCE_CODE_MAX * VARIANCE_LOG_STEP)
 MAX_ABS_POSITION_M = 1e7  # anything farther from the map origin is a corrupt packet
 
-BYTES_PER_TARGET = 4 + 8 + 4 + 2 + 1 + 3  # id, state, velocity, yaw, class, size
-BYTES_PER_STEP = 4 + 2  # offset x, y (2 planes each), variance codes x, y
+BYTES_PER_TARGET = 4 + 8 + 4 + 2 + 4 + 1 + 3  # id, state, velocity, yaw, acceleration, class, size
+BYTES_PER_STEP = 4 + 2  # residual x, y (2 planes each), variance codes x, y
 
 _N_CLASSES = len(ObjectClass)
 _INT16_MAX = 32767
 _STATE_CODE_MAX = 2**31 - 1
 _VELOCITY_CODE_MAX = 32767
+_ACCELERATION_CODE_MAX = 32767
 _TWO_PI = 2.0 * math.pi
 
 
@@ -64,39 +68,40 @@ _LOG_VARIANCE_MIN = math.log(VARIANCE_MIN_M2)
 
 
 @functools.lru_cache(maxsize=8)
-def _time_transforms(h: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Matrices on a target's (h, 2)-interleaved series, viewed as a row of 2h values.
+def _time_transforms(h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Matrices on a target's interleaved (h, 2) variance codes, viewed as a row of 2h values.
 
-    second: interleaved offsets -> [x second differences (h), y second differences (h)], with
-    o[-1] = o[-2] = 0 (the lead prediction is applied apart); `integrate` is its inverse.
-    first: interleaved variance codes -> [x first differences (h), y - x (h)]; `accumulate` inverts.
-    repeat: (2, 2h), a state (x, y) -> the state at every step, interleaved.
-    Products of these integer matrices with integer rows are exact in float64.
+    first: codes -> [x first differences (h), y - x (h)]; `accumulate` inverts it. Products of
+    these integer matrices with integer rows are exact in float64.
     """
     k = np.arange(h)
-    second = np.zeros((2 * h, 2 * h))
     first = np.zeros((2 * h, 2 * h))
-    for axis in range(2):
-        rows, cols = 2 * k + axis, axis * h + k
-        second[rows, cols] = 1.0
-        second[rows[:-1], cols[1:]] = -2.0
-        second[rows[:-2], cols[2:]] = 1.0
     first[2 * k, k] = 1.0
     first[2 * k[:-1], k[1:]] = -1.0
     first[2 * k + 1, h + k] = 1.0
     first[2 * k, h + k] -= 1.0
-    integrate = np.rint(np.linalg.inv(second))
     accumulate = np.rint(np.linalg.inv(first))
-    repeat = np.tile(np.eye(2), h)
-    return second, integrate, first, accumulate, repeat
+    return first, accumulate
 
 
-def _lead_quanta(velocity_code: np.ndarray, step_s: float, quantum_m: float) -> np.ndarray:
-    """The decoded velocity's displacement over one step in offset quanta (float, integral): o[-2] = -lead.
+@functools.lru_cache(maxsize=8)
+def _curve_basis(h: int, step_s: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """basis: (2, h) rows t_k * velocity quantum and t_k^2 / 2 * acceleration quantum, t_k = (k + 1) step,
+    so that [velocity code, acceleration code] @ basis is the curve; and the least-squares terms."""
+    times_s = np.arange(1, h + 1) * step_s
+    half_t2 = 0.5 * times_s * times_s
+    basis = np.stack([times_s * VELOCITY_QUANTUM_MPS, half_t2 * ACCELERATION_QUANTUM_MPS2])
+    return basis, half_t2, float(times_s @ half_t2)
 
-    Computed identically by both ends from wire values only, so the prediction is exact.
-    """
-    return np.rint(velocity_code * (VELOCITY_QUANTUM_MPS * step_s / quantum_m))
+
+def _kinematic_offsets_m(velocity_code: np.ndarray, acceleration_code: np.ndarray, h: int, step_s: float) -> np.ndarray:
+    """(n, 2, h) offsets of the curve v t + a t^2 / 2 from wire codes only: both ends compute the
+    same floats, so the residual's rounding is the whole reconstruction error."""
+    n = velocity_code.shape[0]
+    coefficients = np.empty((2 * n, 2))
+    coefficients[:, 0] = velocity_code.ravel()
+    coefficients[:, 1] = acceleration_code.ravel()
+    return (coefficients @ _curve_basis(h, step_s)[0]).reshape(n, 2, h)
 
 
 def pack(forecasts: ForecastSet, rows: np.ndarray | None, origin_xy_m: np.ndarray, step_s: float, quantum_m: float) -> bytes:
@@ -133,16 +138,25 @@ def pack(forecasts: ForecastSet, rows: np.ndarray | None, origin_xy_m: np.ndarra
     # Offsets from the state exactly as the decoder rebuilds it: its rounding adds no error.
     state_m = codes[:, 0:2] * STATE_QUANTUM_M
     state_m += origin_xy_m
-    second_m, _, first_m, _, repeat = _time_transforms(h)
-    offset = mean_m.reshape(n, 2 * h) - state_m @ repeat  # (n, h, 2) interleaved; a matmul broadcasts faster
-    offset *= 1.0 / quantum_m
-    np.rint(offset, out=offset)
-    if not np.abs(offset).max() <= _INT16_MAX:  # NaN fails too
+    first_m, _ = _time_transforms(h)
+    offset_m = mean_m.transpose(0, 2, 1) - state_m[:, :, None]  # (n, 2, h): x series, then y series
+    _, half_t2, t_dot_half_t2 = _curve_basis(h, step_s)
+    # Least squares of (offset - v t) on t^2 / 2, in acceleration codes; minimum/maximum clamp
+    # faster than clip on small arrays (NaN stays NaN and fails the residual check).
+    acceleration_code = offset_m @ half_t2
+    acceleration_code -= codes[:, 2:4] * (VELOCITY_QUANTUM_MPS * t_dot_half_t2)
+    acceleration_code *= 1.0 / (float(half_t2 @ half_t2) * ACCELERATION_QUANTUM_MPS2)
+    np.rint(acceleration_code, out=acceleration_code)
+    np.minimum(acceleration_code, _ACCELERATION_CODE_MAX, out=acceleration_code)
+    np.maximum(acceleration_code, -_ACCELERATION_CODE_MAX, out=acceleration_code)
+    residual = offset_m - _kinematic_offsets_m(codes[:, 2:4], acceleration_code, h, step_s)
+    residual *= 1.0 / quantum_m
+    np.rint(residual, out=residual)
+    if not np.abs(residual).max() <= _INT16_MAX:  # NaN fails too
         raise ValueError(
-            f"forecast positions must be finite, offsets within {_INT16_MAX * quantum_m:.1f} m (raise position_quantum_m) and states within 21 km of the sender"
+            f"forecast positions must be finite, within {_INT16_MAX * quantum_m:.1f} m of their kinematic curve "
+            "(raise position_quantum_m) and states within 21 km of the sender"
         )
-    second = offset @ second_m  # (n, [x (h), y (h)])
-    second[:, ::h] -= _lead_quanta(codes[:, 2:4], step_s, quantum_m)
     log_code = np.log(np.maximum(var_m2, VARIANCE_MIN_M2))
     log_code -= _LOG_VARIANCE_MIN
     log_code *= 1.0 / VARIANCE_LOG_STEP
@@ -152,13 +166,14 @@ def pack(forecasts: ForecastSet, rows: np.ndarray | None, origin_xy_m: np.ndarra
     np.minimum(log_code, VARIANCE_CODE_MAX, out=log_code)
     first = log_code.reshape(n, 2 * h) @ first_m  # (n, [x first differences (h), y - x (h)])
     # Every signed value in one int32 buffer, zigzagged at once: state (2n), velocity (2n),
-    # yaw (n), offset second differences (2nh), variance code differences (2nh).
-    m16 = n * (3 + 2 * h)
+    # yaw (n), acceleration (2n), residuals (2nh), variance code differences (2nh).
+    m16 = n * (5 + 2 * h)
     signed = np.empty(2 * n + m16 + 2 * n * h, dtype=np.int32)
     signed[: 2 * n] = codes[:, 0:2].ravel()
     signed[2 * n : 4 * n] = codes[:, 2:4].ravel()
     signed[4 * n : 5 * n] = ((codes[:, 4] + 32768) & 0xFFFF) - 32768  # the angle mod 2 pi, as int16
-    signed[5 * n : 2 * n + m16] = second.astype(np.int32).astype(np.int16).ravel()  # mod 2^16: the decoder wraps back
+    signed[5 * n : 7 * n] = acceleration_code.ravel()
+    signed[7 * n : 2 * n + m16] = residual.ravel()
     signed[2 * n + m16 :].reshape(2, n, h)[:] = first.reshape(n, 2, h).transpose(1, 0, 2)  # field-major: x, then y
     zigzag = ((signed << 1) ^ (signed >> 31)).view(np.uint8).reshape(-1, 4)
 
@@ -184,7 +199,7 @@ def unpack(raw: bytes, n: int, h: int, origin_xy_m: np.ndarray, step_s: float, q
     if h > MAX_STEPS:
         raise PlaneError("out_of_range", f"{h} forecast steps, at most {MAX_STEPS}")
     data = np.frombuffer(raw, dtype=np.uint8)
-    m16 = n * (3 + 2 * h)
+    m16 = n * (5 + 2 * h)
     mid_end = 12 * n + 2 * m16
     wide = data[: 12 * n].reshape(4, 3 * n)
     ids = np.empty((n, 4), dtype=np.uint8)
@@ -204,18 +219,19 @@ def unpack(raw: bytes, n: int, h: int, origin_xy_m: np.ndarray, step_s: float, q
         raise PlaneError("out_of_range", f"unknown object class {int(classes.max())} or zero box size")
     state_m = values[: 2 * n].reshape(n, 2) * STATE_QUANTUM_M
     state_m += origin_xy_m
-    # Forecasts are within 32767 quanta (<= 3.3 km) of the state: bounding the state bounds them.
     if not np.abs(state_m).max() <= MAX_ABS_POSITION_M:
         raise PlaneError("out_of_range", f"a target position is beyond {MAX_ABS_POSITION_M:.0e} m")
     velocity_code = values[2 * n : 4 * n].reshape(n, 2)
     yaw_rad = values[4 * n : 5 * n] * (_TWO_PI / YAW_CODES)
 
-    _, integrate, _, accumulate, repeat = _time_transforms(h)
-    second = values[5 * n : 2 * n + m16].reshape(n, 2 * h).astype(np.float64)
-    second[:, ::h] += _lead_quanta(velocity_code, step_s, quantum_m)
-    offset_code = (second @ integrate).astype(np.int64).astype(np.int16)  # wraps mod 2^16 back to the sent int16
-    mean_m = offset_code * quantum_m
-    mean_m += state_m @ repeat
+    _, accumulate = _time_transforms(h)
+    acceleration_code = values[5 * n : 7 * n].reshape(n, 2)
+    offset_m = values[7 * n : 2 * n + m16].reshape(n, 2, h) * quantum_m
+    offset_m += _kinematic_offsets_m(velocity_code, acceleration_code, h, step_s)
+    offset_m += state_m[:, :, None]
+    if not np.abs(offset_m).max() <= MAX_ABS_POSITION_M:  # a huge acceleration code
+        raise PlaneError("out_of_range", f"a forecast position is beyond {MAX_ABS_POSITION_M:.0e} m")
+    mean_m = offset_m.transpose(0, 2, 1)
 
     signed = values[2 * n + m16 :].reshape(2, n, h).transpose(1, 0, 2)
     codes = signed.reshape(n, 2 * h) @ accumulate  # interleaved (h, 2) codes
@@ -232,6 +248,6 @@ def unpack(raw: bytes, n: int, h: int, origin_xy_m: np.ndarray, step_s: float, q
         state_xy_m=state_m,
         velocity_mps=velocity_code * VELOCITY_QUANTUM_MPS,
         yaw_rad=yaw_rad,
-        mean_xy_m=mean_m.reshape(n, h, 2),
+        mean_xy_m=np.ascontiguousarray(mean_m),
         var_xy_m2=np.exp(codes).reshape(n, h, 2),
     )

@@ -164,25 +164,35 @@ def test_random_packets_round_trip_within_stated_bounds(case: tuple[ForecastPack
     assert_round_trip(sent, got)
 
 
-@pytest.mark.parametrize("quanta", [32766.9, -32766.9], ids=["max-positive", "max-negative"])
-def test_largest_offset_fits(quanta: float) -> None:
-    forecasts = random_forecasts(np.random.default_rng(8), 2, 3)
-    # Offsets from the state as the decoder rebuilds it (1 cm grid relative to the sender).
-    state = np.round((forecasts.state_xy_m - np.array(SENDER_POSE[:2])) / 0.01) * 0.01 + np.array(SENDER_POSE[:2])
-    mean = state[:, None, :] + quanta * float(np.nextafter(np.float32(0.08), np.float32(0)))
-    sent = make_packet(_with(forecasts, state_xy_m=state, mean_xy_m=np.repeat(mean, 3, axis=1)))
+def _on_kinematic_curve(forecasts: ForecastSet, acceleration_mps2: np.ndarray) -> ForecastSet:
+    """The forecasts replaced by exact constant-acceleration rollouts from their state (a Kalman forecast)."""
+    times_s = np.arange(1, forecasts.n_steps + 1) * forecasts.step_s
+    mean = (
+        forecasts.state_xy_m[:, None, :]
+        + forecasts.velocity_mps[:, None, :] * times_s[None, :, None]
+        + 0.5 * acceleration_mps2[:, None, :] * times_s[None, :, None] ** 2
+    )
+    return _with(forecasts, mean_xy_m=mean)
+
+
+def test_a_constant_acceleration_forecast_costs_almost_nothing() -> None:
+    rng = np.random.default_rng(8)
+    forecasts = random_forecasts(rng, 30, 20, origin_xy_m=SENDER_POSE[:2])
+    smooth = _on_kinematic_curve(forecasts, rng.normal(scale=2.0, size=(30, 2)))
+    smooth_payload = encode_packet(make_packet(smooth), max_bytes=None)
+    assert_round_trip(make_packet(smooth), decode_packet(smooth_payload))
+    noisy_payload = encode_packet(make_packet(forecasts), max_bytes=None)
+    # Only the curve's two acceleration codes per target travel: the residuals are all zero.
+    assert len(smooth_payload) < len(noisy_payload) - 30 * 20
+
+
+@pytest.mark.parametrize("quantum", [0.01, 0.08])
+def test_far_forecasts_on_a_smooth_curve_fit_at_any_quantum(quantum: float) -> None:
+    # 600 m ahead of the state at 2 s: far beyond 32767 quanta of 1 cm, but on its kinematic curve.
+    forecasts = random_forecasts(np.random.default_rng(3), 4, 20)
+    smooth = _on_kinematic_curve(forecasts, np.full((4, 2), 300.0))
+    sent = make_packet(smooth, position_quantum_m=quantum)
     assert_round_trip(sent, decode_packet(encode_packet(sent)))
-
-
-@pytest.mark.parametrize(
-    ("offset_m", "quantum"), [(2622.0, 0.08), (-400.0, 0.01), (3300.0, 0.1)], ids=["just-over", "negative", "coarsest"]
-)
-def test_offset_too_large_raises_on_encode(offset_m: float, quantum: float) -> None:
-    forecasts = random_forecasts(np.random.default_rng(9), 2, 4)
-    mean = forecasts.mean_xy_m.copy()
-    mean[1, 3, 0] = forecasts.state_xy_m[1, 0] + offset_m
-    with pytest.raises(ValueError, match="position_quantum_m"):
-        encode_packet(make_packet(_with(forecasts, mean_xy_m=mean), position_quantum_m=quantum))
 
 
 @pytest.mark.parametrize("quantum", [0.11, 0.0, -0.05, 0.0005])
