@@ -23,6 +23,7 @@ import zenoh
 
 from netem.channel import make_channel
 from vehicle_agent.clock import RateGate
+from vehicle_agent.codec import planes
 from vehicle_agent.codec.packet import ForecastPacket, encode_within_budget
 from vehicle_agent.codec.priority import LeftOutTracker, priority_order
 from vehicle_agent.codec.signing import PacketSigner, PacketVerifier
@@ -123,6 +124,7 @@ class AgentRuntime:
         verifier = PacketVerifier({peer: bytes.fromhex(key) for peer, key in link.peer_public_keys.items() if peer in config.peers})
         freshness = Freshness(max_age_ns=int(link.max_packet_age_s * 1e9), future_tolerance_ns=int(link.future_tolerance_s * 1e9))
         self.inbox = Inbox(config.vehicle_id, config.peers, make_channel(config.channel_profile, config.seed), verifier, freshness)
+        planes.warm_up()  # compiled codec loops ready before the first packet arrives
         self.left_out = LeftOutTracker()
         self.broadcast_gate = RateGate(config.broadcast_rate_hz)
         self.control: queue.Queue[dict[str, Any]] = queue.Queue()
