@@ -343,6 +343,7 @@ class _Launcher:
                 "runtime_ms": outputs.done["runtime_ms"],
                 "collaboration": outputs.done.get("collaboration", {}),
                 "tracking": tracking_entry(outputs.done),
+                "callback_errors": outputs.done.get("callback_errors", 0),  # exceptions caught in the agent's Zenoh callbacks
                 "rss_mb": outputs.done.get("rss_mb"),  # the agent's peak RSS (None from an agent that did not report it)
             }
             channel_samples[config.vehicle_id] = {

@@ -3,12 +3,20 @@ real agent processes (paper Table 6 and Figs. 4-9)."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import queue
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+import zenoh
 
-from tests.integration.support import launch, read_metrics
+from tests.integration.support import launch, read_metrics, wait_for
+from vehicle_agent.codec.packet import decode_packet, encode_packet
+from vehicle_agent.transport.keys import RunKeys
+from vehicle_agent.transport.session import client_config
 
 pytestmark = pytest.mark.integration
 
@@ -85,3 +93,59 @@ def test_a_bad_channel_profile_is_refused_before_anything_starts(tmp_path: Path)
     assert not (tmp_path / "run").exists()
     unknown = launch(["run", "--netem", "carrier-pigeon", "--out", str(tmp_path / "run"), "--no-progress"])
     assert unknown.returncode == 2 and "carrier-pigeon" in unknown.stderr
+
+
+def _launcher_event(run_dir: Path, event: str) -> dict | None:
+    log = run_dir / "logs" / "launcher.log"
+    if not log.is_file():
+        return None
+    for line in log.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except ValueError:
+            continue
+        if entry.get("event") == event:
+            return entry
+    return None
+
+
+def test_attacks_on_a_live_run_are_rejected_counted_and_harmless(tmp_path: Path) -> None:
+    """An intruder on the run's router sends garbage, a forged copy and a replay of a genuine
+    packet and an unknown sender's packet; every agent keeps running and counts each by reason."""
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "launcher", "run", "--mode", "realtime", "--out", str(out), "--no-progress"]
+    run = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+    try:
+        assert wait_for(lambda: _launcher_event(out, "all_ready") is not None, timeout_s=90.0), "the run never got ready"
+        start = _launcher_event(out, "run_start")
+        keys = RunKeys(start["run_id"])
+        captured: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        session = zenoh.open(client_config(start["router"]))
+        try:
+            subscriber = session.declare_subscriber(
+                keys.pred_all, lambda sample: captured.put((RunKeys.last_segment(sample.key_expr), sample.payload.to_bytes()))
+            )
+            sender, genuine = captured.get(timeout=30.0)
+            forged = bytearray(genuine)
+            forged[-10] ^= 0x40  # inside the signature
+            unknown = encode_packet(dataclasses.replace(decode_packet(genuine), sender_id="iv_9"))
+            attacks = [b"", b"\x00" * 40, bytes(range(200)), bytes(forged), genuine, unknown]
+            for payload in attacks:
+                session.put(keys.pred(sender), payload)
+            subscriber.undeclare()
+        finally:
+            session.close()
+        stdout, stderr = run.communicate(timeout=120.0)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.communicate()
+    assert run.returncode == 0, stderr[-3000:]
+    vehicles = read_metrics(out)["vehicles"]
+    receivers = [name for name in vehicles if name != sender]
+    for name in receivers:
+        rejected = vehicles[name]["packets"]["rejected"]
+        assert rejected["undecodable"] >= 2, (name, rejected)  # empty and zero buffers at least
+        assert rejected["bad_signature"] >= 1 and rejected["replayed"] >= 1, (name, rejected)
+        assert sum(rejected.values()) == len(attacks), (name, rejected)
+        assert vehicles[name]["callback_errors"] == 0
