@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import numpy as np  # noqa: E402
 
 from vehicle_agent.collaboration.fusion import FUSER_KINDS, Fuser, GPFuser, PooledSamples, make_fuser  # noqa: E402
+from vehicle_agent.collaboration.layer import warm_up_kernels  # noqa: E402
 from vehicle_agent.typing import NDArrayFloat  # noqa: E402
 
 DT_S = 0.1
@@ -155,6 +156,10 @@ def main() -> None:
     parser.add_argument("--merge-tol-ms", type=float, default=None, help="also run gp merging samples this close (approximate)")
     args = parser.parse_args()
 
+    # "gp" runs compiled kernels: load them (or compile them, once) before anything is timed
+    started = time.perf_counter()
+    warm_up_kernels("gp")
+    print(f"gp kernels loaded in {time.perf_counter() - started:.2f} s (compiled when not cached yet)")
     work = build_workload(args.nodes, args.shares, args.steps, args.jitter_ms * 1e-3, args.seed)
     rng = np.random.default_rng(args.seed + 1)
     pools = [perturbed(work["pool"], rng) for _ in range(args.repeats)]

@@ -46,12 +46,19 @@ def align_packet(packet: ForecastPacket, receiver_time_gps_ns: int) -> AlignedSh
     if forecasts.n_targets == 0:
         return None
     start_gps_ns = forecasts.prediction_time_ns - packet.clock_offset_ns
-    # Times of [state, sample_1 .. sample_H] relative to t_i, in seconds.
-    relative_s = (start_gps_ns - receiver_time_gps_ns) / NS_PER_S + np.arange(forecasts.n_steps + 1) * forecasts.step_s
-    keep = relative_s[1:] >= -1e-9
-    if not keep[-1]:  # sample times increase: the kept samples are a suffix
+    # Times of [state, sample_1 .. sample_H] relative to t_i, in seconds: offset + k * step, in
+    # Python floats (a handful are needed; the same operations as one numpy array of them).
+    offset_s = float((start_gps_ns - receiver_time_gps_ns) / NS_PER_S)
+    step_s = float(forecasts.step_s)
+    n_steps = forecasts.n_steps
+    if not offset_s + n_steps * step_s >= -1e-9:  # sample times increase: the kept samples are a suffix
         return None
-    first = int(np.argmax(keep))
+    first = 0
+    while not offset_s + (first + 1) * step_s >= -1e-9:
+        first += 1
+
+    def relative(k: int) -> float:
+        return offset_s + k * step_s
 
     def at(index: int) -> tuple[NDArrayFloat, NDArrayFloat]:
         """(position, variance) (K, 2) of trajectory point `index` (0 = the sender's state)."""
@@ -59,16 +66,16 @@ def align_packet(packet: ForecastPacket, receiver_time_gps_ns: int) -> AlignedSh
             return forecasts.state_xy_m, forecasts.var_xy_m2[:, 0]
         return forecasts.mean_xy_m[:, index - 1], forecasts.var_xy_m2[:, index - 1]
 
-    if relative_s[0] >= 0.0:
+    if relative(0) >= 0.0:
         state, state_var = at(0)
     else:
         # t_i lies after the state: interpolate between the bracketing samples (same tolerance
         # as for keeping samples, so a sample a hair before t_i is used as it is).
         right = 1 + first
-        if relative_s[right] <= 0.0:
+        if relative(right) <= 0.0:
             state, state_var = at(right)
         else:
-            weight = -relative_s[right - 1] / (relative_s[right] - relative_s[right - 1])
+            weight = -relative(right - 1) / (relative(right) - relative(right - 1))
             (p0, v0), (p1, v1) = at(right - 1), at(right)
             state, state_var = (1.0 - weight) * p0 + weight * p1, (1.0 - weight) * v0 + weight * v1
     return AlignedShares(
@@ -80,7 +87,7 @@ def align_packet(packet: ForecastPacket, receiver_time_gps_ns: int) -> AlignedSh
         yaw_rad=forecasts.yaw_rad,
         state_xy_m=state,
         state_var_xy_m2=state_var,
-        times_s=np.maximum(relative_s[1 + first :], 0.0),
+        times_s=np.maximum(np.arange(1 + first, n_steps + 1) * step_s + offset_s, 0.0),
         mean_xy_m=forecasts.mean_xy_m[:, first:],
         var_xy_m2=forecasts.var_xy_m2[:, first:],
     )

@@ -15,7 +15,7 @@ likelihood (LML) within LENGTH_BOUNDS_S x SF2_BOUNDS, in log-parameters.
 
 Fusers (`make_fuser`): "gp-exact" is the paper's procedure (scipy L-BFGS-B per node and coordinate,
 several starts, no cache) and serves as reference; "gp" is the same model with cached, warm-started
-hyperparameters and both categories solved in one batch (see `GPFuser`); "ivw" and "none" are
+hyperparameters, solved per node by compiled kernels (`gp_kernels`, see `GPFuser`); "ivw" and "none" are
 baselines.
 """
 
@@ -30,6 +30,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
+from vehicle_agent.collaboration import gp_kernels
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 FUSER_KINDS = ("gp", "gp-exact", "ivw", "none")
@@ -49,19 +50,9 @@ _MIN_VAR_RATIO = 1e-9  # floor of posterior / prior variance, keeps every output
 _GRID_LENGTHS_S = (0.08, 0.17, 0.35, 0.7, 1.4, 2.8, 5.6, 12.0)
 _GRID_SF2_FACTORS = (0.01, 0.1, 1.0, 10.0, 100.0, 1000.0)
 _N_COLD_STARTS = 3
-_GAIN_TOL = 1e-6  # Newton stops when a step promises less LML than this (nats)
-_SWITCH_MARGIN = 1e-3  # nats an alternative mode must gain before it gets a Newton run
 _MAX_BATCH_ELEMENTS = 4_000_000  # cap on the size of one (batch, m, m) work array (32 MB)
-# "gp" no-signal shortcut (see GPFuser): lengths at which d LML / d sf2 at the sf2 bound is tested
-# (on the recorded pools its maximum lies at the longest length 93 % of the time; these three miss
-# 0.01 % of the entries that a 17-length grid flags)
-_QUIET_TEST_LOG_L = np.log(np.array([0.08, 0.5, 20.0]))
-_QUIET_FIRST_ORDER_TOL = 1e-2  # first-order posterior at the sf2 bound when sf2 * sum(1 / noise) <= this
-_BOUND_TOL = 1e-6  # log sf2 within this of its lower bound counts as "at the bound"
-_PRIOR_LOG_L = np.log(np.array([0.7, 0.17, 5.6]))  # "gp" with new_from_grid=False: a new entry's modes (log l)
 _FAST_CHOL_N = 32  # LAPACK's Cholesky costs about twice as much per flop above this order (OpenBLAS)
 _BORDERED_MAX_BATCH = 12  # `_factor`: bordered Cholesky up to this batch size, Cholesky + inverse above
-_FAR_S = 1.0e4  # padded samples sit this far apart in time: their kernel values underflow to 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -114,6 +105,16 @@ class PooledSamples:
         object.__setattr__(self, "mean_xy_m", mean)
         object.__setattr__(self, "var_xy_m2", var)
         object.__setattr__(self, "mask", mask)
+
+    @classmethod
+    def trusted(cls, times_s: NDArrayFloat, mean_xy_m: NDArrayFloat, var_xy_m2: NDArrayFloat, mask: NDArrayBool) -> PooledSamples:
+        """Wrap arrays that the caller has already checked (float64 (N, M) / (N, M, 2), bool mask,
+        finite, real variances > 0) without validating them again (the collaboration layer's
+        gather checks them while it builds them)."""
+        pool = object.__new__(cls)
+        for name, value in (("times_s", times_s), ("mean_xy_m", mean_xy_m), ("var_xy_m2", var_xy_m2), ("mask", mask)):
+            object.__setattr__(pool, name, value)
+        return pool
 
     @property
     def n_nodes(self) -> int:
@@ -256,10 +257,31 @@ def _check_cycle_inputs(
 ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
     """Validated query times (H,) and ego mean / variance (N_L, H, 2) of a fuse_cycle call; every
     error names the offending argument."""
+    if _cycle_inputs_pass(query_times_s, local_keys, ego_mean_xy_m, ego_var_xy_m2, local_pooled, shared_keys, shared_pooled):
+        return query_times_s, ego_mean_xy_m, ego_var_xy_m2
     tq, ego_mean, ego_var = _check_local_inputs(local_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, local_pooled, "local_keys", "local_pooled")
     _check_common(shared_keys, shared_pooled, "shared_keys", "shared_pooled")
     _check_shared_nonempty(shared_pooled, "shared_pooled")
     return tq, ego_mean, ego_var
+
+
+def _cycle_inputs_pass(
+    query_times_s: object, local_keys: Sequence[Hashable], ego_mean_xy_m: object, ego_var_xy_m2: object, local_pooled: object,
+    shared_keys: Sequence[Hashable], shared_pooled: object,
+) -> bool:
+    """The checks of `_check_cycle_inputs` in one compiled pass for float64 C-contiguous inputs (the
+    layer's, every cycle): True if they all pass; False sends the caller to the full checks, which
+    name what failed (a dozen numpy reductions: a sixth of the "gp" cycle)."""
+    arrays = (query_times_s, ego_mean_xy_m, ego_var_xy_m2)
+    if not all(isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous for a in arrays):
+        return False
+    if not isinstance(local_pooled, PooledSamples) or not isinstance(shared_pooled, PooledSamples):
+        return False
+    h = query_times_s.shape[0] if query_times_s.ndim == 1 else 0
+    n = local_pooled.n_nodes
+    if h == 0 or len(local_keys) != n or len(shared_keys) != shared_pooled.n_nodes or ego_mean_xy_m.shape != (n, h, 2) or ego_var_xy_m2.shape != (n, h, 2):
+        return False
+    return bool(gp_kernels.cycle_inputs_ok(query_times_s, ego_mean_xy_m, ego_var_xy_m2, gp_kernels.kernel_array(shared_pooled.mask, np.bool_)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -367,68 +389,6 @@ def _merge_close(
     return _Merged(t_out, ct_out, y_out, v_out, n_groups)
 
 
-_SORT_SENTINEL = 1e300  # sort key of padding entries: after every real time, finite (no inf - inf)
-
-
-class _GPBatch(NamedTuple):
-    """Merged samples in the layout of the GP batch, entry b = 2 * node + coordinate."""
-
-    times_s: NDArrayFloat  # (B, m) precision-weighted centroid time per coordinate; padding far apart (_FAR_S)
-    values: NDArrayFloat  # (B, m); padding 0
-    variances: NDArrayFloat  # (B, m); padding 1
-    maskf: NDArrayFloat  # (B, m) 1.0 for real entries
-    n_valid: NDArrayInt  # (N,) merged samples per node
-
-
-def _merge_for_gp(times_s: NDArrayFloat, values: NDArrayFloat, variances: NDArrayFloat, mask: NDArrayBool, tol_s: float) -> _GPBatch:
-    """The IVW merge of `_merge_close` (plain=False, same groups) on (N, M) times and contiguous
-    (N, C, M) values and variances (coordinate-major, so that numpy's inner loops run over M, not
-    over C = 2), returned in the (N C, m) layout of the GP batch with far-apart padding times: padding
-    then needs no mask in any kernel. One sort and one bincount for all nodes."""
-    n, c, mm = values.shape
-    if n == 0 or mm == 0 or not mask.any():
-        return _GPBatch(np.full((n * c, 1), _FAR_S), np.zeros((n * c, 1)), np.ones((n * c, 1)), np.zeros((n * c, 1)), np.zeros(n, dtype=np.int64))
-    key = np.where(mask, times_s, _SORT_SENTINEL)
-    order = np.argsort(key, axis=1, kind="stable")
-    flat = (order + (np.arange(n) * mm)[:, None]).ravel()
-    ts = key.ravel()[flat].reshape(n, mm)  # ascending per node, padding last
-    real_sorted = np.arange(mm) < mask.sum(axis=1)[:, None]
-    gap = np.diff(ts, axis=1)
-    new = np.empty((n, mm), dtype=bool)
-    new[:, 0] = True
-    np.greater(gap, tol_s, out=new[:, 1:])
-    exact = not np.any(~new[:, 1:] & (gap > 0.0))  # every group holds samples at one and the same time
-    if not exact:  # cut runs of merely close times into windows of tol_s
-        run_start = np.maximum.accumulate(np.where(new, np.arange(mm), 0), axis=1)
-        window = np.floor((ts - np.take_along_axis(ts, run_start, axis=1)) / tol_s)
-        new[:, 1:] |= window[:, 1:] != window[:, :-1]
-    new &= real_sorted
-    n_valid = new.sum(axis=1)
-    m_out = max(1, int(n_valid.max()))
-    n_bins = n * m_out + 1  # the last bin collects the padding
-    group = np.cumsum(new, axis=1)
-    group += (np.arange(n) * m_out - 1)[:, None]
-    group[~real_sorted] = n * m_out
-    target = np.empty(n * mm, dtype=np.int64)
-    target[flat] = group.ravel()
-    n_sums = 2 if exact else 3  # weights, weighted values (, weighted times)
-    q = np.empty((n_sums, n, c, mm))
-    np.divide(1.0, np.where(mask[:, None, :], variances, 1.0), out=q[0])
-    np.multiply(q[0], values, out=q[1])
-    if not exact:
-        np.multiply(q[0], times_s[:, None, :], out=q[2])
-    idx = (np.arange(n_sums * c) * n_bins).reshape(n_sums, 1, c, 1) + target.reshape(1, n, 1, mm)
-    bins = np.bincount(idx.ravel(), weights=q.ravel(), minlength=n_sums * c * n_bins).reshape(n_sums, c, n_bins)
-    sums = bins[:, :, : n * m_out].reshape(n_sums, c, n, m_out).transpose(0, 2, 1, 3)  # (n_sums, N, C, m)
-    valid = np.arange(m_out) < n_valid[:, None]  # (N, m)
-    inv = 1.0 / np.where(valid[:, None, :], sums[0], 1.0)  # merged variance; padding 1
-    if exact:
-        times = np.broadcast_to(_FAR_S * np.arange(1.0, m_out + 1.0), (n, m_out)).copy()
-        times.ravel()[group.ravel()[new.ravel()]] = ts[new]
-        times = np.repeat(times, c, axis=0)
-    else:
-        times = np.where(valid[:, None, :], sums[2] * inv, _FAR_S * np.arange(1.0, m_out + 1.0)).reshape(n * c, m_out)
-    return _GPBatch(times, (sums[1] * inv).reshape(n * c, m_out), inv.reshape(n * c, m_out), np.repeat(valid, c, axis=0).astype(np.float64), n_valid)
 
 
 # --------------------------------------------------------------------------------------------
@@ -471,17 +431,6 @@ def _make_problem(times_s: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat, m
     noise = np.where(real, noise, 1.0)
     d2 = np.where(real[:, :, None] & real[:, None, :], (times_s[:, :, None] - times_s[:, None, :]) ** 2, _FAR_D2)
     return _Problem(times_s, y, noise, maskf, d2, maskf.sum(axis=1))
-
-
-def _problem_from_batch(batch: _GPBatch) -> _Problem:
-    """`_Problem` of a merged batch: its padding times lie _FAR_S apart, so only the padding's own
-    diagonal entry of d2 needs setting (no (B, m, m) mask)."""
-    t = batch.times_s
-    d = t[:, :, None] - t[:, None, :]
-    d2 = np.multiply(d, d, out=d)
-    diag = np.arange(t.shape[1])
-    d2[:, diag, diag] = (1.0 - batch.maskf) * _FAR_D2
-    return _Problem(t, batch.values, batch.variances, batch.maskf, d2, batch.maskf.sum(axis=1))
 
 
 def _query_d2(times_s: NDArrayFloat, maskf: NDArrayFloat, query_times_s: NDArrayFloat) -> NDArrayFloat:
@@ -730,16 +679,6 @@ def _bordered_lml(c: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat) -> NDAr
     return -0.5 * (chol[..., m, :m] ** 2).sum(axis=-1) - 0.5 * logdet
 
 
-def _lml_at(prob: _Problem, log_params: NDArrayFloat) -> NDArrayFloat:
-    """(B,) LML at log_params (B, 2), value only (cheaper than `_evaluate`)."""
-    b, m = prob.y.shape
-    aug = np.empty((b, m + 1, m + 1))
-    aug[:, :m, :m] = np.exp(-0.5 * prob.d2 * np.exp(-2.0 * log_params[:, 0])[:, None, None]) * np.exp(log_params[:, 1])[:, None, None]
-    diag = np.arange(m)
-    aug[:, diag, diag] += prob.noise
-    return _bordered_lml(aug, prob.y, prob.noise) - _HALF_LOG_2PI * prob.n_real
-
-
 def _grid_starts(prob: _Problem, n_starts: int) -> NDArrayFloat:
     """Starting points (B, n_starts, 2), see `_grid_starts_batch`, in chunks that bound the memory."""
     b, m = prob.y.shape
@@ -776,189 +715,9 @@ def _grid_starts_batch(prob: _Problem, n_starts: int) -> NDArrayFloat:
     return np.stack([log_l[rank], log_sf2[rows, best_s[rows, rank]]], axis=2)
 
 
-def _newton_direction(log_params: NDArrayFloat, grad: NDArrayFloat, hess: NDArrayFloat, max_step: float) -> NDArrayFloat:
-    """Projected, regularized Newton ascent step (B, 2) within the log-parameter box.
-
-    Coordinates at a bound whose gradient points outwards are frozen; the 2x2 Hessian of the rest is
-    shifted to be negative definite (Levenberg style) and the step length is capped."""
-    eps = 1e-12
-    frozen = ((log_params <= _LOG_LO + eps) & (grad < 0.0)) | ((log_params >= _LOG_HI - eps) & (grad > 0.0))
-    free = ~frozen
-    g = np.where(free, grad, 0.0)
-    # a frozen coordinate gets no gradient, no coupling and a curvature that leaves the other alone
-    h00, h11 = hess[:, 0, 0], hess[:, 1, 1]
-    a = np.where(free[:, 0], h00, -np.abs(h11) - 1e-300)
-    c = np.where(free[:, 1], h11, -np.abs(h00) - 1e-300)
-    b = np.where(free[:, 0] & free[:, 1], hess[:, 0, 1], 0.0)
-    lam_max = 0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b)
-    margin = 1e-3 * (np.abs(a) + np.abs(c)) + 1e-12
-    shift = np.maximum(lam_max + margin, 0.0)
-    a, c = a - shift, c - shift
-    det = a * c - b * b
-    step = np.stack([-(c * g[:, 0] - b * g[:, 1]) / det, -(a * g[:, 1] - b * g[:, 0]) / det], axis=1)
-    norm = np.sqrt((step**2).sum(axis=1))
-    step *= np.minimum(1.0, max_step / np.maximum(norm, 1e-300))[:, None]
-    return step
-
-
-def _maximize_newton(
-    prob: _Problem,
-    start: NDArrayFloat,
-    max_iter: int | NDArrayInt,
-    step_tol: float,
-    final_tol: float,
-    extend_step: float = math.inf,
-    hard_max_iter: int = 0,
-) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-    """Batched projected Newton ascent of the LML from start (B, 2), step shortened on failure.
-
-    An entry stops when its Newton step is below step_tol in every log-parameter or promises less
-    than _GAIN_TOL in LML; once the step is below final_tol, right after taking it (quadratic
-    convergence leaves an error of the order of that step squared, so no Hessian is needed there);
-    or after max_iter steps (a scalar, or (B,) per entry), unless its last step was longer than
-    extend_step (still far from the optimum), then after hard_max_iter steps. Returns the
-    log-parameters (B, 2), their LML (B,) and the matching L^-T (B, m, m) and alpha (B, m) of the
-    last accepted point."""
-    caps = np.broadcast_to(np.asarray(max_iter, dtype=np.int64), (start.shape[0],))
-    max_iter = max(int(caps.max()) if caps.size else 0, hard_max_iter)
-    theta = np.clip(start, _LOG_LO, _LOG_HI)
-    ev = _evaluate(prob, theta)
-    lml, grad, hess, linv_t, alpha = ev.lml, ev.grad, ev.hess, ev.linv_t, ev.alpha
-    scale = np.ones(theta.shape[0])
-    last_size = np.zeros(theta.shape[0])
-    active = np.arange(theta.shape[0])
-    for iteration in range(max_iter):
-        active = active[(caps[active] > iteration) | ((last_size[active] > extend_step) & (iteration < hard_max_iter))]
-        if active.size == 0:
-            break
-        step = _newton_direction(theta[active], grad[active], hess[active], max_step=2.0)
-        size = np.abs(step).max(axis=1)
-        # flat directions (e.g. sf2 -> 0 when the shares carry no signal) creep for ever: stop once
-        # the step promises less than _GAIN_TOL in LML
-        gain = np.einsum("bi,bi->b", grad[active], step)
-        done = (size < step_tol) | (gain < _GAIN_TOL) | (scale[active] < 1e-4)
-        active, step, size = active[~done], step[~done], size[~done]
-        if active.size == 0:
-            break
-        last_size[active] = size
-        at_cap = (iteration >= caps[active] - 1) & ((size <= extend_step) | (iteration >= hard_max_iter - 1))
-        last = ((size < final_tol) & (scale[active] == 1.0)) | at_cap
-        trial = np.clip(theta[active] + step * scale[active, None], _LOG_LO, _LOG_HI)
-        sub = prob if active.size == theta.shape[0] else prob.take(active)
-        ev = _evaluate(sub, trial, level=0 if last.all() else 2)
-        ok = ev.lml >= lml[active] - 1e-12 * (1.0 + np.abs(lml[active]))
-        acc, sel = active[ok], np.flatnonzero(ok)
-        theta[acc], lml[acc], grad[acc], hess[acc] = trial[sel], ev.lml[sel], ev.grad[sel], ev.hess[sel]
-        linv_t[acc], alpha[acc] = ev.linv_t[sel], ev.alpha[sel]
-        scale[acc] = 1.0
-        scale[active[~ok]] *= 0.25
-        active = active[~(ok & last)]
-    return theta, lml, linv_t, alpha
-
-
-def _optimize_batch(
-    prob: _Problem,
-    starts: NDArrayFloat,
-    cold: NDArrayBool,
-    max_iter: int,
-    step_tol: float,
-    final_tol: float,
-    probe_slot: int | None = 0,
-    warm_max_iter: int | None = None,
-    extend_step: float = math.inf,
-) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-    """Maximize the LML of every entry of prob, keeping track of K modes per entry.
-
-    starts (B, K, 2): for a cold entry, K starting points (Newton runs from each, the best wins);
-    for a warm entry, its K cached modes, best first: Newton runs from the first (at most
-    warm_max_iter steps, more while a step is longer than extend_step; None: to convergence) and,
-    unless probe_slot is None, the cached mode in
-    slot 1 + probe_slot % (K - 1) is probed by value; if it beats the first by _SWITCH_MARGIN it gets
-    its own Newton run and, if it ends higher, becomes the optimum (so a warm start does not stay in
-    a mode that the data left).
-    Returns the optimum (B, 2), its LML (B,), L^-T (B, m, m) and alpha (B, m), and the updated modes
-    (B, K, 2), best first, to cache."""
-    b, k = starts.shape[:2]
-    warm_b, cold_b = np.flatnonzero(~cold), np.flatnonzero(cold)
-    nw, nc = warm_b.size, cold_b.size
-    rows = np.concatenate([warm_b, np.repeat(cold_b, k)])
-    first = np.concatenate([starts[warm_b, 0], starts[cold_b].reshape(-1, 2)])
-    sub = prob if nc == 0 else prob.take(rows)
-    # A warm start sits next to its optimum: a few Newton steps follow the data's drift.
-    caps = np.concatenate([np.full(nw, max_iter if warm_max_iter is None else warm_max_iter), np.full(nc * k, max_iter)])
-    theta_r, lml_r, linv_r, alpha_r = _maximize_newton(sub, first, caps, step_tol, final_tol, extend_step, max_iter)
-    modes = starts.copy()
-    chosen = np.empty(b, dtype=np.int64)
-    chosen[warm_b] = np.arange(nw)
-    modes[warm_b, 0] = theta_r[:nw]
-    if nc:
-        order = np.argsort(-lml_r[nw:].reshape(nc, k), axis=1, kind="stable")
-        ends = np.take_along_axis(theta_r[nw:].reshape(nc, k, 2), order[..., None], axis=1)
-        # runs that ended in the best mode keep their (distinct) grid start as the alternative to probe
-        same = np.abs(ends - ends[:, :1]).max(axis=2) < 0.1
-        same[:, 0] = False
-        ends[same] = np.take_along_axis(starts[cold_b], order[..., None], axis=1)[same]
-        modes[cold_b] = ends
-        chosen[cold_b] = nw + np.arange(nc) * k + order[:, 0]
-    theta, lml, linv_t, alpha = theta_r[chosen], lml_r[chosen], linv_r[chosen], alpha_r[chosen]
-    if nw and k > 1 and probe_slot is not None:
-        slot = np.full(nw, 1 + probe_slot % (k - 1))
-        probe = _lml_at(prob.take(warm_b), starts[warm_b, slot])
-        better = probe > lml[warm_b] + _SWITCH_MARGIN
-        if better.any():
-            sw, slot = warm_b[better], slot[better]
-            th2, lml2, linv2, alpha2 = _maximize_newton(prob.take(sw), starts[sw, slot], max_iter, step_tol, final_tol)
-            win = lml2 > lml[sw]
-            modes[sw, slot] = th2
-            swap, swap_slot = sw[win], slot[win]
-            modes[swap, swap_slot], modes[swap, 0] = modes[swap, 0], th2[win]
-            theta[swap], lml[swap], linv_t[swap], alpha[swap] = th2[win], lml2[win], linv2[win], alpha2[win]
-    return theta, lml, linv_t, alpha, modes
-
-
 # --------------------------------------------------------------------------------------------
 # "gp" shortcut for pools without signal: the optimum at the sf2 bound, in closed form
 # --------------------------------------------------------------------------------------------
-
-
-def _quiet_lml(y: NDArrayFloat, noise: NDArrayFloat, maskf: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
-    """LML in the limit sf2 -> 0 (pure noise, closed form) (B,), and sum of 1 / noise (B,), for
-    (B, m) targets, noise and mask as in `_Problem`."""
-    inv_noise = maskf / noise
-    lml0 = -0.5 * np.einsum("bi,bi->b", y * y, inv_noise) - 0.5 * np.einsum("bi,bi->b", np.log(noise), maskf)
-    return lml0 - _HALF_LOG_2PI * maskf.sum(axis=1), inv_noise.sum(axis=1)
-
-
-def _quiet_test(d2: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat, maskf: NDArrayFloat) -> tuple[NDArrayBool, NDArrayFloat]:
-    """Whether the LML rises when sf2 leaves its lower bound at any of _QUIET_TEST_LOG_L, and the
-    length (log) where it rises fastest; d2 (G, m, m) shared by the (G, E, m) targets, noise and
-    mask of E entries each (the coordinates of a node share their times) -> (G, E) each.
-
-    At sf2 -> 0, d LML / d sf2 = (u^T R u - sum(1 / noise)) / 2 with u = y / noise and R the unit
-    kernel: where that is <= 0 at every length, the sf2 bound is a local optimum (no signal)."""
-    inv_noise = maskf / noise
-    u = y * inv_noise  # (G, E, m)
-    log_l = _QUIET_TEST_LOG_L
-    r = np.exp(d2[:, None] * (-0.5 * np.exp(-2.0 * log_l))[None, :, None, None])  # (G, L, m, m)
-    ru = r @ np.swapaxes(u, 1, 2)[:, None]  # (G, L, m, E)
-    slope = np.einsum("glme,gem->gel", ru, u) - inv_noise.sum(axis=2)[:, :, None]  # (G, E, L)
-    best = np.argmax(slope, axis=2)
-    return np.take_along_axis(slope, best[..., None], axis=2)[..., 0] > 0.0, log_l[best]
-
-
-def _quiet_posterior(
-    y: NDArrayFloat, noise: NDArrayFloat, maskf: NDArrayFloat, log_l: NDArrayFloat, query_d2: NDArrayFloat
-) -> tuple[NDArrayFloat, NDArrayFloat]:
-    """Posterior mean and variance (B, H) at sf2 = its lower bound, to first order in sf2:
-    mean = sf2 r*^T Sigma^-1 y, var = sf2 - sf2^2 r*^T Sigma^-1 r* (relative error about
-    sf2 * sum(1 / noise) <= _QUIET_FIRST_ORDER_TOL where used)."""
-    sf2 = SF2_BOUNDS[0]
-    rq = np.exp(query_d2 * (-0.5 * np.exp(-2.0 * log_l))[:, None, None])
-    inv_noise = maskf / noise
-    mean = sf2 * (rq @ (y * inv_noise)[:, :, None])[:, :, 0]
-    rq *= rq
-    var = sf2 - sf2 * sf2 * (rq @ inv_noise[:, :, None])[:, :, 0]
-    return mean, np.maximum(var, _MIN_VAR_RATIO * sf2)
 
 
 def _lml_single(log_params: NDArrayFloat, t: NDArrayFloat, y: NDArrayFloat, noise: NDArrayFloat) -> tuple[float, NDArrayFloat]:
@@ -1009,6 +768,7 @@ def _empty(h: int) -> tuple[NDArrayFloat, NDArrayFloat]:
 
 
 _EMPTY_POOL = PooledSamples.empty()
+_NO_EGO = np.zeros((0, 1, 2))  # ego arrays of a Category S call (unused by the kernel)
 
 
 def _normalize(pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
@@ -1025,60 +785,6 @@ def _normalize(pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat, NDArr
     return centered * inv_std, pooled.var_xy_m2 * inv_std**2, mu, std
 
 
-def _coordinate_major(arr: NDArrayFloat) -> NDArrayFloat:
-    """(N, M, C) -> contiguous (N, C, M): numpy's elementwise loops then run over M, not over C = 2."""
-    return np.ascontiguousarray(arr.transpose(0, 2, 1))
-
-
-def _normalize_cm(pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-    """`_normalize` in the (N, C, M) layout: normalized values and floored rescaled variances
-    (N, C, M), mu and std (N, C)."""
-    maskf = pooled.mask.astype(np.float64)[:, None, :]
-    count = np.maximum(pooled.mask.sum(axis=1), 1)[:, None]
-    values = _coordinate_major(pooled.mean_xy_m)
-    mu = (values * maskf).sum(axis=2) / count
-    centered = (values - mu[:, :, None]) * maskf
-    std = np.maximum(np.sqrt((centered * centered).sum(axis=2) / count), STD_FLOOR_M)
-    inv_std = 1.0 / std[:, :, None]
-    noise = _coordinate_major(pooled.var_xy_m2) * (inv_std * inv_std)
-    return centered * inv_std, np.maximum(noise, NOISE_FLOOR, out=noise), mu, std
-
-
-def _residual_cm(query_times_s: NDArrayFloat, ego_mean_xy_m: NDArrayFloat, pooled: PooledSamples) -> NDArrayFloat:
-    """Category L residuals pooled - ego (ego linearly interpolated at the pooled times, clamped
-    to its end values as in `_interp_on_query`), (N, C, M)."""
-    h = ego_mean_xy_m.shape[1]
-    values = _coordinate_major(pooled.mean_xy_m)
-    ego = _coordinate_major(ego_mean_xy_m)  # (N, C, H)
-    if h == 1:
-        return values - ego
-    times = pooled.times_s
-    hi = np.clip(np.searchsorted(query_times_s, times, side="right"), 1, h - 1)
-    t0 = query_times_s[hi - 1]
-    w = np.clip((times - t0) / (query_times_s[hi] - t0), 0.0, 1.0)[:, None, :]
-    idx = np.broadcast_to(hi[:, None, :], values.shape)
-    f1 = np.take_along_axis(ego, idx, axis=2)
-    f0 = np.take_along_axis(ego, idx - 1, axis=2)
-    return values - (f0 * (1.0 - w) + f1 * w)
-
-
-def _stack_pools(parts: list[tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayBool]]) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayBool]:
-    """Concatenate (times (N, M), values (N, C, M), noise (N, C, M), mask (N, M)) along the nodes,
-    padding M to the widest part."""
-    if len(parts) == 1:
-        return parts[0]
-    n = sum(p[0].shape[0] for p in parts)
-    mm = max(p[0].shape[1] for p in parts)
-    c = parts[0][1].shape[1]
-    times, values, noise, mask = np.zeros((n, mm)), np.zeros((n, c, mm)), np.ones((n, c, mm)), np.zeros((n, mm), dtype=bool)
-    lo = 0
-    for t, y, v, mk in parts:
-        hi, w = lo + t.shape[0], t.shape[1]
-        times[lo:hi, :w], values[lo:hi, :, :w], noise[lo:hi, :, :w], mask[lo:hi, :w] = t, y, v, mk
-        lo = hi
-    return times, values, noise, mask
-
-
 class GPFuser:
     """GP late fusion (paper). exact=False is "gp", exact=True is "gp-exact".
 
@@ -1090,9 +796,9 @@ class GPFuser:
     gradient) from each of the _N_COLD_STARTS grid starts; the best LML wins. `fuse_cycle` runs
     `fuse_local` and `fuse_shared`.
 
-    "gp": the same model, one batch per collaboration cycle for both categories (`fuse_cycle`; the
-    L residual GP and the S normalized GP differ only in their working values); every (node,
-    coordinate) is one entry of the batch. Samples closer in time than merge_tol_s are merged by
+    "gp": the same model, solved by compiled kernels (`gp_kernels`, numba; one call per category
+    and cycle, every (node, coordinate) an entry of its own; the L residual GP and the S normalized
+    GP differ only in their working values). Samples closer in time than merge_tol_s are merged by
     inverse-variance weighting (exact for equal times: shares from peers on the same tick grid land
     on the same times). Hyperparameters are cached per category and node key: K = _N_COLD_STARTS
     modes (log l, log sf2) per coordinate, best first. Caching policy, applied at every cycle to
@@ -1101,17 +807,17 @@ class GPFuser:
        is tested in closed form: at sf2 -> 0, d LML / d sf2 = (u^T R(l) u - sum(1 / noise)) / 2
        (u = y / noise, R the unit kernel), at l = 0.08, 0.5 and 20 s. If that is <= 0 at each
        length, the bound is still the optimum: no factorization, the posterior at sf2's bound to
-       first order in sf2 (only where sf2 * sum(1 / noise) <= _QUIET_FIRST_ORDER_TOL; else the
+       first order in sf2 (only where sf2 * sum(1 / noise) <= gp_kernels.QUIET_FIRST_ORDER_TOL; else the
        entry counts as warm). About 55 % of the entries of the recorded cycles are quiet.
     2. New (first sight, or cached at the bound but with signal now): fitted in this cycle from the
-       grid starts as in "gp-exact" (batched projected Newton from each start, at most max_iter
+       grid starts as in "gp-exact" (projected Newton from each start, at most max_iter
        steps, the best wins; its K modes are cached). With new_from_grid=False they start instead
        from a fixed prior (l = 0.7 s, alternatives 0.17 s and 5.6 s, sf2 = mean square of the
        entry's targets) and are then handled as warm entries: no grid, no long Newton runs, the fit
        completes over the next cycles (cheaper cycles with new nodes, a few mm less parity).
     3. Warm (cached optimum with signal): on every refit_period_cycles-th cycle, re-optimized by at
        most warm_max_iter projected Newton steps (analytic gradient and Hessian) from the cached
-       optimum, in the same batch as the new ones, and the result is cached; on the cycles between,
+       optimum, and the result is cached; on the cycles between,
        the cached optimum is used as it is (one factorization, no derivatives). refit_period_cycles
        = 1 re-optimizes at every cycle. Holding the optimum moves single fused forecasts by a few
        cm on recorded cycles, but not the aggregate: `make_fuser("gp")` (new entries from the prior,
@@ -1121,10 +827,11 @@ class GPFuser:
        per warm entry (in turn) is probed by value and, if higher, optimized too, so that a warm
        start does not stay in a mode that the data left.
     4. An entry whose optimized LML falls below the closed-form LML at the sf2 bound turns quiet.
-    Newton stops on a step below step_tol, on a promised LML gain below _GAIN_TOL, or right after a
+    Newton stops on a step below step_tol, on a promised LML gain below gp_kernels.GAIN_TOL, or right after a
     step below final_tol (quadratic convergence: the error left is about that step squared). Each
-    evaluation is one batched Cholesky (`_factor`); the posterior comes from the last accepted one.
-    Cost grows with m^3, m the number of distinct sample times of a node. `fuse_local` and
+    evaluation is one Cholesky of the entry's m distinct sample times; the posterior comes from
+    the last accepted one. Cost grows with m^3. Sample times on the receiver's query grid (within
+    gp_kernels.GRID_TOL_S, as in lockstep) take their kernel values from a table over the time lags. `fuse_local` and
     `fuse_shared` are `fuse_cycle` with the other category empty (each counts as one cycle);
     `forget` drops the cache entries of nodes no longer live.
 
@@ -1307,123 +1014,49 @@ class GPFuser:
         shared_keys: Sequence[Hashable],
         shared_pooled: PooledSamples,
     ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-        """One batch for both categories (validated inputs)."""
+        """Both categories of one cycle (validated inputs), one compiled call per category."""
         self._cycles += 1
-        nl, ns, h = local_pooled.n_nodes, shared_pooled.n_nodes, tq.size
-        n = nl + ns
-        if n == 0:
-            self.last_log_params = np.zeros((0, 2, 2))
-            self.last_counts = {"quiet": 0, "warm": 0, "cold": 0}
-            return (*_empty(h), *_empty(h))
-        parts = []
-        if nl:
-            noise_l = _coordinate_major(local_pooled.var_xy_m2)
-            parts.append((local_pooled.times_s, _residual_cm(tq, ego_mean, local_pooled), np.maximum(noise_l, NOISE_FLOOR, out=noise_l), local_pooled.mask))
-        if ns:
-            y_s, noise_s, mu_s, std_s = _normalize_cm(shared_pooled)
-            parts.append((shared_pooled.times_s, y_s, noise_s, shared_pooled.mask))
-        times, y, noise, mask = _stack_pools(parts)
-        prob = _problem_from_batch(_merge_for_gp(times, y, noise, mask, self.merge_tol_s))
-        caches = [self._cache["local"]] * nl + [self._cache["shared"]] * ns
-        mean_b, var_b, theta = self._solve(prob, _query_d2(prob.times_s, prob.maskf, tq), caches, [*local_keys, *shared_keys])
-        self.last_log_params = theta.reshape(n, 2, 2)
-        mean = mean_b.reshape(n, 2, h).transpose(0, 2, 1)
-        var = var_b.reshape(n, 2, h).transpose(0, 2, 1)
-        if nl:
-            ratio = np.clip(var[:nl] / np.exp(theta[: 2 * nl, 1]).reshape(nl, 1, 2), _MIN_VAR_RATIO, 1.0)
-            l_mean, l_var = ego_mean + mean[:nl], ego_var * ratio
-        else:
-            l_mean, l_var = _empty(h)
-        if ns:
-            s_mean, s_var = mean[nl:] * std_s[:, None, :] + mu_s[:, None, :], var[nl:] * (std_s * std_s)[:, None, :]
-        else:
-            s_mean, s_var = _empty(h)
+        counts = np.zeros(3, dtype=np.int64)
+        l_mean, l_var, l_theta = self._fuse_category(tq, "local", local_keys, local_pooled, ego_mean, ego_var, counts)
+        s_mean, s_var, s_theta = self._fuse_category(tq, "shared", shared_keys, shared_pooled, _NO_EGO, _NO_EGO, counts)
+        self.last_log_params = np.concatenate([l_theta, s_theta]) if l_theta.size and s_theta.size else (l_theta if l_theta.size else s_theta)
+        self.last_counts = {"quiet": int(counts[gp_kernels.QUIET]), "warm": int(counts[gp_kernels.WARM]), "cold": int(counts[gp_kernels.COLD])}
         return l_mean, l_var, s_mean, s_var
 
-    def _solve(
-        self, prob: _Problem, query_d2: NDArrayFloat, caches: list[dict[Hashable, NDArrayFloat]], keys: list[Hashable]
+    def _fuse_category(
+        self,
+        tq: NDArrayFloat,
+        category: str,
+        keys: Sequence[Hashable],
+        pooled: PooledSamples,
+        ego_mean: NDArrayFloat,
+        ego_var: NDArrayFloat,
+        counts: NDArrayInt,
     ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-        """The policy of the class docstring on a batch of B = 2 N entries (entry 2 node + coordinate):
-        posterior mean and variance (B, H) and hyperparameters (B, 2); updates the caches."""
-        b, n, k = prob.y.shape[0], prob.y.shape[0] // 2, _N_COLD_STARTS
-        modes = np.zeros((n, 2, k, 2))
+        """The policy of the class docstring on the N nodes of one category (`gp_kernels.fuse_category`):
+        fused mean and variance (N, H, 2) and hyperparameters (N, 2, 2); updates the cache."""
+        n, h = pooled.n_nodes, tq.size
+        if n == 0:
+            return (*_empty(h), np.zeros((0, 2, 2)))
+        cache = self._cache[category]
+        modes = np.zeros((n, 2, _N_COLD_STARTS, 2))
         known = np.zeros(n, dtype=bool)
-        for i, (cache, key) in enumerate(zip(caches, keys)):
+        for i, key in enumerate(keys):
             hit = cache.get(key)
             if hit is not None:
                 modes[i], known[i] = hit, True
-        modes = modes.reshape(b, k, 2)
-        lml0, inv_noise_sum = _quiet_lml(prob.y, prob.noise, prob.maskf)
-        first_order = SF2_BOUNDS[0] * inv_noise_sum <= _QUIET_FIRST_ORDER_TOL
-        known_b = np.repeat(known, 2)
-        test = ~known_b | (modes[:, 0, 1] <= _LOG_LO[1] + _BOUND_TOL)  # new, or cached at the sf2 bound
-        signal = np.zeros(b, dtype=bool)
-        theta = np.empty((b, 2))
-        theta[:, 1] = _LOG_LO[1]
-        if test.any():
-            nodes = np.flatnonzero(test.reshape(n, 2).any(axis=1))
-            if np.array_equal(prob.times_s[2 * nodes], prob.times_s[2 * nodes + 1]):  # exact merges: one d2 per node
-                rows = 2 * nodes
-                sig, log_l = _quiet_test(prob.d2[rows], *(a.reshape(n, 2, -1)[nodes] for a in (prob.y, prob.noise, prob.maskf)))
-                sig, log_l, rows = sig.ravel(), log_l.ravel(), np.stack([rows, rows + 1], axis=1).ravel()
-            else:  # coordinates merged to different centroid times: one entry per group
-                rows = np.flatnonzero(test)
-                sig, log_l = _quiet_test(prob.d2[rows], *(a[rows, None] for a in (prob.y, prob.noise, prob.maskf)))
-                sig, log_l = sig[:, 0], log_l[:, 0]
-            theta[rows, 0], signal[rows] = log_l, sig
-        quiet = test & ~signal & first_order
-        cold = test & signal
-        self.last_counts = {"quiet": int(quiet.sum()), "warm": int((~quiet & ~cold).sum()), "cold": int(cold.sum())}
-        # entries at the bound keep their alternative modes; a new one has none yet
-        bound = test & ~signal
-        modes[bound & ~known_b] = theta[bound & ~known_b, None, :]
-        modes[bound & known_b, 0] = theta[bound & known_b]
-        mean, var = np.empty((b, query_d2.shape[1])), np.empty((b, query_d2.shape[1]))
-        active = np.flatnonzero(~quiet)
-        # Between refit cycles, warm entries keep their cached optimum: one factorization, no Newton.
-        hold_cycle = self._cycles % self.refit_period_cycles != 0
-        held = active[~cold[active]] if hold_cycle else active[:0]
-        fit = active[cold[active]] if hold_cycle else active
-        lml = np.full(b, -np.inf)
-        if held.size:
-            theta[held] = modes[held, 0]
-            ev = _evaluate(prob.take(held), theta[held], level=0)
-            mean[held], var[held] = _posterior(theta[held], ev.linv_t, ev.alpha, query_d2[held])
-            lml[held] = ev.lml
-        if fit.size:
-            sub = prob.take(fit)
-            starts, cold_a = modes[fit], cold[fit]
-            if cold_a.any():
-                if self.new_from_grid:
-                    starts[cold_a] = _grid_starts(sub.take(np.flatnonzero(cold_a)), k)
-                else:
-                    # a fixed prior instead of the grid: warm-started like a cached entry from length
-                    # 0.7 s (alternatives 0.17 s and 5.6 s) and sf2 = the entry's mean square
-                    ci = np.flatnonzero(cold_a)
-                    starts[ci, :, 0] = _PRIOR_LOG_L
-                    starts[ci, :, 1] = np.log(_second_moment(sub.take(ci)))[:, None]
-                    cold_a = np.zeros_like(cold_a)
-            probe = None if self._cycles % self.probe_period_cycles else self._cycles // self.probe_period_cycles
-            th, lml_fit, linv_t, alpha, new_modes = _optimize_batch(
-                sub, starts, cold_a, self.max_iter, self.step_tol, self.final_tol, probe, self.warm_max_iter, self.warm_extend_step
-            )
-            mean[fit], var[fit] = _posterior(th, linv_t, alpha, query_d2[fit])
-            theta[fit], lml[fit] = th, lml_fit
-            modes[fit] = new_modes
-        if active.size:
-            # the pure-noise optimum at the bound is higher: the entry turns quiet, its mode kept second
-            down = active[first_order[active] & (lml0[active] > lml[active])]
-            if down.size:
-                modes[down, 1:] = modes[down, :-1]
-                modes[down, 0, 1] = _LOG_LO[1]
-                theta[down] = modes[down, 0]
-                quiet[down] = True
-        turned = np.flatnonzero(quiet)
-        if turned.size:
-            mean[turned], var[turned] = _quiet_posterior(prob.y[turned], prob.noise[turned], prob.maskf[turned], theta[turned, 0], query_d2[turned])
-        per_node = modes.reshape(n, 2, k, 2)
-        for i, (cache, key) in enumerate(zip(caches, keys)):
-            cache[key] = per_node[i]
+        mean, var, theta = np.empty((n, h, 2)), np.empty((n, h, 2)), np.empty((n, 2, 2))
+        probe = -1 if self._cycles % self.probe_period_cycles else self._cycles // self.probe_period_cycles
+        arr = gp_kernels.kernel_array
+        gp_kernels.fuse_category(
+            arr(tq), arr(pooled.times_s), arr(pooled.mean_xy_m), arr(pooled.var_xy_m2), arr(pooled.mask, np.bool_), arr(ego_mean), arr(ego_var),
+            category == "local", modes, known,
+            self._cycles % self.refit_period_cycles != 0, probe, self.new_from_grid, self.max_iter,
+            self.max_iter if self.warm_max_iter is None else self.warm_max_iter, self.warm_extend_step, self.step_tol, self.final_tol,
+            self.merge_tol_s, mean, var, theta, counts,
+        )  # fmt: skip
+        for i, key in enumerate(keys):
+            cache[key] = modes[i]
         return mean, var, theta
 
 

@@ -16,13 +16,17 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 
 import numpy as np
 import numpy.typing as npt
+from numba import njit
 from scipy.optimize import linear_sum_assignment
 
 from vehicle_agent.collaboration.alignment import AlignedShares
 from vehicle_agent.collaboration.association import associate
+from vehicle_agent.collaboration.fusion import PooledSamples
+from vehicle_agent.collaboration.gp_kernels import kernel_array
 from vehicle_agent.config import MapConfig
 from vehicle_agent.prediction.forecast import ForecastSet
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
@@ -154,12 +158,29 @@ class GatheredPools:
         return GatheredPools(**{f.name: getattr(self, f.name)[rows] for f in dataclasses.fields(self)})
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class FusionInputs:
+    """What one fusion step needs from the map (`PredictionMap.gather_fusion_inputs`)."""
+
+    local: PooledSamples  # (N_L, M + H): the local rows' pools, then their ego forecast
+    shared: GatheredPools  # (N_S, M): the shared rows' pools, current states, senders
+    shared_pooled: PooledSamples  # the same pools as fuser input
+    shared_variance_floor: NDArrayFloat  # (N_S, 2) smallest pooled variance per axis / number of senders (0 if none)
+
+
+def _pooled_samples(times: NDArrayFloat, mean: NDArrayFloat, var: NDArrayFloat, mask: NDArrayBool, valid: bool) -> PooledSamples:
+    """Fuser input; arrays that `_gather` found finite with positive real variances skip the
+    re-validation (a pass of its own per array), anything else is validated as usual and raises."""
+    return PooledSamples.trusted(times, mean, var, mask) if valid else PooledSamples(times, mean, var, mask)
+
+
 class PredictionMap:
     def __init__(self, config: MapConfig) -> None:
         self.config = config
         self.rows = NodeTable.empty(0)
         self.n_steps = 0
         self._next_uid = 0
+        self.removals = 0  # updates that removed rows so far (uids are never reused)
         self._entries: list[PoolEntry] = []
 
     def _new_uids(self, count: int) -> NDArrayInt:
@@ -222,17 +243,9 @@ class PredictionMap:
         if local.n_steps != self.n_steps:
             self._set_horizon(local.n_steps)
         r = self.rows
-        k = local.n_targets
         is_l = r.category == int(Category.L)
         # Match by track id: row of the L node of each local target, -1 when none.
-        node_row = np.full(k, -1, dtype=np.int64)
-        l_rows = np.flatnonzero(is_l)
-        if k and l_rows.size:
-            order = np.argsort(r.track_id[l_rows], kind="stable")
-            sorted_ids = r.track_id[l_rows][order]
-            pos = np.minimum(np.searchsorted(sorted_ids, local.target_id), sorted_ids.size - 1)
-            hit = sorted_ids[pos] == local.target_id
-            node_row[hit] = l_rows[order[pos[hit]]]
+        node_row = _match_by_track(r.category, r.track_id, kernel_array(local.target_id, np.int64), int(Category.L))
 
         # Unmatched predictions promote the nearest S node within the match threshold.
         unmatched = np.flatnonzero(node_row < 0)
@@ -259,6 +272,7 @@ class PredictionMap:
         keep &= ~((r.category == int(Category.S)) & (r.unmatched_cycles > self.config.s_expiry_cycles))
         if not keep.all():
             self.rows = r.take(keep)
+            self.removals += 1
             if self._entries:  # pools gathered before this update follow their rows
                 new_row = np.cumsum(keep) - 1
                 self._entries = [
@@ -275,15 +289,14 @@ class PredictionMap:
 
     def _write_local(self, rows: NDArrayInt, local: ForecastSet, local_rows: NDArrayInt, state_var: NDArrayFloat) -> None:
         r = self.rows
-        r.track_id[rows] = local.target_id[local_rows]
-        r.object_class[rows] = local.target_class[local_rows]
-        r.size_m[rows] = local.size_m[local_rows]
-        r.yaw_rad[rows] = local.yaw_rad[local_rows]
-        r.state_xy_m[rows] = local.state_xy_m[local_rows]
-        r.state_var_xy_m2[rows] = state_var[local_rows]
-        r.has_local[rows] = True
-        r.local_mean_xy_m[rows] = local.mean_xy_m[local_rows]
-        r.local_var_xy_m2[rows] = local.var_xy_m2[local_rows]
+        _write_rows(
+            kernel_array(rows, np.int64), kernel_array(local_rows, np.int64),
+            (r.track_id, r.object_class, r.yaw_rad, r.has_local),
+            (kernel_array(local.target_id, np.int64), kernel_array(local.target_class, np.int64), kernel_array(local.yaw_rad)),
+            (r.size_m, r.state_xy_m, r.state_var_xy_m2),
+            (kernel_array(local.size_m), kernel_array(local.state_xy_m), kernel_array(state_var)),
+            (r.local_mean_xy_m, r.local_var_xy_m2), (kernel_array(local.mean_xy_m), kernel_array(local.var_xy_m2)),
+        )  # fmt: skip
 
     def _set_horizon(self, n_steps: int) -> None:
         """A new receiver horizon: forecasts on the old timeline no longer apply."""
@@ -325,43 +338,55 @@ class PredictionMap:
 
     def gather_pools(self, rows: NDArrayInt) -> GatheredPools:
         """The pools of the given rows as padded arrays, the latest share per sender and row."""
-        n = rows.size
-        position_of_row = np.full(len(self.rows), -1, dtype=np.int64)
-        position_of_row[rows] = np.arange(n)
-        senders = sorted({entry.shares.sender_id for entry in self._entries})
+        return self.gather_fusion_inputs(np.zeros(0, dtype=np.int64), rows).shared
+
+    def gather_fusion_inputs(
+        self, local_rows: NDArrayInt, shared_rows: NDArrayInt, query_s: NDArrayFloat | None = None, ego_mean_xy_m: NDArrayFloat | None = None,
+        ego_var_xy_m2: NDArrayFloat | None = None,
+    ) -> FusionInputs:
+        """The pools of local_rows and of shared_rows as `gather_pools` lays them out (one column
+        block per sender, the same blocks for both), in one compiled pass over the pooled shares;
+        the local rows' pools get their ego forecast (query_s (H,), ego_* (N_L, H, 2)) appended
+        (the residual GP's zero residuals, see the layer)."""
+        entries = self._entries
+        senders = sorted({entry.shares.sender_id for entry in entries})
         code = {sender: c for c, sender in enumerate(senders)}
-        used = []  # (entry, code, positions, share rows) with every row's superseded shares left out
-        latest = np.full((n, len(senders)), -1, dtype=np.int64)
-        for index, entry in enumerate(self._entries):
-            pos = position_of_row[entry.node_rows]
-            latest[pos[pos >= 0], code[entry.shares.sender_id]] = index  # a later packet overwrites
-        for index, entry in enumerate(self._entries):
-            c = code[entry.shares.sender_id]
-            pos = position_of_row[entry.node_rows]
-            use = pos >= 0
-            use[use] = latest[pos[use], c] == index
-            if use.any():
-                used.append((entry, c, pos[use], entry.share_rows[use]))
-        width = np.zeros(len(senders), dtype=np.int64)
-        for entry, c, _, _ in used:
-            width[c] = max(width[c], entry.shares.times_s.size)
-        offset = [0, *np.cumsum(width).tolist()]
-        m = offset[-1]
-        times, mean, var, mask = np.zeros((n, m)), np.zeros((n, m, 2)), np.ones((n, m, 2)), np.zeros((n, m), dtype=bool)
-        weight_sum, weighted = np.zeros((n, 2)), np.zeros((n, 2))
-        for entry, c, pos, share_rows in used:
-            s = entry.shares
-            cols = slice(offset[c], offset[c] + s.times_s.size)
-            times[pos, cols] = s.times_s
-            mean[pos, cols] = s.mean_xy_m[share_rows]
-            var[pos, cols] = s.var_xy_m2[share_rows]
-            mask[pos, cols] = True
-            w = 1.0 / np.maximum(s.state_var_xy_m2[share_rows], 1e-9)
-            weight_sum[pos] += w  # positions are unique within one packet (one-to-one association)
-            weighted[pos] += w * s.state_xy_m[share_rows]
-        has = weight_sum > 0.0
-        safe = np.where(has, weight_sum, 1.0)
-        return GatheredPools(times, mean, var, mask, (latest >= 0).sum(axis=1), np.where(has, weighted / safe, 0.0), np.where(has, 1.0 / safe, np.inf))
+        n_pairs = [entry.node_rows.size for entry in entries]
+        f64 = np.float64
+        if entries:
+            e_steps = np.array([entry.shares.times_s.size for entry in entries], dtype=np.int64)
+            e_targets = np.array([entry.shares.n_targets for entry in entries], dtype=np.int64)
+            sample_data = [
+                np.concatenate([entry.shares.times_s for entry in entries], dtype=f64),
+                np.concatenate([entry.shares.mean_xy_m.reshape(-1) for entry in entries], dtype=f64),
+                np.concatenate([entry.shares.var_xy_m2.reshape(-1) for entry in entries], dtype=f64),
+                np.concatenate([entry.shares.state_xy_m for entry in entries], dtype=f64),
+                np.concatenate([entry.shares.state_var_xy_m2 for entry in entries], dtype=f64),
+            ]
+            pairs = [
+                np.repeat(np.arange(len(entries)), n_pairs),
+                np.concatenate([entry.share_rows for entry in entries], dtype=np.int64),
+                np.concatenate([entry.node_rows for entry in entries], dtype=np.int64),
+            ]
+        else:
+            e_steps = e_targets = np.zeros(0, dtype=np.int64)
+            sample_data = [np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2))]
+            pairs = [np.zeros(0, dtype=np.int64)] * 3
+        nl = local_rows.size
+        if query_s is None or ego_mean_xy_m is None or ego_var_xy_m2 is None:
+            query_s, ego_mean_xy_m, ego_var_xy_m2 = np.zeros(0), np.zeros((nl, 0, 2)), np.ones((nl, 0, 2))
+        out = _gather(
+            len(self.rows), kernel_array(local_rows, np.int64), kernel_array(shared_rows, np.int64), len(senders),
+            np.array([code[entry.shares.sender_id] for entry in entries], dtype=np.int64), e_steps, e_targets, *sample_data, *pairs,
+            kernel_array(query_s), kernel_array(ego_mean_xy_m), kernel_array(ego_var_xy_m2),
+        )  # fmt: skip
+        times_l, mean_l, var_l, mask_l, times_s, mean_s, var_s, mask_s, n_senders, state, state_var, floor, valid = out
+        return FusionInputs(
+            local=_pooled_samples(times_l, mean_l, var_l, mask_l, valid),
+            shared=GatheredPools(times_s, mean_s, var_s, mask_s, n_senders, state, state_var),
+            shared_pooled=_pooled_samples(times_s, mean_s, var_s, mask_s, valid),
+            shared_variance_floor=floor,
+        )
 
     def reset_pools(self) -> None:
         r = self.rows
@@ -369,3 +394,158 @@ class PredictionMap:
         r.pooled[:] = False
         self._entries = []
 
+
+
+@njit(cache=True, nogil=True)
+def _gather(
+    n_table, local_rows, shared_rows, n_senders, e_sender, e_steps, e_targets, times, mean, var, state, state_var, pair_entry, pair_share, pair_node,
+    query_s, ego_mean, ego_var,
+):
+    """`PredictionMap.gather_fusion_inputs` on the pooled shares flattened per entry (packet):
+    e_* (E,) per entry (sender code, samples S_e, targets K_e); times (sum S_e,), mean / var
+    (sum K_e S_e 2,) and state / state_var (sum K_e, 2) their arrays one after the other; pair_*
+    (P,) per pooled share (entry, share row, node row) in entry order. The latest share per
+    (row, sender) is used; a later entry overwrites. Returns the local pools (ego appended), the
+    shared pools, per shared row the number of senders, the inverse-variance state and its
+    variance (inf where no share) and the variance floor, and whether every value is finite with
+    positive real variances."""
+    nl, ns = local_rows.size, shared_rows.size
+    n = nl + ns
+    h = query_s.size
+    n_entries = e_sender.size
+    pos_of_row = np.full(n_table, -1, dtype=np.int64)
+    for i in range(nl):
+        pos_of_row[local_rows[i]] = i
+    for i in range(ns):
+        pos_of_row[shared_rows[i]] = nl + i
+    latest = np.full((n, max(n_senders, 1)), -1, dtype=np.int64)
+    for p in range(pair_entry.size):
+        pos = pos_of_row[pair_node[p]]
+        if pos >= 0:
+            latest[pos, e_sender[pair_entry[p]]] = pair_entry[p]
+    # column blocks: per sender the widest of its entries that still contribute a share
+    width = np.zeros(max(n_senders, 1), dtype=np.int64)
+    for p in range(pair_entry.size):
+        pos = pos_of_row[pair_node[p]]
+        e = pair_entry[p]
+        if pos >= 0 and latest[pos, e_sender[e]] == e:
+            width[e_sender[e]] = max(width[e_sender[e]], e_steps[e])
+    offset = np.zeros(width.size + 1, dtype=np.int64)
+    for c in range(width.size):
+        offset[c + 1] = offset[c] + width[c]
+    m = offset[width.size] if n_senders else 0
+    t_off = np.zeros(n_entries + 1, dtype=np.int64)
+    s_off = np.zeros(n_entries + 1, dtype=np.int64)
+    k_off = np.zeros(n_entries + 1, dtype=np.int64)
+    for e in range(n_entries):
+        t_off[e + 1] = t_off[e] + e_steps[e]
+        s_off[e + 1] = s_off[e] + e_targets[e] * e_steps[e] * 2
+        k_off[e + 1] = k_off[e] + e_targets[e]
+    times_l, mean_l, var_l, mask_l = np.zeros((nl, m + h)), np.zeros((nl, m + h, 2)), np.ones((nl, m + h, 2)), np.zeros((nl, m + h), dtype=np.bool_)
+    times_s, mean_s, var_s, mask_s = np.zeros((ns, m)), np.zeros((ns, m, 2)), np.ones((ns, m, 2)), np.zeros((ns, m), dtype=np.bool_)
+    weight_sum = np.zeros((n, 2))
+    weighted = np.zeros((n, 2))
+    valid = True
+    for p in range(pair_entry.size):
+        pos = pos_of_row[pair_node[p]]
+        e = pair_entry[p]
+        if pos < 0 or latest[pos, e_sender[e]] != e:
+            continue
+        steps = e_steps[e]
+        col = offset[e_sender[e]]
+        base = s_off[e] + pair_share[p] * steps * 2
+        local = pos < nl
+        r = pos if local else pos - nl
+        for j in range(steps):
+            t = times[t_off[e] + j]
+            mx, my = mean[base + 2 * j], mean[base + 2 * j + 1]
+            vx, vy = var[base + 2 * j], var[base + 2 * j + 1]
+            valid &= math.isfinite(t) and math.isfinite(mx) and math.isfinite(my) and vx > 0.0 and vy > 0.0 and vx < math.inf and vy < math.inf
+            if local:
+                times_l[r, col + j], mean_l[r, col + j, 0], mean_l[r, col + j, 1], var_l[r, col + j, 0], var_l[r, col + j, 1] = t, mx, my, vx, vy
+                mask_l[r, col + j] = True
+            else:
+                times_s[r, col + j], mean_s[r, col + j, 0], mean_s[r, col + j, 1], var_s[r, col + j, 0], var_s[r, col + j, 1] = t, mx, my, vx, vy
+                mask_s[r, col + j] = True
+        share = k_off[e] + pair_share[p]
+        for a in range(2):
+            w = 1.0 / max(state_var[share, a], 1e-9)
+            weight_sum[pos, a] += w  # positions are unique within one packet (one-to-one association)
+            weighted[pos, a] += w * state[share, a]
+    for r in range(nl):
+        for j in range(h):
+            times_l[r, m + j] = query_s[j]
+            mask_l[r, m + j] = True
+            for a in range(2):
+                mean_l[r, m + j, a] = ego_mean[r, j, a]
+                var_l[r, m + j, a] = ego_var[r, j, a]
+    n_senders_s = np.zeros(ns, dtype=np.int64)
+    state_s, state_var_s, floor_s = np.zeros((ns, 2)), np.empty((ns, 2)), np.empty((ns, 2))
+    for r in range(ns):
+        pos = nl + r
+        for c in range(latest.shape[1]):
+            if latest[pos, c] >= 0:
+                n_senders_s[r] += 1
+        for a in range(2):
+            has = weight_sum[pos, a] > 0.0
+            safe = weight_sum[pos, a] if has else 1.0
+            state_s[r, a] = weighted[pos, a] / safe if has else 0.0
+            state_var_s[r, a] = 1.0 / safe if has else math.inf
+            smallest = math.inf
+            for j in range(m):
+                if mask_s[r, j]:
+                    smallest = min(smallest, var_s[r, j, a])
+            f = smallest / max(n_senders_s[r], 1)
+            floor_s[r, a] = f if math.isfinite(f) else 0.0
+    return times_l, mean_l, var_l, mask_l, times_s, mean_s, var_s, mask_s, n_senders_s, state_s, state_var_s, floor_s, valid
+
+
+@njit(cache=True, nogil=True)
+def _match_by_track(category, track_id, target_id, l_category):
+    """(K,) row of the Category L node of each local target by track id (the first such row), -1 if none."""
+    node_row = np.full(target_id.size, -1, dtype=np.int64)
+    for i in range(target_id.size):
+        for row in range(category.size):
+            if category[row] == l_category and track_id[row] == target_id[i]:
+                node_row[i] = row
+                break
+    return node_row
+
+
+@njit(cache=True, nogil=True)
+def _write_rows(rows, src_rows, flat_dst, flat_src, pair_dst, pair_src, track_dst, track_src):
+    """Copy the local targets src_rows into the node rows `rows` (`PredictionMap._write_local`):
+    flat_dst = (track_id, object_class, yaw_rad, has_local) from flat_src = (target_id,
+    target_class, yaw_rad); pair_dst / pair_src (size, state, state variance) per row; track_dst /
+    track_src (local forecast mean, variance) (H, 2) per row."""
+    track_id, object_class, yaw, has_local = flat_dst
+    target_id, target_class, target_yaw = flat_src
+    for q in range(rows.size):
+        row, src = rows[q], src_rows[q]
+        track_id[row] = target_id[src]
+        object_class[row] = target_class[src]
+        yaw[row] = target_yaw[src]
+        has_local[row] = True
+        for a in range(3):
+            dst_arr, src_arr = pair_dst[a], pair_src[a]
+            for c in range(dst_arr.shape[1]):
+                dst_arr[row, c] = src_arr[src, c]
+        for a in range(2):
+            dst_arr, src_arr = track_dst[a], track_src[a]
+            for h in range(dst_arr.shape[1]):
+                for c in range(2):
+                    dst_arr[row, h, c] = src_arr[src, h, c]
+
+
+def warm_up_kernels() -> None:
+    """Compile or load this module's kernels (see `layer.warm_up_kernels`) with the argument types
+    of a real cycle."""
+    table = NodeTable.blank(1, 1)
+    one = np.zeros(1, dtype=np.int64)
+    _match_by_track(table.category, table.track_id, one, int(Category.L))
+    _write_rows(
+        one, one, (table.track_id, table.object_class, table.yaw_rad, table.has_local), (one, one, np.zeros(1)),
+        (table.size_m, table.state_xy_m, table.state_var_xy_m2), (np.zeros((1, 3)), np.zeros((1, 2)), np.zeros((1, 2))),
+        (table.local_mean_xy_m, table.local_var_xy_m2), (np.zeros((1, 1, 2)), np.zeros((1, 1, 2))),
+    )  # fmt: skip
+    PredictionMap(MapConfig()).gather_fusion_inputs(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))

@@ -7,6 +7,8 @@ a gated-open L node moves toward an offset share, a gated-closed one keeps its l
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -222,3 +224,21 @@ def test_unpooled_l_node_keeps_local_forecast_even_when_gate_open() -> None:
     _check_flags(output, local)
     assert output.pooled.tolist() == [False] and output.gate_open.tolist() == [False]
     np.testing.assert_array_equal(output.forecasts.mean_xy_m[0], local.mean_xy_m[0])
+
+
+def test_kf_gate_matches_the_track_bank_definition() -> None:
+    # the compiled gate recomputes trace(P) and the running median: check both against TrackBank
+    rng = np.random.default_rng(3)
+    bank = _tracks(*[(100 + i, int(rng.integers(0, 6)), float(rng.uniform(0.3, 3.0))) for i in range(12)])
+    history = rng.uniform(0.5, 2.0, bank.cov_trace_history.shape)
+    history[rng.uniform(size=history.shape) < 0.4] = np.nan  # partly filled histories
+    history[0] = np.nan  # nothing filled yet: the ratio test is closed
+    bank = dataclasses.replace(bank, cov_trace_history=history, p=bank.p * rng.uniform(0.5, 2.0, (12, 1, 1)))
+    config = FusionConfig(enabled=True, method="ivw")
+    layer = CollaborationLayer(config)
+    node_ids = np.array([105, 100, 999, 111, 103, -1], dtype=np.int64)
+    ratio = bank.cov_trace / np.maximum(bank.cov_trace_median, 1e-12)
+    expected_open = (bank.streak >= config.min_streak) | (ratio >= config.cov_ratio)
+    expected = np.array([expected_open[list(bank.track_id).index(t)] if t in bank.track_id else False for t in node_ids])
+    np.testing.assert_array_equal(layer._gate(bank, node_ids), expected)
+    assert expected.any() and not expected.all()
