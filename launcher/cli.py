@@ -28,7 +28,9 @@ def run(
     mode: RunMode = typer.Option(RunMode.LOCKSTEP, "--mode", case_sensitive=False, help="lockstep (deterministic tick barrier) or realtime (wall clock)."),
     out: Path | None = typer.Option(None, "--out", help="Run directory (default: runs/<time>_<scenario>_seed<N>_<mode>)."),
     fleet: Path | None = typer.Option(None, "--fleet", exists=True, dir_okay=False, help="Fleet file (TOML) with per-vehicle settings."),
-    fusion: str | None = typer.Option(None, "--fusion", help="Turn on collaborative fusion for every vehicle with this fuser: gp, gp-exact, ivw or none."),
+    fusion: str | None = typer.Option(
+        None, "--fusion", help="Fuser of every vehicle: gp (the default), gp-exact, ivw or none; off: no collaboration layer (individual forecasts only)."
+    ),
     netem: str | None = typer.Option(
         None, "--netem",
         help="V2V channel for every vehicle: none, paper-delay, paper-delay-drop or a profile file (TOML). "
@@ -131,6 +133,8 @@ def _print_conversion_summary(scenario: Scenario, out: Path) -> None:
 DATASETS_DIR = Path("../shared/datasets")
 AV2_LOG = "av2/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 L5_SCENE = "lyft_l5kit_single_scene"
+# Real vehicles for training: an Austin motion-forecasting scenario (the held-out AV2 log is Pittsburgh).
+AV2_FORECASTING = "av2/forecasting_scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 # ETH/UCY split: five files train, three are held out for evaluation (pedestrians on unseen scenes).
 ETH_UCY_TRAIN = ("biwi_eth", "crowds_zara01", "crowds_zara03", "students001", "uni_examples")
 ETH_UCY_HELD_OUT = ("biwi_hotel", "crowds_zara02", "students003")
@@ -139,8 +143,11 @@ DEFAULT_EVAL_SEEDS = "100"  # built-in scenes for evaluation: seeds never used i
 
 
 def default_training_specs(datasets_dir: Path) -> list[str]:
-    """The shipped checkpoints' data: procedural scenes, the Lyft L5 scene and five ETH/UCY files."""
-    return ["builtin:urban", f"l5kit:{datasets_dir / L5_SCENE}", *(f"ethucy:{datasets_dir / 'eth_ucy' / name}.txt" for name in ETH_UCY_TRAIN)]
+    """The shipped LSTM's data: procedural scenes, the Lyft L5 scene, five ETH/UCY files and the AV2 forecasting scenario."""
+    return [
+        "builtin:urban", f"l5kit:{datasets_dir / L5_SCENE}", *(f"ethucy:{datasets_dir / 'eth_ucy' / name}.txt" for name in ETH_UCY_TRAIN),
+        f"av2-forecasting:{datasets_dir / AV2_FORECASTING}",
+    ]
 
 
 def default_evaluation_specs(datasets_dir: Path) -> list[str]:
@@ -226,7 +233,7 @@ def _load_windows(runs: list[tuple[str, str, int]], step_s: float, history_steps
 def train_predictor_command(
     kind: str = typer.Option("lstm", "--kind", help="Model: lstm or transformer."),
     out: Path = typer.Option(..., "--out", dir_okay=False, help="Checkpoint file to write (.pt)."),
-    data: list[str] | None = typer.Option(None, "--data", help="Scenario spec to train on (repeatable); default: builtin:urban, the Lyft L5 scene and five ETH/UCY files."),
+    data: list[str] | None = typer.Option(None, "--data", help="Scenario spec to train on (repeatable); default: builtin:urban, the Lyft L5 scene, five ETH/UCY files and the AV2 forecasting scenario."),
     seeds: str = typer.Option(DEFAULT_TRAIN_SEEDS, "--seeds", help="Seeds of the built-in procedural specs, e.g. 1-8 or 1,3,5."),
     datasets_dir: Path = typer.Option(DATASETS_DIR, "--datasets-dir", help="Where the real excerpts are (for the default --data)."),
     history_s: float = typer.Option(1.0, "--history-s", help="History fed to the model (paper '12': 1 s, '23': 2 s)."),
@@ -236,14 +243,17 @@ def train_predictor_command(
     num_layers: int = typer.Option(1, "--layers", help="LSTM or Transformer layers."),
     num_heads: int = typer.Option(4, "--heads", help="Transformer attention heads."),
     feedforward_size: int = typer.Option(128, "--feedforward-size", help="Transformer feed-forward width."),
-    kinematic_skip: str = typer.Option("kf", "--kinematic-skip", help="The mean corrects this continuation of the history: kf (the CA Kalman filter's rollout), cv, ca (least-squares fit) or none."),
-    correction_ramp: bool = typer.Option(True, "--correction-ramp/--no-correction-ramp", help="Scale the network's mean correction at step k by k/F."),
+    kinematic_skip: str = typer.Option("kf", "--kinematic-skip", help="The mean corrects this continuation of the history: tracker (the tracker's CA Kalman rollout, the baseline's mean), kf (a CA filter run again over the filtered history), cv, ca (least-squares fit) or none."),
+    correction_ramp: bool = typer.Option(True, "--correction-ramp/--no-correction-ramp", help="Scale the network's mean correction at step k by (k/F)^power."),
+    correction_ramp_power: float = typer.Option(1.0, "--correction-ramp-power", help="Power of the correction ramp (above 1: later onset)."),
     filter_history: bool = typer.Option(True, "--filter-history/--raw-history", help="Train on the tracker's filtered positions (as the agent sees them) or on the raw annotations."),
     nll_target: str = typer.Option("integrated", "--nll-target", help="NLL on integrated positions or on each step's displacement: integrated or steps."),
     beta_nll: float = typer.Option(0.5, "--beta-nll", help="beta-NLL weighting in [0, 1] (0: the plain Gaussian NLL)."),
     epsilon_m: float = typer.Option(0.01, "--epsilon-m", help="FGSM step on the history positions, metres (0: no adversarial term)."),
     adversarial_weight: float = typer.Option(1.0, "--adversarial-weight", help="Weight of the adversarial NLL in the loss."),
     truncate_probability: float = typer.Option(0.3, "--truncate-probability", help="Share of training histories cut short each epoch."),
+    wander_amplitude_m: float = typer.Option(0.0, "--wander-amplitude-m", help="Largest slow wander added to synthetic (builtin:) tracks each epoch, metres (0: none)."),
+    wander_probability: float = typer.Option(0.5, "--wander-probability", help="Share of synthetic windows that wander each epoch."),
     learning_rate: float = typer.Option(1e-3, "--learning-rate", help="Adam learning rate (cosine decay over --epochs)."),
     batch_size: int = typer.Option(256, "--batch-size"),
     max_epochs: int = typer.Option(30, "--epochs", help="Most epochs to run."),
@@ -265,8 +275,10 @@ def train_predictor_command(
         recipe = TrainingRecipe(
             kind=kind, history_s=history_s, horizon_s=horizon_s, step_s=step_s, hidden_size=hidden_size, num_layers=num_layers,
             num_heads=num_heads, feedforward_size=feedforward_size, kinematic_skip=kinematic_skip, correction_ramp=correction_ramp,
+            correction_ramp_power=correction_ramp_power,
             filter_history=filter_history, nll_target=nll_target,
             beta_nll=beta_nll, epsilon_m=epsilon_m, adversarial_weight=adversarial_weight, truncate_probability=truncate_probability,
+            wander_amplitude_m=wander_amplitude_m, wander_probability=wander_probability,
             learning_rate=learning_rate, batch_size=batch_size, max_epochs=max_epochs, patience_epochs=patience_epochs,
             validation_fraction=validation_fraction, stride_steps=stride_steps, seed=seed, threads=threads,
         )

@@ -81,12 +81,23 @@ def fleet_vehicles(fleet: dict[str, Any] | None, scenario: Scenario) -> list[Fle
     return vehicles
 
 
+FUSION_OFF = "off"
+
+
 def with_fusion(fleet: dict[str, Any] | None, method: str) -> dict[str, Any]:
-    """The fleet with fusion enabled for every vehicle using `method` (the --fusion option)."""
+    """The fleet with every vehicle fusing with `method`, or not fusing for "off" (the --fusion option).
+
+    The command line wins over per-vehicle fusion settings of the fleet file.
+    """
     fleet = dict(fleet or {})
+    setting = {"enabled": False} if method == FUSION_OFF else {"enabled": True, "method": method}
     defaults = dict(fleet.get("defaults", {}))
-    defaults["fusion"] = {**defaults.get("fusion", {}), "enabled": True, "method": method}
+    defaults["fusion"] = {**defaults.get("fusion", {}), **setting}
     fleet["defaults"] = defaults
+    if fleet.get("vehicle"):
+        fleet["vehicle"] = [
+            {**entry, "fusion": {**entry["fusion"], **setting}} if isinstance(entry.get("fusion"), dict) else dict(entry) for entry in fleet["vehicle"]
+        ]
     return fleet
 
 

@@ -29,6 +29,7 @@ from launcher.evaluation.plots import RUNTIME_BOXPLOT_FILE, plot_runtime_boxplot
 from launcher.evaluation.report import write_reports
 from launcher.fleet import fleet_vehicles, load_fleet_file, resolve_agent_configs, with_channel, with_fusion
 from netem.channel import make_channel
+from vehicle_agent.codec import planes
 from netem.plots import DELAY_BY_SIZE_CLASS_FILE, DELAY_VS_SIZE_FILE, PACKET_SIZES_FILE, plot_delay_by_size_class, plot_delay_vs_size, plot_packet_sizes
 from netem.validation import compare_with_model
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
@@ -54,7 +55,7 @@ class RunOptions:
     mode: RunMode = RunMode.LOCKSTEP
     out_dir: Path | None = None
     fleet_path: Path | None = None
-    fusion_method: str | None = None  # turn fusion on for every vehicle with this fuser
+    fusion_method: str | None = None  # every vehicle's fuser (gp, gp-exact, ivw, none) or "off"; None: the fleet's
     netem_profile: str | None = None  # channel profile for every vehicle (none, paper-delay, paper-delay-drop or a file)
     startup_timeout_s: float = 30.0
     tick_timeout_s: float = 30.0
@@ -148,6 +149,7 @@ class _Launcher:
         vehicle_ids = [c.vehicle_id for c in configs]
         self.log("run_start", pid=os.getpid(), run_id=self.run_id, scenario=scenario.name, seed=options.seed, mode=options.mode.value, router=endpoint, vehicles=vehicle_ids)
 
+        planes.warm_up()  # compile the codec loops once here (on-disk cache), not in every agent at once
         supervisor = Supervisor(self.run_dir / "logs")
         router = zenoh.open(router_config(endpoint))
         try:
@@ -397,8 +399,8 @@ def run_netem_comparison(options: RunOptions, profiles: list[str], console: Cons
     """
     if len(set(profiles)) != len(profiles):
         raise ValueError(f"--netem lists a profile twice: {profiles}")
-    if options.fusion_method is None and options.fleet_path is None:
-        raise ValueError("comparing channel profiles needs fusion: add --fusion gp (or a fleet file that enables it)")
+    if options.fusion_method == "off":
+        raise ValueError("comparing channel profiles needs fusion: drop --fusion off")
     for profile in profiles:
         make_channel(profile, options.seed)  # fail on a bad profile before running anything
     base = Path(options.out_dir) if options.out_dir else default_run_dir(options)

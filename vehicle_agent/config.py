@@ -199,11 +199,11 @@ class MapConfig:
 class FusionConfig:
     """Aggregating mode: whether to fuse, with which fuser, and the KF-gate thresholds.
 
-    Off by default until the fast GP path meets its runtime budget (see README); enable it per
-    fleet with `fusion = { enabled = true }`.
+    On by default with the fast `gp` fuser; a fleet turns it off per vehicle with
+    `fusion = { enabled = false }` (that vehicle then only shares and scores its own forecasts).
     """
 
-    enabled: bool = False
+    enabled: bool = True
     method: str = "gp"  # one of FUSION_METHODS
     min_streak: int = 1  # lambda_min_streak: open the gate after this many predict-only frames
     cov_ratio: float = 1.5  # lambda_cov_ratio: or when trace(P) / running median reaches this
