@@ -6,6 +6,7 @@ end in `?name=value&...` options:
     av2:<log dir>[?ivs=K]                Argoverse 2 sensor log directory
     l5kit:<zarr dir>[?ivs=K&scene=S]     Lyft L5 zarr group (or a folder holding one .zarr group)
     ethucy:<file.txt>                    ETH/UCY pedestrian file (no IVs: convert and evaluate only)
+    av2-forecasting:<parquet or dir>[?ivs=K]  Argoverse 2 motion-forecasting scenario (scenario_*.parquet)
 
 `ivs` is K, the number of virtual IVs (the recording vehicle plus the K-1 longest-lived
 vehicles near it; default 4, fewer when the log has fewer; see vehicle_agent/scenario/virtual_ivs.py).
@@ -63,6 +64,12 @@ def _l5kit(path: str, seed: int, options: dict[str, str], progress: ProgressFn) 
     return load_l5kit_scene(Path(path), _int_option(options, "scene", 0, minimum=0), _selection(options), progress=progress)
 
 
+def _av2_forecasting(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
+    from vehicle_agent.scenario.av2_forecasting import load_av2_forecasting_scenario
+
+    return load_av2_forecasting_scenario(Path(path), _selection(options), progress)
+
+
 def _ethucy(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
     from vehicle_agent.scenario.eth_ucy import load_eth_ucy
 
@@ -90,6 +97,13 @@ SOURCES: dict[str, ScenarioSource] = {
         "ethucy",
         "ethucy:<file.txt> - ETH/UCY pedestrian trajectories, pedestrians only and no IVs (for convert and predictor evaluation)",
         _ethucy,
+    ),
+    "av2-forecasting": ScenarioSource(
+        "av2-forecasting",
+        "av2-forecasting:<scenario_*.parquet or its dir>[?ivs=K] - Argoverse 2 motion-forecasting scenario (tracked, no boxes: "
+        f"class-typical sizes); IVs: the AV + K-1 vehicles near it (default K={DEFAULT_N_IVS})",
+        _av2_forecasting,
+        ("ivs",),
     ),
 }
 

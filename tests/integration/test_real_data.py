@@ -89,3 +89,15 @@ def test_converted_log_runs_from_its_file(tmp_path: Path) -> None:
     result = launch(["run", "--scenario", f"file:{scene}", "--out", str(tmp_path / "run"), "--no-progress"])
     assert result.returncode == 0, result.stderr[-3000:]
     assert len(read_metrics(tmp_path / "run")["vehicles"]) == 3
+
+
+def test_av2_forecasting_scenario_converts(tmp_path: Path) -> None:
+    """The Austin forecasting scenario (a predictor training source) resolves through the launcher's spec."""
+    path = REAL_DATASETS / "av2" / "forecasting_scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+    if not path.exists():
+        pytest.skip(f"real dataset excerpt {path} is not on this machine")
+    scene = tmp_path / "forecasting.npz"
+    converted = launch(["convert", f"av2-forecasting:{path}", str(scene), "--ivs", "2"])
+    assert converted.returncode == 0, converted.stderr[-3000:]
+    scenario = Scenario.load(scene)
+    assert scenario.name.startswith("av2-forecasting:") and scenario.n_frames == 110 and len(scenario.iv_ids) == 2

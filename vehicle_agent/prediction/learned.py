@@ -32,7 +32,7 @@ from vehicle_agent.scenario.model import ObjectClass
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 LEARNED_KINDS = ("lstm", "transformer")
-KINEMATIC_SKIPS = ("none", "cv", "ca", "kf")
+KINEMATIC_SKIPS = ("none", "cv", "ca", "kf", "tracker")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,9 +63,10 @@ class ModelConfig:
     logvar_max: float = 8.0
     min_step_std_m: float = 0.01
     kinematic_skip: str = "cv"  # one of KINEMATIC_SKIPS, see gaussian_steps
-    correction_ramp: bool = False  # scale the network's mean correction at step k by k / F (see gaussian_steps)
-    # Kalman skip ("kf"): the CA filter whose gains estimate the current position, velocity and
-    # acceleration from the history (the agents' default tracker settings).
+    correction_ramp: bool = False  # scale the network's mean correction at step k by (k / F)^correction_ramp_power (see gaussian_steps)
+    correction_ramp_power: float = 1.0
+    # Kalman skips ("kf", "tracker"): the CA filter whose gains estimate the current position,
+    # velocity and acceleration from the history (the agents' default tracker settings).
     kf_measurement_std_m: float = 0.05
     kf_accel_noise_std_mps2: float = 1.0
     kf_initial_velocity_std_mps: float = 5.0
@@ -87,6 +88,8 @@ class ModelConfig:
             raise ValueError(f"transformer hidden_size ({self.hidden_size}) must be a multiple of num_heads ({self.num_heads})")
         if self.kinematic_skip not in KINEMATIC_SKIPS:
             raise ValueError(f"model kinematic_skip must be one of {', '.join(KINEMATIC_SKIPS)}, got {self.kinematic_skip!r}")
+        if not self.correction_ramp_power > 0:
+            raise ValueError(f"model correction_ramp_power must be positive, got {self.correction_ramp_power!r}")
         if not self.logvar_min < self.logvar_max:
             raise ValueError("model logvar_min must be below logvar_max")
 
@@ -186,10 +189,42 @@ def kalman_gains(history_steps: int, step_s: float, measurement_std_m: float, ac
     return weights
 
 
+@functools.lru_cache(maxsize=8)
+def tracker_gains(history_steps: int, step_s: float, measurement_std_m: float, accel_noise_std_mps2: float, velocity_std_mps: float, accel_std_mps2: float) -> NDArrayFloat:
+    """(H, H, 3) weights like `kalman_gains`, but of the filter's OWN position estimates: the
+    tracker's [position, velocity, acceleration] recovered from the filtered history it keeps.
+
+    The agent's tracker hands the predictor its filtered positions, not the raw measurements.
+    Running the filter again over them (`kalman_gains`) smooths twice and lags the Kalman
+    baseline's state. The filtered positions are a lower-triangular linear map L of the
+    measurements (first row 1, then the position gain of each update, all positive), so the
+    tracker's state G z is G L^-1 of them: exactly the state the Kalman baseline rolls out."""
+    raw = kalman_gains(history_steps, step_s, measurement_std_m, accel_noise_std_mps2, velocity_std_mps, accel_std_mps2)
+    weights = np.zeros_like(raw)
+    for m in range(1, history_steps + 1):
+        x = np.zeros((m, kalman.STATE_DIM))
+        x[:, 0] = np.eye(m)[:, 0]  # impulse j on x at row j: filter row 0 starts at it
+        p = kalman.initial_covariance(m, measurement_std_m, velocity_std_mps, accel_std_mps2)
+        filtered = np.zeros((m, m))  # filtered[j, i]: position after row i for an impulse at row j
+        filtered[:, 0] = x[:, 0]
+        impulses = np.zeros((m, m, 2))
+        impulses[np.arange(m), np.arange(m), 0] = 1.0
+        for row in range(1, m):
+            x, p = kalman.predict(x, p, np.full(m, step_s), accel_noise_std_mps2)
+            x, p = kalman.update(x, p, impulses[:, row], measurement_std_m)
+            filtered[:, row] = x[:, 0]
+        state_of_raw = raw[m - 1, history_steps - m :, :]  # (m, 3)
+        # state = G z and positions = L z with L = filtered^T, so state = G L^-1 positions.
+        weights[m - 1, history_steps - m :, :] = np.linalg.solve(filtered, state_of_raw)
+    return weights
+
+
 def _kalman_state(positions: torch.Tensor, valid: torch.Tensor, config: ModelConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The Kalman filter's current (B, 2) position, velocity per step and acceleration per step^2
-    (in the units of `positions`), from the valid rows (a suffix of the history)."""
-    gains = kalman_gains(
+    (in the units of `positions`), from the valid rows (a suffix of the history): a filter run
+    over them ("kf") or the tracker state they were filtered with ("tracker", see tracker_gains)."""
+    gain_fn = tracker_gains if config.kinematic_skip == "tracker" else kalman_gains
+    gains = gain_fn(
         config.history_steps, config.step_s, config.kf_measurement_std_m, config.kf_accel_noise_std_mps2,
         config.kf_initial_velocity_std_mps, config.kf_initial_accel_std_mps2,
     )
@@ -213,7 +248,7 @@ def expand_features(base: torch.Tensor, valid: torch.Tensor, config: ModelConfig
     steps = (positions[:, 1:] - positions[:, :-1]) * to_steps * pair
     steps = torch.cat([torch.zeros_like(steps[:, :1]), steps], dim=1)
     offset = torch.zeros_like(positions[:, 0])
-    if config.kinematic_skip == "kf":
+    if config.kinematic_skip in ("kf", "tracker"):
         offset, v, a = _kalman_state(positions, valid, config)
         offset = offset * to_steps
     else:
@@ -223,7 +258,7 @@ def expand_features(base: torch.Tensor, valid: torch.Tensor, config: ModelConfig
     kinematics = torch.cat([v, a], dim=-1)[:, None, :].expand(-1, h, -1)
     features = torch.cat([positions, steps, kinematics, base[..., 2:]], dim=-1)
     k = torch.arange(1, config.horizon_steps + 1, dtype=base.dtype)[None, :, None]
-    if config.kinematic_skip == "kf":
+    if config.kinematic_skip in ("kf", "tracker"):
         # The Kalman predictor's rollout F^k x as step displacements: from its position estimate
         # (the first step also closes the gap to it) on at constant acceleration.
         skip = v[:, None, :] + a[:, None, :] * (k - 0.5)
@@ -237,20 +272,29 @@ def expand_features(base: torch.Tensor, valid: torch.Tensor, config: ModelConfig
     return features, skip
 
 
-def gaussian_steps(network: nn.Module, base: torch.Tensor, valid: torch.Tensor, config: ModelConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """Normalised step-displacement means and variances, (B, F, 2) each, of (B, H, C) base features.
+def gaussian_steps(
+    network: nn.Module, base: torch.Tensor, valid: torch.Tensor, config: ModelConfig, skip_base: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normalised step-displacement means and variances, (B, F, 2) each, of (B, H, C) base features
+    (the skip from `skip_base` instead when given: the training attack perturbs only what the network reads).
 
-    The network's mean is a correction to the kinematic skip (`kinematic_skip`: "kf" the CA
-    Kalman filter's rollout of the same history, exactly the Kalman baseline's mean; "cv"/"ca"
+    The network's mean is a correction to the kinematic skip (`kinematic_skip`: "tracker" the
+    rollout of the tracker state behind the filtered history the agent feeds, exactly the Kalman
+    baseline's mean; "kf" a CA Kalman filter run over the history as given (the baseline's mean
+    only for raw measurements: over filtered ones it smooths twice and lags); "cv"/"ca"
     the least-squares fit continued at constant velocity/acceleration; "none"): "keep going" is
     the starting point and the network learns the braking, turning and noise it sees."""
     features, skip = expand_features(base, valid, config)
+    if skip_base is not None:
+        skip = expand_features(skip_base, valid, config)[1]
     raw = network(features, valid)
     correction = raw[..., :2]
     if config.correction_ramp:
         # Deviations from the kinematic continuation build up with the horizon: start them at zero,
         # so the first steps keep the skip's precision instead of the network's output noise.
-        ramp = torch.arange(1, config.horizon_steps + 1, dtype=raw.dtype) / config.horizon_steps
+        # A power above 1 keeps the network off the first few steps, where the tracker's rollout
+        # of clean 10 Hz tracks is near exact (see checkpoints/RECIPE.md).
+        ramp = (torch.arange(1, config.horizon_steps + 1, dtype=raw.dtype) / config.horizon_steps) ** config.correction_ramp_power
         correction = correction * ramp[None, :, None]
     floor = (config.min_step_std_m / config.displacement_scale_m) ** 2
     return correction + skip, torch.exp(torch.clamp(raw[..., 2:], config.logvar_min, config.logvar_max)) + floor

@@ -70,6 +70,7 @@ def training_loss(
     epsilon: float,
     adversarial_weight: float,
     beta: float = 0.0,
+    attack_moves_skip: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(total loss to minimise, clean NLL) of one batch of base features (learned.base_features);
     `epsilon` in normalised position units (0: no adversarial term).
@@ -77,10 +78,12 @@ def training_loss(
     The attack moves the history positions; every derived channel (step displacements, fitted
     kinematics, the skip) is recomputed from the moved positions (learned.expand_features), so
     the perturbed input is a consistent history and the gradient sign is that of the loss with
-    respect to the positions themselves."""
+    respect to the positions themselves. With `attack_moves_skip` off the skip stays that of the
+    clean history: the attack then trains the network's correction to be robust, instead of
+    teaching it to undo shifts of the Kalman rollout that no real tracker state would make."""
 
-    def nll(inputs: torch.Tensor) -> torch.Tensor:
-        mean, var = gaussian_steps(network, inputs, valid, config)
+    def nll(inputs: torch.Tensor, skip_base: torch.Tensor | None = None) -> torch.Tensor:
+        mean, var = gaussian_steps(network, inputs, valid, config, skip_base)
         return prediction_nll(mean, var, target_step, nll_target, beta)
 
     if epsilon <= 0.0 or adversarial_weight <= 0.0:
@@ -89,5 +92,5 @@ def training_loss(
     inputs = features.detach().requires_grad_(True)
     clean = nll(inputs)
     (gradient,) = torch.autograd.grad(clean, inputs, retain_graph=True)
-    adversarial = nll(fgsm_perturbation(features, valid, gradient.detach(), epsilon))
+    adversarial = nll(fgsm_perturbation(features, valid, gradient.detach(), epsilon), None if attack_moves_skip else features.detach())
     return clean + adversarial_weight * adversarial, clean

@@ -8,8 +8,10 @@ weights bit for bit on one machine.
 
 Each epoch re-encodes the training windows with a fresh random truncation: with probability
 `truncate_probability` a window keeps only its last m positions (m uniform in 1..H-1), so the
-model learns to forecast young tracks, whose padded history it will see in the agent. The
-validation windows keep their full history. Early stopping keeps the weights of the epoch with
+model learns to forecast young tracks, whose padded history it will see in the agent; with
+`filter_history` a cut window is filtered again from its first kept row, as the tracker's filter
+of a young track starts there (see young_track_histories). The validation windows keep their
+full history. Early stopping keeps the weights of the epoch with
 the lowest validation NLL and stops after `patience_epochs` epochs without improvement.
 """
 
@@ -48,13 +50,20 @@ class TrainingRecipe:
     feedforward_size: int = 128
     dropout: float = 0.0
     rotate_to_heading: bool = True
-    kinematic_skip: str = "kf"  # the mean corrects the CA Kalman rollout of the history (see learned.gaussian_steps)
+    kinematic_skip: str = "kf"  # what the mean corrects (see learned.gaussian_steps); "tracker": the Kalman baseline's rollout
     correction_ramp: bool = True
+    correction_ramp_power: float = 1.0  # the ramp is (k / F)^power
     nll_target: str = "integrated"
     beta_nll: float = 0.5  # 0: the plain Gaussian NLL; > 0: beta-NLL weighting (see losses.py)
     epsilon_m: float = 0.01  # FGSM step on the history positions, in metres
     adversarial_weight: float = 1.0
+    attack_moves_skip: bool = True  # False: the FGSM history moves the network's input only, the skip stays clean (see losses.py)
     truncate_probability: float = 0.3
+    # Track wander (see add_wander): real tracks of standing objects drift by centimetres at
+    # ~0.1 m/s while synthetic ones stand perfectly still; a `wander_probability` share of the
+    # synthetic (builtin:) windows gets a slow sinusoidal offset of up to `wander_amplitude_m` each epoch.
+    wander_amplitude_m: float = 0.0
+    wander_probability: float = 0.5
     min_step_std_m: float = 0.01  # variance floor of one step displacement (see ModelConfig)
     learning_rate: float = 1e-3
     gradient_clip_norm: float = 1.0
@@ -76,7 +85,7 @@ class TrainingRecipe:
             raise ValueError(f"kinematic_skip must be one of {', '.join(KINEMATIC_SKIPS)}, got {self.kinematic_skip!r}")
         if self.nll_target not in NLL_TARGETS:
             raise ValueError(f"nll_target must be one of {', '.join(NLL_TARGETS)}, got {self.nll_target!r}")
-        for name in ("history_s", "horizon_s", "step_s", "learning_rate", "gradient_clip_norm", "min_step_std_m"):
+        for name in ("history_s", "horizon_s", "step_s", "learning_rate", "gradient_clip_norm", "min_step_std_m", "correction_ramp_power"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("history_s", "horizon_s"):
@@ -92,6 +101,8 @@ class TrainingRecipe:
             raise ValueError(f"beta_nll must be in [0, 1], got {self.beta_nll}")
         if self.epsilon_m < 0 or self.adversarial_weight < 0:
             raise ValueError("epsilon_m and adversarial_weight must be >= 0")
+        if self.wander_amplitude_m < 0 or not 0.0 <= self.wander_probability <= 1.0:
+            raise ValueError(f"wander_amplitude_m must be >= 0 and wander_probability in [0, 1], got {self.wander_amplitude_m}, {self.wander_probability}")
         if not 0.0 <= self.truncate_probability <= 1.0:
             raise ValueError(f"truncate_probability must be in [0, 1], got {self.truncate_probability}")
         if not 0.0 < self.validation_fraction < 1.0:
@@ -145,6 +156,57 @@ def filtered_windows(windows: Windows, step_s: float) -> Windows:
     bank = filtered_tracks(windows.history_xy_m, step_s, TrackerConfig(), windows.yaw_rad, windows.object_class)
     history = bank.history_xy_m[:, -windows.history_steps :]
     return dataclasses.replace(windows, history_xy_m=np.ascontiguousarray(history))
+
+
+def young_track_histories(raw: Windows, filtered_xy_m: NDArrayFloat, valid: NDArrayBool, step_s: float) -> NDArrayFloat:
+    """(W, H, 2) histories as the tracker holds them when each track exists only over its valid rows.
+
+    A track seen for m frames has a filter started at its first frame, not the last m positions
+    of a filter that ran over all H (the agent pads such young tracks): the windows cut short
+    are filtered again from their raw suffix; full windows keep `filtered_xy_m`."""
+    from vehicle_agent.config import TrackerConfig
+    from vehicle_agent.prediction.evaluation import filtered_tracks
+
+    history = filtered_xy_m.copy()
+    kept = valid.sum(axis=1)
+    h = raw.history_steps
+    tracker = TrackerConfig()
+    for m in np.unique(kept[kept < h]).tolist():
+        rows = np.flatnonzero(kept == m)
+        bank = filtered_tracks(raw.history_xy_m[rows, h - m :], step_s, tracker, raw.yaw_rad[rows], raw.object_class[rows])
+        history[rows, h - m :] = bank.history_xy_m[:, -m:]
+    return history
+
+
+WANDER_PERIOD_S = (2.0, 6.0)  # slow: a box that drifts back and forth over seconds, not per-frame noise
+SYNTHETIC_PREFIX = "builtin:"
+
+
+def add_wander(windows: Windows, amplitude_m: float, probability: float, step_s: float, rng: np.random.Generator) -> Windows:
+    """`windows` with a slow wander added to a `probability` share of the synthetic ones (history and future alike).
+
+    Real tracks of a standing car wander: box centres of annotations and tracker outputs drift
+    by centimetres, back and forth over seconds (the AV2 forecasting scenario's standing vehicles:
+    2-17 cm std, median apparent speed 0.03-0.12 m/s). The procedural scenes have none of it, so
+    a model trained on them reads any slow motion as a car pulling away. The offset is
+    A sin(2 pi t / T + phase) along a random direction, A ~ U(0, amplitude_m), T ~ U(WANDER_PERIOD_S),
+    on every history and future step of the window, so the truth wanders with it."""
+    synthetic = np.array([name.startswith(SYNTHETIC_PREFIX) for name in windows.sources], dtype=bool)
+    chosen = np.flatnonzero(synthetic[windows.source_index] & (rng.random(len(windows)) < probability)) if len(windows) else np.zeros(0, dtype=np.int64)
+    if amplitude_m <= 0.0 or chosen.size == 0:
+        return windows
+    h, f = windows.history_steps, windows.horizon_steps
+    t_s = np.arange(-(h - 1), f + 1) * step_s  # (H + F,) the current position at 0
+    amplitude = rng.uniform(0.0, amplitude_m, chosen.size)
+    period = rng.uniform(*WANDER_PERIOD_S, chosen.size)
+    phase = rng.uniform(0.0, 2.0 * np.pi, chosen.size)
+    direction = rng.uniform(0.0, 2.0 * np.pi, chosen.size)
+    offset = amplitude[:, None] * np.sin(2.0 * np.pi * t_s[None, :] / period[:, None] + phase[:, None])  # (C, H + F)
+    offset_xy = offset[..., None] * np.stack([np.cos(direction), np.sin(direction)], axis=-1)[:, None, :]
+    history, future = windows.history_xy_m.copy(), windows.future_xy_m.copy()
+    history[chosen] += offset_xy[:, :h]
+    future[chosen] += offset_xy[:, h:]
+    return dataclasses.replace(windows, history_xy_m=history, future_xy_m=future)
 
 
 def truncated_validity(n: int, history_steps: int, probability: float, rng: np.random.Generator) -> NDArrayBool:
@@ -203,11 +265,13 @@ def train_predictor(
     previous_mkldnn = torch.backends.mkldnn.enabled
     torch.backends.mkldnn.enabled = False
     try:
+        raw = windows
         if recipe.filter_history:
             windows = filtered_windows(windows, recipe.step_s)
         rng = np.random.Generator(np.random.PCG64(recipe.seed))
         train_mask, val_mask = split_by_group(windows, recipe.validation_fraction, rng)
         train, val = windows.select(train_mask), windows.select(val_mask)
+        raw_train = raw.select(train_mask)
         if len(train) == 0 or len(val) == 0:
             raise ValueError(f"too few windows to train and validate ({len(windows)}); add data or lower the stride")
         position_scale_m, displacement_scale_m = normalisation(train, recipe.rotate_to_heading)
@@ -216,7 +280,7 @@ def train_predictor(
             hidden_size=recipe.hidden_size, num_layers=recipe.num_layers, num_heads=recipe.num_heads,
             feedforward_size=recipe.feedforward_size, dropout=recipe.dropout, position_scale_m=position_scale_m,
             displacement_scale_m=displacement_scale_m, rotate_to_heading=recipe.rotate_to_heading, min_step_std_m=recipe.min_step_std_m,
-            kinematic_skip=recipe.kinematic_skip, correction_ramp=recipe.correction_ramp,
+            kinematic_skip=recipe.kinematic_skip, correction_ramp=recipe.correction_ramp, correction_ramp_power=recipe.correction_ramp_power,
         )
         torch.manual_seed(recipe.seed)
         network = build_network(config)
@@ -231,7 +295,16 @@ def train_predictor(
         reports: list[EpochReport] = []
         for epoch in range(1, recipe.max_epochs + 1):
             valid = truncated_validity(len(train), recipe.history_steps, recipe.truncate_probability, rng)
-            features, valid_t, targets = _tensors(config, train, valid)
+            epoch_train, epoch_raw, filtered = train, raw_train, train.history_xy_m
+            if recipe.wander_amplitude_m > 0.0:
+                epoch_raw = add_wander(raw_train, recipe.wander_amplitude_m, recipe.wander_probability, recipe.step_s, rng)
+                epoch_train = dataclasses.replace(train, future_xy_m=epoch_raw.future_xy_m)
+                filtered = filtered_windows(epoch_raw, recipe.step_s).history_xy_m if recipe.filter_history else epoch_raw.history_xy_m
+            if recipe.filter_history:
+                epoch_train = dataclasses.replace(epoch_train, history_xy_m=young_track_histories(epoch_raw, filtered, valid, recipe.step_s))
+            elif recipe.wander_amplitude_m > 0.0:
+                epoch_train = dataclasses.replace(epoch_train, history_xy_m=filtered)
+            features, valid_t, targets = _tensors(config, epoch_train, valid)
             order = torch.from_numpy(rng.permutation(len(train)))
             loss_sum = 0.0
             for batch in range(n_batches):
@@ -239,6 +312,7 @@ def train_predictor(
                 loss, _ = training_loss(
                     network, config, features[rows], valid_t[rows], targets[rows],
                     nll_target=recipe.nll_target, epsilon=epsilon, adversarial_weight=recipe.adversarial_weight, beta=recipe.beta_nll,
+                    attack_moves_skip=recipe.attack_moves_skip,
                 )
                 optimiser.zero_grad(set_to_none=True)
                 loss.backward()

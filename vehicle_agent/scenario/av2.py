@@ -20,13 +20,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from vehicle_agent.scenario.arrow_tables import checked_table, numbers, strings
 from vehicle_agent.scenario.conversion import (
     ProgressFn,
     RawDataError,
-    require_columns,
     require_dir,
     require_file,
-    require_finite,
     require_positive,
     silent,
 )
@@ -123,26 +122,26 @@ def load_av2_sensor_log(log_dir: Path, selection: IvSelection = DEFAULT_SELECTIO
     poses = _read_feather(poses_path, POSE_COLUMNS)
     progress(f"reading {ANNOTATIONS_FILE}", 0.1)
     table = _read_feather(annotations_path, ANNOTATION_COLUMNS)
-    categories = _strings(table, "category", annotations_path)
+    categories = strings(table, "category", annotations_path)
     unknown = sorted(set(np.unique(categories).tolist()) - set(CATEGORY_CLASSES) - IGNORED_CATEGORIES)
     if unknown:
         raise RawDataError(f"{annotations_path}: column category has unknown Argoverse 2 categories {unknown}")
     keep = np.isin(categories, list(CATEGORY_CLASSES))
 
     progress("indexing sweeps and tracks", 0.35)
-    sweep_ns = _numbers(table, "timestamp_ns", annotations_path, np.int64)
+    sweep_ns = numbers(table, "timestamp_ns", annotations_path, np.int64)
     timestamps_ns = np.unique(sweep_ns)  # every sweep, even one whose objects are all dropped
     if timestamps_ns.size < 2:
         raise RawDataError(f"{annotations_path}: needs annotations at two or more sweeps (timestamp_ns), found {timestamps_ns.size}")
-    pose_ns = _numbers(poses, "timestamp_ns", poses_path, np.int64)
+    pose_ns = numbers(poses, "timestamp_ns", poses_path, np.int64)
     pose_rows = _exact_rows(pose_ns, timestamps_ns, poses_path)
     ego_rotation = _rotation_matrices(
-        np.stack([_numbers(poses, c, poses_path)[pose_rows] for c in ("qw", "qx", "qy", "qz")], axis=1), poses_path
+        np.stack([numbers(poses, c, poses_path)[pose_rows] for c in ("qw", "qx", "qy", "qz")], axis=1), poses_path
     )  # (T, 3, 3)
-    ego_translation_m = np.stack([_numbers(poses, c, poses_path)[pose_rows] for c in ("tx_m", "ty_m", "tz_m")], axis=1)  # (T, 3)
+    ego_translation_m = np.stack([numbers(poses, c, poses_path)[pose_rows] for c in ("tx_m", "ty_m", "tz_m")], axis=1)  # (T, 3)
 
     rows = np.flatnonzero(keep)
-    uuids = _strings(table, "track_uuid", annotations_path)[rows]
+    uuids = strings(table, "track_uuid", annotations_path)[rows]
     track_keys, track_of_row = np.unique(uuids, return_inverse=True)
     frame_of_row = np.searchsorted(timestamps_ns, sweep_ns[rows])
     first_frame = np.full(track_keys.size, timestamps_ns.size, dtype=np.int64)
@@ -160,12 +159,12 @@ def load_av2_sensor_log(log_dir: Path, selection: IvSelection = DEFAULT_SELECTIO
         )
 
     progress("moving cuboids into the city frame", 0.5)
-    size_m = np.stack([_numbers(table, c, annotations_path)[rows] for c in ("length_m", "width_m", "height_m")], axis=1)
+    size_m = np.stack([numbers(table, c, annotations_path)[rows] for c in ("length_m", "width_m", "height_m")], axis=1)
     require_positive(size_m, "length_m/width_m/height_m", str(annotations_path))
     local_rotation = _rotation_matrices(
-        np.stack([_numbers(table, c, annotations_path)[rows] for c in ("qw", "qx", "qy", "qz")], axis=1), annotations_path
+        np.stack([numbers(table, c, annotations_path)[rows] for c in ("qw", "qx", "qy", "qz")], axis=1), annotations_path
     )
-    local_center_m = np.stack([_numbers(table, c, annotations_path)[rows] for c in ("tx_m", "ty_m", "tz_m")], axis=1)
+    local_center_m = np.stack([numbers(table, c, annotations_path)[rows] for c in ("tx_m", "ty_m", "tz_m")], axis=1)
     city_center_m = np.einsum("rij,rj->ri", ego_rotation[frame_of_row], local_center_m) + ego_translation_m[frame_of_row]
     city_yaw_rad = _yaw(np.einsum("rij,rjk->rik", ego_rotation[frame_of_row], local_rotation))
 
@@ -212,34 +211,7 @@ def _read_feather(path: Path, columns: tuple[str, ...]) -> pa.Table:
         table = feather.read_table(path, memory_map=False)
     except (pa.ArrowException, OSError) as error:
         raise RawDataError(f"{path} is not a readable Feather (Arrow IPC) file: {error}") from error
-    require_columns(table.column_names, columns, str(path))
-    if table.num_rows == 0:
-        raise RawDataError(f"{path} has no rows")
-    for name in columns:
-        if table.column(name).null_count:
-            raise RawDataError(f"{path}: column {name} has {table.column(name).null_count} missing (null) value(s)")
-    return table
-
-
-def _numbers(table: pa.Table, column: str, path: Path, dtype: type = np.float64) -> np.ndarray:
-    import pyarrow as pa
-
-    chunked = table.column(column)
-    if not (pa.types.is_integer(chunked.type) or pa.types.is_floating(chunked.type)):
-        raise RawDataError(f"{path}: column {column} must be numeric, it is {chunked.type}")
-    values = chunked.to_numpy().astype(dtype)
-    if dtype is np.float64:
-        require_finite(values, column, str(path))
-    return values
-
-
-def _strings(table: pa.Table, column: str, path: Path) -> np.ndarray:
-    import pyarrow as pa
-
-    chunked = table.column(column)
-    if not (pa.types.is_string(chunked.type) or pa.types.is_large_string(chunked.type) or pa.types.is_dictionary(chunked.type)):
-        raise RawDataError(f"{path}: column {column} must hold strings, it is {chunked.type}")
-    return np.asarray(chunked.to_pylist() if pa.types.is_dictionary(chunked.type) else chunked.to_numpy(zero_copy_only=False), dtype=str)
+    return checked_table(table, columns, path)
 
 
 def _exact_rows(pose_ns: np.ndarray, wanted_ns: np.ndarray, path: Path) -> np.ndarray:

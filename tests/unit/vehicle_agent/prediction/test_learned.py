@@ -208,3 +208,43 @@ def test_correction_ramp_starts_the_networks_correction_at_zero() -> None:
         network.head[-1].bias.fill_(1.0)  # a correction of 1 on every step before the ramp
         mean, _ = gaussian_steps(network, torch.zeros(1, 10, 3 + config.n_classes), torch.ones(1, 10, dtype=torch.bool), config)
     np.testing.assert_allclose(mean.numpy()[0, :, 0], np.arange(1, 21) / 20, rtol=1e-6)
+
+
+def test_tracker_skip_is_the_kalman_predictors_rollout_of_the_filtered_history_the_agent_feeds() -> None:
+    """The agent hands the network the tracker's filtered positions: the "tracker" skip recovers the
+    tracker's own state from them (the "kf" skip would filter them again and lag)."""
+    from vehicle_agent.config import TrackerConfig
+    from vehicle_agent.prediction.evaluation import filtered_tracks
+    from vehicle_agent.prediction.kalman_predictor import KalmanPredictor
+
+    rng = np.random.default_rng(4)
+    t = np.arange(10)[None, :, None] * 0.1
+    history = rng.normal(scale=20.0, size=(6, 1, 2)) + rng.normal(scale=5.0, size=(6, 1, 2)) * t + rng.normal(scale=2.0, size=(6, 1, 2)) * t**2
+    history += rng.normal(scale=0.05, size=history.shape)
+    yaw, object_class = rng.uniform(-3, 3, size=6), np.zeros(6, dtype=np.int64)
+    errors = {}
+    for skip in ("tracker", "kf"):
+        config = _config("lstm", kinematic_skip=skip)
+        network = build_network(config).eval()
+        with torch.no_grad():
+            network.head[-1].weight.zero_()
+            network.head[-1].bias.zero_()
+        for rows in (10, 3):  # a full and a young track
+            bank = filtered_tracks(history[:, 10 - rows :], 0.1, TrackerConfig(), yaw, object_class)
+            learned = LearnedPredictor(network, config, frame_period_s=0.1).predict(bank, 0, 0.1, 20).mean_xy_m
+            kalman = KalmanPredictor(1.0).predict(bank, 0, 0.1, 20).mean_xy_m
+            errors[skip, rows] = float(np.abs(learned - kalman).max())
+    assert errors["tracker", 10] < 1e-4 and errors["tracker", 3] < 1e-4  # float32 network arithmetic
+    assert errors["kf", 10] > 1e-2  # filtering the filtered history again is not the baseline
+
+
+def test_correction_ramp_power_keeps_the_network_off_the_first_steps() -> None:
+    config = _config("lstm", kinematic_skip="none", correction_ramp=True, correction_ramp_power=2.0)
+    network = build_network(config).eval()
+    with torch.no_grad():
+        network.head[-1].weight.zero_()
+        network.head[-1].bias.fill_(1.0)
+        mean, _ = gaussian_steps(network, torch.zeros(1, 10, 3 + config.n_classes), torch.ones(1, 10, dtype=torch.bool), config)
+    np.testing.assert_allclose(mean.numpy()[0, :, 0], (np.arange(1, 21) / 20) ** 2, rtol=1e-6)
+    with pytest.raises(ValueError, match="correction_ramp_power"):
+        _config("lstm", correction_ramp_power=0.0)

@@ -96,3 +96,16 @@ def test_adversarial_loss_backpropagates_to_the_weights() -> None:
     total, _ = training_loss(network, config, base, valid, target, nll_target="steps", epsilon=0.05, adversarial_weight=1.0)
     total.backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in network.parameters())
+
+
+def test_attack_can_leave_the_kinematic_skip_on_the_clean_history() -> None:
+    config, network, base, valid, target = _batch()
+    config = ModelConfig(**{**config.to_json(), "kinematic_skip": "tracker"})
+    with torch.no_grad():  # a network whose output ignores its input: only the skip can react to the attack
+        for parameter in network.parameters():
+            parameter.zero_()
+    kwargs = {"nll_target": "integrated", "epsilon": 0.05, "adversarial_weight": 1.0}
+    kept_total, kept_clean = training_loss(network, config, base, valid, target, attack_moves_skip=False, **kwargs)  # type: ignore[arg-type]
+    moved_total, moved_clean = training_loss(network, config, base, valid, target, attack_moves_skip=True, **kwargs)  # type: ignore[arg-type]
+    assert float(kept_total) == pytest.approx(2.0 * float(kept_clean), rel=1e-6)  # the attack cannot hurt a clean skip
+    assert float(moved_total) > 2.0 * float(moved_clean)  # the moved skip does

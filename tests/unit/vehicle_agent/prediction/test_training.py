@@ -71,3 +71,37 @@ def test_truncation_keeps_the_newest_rows() -> None:
     assert np.all(valid[:, -1]) and 0.25 < np.mean(kept < 10) < 0.35 and kept.min() == 1
     # Valid rows are a suffix: once valid, valid to the end.
     assert np.all(np.diff(valid.astype(int), axis=1) >= 0)
+
+
+def test_cut_histories_are_filtered_from_their_first_kept_row_as_the_tracker_would() -> None:
+    from vehicle_agent.config import TrackerConfig
+    from vehicle_agent.prediction.evaluation import filtered_tracks
+    from vehicle_agent.prediction.training import filtered_windows, young_track_histories
+
+    raw = build_windows(resample_scenario(tiny_scenario(n_frames=40), 0.1), 10, 3)
+    full = filtered_windows(raw, 0.1).history_xy_m
+    valid = truncated_validity(len(raw), 10, 0.5, np.random.default_rng(1))
+    history = young_track_histories(raw, full, valid, 0.1)
+    kept = valid.sum(axis=1)
+    np.testing.assert_array_equal(history[kept == 10], full[kept == 10])
+    for row in np.flatnonzero(kept < 10)[:5]:
+        m = int(kept[row])
+        bank = filtered_tracks(raw.history_xy_m[row : row + 1, 10 - m :], 0.1, TrackerConfig(), raw.yaw_rad[row : row + 1], raw.object_class[row : row + 1])
+        np.testing.assert_allclose(history[row, 10 - m :], bank.history_xy_m[0, -m:], atol=1e-12)
+
+
+def test_wander_moves_only_synthetic_windows_slowly_and_alike_in_history_and_future() -> None:
+    from vehicle_agent.prediction.training import add_wander
+
+    still = build_windows(resample_scenario(tiny_scenario(n_frames=40), 0.1), 10, 20)
+    synthetic = dataclasses.replace(still, sources=("builtin:urban#seed=1",))
+    real = dataclasses.replace(still, sources=("av2:log",))
+    both = Windows.concat([synthetic, real])
+    wandered = add_wander(both, 0.2, 1.0, 0.1, np.random.default_rng(0))
+    is_synthetic = both.source_index == 0
+    np.testing.assert_array_equal(wandered.history_xy_m[~is_synthetic], both.history_xy_m[~is_synthetic])
+    offset = np.concatenate([wandered.history_xy_m - both.history_xy_m, wandered.future_xy_m - both.future_xy_m], axis=1)[is_synthetic]
+    assert np.abs(offset).max() <= 0.2 + 1e-12 and np.abs(offset).max() > 0.05
+    # Slow: at most 2 pi A / T_min = 0.63 m/s apparent speed, never per-frame noise.
+    assert np.linalg.norm(np.diff(offset, axis=1), axis=-1).max() / 0.1 <= 2 * np.pi * 0.2 / 2.0 + 1e-9
+    assert add_wander(both, 0.0, 1.0, 0.1, np.random.default_rng(0)) is both
