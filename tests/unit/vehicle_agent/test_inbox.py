@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import threading
 import time
@@ -9,6 +10,8 @@ from unittest import mock
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from netem.channel import ChannelModel, Delivery, IdealChannel
 from vehicle_agent.codec.packet import ForecastPacket, encode_packet
@@ -371,3 +374,50 @@ def test_signed_stale_and_future_packets_are_rejected_at_drain() -> None:
     inbox.accept(_signed("iv_2", 0, keys["iv_2"], send_ns=1_700_000_000), 1_400_000_000, RECEIVER_XY)  # 300 ms ahead
     assert inbox.drain(1_400_000_000) == []
     assert inbox.rejected == {"stale": 1, "future": 1}
+
+
+# --- property: the receive path accepts exactly the fresh, authentic, new packets -------------
+
+NOW_NS = 10_000_000_000
+_EVENTS = st.lists(
+    st.tuples(
+        st.sampled_from(["iv_1", "iv_2", "intruder"]),  # sender; the intruder has a key nobody was given
+        st.integers(0, 12),  # sequence number
+        st.integers(-1_500, 500),  # stamp relative to the receiver's time, ms (negative: older)
+        st.booleans(),  # a bit flipped in the signature on the way
+    ),
+    max_size=16,
+)
+
+
+@settings(deadline=None, max_examples=40, suppress_health_check=[HealthCheck.too_slow])
+@given(_EVENTS)
+def test_inbox_accepts_exactly_the_fresh_authentic_new_packets(events: list[tuple[str, int, int, bool]]) -> None:
+    inbox, keys = _signed_inbox(max_age_ns=1_000_000_000, tolerance_ns=200_000_000)
+    expected: collections.Counter[str] = collections.Counter()
+    accepted: list[tuple[str, int]] = []
+    highest = {"iv_1": -1, "iv_2": -1}
+    for sender, sequence, stamp_ms, tampered in events:
+        stamp_ns = NOW_NS + stamp_ms * 1_000_000
+        payload = bytearray(_signed(sender, sequence, keys[sender], send_ns=stamp_ns))
+        if tampered:
+            payload[-1] ^= 0x01  # the signature is the last 64 bytes
+        inbox.accept(bytes(payload), NOW_NS - 50_000_000, RECEIVER_XY)
+        # The reference: who may send, then authenticity, then order, then freshness at drain.
+        if sender == "intruder":
+            expected["unknown_sender"] += 1
+        elif tampered:
+            expected["bad_signature"] += 1
+        elif sequence <= highest[sender]:
+            expected["replayed"] += 1
+        else:
+            highest[sender] = sequence
+            if -stamp_ms * 1_000_000 > 1_000_000_000:
+                expected["stale"] += 1
+            elif stamp_ms * 1_000_000 > 200_000_000:
+                expected["future"] += 1
+            else:
+                accepted.append((sender, sequence))
+    drained = inbox.drain(NOW_NS)
+    assert sorted((p.sender_id, p.sequence) for p in drained) == sorted(accepted)
+    assert {reason: n for reason, n in inbox.rejected_by_reason().items() if n} == dict(expected)
