@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +21,21 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help="Launch a fle
 # A pipe or CI log gets a wide fixed width, so the results table is not squeezed to 80 columns.
 console = Console() if sys.stdout.isatty() else Console(width=160)
 error_console = Console(stderr=True, soft_wrap=True)  # error messages hold paths: never break them across lines
+
+
+@contextlib.contextmanager
+def _input_errors_exit() -> Iterator[None]:
+    """Bad input ends a command with a clear message: exit 1 for a refused overwrite, 2 otherwise."""
+    from rich.markup import escape
+
+    try:
+        yield
+    except FileExistsError as error:
+        error_console.print(f"[red]refused:[/red] {escape(str(error))}")
+        raise typer.Exit(1) from error
+    except (ValueError, FileNotFoundError) as error:
+        error_console.print(f"[red]error:[/red] {escape(str(error))}")
+        raise typer.Exit(2) from error
 
 
 @app.command()
@@ -45,24 +62,22 @@ def run(
     from launcher.evaluation.report import print_table
     from launcher.run import RunFailure, RunOptions, run_netem_comparison, run_scenario
 
-    try:
-        options = RunOptions(
-            scenario=scenario, seed=seed, mode=mode, out_dir=out, fleet_path=fleet, fusion_method=fusion,
-            startup_timeout_s=startup_timeout_s, evaluation=EvaluationConfig(iou_threshold=iou_threshold), show_progress=progress,
-        )
-        profiles = [name.strip() for name in netem.split(",")] if netem else []
-        if any(not name for name in profiles):
-            raise ValueError(f"--netem {netem!r}: empty profile name in the list")
-        if len(profiles) > 1:
-            metrics = run_netem_comparison(options, profiles, error_console)
-        else:
-            metrics = run_scenario(dataclasses.replace(options, netem_profile=profiles[0] if profiles else None), error_console)
-    except (ValueError, FileNotFoundError) as error:
-        error_console.print(f"[red]error:[/red] {error}")
-        raise typer.Exit(2) from error
-    except RunFailure as error:
-        error_console.print(f"[red]run failed:[/red] {error}")
-        raise typer.Exit(1) from error
+    with _input_errors_exit():
+        try:
+            options = RunOptions(
+                scenario=scenario, seed=seed, mode=mode, out_dir=out, fleet_path=fleet, fusion_method=fusion,
+                startup_timeout_s=startup_timeout_s, evaluation=EvaluationConfig(iou_threshold=iou_threshold), show_progress=progress,
+            )
+            profiles = [name.strip() for name in netem.split(",")] if netem else []
+            if any(not name for name in profiles):
+                raise ValueError(f"--netem {netem!r}: empty profile name in the list")
+            if len(profiles) > 1:
+                metrics = run_netem_comparison(options, profiles, error_console)
+            else:
+                metrics = run_scenario(dataclasses.replace(options, netem_profile=profiles[0] if profiles else None), error_console)
+        except RunFailure as error:
+            error_console.print(f"[red]run failed:[/red] {error}")
+            raise typer.Exit(1) from error
     print_table(metrics, console)
     console.print(f"results in {metrics['run_dir']}/metrics.json")
 
@@ -76,7 +91,6 @@ def convert(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Convert a scenario (e.g. a real log) into one unified .npz file that `run --scenario file:OUT` replays."""
-    from rich.markup import escape
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from launcher.scenarios import convert_scenario
@@ -84,18 +98,11 @@ def convert(
     columns = (TextColumn("convert"), BarColumn(), TextColumn("{task.percentage:>3.0f}% {task.description}"), TimeElapsedColumn())
     # Only a terminal gets the bar (a pipe would keep its last frame as stray lines).
     show = progress and error_console.is_terminal
-    try:
-        with Progress(*columns, console=error_console, transient=True, disable=not show) as bar:
-            task = bar.add_task("starting", total=1.0)
-            scenario = convert_scenario(
-                spec, out, n_ivs=ivs, seed=seed, progress=lambda stage, done: bar.update(task, description=stage, completed=done)
-            )
-    except FileExistsError as error:
-        error_console.print(f"[red]refused:[/red] {escape(str(error))}")
-        raise typer.Exit(1) from error
-    except (ValueError, FileNotFoundError) as error:
-        error_console.print(f"[red]error:[/red] {escape(str(error))}")
-        raise typer.Exit(2) from error
+    with _input_errors_exit(), Progress(*columns, console=error_console, transient=True, disable=not show) as bar:
+        task = bar.add_task("starting", total=1.0)
+        scenario = convert_scenario(
+            spec, out, n_ivs=ivs, seed=seed, progress=lambda stage, done: bar.update(task, description=stage, completed=done)
+        )
     _print_conversion_summary(scenario, out)
 
 
@@ -266,12 +273,10 @@ def train_predictor_command(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
 ) -> None:
     """Train an LSTM or Transformer predictor (Gaussian NLL + FGSM term, early stopping) and write its checkpoint."""
-    from rich.markup import escape
-
     from vehicle_agent.prediction.training import TrainingRecipe
 
     show = progress and error_console.is_terminal
-    try:
+    with _input_errors_exit():
         recipe = TrainingRecipe(
             kind=kind, history_s=history_s, horizon_s=horizon_s, step_s=step_s, hidden_size=hidden_size, num_layers=num_layers,
             num_heads=num_heads, feedforward_size=feedforward_size, kinematic_skip=kinematic_skip, correction_ramp=correction_ramp,
@@ -288,12 +293,6 @@ def train_predictor_command(
         _require_real_data(specs, bool(data), datasets_dir, "--data specs to train on other data")
         runs = _spec_runs(specs, parse_seeds(seeds))
         loaded = _load_windows(runs, recipe.step_s, recipe.history_steps, recipe.horizon_steps, recipe.stride_steps, show)
-    except FileExistsError as error:
-        error_console.print(f"[red]refused:[/red] {escape(str(error))}")
-        raise typer.Exit(1) from error
-    except (ValueError, FileNotFoundError) as error:
-        error_console.print(f"[red]error:[/red] {escape(str(error))}")
-        raise typer.Exit(2) from error
     checkpoint = _train_with_progress(recipe, loaded, runs, show)
     checkpoint.training["command"] = "launch-scenario " + " ".join(sys.argv[1:])
     from vehicle_agent.prediction.checkpoint import save_checkpoint
@@ -358,7 +357,7 @@ def evaluate_predictor_command(
 
     show = progress and error_console.is_terminal
     tracker = TrackerConfig()  # the agents' default tracker: the filter every predictor reads
-    try:
+    with _input_errors_exit():
         paths = list(checkpoint) if checkpoint else [shipped_checkpoint("lstm"), shipped_checkpoint("transformer")]
         checkpoints = [(path, load_checkpoint(path)) for path in paths]
         shapes = {(c.config.step_s, c.config.history_steps, c.config.horizon_steps) for _, c in checkpoints}
@@ -369,9 +368,6 @@ def evaluate_predictor_command(
         _require_real_data(specs, bool(data), datasets_dir, "--data specs")
         runs = _spec_runs(specs, parse_seeds(seeds))
         loaded = _load_windows(runs, step_s, history_steps, horizon_steps, stride_steps, show)
-    except (ValueError, FileNotFoundError) as error:
-        error_console.print(f"[red]error:[/red] {escape(str(error))}")
-        raise typer.Exit(2) from error
 
     predictors: dict[str, Any] = {"kf": KalmanPredictor(tracker.accel_noise_std_mps2)}
     for path, ckpt in checkpoints:

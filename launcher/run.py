@@ -28,12 +28,19 @@ from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_rec
 from launcher.evaluation.plots import RUNTIME_BOXPLOT_FILE, plot_runtime_boxplot
 from launcher.evaluation.report import write_reports
 from launcher.fleet import fleet_vehicles, load_fleet_file, resolve_agent_configs, with_channel, with_fusion
-from netem.channel import make_channel
-from vehicle_agent.codec import planes
-from netem.plots import DELAY_BY_SIZE_CLASS_FILE, DELAY_VS_SIZE_FILE, PACKET_SIZES_FILE, plot_delay_by_size_class, plot_delay_vs_size, plot_packet_sizes
-from netem.validation import compare_with_model
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
 from launcher.supervisor import Supervisor
+from netem.channel import ChannelParams, make_channel
+from netem.plots import (
+    DELAY_BY_SIZE_CLASS_FILE,
+    DELAY_VS_SIZE_FILE,
+    PACKET_SIZES_FILE,
+    plot_delay_by_size_class,
+    plot_delay_vs_size,
+    plot_packet_sizes,
+)
+from netem.validation import compare_with_model
+from vehicle_agent.codec import planes
 from vehicle_agent.config import AgentConfig, RunMode
 from vehicle_agent.process import event_line
 from vehicle_agent.scenario.model import NS_PER_S, Scenario
@@ -191,10 +198,12 @@ class _Launcher:
         wall_s = time.perf_counter() - started
         timing = {"wall_s": wall_s, "sim_s": scenario.n_frames * scenario.dt_s, "startup_s": startup_s}
         metrics, runtime_samples, channel_samples = self._score(scenario, configs, supervisor, timing)
-        metrics["channel"] = self._channel_report(configs, channel_samples)
+        pooled = {key: np.concatenate([s[key] for s in channel_samples.values()]).astype(dtype) for key, dtype in CHANNEL_COLUMNS.items()}
+        params = self._channel_params(configs)
+        metrics["channel"] = self._channel_report(configs, pooled, params)
         write_reports(metrics, self.run_dir)
         plot_runtime_boxplot(runtime_samples, self.run_dir / RUNTIME_BOXPLOT_FILE)
-        self._plot_channel(configs, channel_samples)
+        self._plot_channel(channel_samples, pooled, params)
         self.log("run_end", **timing)
         return metrics
 
@@ -287,35 +296,34 @@ class _Launcher:
                     raise RunFailure(f"realtime run: {sorted(pending)} did not finish within {duration_s + self.options.tick_timeout_s:.0f} s")
                 progress.update(task, completed=min(max((time.time_ns() - wall_start_ns) / NS_PER_S, 0.0), duration_s))
 
-    def _channel_report(self, configs: list[AgentConfig], samples: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
-        """The run's channel profiles and, for a single model, its measured delays and drops against the model."""
-        profiles = sorted({config.channel_profile for config in configs})
-        report: dict[str, Any] = {"profiles": profiles}
-        pooled = {key: np.concatenate([s[key] for s in samples.values()]) if samples else np.zeros(0) for key in CHANNEL_COLUMNS}
-        delivered = pooled["channel_delay_ms"] >= 0
+    def _channel_params(self, configs: list[AgentConfig]) -> ChannelParams | None:
+        """The one channel model every vehicle received through, or None (ideal link, or several models)."""
+        profiles = {config.channel_profile for config in configs}
+        if len(profiles) != 1 or "none" in profiles:
+            return None
+        return make_channel(profiles.pop(), self.options.seed).params
+
+    def _channel_report(self, configs: list[AgentConfig], pooled: dict[str, np.ndarray], params: ChannelParams | None) -> dict[str, Any]:
+        """The run's channel profiles, what happened to its packets, and against a single model its delays and drops."""
+        report: dict[str, Any] = {"profiles": sorted({config.channel_profile for config in configs})}
         report["packets"] = int(pooled["channel_size_bytes"].size)
-        report["delivered"] = int(delivered.sum())
+        report["delivered"] = int((pooled["channel_delay_ms"] >= 0).sum())
         report["dropped"] = int(pooled["channel_dropped"].sum())
         report["out_of_range"] = int(pooled["channel_out_of_range"].sum())
-        if len(profiles) == 1 and profiles[0] != "none":
+        if params is not None:
             # Range losses are not part of the delay/drop model: compare what reached the model's draws.
             in_range = ~pooled["channel_out_of_range"]
-            channel = make_channel(profiles[0], self.options.seed)
             report["model_check"] = compare_with_model(
-                pooled["channel_size_bytes"][in_range], pooled["channel_delay_ms"][in_range], pooled["channel_dropped"][in_range], channel.params
+                pooled["channel_size_bytes"][in_range], pooled["channel_delay_ms"][in_range], pooled["channel_dropped"][in_range], params
             )
         return report
 
-    def _plot_channel(self, configs: list[AgentConfig], samples: dict[str, dict[str, np.ndarray]]) -> None:
-        profiles = {config.channel_profile for config in configs}
-        params = make_channel(profiles.pop(), self.options.seed).params if len(profiles) == 1 else None  # the model's lines
-        sizes_by_vehicle = {vehicle: s["sent_bytes"] for vehicle, s in samples.items()}
-        plot_packet_sizes(sizes_by_vehicle, self.run_dir / PACKET_SIZES_FILE)
-        sizes = np.concatenate([s["channel_size_bytes"] for s in samples.values()]) if samples else np.zeros(0)
-        delays = np.concatenate([s["channel_delay_ms"] for s in samples.values()]) if samples else np.zeros(0)
-        delivered = delays >= 0
-        plot_delay_vs_size(sizes[delivered], delays[delivered], self.run_dir / DELAY_VS_SIZE_FILE, params)
-        plot_delay_by_size_class(sizes[delivered], delays[delivered], self.run_dir / DELAY_BY_SIZE_CLASS_FILE, params)
+    def _plot_channel(self, samples: dict[str, dict[str, np.ndarray]], pooled: dict[str, np.ndarray], params: ChannelParams | None) -> None:
+        plot_packet_sizes({vehicle: s["sent_bytes"] for vehicle, s in samples.items()}, self.run_dir / PACKET_SIZES_FILE)
+        delivered = pooled["channel_delay_ms"] >= 0
+        sizes, delays = pooled["channel_size_bytes"][delivered], pooled["channel_delay_ms"][delivered]
+        plot_delay_vs_size(sizes, delays, self.run_dir / DELAY_VS_SIZE_FILE, params)  # params: the model's lines
+        plot_delay_by_size_class(sizes, delays, self.run_dir / DELAY_BY_SIZE_CLASS_FILE, params)
 
     def _score(
         self, scenario: Scenario, configs: list[AgentConfig], supervisor: Supervisor, timing: dict[str, float]

@@ -169,22 +169,6 @@ class ChannelParams:
             return 0.0
         return self.k_ms_per_byte * size_bytes + math.exp(self.lognormal_mu + self.lognormal_sigma * NormalDist().inv_cdf(q))
 
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly form (inf written as the string "inf")."""
-
-        def plain(x: float) -> float | str:
-            return "inf" if x == INF else x
-
-        return {
-            "delay_enabled": self.delay_enabled,
-            "k_ms_per_byte": self.k_ms_per_byte,
-            "lognormal_mu": self.lognormal_mu,
-            "lognormal_sigma": self.lognormal_sigma,
-            "drop_enabled": self.drop_enabled,
-            "drop_classes": [[plain(b), p] for b, p in self.drop_classes],
-            "range_m": plain(self.range_m),
-        }
-
 
 PARAM_FIELDS = tuple(_VALIDATORS)
 IDEAL_PARAMS = ChannelParams(delay_enabled=False, drop_enabled=False, range_m=INF)

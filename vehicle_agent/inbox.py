@@ -27,6 +27,7 @@ import numpy as np
 
 from netem.channel import ChannelModel
 from vehicle_agent.codec.packet import ForecastPacket, PacketError, decode_packet
+from vehicle_agent.codec.signing import PacketVerifier
 
 # Every reason the receive path can count, so metrics.json lists them all (zeros included).
 REJECTION_REASONS = (
@@ -103,11 +104,11 @@ class Inbox:
         receiver_id: str,
         peers: tuple[str, ...],
         channel: ChannelModel,
-        verifier: object | None = None,
+        verifier: PacketVerifier | None = None,
         freshness: Freshness = Freshness(),
     ) -> None:
-        """verifier: a vehicle_agent.codec.signing.PacketVerifier of the peers' public keys; None
-        accepts unsigned packets (unit tests and tools only: the agent always passes one)."""
+        """verifier: the peers' public keys; None accepts unsigned packets (unit tests and tools
+        only: the agent always passes one)."""
         self.receiver_id = receiver_id
         self.peers = set(peers)
         self.channel = channel
@@ -131,7 +132,7 @@ class Inbox:
         and the channel model's arrival time (the real link's own delay is never hidden).
         """
         try:
-            packet = decode_packet(payload) if self.verifier is None else decode_packet(payload, verifier=self.verifier)
+            packet = decode_packet(payload, self.verifier)
         except PacketError as error:
             with self._cond:
                 self.rejected[error.reason] += 1

@@ -92,6 +92,11 @@ def run_kind(kind: str, work: dict, category: str, pools: list[PooledSamples], m
         return f.fuse_shared(keys, work["query"], pool)
 
     fuser = GPFuser(merge_tol_s=merge_tol_s) if merge_tol_s is not None else make_fuser(kind)
+    return _timed_calls(fuser, call, work, pools)
+
+
+def _timed_calls(fuser: Fuser, call, work: dict, pools: list[PooledSamples]) -> dict[str, object]:
+    """A cold call on the base pool, then one timed call per perturbed pool."""
     start = time.perf_counter()
     cold_out = call(fuser, work["pool"])
     cold_ms = (time.perf_counter() - start) * 1e3
@@ -113,15 +118,7 @@ def run_cycle_kind(kind: str, work: dict, pools: list[PooledSamples]) -> dict[st
         return f.fuse_cycle(work["query"], local_keys, work["ego"], work["ego_var"], pool, shared_keys, pool)
 
     fuser = make_fuser(kind)
-    start = time.perf_counter()
-    cold_out = call(fuser, work["pool"])
-    cold_ms = (time.perf_counter() - start) * 1e3
-    steady_ms, steady_out = [], []
-    for pool in pools:
-        start = time.perf_counter()
-        steady_out.append(call(fuser, pool))
-        steady_ms.append((time.perf_counter() - start) * 1e3)
-    return {"cold_ms": cold_ms, "steady_ms": steady_ms, "cold": cold_out, "steady": steady_out}
+    return _timed_calls(fuser, call, work, pools)
 
 
 def report_cycle(work: dict, pools: list[PooledSamples], exact_repeats: int) -> None:

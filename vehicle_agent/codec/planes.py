@@ -59,13 +59,14 @@ MAX_STEPS = 100
 
 
 @functools.lru_cache(maxsize=8)
-def _curve_basis(h: int, step_s: float) -> tuple[np.ndarray, np.ndarray, float]:
+def _curve_basis(h: int, step_s: float) -> tuple[np.ndarray, np.ndarray, float, float]:
     """basis: (2, h) rows t_k * velocity quantum and t_k^2 / 2 * acceleration quantum, t_k = (k + 1) step,
-    so that [velocity code, acceleration code] @ basis is the curve; and the least-squares terms."""
+    so that [velocity code, acceleration code] @ basis is the curve; and the least-squares terms
+    t^2 / 2, t . t^2 / 2 and |t^2 / 2|^2."""
     times_s = np.arange(1, h + 1) * step_s
     half_t2 = 0.5 * times_s * times_s
     basis = np.stack([times_s * VELOCITY_QUANTUM_MPS, half_t2 * ACCELERATION_QUANTUM_MPS2])
-    return basis, half_t2, float(times_s @ half_t2)
+    return basis, half_t2, float(times_s @ half_t2), float(half_t2 @ half_t2)
 
 
 def pack(forecasts: ForecastSet, rows: np.ndarray | None, origin_xy_m: np.ndarray, step_s: float, quantum_m: float) -> bytes:
@@ -85,12 +86,12 @@ def pack(forecasts: ForecastSet, rows: np.ndarray | None, origin_xy_m: np.ndarra
         raise ValueError(f"at most {MAX_STEPS} forecast steps per packet, got {h}")
     if ids.min() < 0 or ids.max() > 0xFFFFFFFF:
         raise ValueError("target ids must fit in uint32")
-    basis, half_t2, t_dot_half_t2 = _curve_basis(h, step_s)
+    basis, half_t2, t_dot_half_t2, half_t2_sq = _curve_basis(h, step_s)
     out = np.empty(planes_size(n, h), dtype=np.uint8)
     status = plane_kernels.pack_into(
         out, _i64(ids), _i64(take(f.target_class)), _f64(take(f.state_xy_m)), _f64(take(f.velocity_mps)), _f64(take(f.yaw_rad)),
         _f64(take(f.size_m)), _f64(take(f.mean_xy_m)), _f64(take(f.var_xy_m2)), float(origin_xy_m[0]), float(origin_xy_m[1]),
-        basis, half_t2, t_dot_half_t2, float(half_t2 @ half_t2), float(quantum_m), _CONSTS,
+        basis, half_t2, t_dot_half_t2, half_t2_sq, float(quantum_m), _CONSTS,
     )  # fmt: skip
     if status != plane_kernels.OK:
         raise ValueError(_PACK_ERRORS.get(status, f"planes kernel status {status}").format(limit_m=_INT16_MAX * quantum_m))
