@@ -4,7 +4,7 @@ Replays the builtin scenario (seeds 1, 2 and 3: seed 0, the default scenario, st
 training set so the benchmark on it is out-of-sample), takes every vehicle's forecasts at every
 tick as the codec packs them, and trains a fastCOVER dictionary with fixed parameters (no
 randomised search, one thread), so the same code and scenario give the same bytes. The
-dictionary's id (in its header, derived from its content) travels in every packet, so a
+dictionary's id (in its header, a hash of the whole dictionary) travels in every packet, so a
 receiver with another dictionary rejects the packet (`unknown_dictionary`) instead of
 misreading it. Retrain whenever the plane layout in vehicle_agent/codec/planes.py changes.
 
@@ -22,7 +22,6 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
 import zstandard  # noqa: E402
 
 DEFAULT_SEEDS = (1, 2, 3)
@@ -30,6 +29,7 @@ DICTIONARY_BYTES = 8192
 # fastCOVER parameters, fixed so training is deterministic (chosen once by a search on seeds 1-3).
 COVER_K = 512
 COVER_D = 8
+DICTIONARY_ID_MIN = 2**15  # ids below are reserved by the zstd format
 OUTPUT = Path(__file__).resolve().parent / "v2v_targets.zdict"
 
 
@@ -62,23 +62,28 @@ def replay_forecasts(spec: str, seed: int) -> Iterator[tuple[str, int, int, tupl
 
 def training_samples(seeds: tuple[int, ...] = DEFAULT_SEEDS) -> list[bytes]:
     """The uncompressed target planes of every packet of the builtin scenario at `seeds`."""
-    from vehicle_agent.codec import planes
-    from vehicle_agent.codec.packet import DEFAULT_POSITION_QUANTUM_M
+    from vehicle_agent.codec.packet import ForecastPacket, raw_target_planes
 
-    quantum_m = float(np.float32(DEFAULT_POSITION_QUANTUM_M))
     samples = []
     for seed in seeds:
-        for _, _, _, pose, forecasts in replay_forecasts("builtin:urban", seed):
+        for vehicle, tick, gps_ns, pose, forecasts in replay_forecasts("builtin:urban", seed):
             if forecasts.n_targets:
-                step_s = float(np.float32(forecasts.step_s))
-                samples.append(planes.pack(forecasts, None, np.array(pose[:2]), step_s, quantum_m))
+                packet = ForecastPacket(sender_id=vehicle, sequence=tick, gps_send_time_ns=gps_ns, sender_pose=pose, forecasts=forecasts)
+                samples.append(raw_target_planes(packet))
     return samples
 
 
 def train(samples: list[bytes], size: int = DICTIONARY_BYTES) -> zstandard.ZstdCompressionDict:
     from vehicle_agent.codec.compression import COMPRESSION_LEVEL
 
-    return zstandard.train_dictionary(size, samples, k=COVER_K, d=COVER_D, level=COMPRESSION_LEVEL, threads=1)
+    def fit(dict_id: int) -> zstandard.ZstdCompressionDict:
+        return zstandard.train_dictionary(size, samples, k=COVER_K, d=COVER_D, level=COMPRESSION_LEVEL, threads=1, dict_id=dict_id)
+
+    # zstd derives a default id from the dictionary's content only, not from its entropy tables,
+    # so two dictionaries could share an id and decode each other's frames wrongly. The id is
+    # instead a hash of the whole dictionary, in zstd's unreserved range [2^15, 2^31).
+    digest = hashlib.sha256(fit(0).as_bytes()).digest()
+    return fit(DICTIONARY_ID_MIN + int.from_bytes(digest[:4], "little") % (2**31 - DICTIONARY_ID_MIN))
 
 
 def main() -> int:

@@ -11,7 +11,7 @@ class Header(object):
 
     @classmethod
     def SizeOf(cls):
-        return 72
+        return 56
 
     # Header
     def Init(self, buf, pos):
@@ -24,40 +24,39 @@ class Header(object):
     # Header
     def ClockOffsetNs(self): return self._tab.Get(flatbuffers.number_types.Int64Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(16))
     # Header
-    def SenderPose(self, obj):
-        obj.Init(self._tab.Bytes, self._tab.Pos + 24)
-        return obj
+    def SenderXCm(self): return self._tab.Get(flatbuffers.number_types.Int32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(24))
+    # Header
+    def SenderYCm(self): return self._tab.Get(flatbuffers.number_types.Int32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(28))
+    # Header
+    def Sequence(self): return self._tab.Get(flatbuffers.number_types.Uint32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(32))
+    # Header
+    def StepS(self): return self._tab.Get(flatbuffers.number_types.Float32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(36))
+    # Header
+    def PositionQuantumM(self): return self._tab.Get(flatbuffers.number_types.Float32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(40))
+    # Header
+    def DictionaryId(self): return self._tab.Get(flatbuffers.number_types.Uint32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(44))
+    # Header
+    def SenderYaw(self): return self._tab.Get(flatbuffers.number_types.Int16Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(48))
+    # Header
+    def NTargets(self): return self._tab.Get(flatbuffers.number_types.Uint16Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(50))
+    # Header
+    def NSteps(self): return self._tab.Get(flatbuffers.number_types.Uint8Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(52))
+    # Header
+    def Signature(self): return self._tab.Get(flatbuffers.number_types.Uint8Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(53))
 
-    # Header
-    def Sequence(self): return self._tab.Get(flatbuffers.number_types.Uint32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(48))
-    # Header
-    def StepS(self): return self._tab.Get(flatbuffers.number_types.Float32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(52))
-    # Header
-    def PositionQuantumM(self): return self._tab.Get(flatbuffers.number_types.Float32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(56))
-    # Header
-    def DictionaryId(self): return self._tab.Get(flatbuffers.number_types.Uint32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(60))
-    # Header
-    def NSteps(self): return self._tab.Get(flatbuffers.number_types.Uint16Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(64))
-    # Header
-    def NTargets(self): return self._tab.Get(flatbuffers.number_types.Uint16Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(66))
-    # Header
-    def Signature(self): return self._tab.Get(flatbuffers.number_types.Uint8Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(68))
-
-def CreateHeader(builder, gpsSendTimeNs, predictionTimeNs, clockOffsetNs, senderPose_xM, senderPose_yM, senderPose_yawRad, sequence, stepS, positionQuantumM, dictionaryId, nSteps, nTargets, signature):
-    builder.Prep(8, 72)
-    builder.Pad(3)
+def CreateHeader(builder, gpsSendTimeNs, predictionTimeNs, clockOffsetNs, senderXCm, senderYCm, sequence, stepS, positionQuantumM, dictionaryId, senderYaw, nTargets, nSteps, signature):
+    builder.Prep(8, 56)
+    builder.Pad(2)
     builder.PrependUint8(signature)
+    builder.PrependUint8(nSteps)
     builder.PrependUint16(nTargets)
-    builder.PrependUint16(nSteps)
+    builder.PrependInt16(senderYaw)
     builder.PrependUint32(dictionaryId)
     builder.PrependFloat32(positionQuantumM)
     builder.PrependFloat32(stepS)
     builder.PrependUint32(sequence)
-    builder.Prep(8, 24)
-    builder.Pad(4)
-    builder.PrependFloat32(senderPose_yawRad)
-    builder.PrependFloat64(senderPose_yM)
-    builder.PrependFloat64(senderPose_xM)
+    builder.PrependInt32(senderYCm)
+    builder.PrependInt32(senderXCm)
     builder.PrependInt64(clockOffsetNs)
     builder.PrependInt64(predictionTimeNs)
     builder.PrependInt64(gpsSendTimeNs)

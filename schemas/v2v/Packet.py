@@ -20,10 +20,6 @@ class Packet(object):
     def GetRootAsPacket(cls, buf, offset=0):
         """This method is deprecated. Please switch to GetRootAs."""
         return cls.GetRootAs(buf, offset)
-    @classmethod
-    def PacketBufferHasIdentifier(cls, buf, offset, size_prefixed=False):
-        return flatbuffers.util.BufferHasIdentifier(buf, offset, b"\x56\x32\x56\x50", size_prefixed=size_prefixed)
-
     # Packet
     def Init(self, buf, pos):
         self._tab = flatbuffers.table.Table(buf, pos)

@@ -1,10 +1,10 @@
 """Benchmark the V2V wire format on real forecasts: bytes per target, budget use, codec timings.
 
-Replays the default scenario (builtin:urban, seed 0) and, when its excerpt is present, the
-Argoverse 2 log, takes every vehicle's forecasts at every tick as it would broadcast them
+Replays the default scenario (builtin:urban, seed 0) and, when their excerpts are present, the
+Argoverse 2 log and the Lyft L5 scene, takes every vehicle's forecasts at every tick as it would broadcast them
 (signed, within the 1500-byte budget, priority by the nearest peer with the staleness credit),
-and prints the mean bytes per target (packet bytes / targets, header and signature included),
-the packet sizes, how often the budget rule had to leave targets out, and the time of codec
+and prints the mean bytes per target (packet bytes / targets, header and signature included;
+pooled over the vehicles, then the range of the vehicles' own figures), the packet sizes, how often the budget rule had to leave targets out, and the time of codec
 encode, codec decode, Ed25519 sign and verify for a 50-target, 20-step packet.
 Usage: python tests/benchmarks/bench_codec.py [--seed 0] [--max-bytes 1500] [--repeats 7]
 """
@@ -29,7 +29,9 @@ from vehicle_agent.codec.priority import LeftOutTracker, priority_order  # noqa:
 from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, derive_keypair  # noqa: E402
 from vehicle_agent.prediction.forecast import ForecastSet  # noqa: E402
 
-AV2_LOG = Path(__file__).resolve().parents[2].parent / "shared" / "datasets" / "av2" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+DATASETS = Path(__file__).resolve().parents[2].parent / "shared" / "datasets"
+AV2_LOG = DATASETS / "av2" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+L5_SCENE = DATASETS / "lyft_l5kit_single_scene" / "single_scene.zarr"
 
 
 def replay_sizes(
@@ -43,6 +45,8 @@ def replay_sizes(
     verifier = PacketVerifier({vehicle: signer.public_key_bytes for vehicle, signer in signers.items()})
     trackers = {vehicle: LeftOutTracker() for vehicle in signers}
     sizes, targets, budgeted, left_out = [], [], 0, 0
+    vehicle_bytes: dict[str, int] = collections.Counter()
+    vehicle_targets: dict[str, int] = collections.Counter()
     for vehicle, tick, gps_ns, pose, forecasts in records:
         peers = np.array([p[:2] for v, p in poses_by_tick[tick].items() if v != vehicle]).reshape(-1, 2)
         tracker = trackers[vehicle]
@@ -54,15 +58,20 @@ def replay_sizes(
         assert decoded.forecasts.n_targets == encoded.included.shape[0]
         sizes.append(len(encoded.payload))
         targets.append(int(encoded.included.shape[0]))
+        vehicle_bytes[vehicle] += len(encoded.payload)
+        vehicle_targets[vehicle] += int(encoded.included.shape[0])
         budgeted += encoded.left_out > 0
         left_out += encoded.left_out
     sizes_a, targets_a = np.array(sizes), np.array(targets)
     carrying = targets_a > 0
+    per_vehicle = [vehicle_bytes[v] / vehicle_targets[v] for v in vehicle_bytes if vehicle_targets[v]]
     summary = {
         "packets": len(sizes),
         "targets_mean": float(targets_a.mean()),
         "targets_max": int(targets_a.max()),
         "bytes_per_target": float(sizes_a.sum() / max(targets_a.sum(), 1)),
+        "bytes_per_target_vehicle_min": min(per_vehicle),
+        "bytes_per_target_vehicle_max": max(per_vehicle),
         "bytes_per_target_packet_mean": float(np.mean(sizes_a[carrying] / targets_a[carrying])),
         "bytes_mean": float(sizes_a.mean()),
         "bytes_max": int(sizes_a.max()),
@@ -106,9 +115,11 @@ def main() -> int:
     specs = [("builtin:urban", f"builtin:urban seed {args.seed}")]
     if AV2_LOG.exists():
         specs.append((f"av2:{AV2_LOG}", "av2 7fab2350"))
+    if L5_SCENE.exists():
+        specs.append((f"l5kit:{L5_SCENE}", "l5kit single scene"))
     print(f"max_bytes {args.max_bytes}, forecast quantum {args.quantum} m (max position error {args.quantum / 2:.3f} m), signed (Ed25519)")
     print(
-        f"{'scenario':>24} {'packets':>7} {'tgt/pkt':>7} {'tgt max':>7} {'B/target':>8} {'B/tgt/pkt':>9} {'B mean':>7} {'B max':>6} {'budget':>7} {'left out':>8}"
+        f"{'scenario':>24} {'packets':>7} {'tgt/pkt':>7} {'tgt max':>7} {'B/target':>8} {'per vehicle':>11} {'B/tgt/pkt':>9} {'B mean':>7} {'B max':>6} {'budget':>7} {'left out':>8}"
     )
     urban_records = None
     for spec, label in specs:
@@ -116,7 +127,7 @@ def main() -> int:
         urban_records = urban_records or records
         print(
             f"{label:>24} {summary['packets']:7d} {summary['targets_mean']:7.1f} {summary['targets_max']:7d} {summary['bytes_per_target']:8.2f} "
-            f"{summary['bytes_per_target_packet_mean']:9.2f} {summary['bytes_mean']:7.0f} {summary['bytes_max']:6d} {summary['budget_share']:7.1%} {summary['left_out']:8d}"
+            f"{summary['bytes_per_target_vehicle_min']:5.1f}-{summary['bytes_per_target_vehicle_max']:<5.1f} {summary['bytes_per_target_packet_mean']:9.2f} {summary['bytes_mean']:7.0f} {summary['bytes_max']:6d} {summary['budget_share']:7.1%} {summary['left_out']:8d}"
         )
 
     assert urban_records is not None

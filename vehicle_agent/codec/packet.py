@@ -1,4 +1,4 @@
-"""Encode and decode V2V forecast packets (schemas/v2v_packet.fbs, schema version 2).
+"""Encode and decode V2V forecast packets (schemas/v2v_packet.fbs, schema version 3).
 
 A packet is a FlatBuffers `Packet` (the body: header fields plus the targets as one zstd frame
 of quantized struct-of-arrays planes, see vehicle_agent/codec/planes.py), optionally followed by
@@ -9,8 +9,10 @@ chooses which go out, and the rest are counted as left out; no buffer is ever tr
 Stated reconstruction bounds: forecast positions within position_quantum_m / 2 (default
 0.08 m quantum: 0.04 m; the quantum may not exceed 0.1 m, so the bound is at most 0.05 m);
 variances within 9.97 % relative error (clamped to 1e-4 .. 9.6e5 m^2); current position within
-0.005 m, velocity within 0.005 m/s, yaw within pi / 65536, box size within 0.05 m (0.1 .. 25.5 m);
-ids, classes and the header exact (step_s, position_quantum_m and the pose yaw as float32).
+0.005 m, velocity within 0.01 m/s, yaw within pi / 4096, box size within 0.05 m (0.1 .. 25.5 m);
+sender position within 0.005 m and yaw within pi / 65536; ids, classes and the rest of the header
+exact (step_s and position_quantum_m as float32). Targets travel, and decode, in ascending id
+order: `EncodedPacket.included` says which input row each decoded target is.
 
 Decoding raises only PacketError, whose `reason` is one of REASONS. Freshness (replay, stale,
 future packets) is the receiver inbox's business, not the codec's.
@@ -34,8 +36,7 @@ from vehicle_agent.codec.priority import priority_order as default_priority_orde
 from vehicle_agent.codec.signing import SIGNATURE_BYTES, PacketSigner, PacketVerifier
 from vehicle_agent.prediction.forecast import ForecastSet
 
-SCHEMA_VERSION = 2
-FILE_IDENTIFIER = b"V2VP"
+SCHEMA_VERSION = 3
 DEFAULT_MAX_BYTES = 1500
 DEFAULT_POSITION_QUANTUM_M = 0.08  # forecast positions within 0.04 m
 MAX_POSITION_QUANTUM_M = 0.1  # keeps the stated bound quantum / 2 <= 0.05 m
@@ -43,6 +44,8 @@ MAX_STEP_S = 60.0
 MAX_PLANES_BYTES = 1 << 20  # decompression bound: no packet may expand beyond 1 MiB
 MAX_TARGETS = 0xFFFF
 MAX_SENDER_ID_BYTES = 255
+SENDER_POSITION_QUANTUM_M = 0.01
+SENDER_YAW_CODES = 65536
 # Re-exported quantization constants (the schema states them too).
 VARIANCE_MIN_M2 = planes.VARIANCE_MIN_M2
 VARIANCE_LOG_STEP = planes.VARIANCE_LOG_STEP
@@ -62,11 +65,11 @@ REASONS = (
 MIN_POSITION_QUANTUM_M = 0.001  # keeps the velocity lead prediction (in quanta) small
 # schemas.v2v.Header in one struct call: the same bytes as the generated CreateHeader and
 # accessors (tests/unit/schemas checks both ways) at a fraction of their 13 calls each.
-HEADER_STRUCT = struct.Struct("<qqqddf4xIffIHHB3x")
+HEADER_STRUCT = struct.Struct("<qqqiiIffIhHBB2x")
 assert HEADER_STRUCT.size == Header.SizeOf()
-_MIN_BODY_BYTES = 12
+_MIN_BODY_BYTES = 12  # root offset, vtable, table offset: anything shorter is noise
 _PROPORTIONAL_STEPS = 3  # budget fitting: encodes guided by the size per target, then bisection
-_MAX_FIT_ENCODES = 8  # root offset, file identifier, a table offset: anything shorter is noise
+_MAX_FIT_ENCODES = 8
 
 
 class PacketError(ValueError):
@@ -95,8 +98,8 @@ class ForecastPacket:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class EncodedPacket:
-    """The wire bytes and which targets they carry: `included` are indices into the forecasts,
-    ascending (the decoded targets come in that order); `left_out` counts the others."""
+    """The wire bytes and which targets they carry: `included` are indices into the forecasts in
+    ascending target id order, the order of the decoded targets; `left_out` counts the others."""
 
     payload: bytes
     included: np.ndarray
@@ -143,19 +146,24 @@ def encode_within_budget(
     x_m, y_m, yaw_rad = packet.sender_pose
     if not (abs(x_m) <= planes.MAX_ABS_POSITION_M and abs(y_m) <= planes.MAX_ABS_POSITION_M and math.isfinite(yaw_rad)):  # NaN fails too
         raise ValueError(f"sender pose {packet.sender_pose} is not finite or beyond {planes.MAX_ABS_POSITION_M:.0e} m")
+    pose_codes = _sender_pose_codes(x_m, y_m, yaw_rad)
     sender = packet.sender_id.encode("utf-8")
     if not 1 <= len(sender) <= MAX_SENDER_ID_BYTES:
         raise ValueError(f"sender id must be 1 to {MAX_SENDER_ID_BYTES} UTF-8 bytes")
     step_s = float(np.float32(forecasts.step_s))
-    origin_xy_m = np.array(packet.sender_pose[:2], dtype=np.float64)
+    origin_xy_m = _planes_origin(pose_codes)
     signature_bytes = 0 if signer is None else SIGNATURE_BYTES
 
-    def body_of(rows: np.ndarray | None) -> bytes:
+    def by_id(rows: np.ndarray) -> np.ndarray:
+        return in_id_order(forecasts.target_id, rows)
+
+    def body_of(rows: np.ndarray) -> bytes:
         return _serialize(
             packet,
             sender,
+            pose_codes,
             planes.pack(forecasts, rows, origin_xy_m, step_s, quantum_m),
-            n if rows is None else rows.shape[0],
+            rows.shape[0],
             step_s,
             quantum_m,
             signer is not None,
@@ -163,8 +171,8 @@ def encode_within_budget(
 
     all_rows = np.arange(n, dtype=np.int64)
     order = None if priority_order is None else _checked_order(priority_order, n)
-    first_rows = all_rows if order is None or order.shape[0] == n else np.sort(order)
-    body = body_of(None if first_rows.shape[0] == n else first_rows)
+    first_rows = by_id(all_rows if order is None else order)
+    body = body_of(first_rows)
     if max_bytes is None or len(body) + signature_bytes <= max_bytes:
         return _finish(body, signer, first_rows, n)
 
@@ -185,13 +193,42 @@ def encode_within_budget(
         if attempt >= _PROPORTIONAL_STEPS:
             k = (fit + misfit) // 2
         k = min(max(k, fit + 1), misfit - 1)
-        candidate = body_of(np.sort(order[:k]))
+        candidate = body_of(by_id(order[:k]))
         if len(candidate) <= limit:
             fit, fit_body = k, candidate
         else:
             misfit = k
         k = _estimate(k, len(candidate), header, limit)
-    return _finish(fit_body, signer, np.sort(order[:fit]), n)
+    return _finish(fit_body, signer, by_id(order[:fit]), n)
+
+
+def in_id_order(target_id: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """`rows` (indices into `target_id`) in the order targets travel: ascending id, ties as given."""
+    return rows[np.argsort(np.asarray(target_id)[rows], kind="stable")]
+
+
+def raw_target_planes(packet: ForecastPacket) -> bytes:
+    """The uncompressed target planes of all of `packet`'s targets, exactly as `encode_packet`
+    packs them before zstd (the samples the shipped dictionary is trained on)."""
+    forecasts = packet.forecasts
+    rows = in_id_order(forecasts.target_id, np.arange(forecasts.n_targets))
+    step_s = float(np.float32(forecasts.step_s))
+    origin_xy_m = _planes_origin(_sender_pose_codes(*packet.sender_pose))
+    return planes.pack(forecasts, rows, origin_xy_m, step_s, _wire_quantum(packet.position_quantum_m))
+
+
+def _planes_origin(pose_codes: tuple[int, int, int]) -> np.ndarray:
+    """The targets' states travel relative to the sender position as it is sent (in 1 cm)."""
+    return np.array(pose_codes[:2], dtype=np.float64) * SENDER_POSITION_QUANTUM_M
+
+
+def _sender_pose_codes(x_m: float, y_m: float, yaw_rad: float) -> tuple[int, int, int]:
+    """The sender pose as it travels: position in 1 cm (int32), heading in 2 pi / 65536 (int16)."""
+    # |x|, |y| <= MAX_ABS_POSITION_M (checked by the caller): 1e9 cm, within int32.
+    x_cm, y_cm = round(x_m / SENDER_POSITION_QUANTUM_M), round(y_m / SENDER_POSITION_QUANTUM_M)
+    half = SENDER_YAW_CODES // 2
+    yaw_code = (round(yaw_rad * SENDER_YAW_CODES / (2.0 * math.pi)) + half) % SENDER_YAW_CODES - half
+    return x_cm, y_cm, yaw_code
 
 
 def _wire_quantum(quantum_m: float) -> float:
@@ -222,13 +259,15 @@ def _finish(body: bytes, signer: PacketSigner | None, rows: np.ndarray, n: int) 
     return EncodedPacket(payload=payload, included=rows, left_out=n - int(rows.shape[0]))
 
 
-def _serialize(packet: ForecastPacket, sender: bytes, raw_planes: bytes, n: int, step_s: float, quantum_m: float, signed: bool) -> bytes:
+def _serialize(
+    packet: ForecastPacket, sender: bytes, pose_codes: tuple[int, int, int], raw_planes: bytes, n: int, step_s: float, quantum_m: float, signed: bool
+) -> bytes:
     frame, dictionary_id = compression.compress(raw_planes) if n else (b"", 0)
     builder = flatbuffers.Builder(len(frame) + 160)
     frame_vector = builder.CreateNumpyVector(np.frombuffer(frame, dtype=np.uint8)) if n else None
     sender_offset = builder.CreateString(sender)
     forecasts = packet.forecasts
-    x_m, y_m, yaw_rad = packet.sender_pose
+    x_cm, y_cm, yaw_code = pose_codes
     fb_packet.Start(builder)
     # The struct first: it is the widest-aligned field, so the builder pads the least.
     fb_packet.AddHeader(
@@ -238,15 +277,15 @@ def _serialize(packet: ForecastPacket, sender: bytes, raw_planes: bytes, n: int,
             packet.gps_send_time_ns,
             forecasts.prediction_time_ns,
             packet.clock_offset_ns,
-            x_m,
-            y_m,
-            yaw_rad,
+            x_cm,
+            y_cm,
             packet.sequence,
             step_s,
             quantum_m,
             dictionary_id,
-            forecasts.n_steps,
+            yaw_code,
             n,
+            forecasts.n_steps,
             SignatureScheme.Ed25519 if signed else SignatureScheme.None_,
         ),
     )
@@ -254,7 +293,7 @@ def _serialize(packet: ForecastPacket, sender: bytes, raw_planes: bytes, n: int,
     if frame_vector is not None:
         fb_packet.AddTargetsZstd(builder, frame_vector)
     fb_packet.AddSchemaVersion(builder, packet.schema_version)
-    builder.Finish(fb_packet.End(builder), file_identifier=FILE_IDENTIFIER)
+    builder.Finish(fb_packet.End(builder))
     return bytes(builder.Output())
 
 
@@ -286,8 +325,8 @@ def decode_packet(buffer: bytes, verifier: PacketVerifier | None = None) -> Fore
 
 
 def _decode(buffer: bytes, verifier: PacketVerifier | None) -> ForecastPacket:
-    if len(buffer) < _MIN_BODY_BYTES or buffer[4:8] != FILE_IDENTIFIER:
-        raise PacketError("undecodable", f"{len(buffer)} bytes without the {FILE_IDENTIFIER!r} identifier")
+    if len(buffer) < _MIN_BODY_BYTES:
+        raise PacketError("undecodable", f"{len(buffer)} bytes cannot hold a packet")
     root = Packet.GetRootAs(buffer, 0)
     version = root.SchemaVersion()
     if version != SCHEMA_VERSION:
@@ -318,10 +357,10 @@ def _decode(buffer: bytes, verifier: PacketVerifier | None) -> ForecastPacket:
         if not verifier.verify(sender_id, body, signature):
             raise PacketError("bad_signature", f"the signature does not match {sender_id!r}'s key")
 
-    gps_send_time_ns, prediction_time_ns, clock_offset_ns, x_m, y_m, yaw_rad, sequence, step_s, quantum_m, dictionary_id, n_steps, n, _ = (
+    gps_send_time_ns, prediction_time_ns, clock_offset_ns, x_cm, y_cm, sequence, step_s, quantum_m, dictionary_id, yaw_code, n, n_steps, _ = (
         fields
     )
-    pose = (x_m, y_m, yaw_rad)
+    pose = (x_cm * SENDER_POSITION_QUANTUM_M, y_cm * SENDER_POSITION_QUANTUM_M, yaw_code * (2.0 * math.pi / SENDER_YAW_CODES))
     if not (
         abs(pose[0]) <= planes.MAX_ABS_POSITION_M and abs(pose[1]) <= planes.MAX_ABS_POSITION_M and math.isfinite(pose[2])
     ):  # NaN fails too

@@ -25,6 +25,8 @@ BAD_CLASS_OR_SIZE = 11
 STATE_TOO_FAR = 12
 FORECAST_TOO_FAR = 13
 BAD_VARIANCE_CODE = 14
+BAD_YAW_CODE = 15
+ID_TOO_LARGE = 16
 
 _INT16_MAX = 32767.0
 _INT32_MAX = 2147483647.0
@@ -42,17 +44,21 @@ def _unzigzag(code: int) -> int:
 
 @njit(cache=True, nogil=True)
 def pack_into(
-    out, ids, classes, state_xy, velocity, yaw, size, mean, var, origin_x, origin_y, basis, half_t2, t_dot_half_t2, half_t2_sq,
+    out, rows, ids, classes, state_xy, velocity, yaw, size, mean, var, origin_x, origin_y, basis, half_t2, t_dot_half_t2, half_t2_sq,
     quantum_m, consts,
 ):  # pragma: no cover - compiled
     """Fill `out` (uint8, planes_size(n, h)) with the planes of the given targets; returns a status code.
 
     consts: state quantum, velocity quantum, yaw codes per radian, size quantum, acceleration
-    quantum, variance min (m^2), log variance step, max variance code, max abs position (m).
+    quantum, variance min (m^2), log variance step, max variance code, max abs position (m),
+    yaw codes per turn. Packs the targets `rows` of the arrays, in that order; their ids must be
+    ascending (the caller checks): they travel as differences.
     """
-    n, h = mean.shape[0], mean.shape[1]
+    n, h = rows.shape[0], mean.shape[1]
     state_q, velocity_q, yaw_per_rad, size_q, accel_q = consts[0], consts[1], consts[2], consts[3], consts[4]
     var_min, var_step, var_code_max = consts[5], consts[6], consts[7]
+    yaw_codes = np.int64(consts[9])
+    yaw_half = yaw_codes // 2
     log_var_min = math.log(var_min)
     inv_q = 1.0 / quantum_m
     m16 = n * (5 + 2 * h)
@@ -61,16 +67,17 @@ def pack_into(
     var_base = base8 + 4 * n
     accel_scale = 1.0 / (half_t2_sq * accel_q)
     for i in range(n):
-        target = ids[i]
+        row = rows[i]
+        target = ids[row] - ids[rows[i - 1]] if i > 0 else ids[row]
         for b in range(4):
             out[b * 3 * n + i] = (target >> (8 * b)) & 0xFF
-        # Current state: position from the sender (1 cm), velocity (1 cm/s), yaw, size.
+        # Current state: position from the sender (1 cm), velocity (2 cm/s), yaw, size.
         codes = np.empty(2, np.int64)
         vcodes = np.empty(2, np.int64)
         for axis in range(2):
             origin = origin_x if axis == 0 else origin_y
-            s = np.rint((state_xy[i, axis] - origin) * (1.0 / state_q))
-            v = np.rint(velocity[i, axis] * (1.0 / velocity_q))
+            s = np.rint((state_xy[row, axis] - origin) * (1.0 / state_q))
+            v = np.rint(velocity[row, axis] * (1.0 / velocity_q))
             if not (math.isfinite(s) and math.isfinite(v)):
                 return NOT_FINITE
             s = min(max(s, -_INT32_MAX), _INT32_MAX)
@@ -83,17 +90,17 @@ def pack_into(
             z = _zigzag32(vcodes[axis])
             out[base16 + 2 * i + axis] = z & 0xFF
             out[base16 + m16 + 2 * i + axis] = (z >> 8) & 0xFF
-        y = np.rint(yaw[i] * yaw_per_rad)
+        y = np.rint(yaw[row] * yaw_per_rad)
         if not math.isfinite(y):
             return NOT_FINITE
         y = min(max(y, -1e15), 1e15)
-        yaw_code = ((np.int64(y) + 32768) & 0xFFFF) - 32768  # the angle mod 2 pi, as int16
+        yaw_code = ((np.int64(y) + yaw_half) % yaw_codes + yaw_codes) % yaw_codes - yaw_half  # the angle mod 2 pi
         z = _zigzag32(yaw_code)
         out[base16 + 2 * n + i] = z & 0xFF
         out[base16 + m16 + 2 * n + i] = (z >> 8) & 0xFF
-        out[base8 + i] = classes[i]
+        out[base8 + i] = classes[row]
         for d in range(3):
-            sz = np.rint(size[i, d] * (1.0 / size_q))
+            sz = np.rint(size[row, d] * (1.0 / size_q))
             if not math.isfinite(sz):
                 return NOT_FINITE
             out[base8 + n + 3 * i + d] = np.int64(min(max(sz, 1.0), 255.0))
@@ -103,7 +110,7 @@ def pack_into(
             state_m = codes[axis] * state_q + origin
             proj = 0.0
             for k in range(h):
-                proj += (mean[i, k, axis] - state_m) * half_t2[k]
+                proj += (mean[row, k, axis] - state_m) * half_t2[k]
             a = np.rint((proj - vcodes[axis] * (velocity_q * t_dot_half_t2)) * accel_scale)
             if not math.isfinite(a):  # a NaN or infinite forecast
                 return RESIDUAL_TOO_LARGE
@@ -114,7 +121,7 @@ def pack_into(
             out[base16 + m16 + 3 * n + 2 * i + axis] = (z >> 8) & 0xFF
             for k in range(h):
                 curve = vcodes[axis] * basis[0, k] + acode * basis[1, k]
-                r = np.rint(((mean[i, k, axis] - state_m) - curve) * inv_q)
+                r = np.rint(((mean[row, k, axis] - state_m) - curve) * inv_q)
                 if not abs(r) <= _INT16_MAX:  # NaN fails too
                     return RESIDUAL_TOO_LARGE
                 z = _zigzag32(np.int64(r))
@@ -124,8 +131,8 @@ def pack_into(
         # Variances: log codes, x as first differences along time, y relative to x (field-major).
         previous_x = 0
         for k in range(h):
-            cx = (math.log(max(var[i, k, 0], var_min)) - log_var_min) * (1.0 / var_step)
-            cy = (math.log(max(var[i, k, 1], var_min)) - log_var_min) * (1.0 / var_step)
+            cx = (math.log(max(var[row, k, 0], var_min)) - log_var_min) * (1.0 / var_step)
+            cy = (math.log(max(var[row, k, 1], var_min)) - log_var_min) * (1.0 / var_step)
             if math.isnan(cx) or math.isnan(cy):
                 return VARIANCE_NAN
             code_x = np.int64(min(np.rint(cx), var_code_max))
@@ -144,16 +151,21 @@ def unpack_from(
     """Inverse of `pack_into` into the given output arrays; returns a status code."""
     state_q, velocity_q, yaw_per_rad, size_q = consts[0], consts[1], consts[2], consts[3]
     var_min, var_step, var_code_max, max_abs_m = consts[5], consts[6], consts[7], consts[8]
+    yaw_half = np.int64(consts[9]) // 2
     log_var_min = math.log(var_min)
     m16 = n * (5 + 2 * h)
     base16 = 12 * n
     base8 = base16 + 2 * m16
     var_base = base8 + 4 * n
+    previous_id = np.int64(0)
     for i in range(n):
         target = np.int64(0)
         for b in range(4):
             target |= np.int64(data[b * 3 * n + i]) << (8 * b)
-        target_id[i] = target
+        previous_id += target  # the first id, then differences
+        if previous_id > 0xFFFFFFFF:
+            return ID_TOO_LARGE
+        target_id[i] = previous_id
         cls = data[base8 + i]
         if cls >= n_classes:
             return BAD_CLASS_OR_SIZE
@@ -164,7 +176,10 @@ def unpack_from(
                 return BAD_CLASS_OR_SIZE
             size_m[i, d] = code * size_q
         z = np.int64(data[base16 + 2 * n + i]) | (np.int64(data[base16 + m16 + 2 * n + i]) << 8)
-        yaw[i] = _unzigzag(z) * (1.0 / yaw_per_rad)
+        yaw_code = _unzigzag(z)
+        if yaw_code < -yaw_half or yaw_code >= yaw_half:
+            return BAD_YAW_CODE
+        yaw[i] = yaw_code * (1.0 / yaw_per_rad)
         for axis in range(2):
             origin = origin_x if axis == 0 else origin_y
             z = np.int64(0)

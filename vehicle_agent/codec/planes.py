@@ -4,10 +4,11 @@ The layout is documented in schemas/v2v_packet.fbs. The arithmetic runs in compi
 (vehicle_agent/codec/plane_kernels.py, numba): one pass over the targets each way.
 
 The pre-transform is chosen for smooth trajectories: each forecast is predicted by a kinematic
-curve, the sent velocity plus one least-squares acceleration per axis (itself sent, in 1 cm/s^2),
+curve, the sent velocity plus one least-squares acceleration per axis (itself sent, in 2 cm/s^2),
 and only the residuals travel, quantized: a constant-acceleration rollout (the Kalman
 predictor's) leaves residuals of zero, a learned forecast small ones. Variance log codes become
-first differences along time and y relative to x; signed values are zigzagged so small
+first differences along time and y relative to x; targets go in ascending id order, so ids
+become small non-negative differences; signed values are zigzagged so small
 magnitudes of either sign are small bytes, and multi-byte values are split into byte planes so
 the (mostly zero) high bytes form long runs that zstd codes for almost nothing.
 """
@@ -24,9 +25,11 @@ from vehicle_agent.prediction.forecast import ForecastSet
 from vehicle_agent.scenario.model import ObjectClass
 
 STATE_QUANTUM_M = 0.01  # current position, relative to the sender pose
-VELOCITY_QUANTUM_MPS = 0.01
-ACCELERATION_QUANTUM_MPS2 = 0.01  # of the kinematic curve; its error only moves the residuals
-YAW_CODES = 65536  # heading in units of 2 pi / 65536
+# Velocity and acceleration quanta: the curve they define is off by at most 0.01 t + 0.01 t^2 / 2 m
+# (0.04 m at 2 s, below the forecast quantum), and any larger difference moves into the residuals.
+VELOCITY_QUANTUM_MPS = 0.02
+ACCELERATION_QUANTUM_MPS2 = 0.02  # of the kinematic curve; its error only moves the residuals
+YAW_CODES = 4096  # heading in units of 2 pi / 4096 (0.09 deg): a 5 m box's corners move <= 4 mm
 SIZE_QUANTUM_M = 0.1
 SIZE_CODE_MAX = 255  # 25.5 m
 VARIANCE_MIN_M2 = 1e-4
@@ -69,16 +72,17 @@ def _curve_basis(h: int, step_s: float) -> tuple[np.ndarray, np.ndarray, float, 
     return basis, half_t2, float(times_s @ half_t2), float(half_t2 @ half_t2)
 
 
-def pack(forecasts: ForecastSet, rows: np.ndarray | None, origin_xy_m: np.ndarray, step_s: float, quantum_m: float) -> bytes:
-    """Quantize and pre-transform the targets `rows` (all when None) of `forecasts`.
+def pack(forecasts: ForecastSet, rows: np.ndarray, origin_xy_m: np.ndarray, step_s: float, quantum_m: float) -> bytes:
+    """Quantize and pre-transform the targets `rows` (indices, in ascending target id order) of `forecasts`.
 
     `step_s` and `quantum_m` must be the values the decoder will read (float32-rounded), so the
     reconstruction bound holds exactly. Raises ValueError for values that cannot be represented
-    (non-finite, id outside uint32, residuals beyond int16 quanta, states 21 km from the sender).
+    (non-finite, id outside uint32, residuals beyond int16 quanta, states 21 km from the sender)
+    and for rows out of id order.
     """
     f = forecasts
-    take = (lambda a: a) if rows is None else (lambda a: a[rows])
-    ids = take(f.target_id)
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    ids = f.target_id[rows]
     n, h = ids.shape[0], f.n_steps
     if n == 0:
         return b""
@@ -86,11 +90,13 @@ def pack(forecasts: ForecastSet, rows: np.ndarray | None, origin_xy_m: np.ndarra
         raise ValueError(f"at most {MAX_STEPS} forecast steps per packet, got {h}")
     if ids.min() < 0 or ids.max() > 0xFFFFFFFF:
         raise ValueError("target ids must fit in uint32")
+    if n > 1 and bool(np.any(ids[1:] < ids[:-1])):
+        raise ValueError("targets must come in ascending id order (ids travel as differences)")
     basis, half_t2, t_dot_half_t2, half_t2_sq = _curve_basis(h, step_s)
     out = np.empty(planes_size(n, h), dtype=np.uint8)
     status = plane_kernels.pack_into(
-        out, _i64(ids), _i64(take(f.target_class)), _f64(take(f.state_xy_m)), _f64(take(f.velocity_mps)), _f64(take(f.yaw_rad)),
-        _f64(take(f.size_m)), _f64(take(f.mean_xy_m)), _f64(take(f.var_xy_m2)), float(origin_xy_m[0]), float(origin_xy_m[1]),
+        out, rows, _i64(f.target_id), _i64(f.target_class), _f64(f.state_xy_m), _f64(f.velocity_mps), _f64(f.yaw_rad),
+        _f64(f.size_m), _f64(f.mean_xy_m), _f64(f.var_xy_m2), float(origin_xy_m[0]), float(origin_xy_m[1]),
         basis, half_t2, t_dot_half_t2, half_t2_sq, float(quantum_m), _CONSTS,
     )  # fmt: skip
     if status != plane_kernels.OK:
@@ -111,11 +117,13 @@ _UNPACK_ERRORS = {
     plane_kernels.STATE_TOO_FAR: f"a target position is beyond {MAX_ABS_POSITION_M:.0e} m",
     plane_kernels.FORECAST_TOO_FAR: f"a forecast position is beyond {MAX_ABS_POSITION_M:.0e} m",
     plane_kernels.BAD_VARIANCE_CODE: "variance code outside 1e-4 .. 9.6e5 m^2",
+    plane_kernels.BAD_YAW_CODE: f"yaw code outside [-{YAW_CODES // 2}, {YAW_CODES // 2})",
+    plane_kernels.ID_TOO_LARGE: "target ids beyond uint32",
 }
 # The kernels' constants, in their order (see plane_kernels.pack_into).
 _CONSTS = np.array(
     [STATE_QUANTUM_M, VELOCITY_QUANTUM_MPS, YAW_CODES / (2.0 * math.pi), SIZE_QUANTUM_M, ACCELERATION_QUANTUM_MPS2,
-     VARIANCE_MIN_M2, VARIANCE_LOG_STEP, float(VARIANCE_CODE_MAX), MAX_ABS_POSITION_M]
+     VARIANCE_MIN_M2, VARIANCE_LOG_STEP, float(VARIANCE_CODE_MAX), MAX_ABS_POSITION_M, float(YAW_CODES)]
 )  # fmt: skip
 
 
@@ -170,4 +178,4 @@ def warm_up() -> None:
         yaw_rad=np.array([0.0]), mean_xy_m=np.array([[[1.1, 2.0], [1.2, 2.0]]]), var_xy_m2=np.array([[[0.1, 0.1], [0.2, 0.2]]]),
     )  # fmt: skip
     origin = np.zeros(2)
-    unpack(pack(one, None, origin, 0.1, 0.08), 1, 2, origin, 0.1, 0.08, 0)
+    unpack(pack(one, np.zeros(1, dtype=np.int64), origin, 0.1, 0.08), 1, 2, origin, 0.1, 0.08, 0)

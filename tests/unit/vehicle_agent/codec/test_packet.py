@@ -63,15 +63,15 @@ def _patch_header(buffer: bytes, **fields: object) -> bytes:
         "gps_send_time_ns",
         "prediction_time_ns",
         "clock_offset_ns",
-        "x_m",
-        "y_m",
-        "yaw_rad",
+        "sender_x_cm",
+        "sender_y_cm",
         "sequence",
         "step_s",
         "position_quantum_m",
         "dictionary_id",
-        "n_steps",
+        "sender_yaw",
         "n_targets",
+        "n_steps",
         "signature",
     ]
     position = Packet.GetRootAs(buffer, 0).Header()._tab.Pos
@@ -94,8 +94,11 @@ def _decodes_or_packet_error(buffer: bytes, verifier: PacketVerifier | None = No
 
 
 def assert_round_trip(sent: ForecastPacket, got: ForecastPacket, rows: np.ndarray | None = None) -> None:
-    """Every field within its stated bound (see vehicle_agent/codec/packet.py)."""
-    f = sent.forecasts if rows is None else _take(sent.forecasts, rows)
+    """Every field within its stated bound (see vehicle_agent/codec/packet.py); targets come in
+    ascending id order (`rows`: which sent row each decoded target is)."""
+    if rows is None:
+        rows = np.argsort(sent.forecasts.target_id, kind="stable")
+    f = _take(sent.forecasts, rows)
     out = got.forecasts
     quantum = got.position_quantum_m
     assert quantum <= sent.position_quantum_m
@@ -107,8 +110,8 @@ def assert_round_trip(sent: ForecastPacket, got: ForecastPacket, rows: np.ndarra
         sent.clock_offset_ns,
     )
     assert got.schema_version == SCHEMA_VERSION
-    assert got.sender_pose[:2] == sent.sender_pose[:2]  # doubles on the wire
-    assert got.sender_pose[2] == pytest.approx(sent.sender_pose[2], rel=F32_REL)
+    assert np.abs(np.subtract(got.sender_pose[:2], sent.sender_pose[:2])).max() <= packet_module.SENDER_POSITION_QUANTUM_M / 2 + EPS_M
+    assert abs(np.angle(np.exp(1j * (got.sender_pose[2] - sent.sender_pose[2])))) <= np.pi / packet_module.SENDER_YAW_CODES + 1e-9
     assert got.position_quantum_m == quantum
     assert out.prediction_time_ns == f.prediction_time_ns
     assert out.step_s == pytest.approx(f.step_s, rel=F32_REL)
@@ -120,14 +123,21 @@ def assert_round_trip(sent: ForecastPacket, got: ForecastPacket, rows: np.ndarra
         return
     assert np.abs(out.mean_xy_m - f.mean_xy_m).max() <= quantum / 2 + EPS_M
     assert np.abs(out.state_xy_m - f.state_xy_m).max() <= STATE_QUANTUM_M / 2 + EPS_M
-    assert np.abs(out.velocity_mps - np.clip(f.velocity_mps, -327.67, 327.67)).max() <= 0.005 + 1e-9
+    velocity_limit = 32767 * planes.VELOCITY_QUANTUM_MPS
+    velocity_error = np.abs(out.velocity_mps - np.clip(f.velocity_mps, -velocity_limit, velocity_limit)).max()
+    assert velocity_error <= planes.VELOCITY_QUANTUM_MPS / 2 + 1e-9 <= 0.01 + 1e-9
     yaw_error = np.abs(np.angle(np.exp(1j * (out.yaw_rad - f.yaw_rad))))
-    assert yaw_error.max() <= np.pi / 65536 + 1e-9
+    assert yaw_error.max() <= np.pi / planes.YAW_CODES + 1e-9
     assert np.all((-np.pi <= out.yaw_rad) & (out.yaw_rad < np.pi))
     assert np.abs(out.size_m - np.clip(f.size_m, 0.1, 25.5)).max() <= SIZE_QUANTUM_M / 2 + 1e-9
     clamped = np.clip(f.var_xy_m2, VARIANCE_MIN_M2, VARIANCE_MAX_M2)
     assert np.abs(out.var_xy_m2 / clamped - 1.0).max() <= VARIANCE_REL_ERROR + 1e-9
     assert VARIANCE_REL_ERROR <= 0.10
+
+
+def _in_id_order(forecasts: ForecastSet, rows: np.ndarray) -> np.ndarray:
+    """`rows` in the order they travel: ascending target id."""
+    return rows[np.argsort(forecasts.target_id[rows], kind="stable")]
 
 
 def _take(forecasts: ForecastSet, rows: np.ndarray) -> ForecastSet:
@@ -213,7 +223,7 @@ def test_non_finite_values_are_refused_on_encode() -> None:
 def test_sizes_quantized_to_decimetres_and_clamped() -> None:
     forecasts = random_forecasts(np.random.default_rng(5), 3, 3)
     sizes = np.array([[4.53, 1.86, 1.5049], [0.004, 2.0, 30.0], [12.346, 2.55, 3.9951]])
-    out = decode_packet(encode_packet(make_packet(_with(forecasts, size_m=sizes)))).forecasts
+    out = decode_packet(encode_packet(make_packet(_with(forecasts, size_m=sizes, target_id=np.array([3, 8, 9]))))).forecasts
     np.testing.assert_allclose(out.size_m, [[4.5, 1.9, 1.5], [0.1, 2.0, 25.5], [12.3, 2.6, 4.0]], atol=1e-9)
 
 
@@ -255,7 +265,7 @@ def test_decoding_is_thread_safe() -> None:
 def test_packets_use_the_shipped_dictionary() -> None:
     payload = encode_packet(make_packet(random_forecasts(np.random.default_rng(2), 5, 20)))
     assert compression.shipped_dictionary() is not None
-    assert HEADER_STRUCT.unpack_from(payload, Packet.GetRootAs(payload, 0).Header()._tab.Pos)[9] == compression.shipped_dictionary_id() != 0
+    assert HEADER_STRUCT.unpack_from(payload, Packet.GetRootAs(payload, 0).Header()._tab.Pos)[8] == compression.shipped_dictionary_id() != 0
 
 
 # --- rejection, with a reason --------------------------------------------------------------
@@ -341,11 +351,10 @@ def test_unknown_object_class_rejected() -> None:
         {"step_s": 1e9},
         {"n_steps": 0},
         {"position_quantum_m": 0.5},
-        {"x_m": 2e7},
-        {"y_m": float("inf")},
-        {"yaw_rad": float("nan")},
+        {"sender_x_cm": 2_000_000_000},
+        {"sender_y_cm": -(2**31)},
     ],
-    ids=["nan-step", "negative-step", "zero-step", "huge-step", "no-steps", "coarse-quantum", "far-pose", "inf-pose", "nan-yaw"],
+    ids=["nan-step", "negative-step", "zero-step", "huge-step", "no-steps", "coarse-quantum", "far-pose-x", "far-pose-y"],
 )
 def test_absurd_header_values_are_out_of_range(valid_buffer: bytes, fields: dict[str, float]) -> None:
     assert _reason(_patch_header(valid_buffer, **fields)) == "out_of_range"
@@ -369,6 +378,50 @@ def test_announced_target_count_must_match_the_planes(valid_buffer: bytes, n_tar
     assert _reason(_patch_header(valid_buffer, n_targets=n_targets)) == "inconsistent_lengths"
 
 
+def test_targets_travel_and_decode_in_ascending_id_order() -> None:
+    forecasts = _with(random_forecasts(np.random.default_rng(8), 3, 4), target_id=np.array([9, 3, 7]))
+    sent = make_packet(forecasts)
+    encoded = encode_within_budget(sent)
+    np.testing.assert_array_equal(encoded.included, [1, 2, 0])
+    got = decode_packet(encoded.payload)
+    np.testing.assert_array_equal(got.forecasts.target_id, [3, 7, 9])
+    assert_round_trip(sent, got, encoded.included)
+    with pytest.raises(ValueError, match="ascending id order"):
+        planes.pack(forecasts, np.arange(3), np.zeros(2), 0.1, float(np.float32(0.08)))
+
+
+def _with_planes(packet: ForecastPacket, edit: object) -> bytes:
+    """`packet` serialized with its raw target planes changed in place by edit(planes, n, h)."""
+    raw = bytearray(packet_module.raw_target_planes(packet))
+    n, h = packet.forecasts.n_targets, packet.forecasts.n_steps
+    edit(raw, n, h)  # type: ignore[operator]
+    pose_codes = packet_module._sender_pose_codes(*packet.sender_pose)
+    step_s, quantum_m = float(np.float32(packet.forecasts.step_s)), packet_module._wire_quantum(packet.position_quantum_m)
+    return packet_module._serialize(packet, packet.sender_id.encode(), pose_codes, bytes(raw), n, step_s, quantum_m, False)
+
+
+def test_yaw_code_beyond_half_a_turn_is_out_of_range() -> None:
+    packet = make_packet(random_forecasts(np.random.default_rng(9), 1, 3))
+
+    def set_yaw_code(raw: bytearray, n: int, h: int) -> None:
+        yaw_low = 12 * n + 2 * n  # 16-bit group after the velocities; high byte one plane later
+        zigzag = 2 * (planes.YAW_CODES // 2)  # the code +YAW_CODES / 2: pi, outside [-pi, pi)
+        raw[yaw_low], raw[yaw_low + n * (5 + 2 * h)] = zigzag & 0xFF, zigzag >> 8
+
+    assert decode_packet(_with_planes(packet, lambda raw, n, h: None)).forecasts.n_targets == 1
+    assert _reason(_with_planes(packet, set_yaw_code)) == "out_of_range"
+
+
+def test_target_ids_summing_beyond_uint32_are_out_of_range() -> None:
+    packet = make_packet(_with(random_forecasts(np.random.default_rng(10), 2, 3), target_id=np.array([2**32 - 2, 2**32 - 1])))
+    assert decode_packet(encode_packet(packet)).forecasts.target_id.tolist() == [2**32 - 2, 2**32 - 1]
+
+    def overflow(raw: bytearray, n: int, h: int) -> None:
+        raw[2 * 3 * n + 1] = 1  # the second id difference gains 2^16
+
+    assert _reason(_with_planes(packet, overflow)) == "out_of_range"
+
+
 def test_decompression_bombs_rejected(valid_buffer: bytes) -> None:
     # A frame declaring a huge content size, and one that simply expands far beyond the planes.
     declared = zstandard.ZstdCompressor(
@@ -381,7 +434,7 @@ def test_decompression_bombs_rejected(valid_buffer: bytes) -> None:
             compression.decompress(frame, compression.shipped_dictionary_id(), planes.planes_size(3, 5) + 1)
     # Through the packet: planes announced for 3 targets x 5 steps, a frame of 64 MiB of zeros.
     packet = make_packet(random_forecasts(np.random.default_rng(0), 3, 5))
-    bomb = packet_module._serialize(packet, b"iv_0", b"\0" * (64 << 20), 3, 0.1, float(np.float32(0.08)), False)
+    bomb = packet_module._serialize(packet, b"iv_0", (0, 0, 0), b"\0" * (64 << 20), 3, 0.1, float(np.float32(0.08)), False)
     assert len(bomb) < 1 << 16
     assert _reason(bomb) == "undecodable"
 
@@ -393,7 +446,7 @@ def test_signed_packet_round_trip_and_flags(signed_buffer: bytes) -> None:
 
 def test_flipped_body_byte_and_rewrapped_is_bad_signature(signed_buffer: bytes) -> None:
     body, signature = signed_buffer[:-64], signed_buffer[-64:]
-    sequence_field = Packet.GetRootAs(body, 0).Header()._tab.Pos + 48  # Header.sequence
+    sequence_field = Packet.GetRootAs(body, 0).Header()._tab.Pos + 32  # Header.sequence
     tampered = bytearray(body)
     tampered[sequence_field] ^= 0x01
     assert _reason(bytes(tampered) + signature, VERIFIER) == "bad_signature"
@@ -427,7 +480,7 @@ def test_budget_keeps_the_highest_priority_targets(seed: int, n: int, h: int, ma
     encoded = encode_within_budget(sent, SIGNER if signed else None, max_bytes, order)
     assert len(encoded.payload) <= max_bytes
     k = encoded.included.shape[0]
-    np.testing.assert_array_equal(encoded.included, np.sort(order[:k]))  # a prefix of the order
+    np.testing.assert_array_equal(encoded.included, _in_id_order(sent.forecasts, order[:k]))  # a prefix of the order
     assert encoded.left_out == n - k
     got = decode_packet(encoded.payload, VERIFIER if signed else None)
     assert_round_trip(sent, got, encoded.included)
@@ -441,7 +494,7 @@ def test_budget_fills_the_packet_tightly() -> None:
         assert len(encoded.payload) <= max_bytes and 0 < k < 60
         order = priority_order(sent.forecasts, np.zeros((0, 2)), sender_xy_m=np.array(SENDER_POSE[:2]))
         assert len(encode_within_budget(sent, SIGNER, None, order[: k + 1]).payload) > max_bytes
-        np.testing.assert_array_equal(encoded.included, np.sort(order[:k]))  # default: nearest the sender
+        np.testing.assert_array_equal(encoded.included, _in_id_order(sent.forecasts, order[:k]))  # default: nearest the sender
 
 
 def test_zero_target_packet_fits_a_tight_budget_and_smaller_is_refused() -> None:

@@ -107,5 +107,5 @@ def test_attack_can_leave_the_kinematic_skip_on_the_clean_history() -> None:
     kwargs = {"nll_target": "integrated", "epsilon": 0.05, "adversarial_weight": 1.0}
     kept_total, kept_clean = training_loss(network, config, base, valid, target, attack_moves_skip=False, **kwargs)  # type: ignore[arg-type]
     moved_total, moved_clean = training_loss(network, config, base, valid, target, attack_moves_skip=True, **kwargs)  # type: ignore[arg-type]
-    assert float(kept_total) == pytest.approx(2.0 * float(kept_clean), rel=1e-6)  # the attack cannot hurt a clean skip
-    assert float(moved_total) > 2.0 * float(moved_clean)  # the moved skip does
+    assert kept_total.item() == pytest.approx(2.0 * kept_clean.item(), rel=1e-6)  # the attack cannot hurt a clean skip
+    assert moved_total.item() > 2.0 * moved_clean.item()  # the moved skip does
