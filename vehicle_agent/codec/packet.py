@@ -260,7 +260,14 @@ def _finish(body: bytes, signer: PacketSigner | None, rows: np.ndarray, n: int) 
 
 
 def _serialize(
-    packet: ForecastPacket, sender: bytes, pose_codes: tuple[int, int, int], raw_planes: bytes, n: int, step_s: float, quantum_m: float, signed: bool
+    packet: ForecastPacket,
+    sender: bytes,
+    pose_codes: tuple[int, int, int],
+    raw_planes: bytes,
+    n: int,
+    step_s: float,
+    quantum_m: float,
+    signed: bool,
 ) -> bytes:
     frame, dictionary_id = compression.compress(raw_planes) if n else (b"", 0)
     builder = flatbuffers.Builder(len(frame) + 160)
@@ -357,9 +364,21 @@ def _decode(buffer: bytes, verifier: PacketVerifier | None) -> ForecastPacket:
         if not verifier.verify(sender_id, body, signature):
             raise PacketError("bad_signature", f"the signature does not match {sender_id!r}'s key")
 
-    gps_send_time_ns, prediction_time_ns, clock_offset_ns, x_cm, y_cm, sequence, step_s, quantum_m, dictionary_id, yaw_code, n, n_steps, _ = (
-        fields
-    )
+    (
+        gps_send_time_ns,
+        prediction_time_ns,
+        clock_offset_ns,
+        x_cm,
+        y_cm,
+        sequence,
+        step_s,
+        quantum_m,
+        dictionary_id,
+        yaw_code,
+        n,
+        n_steps,
+        _,
+    ) = fields
     pose = (x_cm * SENDER_POSITION_QUANTUM_M, y_cm * SENDER_POSITION_QUANTUM_M, yaw_code * (2.0 * math.pi / SENDER_YAW_CODES))
     if not (
         abs(pose[0]) <= planes.MAX_ABS_POSITION_M and abs(pose[1]) <= planes.MAX_ABS_POSITION_M and math.isfinite(pose[2])
