@@ -4,7 +4,8 @@ Replays the default scenario (builtin:urban, seed 0) and, when their excerpts ar
 Argoverse 2 log and the Lyft L5 scene, takes every vehicle's forecasts at every tick as it would broadcast them
 (signed, within the 1500-byte budget, priority by the nearest peer with the staleness credit),
 and prints the mean bytes per target (packet bytes / targets, header and signature included;
-pooled over the vehicles, then the range of the vehicles' own figures), the packet sizes, how often the budget rule had to leave targets out, and the time of codec
+pooled over the vehicles, then the range of the vehicles' own figures), the packet sizes, the part of a packet that does not depend on its targets (B fixed: header,
+sender id, signature) and the bytes per target beyond it (B/tgt net), how often the budget rule had to leave targets out, and the time of codec
 encode, codec decode, Ed25519 sign and verify for a 50-target, 20-step packet.
 Usage: python tests/benchmarks/bench_codec.py [--seed 0] [--max-bytes 1500] [--repeats 7]
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import os
 import statistics
 import sys
@@ -45,6 +47,7 @@ def replay_sizes(
     verifier = PacketVerifier({vehicle: signer.public_key_bytes for vehicle, signer in signers.items()})
     trackers = {vehicle: LeftOutTracker() for vehicle in signers}
     sizes, targets, budgeted, left_out = [], [], 0, 0
+    fixed_bytes = []  # the same packet without its targets: header, sender id, signature
     vehicle_bytes: dict[str, int] = collections.Counter()
     vehicle_targets: dict[str, int] = collections.Counter()
     for vehicle, tick, gps_ns, pose, forecasts in records:
@@ -58,6 +61,7 @@ def replay_sizes(
         assert decoded.forecasts.n_targets == encoded.included.shape[0]
         sizes.append(len(encoded.payload))
         targets.append(int(encoded.included.shape[0]))
+        fixed_bytes.append(len(encode_packet(dataclasses.replace(packet, forecasts=ForecastSet.empty(forecasts.prediction_time_ns, forecasts.step_s, forecasts.n_steps)), signers[vehicle])))
         vehicle_bytes[vehicle] += len(encoded.payload)
         vehicle_targets[vehicle] += int(encoded.included.shape[0])
         budgeted += encoded.left_out > 0
@@ -74,6 +78,8 @@ def replay_sizes(
         "bytes_per_target_vehicle_max": max(per_vehicle),
         "bytes_per_target_packet_mean": float(np.mean(sizes_a[carrying] / targets_a[carrying])),
         "bytes_mean": float(sizes_a.mean()),
+        "fixed_bytes_mean": float(np.mean(fixed_bytes)),
+        "target_bytes": float((sizes_a.sum() - np.sum(fixed_bytes)) / max(targets_a.sum(), 1)),
         "bytes_max": int(sizes_a.max()),
         "budget_share": budgeted / len(sizes),
         "left_out": left_out,
@@ -119,7 +125,7 @@ def main() -> int:
         specs.append((f"l5kit:{L5_SCENE}", "l5kit single scene"))
     print(f"max_bytes {args.max_bytes}, forecast quantum {args.quantum} m (max position error {args.quantum / 2:.3f} m), signed (Ed25519)")
     print(
-        f"{'scenario':>24} {'packets':>7} {'tgt/pkt':>7} {'tgt max':>7} {'B/target':>8} {'per vehicle':>11} {'B/tgt/pkt':>9} {'B mean':>7} {'B max':>6} {'budget':>7} {'left out':>8}"
+        f"{'scenario':>24} {'packets':>7} {'tgt/pkt':>7} {'tgt max':>7} {'B/target':>8} {'per vehicle':>11} {'B/tgt/pkt':>9} {'B mean':>7} {'B max':>6} {'B fixed':>7} {'B/tgt net':>9} {'budget':>7} {'left out':>8}"
     )
     urban_records = None
     for spec, label in specs:
@@ -127,7 +133,7 @@ def main() -> int:
         urban_records = urban_records or records
         print(
             f"{label:>24} {summary['packets']:7d} {summary['targets_mean']:7.1f} {summary['targets_max']:7d} {summary['bytes_per_target']:8.2f} "
-            f"{summary['bytes_per_target_vehicle_min']:5.1f}-{summary['bytes_per_target_vehicle_max']:<5.1f} {summary['bytes_per_target_packet_mean']:9.2f} {summary['bytes_mean']:7.0f} {summary['bytes_max']:6d} {summary['budget_share']:7.1%} {summary['left_out']:8d}"
+            f"{summary['bytes_per_target_vehicle_min']:5.1f}-{summary['bytes_per_target_vehicle_max']:<5.1f} {summary['bytes_per_target_packet_mean']:9.2f} {summary['bytes_mean']:7.0f} {summary['bytes_max']:6d} {summary['fixed_bytes_mean']:7.1f} {summary['target_bytes']:9.2f} {summary['budget_share']:7.1%} {summary['left_out']:8d}"
         )
 
     assert urban_records is not None
