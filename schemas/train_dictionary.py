@@ -1,14 +1,15 @@
 """Train the zstd dictionary of the V2V target planes (schemas/v2v_targets.zdict), reproducibly.
 
 Replays the builtin scenario (seeds 1, 2 and 3: seed 0, the default scenario, stays out of the
-training set so the benchmark on it is out-of-sample), takes every vehicle's forecasts at every
-tick as the codec packs them, and trains a fastCOVER dictionary with fixed parameters (no
+training set so the benchmark on it is out-of-sample) once per predictor (the Kalman rollout and
+the shipped LSTM and Transformer: learned forecasts and variances have byte patterns of their
+own), takes every vehicle's forecasts at every tick as the codec packs them, and trains a fastCOVER dictionary with fixed parameters (no
 randomised search, one thread), so the same code and scenario give the same bytes. The
 dictionary's id (in its header, a hash of the whole dictionary) travels in every packet, so a
 receiver with another dictionary rejects the packet (`unknown_dictionary`) instead of
 misreading it. Retrain whenever the plane layout in vehicle_agent/codec/planes.py changes.
 
-Run from the repository root: `python -m schemas.train_dictionary` (about a minute).
+Run from the repository root: `python -m schemas.train_dictionary` (about half a minute).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import zstandard  # noqa: E402
 
 DEFAULT_SEEDS = (1, 2, 3)
-DICTIONARY_BYTES = 8192
+DEFAULT_PREDICTORS = ("kf", "lstm", "transformer")
+DICTIONARY_BYTES = 32768  # 0.2 to 0.9 B a target smaller than 8 KiB with three predictors to cover
 # fastCOVER parameters, fixed so training is deterministic (chosen once by a search on seeds 1-3).
 COVER_K = 512
 COVER_D = 8
@@ -33,7 +35,7 @@ DICTIONARY_ID_MIN = 2**15  # ids below are reserved by the zstd format
 OUTPUT = Path(__file__).resolve().parent / "v2v_targets.zdict"
 
 
-def replay_forecasts(spec: str, seed: int) -> Iterator[tuple[str, int, int, tuple[float, float, float], object]]:
+def replay_forecasts(spec: str, seed: int, predictor: str = "kf") -> Iterator[tuple[str, int, int, tuple[float, float, float], object]]:
     """(vehicle, tick, gps_ns, sender pose, ForecastSet) of every vehicle at every tick of a scenario."""
     from launcher.scenarios import resolve_scenario
     from vehicle_agent.config import AgentConfig
@@ -50,6 +52,7 @@ def replay_forecasts(spec: str, seed: int) -> Iterator[tuple[str, int, int, tupl
             scenario_path="-",
             router_endpoint="-",
             peers=tuple(v for v in ids if v != vehicle),
+            predictor=predictor,
         )
         stacks[vehicle] = VehicleStack(config, scenario)
     for tick, gps_ns in enumerate(scenario.timestamps_ns.tolist()):
@@ -60,13 +63,13 @@ def replay_forecasts(spec: str, seed: int) -> Iterator[tuple[str, int, int, tupl
                 yield vehicle, tick, gps_ns, stack.ego_pose(output.forecast_frame_index), output.forecasts
 
 
-def training_samples(seeds: tuple[int, ...] = DEFAULT_SEEDS) -> list[bytes]:
-    """The uncompressed target planes of every packet of the builtin scenario at `seeds`."""
+def training_samples(seeds: tuple[int, ...] = DEFAULT_SEEDS, predictors: tuple[str, ...] = DEFAULT_PREDICTORS) -> list[bytes]:
+    """The uncompressed target planes of every packet of the builtin scenario at `seeds`, per predictor."""
     from vehicle_agent.codec.packet import ForecastPacket, raw_target_planes
 
     samples = []
-    for seed in seeds:
-        for vehicle, tick, gps_ns, pose, forecasts in replay_forecasts("builtin:urban", seed):
+    for seed, predictor in ((seed, predictor) for predictor in predictors for seed in seeds):
+        for vehicle, tick, gps_ns, pose, forecasts in replay_forecasts("builtin:urban", seed, predictor):
             if forecasts.n_targets:
                 packet = ForecastPacket(sender_id=vehicle, sequence=tick, gps_send_time_ns=gps_ns, sender_pose=pose, forecasts=forecasts)
                 samples.append(raw_target_planes(packet))
@@ -89,10 +92,11 @@ def train(samples: list[bytes], size: int = DICTIONARY_BYTES) -> zstandard.ZstdC
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, nargs="+", default=list(DEFAULT_SEEDS))
+    parser.add_argument("--predictors", nargs="+", default=list(DEFAULT_PREDICTORS))
     parser.add_argument("--size", type=int, default=DICTIONARY_BYTES)
     parser.add_argument("--out", type=Path, default=OUTPUT)
     args = parser.parse_args()
-    samples = training_samples(tuple(args.seeds))
+    samples = training_samples(tuple(args.seeds), tuple(args.predictors))
     dictionary = train(samples, args.size)
     data = dictionary.as_bytes()
     args.out.write_bytes(data)

@@ -7,7 +7,7 @@ and prints the mean bytes per target (packet bytes / targets, header and signatu
 pooled over the vehicles, then the range of the vehicles' own figures), the packet sizes, the part of a packet that does not depend on its targets (B fixed: header,
 sender id, signature) and the bytes per target beyond it (B/tgt net), how often the budget rule had to leave targets out, and the time of codec
 encode, codec decode, Ed25519 sign and verify for a 50-target, 20-step packet.
-Usage: python tests/benchmarks/bench_codec.py [--seed 0] [--max-bytes 1500] [--repeats 7]
+Usage: python tests/benchmarks/bench_codec.py [--seed 0] [--predictor kf|lstm|transformer] [--max-bytes 1500] [--repeats 7]
 """
 
 from __future__ import annotations
@@ -37,9 +37,9 @@ L5_SCENE = DATASETS / "lyft_l5kit_single_scene" / "single_scene.zarr"
 
 
 def replay_sizes(
-    spec: str, seed: int, max_bytes: int, quantum_m: float
+    spec: str, seed: int, max_bytes: int, quantum_m: float, predictor: str = "kf"
 ) -> tuple[dict[str, float], list[tuple[tuple[float, float, float], ForecastSet]]]:
-    records = list(replay_forecasts(spec, seed))
+    records = list(replay_forecasts(spec, seed, predictor))
     poses_by_tick: dict[int, dict[str, tuple[float, float, float]]] = collections.defaultdict(dict)
     for vehicle, tick, _, pose, _ in records:
         poses_by_tick[tick][vehicle] = pose
@@ -113,6 +113,7 @@ def timed_us(fn: object, repeats: int, number: int) -> tuple[float, float]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--predictor", default="kf", choices=["kf", "lstm", "transformer"], help="whose forecasts the packets carry")
     parser.add_argument("--max-bytes", type=int, default=1500)
     parser.add_argument("--quantum", type=float, default=DEFAULT_POSITION_QUANTUM_M, help="forecast position quantum (m)")
     parser.add_argument("--repeats", type=int, default=7)
@@ -123,13 +124,13 @@ def main() -> int:
         specs.append((f"av2:{AV2_LOG}", "av2 7fab2350"))
     if L5_SCENE.exists():
         specs.append((f"l5kit:{L5_SCENE}", "l5kit single scene"))
-    print(f"max_bytes {args.max_bytes}, forecast quantum {args.quantum} m (max position error {args.quantum / 2:.3f} m), signed (Ed25519)")
+    print(f"predictor {args.predictor}, max_bytes {args.max_bytes}, forecast quantum {args.quantum} m (max position error {args.quantum / 2:.3f} m), signed (Ed25519)")
     print(
         f"{'scenario':>24} {'packets':>7} {'tgt/pkt':>7} {'tgt max':>7} {'B/target':>8} {'per vehicle':>11} {'B/tgt/pkt':>9} {'B mean':>7} {'B max':>6} {'B fixed':>7} {'B/tgt net':>9} {'budget':>7} {'left out':>8}"
     )
     urban_records = None
     for spec, label in specs:
-        summary, records = replay_sizes(spec, args.seed, args.max_bytes, args.quantum)
+        summary, records = replay_sizes(spec, args.seed, args.max_bytes, args.quantum, args.predictor)
         urban_records = urban_records or records
         print(
             f"{label:>24} {summary['packets']:7d} {summary['targets_mean']:7.1f} {summary['targets_max']:7d} {summary['bytes_per_target']:8.2f} "

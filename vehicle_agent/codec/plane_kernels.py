@@ -128,8 +128,9 @@ def pack_into(
                 slot = base16 + 5 * n + i * 2 * h + axis * h + k
                 out[slot] = z & 0xFF
                 out[slot + m16] = (z >> 8) & 0xFF
-        # Variances: log codes, x as first differences along time, y relative to x (field-major).
+        # Variances: log codes of x and of y, each as first differences along time (field-major).
         previous_x = 0
+        previous_y = 0
         for k in range(h):
             cx = (math.log(max(var[row, k, 0], var_min)) - log_var_min) * (1.0 / var_step)
             cy = (math.log(max(var[row, k, 1], var_min)) - log_var_min) * (1.0 / var_step)
@@ -138,8 +139,9 @@ def pack_into(
             code_x = np.int64(min(np.rint(cx), var_code_max))
             code_y = np.int64(min(np.rint(cy), var_code_max))
             out[var_base + i * h + k] = _zigzag32(code_x - previous_x) & 0xFF
-            out[var_base + n * h + i * h + k] = _zigzag32(code_y - code_x) & 0xFF
+            out[var_base + n * h + i * h + k] = _zigzag32(code_y - previous_y) & 0xFF
             previous_x = code_x
+            previous_y = code_y
     return OK
 
 
@@ -203,9 +205,10 @@ def unpack_from(
                     return FORECAST_TOO_FAR
                 mean[i, k, axis] = position
         code_x = np.int64(0)
+        code_y = np.int64(0)
         for k in range(h):
             code_x += _unzigzag(np.int64(data[var_base + i * h + k]))
-            code_y = code_x + _unzigzag(np.int64(data[var_base + n * h + i * h + k]))
+            code_y += _unzigzag(np.int64(data[var_base + n * h + i * h + k]))
             if code_x < 0 or code_x > var_code_max or code_y < 0 or code_y > var_code_max:
                 return BAD_VARIANCE_CODE
             var[i, k, 0] = math.exp(code_x * var_step + log_var_min)

@@ -7,7 +7,7 @@ The pre-transform is chosen for smooth trajectories: each forecast is predicted 
 curve, the sent velocity plus one least-squares acceleration per axis (itself sent, in 2 cm/s^2),
 and only the residuals travel, quantized: a constant-acceleration rollout (the Kalman
 predictor's) leaves residuals of zero, a learned forecast small ones. Variance log codes become
-first differences along time and y relative to x; targets go in ascending id order, so ids
+first differences along time, per axis (a learned predictor's x and y variances differ); targets go in ascending id order, so ids
 become small non-negative differences; signed values are zigzagged so small
 magnitudes of either sign are small bytes, and multi-byte values are split into byte planes so
 the (mostly zero) high bytes form long runs that zstd codes for almost nothing.
