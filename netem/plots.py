@@ -34,6 +34,14 @@ def _save(fig: plt.Figure, path: str | Path) -> None:
     plt.close(fig)
 
 
+def _finish(fig: plt.Figure, ax: plt.Axes, path: str | Path, title: str, legend_loc: str, grid_axis: str = "both") -> None:
+    """The common tail of every plot: title, legend, light grid, saved and closed."""
+    ax.set_title(title)
+    ax.legend(loc=legend_loc, fontsize=8)
+    ax.grid(axis=grid_axis, alpha=0.3)
+    _save(fig, path)
+
+
 def _no_data(path: str | Path, title: str) -> None:
     fig, ax = plt.subplots(figsize=(5.0, 3.0))
     ax.text(0.5, 0.5, "no data", ha="center", va="center", fontsize=14, color="0.4", transform=ax.transAxes)
@@ -79,10 +87,7 @@ def plot_packet_sizes(sizes_by_vehicle: dict[str, np.ndarray], path: str | Path,
     ax.set_xticks(range(len(vehicles)), vehicles)
     ax.set_ylim(0, 1.12 * max(top, budget_bytes))
     ax.set_ylabel("packet size [bytes]")
-    ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
-    ax.grid(axis="y", alpha=0.3)
-    _save(fig, path)
+    _finish(fig, ax, path, title, "upper right", grid_axis="y")
 
 
 def plot_delay_vs_size(sizes_bytes: np.ndarray, delays_ms: np.ndarray, path: str | Path, params: ChannelParams | None = None) -> None:
@@ -109,10 +114,7 @@ def plot_delay_vs_size(sizes_bytes: np.ndarray, delays_ms: np.ndarray, path: str
             ax.axvline(bound, color="tab:red", linestyle=":", linewidth=0.8)
     ax.set_xlabel("packet size [bytes]")
     ax.set_ylabel("delay [ms]")
-    ax.set_title(title)
-    ax.legend(loc="upper left", fontsize=8)
-    ax.grid(alpha=0.3)
-    _save(fig, path)
+    _finish(fig, ax, path, title, "upper left")
 
 
 def plot_delay_by_size_class(sizes_bytes: np.ndarray, delays_ms: np.ndarray, path: str | Path, params: ChannelParams | None = None) -> None:
@@ -138,7 +140,4 @@ def plot_delay_by_size_class(sizes_bytes: np.ndarray, delays_ms: np.ndarray, pat
         ax.axvline(median, color=color, linestyle="--", linewidth=1.0)
     ax.set_xlabel("delay [ms]")
     ax.set_ylabel("density")
-    ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
-    ax.grid(alpha=0.3)
-    _save(fig, path)
+    _finish(fig, ax, path, title, "upper right")

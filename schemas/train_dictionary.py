@@ -79,14 +79,15 @@ def training_samples(seeds: tuple[int, ...] = DEFAULT_SEEDS, predictors: tuple[s
 def train(samples: list[bytes], size: int = DICTIONARY_BYTES) -> zstandard.ZstdCompressionDict:
     from vehicle_agent.codec.compression import COMPRESSION_LEVEL
 
-    def fit(dict_id: int) -> zstandard.ZstdCompressionDict:
-        return zstandard.train_dictionary(size, samples, k=COVER_K, d=COVER_D, level=COMPRESSION_LEVEL, threads=1, dict_id=dict_id)
-
+    dictionary = zstandard.train_dictionary(size, samples, k=COVER_K, d=COVER_D, level=COMPRESSION_LEVEL, threads=1)
     # zstd derives a default id from the dictionary's content only, not from its entropy tables,
     # so two dictionaries could share an id and decode each other's frames wrongly. The id is
-    # instead a hash of the whole dictionary, in zstd's unreserved range [2^15, 2^31).
-    digest = hashlib.sha256(fit(0).as_bytes()).digest()
-    return fit(DICTIONARY_ID_MIN + int.from_bytes(digest[:4], "little") % (2**31 - DICTIONARY_ID_MIN))
+    # instead a hash of the whole dictionary, in zstd's unreserved range [2^15, 2^31), written
+    # into the header (bytes 4 to 7, after the magic number, little-endian).
+    data = bytearray(dictionary.as_bytes())
+    digest = hashlib.sha256(data).digest()
+    data[4:8] = (DICTIONARY_ID_MIN + int.from_bytes(digest[:4], "little") % (2**31 - DICTIONARY_ID_MIN)).to_bytes(4, "little")
+    return zstandard.ZstdCompressionDict(bytes(data), dict_type=zstandard.DICT_TYPE_FULLDICT)
 
 
 def main() -> int:

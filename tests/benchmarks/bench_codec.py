@@ -48,6 +48,7 @@ def replay_sizes(
     trackers = {vehicle: LeftOutTracker() for vehicle in signers}
     sizes, targets, budgeted, left_out = [], [], 0, 0
     fixed_bytes = []  # the same packet without its targets: header, sender id, signature
+    empty_bytes: dict[str, int] = {}
     vehicle_bytes: dict[str, int] = collections.Counter()
     vehicle_targets: dict[str, int] = collections.Counter()
     for vehicle, tick, gps_ns, pose, forecasts in records:
@@ -61,7 +62,10 @@ def replay_sizes(
         assert decoded.forecasts.n_targets == encoded.included.shape[0]
         sizes.append(len(encoded.payload))
         targets.append(int(encoded.included.shape[0]))
-        fixed_bytes.append(len(encode_packet(dataclasses.replace(packet, forecasts=ForecastSet.empty(forecasts.prediction_time_ns, forecasts.step_s, forecasts.n_steps)), signers[vehicle])))
+        if vehicle not in empty_bytes:  # depends only on the sender id (and the header's fixed size)
+            empty = ForecastSet.empty(forecasts.prediction_time_ns, forecasts.step_s, forecasts.n_steps)
+            empty_bytes[vehicle] = len(encode_packet(dataclasses.replace(packet, forecasts=empty), signers[vehicle]))
+        fixed_bytes.append(empty_bytes[vehicle])
         vehicle_bytes[vehicle] += len(encoded.payload)
         vehicle_targets[vehicle] += int(encoded.included.shape[0])
         budgeted += encoded.left_out > 0

@@ -380,9 +380,7 @@ def _decode(buffer: bytes, verifier: PacketVerifier | None) -> ForecastPacket:
         _,
     ) = fields
     pose = (x_cm * SENDER_POSITION_QUANTUM_M, y_cm * SENDER_POSITION_QUANTUM_M, yaw_code * (2.0 * math.pi / SENDER_YAW_CODES))
-    if not (
-        abs(pose[0]) <= planes.MAX_ABS_POSITION_M and abs(pose[1]) <= planes.MAX_ABS_POSITION_M and math.isfinite(pose[2])
-    ):  # NaN fails too
+    if not (abs(pose[0]) <= planes.MAX_ABS_POSITION_M and abs(pose[1]) <= planes.MAX_ABS_POSITION_M):
         raise PacketError("out_of_range", f"implausible sender pose {pose}")
     if not (
         0.0 < step_s <= MAX_STEP_S and MIN_POSITION_QUANTUM_M <= quantum_m <= MAX_POSITION_QUANTUM_M and 0 < n_steps <= planes.MAX_STEPS

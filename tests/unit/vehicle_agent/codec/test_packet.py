@@ -31,6 +31,7 @@ from vehicle_agent.codec.packet import (
     decode_packet,
     encode_packet,
     encode_within_budget,
+    in_id_order,
 )
 from vehicle_agent.codec.priority import priority_order
 from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, derive_keypair
@@ -97,7 +98,7 @@ def assert_round_trip(sent: ForecastPacket, got: ForecastPacket, rows: np.ndarra
     """Every field within its stated bound (see vehicle_agent/codec/packet.py); targets come in
     ascending id order (`rows`: which sent row each decoded target is)."""
     if rows is None:
-        rows = np.argsort(sent.forecasts.target_id, kind="stable")
+        rows = in_id_order(sent.forecasts.target_id, np.arange(sent.forecasts.n_targets))
     f = _take(sent.forecasts, rows)
     out = got.forecasts
     quantum = got.position_quantum_m
@@ -133,11 +134,6 @@ def assert_round_trip(sent: ForecastPacket, got: ForecastPacket, rows: np.ndarra
     clamped = np.clip(f.var_xy_m2, VARIANCE_MIN_M2, VARIANCE_MAX_M2)
     assert np.abs(out.var_xy_m2 / clamped - 1.0).max() <= VARIANCE_REL_ERROR + 1e-9
     assert VARIANCE_REL_ERROR <= 0.10
-
-
-def _in_id_order(forecasts: ForecastSet, rows: np.ndarray) -> np.ndarray:
-    """`rows` in the order they travel: ascending target id."""
-    return rows[np.argsort(forecasts.target_id[rows], kind="stable")]
 
 
 def _take(forecasts: ForecastSet, rows: np.ndarray) -> ForecastSet:
@@ -480,7 +476,7 @@ def test_budget_keeps_the_highest_priority_targets(seed: int, n: int, h: int, ma
     encoded = encode_within_budget(sent, SIGNER if signed else None, max_bytes, order)
     assert len(encoded.payload) <= max_bytes
     k = encoded.included.shape[0]
-    np.testing.assert_array_equal(encoded.included, _in_id_order(sent.forecasts, order[:k]))  # a prefix of the order
+    np.testing.assert_array_equal(encoded.included, in_id_order(sent.forecasts.target_id, order[:k]))  # a prefix of the order
     assert encoded.left_out == n - k
     got = decode_packet(encoded.payload, VERIFIER if signed else None)
     assert_round_trip(sent, got, encoded.included)
@@ -494,7 +490,7 @@ def test_budget_fills_the_packet_tightly() -> None:
         assert len(encoded.payload) <= max_bytes and 0 < k < 60
         order = priority_order(sent.forecasts, np.zeros((0, 2)), sender_xy_m=np.array(SENDER_POSE[:2]))
         assert len(encode_within_budget(sent, SIGNER, None, order[: k + 1]).payload) > max_bytes
-        np.testing.assert_array_equal(encoded.included, _in_id_order(sent.forecasts, order[:k]))  # default: nearest the sender
+        np.testing.assert_array_equal(encoded.included, in_id_order(sent.forecasts.target_id, order[:k]))  # default: nearest the sender
 
 
 def test_zero_target_packet_fits_a_tight_budget_and_smaller_is_refused() -> None:
