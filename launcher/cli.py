@@ -23,6 +23,14 @@ console = Console() if sys.stdout.isatty() else Console(width=160)
 error_console = Console(stderr=True, soft_wrap=True)  # error messages hold paths: never break them across lines
 
 
+def _progress_bar(label: str, count_format: str, progress: bool) -> Any:
+    """launcher.run.progress_bar on stderr; only a terminal gets it (a pipe would keep its last
+    frame as stray lines)."""
+    from launcher.run import progress_bar
+
+    return progress_bar(label, count_format, error_console, progress and error_console.is_terminal)
+
+
 @contextlib.contextmanager
 def _input_errors_exit() -> Iterator[None]:
     """Bad input ends a command with a clear message: exit 1 for a refused overwrite, 2 otherwise."""
@@ -91,14 +99,9 @@ def convert(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Convert a scenario (e.g. a real log) into one unified .npz file that `run --scenario file:OUT` replays."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
     from launcher.scenarios import convert_scenario
 
-    columns = (TextColumn("convert"), BarColumn(), TextColumn("{task.percentage:>3.0f}% {task.description}"), TimeElapsedColumn())
-    # Only a terminal gets the bar (a pipe would keep its last frame as stray lines).
-    show = progress and error_console.is_terminal
-    with _input_errors_exit(), Progress(*columns, console=error_console, transient=True, disable=not show) as bar:
+    with _input_errors_exit(), _progress_bar("convert", "{task.percentage:>3.0f}% {task.description}", progress) as bar:
         task = bar.add_task("starting", total=1.0)
         scenario = convert_scenario(
             spec, out, n_ivs=ivs, seed=seed, progress=lambda stage, done: bar.update(task, description=stage, completed=done)
@@ -218,14 +221,11 @@ def _spec_key(label: str) -> str:
 
 def _load_windows(runs: list[tuple[str, str, int]], step_s: float, history_steps: int, horizon_steps: int, stride_steps: int, show: bool) -> list[tuple[str, Any]]:
     """(label, windows) per loaded scenario, with a progress bar."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
     from launcher.scenarios import resolve_scenario
     from vehicle_agent.prediction.windows import build_windows, resample_scenario
 
     loaded = []
-    columns = (TextColumn("data"), BarColumn(), TextColumn("{task.completed}/{task.total} {task.description}"), TimeElapsedColumn())
-    with Progress(*columns, console=error_console, transient=True, disable=not show) as bar:
+    with _progress_bar("data", "{task.completed}/{task.total} {task.description}", show) as bar:
         task = bar.add_task("", total=len(runs))
         for label, spec, seed in runs:
             bar.update(task, description=label[-60:])
@@ -275,7 +275,6 @@ def train_predictor_command(
     """Train an LSTM or Transformer predictor (Gaussian NLL + FGSM term, early stopping) and write its checkpoint."""
     from vehicle_agent.prediction.training import TrainingRecipe
 
-    show = progress and error_console.is_terminal
     with _input_errors_exit():
         recipe = TrainingRecipe(
             kind=kind, history_s=history_s, horizon_s=horizon_s, step_s=step_s, hidden_size=hidden_size, num_layers=num_layers,
@@ -292,8 +291,8 @@ def train_predictor_command(
         specs = list(data) if data else default_training_specs(datasets_dir)
         _require_real_data(specs, bool(data), datasets_dir, "--data specs to train on other data")
         runs = _spec_runs(specs, parse_seeds(seeds))
-        loaded = _load_windows(runs, recipe.step_s, recipe.history_steps, recipe.horizon_steps, recipe.stride_steps, show)
-    checkpoint = _train_with_progress(recipe, loaded, runs, show)
+        loaded = _load_windows(runs, recipe.step_s, recipe.history_steps, recipe.horizon_steps, recipe.stride_steps, progress)
+    checkpoint = _train_with_progress(recipe, loaded, runs, progress)
     checkpoint.training["command"] = "launch-scenario " + " ".join(sys.argv[1:])
     from vehicle_agent.prediction.checkpoint import save_checkpoint
 
@@ -309,16 +308,13 @@ def train_predictor_command(
 
 
 def _train_with_progress(recipe: Any, loaded: list[tuple[str, Any]], runs: list[tuple[str, str, int]], show: bool) -> Any:
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
     from vehicle_agent.prediction.training import EpochReport, train_predictor
     from vehicle_agent.prediction.windows import Windows
 
     windows = Windows.concat([w for _, w in loaded])
     counts = {label: len(w) for label, w in loaded}
     data_specs = {"specs": [label for label, _, _ in runs], "windows_per_spec": counts, "resampled_to_step_s": recipe.step_s}
-    columns = (TextColumn("train {task.fields[epoch]}"), BarColumn(), TextColumn("{task.description}"), TimeElapsedColumn())
-    with Progress(*columns, console=error_console, transient=True, disable=not show) as bar:
+    with _progress_bar("train {task.fields[epoch]}", "{task.description}", show) as bar:
         task = bar.add_task("", total=None, epoch="")
 
         def report(epoch: int, batch: int, n_batches: int, done: EpochReport | None) -> None:
@@ -355,7 +351,6 @@ def evaluate_predictor_command(
     from vehicle_agent.prediction.kalman_predictor import KalmanPredictor
     from vehicle_agent.prediction.learned import LearnedPredictor
 
-    show = progress and error_console.is_terminal
     tracker = TrackerConfig()  # the agents' default tracker: the filter every predictor reads
     with _input_errors_exit():
         paths = list(checkpoint) if checkpoint else [shipped_checkpoint("lstm"), shipped_checkpoint("transformer")]
@@ -367,7 +362,7 @@ def evaluate_predictor_command(
         specs = list(data) if data else default_evaluation_specs(datasets_dir)
         _require_real_data(specs, bool(data), datasets_dir, "--data specs")
         runs = _spec_runs(specs, parse_seeds(seeds))
-        loaded = _load_windows(runs, step_s, history_steps, horizon_steps, stride_steps, show)
+        loaded = _load_windows(runs, step_s, history_steps, horizon_steps, stride_steps, progress)
 
     predictors: dict[str, Any] = {"kf": KalmanPredictor(tracker.accel_noise_std_mps2)}
     for path, ckpt in checkpoints:

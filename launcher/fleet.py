@@ -27,7 +27,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from vehicle_agent.codec.signing import derive_private_key, public_key_of
+from vehicle_agent.codec.signing import derive_private_key, key_from_hex, key_to_hex, public_key_of
 from vehicle_agent.config import AgentConfig, from_mapping
 from vehicle_agent.scenario.model import Scenario
 
@@ -144,10 +144,10 @@ def resolve_agent_configs(
 
 def _with_fleet_keys(configs: list[AgentConfig], seed: int) -> list[AgentConfig]:
     """Give every vehicle a signing key (its own or a derived one) and all its peers' public keys."""
-    private = {c.vehicle_id: c.link.signing_key_hex or derive_private_key(seed, c.vehicle_id).hex() for c in configs}
+    private = {c.vehicle_id: c.link.signing_key_hex or key_to_hex(derive_private_key(seed, c.vehicle_id)) for c in configs}
     if len(set(private.values())) != len(private):
         raise ValueError("fleet file: two vehicles share a signing key (link.signing_key_hex); every vehicle needs its own")
-    public = {vehicle: public_key_of(bytes.fromhex(key)).hex() for vehicle, key in private.items()}
+    public = {vehicle: key_to_hex(public_key_of(key_from_hex(key))) for vehicle, key in private.items()}
     keyed = []
     for config in configs:
         peers_public = {peer: public[peer] for peer in config.peers}

@@ -27,7 +27,7 @@ from launcher.collector import CollectorConfig
 from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, load_vehicle_outputs, tracking_entry
 from launcher.evaluation.plots import RUNTIME_BOXPLOT_FILE, plot_runtime_boxplot
 from launcher.evaluation.report import write_reports
-from launcher.fleet import fleet_vehicles, load_fleet_file, resolve_agent_configs, with_channel, with_fusion
+from launcher.fleet import FUSION_OFF, fleet_vehicles, load_fleet_file, resolve_agent_configs, with_channel, with_fusion
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
 from launcher.supervisor import Supervisor
 from netem.channel import ChannelParams, make_channel
@@ -143,7 +143,6 @@ class _Launcher:
         if options.fusion_method is not None:
             fleet = with_fusion(fleet, options.fusion_method)
         if options.netem_profile is not None:
-            make_channel(options.netem_profile, options.seed)  # a bad profile fails here, before any process starts
             fleet = with_channel(fleet, options.netem_profile)
         vehicles = fleet_vehicles(fleet, scenario)
         endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -151,6 +150,9 @@ class _Launcher:
             vehicles, run_id=self.run_id, scenario_path=scenario_path.resolve(), router_endpoint=endpoint,
             mode=options.mode.value, seed=options.seed,
         )
+        # Every channel model of the run (--netem or the fleet file's), built once: a bad profile
+        # fails here, before any process starts.
+        channels = {profile: make_channel(profile, options.seed) for profile in sorted({c.channel_profile for c in configs})}
         self._open_run_dir()
         scenario.save(scenario_path)
         vehicle_ids = [c.vehicle_id for c in configs]
@@ -198,8 +200,8 @@ class _Launcher:
         wall_s = time.perf_counter() - started
         timing = {"wall_s": wall_s, "sim_s": scenario.n_frames * scenario.dt_s, "startup_s": startup_s}
         metrics, runtime_samples, channel_samples = self._score(scenario, configs, supervisor, timing)
-        pooled = {key: np.concatenate([s[key] for s in channel_samples.values()]).astype(dtype) for key, dtype in CHANNEL_COLUMNS.items()}
-        params = self._channel_params(configs)
+        pooled = {key: np.concatenate([s[key] for s in channel_samples.values()]).astype(dtype, copy=False) for key, dtype in CHANNEL_COLUMNS.items()}
+        params = next(iter(channels.values())).params if len(channels) == 1 and "none" not in channels else None  # one model: check it
         metrics["channel"] = self._channel_report(configs, pooled, params)
         write_reports(metrics, self.run_dir)
         plot_runtime_boxplot(runtime_samples, self.run_dir / RUNTIME_BOXPLOT_FILE)
@@ -250,8 +252,7 @@ class _Launcher:
         return f"{', '.join(exits)} {what}:\n" + "\n".join(parts)
 
     def _progress(self, label: str, count_format: str) -> Progress:
-        columns = (TextColumn(label), BarColumn(), TextColumn(count_format), TimeElapsedColumn())
-        return Progress(*columns, console=self.console, transient=True, disable=not self.options.show_progress)
+        return progress_bar(label, count_format, self.console, self.options.show_progress)
 
     def _drive_lockstep(self, clock: zenoh.Publisher, scenario: Scenario, vehicle_ids: list[str], supervisor: Supervisor) -> None:
         expected = self.last_sequences = {vehicle: -1 for vehicle in vehicle_ids}
@@ -296,13 +297,6 @@ class _Launcher:
                     raise RunFailure(f"realtime run: {sorted(pending)} did not finish within {duration_s + self.options.tick_timeout_s:.0f} s")
                 progress.update(task, completed=min(max((time.time_ns() - wall_start_ns) / NS_PER_S, 0.0), duration_s))
 
-    def _channel_params(self, configs: list[AgentConfig]) -> ChannelParams | None:
-        """The one channel model every vehicle received through, or None (ideal link, or several models)."""
-        profiles = {config.channel_profile for config in configs}
-        if len(profiles) != 1 or "none" in profiles:
-            return None
-        return make_channel(profiles.pop(), self.options.seed).params
-
     def _channel_report(self, configs: list[AgentConfig], pooled: dict[str, np.ndarray], params: ChannelParams | None) -> dict[str, Any]:
         """The run's channel profiles, what happened to its packets, and against a single model its delays and drops."""
         report: dict[str, Any] = {"profiles": sorted({config.channel_profile for config in configs})}
@@ -312,9 +306,8 @@ class _Launcher:
         report["out_of_range"] = int(pooled["channel_out_of_range"].sum())
         if params is not None:
             # Range losses are not part of the delay/drop model: compare what reached the model's draws.
-            in_range = ~pooled["channel_out_of_range"]
             report["model_check"] = compare_with_model(
-                pooled["channel_size_bytes"][in_range], pooled["channel_delay_ms"][in_range], pooled["channel_dropped"][in_range], params
+                pooled["channel_size_bytes"], pooled["channel_delay_ms"], pooled["channel_dropped"], params, out_of_range=pooled["channel_out_of_range"]
             )
         return report
 
@@ -397,6 +390,13 @@ def run_scenario(options: RunOptions, console: Console | None = None) -> dict[st
     return _Launcher(options, console or Console(stderr=True)).run()
 
 
+def progress_bar(label: str, count_format: str, console: Console, show: bool) -> Progress:
+    """The project's one progress bar: label, bar, `count_format` (rich task fields), elapsed time;
+    it vanishes when done and draws nothing unless `show`."""
+    columns = (TextColumn(label), BarColumn(), TextColumn(count_format), TimeElapsedColumn())
+    return Progress(*columns, console=console, transient=True, disable=not show)
+
+
 def run_netem_comparison(options: RunOptions, profiles: list[str], console: Console | None = None) -> dict[str, Any]:
     """Run the same scenario and seed once per channel profile and merge the fused settings (paper Table 6).
 
@@ -407,7 +407,7 @@ def run_netem_comparison(options: RunOptions, profiles: list[str], console: Cons
     """
     if len(set(profiles)) != len(profiles):
         raise ValueError(f"--netem lists a profile twice: {profiles}")
-    if options.fusion_method == "off":
+    if options.fusion_method == FUSION_OFF:
         raise ValueError("comparing channel profiles needs fusion: drop --fusion off")
     for profile in profiles:
         make_channel(profile, options.seed)  # fail on a bad profile before running anything
@@ -436,5 +436,5 @@ def run_netem_comparison(options: RunOptions, profiles: list[str], console: Cons
 
 
 def _profile_slug(profile: str) -> str:
-    name = Path(profile).stem if profile not in NETEM_SETTING and profile != "none" else profile
+    name = Path(profile).stem  # a profile file's name; the builtin names are their own stems
     return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name) or "profile"

@@ -151,17 +151,15 @@ class ChannelParams:
             except ValueError as error:
                 raise ValueError(f"ChannelParams.{field}: {error}") from None
             object.__setattr__(self, field, value)
-        object.__setattr__(self, "_drop_bounds", tuple(c[0] for c in self.drop_classes))
-        object.__setattr__(self, "_drop_probabilities", tuple(c[1] for c in self.drop_classes))
 
     def drop_probability(self, size_bytes: float) -> float:
         """Probability that a packet of `size_bytes` is dropped (0 when drops are off)."""
         if not self.drop_enabled:
             return 0.0
-        for bound, probability in zip(self._drop_bounds, self._drop_probabilities):  # type: ignore[attr-defined]
+        for bound, probability in self.drop_classes:
             if size_bytes <= bound:
                 return probability
-        return self._drop_probabilities[-1]  # type: ignore[attr-defined]  # unreachable: last bound is inf
+        return self.drop_classes[-1][1]  # beyond the last bound (inf by validation: a NaN size)
 
     def delay_quantile_ms(self, size_bytes: float, q: float) -> float:
         """Quantile q of the delay of one packet size: k*b + exp(mu + sigma*z_q) (0 when delay is off)."""

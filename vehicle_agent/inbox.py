@@ -69,13 +69,11 @@ class _Pending:
 class ChannelLog:
     """One entry per packet that reached the channel model: its size and delay, or why it was lost."""
 
-    sender: list[str] = dataclasses.field(default_factory=list)
     size_bytes: list[int] = dataclasses.field(default_factory=list)
     delay_ns: list[int] = dataclasses.field(default_factory=list)  # -1 when lost
     lost_reason: list[str] = dataclasses.field(default_factory=list)  # "" when delivered
 
-    def append(self, sender: str, size_bytes: int, delay_ns: int | None, reason: str | None) -> None:
-        self.sender.append(sender)
+    def append(self, size_bytes: int, delay_ns: int | None, reason: str | None) -> None:
         self.size_bytes.append(size_bytes)
         self.delay_ns.append(-1 if delay_ns is None else int(delay_ns))
         self.lost_reason.append("" if delay_ns is not None else (reason or "lost"))
@@ -158,10 +156,10 @@ class Inbox:
             delivery = self.channel.deliver(packet.sender_id, self.receiver_id, packet.sequence, len(payload), send_ns, distance_m)
             if delivery.arrival_ns is None:
                 self.lost_on_channel[delivery.reason or "lost"] += 1
-                self.channel_log.append(packet.sender_id, len(payload), None, delivery.reason)
+                self.channel_log.append(len(payload), None, delivery.reason)
             else:
                 arrival_ns = delivery.arrival_ns if received_ns is None else max(delivery.arrival_ns, received_ns)
-                self.channel_log.append(packet.sender_id, len(payload), arrival_ns - send_ns, None)
+                self.channel_log.append(len(payload), arrival_ns - send_ns, None)
                 heapq.heappush(self._pending, _Pending(arrival_ns, packet.sender_id, packet.sequence, packet))
             self._cond.notify_all()
 

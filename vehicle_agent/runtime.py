@@ -26,7 +26,7 @@ from vehicle_agent.clock import RateGate
 from vehicle_agent.codec import planes
 from vehicle_agent.codec.packet import ForecastPacket, encode_within_budget
 from vehicle_agent.codec.priority import LeftOutTracker, priority_order
-from vehicle_agent.codec.signing import PacketSigner, PacketVerifier
+from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, key_from_hex
 from vehicle_agent.collaboration.layer import CollaborationLayer, CollaborativeOutput
 from vehicle_agent.config import AgentConfig, RunMode
 from vehicle_agent.inbox import Freshness, Inbox
@@ -120,8 +120,8 @@ class AgentRuntime:
         unkeyed = sorted(set(config.peers) - set(link.peer_public_keys))
         if unkeyed:
             raise AgentFailure(f"vehicle {config.vehicle_id!r} has no public key for peers {unkeyed} (link.peer_public_keys)")
-        self.signer = PacketSigner(bytes.fromhex(link.signing_key_hex))
-        verifier = PacketVerifier({peer: bytes.fromhex(key) for peer, key in link.peer_public_keys.items() if peer in config.peers})
+        self.signer = PacketSigner(key_from_hex(link.signing_key_hex))
+        verifier = PacketVerifier({peer: key_from_hex(key) for peer, key in link.peer_public_keys.items() if peer in config.peers})
         freshness = Freshness(max_age_ns=int(link.max_packet_age_s * 1e9), future_tolerance_ns=int(link.future_tolerance_s * 1e9))
         self.inbox = Inbox(config.vehicle_id, config.peers, make_channel(config.channel_profile, config.seed), verifier, freshness)
         planes.warm_up()  # compiled codec loops ready before the first packet arrives

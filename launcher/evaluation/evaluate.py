@@ -159,16 +159,9 @@ def attach_tracking(metrics: dict[str, Any], run_dir: Path) -> None:
         path = Path(run_dir) / "collected" / f"{vehicle_id}.rec"
         if not path.is_file():
             continue
-        entry = tracking_entry(_last_done_header(path))
+        entry = tracking_entry(load_vehicle_outputs(path).done)
         if entry is not None:
             vehicle["tracking"] = entry
 
 
-def _last_done_header(path: Path) -> dict[str, Any] | None:
-    done = None
-    for record in read_records(path):
-        header, _ = decode_record(record)
-        if header.get("kind") == "done":
-            done = header
-    return done
 
