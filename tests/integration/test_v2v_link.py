@@ -93,6 +93,11 @@ def test_a_bad_channel_profile_is_refused_before_anything_starts(tmp_path: Path)
     assert not (tmp_path / "run").exists()
     unknown = launch(["run", "--netem", "carrier-pigeon", "--out", str(tmp_path / "run"), "--no-progress"])
     assert unknown.returncode == 2 and "carrier-pigeon" in unknown.stderr
+    fleet = tmp_path / "fleet.toml"  # the same profile from a fleet file: refused as early
+    fleet.write_text(f'[defaults]\nchannel_profile = "{bad}"\n')
+    from_fleet = launch(["run", "--fleet", str(fleet), "--out", str(tmp_path / "run"), "--no-progress"])
+    assert from_fleet.returncode == 2 and "range_m" in from_fleet.stderr
+    assert not (tmp_path / "run").exists()
 
 
 def _launcher_event(run_dir: Path, event: str) -> dict | None:
