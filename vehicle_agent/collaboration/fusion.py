@@ -36,23 +36,22 @@ from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 FUSER_KINDS = ("gp", "gp-exact", "ivw", "none")
 GP_REFIT_PERIOD_CYCLES = 5  # "gp": warm hyperparameters re-optimized every 5th cycle (0.5 s at 10 Hz)
 
-LENGTH_BOUNDS_S = (0.05, 20.0)  # kernel length scale l
-SF2_BOUNDS = (1e-6, 1e4)  # kernel signal variance, in the working units (m^2 for L, normalized for S)
-NOISE_FLOOR = 1e-8  # smallest observation variance used by the GP, in the working units
-STD_FLOOR_M = 1e-3  # Category S normalization: smallest std used to scale a coordinate
+# the model's constants live in gp_kernels (its compiled kernels read them too)
+LENGTH_BOUNDS_S = gp_kernels.LENGTH_BOUNDS_S  # kernel length scale l
+SF2_BOUNDS = gp_kernels.SF2_BOUNDS  # kernel signal variance, in the working units (m^2 for L, normalized for S)
+NOISE_FLOOR = gp_kernels.NOISE_FLOOR  # smallest observation variance used by the GP, in the working units
+STD_FLOOR_M = gp_kernels.STD_FLOOR_M  # Category S normalization: smallest std used to scale a coordinate
 COINCIDENT_TOL_S = 1e-6  # samples closer in time than this count as one time (merged; exact for the GP)
 DEFAULT_HALF_STEP_S = 0.05  # ivw: half query step when there is a single query time
 
-_LOG_LO = np.array([math.log(LENGTH_BOUNDS_S[0]), math.log(SF2_BOUNDS[0])])
-_LOG_HI = np.array([math.log(LENGTH_BOUNDS_S[1]), math.log(SF2_BOUNDS[1])])
-_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
-_MIN_VAR_RATIO = 1e-9  # floor of posterior / prior variance, keeps every output variance > 0
-_GRID_LENGTHS_S = (0.08, 0.17, 0.35, 0.7, 1.4, 2.8, 5.6, 12.0)
-_GRID_SF2_FACTORS = (0.01, 0.1, 1.0, 10.0, 100.0, 1000.0)
+_LOG_LO = np.array([gp_kernels.LOG_L_LO, gp_kernels.LOG_SF2_LO])
+_LOG_HI = np.array([gp_kernels.LOG_L_HI, gp_kernels.LOG_SF2_HI])
+_HALF_LOG_2PI = gp_kernels.HALF_LOG_2PI
+_MIN_VAR_RATIO = gp_kernels.MIN_VAR_RATIO  # floor of posterior / prior variance, keeps every output variance > 0
+_GRID_LENGTHS_S = gp_kernels.GRID_LENGTHS_S
+_GRID_SF2_FACTORS = gp_kernels.GRID_SF2_FACTORS
 _N_COLD_STARTS = 3
 _MAX_BATCH_ELEMENTS = 4_000_000  # cap on the size of one (batch, m, m) work array (32 MB)
-_FAST_CHOL_N = 32  # LAPACK's Cholesky costs about twice as much per flop above this order (OpenBLAS)
-_BORDERED_MAX_BATCH = 12  # `_factor`: bordered Cholesky up to this batch size, Cholesky + inverse above
 
 
 # --------------------------------------------------------------------------------------------
@@ -328,7 +327,6 @@ def _interp_rows(query_times_s: NDArrayFloat, times_s: NDArrayFloat, values: NDA
 
 class _Merged(NamedTuple):
     times_s: NDArrayFloat  # (N, m) plain mean time of each group, ascending, real entries first; padding 0
-    coord_times_s: NDArrayFloat  # (N, C, m) per-coordinate weighted centroid time (see _merge_close)
     values: NDArrayFloat  # (N, C, m); padding 0
     variances: NDArrayFloat  # (N, C, m); padding 1
     n_valid: NDArrayInt  # (N,) real entries per node
@@ -341,7 +339,7 @@ def _merge_close(
     tol_s apart (a run is cut into windows of tol_s so that a group never spans more than tol_s).
 
     IVW merge (plain=False): a group becomes one sample with value sum(y / v) / sum(1 / v), variance
-    1 / sum(1 / v), at the precision-weighted centroid time (per coordinate). For samples at one time
+    1 / sum(1 / v), at the plain mean time of the group. For samples at one time
     this is exact for a GP: the product of the group's Gaussian likelihoods equals the merged one up
     to a factor that depends on neither f nor the hyperparameters, so posterior and LML optimum are
     unchanged. It is not a good approximation for times that merely lie close: two disagreeing
@@ -351,7 +349,7 @@ def _merge_close(
     n, m, c = values.shape
     n_real = int(mask.sum())
     if n_real == 0:
-        return _Merged(np.zeros((n, 1)), np.zeros((n, c, 1)), np.zeros((n, c, 1)), np.ones((n, c, 1)), np.zeros(n, dtype=np.int64))
+        return _Merged(np.zeros((n, 1)), np.zeros((n, c, 1)), np.ones((n, c, 1)), np.zeros(n, dtype=np.int64))
     order = np.argsort(np.where(mask, times_s, np.inf), axis=1, kind="stable")
     flat = (order + (np.arange(n) * m)[:, None]).ravel()
     flat = flat[np.take(mask.ravel(), flat)]  # real samples, node-major, ascending time within a node
@@ -372,21 +370,19 @@ def _merge_close(
     count = np.diff(np.append(starts, n_real)).astype(np.float64)
     t_out = np.zeros((n, m_out))
     t_out.reshape(-1)[group_node * m_out + pos] = np.add.reduceat(t, starts) / count
-    ct_out, y_out, v_out = np.zeros((n, c, m_out)), np.zeros((n, c, m_out)), np.ones((n, c, m_out))
+    y_out, v_out = np.zeros((n, c, m_out)), np.ones((n, c, m_out))
     base = group_node * (c * m_out) + pos
     for j in range(c):
         idx = base + j * m_out
         if plain:
-            ct_out.reshape(-1)[idx] = t_out.reshape(-1)[group_node * m_out + pos]
             y_out.reshape(-1)[idx] = np.add.reduceat(y[:, j], starts) / count
             v_out.reshape(-1)[idx] = np.add.reduceat(v[:, j], starts) / count
         else:
             w = 1.0 / v[:, j]
             sum_w = np.add.reduceat(w, starts)
-            ct_out.reshape(-1)[idx] = np.add.reduceat(w * t, starts) / sum_w
             y_out.reshape(-1)[idx] = np.add.reduceat(w * y[:, j], starts) / sum_w
             v_out.reshape(-1)[idx] = 1.0 / sum_w
-    return _Merged(t_out, ct_out, y_out, v_out, n_groups)
+    return _Merged(t_out, y_out, v_out, n_groups)
 
 
 
@@ -451,78 +447,32 @@ def _kernel(d2: NDArrayFloat, log_params: NDArrayFloat) -> tuple[NDArrayFloat, N
 
 
 def _tri_inv_lower(lower: NDArrayFloat) -> NDArrayFloat:
-    """Inverse of a batch (B, m, m) of lower-triangular matrices by 2 x 2 blocks: both diagonal
-    halves are inverted in one stacked call, then L^-1 = [[A^-1, 0], [-D^-1 C A^-1, D^-1]]
-    (log2 m levels of batched matmuls instead of m row steps)."""
-    b, m, _ = lower.shape
-    if m <= 2:
-        out = np.zeros_like(lower)
-        d = 1.0 / np.diagonal(lower, axis1=1, axis2=2)
-        out[:, 0, 0] = d[:, 0]
-        if m == 2:
-            out[:, 1, 1] = d[:, 1]
-            out[:, 1, 0] = -lower[:, 1, 0] * d[:, 0] * d[:, 1]
-        return out
-    h = (m + 1) // 2
-    r = m - h
-    stack = np.zeros((2 * b, h, h))
-    stack[:b] = lower[:, :h, :h]
-    stack[b:, :r, :r] = lower[:, h:, h:]
-    if r < h:
-        stack[b:, r, r] = 1.0  # pads the odd half to the same size
-    inv = _tri_inv_lower(stack)
-    out = np.empty_like(lower)
-    out[:, :h, :h] = inv[:b]
-    out[:, :h, h:] = 0.0
-    d_inv = inv[b:, :r, :r]
-    out[:, h:, h:] = d_inv
-    out[:, h:, :h] = -(d_inv @ (lower[:, h:, :h] @ inv[:b]))
+    """Inverse of a batch (B, m, m) of lower-triangular matrices by forward substitution, one row
+    per step."""
+    m = lower.shape[1]
+    out = np.zeros_like(lower)
+    inv_diag = 1.0 / np.diagonal(lower, axis1=1, axis2=2)
+    out[:, 0, 0] = inv_diag[:, 0]
+    for i in range(1, m):
+        out[:, i, :i] = -(lower[:, i, None, :i] @ out[:, :i, :i])[:, 0, :] * inv_diag[:, i, None]
+        out[:, i, i] = inv_diag[:, i]
     return out
 
 
 def _factor(k: NDArrayFloat, noise: NDArrayFloat, y: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-    """Cholesky L of C = K + diag(noise) (B, m, m) -> log|C| (B,), z = L^-1 y (B, m), U = L^-T (B, m, m).
-
-    Small batches: one batched Cholesky of C bordered by [y, I], whose border rows hold
-    (L^-1 [y, I])^T, so no triangular solve is needed; LAPACK's Cholesky is about twice as fast per
-    flop up to order _FAST_CHOL_N, so the border is split over matrices that stay within it. Larger
-    batches: the Cholesky of C alone and `_tri_inv_lower` (fewer flops, more numpy calls)."""
-    b, m, _ = k.shape
+    """Cholesky L of C = K + diag(noise) (B, m, m) -> log|C| (B,), z = L^-1 y (B, m), U = L^-T (B, m, m)."""
+    m = k.shape[1]
     diag = np.arange(m)
-    if b > _BORDERED_MAX_BATCH:
-        c = k.copy()
-        c[:, diag, diag] += noise
-        try:
-            chol = np.linalg.cholesky(c)
-        except np.linalg.LinAlgError:  # only for absurd inputs (noise ~1e-16 of sf2): add a last-resort jitter
-            c[:, diag, diag] += 1e-9 * k[:, diag, diag]
-            chol = np.linalg.cholesky(c)
-        linv = _tri_inv_lower(np.asarray(chol, dtype=np.float64))
-        logdet = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
-        return logdet, (linv @ y[:, :, None])[:, :, 0], np.swapaxes(linv, 1, 2)
-    rows = m + 1
-    groups = 1 if m >= _FAST_CHOL_N - 1 else -(-rows // (_FAST_CHOL_N - m))
-    per = -(-rows // groups)
-    n = m + per
-    aug = np.empty((groups, b, n, n))
-    aug[:, :, :m, :m] = k
-    aug[:, :, diag, diag] += noise
-    border = np.zeros((b, groups * per, m))
-    border[:, 0] = y
-    border[:, 1 + diag, diag] = 1.0
-    aug[:, :, m:, :m] = border.reshape(b, groups, per, m).transpose(1, 0, 2, 3)
-    # any corner above the largest eigenvalue of [y, I]^T C^-1 [y, I] (<= (|y|^2 + m) / min noise)
-    # keeps the bordered matrix positive definite; the border rows of the factor do not depend on it
-    corner = ((y * y).sum(axis=1) + m) / noise.min(axis=1) + 1.0
-    aug[:, :, m:, m:] = np.eye(per) * corner[None, :, None, None]
+    c = k.copy()
+    c[:, diag, diag] += noise
     try:
-        chol = np.linalg.cholesky(aug)
+        chol = np.linalg.cholesky(c)
     except np.linalg.LinAlgError:  # only for absurd inputs (noise ~1e-16 of sf2): add a last-resort jitter
-        aug[:, :, diag, diag] += 1e-9 * k[:, diag, diag]
-        chol = np.linalg.cholesky(aug)
-    border_rows = chol[:, :, m:, :m].transpose(1, 0, 2, 3).reshape(b, groups * per, m)
-    logdet = 2.0 * np.log(np.diagonal(chol[0, :, :m, :m], axis1=1, axis2=2)).sum(axis=1)
-    return logdet, border_rows[:, 0], border_rows[:, 1:rows]
+        c[:, diag, diag] += 1e-9 * k[:, diag, diag]
+        chol = np.linalg.cholesky(c)
+    linv = _tri_inv_lower(np.asarray(chol, dtype=np.float64))
+    logdet = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
+    return logdet, (linv @ y[:, :, None])[:, :, 0], np.swapaxes(linv, 1, 2)
 
 
 class _Eval(NamedTuple):
@@ -950,9 +900,8 @@ class GPFuser:
         tq = _check_query(query_times_s)
         _check_common(node_keys, pooled)
         _check_shared_nonempty(pooled)
-        h = tq.size
         if not self.exact:
-            return self._cycle_fast(tq, (), np.zeros((0, h, 2)), np.ones((0, h, 2)), _EMPTY_POOL, node_keys, pooled)[2:]
+            return self._cycle_fast(tq, (), *_empty(tq.size), _EMPTY_POOL, node_keys, pooled)[2:]
         self._cycles += 1
         mean, var, self.last_log_params = self._shared_exact(tq, pooled)
         return mean, var
@@ -1019,7 +968,7 @@ class GPFuser:
         counts = np.zeros(3, dtype=np.int64)
         l_mean, l_var, l_theta = self._fuse_category(tq, "local", local_keys, local_pooled, ego_mean, ego_var, counts)
         s_mean, s_var, s_theta = self._fuse_category(tq, "shared", shared_keys, shared_pooled, _NO_EGO, _NO_EGO, counts)
-        self.last_log_params = np.concatenate([l_theta, s_theta]) if l_theta.size and s_theta.size else (l_theta if l_theta.size else s_theta)
+        self.last_log_params = np.concatenate([l_theta, s_theta])
         self.last_counts = {"quiet": int(counts[gp_kernels.QUIET]), "warm": int(counts[gp_kernels.WARM]), "cold": int(counts[gp_kernels.COLD])}
         return l_mean, l_var, s_mean, s_var
 
@@ -1086,7 +1035,8 @@ def _binned_ivw(tq: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, 
 
 
 class _StatelessFuser:
-    """Shared part of the baselines: no cache, and a cycle is just both categories' calls."""
+    """Shared part of the baselines: no cache, and a cycle is just both categories' calls. The
+    public methods check their inputs, then run the unchecked `_local` / `_shared` bodies."""
 
     def forget(self, live_keys: Collection[Hashable]) -> None:
         """Stateless: nothing to drop."""
@@ -1101,12 +1051,36 @@ class _StatelessFuser:
         shared_keys: Sequence[Hashable],
         shared_pooled: PooledSamples,
     ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-        """`fuse_local` and `fuse_shared` (stateless: nothing couples the categories)."""
-        _check_cycle_inputs(query_times_s, local_keys, ego_mean_xy_m, ego_var_xy_m2, local_pooled, shared_keys, shared_pooled)
-        return (
-            *self.fuse_local(local_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, local_pooled),  # type: ignore[attr-defined]
-            *self.fuse_shared(shared_keys, query_times_s, shared_pooled),  # type: ignore[attr-defined]
-        )
+        """`fuse_local` and `fuse_shared` (stateless: nothing couples the categories), inputs checked once."""
+        tq, ego_mean, ego_var = _check_cycle_inputs(query_times_s, local_keys, ego_mean_xy_m, ego_var_xy_m2, local_pooled, shared_keys, shared_pooled)
+        return (*self._local(tq, ego_mean, ego_var, local_pooled), *self._shared(tq, shared_pooled))
+
+    def fuse_local(
+        self,
+        node_keys: Sequence[Hashable],
+        query_times_s: NDArrayFloat,
+        ego_mean_xy_m: NDArrayFloat,
+        ego_var_xy_m2: NDArrayFloat,
+        pooled: PooledSamples,
+    ) -> tuple[NDArrayFloat, NDArrayFloat]:
+        tq, ego_mean, ego_var = _check_local_inputs(node_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, pooled)
+        return self._local(tq, ego_mean, ego_var, pooled)
+
+    def fuse_shared(
+        self, node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, pooled: PooledSamples
+    ) -> tuple[NDArrayFloat, NDArrayFloat]:
+        tq = _check_query(query_times_s)
+        _check_common(node_keys, pooled)
+        _check_shared_nonempty(pooled)
+        return self._shared(tq, pooled)
+
+    def _local(self, tq: NDArrayFloat, ego_mean: NDArrayFloat, ego_var: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
+        """`fuse_local` on checked inputs."""
+        raise NotImplementedError
+
+    def _shared(self, tq: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
+        """`fuse_shared` on checked inputs."""
+        raise NotImplementedError
 
 
 class IVWFuser(_StatelessFuser):
@@ -1122,30 +1096,16 @@ class IVWFuser(_StatelessFuser):
 
     name = "ivw"
 
-    def fuse_local(
-        self,
-        node_keys: Sequence[Hashable],
-        query_times_s: NDArrayFloat,
-        ego_mean_xy_m: NDArrayFloat,
-        ego_var_xy_m2: NDArrayFloat,
-        pooled: PooledSamples,
-    ) -> tuple[NDArrayFloat, NDArrayFloat]:
-        tq, ego_mean, ego_var = _check_local_inputs(node_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, pooled)
-        n, h = pooled.n_nodes, tq.size
-        if n == 0:
-            return _empty(h)
+    def _local(self, tq: NDArrayFloat, ego_mean: NDArrayFloat, ego_var: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
+        if pooled.n_nodes == 0:
+            return _empty(tq.size)
         sum_w, sum_wy = _binned_ivw(tq, pooled)
         precision = 1.0 / ego_var + sum_w
         return (ego_mean / ego_var + sum_wy) / precision, 1.0 / precision
 
-    def fuse_shared(
-        self, node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, pooled: PooledSamples
-    ) -> tuple[NDArrayFloat, NDArrayFloat]:
-        tq = _check_query(query_times_s)
-        _check_common(node_keys, pooled)
+    def _shared(self, tq: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
         if pooled.n_nodes == 0:
             return _empty(tq.size)
-        _check_shared_nonempty(pooled)
         sum_w, sum_wy = _binned_ivw(tq, pooled)
         merged = _merge_close(pooled.times_s, pooled.mean_xy_m, pooled.var_xy_m2, pooled.mask, COINCIDENT_TOL_S, plain=False)
         fill_mean = _interp_rows(tq, merged.times_s, merged.values.transpose(0, 2, 1), merged.n_valid)
@@ -1165,25 +1125,12 @@ class NoFusionFuser(_StatelessFuser):
 
     name = "none"
 
-    def fuse_local(
-        self,
-        node_keys: Sequence[Hashable],
-        query_times_s: NDArrayFloat,
-        ego_mean_xy_m: NDArrayFloat,
-        ego_var_xy_m2: NDArrayFloat,
-        pooled: PooledSamples,
-    ) -> tuple[NDArrayFloat, NDArrayFloat]:
-        _, ego_mean, ego_var = _check_local_inputs(node_keys, query_times_s, ego_mean_xy_m, ego_var_xy_m2, pooled)
+    def _local(self, tq: NDArrayFloat, ego_mean: NDArrayFloat, ego_var: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
         return ego_mean.copy(), ego_var.copy()
 
-    def fuse_shared(
-        self, node_keys: Sequence[Hashable], query_times_s: NDArrayFloat, pooled: PooledSamples
-    ) -> tuple[NDArrayFloat, NDArrayFloat]:
-        tq = _check_query(query_times_s)
-        _check_common(node_keys, pooled)
+    def _shared(self, tq: NDArrayFloat, pooled: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
         if pooled.n_nodes == 0:
             return _empty(tq.size)
-        _check_shared_nonempty(pooled)
         merged = _merge_close(pooled.times_s, pooled.mean_xy_m, pooled.var_xy_m2, pooled.mask, COINCIDENT_TOL_S, plain=True)
         mean = _interp_rows(tq, merged.times_s, merged.values.transpose(0, 2, 1), merged.n_valid)
         return mean, _interp_rows(tq, merged.times_s, merged.variances.transpose(0, 2, 1), merged.n_valid)

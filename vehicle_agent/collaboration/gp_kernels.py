@@ -21,22 +21,27 @@ import math
 import numpy as np
 from numba import njit
 
-# Mirrors of the constants in fusion.py (numba freezes module globals at compile time).
-LOG_L_LO, LOG_L_HI = math.log(0.05), math.log(20.0)  # LENGTH_BOUNDS_S
-LOG_SF2_LO, LOG_SF2_HI = math.log(1e-6), math.log(1e4)  # SF2_BOUNDS
-SF2_LO, SF2_HI = 1e-6, 1e4
-NOISE_FLOOR = 1e-8
-STD_FLOOR_M = 1e-3
+# The model's constants, shared with fusion.py, which takes them from here (numba freezes module
+# globals at compile time, so the kernels read the scalar and array forms below).
+LENGTH_BOUNDS_S = (0.05, 20.0)  # kernel length scale l
+SF2_BOUNDS = (1e-6, 1e4)  # kernel signal variance, in the working units (m^2 for L, normalized for S)
+NOISE_FLOOR = 1e-8  # smallest observation variance used by the GP, in the working units
+STD_FLOOR_M = 1e-3  # Category S normalization: smallest std used to scale a coordinate
 HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
-MIN_VAR_RATIO = 1e-9
+MIN_VAR_RATIO = 1e-9  # floor of posterior / prior variance, keeps every output variance > 0
+GRID_LENGTHS_S = (0.08, 0.17, 0.35, 0.7, 1.4, 2.8, 5.6, 12.0)  # the cold-start LML grid: lengths
+GRID_SF2_FACTORS = (0.01, 0.1, 1.0, 10.0, 100.0, 1000.0)  # ... and sf2 as factors of the mean y^2
+LOG_L_LO, LOG_L_HI = math.log(LENGTH_BOUNDS_S[0]), math.log(LENGTH_BOUNDS_S[1])
+LOG_SF2_LO, LOG_SF2_HI = math.log(SF2_BOUNDS[0]), math.log(SF2_BOUNDS[1])
+SF2_LO, SF2_HI = SF2_BOUNDS
 GAIN_TOL = 1e-6
 SWITCH_MARGIN = 1e-3
 QUIET_FIRST_ORDER_TOL = 1e-2
 BOUND_TOL = 1e-6
 QUIET_TEST_LOG_L = np.log(np.array([0.08, 0.5, 20.0]))
 PRIOR_LOG_L = np.log(np.array([0.7, 0.17, 5.6]))
-GRID_LOG_L = np.log(np.array([0.08, 0.17, 0.35, 0.7, 1.4, 2.8, 5.6, 12.0]))
-GRID_LOG_SF2_FACTORS = np.log(np.array([0.01, 0.1, 1.0, 10.0, 100.0, 1000.0]))
+GRID_LOG_L = np.log(np.array(GRID_LENGTHS_S))
+GRID_LOG_SF2_FACTORS = np.log(np.array(GRID_SF2_FACTORS))
 MAX_STEP = 2.0  # Newton step cap in log-parameters
 
 QUIET, WARM, COLD = 0, 1, 2  # entry kinds counted per cycle
@@ -437,16 +442,22 @@ def _newton_step(th0, th1, deriv):
 
 
 @njit(**_JIT)
+def _log_second_moment(y, n):
+    """log of the mean of y^2 over the first n entries, clamped to SF2_BOUNDS (the zero-mean prior's
+    natural sf2 scale, as `fusion._second_moment`)."""
+    second = 0.0
+    for i in range(n):
+        second += y[i] * y[i]
+    return math.log(min(max(second / max(n, 1), SF2_LO), SF2_HI))
+
+
+@njit(**_JIT)
 def _grid_starts(t, y, noise, n, k, mats, vec, starts, lag, delta, n_lag, tab):
     """K starting points from the coarse LML grid (as `fusion._grid_starts_batch`): per length the
     best sf2 of the grid, local maxima of that profile over l first (best first), then the best
     remaining lengths."""
     nl, ns = GRID_LOG_L.size, GRID_LOG_SF2_FACTORS.size
-    second = 0.0
-    for i in range(n):
-        second += y[i] * y[i]
-    second = min(max(second / max(n, 1), SF2_LO), SF2_HI)
-    log_second = math.log(second)
+    log_second = _log_second_moment(y, n)
     log_sf2 = np.empty(ns)
     for j in range(ns):
         log_sf2[j] = min(max(log_second + GRID_LOG_SF2_FACTORS[j], LOG_SF2_LO), LOG_SF2_HI)
@@ -642,9 +653,6 @@ def _quiet_posterior(t, n, log_l, tq, y, noise, col, y2, noise2, col2, pair, mea
             c = col if e == 0 else col2
             mean_out[h, c] = sf2 * (m0 if e == 0 else m1)
             var_out[h, c] = max(sf2 - sf2 * sf2 * (q0 if e == 0 else q1), MIN_VAR_RATIO * sf2)
-
-
-HELD, REFIT, FROM_GRID = 0, 1, 2  # how `_optimize_entry` treats an entry
 
 
 @njit(**_JIT)
@@ -937,10 +945,7 @@ def fuse_category(
                 _grid_starts(t_m[c], y_m[c], v_m[c], n, k, mats, vec, starts, lags[c], delta[c], n_lag[c], tab)
             elif cold:
                 # a fixed prior instead of the grid, then refined like a warm entry
-                second = 0.0
-                for i in range(n):
-                    second += y_m[c, i] * y_m[c, i]
-                log_second = math.log(min(max(second / max(n, 1), SF2_LO), SF2_HI))
+                log_second = _log_second_moment(y_m[c], n)
                 for j in range(k):
                     starts[j, 0], starts[j, 1] = PRIOR_LOG_L[j % PRIOR_LOG_L.size], log_second
             lml = _optimize_entry(

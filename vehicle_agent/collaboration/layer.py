@@ -233,11 +233,12 @@ def warm_up_kernels(method: str) -> None:
         xy = np.zeros((1, 2))
         associate(xy, np.ones((1, 2)), np.zeros(1, dtype=np.int64), xy, np.ones((1, 2)), np.zeros(1, dtype=np.int64), AssociationGate())
         prediction_map.warm_up_kernels()
-        if method == "gp":
-            query = np.array([0.1, 0.2, 0.3])
-            track = np.stack([query, 0.5 * query], axis=1)
-            pool = PooledSamples.from_lists([query], [track + 0.1], [np.full((3, 2), 0.2)])
-            make_fuser(method).fuse_cycle(query, [0], track[None], np.full((1, 3, 2), 0.5), pool, [1], pool)
+        # one tiny cycle of the fuser: every kind checks its inputs with `gp_kernels.cycle_inputs_ok`,
+        # and "gp" also runs its own kernels
+        query = np.array([0.1, 0.2, 0.3])
+        track = np.stack([query, 0.5 * query], axis=1)
+        pool = PooledSamples.from_lists([query], [track + 0.1], [np.full((3, 2), 0.2)])
+        make_fuser(method).fuse_cycle(query, [0], track[None], np.full((1, 3, 2), 0.5), pool, [1], pool)
     _WARM.add(method)
 
 

@@ -154,9 +154,6 @@ class GatheredPools:
     state_xy_m: NDArrayFloat  # (N, 2) inverse-variance combination of the shares' current states
     state_var_xy_m2: NDArrayFloat  # (N, 2) its variance (inf where no share)
 
-    def take(self, rows: slice | NDArrayInt) -> GatheredPools:
-        return GatheredPools(**{f.name: getattr(self, f.name)[rows] for f in dataclasses.fields(self)})
-
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class FusionInputs:
