@@ -10,7 +10,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from vehicle_agent.clock import LocalClock, RateGate
 from vehicle_agent.config import AgentConfig, DetectorKind, PredictorKind, TrackerKind
@@ -20,7 +20,7 @@ from vehicle_agent.perception.noisy import NoisyDetector
 from vehicle_agent.perception.replay_detections import ReplayDetector, load_detection_table
 from vehicle_agent.perception.tracker import GroundTruthIdTracker, TrackBank, Tracker
 from vehicle_agent.perception.tracking_metrics import TrackingEvaluator
-from vehicle_agent.prediction.forecast import ForecastSet
+from vehicle_agent.prediction.forecast import ForecastSet, Predictor
 from vehicle_agent.prediction.kalman_predictor import KalmanPredictor
 from vehicle_agent.scenario.model import Scenario
 
@@ -134,12 +134,6 @@ def make_detector(config: AgentConfig, scenario: Scenario, replay: SceneReplay) 
         # No ray casting here: the file already is what the detector saw.
         return lambda frame: detector.detect(frame, scenario.xy[frame, ego])
     raise ValueError(f"unknown detector {kind!r}")
-
-
-class Predictor(Protocol):
-    """What the stack needs of a predictor: a ForecastSet for every track, on the given step and horizon."""
-
-    def predict(self, tracks: TrackBank, prediction_time_ns: int, step_s: float, n_steps: int) -> ForecastSet: ...
 
 
 def predictor_checkpoint_path(config: AgentConfig) -> Path:

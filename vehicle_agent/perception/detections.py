@@ -37,6 +37,11 @@ class Detections:
         """The detections at a boolean mask or index array."""
         return Detections(**{f.name: getattr(self, f.name)[keep] for f in dataclasses.fields(self)})
 
+    @staticmethod
+    def concat(a: Detections, b: Detections) -> Detections:
+        """The detections of `a` followed by those of `b`."""
+        return Detections(**{f.name: np.concatenate([getattr(a, f.name), getattr(b, f.name)]) for f in dataclasses.fields(a)})
+
     @classmethod
     def empty(cls) -> Detections:
         return cls(

@@ -19,25 +19,19 @@ detections and no two vehicles or frames share a stream.
 
 from __future__ import annotations
 
-import hashlib
-
 import numpy as np
 
+from netem.channel import stable_hash  # the same 64-bit hash seeds the channel's packet draws
 from vehicle_agent.config import NoisyDetectorConfig
 from vehicle_agent.perception.detections import UNKNOWN_ID, Detections, FrameView
 from vehicle_agent.scenario.model import ObjectClass
+from vehicle_agent.scenario.procedural import CLASS_SPECS
 from vehicle_agent.typing import NDArrayFloat
 
 # Mixed into every seed so that this stream differs from any other consumer of the run seed
 # ("NOISY" in ASCII).
 _SEED_KEY = 0x4E_4F_49_53_59
-CLUTTER_SIZE_M = (4.5, 1.9, 1.5)  # a typical car
-
-
-def stable_hash(text: str) -> int:
-    """A 64-bit hash of `text` that is the same in every process and Python version
-    (unlike the built-in hash, which is salted per process)."""
-    return int.from_bytes(hashlib.blake2b(text.encode("utf-8"), digest_size=8).digest(), "little")
+CLUTTER_SIZE_M = CLASS_SPECS[ObjectClass.CAR].size_m  # a typical car
 
 
 def frame_generator(run_seed: int, vehicle_id: str, frame_index: int, stream_key: int = _SEED_KEY) -> np.random.Generator:
@@ -93,7 +87,7 @@ class NoisyDetector:
         )
         if cfg.false_positives_per_frame <= 0:
             return true_positives
-        return _concat(true_positives, self._clutter(rng, view.ego_xy_m))
+        return Detections.concat(true_positives, self._clutter(rng, view.ego_xy_m))
 
     def _clutter(self, rng: np.random.Generator, ego_xy_m: NDArrayFloat) -> Detections:
         n = int(rng.poisson(self.config.false_positives_per_frame))
@@ -108,14 +102,3 @@ class NoisyDetector:
             yaw_rad=rng.uniform(-np.pi, np.pi, n),
             occlusion=np.full(n, np.nan),
         )
-
-
-def _concat(a: Detections, b: Detections) -> Detections:
-    return Detections(
-        object_id=np.concatenate([a.object_id, b.object_id]),
-        object_class=np.concatenate([a.object_class, b.object_class]),
-        xy_m=np.concatenate([a.xy_m, b.xy_m]),
-        size_m=np.concatenate([a.size_m, b.size_m]),
-        yaw_rad=np.concatenate([a.yaw_rad, b.yaw_rad]),
-        occlusion=np.concatenate([a.occlusion, b.occlusion]),
-    )

@@ -16,24 +16,19 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Protocol
 
 import numpy as np
 
 from vehicle_agent.config import TrackerConfig
 from vehicle_agent.perception import kalman
 from vehicle_agent.perception.tracker import HISTORY_FRAMES, TrackBank
-from vehicle_agent.prediction.forecast import ForecastSet
+from vehicle_agent.prediction.forecast import Predictor
 from vehicle_agent.prediction.windows import Windows
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat
 
 EXPECTED_IN_1_SIGMA = 1.0 - math.exp(-0.5)  # 0.3935
 EXPECTED_IN_2_SIGMA = 1.0 - math.exp(-2.0)  # 0.8647
 CHUNK_WINDOWS = 4096  # windows per predictor call (bounds the memory of the filter bank)
-
-
-class Predictor(Protocol):
-    def predict(self, tracks: TrackBank, prediction_time_ns: int, step_s: float, n_steps: int) -> ForecastSet: ...
 
 
 def displacement_errors_m(mean_xy_m: NDArrayFloat, truth_xy_m: NDArrayFloat) -> NDArrayFloat:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -102,3 +102,10 @@ class ForecastSet:
             mean_xy_m=np.zeros((0, n_steps, 2)),
             var_xy_m2=np.zeros((0, n_steps, 2)),
         )
+
+
+class Predictor(Protocol):
+    """What the stack and the offline evaluation need of a predictor: a ForecastSet for every
+    track, on the given step and horizon."""
+
+    def predict(self, tracks: TrackBank, prediction_time_ns: int, step_s: float, n_steps: int) -> ForecastSet: ...

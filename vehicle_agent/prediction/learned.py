@@ -100,11 +100,6 @@ class ModelConfig:
         return 9 + self.n_classes
 
     @property
-    def history_s(self) -> float:
-        """The history as the paper counts it: H frames on the step (10 x 0.1 s = "1 s")."""
-        return self.history_steps * self.step_s
-
-    @property
     def horizon_s(self) -> float:
         return self.horizon_steps * self.step_s
 
@@ -166,6 +161,24 @@ def kinematic_fit(positions: torch.Tensor, valid: torch.Tensor) -> tuple[torch.T
     return v, a
 
 
+def _impulse_filter(m: int, step_s: float, measurement_std_m: float, accel_noise_std_mps2: float, velocity_std_mps: float, accel_std_mps2: float) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """The CA Kalman filter run from its first row over m rows of unit impulses (impulse j on x
+    at row j, one filter per impulse): (m, STATE_DIM) final states and (m, m) filtered
+    positions, [j, i] the position after row i for the impulse at row j."""
+    impulses = np.zeros((m, m, 2))
+    impulses[np.arange(m), np.arange(m), 0] = 1.0  # impulse j on x at row j
+    x = np.zeros((m, kalman.STATE_DIM))
+    x[:, :2] = impulses[:, 0]  # filter row 0 starts at it
+    p = kalman.initial_covariance(m, measurement_std_m, velocity_std_mps, accel_std_mps2)
+    filtered = np.zeros((m, m))
+    filtered[:, 0] = x[:, 0]
+    for row in range(1, m):
+        x, p = kalman.predict(x, p, np.full(m, step_s), accel_noise_std_mps2)
+        x, p = kalman.update(x, p, impulses[:, row], measurement_std_m)
+        filtered[:, row] = x[:, 0]
+    return x, filtered
+
+
 @functools.lru_cache(maxsize=8)
 def kalman_gains(history_steps: int, step_s: float, measurement_std_m: float, accel_noise_std_mps2: float, velocity_std_mps: float, accel_std_mps2: float) -> NDArrayFloat:
     """(H, H, 3) weights W[m - 1, j] of history row j (oldest first) in the CA Kalman filter's
@@ -177,14 +190,7 @@ def kalman_gains(history_steps: int, step_s: float, measurement_std_m: float, ac
     gives the weights (the axes are decoupled and alike)."""
     weights = np.zeros((history_steps, history_steps, 3))
     for m in range(1, history_steps + 1):
-        impulses = np.zeros((m, m, 2))
-        impulses[np.arange(m), np.arange(m), 0] = 1.0  # impulse j on x at row j
-        x = np.zeros((m, kalman.STATE_DIM))
-        x[:, :2] = impulses[:, 0]
-        p = kalman.initial_covariance(m, measurement_std_m, velocity_std_mps, accel_std_mps2)
-        for row in range(1, m):
-            x, p = kalman.predict(x, p, np.full(m, step_s), accel_noise_std_mps2)
-            x, p = kalman.update(x, p, impulses[:, row], measurement_std_m)
+        x, _ = _impulse_filter(m, step_s, measurement_std_m, accel_noise_std_mps2, velocity_std_mps, accel_std_mps2)
         weights[m - 1, history_steps - m :, :] = x[:, [0, 2, 4]]
     return weights
 
@@ -202,17 +208,7 @@ def tracker_gains(history_steps: int, step_s: float, measurement_std_m: float, a
     raw = kalman_gains(history_steps, step_s, measurement_std_m, accel_noise_std_mps2, velocity_std_mps, accel_std_mps2)
     weights = np.zeros_like(raw)
     for m in range(1, history_steps + 1):
-        x = np.zeros((m, kalman.STATE_DIM))
-        x[:, 0] = np.eye(m)[:, 0]  # impulse j on x at row j: filter row 0 starts at it
-        p = kalman.initial_covariance(m, measurement_std_m, velocity_std_mps, accel_std_mps2)
-        filtered = np.zeros((m, m))  # filtered[j, i]: position after row i for an impulse at row j
-        filtered[:, 0] = x[:, 0]
-        impulses = np.zeros((m, m, 2))
-        impulses[np.arange(m), np.arange(m), 0] = 1.0
-        for row in range(1, m):
-            x, p = kalman.predict(x, p, np.full(m, step_s), accel_noise_std_mps2)
-            x, p = kalman.update(x, p, impulses[:, row], measurement_std_m)
-            filtered[:, row] = x[:, 0]
+        _, filtered = _impulse_filter(m, step_s, measurement_std_m, accel_noise_std_mps2, velocity_std_mps, accel_std_mps2)
         state_of_raw = raw[m - 1, history_steps - m :, :]  # (m, 3)
         # state = G z and positions = L z with L = filtered^T, so state = G L^-1 positions.
         weights[m - 1, history_steps - m :, :] = np.linalg.solve(filtered, state_of_raw)
@@ -350,7 +346,6 @@ class LearnedPredictor:
     def __init__(self, network: nn.Module, config: ModelConfig, frame_period_s: float) -> None:
         self.network = network.eval()
         self.config = config
-        self.frame_period_s = frame_period_s
         self._weights, self._oldest_row = history_resampler(frame_period_s, config.step_s, config.history_steps)
 
     def check_output(self, step_s: float, n_steps: int) -> None:

@@ -22,6 +22,7 @@ import numpy as np
 
 from vehicle_agent.scenario.arrow_tables import checked_table, numbers, strings
 from vehicle_agent.scenario.conversion import (
+    FORD_FUSION_HYBRID_SIZE_M,
     ProgressFn,
     RawDataError,
     require_dir,
@@ -30,7 +31,7 @@ from vehicle_agent.scenario.conversion import (
     silent,
 )
 from vehicle_agent.scenario.model import ObjectClass, Scenario
-from vehicle_agent.scenario.tracks import RowIndex, finite_difference_velocity, object_order
+from vehicle_agent.scenario.tracks import RowIndex, appearance_rank, finite_difference_velocity, rotation_yaw
 from vehicle_agent.scenario.virtual_ivs import DEFAULT_SELECTION, IvSelection, with_virtual_ivs
 from vehicle_agent.typing import NDArrayFloat
 
@@ -57,8 +58,8 @@ ANNOTATION_COLUMNS = (
 )
 
 RECORDING_VEHICLE_ID = 0
-# Argo's fleet is Ford Fusion Hybrids: manufacturer length, width (without mirrors), height.
-RECORDING_VEHICLE_SIZE_M = (4.87, 1.85, 1.48)
+# Argo's fleet is Ford Fusion Hybrids.
+RECORDING_VEHICLE_SIZE_M = FORD_FUSION_HYBRID_SIZE_M
 # The egovehicle frame's origin is the centre of the rear axle; the box centre lies about half
 # the length minus the rear overhang (~1.0 m) ahead of it.
 RECORDING_VEHICLE_CENTER_AHEAD_OF_ORIGIN_M = 1.4
@@ -144,11 +145,7 @@ def load_av2_sensor_log(log_dir: Path, selection: IvSelection = DEFAULT_SELECTIO
     uuids = strings(table, "track_uuid", annotations_path)[rows]
     track_keys, track_of_row = np.unique(uuids, return_inverse=True)
     frame_of_row = np.searchsorted(timestamps_ns, sweep_ns[rows])
-    first_frame = np.full(track_keys.size, timestamps_ns.size, dtype=np.int64)
-    np.minimum.at(first_frame, track_of_row, frame_of_row)
-    order = object_order(first_frame, track_keys)
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
+    _, rank = appearance_rank(frame_of_row, track_of_row, track_keys, timestamps_ns.size)
     # Column 0 of the grid is the recording vehicle; tracks follow in order of appearance.
     index = RowIndex(frame=frame_of_row, obj=rank[track_of_row] + 1, n_frames=timestamps_ns.size, n_objects=track_keys.size + 1)
     duplicates = index.duplicates()
@@ -166,14 +163,14 @@ def load_av2_sensor_log(log_dir: Path, selection: IvSelection = DEFAULT_SELECTIO
     )
     local_center_m = np.stack([numbers(table, c, annotations_path)[rows] for c in ("tx_m", "ty_m", "tz_m")], axis=1)
     city_center_m = np.einsum("rij,rj->ri", ego_rotation[frame_of_row], local_center_m) + ego_translation_m[frame_of_row]
-    city_yaw_rad = _yaw(np.einsum("rij,rjk->rik", ego_rotation[frame_of_row], local_rotation))
+    city_yaw_rad = rotation_yaw(np.einsum("rij,rjk->rik", ego_rotation[frame_of_row], local_rotation))
 
     ego_offset_m = np.array([RECORDING_VEHICLE_CENTER_AHEAD_OF_ORIGIN_M, 0.0, 0.5 * RECORDING_VEHICLE_SIZE_M[2]])
     ego_center_m = np.einsum("tij,j->ti", ego_rotation, ego_offset_m) + ego_translation_m
     position_m = index.scatter(city_center_m)
     position_m[:, 0] = ego_center_m
     yaw_rad = index.scatter(city_yaw_rad)
-    yaw_rad[:, 0] = _yaw(ego_rotation)
+    yaw_rad[:, 0] = rotation_yaw(ego_rotation)
     valid = index.valid()
     valid[:, 0] = True
 
@@ -241,8 +238,3 @@ def _rotation_matrices(q: NDArrayFloat, path: Path) -> NDArrayFloat:
         ],
         axis=1,
     )
-
-
-def _yaw(rotation: NDArrayFloat) -> NDArrayFloat:
-    """(...,) heading of the x axis of (..., 3, 3) rotations in the ground plane."""
-    return np.arctan2(rotation[..., 1, 0], rotation[..., 0, 0])

@@ -22,9 +22,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from vehicle_agent.scenario.arrow_tables import checked_table, numbers, strings
-from vehicle_agent.scenario.conversion import ProgressFn, RawDataError, silent
+from vehicle_agent.scenario.conversion import FORD_FUSION_HYBRID_SIZE_M, ProgressFn, RawDataError, silent
 from vehicle_agent.scenario.model import ObjectClass, Scenario
-from vehicle_agent.scenario.tracks import RowIndex
+from vehicle_agent.scenario.procedural import CLASS_SPECS
+from vehicle_agent.scenario.tracks import RowIndex, appearance_rank
 from vehicle_agent.scenario.virtual_ivs import DEFAULT_SELECTION, IvSelection, with_virtual_ivs
 
 if TYPE_CHECKING:
@@ -47,7 +48,7 @@ COLUMNS = (
 RECORDING_TRACK_ID = "AV"
 RECORDING_VEHICLE_ID = 0
 # Argo's fleet is Ford Fusion Hybrids (as in the sensor-log adapter).
-RECORDING_VEHICLE_SIZE_M = (4.87, 1.85, 1.48)
+RECORDING_VEHICLE_SIZE_M = FORD_FUSION_HYBRID_SIZE_M
 
 OBJECT_TYPE_CLASSES: dict[str, ObjectClass] = {
     "vehicle": ObjectClass.CAR,
@@ -57,12 +58,9 @@ OBJECT_TYPE_CLASSES: dict[str, ObjectClass] = {
     "pedestrian": ObjectClass.PEDESTRIAN,
 }
 IGNORED_OBJECT_TYPES = frozenset({"static", "background", "construction", "riderless_bicycle", "unknown"})
-# Class-typical boxes (length, width, height in m): the file carries none.
+# Class-typical boxes (length, width, height in m; the procedural scenarios' sizes): the file carries none.
 CLASS_SIZE_M: dict[ObjectClass, tuple[float, float, float]] = {
-    ObjectClass.CAR: (4.5, 1.9, 1.5),
-    ObjectClass.BUS: (12.0, 2.55, 3.2),
-    ObjectClass.CYCLIST: (1.8, 0.6, 1.7),
-    ObjectClass.PEDESTRIAN: (0.6, 0.6, 1.75),
+    c: CLASS_SPECS[c].size_m for c in (ObjectClass.CAR, ObjectClass.BUS, ObjectClass.CYCLIST, ObjectClass.PEDESTRIAN)
 }
 
 
@@ -129,13 +127,8 @@ def load_av2_forecasting_scenario(path: Path, selection: IvSelection = DEFAULT_S
     rows = np.flatnonzero(np.isin(object_type, list(OBJECT_TYPE_CLASSES)))
     track_id = strings(table, "track_id", file)[rows]
     keys, track_of_row = np.unique(track_id, return_inverse=True)
-    first_step = np.full(keys.size, n_steps, dtype=np.int64)
-    np.minimum.at(first_step, track_of_row, timestep[rows])
     # The AV first (object 0, the recording vehicle), then by first appearance and track id.
-    is_av = keys == RECORDING_TRACK_ID
-    order = np.lexsort((keys, first_step, ~is_av))
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
+    order, rank = appearance_rank(timestep[rows], track_of_row, keys, n_steps, first_key=keys != RECORDING_TRACK_ID)
     index = RowIndex(frame=timestep[rows], obj=rank[track_of_row], n_frames=n_steps, n_objects=keys.size)
     duplicates = index.duplicates()
     if duplicates.size:

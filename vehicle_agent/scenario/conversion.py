@@ -18,6 +18,10 @@ from vehicle_agent.typing import NDArrayBool
 # (what is being done now, fraction of the conversion done so far in [0, 1]) -> None
 ProgressFn = Callable[[str, float], None]
 
+# The recording platform of both Argoverse 2 and Lyft Level 5: manufacturer length, width
+# (without mirrors), height in m.
+FORD_FUSION_HYBRID_SIZE_M = (4.87, 1.85, 1.48)
+
 
 class RawDataError(ValueError):
     """Raw dataset input that cannot be converted; the message names the file and the field."""

@@ -21,9 +21,17 @@ from typing import Any
 
 import numpy as np
 
-from vehicle_agent.scenario.conversion import ProgressFn, RawDataError, require_columns, require_dir, require_finite, silent
+from vehicle_agent.scenario.conversion import (
+    FORD_FUSION_HYBRID_SIZE_M,
+    ProgressFn,
+    RawDataError,
+    require_columns,
+    require_dir,
+    require_finite,
+    silent,
+)
 from vehicle_agent.scenario.model import ObjectClass, Scenario
-from vehicle_agent.scenario.tracks import RowIndex, finite_difference_velocity, object_order
+from vehicle_agent.scenario.tracks import RowIndex, appearance_rank, finite_difference_velocity, rotation_yaw
 from vehicle_agent.scenario.virtual_ivs import DEFAULT_SELECTION, IvSelection, with_virtual_ivs
 from vehicle_agent.typing import NDArrayInt
 
@@ -33,8 +41,8 @@ AGENT_FIELDS = ("centroid", "extent", "yaw", "velocity", "track_id", "label_prob
 
 DEFAULT_LABEL_THRESHOLD = 0.5
 RECORDING_VEHICLE_ID = 0
-# Lyft's Level 5 fleet is Ford Fusion Hybrids: manufacturer length, width (without mirrors), height.
-RECORDING_VEHICLE_SIZE_M = (4.87, 1.85, 1.48)
+# Lyft's Level 5 fleet is Ford Fusion Hybrids.
+RECORDING_VEHICLE_SIZE_M = FORD_FUSION_HYBRID_SIZE_M
 # Perception tracks can report near-degenerate boxes; the model needs positive sizes.
 MIN_EXTENT_M = 0.1
 
@@ -147,11 +155,7 @@ def load_l5kit_scene(
     rows = np.flatnonzero((probabilities.max(axis=1) >= label_threshold) & (row_class >= 0))
     track_id = agents["track_id"][rows].astype(np.int64)
     tracks, track_of_row = np.unique(track_id, return_inverse=True)
-    first_seen = np.full(tracks.size, timestamps_ns.size, dtype=np.int64)
-    np.minimum.at(first_seen, track_of_row, frame_of_row[rows])
-    order = object_order(first_seen, tracks)
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
+    order, rank = appearance_rank(frame_of_row[rows], track_of_row, tracks, timestamps_ns.size)
     # Column 0 is the host vehicle; agents follow in order of appearance.
     index = RowIndex(frame=frame_of_row[rows], obj=rank[track_of_row] + 1, n_frames=timestamps_ns.size, n_objects=tracks.size + 1)
     duplicates = index.duplicates()
@@ -172,8 +176,7 @@ def load_l5kit_scene(
     xy_m[:, 0] = frames["ego_translation"][:, :2]
     position_m = np.concatenate([xy_m, np.where(valid, 0.5 * size_m[None, :, 2], 0.0)[..., None]], axis=2)
     yaw_rad = index.scatter(agents["yaw"][rows])
-    ego_rotation = frames["ego_rotation"].astype(np.float64)
-    yaw_rad[:, 0] = np.arctan2(ego_rotation[:, 1, 0], ego_rotation[:, 0, 0])
+    yaw_rad[:, 0] = rotation_yaw(frames["ego_rotation"].astype(np.float64))
     velocity_mps = index.scatter(agents["velocity"][rows])
     velocity_mps[:, 0] = finite_difference_velocity(xy_m[:, :1], valid[:, :1], timestamps_ns)[:, 0]
     object_class = np.concatenate([[int(ObjectClass.CAR)], index.majority(row_class[rows], len(ObjectClass))[1:]])

@@ -71,6 +71,27 @@ def object_order(first_frame: NDArrayInt, key: np.ndarray) -> NDArrayInt:
     return np.lexsort((key, first_frame))
 
 
+def appearance_rank(
+    frame_of_row: NDArrayInt, object_of_row: NDArrayInt, key: np.ndarray, n_frames: int, first_key: np.ndarray | None = None
+) -> tuple[NDArrayInt, NDArrayInt]:
+    """Order of the objects with (K,) raw `key` by their first frame among the rows, and the rank
+    of each object in it (rank[order] = 0..K-1); `object_of_row` indexes `key`.
+
+    As `object_order` (first appearance, then the key), or, given (K,) `first_key`, by that first.
+    """
+    first_frame = np.full(key.size, n_frames, dtype=np.int64)
+    np.minimum.at(first_frame, object_of_row, frame_of_row)
+    order = object_order(first_frame, key) if first_key is None else np.lexsort((key, first_frame, first_key))
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return order, rank
+
+
+def rotation_yaw(rotation: NDArrayFloat) -> NDArrayFloat:
+    """(...,) heading of the x axis of (..., 3, 3) rotations in the ground plane."""
+    return np.arctan2(rotation[..., 1, 0], rotation[..., 0, 0])
+
+
 def finite_difference_velocity(xy_m: NDArrayFloat, valid: NDArrayBool, timestamps_ns: NDArrayInt) -> NDArrayFloat:
     """(T, N, 2) velocity from (T, N, 2) positions on a possibly irregular (T,) timeline.
 
