@@ -329,6 +329,55 @@ def _train_with_progress(recipe: Any, loaded: list[tuple[str, Any]], runs: list[
         return train_predictor(windows, recipe, data_specs, report)
 
 
+@app.command("calibrate-kalman")
+def calibrate_kalman_command(
+    out: Path = typer.Option(Path("vehicle_agent/prediction/checkpoints/kalman_calibration.json"), "--out", dir_okay=False, help="Calibration file to write."),
+    data: list[str] | None = typer.Option(None, "--data", help="Scenario spec to fit on (repeatable); default: the learned predictors' training data."),
+    seeds: str = typer.Option(DEFAULT_TRAIN_SEEDS, "--seeds", help="Seeds of the built-in procedural specs."),
+    datasets_dir: Path = typer.Option(DATASETS_DIR, "--datasets-dir", help="Where the real excerpts are (for the default --data)."),
+    horizon_s: float = typer.Option(3.0, "--horizon-s", help="Longest horizon the scale table covers (longer ones hold its last value)."),
+    step_s: float = typer.Option(0.1, "--step-s", help="Forecast step of the fit."),
+    history_steps: int = typer.Option(10, "--history-steps", help="Track ages fitted: the filter sees the last 1..N positions before each forecast."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
+) -> None:
+    """Fit the Kalman predictor's variance scales (per horizon step, class group and track age) on training data."""
+    from vehicle_agent.config import TrackerConfig
+    from vehicle_agent.prediction.evaluation import score_predictor
+    from vehicle_agent.prediction.kalman_calibration import fit_calibration
+    from vehicle_agent.prediction.kalman_predictor import KalmanPredictor
+
+    tracker = TrackerConfig()  # the agents' default tracker, as evaluate-predictor uses
+    with _input_errors_exit():
+        if not horizon_s > 0 or not step_s > 0 or history_steps < 1:
+            raise ValueError(f"--horizon-s, --step-s and --history-steps must be positive, got {horizon_s}, {step_s}, {history_steps}")
+        horizon_steps = int(round(horizon_s / step_s))
+        specs = list(data) if data else default_training_specs(datasets_dir)
+        _require_real_data(specs, bool(data), datasets_dir, "--data specs")
+        runs = _spec_runs(specs, parse_seeds(seeds))
+        loaded = _load_windows(runs, step_s, history_steps, horizon_steps, 1, progress)
+    raw = KalmanPredictor(tracker.accel_noise_std_mps2)
+    m2, classes = [], []
+    for _, windows in loaded:
+        if len(windows):
+            # every window once per track age: filtered from its last 1..history_steps positions
+            m2.append(np.stack([score_predictor(raw, windows.last_history(age), step_s, tracker)[1] for age in range(1, history_steps + 1)]))
+            classes.append(np.asarray(windows.object_class))
+    if not m2:
+        error_console.print("[red]error:[/red] no data set gave a window to fit on")
+        raise typer.Exit(2)
+    meta = {"data": [label for label, _, _ in runs], "tracker": dataclasses.asdict(tracker), "history_steps": history_steps,
+            "command": "launch-scenario " + " ".join(sys.argv[1:])}
+    calibration = fit_calibration(np.concatenate(m2, axis=1), np.concatenate(classes), step_s, meta)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    calibration.save(out)
+    shown = [t for t in (0.5, 1.0, 2.0, 3.0) if t <= horizon_s + 1e-9]
+    for group, table in calibration.scales.items():
+        for age in sorted({1, 2, history_steps}):
+            cells = ", ".join(f"{t:g} s {float(np.interp(t, calibration.times_s, table[age - 1])):.4f}" for t in shown)
+            console.print(f"{group}, {age} detections: variance scale {cells}", markup=False, highlight=False)
+    console.print(f"calibration of {calibration.meta['windows']} windows in {out}", markup=False, highlight=False)
+
+
 @app.command("evaluate-predictor")
 def evaluate_predictor_command(
     data: list[str] | None = typer.Option(None, "--data", help="Scenario spec to evaluate on (repeatable); default: the held-out real data (AV2 log, three ETH/UCY files)."),
@@ -338,9 +387,10 @@ def evaluate_predictor_command(
     stride_steps: int = typer.Option(1, "--stride-steps", help="Cut a window every this many steps."),
     moving_speed_mps: float = typer.Option(0.5, "--moving-speed", help="Windows at least this fast also get a 'moving' row."),
     json_out: Path | None = typer.Option(None, "--json", dir_okay=False, help="Also write the scores (per horizon step) to this JSON file."),
+    kalman_calibration: Path | None = typer.Option(None, "--kalman-calibration", dir_okay=False, help="Calibration of the 'kf' row (default: the shipped one); 'kf (uncalibrated)' is the raw filter."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
 ) -> None:
-    """ADE/FDE and calibration (1/2-sigma coverage) of the learned predictors against the Kalman baseline."""
+    """ADE/FDE and calibration (1/2-sigma coverage) of the learned predictors against the Kalman baseline, with and without its variance calibration."""
     import json
 
     from rich.markup import escape
@@ -348,6 +398,7 @@ def evaluate_predictor_command(
     from vehicle_agent.config import TrackerConfig
     from vehicle_agent.prediction.checkpoint import load_checkpoint, shipped_checkpoint
     from vehicle_agent.prediction.evaluation import ScoredWindows, score_predictors
+    from vehicle_agent.prediction.kalman_calibration import load_calibration
     from vehicle_agent.prediction.kalman_predictor import KalmanPredictor
     from vehicle_agent.prediction.learned import LearnedPredictor
 
@@ -364,7 +415,11 @@ def evaluate_predictor_command(
         runs = _spec_runs(specs, parse_seeds(seeds))
         loaded = _load_windows(runs, step_s, history_steps, horizon_steps, stride_steps, progress)
 
-    predictors: dict[str, Any] = {"kf": KalmanPredictor(tracker.accel_noise_std_mps2)}
+    calibration = load_calibration(str(kalman_calibration) if kalman_calibration else "shipped")
+    predictors: dict[str, Any] = {
+        "kf (uncalibrated)": KalmanPredictor(tracker.accel_noise_std_mps2),
+        "kf": KalmanPredictor(tracker.accel_noise_std_mps2, calibration),
+    }
     for path, ckpt in checkpoints:
         predictors[f"{ckpt.config.kind} ({path.name})"] = LearnedPredictor(ckpt.network(path), ckpt.config, frame_period_s=step_s)
         seen = {_spec_key(label) for label in ckpt.training.get("data", {}).get("specs", [])}

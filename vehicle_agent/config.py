@@ -42,6 +42,17 @@ class PredictorKind(str, enum.Enum):
         return self is not PredictorKind.KALMAN
 
 
+
+def read_json_file(path: Path | str, what: str) -> Any:
+    """The JSON value in `path`; FileNotFoundError / ValueError naming `what` and the file."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{what} {path} does not exist") from None
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{what} {path} is not valid JSON: {error}") from None
+
 @dataclasses.dataclass(frozen=True)
 class ClockConfig:
     """The vehicle's local clock: local = gps + offset_s + drift_ppm * 1e-6 * (gps - epoch).
@@ -282,6 +293,10 @@ class AgentConfig:
     # Learned predictors: the checkpoint file (.pt, relative paths from the working directory);
     # None: the checkpoint shipped for the kind (vehicle_agent/prediction/checkpoints/).
     predictor_checkpoint: str | None = None
+    # Kalman predictor: its forecast variances' calibration, "shipped" (fitted for this release,
+    # vehicle_agent/prediction/checkpoints/kalman_calibration.json), "off" (the filter's raw
+    # variances) or a calibration file written by `launch-scenario calibrate-kalman`.
+    kalman_calibration: str = "shipped"
     position_quantum_m: float = 0.08  # forecast offsets on the wire: max reconstruction error = quantum / 2 = 0.04 m
     channel_profile: str = "none"  # netem profile applied to packets this vehicle receives
     link: LinkConfig = LinkConfig()
@@ -316,6 +331,13 @@ class AgentConfig:
                     f"predictor_checkpoint is set ({self.predictor_checkpoint!r}) but predictor {self.predictor.value!r} reads no checkpoint; "
                     f"choose predictor {learned}, or remove predictor_checkpoint"
                 )
+        if not isinstance(self.kalman_calibration, str) or not self.kalman_calibration.strip():
+            raise ValueError(f"kalman_calibration must be 'shipped', 'off' or a calibration file path, got {self.kalman_calibration!r}")
+        if self.kalman_calibration != "shipped" and self.predictor is not PredictorKind.KALMAN:
+            raise ValueError(
+                f"kalman_calibration is set ({self.kalman_calibration!r}) but predictor {self.predictor.value!r} is not the Kalman predictor; "
+                "remove kalman_calibration or use predictor 'kf'"
+            )
         if self.tracker.kind is TrackerKind.GT_ID and not self.detector.provides_ids:
             raise ValueError(
                 f"tracker.kind 'gt_id' associates by ground-truth id, which detector {self.detector.value!r} does not provide; "
@@ -352,14 +374,7 @@ class AgentConfig:
 
     @classmethod
     def load(cls, path: Path) -> AgentConfig:
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise FileNotFoundError(f"agent config {path} does not exist") from None
-        except json.JSONDecodeError as error:
-            raise ValueError(f"agent config {path} is not valid JSON: {error}") from error
-        return cls.from_json(data)
+        return cls.from_json(read_json_file(path, "agent config"))
 
 
 def _jsonable(value: Any) -> Any:

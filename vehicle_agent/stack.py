@@ -21,6 +21,7 @@ from vehicle_agent.perception.replay_detections import ReplayDetector, load_dete
 from vehicle_agent.perception.tracker import GroundTruthIdTracker, TrackBank, Tracker
 from vehicle_agent.perception.tracking_metrics import TrackingEvaluator
 from vehicle_agent.prediction.forecast import ForecastSet, Predictor
+from vehicle_agent.prediction.kalman_calibration import load_calibration
 from vehicle_agent.prediction.kalman_predictor import KalmanPredictor
 from vehicle_agent.scenario.model import Scenario
 
@@ -149,7 +150,7 @@ def make_predictor(config: AgentConfig) -> Predictor:
     """The configured predictor; a learned one is loaded and checked against the agent's step,
     horizon and frame rate here, so a bad checkpoint fails the agent at start-up."""
     if config.predictor is PredictorKind.KALMAN:
-        return KalmanPredictor(config.tracker.accel_noise_std_mps2)
+        return KalmanPredictor(config.tracker.accel_noise_std_mps2, load_calibration(config.kalman_calibration))
     # torch is imported only for the learned predictors: a KF agent stays small and starts fast.
     import torch
 

@@ -18,7 +18,15 @@ from typing import Any
 import numpy as np
 
 from launcher.evaluation.iou import rotated_bev_iou
-from launcher.evaluation.metrics import TSR_THRESHOLD_M, AggregateMetrics, TimestampMetrics, aggregate, greedy_match, timestamp_metrics
+from launcher.evaluation.metrics import (
+    TSR_THRESHOLD_M,
+    AggregateMetrics,
+    TimestampMetrics,
+    aggregate,
+    coverage_counts,
+    greedy_match,
+    timestamp_metrics,
+)
 from vehicle_agent.scenario.model import NS_PER_S, Scenario
 from vehicle_agent.transport.records import decode_record, read_records
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
@@ -77,6 +85,18 @@ def ground_truth_positions(scenario: Scenario, times_ns: NDArrayInt) -> tuple[ND
 
 # Node categories in fusion records (vehicle_agent.collaboration.prediction_map.Category).
 _CATEGORY_L, _CATEGORY_S = 0, 1
+# The node breakdown of a fusion record (paper Table 3): scored on the ground truth matched to
+# those nodes only, so their miss rate is 0 and their TSR has another denominator by construction;
+# they report ADE, FDE, the matched count and the calibration, and null for MR and TSR.
+BREAKDOWN_SETTINGS = {
+    "fusion_L_ego": "L nodes that received shares, their own (local) forecast: scored on the ground truth matched to them only",
+    "fusion_L_fused": "the same L nodes and ground truth, their fused forecast",
+    "fusion_S": "S nodes (known from shares only), fused: scored on the ground truth matched to them only",
+}
+
+
+def _with_coverage(metrics: TimestampMetrics, counts: tuple[int, int, int]) -> TimestampMetrics:
+    return dataclasses.replace(metrics, n_steps_scored=counts[0], n_in_1_sigma=counts[1], n_in_2_sigma=counts[2])
 
 
 def score_record(
@@ -90,9 +110,10 @@ def score_record(
     """Metrics of one forecast record at its timestamp, per setting it contributes to.
 
     An `individual` record gives `individual`. A `fusion` record gives `fusion` (every node of
-    the fused map) and the node breakdown of paper Table 3, each over the ground truth matched
-    to that breakdown's nodes: `fusion_L_ego` / `fusion_L_fused` (L nodes that received shares,
-    before / after fusion, so both are scored on the same targets) and `fusion_S`.
+    the fused map) and the node breakdown of paper Table 3 (BREAKDOWN_SETTINGS), each over the
+    ground truth matched to that breakdown's nodes: `fusion_L_ego` / `fusion_L_fused` (L nodes that
+    received shares, before / after fusion, so both are scored on the same targets) and `fusion_S`.
+    With the records' variances, each also counts its calibration (`coverage_counts`).
     """
     frame = int(header["frame_index"])
     mean_xy = arrays["mean_xy_m"].astype(np.float64)
@@ -107,18 +128,25 @@ def score_record(
     match = greedy_match(rotated_bev_iou(gt_boxes, forecast_boxes), config.iou_threshold)
     gt_future = future_xy[gt]
     setting = str(header["setting"])
+    var_xy = arrays["var_xy_m2"].astype(np.float64) if "var_xy_m2" in arrays else None
     results = {setting: timestamp_metrics(gt_future, mean_xy, match, config.tsr_threshold_m)}
+    if var_xy is not None:
+        results[setting] = _with_coverage(results[setting], coverage_counts(gt_future, mean_xy, var_xy, match))
     if setting == "fusion":
         category = arrays["category"]
         local_l = (category == _CATEGORY_L) & arrays["pooled"].astype(bool)
+        local_var = arrays["local_var_xy_m2"].astype(np.float64) if "local_var_xy_m2" in arrays else None
         subsets = {
-            "fusion_L_ego": (local_l, arrays["local_mean_xy_m"].astype(np.float64)),
-            "fusion_L_fused": (local_l, mean_xy),
-            "fusion_S": (category == _CATEGORY_S, mean_xy),
+            "fusion_L_ego": (local_l, arrays["local_mean_xy_m"].astype(np.float64), local_var),
+            "fusion_L_fused": (local_l, mean_xy, var_xy),
+            "fusion_S": (category == _CATEGORY_S, mean_xy, var_xy),
         }
-        for name, (node_mask, means) in subsets.items():
+        for name, (node_mask, means, variances) in subsets.items():
             rows = np.flatnonzero((match >= 0) & node_mask[np.maximum(match, 0)])
-            results[name] = timestamp_metrics(gt_future[rows], means, match[rows], config.tsr_threshold_m)
+            metrics = timestamp_metrics(gt_future[rows], means, match[rows], config.tsr_threshold_m)
+            if variances is not None:
+                metrics = _with_coverage(metrics, coverage_counts(gt_future[rows], means, variances, match[rows]))
+            results[name] = metrics
     return results
 
 
@@ -129,13 +157,18 @@ def evaluate_forecast_records(
     eval_range_m: float,
     config: EvaluationConfig,
 ) -> dict[str, AggregateMetrics]:
-    """Per-setting metrics of a vehicle's records, averaged over timestamps."""
+    """Per-setting metrics of a vehicle's records, averaged over timestamps (the node breakdown's MR
+    and TSR are NaN: see BREAKDOWN_SETTINGS)."""
     ego = scenario.index_of(ego_object_id)
     per_setting: dict[str, list[TimestampMetrics]] = collections.defaultdict(list)
     for header, arrays in records:
         for setting, metrics in score_record(scenario, ego, header, arrays, eval_range_m, config).items():
             per_setting[setting].append(metrics)
-    return {setting: aggregate(values) for setting, values in per_setting.items()}
+    out = {setting: aggregate(values) for setting, values in per_setting.items()}
+    for setting in BREAKDOWN_SETTINGS:
+        if setting in out:
+            out[setting] = dataclasses.replace(out[setting], mr=float("nan"), tsr_0_5=float("nan"))
+    return out
 
 
 # --- tracking (CLEAR MOT, computed by each agent against the ground truth in its range) ---------

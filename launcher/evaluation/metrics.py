@@ -3,7 +3,9 @@
 Per timestamp t, ground-truth boxes are matched one-to-one to forecast boxes by greedy IoU
 matching; ADE/FDE are averaged over the matched targets, MR is the unmatched fraction of the
 ground truth and TSR is the fraction of the ground truth that is matched *and* ends within
-`tsr_threshold_m` of the truth. Reported numbers are means of these per-timestamp values.
+`tsr_threshold_m` of the truth. Reported numbers are means of these per-timestamp values. With the
+forecasts' variances, the calibration (share of matched forecast steps whose truth lies inside the
+1- and 2-sigma ellipses) is pooled over all timestamps.
 
 All functions are pure: they read their arguments and return new values.
 """
@@ -85,6 +87,28 @@ class TimestampMetrics:
     tsr: float
     n_gt: int
     n_matched: int
+    # calibration of the forecasts' variances over the matched targets' valid steps: how many lie
+    # inside the 1- and 2-sigma ellipses (0 / 0 / 0 when no variances were given)
+    n_steps_scored: int = 0
+    n_in_1_sigma: int = 0
+    n_in_2_sigma: int = 0
+
+
+def coverage_counts(
+    gt_future_xy: NDArrayFloat, forecast_future_xy: NDArrayFloat, forecast_var_xy: NDArrayFloat, match: NDArrayInt, gt_future_valid: NDArrayBool | None = None
+) -> tuple[int, int, int]:
+    """(steps scored, steps inside 1 sigma, inside 2 sigma) of the matched targets: the truth's squared
+    Mahalanobis distance m2 = dx^2 / vx + dy^2 / vy under each forecast step's per-axis variances,
+    inside k sigma when m2 <= k^2 (a calibrated 2-D Gaussian puts 39.3 % / 86.5 % there)."""
+    rows = np.flatnonzero(np.asarray(match) != UNMATCHED)
+    if rows.size == 0:
+        return 0, 0, 0
+    diff = np.asarray(forecast_future_xy, dtype=np.float64)[match[rows]] - np.asarray(gt_future_xy, dtype=np.float64)[rows]
+    var = np.maximum(np.asarray(forecast_var_xy, dtype=np.float64)[match[rows]], 1e-12)
+    m2 = np.sum(diff * diff / var, axis=-1)
+    valid = np.ones(m2.shape, dtype=bool) if gt_future_valid is None else np.asarray(gt_future_valid)[rows]
+    m2 = m2[valid]
+    return int(m2.size), int(np.count_nonzero(m2 <= 1.0)), int(np.count_nonzero(m2 <= 4.0))
 
 
 def _validate_match(match: NDArrayInt, num_gt: int, num_forecast: int) -> NDArrayInt:
@@ -227,6 +251,8 @@ class AggregateMetrics:
     n_gt: int
     n_matched: int
     n_timestamps: int
+    in_1_sigma: float = math.nan  # share of the matched targets' forecast steps whose truth is inside 1 sigma
+    in_2_sigma: float = math.nan
 
     def to_json(self) -> dict[str, float | int | None]:
         """The reported numbers: floats rounded to 6 decimals, NaN as None (JSON null)."""
@@ -237,6 +263,8 @@ class AggregateMetrics:
             "tsr_0_5": _json_float(self.tsr_0_5),
             "n_gt": self.n_gt,
             "n_matched": self.n_matched,
+            "in_1_sigma": _json_float(self.in_1_sigma),
+            "in_2_sigma": _json_float(self.in_2_sigma),
         }
 
 
@@ -255,6 +283,7 @@ def aggregate(per_timestamp: Sequence[TimestampMetrics]) -> AggregateMetrics:
     def column(name: str) -> NDArrayFloat:
         return np.array([getattr(m, name) for m in per_timestamp], dtype=np.float64)
 
+    scored = sum(m.n_steps_scored for m in per_timestamp)
     return AggregateMetrics(
         ade_m=_mean_where_defined(column("ade_m")),
         fde_m=_mean_where_defined(column("fde_m")),
@@ -263,4 +292,7 @@ def aggregate(per_timestamp: Sequence[TimestampMetrics]) -> AggregateMetrics:
         n_gt=sum(m.n_gt for m in per_timestamp),
         n_matched=sum(m.n_matched for m in per_timestamp),
         n_timestamps=len(per_timestamp),
+        # pooled over every scored step (the forecasts' calibration, not a per-timestamp score)
+        in_1_sigma=sum(m.n_in_1_sigma for m in per_timestamp) / scored if scored else math.nan,
+        in_2_sigma=sum(m.n_in_2_sigma for m in per_timestamp) / scored if scored else math.nan,
     )

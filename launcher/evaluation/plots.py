@@ -8,8 +8,8 @@ import matplotlib
 
 matplotlib.use("Agg")  # headless: runs write files, never open windows
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 RUNTIME_BOXPLOT_FILE = "runtime_boxplot.png"
 

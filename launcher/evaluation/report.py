@@ -9,7 +9,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from launcher.evaluation.evaluate import attach_tracking
+from launcher.evaluation.evaluate import BREAKDOWN_SETTINGS, attach_tracking
 
 METRICS_FILE = "metrics.json"
 MARKDOWN_FILE = "metrics.md"
@@ -21,7 +21,37 @@ _COLUMNS = (
     ("tsr_0_5", "TSR@0.5"),
     ("n_gt", "GT"),
     ("n_matched", "matched"),
+    ("in_2_sigma", "in 2σ"),
 )
+BREAKDOWN_MARK = "*"  # rows of the node breakdown in the tables
+# One line per setting a run can report (the legend of the tables).
+SETTING_LEGEND = {
+    "individual": "each vehicle's own forecasts of what it perceives (its detect -> track -> predict stack alone)",
+    "fusion": "the fused prediction map: local nodes (fused where their KF gate opened) and shared-only nodes, scored like individual",
+    "fusion_delay": "fusion under the paper's channel delay and range (netem profile paper-delay)",
+    "fusion_delay_drop": "fusion under the paper's delay, range and loss (netem profile paper-delay-drop)",
+    **{f"{name}{BREAKDOWN_MARK}": text for name, text in BREAKDOWN_SETTINGS.items()},
+}
+LEGEND_FOOTNOTES = (
+    f"{BREAKDOWN_MARK} node breakdown (paper Table 3): ADE, FDE and the matched count on the ground truth matched to those nodes; MR and TSR do not apply (-).",
+    "in 2σ: share of the matched forecasts' steps whose truth lies inside the forecast's 2-sigma ellipse (86.5 % for calibrated variances).",
+)
+
+
+def _setting_label(setting: str) -> str:
+    return setting + BREAKDOWN_MARK if setting in BREAKDOWN_SETTINGS else setting
+
+
+def legend_lines(metrics: dict[str, Any]) -> list[str]:
+    """One line per setting of the run's tables (in their order), then the footnotes."""
+    seen: list[str] = []
+    for vehicle in metrics["vehicles"].values():
+        for setting in vehicle["settings"]:
+            label = _setting_label(setting)
+            if label not in seen:
+                seen.append(label)
+    lines = [f"{label}: {SETTING_LEGEND.get(label, 'fusion under the channel profile of the same name')}" for label in seen]
+    return lines + list(LEGEND_FOOTNOTES)
 
 
 def _fmt(value: Any) -> str:
@@ -40,8 +70,8 @@ def table_rows(metrics: dict[str, Any]) -> list[list[str]]:
         for setting, values in vehicle["settings"].items():
             rows.append(
                 [vehicle_id]
-                + [setting]
-                + [_fmt(values[key]) for key, _ in _COLUMNS[1:]]
+                + [_setting_label(setting)]
+                + [_fmt(values.get(key)) for key, _ in _COLUMNS[1:]]
                 + [f"{packets['sent']}/{packets['received']}", f"{packets['bytes_mean']:.0f}", f"{runtime['individual_p50']:.2f}/{runtime.get('collaborative_p50', 0.0):.2f}"]
             )
     return rows
@@ -106,6 +136,7 @@ def write_reports(metrics: dict[str, Any], run_dir: Path) -> None:
         "|" + "---|" * len(HEADERS),
     ]
     lines += ["| " + " | ".join(row) + " |" for row in table_rows(metrics)]
+    lines += ["", "Settings:", ""] + [f"- {line}" for line in legend_lines(metrics)]
     tracking = tracking_lines(metrics)
     if tracking:
         lines += ["", "Tracking (CLEAR MOT vs the ground truth in perception range):", ""] + [f"- {line}" for line in tracking]
@@ -124,6 +155,8 @@ def print_table(metrics: dict[str, Any], console: Console) -> None:
     for row in table_rows(metrics):
         table.add_row(*row)
     console.print(table)
+    for line in legend_lines(metrics):
+        console.print(line, markup=False, highlight=False)
     for line in tracking_lines(metrics):
         console.print(f"tracking {line}")
     for line in channel_lines(metrics):

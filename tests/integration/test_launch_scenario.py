@@ -16,7 +16,7 @@ from tests.integration.support import launch, logged_pids, pid_alive, read_metri
 
 pytestmark = pytest.mark.integration
 
-SETTING_KEYS = {"ade_m", "fde_m", "mr", "tsr_0_5", "n_gt", "n_matched"}
+SETTING_KEYS = {"ade_m", "fde_m", "mr", "tsr_0_5", "n_gt", "n_matched", "in_1_sigma", "in_2_sigma"}
 PACKET_KEYS = {"sent", "received", "bytes_mean", "bytes_max", "targets_mean"}
 
 
@@ -36,7 +36,7 @@ def test_lockstep_run_prints_table_and_writes_contract(lockstep_runs) -> None:
         assert individual["n_matched"] > 0 and individual["ade_m"] >= 0.0
         assert PACKET_KEYS <= set(vehicle["packets"])
         assert {"individual_p50", "individual_p95"} <= set(vehicle["runtime_ms"])
-    assert (out / "metrics.md").read_text().count("individual") == len(metrics["vehicles"])
+    assert (out / "metrics.md").read_text().count("| individual |") == len(metrics["vehicles"])
 
 
 def test_every_vehicle_is_its_own_process_and_hears_its_peers(lockstep_runs) -> None:

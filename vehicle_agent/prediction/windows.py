@@ -120,6 +120,12 @@ class Windows:
             self.group[rows], self.source_index[rows], self.sources,
         )
 
+    def last_history(self, n_steps: int) -> Windows:
+        """The same windows with only their last n_steps history positions (a younger track)."""
+        if not 1 <= n_steps <= self.history_steps:
+            raise ValueError(f"history of 1..{self.history_steps} steps, got {n_steps}")
+        return dataclasses.replace(self, history_xy_m=self.history_xy_m[:, self.history_steps - n_steps :])
+
     def current_speed_mps(self, step_s: float) -> NDArrayFloat:
         """(W,) speed over the last history step."""
         return np.linalg.norm(self.history_xy_m[:, -1] - self.history_xy_m[:, -2], axis=-1) / step_s if self.history_steps > 1 else np.zeros(len(self))

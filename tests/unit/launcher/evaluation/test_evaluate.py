@@ -98,3 +98,30 @@ def test_evaluation_config_rejects_bad_thresholds() -> None:
         EvaluationConfig(iou_threshold=0.0)
     with pytest.raises(ValueError, match="tsr_threshold_m"):
         EvaluationConfig(tsr_threshold_m=-1.0)
+
+
+def test_fusion_breakdown_is_scored_on_its_matched_nodes_only() -> None:
+    """A fusion record with one L node (pooled, its local forecast 0.5 m off, its fused one exact)
+    and no S node: the breakdown reports ADE/FDE/matched count and the calibration, never an MR or
+    TSR (the matched ground truth is its denominator, so they would say nothing)."""
+    scenario = _scenario()
+    steps = np.arange(1, 11) * 0.1
+    truth = np.stack([10.0 + 10.0 * steps, np.zeros(10)], axis=1)[None]
+    header, arrays = _record(0, np.array([[10.0, 0.0]]), truth)
+    header["setting"] = "fusion"
+    arrays |= {
+        "var_xy_m2": np.full((1, 10, 2), 0.01, dtype=np.float32),
+        "category": np.array([0], dtype=np.int8),
+        "pooled": np.array([True]),
+        "gate_open": np.array([True]),
+        "local_mean_xy_m": (truth + [0.3, 0.4]).astype(np.float32),
+        "local_var_xy_m2": np.full((1, 10, 2), 0.01, dtype=np.float32),
+    }
+    result = evaluate_forecast_records(scenario, 0, [(header, arrays)], eval_range_m=20.0, config=EvaluationConfig())
+    assert result["fusion"].mr == 0.0 and result["fusion"].in_2_sigma == 1.0
+    ego, fused = result["fusion_L_ego"], result["fusion_L_fused"]
+    assert ego.ade_m == pytest.approx(0.5, abs=1e-5) and fused.ade_m == pytest.approx(0.0, abs=1e-5)
+    assert ego.n_matched == fused.n_matched == 1
+    assert np.isnan(ego.mr) and np.isnan(ego.tsr_0_5) and np.isnan(fused.mr)
+    assert ego.in_2_sigma == 0.0 and fused.in_2_sigma == 1.0  # 0.5 m off at 0.1 m std: outside
+    assert ego.to_json()["mr"] is None and result["fusion_S"].n_matched == 0

@@ -10,6 +10,7 @@ import pytest
 
 from launcher.evaluation.iou import rotated_bev_iou
 from launcher.evaluation.metrics import (
+    coverage_counts,
     AggregateMetrics,
     TimestampMetrics,
     aggregate,
@@ -320,7 +321,23 @@ def test_to_json() -> None:
         "tsr_0_5": 0.666667,
         "n_gt": 12,
         "n_matched": 9,
+        "in_1_sigma": None,
+        "in_2_sigma": None,
     }
+
+
+def test_coverage_counts_by_hand() -> None:
+    """Truths at squared Mahalanobis distances 0.5, 2 and 9 of one forecast (1 inside 1 sigma, 2
+    inside 2 sigma) and 0, 0 of another at its 2 valid steps; an unmatched target does not count."""
+    gt = np.zeros((3, 3, 2))
+    forecast = np.zeros((2, 3, 2))
+    var = np.ones((2, 3, 2))
+    forecast[0, :, 0] = [np.sqrt(0.5), np.sqrt(2.0), 3.0]
+    valid = np.array([[True, True, True], [True, True, True], [True, True, False]])
+    assert coverage_counts(gt, forecast, var, np.array([0, -1, 1]), valid) == (5, 3, 4)
+    assert coverage_counts(gt, forecast, var, np.array([0, -1, -1])) == (3, 1, 2)
+    got = aggregate([dataclasses.replace(TimestampMetrics(1.0, 1.0, 0.0, 1.0, 1, 1), n_steps_scored=3, n_in_1_sigma=1, n_in_2_sigma=2)] * 2)
+    assert got.in_1_sigma == pytest.approx(1 / 3) and got.in_2_sigma == pytest.approx(2 / 3)
 
 
 def test_end_to_end_with_iou() -> None:

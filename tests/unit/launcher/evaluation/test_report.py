@@ -71,7 +71,8 @@ def test_write_reports_puts_tracking_in_metrics_json_and_markdown(tmp_path: Path
     assert written["vehicles"]["iv_0"]["tracking"] == TRACKING
     markdown = (tmp_path / "metrics.md").read_text()
     assert "iv_0: noisy + mot: MOTA 0.750, ID switches 3, FN 20, FP 2, GT 100" in markdown
-    assert markdown.count("individual") == 1  # one results row per vehicle, as before
+    assert markdown.count("| individual |") == 1  # one results row per vehicle, as before
+    assert "- individual: " in markdown  # and one legend line
 
 
 def test_tracking_lines_handle_missing_and_undefined_scores() -> None:
