@@ -40,7 +40,9 @@ from netem.plots import (
     plot_packet_sizes,
 )
 from netem.validation import compare_with_model
-from vehicle_agent.codec import planes
+from vehicle_agent import compiled
+from vehicle_agent.prediction.kalman_calibration import load_calibration
+from vehicle_agent.collaboration.layer import warm_up_steps
 from vehicle_agent.config import AgentConfig, RunMode
 from vehicle_agent.process import event_line
 from vehicle_agent.scenario.model import NS_PER_S, Scenario
@@ -153,12 +155,21 @@ class _Launcher:
         # Every channel model of the run (--netem or the fleet file's), built once: a bad profile
         # fails here, before any process starts.
         channels = {profile: make_channel(profile, options.seed) for profile in sorted({c.channel_profile for c in configs})}
+        for setting in sorted({c.kalman_calibration for c in configs}):  # a bad calibration file fails here too
+            load_calibration(setting)
         self._open_run_dir()
         scenario.save(scenario_path)
         vehicle_ids = [c.vehicle_id for c in configs]
         self.log("run_start", pid=os.getpid(), run_id=self.run_id, scenario=scenario.name, seed=options.seed, mode=options.mode.value, router=endpoint, vehicles=vehicle_ids)
 
-        planes.warm_up()  # compile the codec loops once here (on-disk cache), not in every agent at once
+        # every kernel the fleet will run, loaded here (or compiled, once per installation) before
+        # any agent starts: agents then load them from the on-disk cache instead of compiling in
+        # parallel on the same cores inside their first ticks
+        steps = {"codec"} | {step for c in configs if c.fusion.enabled and c.peers for step in warm_up_steps(c.fusion.method)}
+        warm_up_started = time.perf_counter()
+        with self.console.status("loading the compiled kernels (the first run after an installation compiles them: about a minute)"):
+            compiled.warm_up(sorted(steps))
+        self.log("kernels_ready", steps=sorted(steps), seconds=round(time.perf_counter() - warm_up_started, 3), cache=os.environ.get("NUMBA_CACHE_DIR"))
         supervisor = Supervisor(self.run_dir / "logs")
         router = zenoh.open(router_config(endpoint))
         try:

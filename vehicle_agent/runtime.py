@@ -23,7 +23,7 @@ import zenoh
 
 from netem.channel import make_channel
 from vehicle_agent.clock import RateGate
-from vehicle_agent.codec import planes
+from vehicle_agent import compiled
 from vehicle_agent.codec.packet import ForecastPacket, encode_within_budget
 from vehicle_agent.codec.priority import LeftOutTracker, priority_order
 from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, key_from_hex
@@ -124,7 +124,7 @@ class AgentRuntime:
         verifier = PacketVerifier({peer: key_from_hex(key) for peer, key in link.peer_public_keys.items() if peer in config.peers})
         freshness = Freshness(max_age_ns=int(link.max_packet_age_s * 1e9), future_tolerance_ns=int(link.future_tolerance_s * 1e9))
         self.inbox = Inbox(config.vehicle_id, config.peers, make_channel(config.channel_profile, config.seed), verifier, freshness)
-        planes.warm_up()  # compiled codec loops ready before the first packet arrives
+        compiled.warm_up(["codec"])  # compiled codec loops ready before the first packet arrives
         self.left_out = LeftOutTracker()
         self.broadcast_gate = RateGate(config.broadcast_rate_hz)
         self.control: queue.Queue[dict[str, Any]] = queue.Queue()
@@ -132,7 +132,7 @@ class AgentRuntime:
         self.sequence = 0
         self.latest_forecasts: ForecastSet | None = None
         # Aggregating mode: packets wait here between prediction cycles.
-        self.collaboration = CollaborationLayer(config.fusion) if config.fusion.enabled and config.peers else None
+        self.collaboration = CollaborationLayer(config.fusion, config.vehicle_id) if config.fusion.enabled and config.peers else None
         self.pending_packets: list[ForecastPacket] = []
         self.collaboration_counters: dict[str, int] = {}
         self.ego_xy = (0.0, 0.0)
@@ -377,6 +377,7 @@ class AgentRuntime:
                 "pooled": fused.pooled,
                 "gate_open": fused.gate_open,
                 "local_mean_xy_m": fused.local_mean_xy_m.astype(np.float32),
+                "local_var_xy_m2": fused.local_var_xy_m2.astype(np.float32),
             }
         self._out_pub.put(encode_record(header, arrays))
         self.stats.forecast_records += 1

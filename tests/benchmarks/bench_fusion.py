@@ -1,4 +1,4 @@
-"""Benchmark the late-fusion operators (vehicle_agent/collaboration/fusion.py), single thread.
+"""Benchmark the late-fusion operators (vehicle_agent/collaboration/fusion/), single thread.
 
 Workload: N targets, each seen by S senders whose 2 s forecasts at 10 Hz (H = 20 steps) are
 pooled on the receiver's timeline; fuse_local on N Category L nodes, fuse_shared on N Category S
@@ -26,11 +26,11 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from vehicle_agent.collaboration.fusion import FUSER_KINDS, Fuser, GPFuser, PooledSamples, make_fuser  # noqa: E402
-from vehicle_agent.collaboration.layer import warm_up_kernels  # noqa: E402
-from vehicle_agent.typing import NDArrayFloat  # noqa: E402
+from vehicle_agent import compiled
+from vehicle_agent.collaboration.fusion import FUSER_KINDS, Fuser, LocalNodes, PooledSamples, SharedNodes, make_fuser
+from vehicle_agent.typing import NDArrayFloat
 
 DT_S = 0.1
 
@@ -52,6 +52,8 @@ def build_workload(n: int, shares: int, steps: int, jitter_s: float, seed: int) 
     truth = np.stack([position(i, query) for i in range(n)])
     ego_var = np.broadcast_to((0.05 + 0.3 * query**2)[None, :, None], (n, steps, 2)).copy()
     ego = truth + rng.normal(0.0, 0.5, (n, 1, 2)) * query[None, :, None]
+    # the ego's current state (t = 0): 5 cm of filter error, from its own generator (the pools stay those of the seed)
+    ego_state = start + np.random.default_rng([seed, 1]).normal(0.0, 0.05, (n, 2))
     times, means, variances = [], [], []
     for i in range(n):
         t_i, m_i, v_i = [], [], []
@@ -65,7 +67,7 @@ def build_workload(n: int, shares: int, steps: int, jitter_s: float, seed: int) 
             obs = position(i, t) + bias + rng.normal(0.0, 1.0, (steps, 2)) * np.sqrt(var) * 0.5
             t_i.append(t[keep]), m_i.append(obs[keep]), v_i.append(var[keep])
         times.append(np.concatenate(t_i)), means.append(np.concatenate(m_i)), variances.append(np.concatenate(v_i))
-    return {"query": query, "truth": truth, "ego": ego, "ego_var": ego_var, "pool": PooledSamples.from_lists(times, means, variances)}
+    return {"query": query, "truth": truth, "ego": ego, "ego_state": ego_state, "ego_var": ego_var, "pool": PooledSamples.from_lists(times, means, variances)}
 
 
 def perturbed(pool: PooledSamples, rng: np.random.Generator) -> PooledSamples:
@@ -82,17 +84,16 @@ def ade_m(mean: NDArrayFloat, truth: NDArrayFloat) -> float:
     return float(np.linalg.norm(mean - truth, axis=-1).mean())
 
 
-def run_kind(kind: str, work: dict, category: str, pools: list[PooledSamples], merge_tol_s: float | None = None) -> dict[str, object]:
+def run_kind(kind: str, work: dict, category: str, pools: list[PooledSamples]) -> dict[str, object]:
     """Cold call on the base pool, then one call per perturbed pool (warm cache)."""
     keys = list(range(work["pool"].n_nodes))
 
     def call(f: Fuser, pool: PooledSamples) -> tuple[NDArrayFloat, NDArrayFloat]:
         if category == "local":
-            return f.fuse_local(keys, work["query"], work["ego"], work["ego_var"], pool)
+            return f.fuse_local(keys, work["query"], work["ego"], work["ego_var"], pool, work["ego_state"])
         return f.fuse_shared(keys, work["query"], pool)
 
-    fuser = GPFuser(merge_tol_s=merge_tol_s) if merge_tol_s is not None else make_fuser(kind)
-    return _timed_calls(fuser, call, work, pools)
+    return _timed_calls(make_fuser(kind), call, work, pools)
 
 
 def _timed_calls(fuser: Fuser, call, work: dict, pools: list[PooledSamples]) -> dict[str, object]:
@@ -115,7 +116,7 @@ def run_cycle_kind(kind: str, work: dict, pools: list[PooledSamples]) -> dict[st
     local_keys, shared_keys = list(range(n)), list(range(n, 2 * n))
 
     def call(f: Fuser, pool: PooledSamples) -> tuple[NDArrayFloat, ...]:
-        return f.fuse_cycle(work["query"], local_keys, work["ego"], work["ego_var"], pool, shared_keys, pool)
+        return f.fuse_cycle(work["query"], LocalNodes(local_keys, work["ego_state"], work["ego"], work["ego_var"], pool), SharedNodes(shared_keys, pool))
 
     fuser = make_fuser(kind)
     return _timed_calls(fuser, call, work, pools)
@@ -150,12 +151,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=50, help="steady-state calls per kind")
     parser.add_argument("--exact-repeats", type=int, default=3, help="steady-state calls for gp-exact (slow)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--merge-tol-ms", type=float, default=None, help="also run gp merging samples this close (approximate)")
     args = parser.parse_args()
 
     # "gp" runs compiled kernels: load them (or compile them, once) before anything is timed
     started = time.perf_counter()
-    warm_up_kernels("gp")
+    compiled.warm_up(["gp-fusion"])
     print(f"gp kernels loaded in {time.perf_counter() - started:.2f} s (compiled when not cached yet)")
     work = build_workload(args.nodes, args.shares, args.steps, args.jitter_ms * 1e-3, args.seed)
     rng = np.random.default_rng(args.seed + 1)
@@ -183,10 +183,6 @@ def main() -> None:
             kind_pools = pools[: args.exact_repeats] if kind == "gp-exact" else pools
             results[kind] = run_kind(kind, work, category, kind_pools)
             print(row(category, kind, results[kind]))
-        if args.merge_tol_ms is not None:
-            res = run_kind("gp", work, category, pools, merge_tol_s=args.merge_tol_ms * 1e-3)
-            diff = float(np.abs(res["cold"][0] - results["gp-exact"]["cold"][0]).max())
-            print(row(category, f"gp~{args.merge_tol_ms:g}ms", res) + f"   (max |mean - gp-exact| cold {diff:.2e} m)")
         gp, exact = results["gp"], results["gp-exact"]
         diff_cold = float(np.abs(gp["cold"][0] - exact["cold"][0]).max())
         diffs = [float(np.abs(g[0] - e[0]).max()) for g, e in zip(gp["steady"], exact["steady"])]

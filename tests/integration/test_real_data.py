@@ -1,6 +1,7 @@
 """End to end on the real excerpts (../shared/datasets): `launch-scenario run` on an Argoverse 2 log
-and a Lyft L5 scene in lockstep with virtual IVs, and `convert` then `file:`. Skipped when the
-excerpts are not on this machine."""
+and a Lyft L5 scene in lockstep with virtual IVs, and `convert` then `file:`; the AV2 run's fusion
+cycles are recorded and replayed against scikit-learn. Skipped when the excerpts are not on this
+machine."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ from pathlib import Path
 import pytest
 
 from tests.integration.support import launch, read_metrics
+from tests.unit.vehicle_agent.collaboration.fusion import test_recorded_cycles as replay
+from vehicle_agent.collaboration.recording import RECORD_ENV, read_cycle
 from vehicle_agent.scenario.model import Scenario
 from vehicle_agent.scenario.virtual_ivs import iv_occlusion
 
@@ -35,14 +38,16 @@ def _recording(scheme: str) -> Path:
 
 @pytest.fixture(scope="module")
 def real_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[subprocess.CompletedProcess[str], Path, float]]:
-    """One lockstep run per recording (fusion off, the default), with its wall time in seconds."""
+    """One lockstep run per recording (fusion on, the default), with its wall time in seconds; the
+    AV2 run records its fusion cycles under <out>/cycles."""
     runs = {}
     for scheme, path in RECORDINGS.items():
         if not path.exists():
             continue
         out = tmp_path_factory.mktemp(f"real_{scheme}")
         started = time.perf_counter()
-        result = launch(["run", "--scenario", f"{scheme}:{path}", "--mode", "lockstep", "--out", str(out), "--no-progress"])
+        env = {RECORD_ENV: str(out / "cycles")} if scheme == "av2" else None
+        result = launch(["run", "--scenario", f"{scheme}:{path}", "--mode", "lockstep", "--out", str(out), "--no-progress"], env=env)
         runs[scheme] = (result, out, time.perf_counter() - started)
     return runs
 
@@ -76,6 +81,19 @@ def test_every_real_iv_has_occluded_ground_truth(real_runs, scheme: str) -> None
     for summary in iv_occlusion(scenario, config["perception_range_m"], config["n_rays"], config["occlusion_threshold"]):
         print(f"{scenario.name} IV {summary.object_id}: {summary.occluded_fraction:.1%} of {summary.n_in_range} in-range boxes occluded")
         assert summary.occluded_fraction >= MIN_OCCLUDED_FRACTION, summary
+
+
+def test_av2_fusion_cycles_replay_to_the_independent_optimum(real_runs) -> None:
+    """The AV2 log's recorded cycles (its shares are ~1 ms off the receivers' grid: real
+    timestamps jitter): the largest pools fuse to scikit-learn's optimum and posterior."""
+    _recording("av2")
+    result, out, _ = real_runs["av2"]
+    assert result.returncode == 0, result.stderr[-3000:]
+    files = sorted((out / "cycles").glob("*.npz"))
+    assert files, "the AV2 run recorded no fusion cycle"
+    cycles = [read_cycle(f) for f in files]
+    largest = sorted(cycles, key=lambda c: -(c.local.pooled.n_real.sum() + c.shared.pooled.n_real.sum()))[:6]
+    replay.check_cycles(largest, "av2")
 
 
 def test_converted_log_runs_from_its_file(tmp_path: Path) -> None:

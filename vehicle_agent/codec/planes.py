@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from vehicle_agent import compiled
 from vehicle_agent.codec import plane_kernels
 from vehicle_agent.prediction.forecast import ForecastSet
 from vehicle_agent.scenario.model import ObjectClass
@@ -169,6 +170,7 @@ def unpack(raw: bytes, n: int, h: int, origin_xy_m: np.ndarray, step_s: float, q
     )
 
 
+@compiled.warm_up_step("codec")
 def warm_up() -> None:
     """Compile (or load from the on-disk cache) the plane kernels now, not on the first packet:
     the first decode runs on a Zenoh callback thread in the middle of a tick."""

@@ -15,7 +15,7 @@ import numpy as np
 from numba import njit
 from scipy.optimize import linear_sum_assignment
 
-from vehicle_agent.collaboration.gp_kernels import kernel_array
+from vehicle_agent.compiled import kernel_array
 from vehicle_agent.config import AssociationGate
 from vehicle_agent.typing import NDArrayFloat, NDArrayInt
 

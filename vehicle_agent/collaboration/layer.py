@@ -6,33 +6,30 @@ align + associate + Algorithm 2 -> fuse (KF gate + residual GP for L, GP for S, 
 works on the map's node table as a whole (numpy over nodes, or one compiled numba kernel where a
 cycle's handful of small arrays made numpy's per-call overhead the cost), none loops over nodes
 in Python. The kernels are cached on disk and loaded in the background from the moment the layer
-is built (`start_warm_up`); the first cycle waits for them.
+is built (`vehicle_agent.compiled.start_warm_up`); the first cycle waits for them.
 """
 
 from __future__ import annotations
 
 import collections
-import contextlib
 import dataclasses
 import math
-import os
-import tempfile
-import threading
 import time
-import warnings
-from collections.abc import Iterator
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 from numba import njit
 
+from vehicle_agent import compiled
 from vehicle_agent.codec.packet import ForecastPacket
 from vehicle_agent.collaboration import prediction_map
 from vehicle_agent.collaboration.alignment import align_packet
 from vehicle_agent.collaboration.association import associate
-from vehicle_agent.collaboration.fusion import PooledSamples, make_fuser
-from vehicle_agent.collaboration.gp_kernels import kernel_array
+from vehicle_agent.collaboration.fusion import LocalNodes, SharedNodes, make_fuser
 from vehicle_agent.collaboration.prediction_map import Category, NodeTable, PredictionMap
+from vehicle_agent.collaboration.recording import CycleRecorder
+from vehicle_agent.compiled import kernel_array
 from vehicle_agent.config import AssociationGate, FusionConfig
 from vehicle_agent.perception.tracker import TrackBank
 from vehicle_agent.prediction.forecast import ForecastSet
@@ -49,18 +46,21 @@ class CollaborativeOutput:
     pooled: NDArrayBool  # (K,) the node received shares this cycle
     gate_open: NDArrayBool  # (K,) L nodes fused by the residual GP
     local_mean_xy_m: NDArrayFloat  # (K, H, 2) local forecast (zeros for S nodes)
+    local_var_xy_m2: NDArrayFloat  # (K, H, 2) its variance (ones for S nodes)
     runtime_s: float
     counters: dict[str, int]
 
 
 class CollaborationLayer:
-    def __init__(self, config: FusionConfig) -> None:
+    def __init__(self, config: FusionConfig, name: str = "") -> None:
+        """name: the vehicle's, for the fusion recording (`recording.RECORD_ENV`)."""
         self.config = config
         self.map = PredictionMap(config.map)
         self.fuser = make_fuser(config.method)
-        self._warm_up = start_warm_up(config.method)
+        self._warm_up = compiled.start_warm_up(warm_up_steps(config.method))
         self._removals_forgotten = 0
         self.counters: collections.Counter[str] = collections.Counter()
+        self.recorder = CycleRecorder.from_environment(name)
 
     def cycle(self, local: ForecastSet, tracks: TrackBank, packets: list[ForecastPacket], prediction_time_gps_ns: int, ego_xy_m: NDArrayFloat) -> CollaborativeOutput:
         """Run one collaboration cycle at the receiver's prediction time (GPS estimate).
@@ -73,7 +73,13 @@ class CollaborationLayer:
             self._warm_up = None
         query_s = np.arange(1, local.n_steps + 1) * local.step_s
         self._advance_shared_nodes(prediction_time_gps_ns, local.step_s)
+        # A node's current-state variance gates association (Mahalanobis): the filter's raw P, but
+        # never looser than the track's own (calibrated) one-step forecast, which the filtered
+        # state is at least as certain as. Raw P overstates the error several times over
+        # (prediction/kalman_calibration.py), which let a neighbour's share 1.7 m away through.
         track_var = np.stack([tracks.p[:, 0, 0], tracks.p[:, 1, 1]], axis=1) if len(tracks) else np.zeros((0, 2))
+        if local.n_steps:
+            track_var = np.minimum(track_var, local.var_xy_m2[:, 0])
         self.map.update_by_predictor(local, track_var)
         for packet in packets:
             if packet.forecasts.n_targets == 0:
@@ -92,20 +98,26 @@ class CollaborationLayer:
         is_l = rows.category == int(Category.L)
         fuse_l = np.flatnonzero(is_l & rows.pooled & self._gate(tracks, rows.track_id))
         fuse_s = np.flatnonzero(~is_l & rows.pooled)
-        ego_mean, ego_var = rows.local_mean_xy_m[fuse_l], rows.local_var_xy_m2[fuse_l]
-        # Paper Eq. 5 fuses Z_ki together with the ego's own forecast: its samples enter the
-        # residual GP as zero residuals with the ego's variance, so a confident ego is kept.
-        inputs = self.map.gather_fusion_inputs(fuse_l, fuse_s, query_s, ego_mean, ego_var)
+        inputs = self.map.gather_fusion_inputs(fuse_l, fuse_s)
         pools_s = inputs.shared
-        mean_l, var_l, mean_s, var_s = self.fuser.fuse_cycle(query_s, rows.uid[fuse_l].tolist(), ego_mean, ego_var, inputs.local, rows.uid[fuse_s].tolist(), inputs.shared_pooled)
+        # L nodes: their ego forecast as a function of time from the track's current state at t = 0,
+        # which the residual GP corrects toward the pooled shares (paper, "Fusion for Category L");
+        # S nodes: their pools alone
+        local_nodes = LocalNodes(rows.uid[fuse_l].tolist(), rows.state_xy_m[fuse_l], rows.local_mean_xy_m[fuse_l], rows.local_var_xy_m2[fuse_l], inputs.local)
+        shared_nodes = SharedNodes(rows.uid[fuse_s].tolist(), inputs.shared_pooled)
+        fused = self.fuser.fuse_cycle(query_s, local_nodes, shared_nodes)
+        if self.recorder is not None:
+            self.recorder.record(self.fuser.name, query_s, local_nodes, shared_nodes, fused, (rows.uid[fuse_l], rows.uid[fuse_s]))
         # L nodes: fused where the gate opened, else their local forecast; S nodes: their fused
         # forecast, whose variance never claims more certainty than all shares together (a GP
         # fitted to near-constant shares can report ~0: the inverse-variance sum of their smallest
         # variances is the floor), and their pooled current state. One compiled pass.
         _commit(
-            rows.category, rows.pooled, rows.has_fused, rows.fused_time_ns, rows.local_mean_xy_m, rows.local_var_xy_m2, rows.fused_mean_xy_m,
-            rows.fused_var_xy_m2, rows.state_xy_m, rows.state_var_xy_m2, fuse_l, kernel_array(mean_l), kernel_array(var_l), fuse_s,
-            kernel_array(mean_s), kernel_array(var_s), inputs.shared_variance_floor, pools_s.state_xy_m, pools_s.state_var_xy_m2,
+            _table_arrays(rows),
+            CycleResult(
+                fuse_l, kernel_array(fused.local_mean_xy_m), kernel_array(fused.local_var_xy_m2), fuse_s, kernel_array(fused.shared_mean_xy_m),
+                kernel_array(fused.shared_var_xy_m2), inputs.shared_variance_floor, pools_s.state_xy_m, pools_s.state_var_xy_m2,
+            ),
             int(prediction_time_gps_ns), int(Category.L),
         )  # fmt: skip
         self.counters["fused_l"] += fuse_l.size
@@ -152,15 +164,14 @@ class CollaborationLayer:
                 pooled=np.zeros(0, dtype=bool),
                 gate_open=np.zeros(0, dtype=bool),
                 local_mean_xy_m=np.zeros((0, h, 2)),
+                local_var_xy_m2=np.ones((0, h, 2)),
                 runtime_s=time.perf_counter() - started,
                 counters=dict(self.counters),
             )
         # the rows with a fused forecast, gathered in one compiled pass (a dozen fancy indexings)
-        target_id, target_class, size, state, velocity, yaw, mean, var, category, pooled, gate, local_mean = _live_rows(
-            rows.has_fused, rows.category, rows.track_id, rows.uid, rows.object_class, rows.size_m, rows.state_xy_m, rows.yaw_rad,
-            rows.fused_mean_xy_m, rows.fused_var_xy_m2, rows.pooled, gate_open, rows.has_local, rows.local_mean_xy_m, float(local.step_s),
-            int(Category.L),
-        )  # fmt: skip
+        target_id, target_class, size, state, velocity, yaw, mean, var, category, pooled, gate, local_mean, local_var = _live_rows(
+            _table_arrays(rows), gate_open, float(local.step_s), int(Category.L)
+        )
         forecasts = ForecastSet(
             prediction_time_ns=local.prediction_time_ns,
             step_s=local.step_s,
@@ -179,85 +190,69 @@ class CollaborationLayer:
             pooled=pooled,
             gate_open=gate,
             local_mean_xy_m=local_mean,
+            local_var_xy_m2=local_var,
             runtime_s=time.perf_counter() - started,
             counters=dict(self.counters),
         )
 
 
-_WARM: set[str] = set()  # fuser kinds whose kernels this process has loaded
-_WARMING: dict[str, threading.Thread] = {}
+def warm_up_steps(method: str) -> tuple[str, ...]:
+    """The `vehicle_agent.compiled` warm-up steps a layer with this fuser needs."""
+    return ("collaboration", "gp-fusion") if method.startswith("gp") else ("collaboration",)
 
 
-def start_warm_up(method: str) -> threading.Thread | None:
-    """`warm_up_kernels` on a background thread (one per process and fuser kind), so that a process
-    that has to compile them (the first after an installation) still comes up at once; None when
-    they are loaded already."""
-    if method in _WARM:
-        return None
-    thread = _WARMING.get(method)
-    if thread is None:
-        thread = threading.Thread(target=_warm_up_quietly, args=(method,), name=f"warm-up-{method}", daemon=True)
-        _WARMING[method] = thread
-        thread.start()
-    return thread
+@compiled.warm_up_step("collaboration")
+def warm_up_kernels() -> None:
+    """Load (or compile) the layer's kernels, the map's and association's, with the argument types
+    of a real cycle."""
+    _kf_gate(np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), np.ones((1, 6, 6)), np.ones((1, 2)), np.zeros(1, dtype=np.int64), 1, 1.0)
+    t = NodeTable.blank(1, 1)
+    _live_rows(_table_arrays(t), t.pooled, 0.1, int(Category.L))
+    none, results, pairs = np.zeros(0, dtype=np.int64), np.zeros((0, 1, 2)), np.zeros((0, 2))
+    _commit(_table_arrays(t), CycleResult(none, results, results, none, results, results, pairs, pairs, pairs), 0, int(Category.L))
+    _advance_kernel(np.zeros(0, dtype=np.int8), np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros((0, 1, 2)), 0, 0.1, int(Category.S))
+    xy = np.zeros((1, 2))
+    associate(xy, np.ones((1, 2)), np.zeros(1, dtype=np.int64), xy, np.ones((1, 2)), np.zeros(1, dtype=np.int64), AssociationGate())
+    prediction_map.warm_up_kernels()
 
 
-def _warm_up_quietly(method: str) -> None:
-    try:
-        warm_up_kernels(method)
-    except Exception as error:  # noqa: BLE001 - a failed warm-up only means the first cycle compiles instead
-        warnings.warn(f"collaboration kernels warm-up failed: {error!r}", RuntimeWarning, stacklevel=1)
+class TableArrays(NamedTuple):
+    """The node table's arrays as the cycle's kernels read and write them."""
+
+    category: npt.NDArray[np.int8]
+    track_id: NDArrayInt
+    uid: NDArrayInt
+    object_class: NDArrayInt
+    size_m: NDArrayFloat
+    yaw_rad: NDArrayFloat
+    state_xy_m: NDArrayFloat
+    state_var_xy_m2: NDArrayFloat
+    has_local: NDArrayBool
+    local_mean_xy_m: NDArrayFloat
+    local_var_xy_m2: NDArrayFloat
+    has_fused: NDArrayBool
+    fused_mean_xy_m: NDArrayFloat
+    fused_var_xy_m2: NDArrayFloat
+    fused_time_ns: NDArrayInt
+    pooled: NDArrayBool
 
 
-def warm_up_kernels(method: str) -> None:
-    """Load the layer's compiled (numba) kernels now, not in the first cycle: from the on-disk
-    cache in ~0.3 s, or, the first time after an installation or a change of their code, by
-    compiling them (~10-15 s of one core, once). Processes started together (a fleet) compile
-    one after the other under a file lock, so the later ones load what the first has cached
-    instead of compiling in parallel on the same cores."""
-    if method in _WARM:
-        return
-    with _compile_lock():
-        _kf_gate(np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), np.ones((1, 6, 6)), np.ones((1, 2)), np.zeros(1, dtype=np.int64), 1, 1.0)
-        t = NodeTable.blank(1, 1)
-        _live_rows(
-            t.has_fused, t.category, t.track_id, t.uid, t.object_class, t.size_m, t.state_xy_m, t.yaw_rad, t.fused_mean_xy_m, t.fused_var_xy_m2,
-            t.pooled, t.pooled, t.has_local, t.local_mean_xy_m, 0.1, int(Category.L),
-        )  # fmt: skip
-        none, results, pairs = np.zeros(0, dtype=np.int64), np.zeros((0, 1, 2)), np.zeros((0, 2))
-        _commit(
-            t.category, t.pooled, t.has_fused, t.fused_time_ns, t.local_mean_xy_m, t.local_var_xy_m2, t.fused_mean_xy_m, t.fused_var_xy_m2,
-            t.state_xy_m, t.state_var_xy_m2, none, results, results, none, results, results, pairs, pairs, pairs, 0, int(Category.L),
-        )  # fmt: skip
-        _advance_kernel(np.zeros(0, dtype=np.int8), np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros((0, 1, 2)), 0, 0.1, int(Category.S))
-        xy = np.zeros((1, 2))
-        associate(xy, np.ones((1, 2)), np.zeros(1, dtype=np.int64), xy, np.ones((1, 2)), np.zeros(1, dtype=np.int64), AssociationGate())
-        prediction_map.warm_up_kernels()
-        # one tiny cycle of the fuser: every kind checks its inputs with `gp_kernels.cycle_inputs_ok`,
-        # and "gp" also runs its own kernels
-        query = np.array([0.1, 0.2, 0.3])
-        track = np.stack([query, 0.5 * query], axis=1)
-        pool = PooledSamples.from_lists([query], [track + 0.1], [np.full((3, 2), 0.2)])
-        make_fuser(method).fuse_cycle(query, [0], track[None], np.full((1, 3, 2), 0.5), pool, [1], pool)
-    _WARM.add(method)
+def _table_arrays(rows: NodeTable) -> TableArrays:
+    return TableArrays(*(getattr(rows, name) for name in TableArrays._fields))
 
 
-@contextlib.contextmanager
-def _compile_lock() -> Iterator[None]:
-    """An exclusive lock shared by every process of this machine (a no-op where none can be had)."""
-    try:
-        import fcntl
+class CycleResult(NamedTuple):
+    """One cycle's fused rows for `_commit`."""
 
-        handle = open(os.path.join(tempfile.gettempdir(), "collab-late-fusion-numba.lock"), "a")  # noqa: SIM115 (closed below)
-    except (ImportError, OSError):
-        yield
-        return
-    with handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+    local_rows: NDArrayInt  # (N_L,) rows fused as Category L
+    local_mean: NDArrayFloat  # (N_L, H, 2)
+    local_var: NDArrayFloat
+    shared_rows: NDArrayInt  # (N_S,)
+    shared_mean: NDArrayFloat  # (N_S, H, 2)
+    shared_var: NDArrayFloat
+    shared_var_floor: NDArrayFloat  # (N_S, 2)
+    shared_state: NDArrayFloat  # (N_S, 2) pooled current state
+    shared_state_var: NDArrayFloat
 
 
 @njit(cache=True, nogil=True)
@@ -296,47 +291,44 @@ def _kf_gate(node_track_id, track_id, p, trace_history, streak, min_streak, cov_
 
 
 @njit(cache=True, nogil=True)
-def _commit(
-    category, pooled, has_fused, fused_time_ns, local_mean, local_var, fused_mean, fused_var, state, state_var,
-    fuse_l, mean_l, var_l, fuse_s, mean_s, var_s, floor_s, state_s, state_var_s, now_ns, l_category,
-):
+def _commit(table, result, now_ns, l_category):
     """Write one cycle's fusion results into the node table's arrays (see `CollaborationLayer.cycle`)."""
+    category, has_fused, fused_mean, fused_var = table.category, table.has_fused, table.fused_mean_xy_m, table.fused_var_xy_m2
     h = fused_mean.shape[1]
     for r in range(category.size):
         if category[r] == l_category:
             has_fused[r] = True
             for k in range(h):
                 for c in range(2):
-                    fused_mean[r, k, c] = local_mean[r, k, c]
-                    fused_var[r, k, c] = local_var[r, k, c]
-    for q in range(fuse_l.size):
-        r = fuse_l[q]
+                    fused_mean[r, k, c] = table.local_mean_xy_m[r, k, c]
+                    fused_var[r, k, c] = table.local_var_xy_m2[r, k, c]
+    for q in range(result.local_rows.size):
+        r = result.local_rows[q]
         for k in range(h):
             for c in range(2):
-                fused_mean[r, k, c] = mean_l[q, k, c]
-                fused_var[r, k, c] = var_l[q, k, c]
-    for q in range(fuse_s.size):
-        r = fuse_s[q]
+                fused_mean[r, k, c] = result.local_mean[q, k, c]
+                fused_var[r, k, c] = result.local_var[q, k, c]
+    for q in range(result.shared_rows.size):
+        r = result.shared_rows[q]
         has_fused[r] = True
         for c in range(2):
-            state[r, c] = state_s[q, c]
-            state_var[r, c] = state_var_s[q, c]
+            table.state_xy_m[r, c] = result.shared_state[q, c]
+            table.state_var_xy_m2[r, c] = result.shared_state_var[q, c]
             for k in range(h):
-                fused_mean[r, k, c] = mean_s[q, k, c]
-                fused_var[r, k, c] = max(var_s[q, k, c], floor_s[q, c])
+                fused_mean[r, k, c] = result.shared_mean[q, k, c]
+                fused_var[r, k, c] = max(result.shared_var[q, k, c], result.shared_var_floor[q, c])
     for r in range(category.size):
-        if category[r] == l_category or (has_fused[r] and pooled[r]):
-            fused_time_ns[r] = now_ns
+        if category[r] == l_category or (has_fused[r] and table.pooled[r]):
+            table.fused_time_ns[r] = now_ns
 
 
 @njit(cache=True, nogil=True)
-def _live_rows(
-    has_fused, category, track_id, uid, object_class, size_m, state_xy_m, yaw_rad, fused_mean, fused_var, pooled, gate_open, has_local, local_mean,
-    step_s, l_category,
-):
+def _live_rows(table, gate_open, step_s, l_category):
     """The output arrays of `CollaborationLayer._output` for the rows with a fused forecast, in row
     order: target id (L: track id, S: -uid), class, size, state, velocity (first fused step minus
-    state, over step_s), yaw, fused mean and variance, category, pooled, gate, local mean (0 for S)."""
+    state, over step_s), yaw, fused mean and variance, category, pooled, gate, local mean and
+    variance (0 and 1 for S)."""
+    has_fused, fused_mean = table.has_fused, table.fused_mean_xy_m
     h = fused_mean.shape[1]
     n = 0
     for r in range(has_fused.size):
@@ -344,29 +336,30 @@ def _live_rows(
             n += 1
     target_id, target_class = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
     size, state, velocity, yaw = np.empty((n, 3)), np.empty((n, 2)), np.empty((n, 2)), np.empty(n)
-    mean, var, local = np.empty((n, h, 2)), np.empty((n, h, 2)), np.zeros((n, h, 2))
+    mean, var, local, local_var = np.empty((n, h, 2)), np.empty((n, h, 2)), np.zeros((n, h, 2)), np.ones((n, h, 2))
     cat, pool, gate = np.empty(n, dtype=np.int8), np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
     q = 0
     for r in range(has_fused.size):
         if not has_fused[r]:
             continue
-        is_l = category[r] == l_category
-        target_id[q] = track_id[r] if is_l else -uid[r]
-        target_class[q] = object_class[r]
-        yaw[q] = yaw_rad[r]
-        cat[q], pool[q], gate[q] = category[r], pooled[r], gate_open[r]
+        is_l = table.category[r] == l_category
+        target_id[q] = table.track_id[r] if is_l else -table.uid[r]
+        target_class[q] = table.object_class[r]
+        yaw[q] = table.yaw_rad[r]
+        cat[q], pool[q], gate[q] = table.category[r], table.pooled[r], gate_open[r]
         for a in range(3):
-            size[q, a] = size_m[r, a]
+            size[q, a] = table.size_m[r, a]
         for c in range(2):
-            state[q, c] = state_xy_m[r, c]
-            velocity[q, c] = (fused_mean[r, 0, c] - state_xy_m[r, c]) / step_s
+            state[q, c] = table.state_xy_m[r, c]
+            velocity[q, c] = (fused_mean[r, 0, c] - table.state_xy_m[r, c]) / step_s
             for k in range(h):
                 mean[q, k, c] = fused_mean[r, k, c]
-                var[q, k, c] = fused_var[r, k, c]
-                if has_local[r]:
-                    local[q, k, c] = local_mean[r, k, c]
+                var[q, k, c] = table.fused_var_xy_m2[r, k, c]
+                if table.has_local[r]:
+                    local[q, k, c] = table.local_mean_xy_m[r, k, c]
+                    local_var[q, k, c] = table.local_var_xy_m2[r, k, c]
         q += 1
-    return target_id, target_class, size, state, velocity, yaw, mean, var, cat, pool, gate, local
+    return target_id, target_class, size, state, velocity, yaw, mean, var, cat, pool, gate, local, local_var
 
 
 @njit(cache=True, nogil=True)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -26,7 +27,7 @@ from scipy.optimize import linear_sum_assignment
 from vehicle_agent.collaboration.alignment import AlignedShares
 from vehicle_agent.collaboration.association import associate
 from vehicle_agent.collaboration.fusion import PooledSamples
-from vehicle_agent.collaboration.gp_kernels import kernel_array
+from vehicle_agent.compiled import kernel_array
 from vehicle_agent.config import MapConfig
 from vehicle_agent.prediction.forecast import ForecastSet
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
@@ -159,7 +160,7 @@ class GatheredPools:
 class FusionInputs:
     """What one fusion step needs from the map (`PredictionMap.gather_fusion_inputs`)."""
 
-    local: PooledSamples  # (N_L, M + H): the local rows' pools, then their ego forecast
+    local: PooledSamples  # (N_L, M): the local rows' pools
     shared: GatheredPools  # (N_S, M): the shared rows' pools, current states, senders
     shared_pooled: PooledSamples  # the same pools as fuser input
     shared_variance_floor: NDArrayFloat  # (N_S, 2) smallest pooled variance per axis / number of senders (0 if none)
@@ -337,47 +338,32 @@ class PredictionMap:
         """The pools of the given rows as padded arrays, the latest share per sender and row."""
         return self.gather_fusion_inputs(np.zeros(0, dtype=np.int64), rows).shared
 
-    def gather_fusion_inputs(
-        self, local_rows: NDArrayInt, shared_rows: NDArrayInt, query_s: NDArrayFloat | None = None, ego_mean_xy_m: NDArrayFloat | None = None,
-        ego_var_xy_m2: NDArrayFloat | None = None,
-    ) -> FusionInputs:
+    def gather_fusion_inputs(self, local_rows: NDArrayInt, shared_rows: NDArrayInt) -> FusionInputs:
         """The pools of local_rows and of shared_rows as `gather_pools` lays them out (one column
-        block per sender, the same blocks for both), in one compiled pass over the pooled shares;
-        the local rows' pools get their ego forecast (query_s (H,), ego_* (N_L, H, 2)) appended
-        (the residual GP's zero residuals, see the layer)."""
+        block per sender, the same blocks for both), in one compiled pass over the pooled shares."""
         entries = self._entries
         senders = sorted({entry.shares.sender_id for entry in entries})
         code = {sender: c for c, sender in enumerate(senders)}
-        n_pairs = [entry.node_rows.size for entry in entries]
-        f64 = np.float64
+        f64, i64 = np.float64, np.int64
         if entries:
-            e_steps = np.array([entry.shares.times_s.size for entry in entries], dtype=np.int64)
-            e_targets = np.array([entry.shares.n_targets for entry in entries], dtype=np.int64)
-            sample_data = [
+            n_pairs = [entry.node_rows.size for entry in entries]
+            shares = PooledShares(
+                np.array([code[entry.shares.sender_id] for entry in entries], dtype=i64),
+                np.array([entry.shares.times_s.size for entry in entries], dtype=i64),
+                np.array([entry.shares.n_targets for entry in entries], dtype=i64),
                 np.concatenate([entry.shares.times_s for entry in entries], dtype=f64),
                 np.concatenate([entry.shares.mean_xy_m.reshape(-1) for entry in entries], dtype=f64),
                 np.concatenate([entry.shares.var_xy_m2.reshape(-1) for entry in entries], dtype=f64),
                 np.concatenate([entry.shares.state_xy_m for entry in entries], dtype=f64),
                 np.concatenate([entry.shares.state_var_xy_m2 for entry in entries], dtype=f64),
-            ]
-            pairs = [
-                np.repeat(np.arange(len(entries)), n_pairs),
-                np.concatenate([entry.share_rows for entry in entries], dtype=np.int64),
-                np.concatenate([entry.node_rows for entry in entries], dtype=np.int64),
-            ]
+                np.repeat(np.arange(len(entries), dtype=i64), n_pairs),
+                np.concatenate([entry.share_rows for entry in entries], dtype=i64),
+                np.concatenate([entry.node_rows for entry in entries], dtype=i64),
+            )
         else:
-            e_steps = e_targets = np.zeros(0, dtype=np.int64)
-            sample_data = [np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2))]
-            pairs = [np.zeros(0, dtype=np.int64)] * 3
-        nl = local_rows.size
-        if query_s is None or ego_mean_xy_m is None or ego_var_xy_m2 is None:
-            query_s, ego_mean_xy_m, ego_var_xy_m2 = np.zeros(0), np.zeros((nl, 0, 2)), np.ones((nl, 0, 2))
-        out = _gather(
-            len(self.rows), kernel_array(local_rows, np.int64), kernel_array(shared_rows, np.int64), len(senders),
-            np.array([code[entry.shares.sender_id] for entry in entries], dtype=np.int64), e_steps, e_targets, *sample_data, *pairs,
-            kernel_array(query_s), kernel_array(ego_mean_xy_m), kernel_array(ego_var_xy_m2),
-        )  # fmt: skip
-        times_l, mean_l, var_l, mask_l, times_s, mean_s, var_s, mask_s, n_senders, state, state_var, floor, valid = out
+            shares = _NO_SHARES
+        request = GatherRequest(len(self.rows), kernel_array(local_rows, i64), kernel_array(shared_rows, i64), len(senders))
+        times_l, mean_l, var_l, mask_l, times_s, mean_s, var_s, mask_s, n_senders, state, state_var, floor, valid = _gather(request, shares)
         return FusionInputs(
             local=_pooled_samples(times_l, mean_l, var_l, mask_l, valid),
             shared=GatheredPools(times_s, mean_s, var_s, mask_s, n_senders, state, state_var),
@@ -393,24 +379,49 @@ class PredictionMap:
 
 
 
+class PooledShares(NamedTuple):
+    """The shares pooled this cycle, flattened per entry (one packet's aligned shares) for `_gather`:
+    per entry e (E,) its sender code, samples S_e and targets K_e; the entries' times (sum S_e,),
+    means and variances (sum K_e S_e 2,) and current states (sum K_e, 2) one after the other; per
+    pooled share (P,) its entry, its row in the entry and its node row, in entry order."""
+
+    entry_sender: NDArrayInt
+    entry_steps: NDArrayInt
+    entry_targets: NDArrayInt
+    times_s: NDArrayFloat
+    mean_xy_m: NDArrayFloat
+    var_xy_m2: NDArrayFloat
+    state_xy_m: NDArrayFloat
+    state_var_xy_m2: NDArrayFloat
+    pair_entry: NDArrayInt
+    pair_share: NDArrayInt
+    pair_node: NDArrayInt
+
+
+_NO_SHARES = PooledShares(*(np.zeros(0, dtype=np.int64),) * 3, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), *(np.zeros(0, dtype=np.int64),) * 3)
+
+
+class GatherRequest(NamedTuple):
+    n_table: int  # rows in the node table
+    local_rows: NDArrayInt  # (N_L,) rows fused as Category L
+    shared_rows: NDArrayInt  # (N_S,) rows fused as Category S
+    n_senders: int
+
+
 @njit(cache=True, nogil=True)
-def _gather(
-    n_table, local_rows, shared_rows, n_senders, e_sender, e_steps, e_targets, times, mean, var, state, state_var, pair_entry, pair_share, pair_node,
-    query_s, ego_mean, ego_var,
-):
-    """`PredictionMap.gather_fusion_inputs` on the pooled shares flattened per entry (packet):
-    e_* (E,) per entry (sender code, samples S_e, targets K_e); times (sum S_e,), mean / var
-    (sum K_e S_e 2,) and state / state_var (sum K_e, 2) their arrays one after the other; pair_*
-    (P,) per pooled share (entry, share row, node row) in entry order. The latest share per
-    (row, sender) is used; a later entry overwrites. Returns the local pools (ego appended), the
-    shared pools, per shared row the number of senders, the inverse-variance state and its
-    variance (inf where no share) and the variance floor, and whether every value is finite with
-    positive real variances."""
+def _gather(request, shares):
+    """`PredictionMap.gather_fusion_inputs` on the flattened shares: the latest share per (row,
+    sender) is used, a later entry overwrites. Returns the local pools, the shared pools, per shared
+    row the number of senders, the inverse-variance state and its variance (inf where no share) and
+    the variance floor, and whether every value is finite with positive real variances."""
+    local_rows, shared_rows, n_senders = request.local_rows, request.shared_rows, request.n_senders
+    e_sender, e_steps, e_targets = shares.entry_sender, shares.entry_steps, shares.entry_targets
+    times, mean, var, state, state_var = shares.times_s, shares.mean_xy_m, shares.var_xy_m2, shares.state_xy_m, shares.state_var_xy_m2
+    pair_entry, pair_share, pair_node = shares.pair_entry, shares.pair_share, shares.pair_node
     nl, ns = local_rows.size, shared_rows.size
     n = nl + ns
-    h = query_s.size
     n_entries = e_sender.size
-    pos_of_row = np.full(n_table, -1, dtype=np.int64)
+    pos_of_row = np.full(request.n_table, -1, dtype=np.int64)
     for i in range(nl):
         pos_of_row[local_rows[i]] = i
     for i in range(ns):
@@ -438,7 +449,7 @@ def _gather(
         t_off[e + 1] = t_off[e] + e_steps[e]
         s_off[e + 1] = s_off[e] + e_targets[e] * e_steps[e] * 2
         k_off[e + 1] = k_off[e] + e_targets[e]
-    times_l, mean_l, var_l, mask_l = np.zeros((nl, m + h)), np.zeros((nl, m + h, 2)), np.ones((nl, m + h, 2)), np.zeros((nl, m + h), dtype=np.bool_)
+    times_l, mean_l, var_l, mask_l = np.zeros((nl, m)), np.zeros((nl, m, 2)), np.ones((nl, m, 2)), np.zeros((nl, m), dtype=np.bool_)
     times_s, mean_s, var_s, mask_s = np.zeros((ns, m)), np.zeros((ns, m, 2)), np.ones((ns, m, 2)), np.zeros((ns, m), dtype=np.bool_)
     weight_sum = np.zeros((n, 2))
     weighted = np.zeros((n, 2))
@@ -453,29 +464,19 @@ def _gather(
         base = s_off[e] + pair_share[p] * steps * 2
         local = pos < nl
         r = pos if local else pos - nl
+        tt, mm, vv, mk = (times_l, mean_l, var_l, mask_l) if local else (times_s, mean_s, var_s, mask_s)
         for j in range(steps):
             t = times[t_off[e] + j]
             mx, my = mean[base + 2 * j], mean[base + 2 * j + 1]
             vx, vy = var[base + 2 * j], var[base + 2 * j + 1]
             valid &= math.isfinite(t) and math.isfinite(mx) and math.isfinite(my) and vx > 0.0 and vy > 0.0 and vx < math.inf and vy < math.inf
-            if local:
-                times_l[r, col + j], mean_l[r, col + j, 0], mean_l[r, col + j, 1], var_l[r, col + j, 0], var_l[r, col + j, 1] = t, mx, my, vx, vy
-                mask_l[r, col + j] = True
-            else:
-                times_s[r, col + j], mean_s[r, col + j, 0], mean_s[r, col + j, 1], var_s[r, col + j, 0], var_s[r, col + j, 1] = t, mx, my, vx, vy
-                mask_s[r, col + j] = True
+            tt[r, col + j], mm[r, col + j, 0], mm[r, col + j, 1], vv[r, col + j, 0], vv[r, col + j, 1] = t, mx, my, vx, vy
+            mk[r, col + j] = True
         share = k_off[e] + pair_share[p]
         for a in range(2):
             w = 1.0 / max(state_var[share, a], 1e-9)
             weight_sum[pos, a] += w  # positions are unique within one packet (one-to-one association)
             weighted[pos, a] += w * state[share, a]
-    for r in range(nl):
-        for j in range(h):
-            times_l[r, m + j] = query_s[j]
-            mask_l[r, m + j] = True
-            for a in range(2):
-                mean_l[r, m + j, a] = ego_mean[r, j, a]
-                var_l[r, m + j, a] = ego_var[r, j, a]
     n_senders_s = np.zeros(ns, dtype=np.int64)
     state_s, state_var_s, floor_s = np.zeros((ns, 2)), np.empty((ns, 2)), np.empty((ns, 2))
     for r in range(ns):
@@ -535,8 +536,8 @@ def _write_rows(rows, src_rows, flat_dst, flat_src, pair_dst, pair_src, track_ds
 
 
 def warm_up_kernels() -> None:
-    """Compile or load this module's kernels (see `layer.warm_up_kernels`) with the argument types
-    of a real cycle."""
+    """Compile or load this module's kernels with the argument types of a real cycle (part of the
+    "collaboration" warm-up step, see `vehicle_agent.compiled`)."""
     table = NodeTable.blank(1, 1)
     one = np.zeros(1, dtype=np.int64)
     _match_by_track(table.category, table.track_id, one, int(Category.L))

@@ -242,3 +242,37 @@ def test_kf_gate_matches_the_track_bank_definition() -> None:
     expected = np.array([expected_open[list(bank.track_id).index(t)] if t in bank.track_id else False for t in node_ids])
     np.testing.assert_array_equal(layer._gate(bank, node_ids), expected)
     assert expected.any() and not expected.all()
+
+
+@pytest.mark.parametrize("method", ["gp", "gp-exact"])
+@pytest.mark.parametrize("age_s", [0.1, 0.037, 0.163])
+def test_out_of_phase_agreeing_share_leaves_a_gated_open_forecast_unchanged(method: str, age_s: float) -> None:
+    """A coasting L node (gate open) and a peer, out of phase by age_s, forecasting the same
+    trajectory: its samples are compared with the local forecast at their own times (from the
+    track's state at t = 0), so nothing moves (the old clamped comparison read a false residual of
+    speed x age here, 0.5 m at 5 m/s)."""
+    layer = CollaborationLayer(FusionConfig(method=method))
+    local = _local((1, (10.0, 3.0)))
+    output = layer.cycle(local, _tracks((1, 5, 1.0)), [_packet("iv_9", [(7, (10.0, 3.0), (0.0, 0.0))], age_s=age_s)], T_NS, EGO)
+    row = _row(output, 1)
+    assert output.gate_open[row] and output.pooled[row]
+    np.testing.assert_allclose(output.forecasts.mean_xy_m[row], local.mean_xy_m[0], atol=0.01)
+
+
+@pytest.mark.parametrize(("forecast_var_m2", "pooled_into_l"), [(0.001, False), (2.0, True)], ids=["confident-track", "uncertain-track"])
+def test_association_gates_l_nodes_by_their_own_forecasts_certainty(forecast_var_m2: float, pooled_into_l: bool) -> None:
+    """An L node's state variance in the Mahalanobis gate is the filter's P (here 2 m^2, which
+    overstates the error as raw Kalman variances do) but never more than its track's own one-step
+    forecast variance: a confident track does not take a neighbour's share 1.7 m away (that share
+    becomes an S node); an uncertain one does."""
+    layer = CollaborationLayer(FusionConfig(method="gp"))
+    local = _local((1, (10.0, 0.0)))
+    local = dataclasses.replace(local, var_xy_m2=np.full_like(local.var_xy_m2, forecast_var_m2))
+    tracks = _tracks((1, 5, 1.0))
+    tracks = dataclasses.replace(tracks, p=tracks.p * 200.0)  # P[0, 0] = 2 m^2
+    output = layer.cycle(local, tracks, [_packet("iv_1", [(51, (10.0, 0.0), (0.0, 1.7))])], T_NS, EGO)
+    _check_flags(output, local)
+    row = _row(output, 1)
+    assert bool(output.pooled[row]) is pooled_into_l
+    assert output.counters["s_nodes_created"] == (0 if pooled_into_l else 1)
+    assert output.forecasts.n_targets == (1 if pooled_into_l else 2)

@@ -1,0 +1,168 @@
+"""The project's compiled (numba) kernels: where their machine code is cached, one warm-up for
+all of them, and the lock that keeps a fleet of processes from compiling them at once.
+
+Cache. numba caches a function's machine code keyed by that function's own source file, so an
+edit of a kernel it calls in another module would leave stale code. The cache directory is
+therefore keyed by a digest of every kernel module's source (and of the modules they import from
+this package, whose constants numba freezes into the code), the numba version and the Python
+version: any change compiles anew (once, about a minute of one core), nothing stale is ever loaded.
+
+Warm-up. Each kernel module registers a step (`warm_up_step`) that calls its kernels with the
+argument types of a real run; `warm_up(steps)` loads them (from the cache in well under a second,
+or by compiling) under an exclusive file lock, so processes started together compile one after
+the other and the later ones load what the first cached. The launcher warms up every step before
+it starts the fleet; an agent warms up in the background from the moment it is built.
+
+This module must not import numba at module level: `vehicle_agent/__init__.py` imports it to set
+NUMBA_CACHE_DIR before anything imports numba.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import importlib
+import os
+import re
+import sys
+import tempfile
+import threading
+import warnings
+from collections.abc import Callable, Iterable, Iterator
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+PACKAGE_ROOT = Path(__file__).resolve().parent
+# step name -> the module that registers it (imported on demand by `warm_up`)
+STEP_MODULES = {
+    "codec": "vehicle_agent.codec.planes",
+    "collaboration": "vehicle_agent.collaboration.layer",
+    "gp-fusion": "vehicle_agent.collaboration.fusion.gp_fuser",
+}
+ALL_STEPS = tuple(STEP_MODULES)
+
+_STEPS: dict[str, Callable[[], None]] = {}
+_DONE: set[str] = set()
+_THREADS: dict[tuple[str, ...], threading.Thread] = {}
+_IMPORT = re.compile(r"^\s*from (vehicle_agent(?:\.\w+)+) import|^\s*import (vehicle_agent(?:\.\w+)+)", re.MULTILINE)
+
+
+def _module_file(name: str) -> Path | None:
+    parts = name.split(".")[1:]
+    base = PACKAGE_ROOT.joinpath(*parts)
+    for candidate in (base.with_suffix(".py"), base / "__init__.py"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def kernel_sources() -> list[Path]:
+    """The kernel modules (those that import numba) and the package modules they import from."""
+    files = sorted(p for p in PACKAGE_ROOT.rglob("*.py") if "__pycache__" not in p.parts)
+    kernels = [p for p in files if p.name != "__init__.py" or p.parent != PACKAGE_ROOT]
+    kernels = [p for p in kernels if re.search(r"^\s*(from numba|import numba)", p.read_text(encoding="utf-8"), re.MULTILINE)]
+    sources = set(kernels)
+    for path in kernels:
+        for match in _IMPORT.finditer(path.read_text(encoding="utf-8")):
+            found = _module_file(match.group(1) or match.group(2))
+            if found is not None:
+                sources.add(found)
+    return sorted(sources)
+
+
+def source_digest() -> str:
+    """Digest of the kernel sources, the numba version and the Python version (16 hex digits)."""
+    digest = hashlib.sha256()
+    try:
+        digest.update(metadata.version("numba").encode())
+    except metadata.PackageNotFoundError:
+        digest.update(b"no-numba")
+    digest.update(sys.version.encode())
+    for path in kernel_sources():
+        digest.update(str(path.relative_to(PACKAGE_ROOT)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def cache_dir() -> str:
+    """Where this installation's compiled kernels are cached (a user cache directory: numba's
+    default, next to the sources, would leave files inside site-packages that outlive an uninstall)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return str(Path(base) / "collab-late-fusion" / "numba" / source_digest())
+
+
+def warm_up_step(name: str) -> Callable[[Callable[[], None]], Callable[[], None]]:
+    """Register `function` as the warm-up of step `name` (one of STEP_MODULES)."""
+    if name not in STEP_MODULES:
+        raise ValueError(f"unknown warm-up step {name!r}; known: {sorted(STEP_MODULES)}")
+
+    def register(function: Callable[[], None]) -> Callable[[], None]:
+        _STEPS[name] = function
+        return function
+
+    return register
+
+
+def warm_up(steps: Iterable[str] = ALL_STEPS) -> None:
+    """Load (or compile, once per installation) the kernels of the given steps, under the lock."""
+    wanted = [s for s in steps if s not in _DONE]
+    for step in wanted:
+        if step not in STEP_MODULES:
+            raise ValueError(f"unknown warm-up step {step!r}; known: {sorted(STEP_MODULES)}")
+    if not wanted:
+        return
+    with compile_lock():
+        for step in wanted:
+            if step not in _STEPS:
+                importlib.import_module(STEP_MODULES[step])
+            _STEPS[step]()
+            _DONE.add(step)
+
+
+def start_warm_up(steps: Iterable[str]) -> threading.Thread | None:
+    """`warm_up(steps)` on a background thread (one per process and set of steps), so that a
+    process that has to compile still comes up at once; None when they are loaded already."""
+    wanted = tuple(sorted(s for s in steps if s not in _DONE))
+    if not wanted:
+        return None
+    thread = _THREADS.get(wanted)
+    if thread is None:
+        thread = threading.Thread(target=_warm_up_quietly, args=(wanted,), name=f"warm-up-{'+'.join(wanted)}", daemon=True)
+        _THREADS[wanted] = thread
+        thread.start()
+    return thread
+
+
+def _warm_up_quietly(steps: tuple[str, ...]) -> None:
+    try:
+        warm_up(steps)
+    except Exception as error:  # noqa: BLE001 - a failed warm-up only means the first call compiles instead
+        warnings.warn(f"compiled kernels warm-up failed: {error!r}", RuntimeWarning, stacklevel=1)
+
+
+@contextlib.contextmanager
+def compile_lock() -> Iterator[None]:
+    """An exclusive lock shared by every process of this machine (a no-op where none can be had)."""
+    try:
+        import fcntl
+
+        handle = open(os.path.join(tempfile.gettempdir(), "collab-late-fusion-numba.lock"), "a")  # noqa: SIM115 (closed below)
+    except (ImportError, OSError):
+        yield
+        return
+    with handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def kernel_array(arr: np.ndarray, dtype: type = np.float64) -> np.ndarray:
+    """arr as a writable C-contiguous array of dtype (a copy only where needed): numba compiles one
+    specialization per dtype, layout and read-only flag, so every kernel input is normalized."""
+    if arr.dtype == dtype and arr.flags.c_contiguous and arr.flags.writeable:
+        return arr
+    return np.array(arr, dtype=dtype, order="C")
