@@ -8,7 +8,7 @@ overhead would dominate; each routine is a plain loop nest over caller-owned wor
   so at length scales above a few sample spacings the rank is a small fraction of the samples).
 - `tridiagonalize`: Householder reduction T = Q^T A Q of a symmetric matrix, with Q^T applied to
   a few vectors. After it, det(I + s A) and x^T (I + s A)^-1 y are O(k) functions of s
-  (`tridiagonal_solve`), which makes the GP marginal likelihood a cheap function of the signal
+  (`tridiagonal_forms`, `tridiagonal_quad_lanes`), which makes the GP marginal likelihood a cheap function of the signal
   variance at a fixed length scale.
 - `cholesky` / `forward_solve`: dense factorization for posteriors.
 """
@@ -246,10 +246,12 @@ def tridiagonalize(a, k, vecs, n_vecs, diag, off, v, p):
 
 
 @njit(**JIT_OPTIONS)
-def tridiagonal_solve(diag, off, k, s, rhs, rows, n_rhs, out, pivots, lower):
-    """Solve (I + s T) out[j] = rhs[rows[j]] for j < n_rhs, T = tridiag(off, diag, off) of size k,
-    by LDL^T (I + s T is positive definite for s >= 0, T being positive semidefinite here).
-    pivots, lower: (k,) scratch. -> log det(I + s T), or -inf when a pivot is not positive."""
+def tridiagonal_forms(diag, off, k, s, rhs, rows, n_rhs, gram, x, pivots, lower):
+    """Quadratic forms of (I + s T)^-1, T = tridiag(off, diag, off) of size k: gram[p, q] =
+    rhs[rows[p]]^T (I + s T)^-1 rhs[rows[q]] for p, q < n_rhs, by LDL^T with forward substitution
+    only (a^T (L D L^T)^-1 b = (L^-1 a)^T D^-1 (L^-1 b)); I + s T is positive definite for s >= 0,
+    T being positive semidefinite here. x: (n_rhs, k), pivots, lower: (k,) scratch.
+    -> log det(I + s T), or -inf when a pivot is not positive."""
     logdet = 0.0
     prod = 1.0
     for i in range(k):
@@ -262,21 +264,69 @@ def tridiagonal_solve(diag, off, k, s, rhs, rows, n_rhs, out, pivots, lower):
             return -np.inf
         pivots[i] = d
         prod *= d
-        if prod > 1e150 or prod < 1e-150:  # one log per block of pivots, never out of range
+        if prod > 1e150:  # one log per block of pivots (each >= 1), never out of range
             logdet += math.log(prod)
             prod = 1.0
     logdet += math.log(prod)
     for j in range(n_rhs):
-        x = out[j]
+        xj = x[j]
         b = rhs[rows[j]]
-        x[0] = b[0]
+        xj[0] = b[0]
         for i in range(1, k):
-            x[i] = b[i] - lower[i] * x[i - 1]
-        for i in range(k):
-            x[i] /= pivots[i]
-        for i in range(k - 2, -1, -1):
-            x[i] -= lower[i + 1] * x[i + 1]
+            xj[i] = b[i] - lower[i] * xj[i - 1]
+    for p in range(n_rhs):
+        for q in range(p + 1):
+            acc = 0.0
+            for i in range(k):
+                acc += x[p, i] * x[q, i] / pivots[i]
+            gram[p, q] = acc
+            gram[q, p] = acc
     return logdet
+
+
+N_LANES = 16  # `tridiagonal_quad_lanes`: values of s evaluated together
+LANE_S, LANE_LOGDET, LANE_QUAD, LANE_PIVOT, LANE_X, LANE_PROD, LANE_OK = 0, 1, 2, 3, 4, 5, 6  # rows of its lanes array
+
+
+@njit(**JIT_OPTIONS)
+def tridiagonal_quad_lanes(diag, off, k, n_s, z, lanes):
+    """`tridiagonal_forms` for one vector z and n_s <= N_LANES values of s at once (lanes (7,
+    N_LANES), row LANE_S): -> lanes[LANE_LOGDET, j] = log det(I + s_j T) and lanes[LANE_QUAD, j] =
+    z^T (I + s_j T)^-1 z (-inf and NaN where a pivot is not positive). The lanes' recurrences are
+    independent, so they overlap in the pipeline instead of each waiting on its own chain of
+    divisions; a lane's arithmetic is that of `tridiagonal_forms`, bit for bit."""
+    s, logdet, quad = lanes[LANE_S], lanes[LANE_LOGDET], lanes[LANE_QUAD]
+    pivots, xs, prod, ok = lanes[LANE_PIVOT], lanes[LANE_X], lanes[LANE_PROD], lanes[LANE_OK]
+    for j in range(n_s):
+        logdet[j], quad[j], prod[j], ok[j] = 0.0, 0.0, 1.0, 1.0
+    for i in range(k):
+        di, zi = diag[i], z[i]
+        oi = off[i - 1] if i > 0 else 0.0
+        for j in range(n_s):
+            sj = s[j]
+            d = 1.0 + sj * di
+            if i > 0:
+                e = sj * oi
+                low = e / pivots[j]
+                d -= low * e
+                xs[j] = zi - low * xs[j]
+            else:
+                xs[j] = zi
+            if not d > 0.0:
+                ok[j] = 0.0
+                d = 1.0
+            pivots[j] = d
+            pj = prod[j] * d
+            if pj > 1e150:
+                logdet[j] += math.log(pj)
+                pj = 1.0
+            prod[j] = pj
+            quad[j] += xs[j] * xs[j] / d  # in index order, as `tridiagonal_forms` sums it
+    for j in range(n_s):
+        logdet[j] += math.log(prod[j])
+        if ok[j] == 0.0:
+            logdet[j] = -np.inf
+            quad[j] = np.nan
 
 
 @njit(**JIT_OPTIONS)

@@ -71,19 +71,39 @@ SE, TREND = 0, 1  # kernel of an entry
 
 
 @njit(**JIT_OPTIONS)
-def _cubic_weights(nodes, n_nodes, t, w):
-    """Lagrange weights w[:4] over the 4 nodes nearest t (fewer when there are fewer nodes) -> the
-    first node's index and the number of nodes used."""
+def first_above(nodes, n_nodes, t, hint):
+    """The index of the first node > t (n_nodes if none; nodes ascending). hint: the answer for an
+    earlier, smaller t (0 if none): a sender's samples come in ascending time, so the answer is
+    usually found a step or two after it, without a binary search's unpredictable branches."""
+    hi = hint
+    if hi > 0 and nodes[hi - 1] > t:  # t went back (a new sender's run): binary search
+        hi, top = 0, n_nodes
+        while hi < top:
+            mid = (hi + top) // 2
+            if nodes[mid] <= t:
+                hi = mid + 1
+            else:
+                top = mid
+        return hi
+    while hi < n_nodes and nodes[hi] <= t:
+        hi += 1
+    return hi
+
+
+@njit(**JIT_OPTIONS)
+def _cubic_weights(nodes, n_nodes, t, hi, w):
+    """Lagrange weights w[:4] over the 4 nodes nearest t (fewer when there are fewer nodes), hi the
+    first node > t -> the first node's index and the number of nodes used."""
     used = min(n_nodes, 4)
-    hi = 0  # first node > t (binary search; nodes ascending)
-    top = n_nodes
-    while hi < top:
-        mid = (hi + top) // 2
-        if nodes[mid] <= t:
-            hi = mid + 1
-        else:
-            top = mid
     lo = min(max(hi - 2, 0), n_nodes - used)
+    if used == 4:  # unrolled (the general loop's products in its order: the same weights, bit for bit)
+        x0, x1, x2, x3 = nodes[lo], nodes[lo + 1], nodes[lo + 2], nodes[lo + 3]
+        d0, d1, d2, d3 = t - x0, t - x1, t - x2, t - x3
+        w[0] = (1.0 * d1 * d2 * d3) / (1.0 * (x0 - x1) * (x0 - x2) * (x0 - x3))
+        w[1] = (1.0 * d0 * d2 * d3) / (1.0 * (x1 - x0) * (x1 - x2) * (x1 - x3))
+        w[2] = (1.0 * d0 * d1 * d3) / (1.0 * (x2 - x0) * (x2 - x1) * (x2 - x3))
+        w[3] = (1.0 * d0 * d1 * d2) / (1.0 * (x3 - x0) * (x3 - x1) * (x3 - x2))
+        return lo, used
     for a in range(used):
         num = 1.0
         den = 1.0
@@ -97,9 +117,16 @@ def _cubic_weights(nodes, n_nodes, t, w):
 
 
 @njit(**JIT_OPTIONS)
-def ego_at(nodes, values, n_nodes, t, node, out, w):
-    """The ego trajectory values[node, :n_nodes, :] (on nodes [0, q_1 .. q_H]) at time t -> out (2,)."""
-    lo, used = _cubic_weights(nodes, n_nodes, t, w)
+def ego_at(nodes, values, n_nodes, t, hi, node, out, w):
+    """The ego trajectory values[node, :n_nodes, :] (on nodes [0, q_1 .. q_H]) at time t, hi the
+    first node > t (`first_above`) -> out (2,)."""
+    lo, used = _cubic_weights(nodes, n_nodes, t, hi, w)
+    if used == 4:  # unrolled, summed in the general loop's order
+        row = values[node]
+        w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
+        for c in range(2):
+            out[c] = ((w0 * row[lo, c] + w1 * row[lo + 1, c]) + w2 * row[lo + 2, c]) + w3 * row[lo + 3, c]
+        return
     for c in range(2):
         acc = 0.0
         for a in range(used):
@@ -161,21 +188,22 @@ def sort_by_time(keys, order, n, buffer):
 
 
 @njit(**JIT_OPTIONS)
-def ego_std_at(query, ego_var, node, c, t):
-    """The ego's standard deviation of coordinate c at time t: linear in t between the query times
-    (its forecast samples), held before the first and after the last; floored."""
+def ego_std_at(query, ego_var, node, t, hi, out):
+    """The ego's standard deviation of both coordinates at time t -> out (2,): its variance linear
+    in t between the query times (its forecast samples), held before the first and after the last;
+    floored. hi: the first query time > t (`first_above`; at a query time itself either
+    neighbouring interval gives its variance exactly)."""
     h = query.size
-    if t <= query[0]:
-        var = ego_var[node, 0, c]
-    elif t >= query[h - 1]:
-        var = ego_var[node, h - 1, c]
-    else:
-        hi = 1
-        while query[hi] < t:
-            hi += 1
-        a = (t - query[hi - 1]) / (query[hi] - query[hi - 1])
-        var = (1.0 - a) * ego_var[node, hi - 1, c] + a * ego_var[node, hi, c]
-    return math.sqrt(max(var, EGO_VAR_FLOOR_M2))
+    if t <= query[0] or t >= query[h - 1]:
+        k = 0 if t <= query[0] else h - 1
+        for c in range(2):
+            out[c] = math.sqrt(max(ego_var[node, k, c], EGO_VAR_FLOOR_M2))
+        return
+    lo = hi - 1  # query[lo] <= t < query[hi]
+    a = (t - query[lo]) / (query[hi] - query[lo])
+    for c in range(2):
+        var = (1.0 - a) * ego_var[node, lo, c] + a * ego_var[node, hi, c]
+        out[c] = math.sqrt(max(var, EGO_VAR_FLOOR_M2))
 
 
 @njit(**JIT_OPTIONS)
@@ -219,30 +247,46 @@ def working_values(
             buffer[n + i] = order[buffer[i]]
         for i in range(n):
             order[i] = buffer[n + i]
-    w = np.empty(4)
-    ego = np.zeros(2)
-    for i in range(n):
-        j = order[i]
-        t = row_t[j]
-        t_out[i] = t
-        if is_local:
-            ego_at(ego_nodes, ego_values, n_nodes, min(max(t, 0.0), ego_nodes[n_nodes - 1]), node, ego, w)
-        for c in range(2):
-            y_out[c, i] = mean[node, j, c] - ego[c]
-            v_out[c, i] = var[node, j, c]
     for c in range(2):
         scale_out[c, 0], scale_out[c, 1] = 0.0, 1.0
-    # L: residuals in units of the ego's std; the LML of the residuals in metres is that of the
-    # scaled ones minus sum(log s_i) (the scaling's Jacobian), added to the merge constant
     jacobian = np.zeros(2)
     if is_local:
-        query = ego_nodes[n_nodes - ego_var.shape[1] :]
+        # residuals against the ego at each sample's time, in units of the ego's std there; the
+        # LML of the residuals in metres is that of the scaled ones minus sum(log s_i) (the
+        # scaling's Jacobian), added to the merge constant
+        w = np.empty(4)
+        ego = np.zeros(2)
+        std = np.empty(2)
+        prod = np.ones(2)  # of the stds: one log per block of samples, never out of range
+        h = ego_var.shape[1]
+        first_q = n_nodes - h  # ego_nodes[first_q:] are the query times (1 when the state leads them)
+        query = ego_nodes[first_q:]
+        hint = 0
+        for i in range(n):
+            j = order[i]
+            t = row_t[j]
+            t_out[i] = t
+            tc = min(max(t, 0.0), ego_nodes[n_nodes - 1])
+            hint = first_above(ego_nodes, n_nodes, tc, hint)
+            ego_at(ego_nodes, ego_values, n_nodes, tc, hint, node, ego, w)
+            ego_std_at(query, ego_var, node, t, min(max(hint - first_q, 1), h - 1), std)
+            for c in range(2):
+                sd = std[c]
+                y_out[c, i] = (mean[node, j, c] - ego[c]) / sd
+                v_out[c, i] = var[node, j, c] / (sd * sd)
+                prod[c] *= sd
+                if prod[c] > 1e150 or prod[c] < 1e-150:
+                    jacobian[c] -= math.log(prod[c])
+                    prod[c] = 1.0
         for c in range(2):
-            for i in range(n):
-                s = ego_std_at(query, ego_var, node, c, t_out[i])
-                y_out[c, i] /= s
-                v_out[c, i] /= s * s
-                jacobian[c] -= math.log(s)
+            jacobian[c] -= math.log(prod[c])
+    else:
+        for i in range(n):
+            j = order[i]
+            t_out[i] = row_t[j]
+            for c in range(2):
+                y_out[c, i] = mean[node, j, c]
+                v_out[c, i] = var[node, j, c]
     if not is_local and n > 0:
         for c in range(2):
             mu = 0.0

@@ -12,8 +12,10 @@ scale costs one factorization, and the LML can then be scanned over the whole sf
 Search ("grid plus refinement"), per node, for every (coordinate, kernel):
 1. Profile: at each length of the grid (`length_grid`: ratio 1.15 up to 0.4 s, 1.75 above; Category L: 1.15 throughout), the
    LML maximum over log sf2 within the category's bounds: log-spaced values SF2_SCAN_STEP (1.54)
-   apart, Brent's method in the bracket of the best, and both bounds (where the bounds are equal,
-   as Category L's are, sf2 is fixed and the profile is the LML itself).
+   apart (both bounds included), a second scan of 16 values across the bracket of the best, and
+   Brent's method in the bracket of that scan's best (where the bounds are equal, as Category L's
+   are, sf2 is fixed and the profile is the LML itself). Each scan evaluates its values together,
+   as independent lanes of one pass (`gp_linalg.tridiagonal_quad_lanes`).
 2. Refinement: every local maximum of that profile within REFINE_WINDOW nats of the best is
    refined by Brent's method on the profile in its grid bracket (to LENGTH_XTOL in log l).
 The best end is the optimum. Why this suffices: the profile is exact at every grid point (not a
@@ -50,7 +52,12 @@ from vehicle_agent.collaboration.fusion.gp_linalg import (
     largest_residual,
     pivoted_cholesky,
     se_row,
-    tridiagonal_solve,
+    LANE_LOGDET,
+    LANE_QUAD,
+    LANE_S,
+    N_LANES,
+    tridiagonal_forms,
+    tridiagonal_quad_lanes,
     tridiagonalize,
 )
 from vehicle_agent.collaboration.fusion.gp_model import (
@@ -82,7 +89,7 @@ def length_grid(lo_s: float = LENGTH_BOUNDS_S[0], hi_s: float = LENGTH_BOUNDS_S[
 GRID_LOG_L = length_grid()  # Category S
 GRID_LOG_L_LOCAL = length_grid(fine_until_s=LENGTH_BOUNDS_S[1])  # Category L: fine everywhere (see the module docstring)
 N_GRID_LENGTHS = GRID_LOG_L.size
-N_SCAN_SF2 = 16  # over the full SF2_BOUNDS; narrower bounds take as many at the same spacing (at least 3)
+N_SCAN_SF2 = N_LANES  # over the full SF2_BOUNDS (one pass of the lanes); narrower bounds take as many at the same spacing (at least 3)
 SF2_SCAN_STEP = (LOG_SF2_HI - LOG_SF2_LO) / (N_SCAN_SF2 - 1)
 REFINE_WINDOW = 20.0  # nats: grid maxima this far below the best are not refined
 FLAT_NATS = 1e-4  # profile differences below this count as flat: ties go to the longer length, flat maxima are not refined
@@ -106,7 +113,8 @@ class Scratch(NamedTuple):
     gw: np.ndarray  # (cap + 2, n + h) the same rows over the noise
     a: np.ndarray  # (n + h, n + h) the matrix being reduced or factorized
     vec: np.ndarray  # (3, 4, n + h) [RAW, RAW_W, FORM] x 4 vectors: raw, raw over the noise, whitened / feature space
-    sol: np.ndarray  # (3, n + h) tridiagonal solves
+    sol: np.ndarray  # (3, n + h) forward substitutions of the tridiagonal forms
+    lanes: np.ndarray  # (7, N_LANES) the sf2 scan's values evaluated together (`gp_linalg.tridiagonal_quad_lanes`)
     line: np.ndarray  # (8, n + h + 2) one-dimensional buffers, rows DIAG .. RESID
     gram: np.ndarray  # (4, 4) raw inner products of the vectors (low-rank forms)
     small: np.ndarray  # (3, 3) inner products under (I + s W)^-1
@@ -127,7 +135,7 @@ def new_scratch(n_max, h):
     cap = rank_cap(total) + 2
     return Scratch(
         np.zeros((cap, total)), np.zeros((cap, total)), np.zeros((total, total)), np.zeros((3, 4, total)), np.zeros((3, total)),
-        np.zeros((8, total + 2)), np.zeros((4, 4)), np.zeros((3, 3)), np.zeros(3, dtype=np.int64), np.zeros((2, total + 1), dtype=np.int64),
+        np.zeros((7, N_LANES)), np.zeros((8, total + 2)), np.zeros((4, 4)), np.zeros((3, 3)), np.zeros(3, dtype=np.int64), np.zeros((2, total + 1), dtype=np.int64),
         np.zeros(2, dtype=np.int64),
     )  # fmt: skip
 
@@ -289,13 +297,13 @@ def form_lml(mode, k, u, zi, ei, trend, kappa, n, ld_ref, const, diag, off, vecs
     if trend:
         rows[1], rows[2] = ei, ei + 1
         n_rhs = 3
-    logdet = tridiagonal_solve(diag, off, k, sp, vecs, rows, n_rhs, sol, pivots, lower)
+    logdet = tridiagonal_forms(diag, off, k, sp, vecs, rows, n_rhs, gram, sol, pivots, lower)
     if logdet == -np.inf:
         return -np.inf
-    for p in range(n_rhs):
-        for q in range(n_rhs):
-            acc = dot(vecs[rows[p]], sol[q], k)
-            gram[p, q] = raw_gram[rows[p], rows[q]] - sp * acc if mode == LOW_RANK else acc
+    if mode == LOW_RANK:  # z^T (I + sp G^T G)^-1 z = z^T z - sp (G z)^T (I + sp G G^T)^-1 (G z)
+        for p in range(n_rhs):
+            for q in range(n_rhs):
+                gram[p, q] = raw_gram[rows[p], rows[q]] - sp * gram[p, q]
     quad = gram[0, 0] / kappa
     logdet += n * math.log(kappa) + ld_ref
     if trend:
@@ -312,10 +320,34 @@ def form_lml(mode, k, u, zi, ei, trend, kappa, n, ld_ref, const, diag, off, vecs
 
 
 @njit(**JIT_OPTIONS)
+def _scan_lanes(mode, k, zi, kappa, n, ld_ref, const, diag, off, vecs, raw_gram, lanes, u0, step, n_pts):
+    """`form_lml` (SE kernel) at log sf2 u0 + j step, j < n_pts <= N_LANES, in one pass of
+    independent recurrences, each value bit for bit that of form_lml -> (u, lml, j) of the best."""
+    for j in range(n_pts):
+        lanes[LANE_S, j] = math.exp(u0 + j * step) / kappa
+    tridiagonal_quad_lanes(diag, off, k, n_pts, vecs[zi], lanes)
+    best_u, best_f, best_j = u0, -np.inf, 0
+    for j in range(n_pts):
+        logdet = lanes[LANE_LOGDET, j]
+        if logdet == -np.inf:
+            continue
+        acc = lanes[LANE_QUAD, j]
+        quad = (raw_gram[zi, zi] - lanes[LANE_S, j] * acc if mode == LOW_RANK else acc) / kappa
+        logdet += n * math.log(kappa) + ld_ref
+        f = -0.5 * quad - 0.5 * logdet - HALF_LOG_2PI * n + const
+        if f > best_f:
+            best_u, best_f, best_j = u0 + j * step, f, j
+    return best_u, best_f, best_j
+
+
+@njit(**JIT_OPTIONS)
 def best_sf2(mode, k, zi, ei, trend, kappa, n, ld_ref, const, sc, st, u_lo, u_hi):
     """max over log sf2 in [u_lo, u_hi] of `form_lml` on the form in sc -> (u, lml): a scan of
-    N_SCAN_SF2 values, then Brent's method (state st) in the bracket of the best; u_lo itself when
-    the bounds are equal (a fixed sf2)."""
+    N_SCAN_SF2 values, then (SE kernel) a second scan of N_LANES values across the bracket of the
+    best, then Brent's method (state st) in the bracket of the best; u_lo itself when the bounds
+    are equal (a fixed sf2). The SE kernel's scans run as lanes (`_scan_lanes`): a pass of 16
+    values costs about what 3 single evaluations do, and the second scan leaves Brent a bracket
+    15 times narrower."""
     line = sc.line
     diag, off, vecs, raw_gram, sol, pivots, lower, rows, gram = (
         line[DIAG],
@@ -332,14 +364,25 @@ def best_sf2(mode, k, zi, ei, trend, kappa, n, ld_ref, const, sc, st, u_lo, u_hi
         return u_lo, form_lml(mode, k, u_lo, zi, ei, trend, kappa, n, ld_ref, const, diag, off, vecs, raw_gram, sol, pivots, lower, rows, gram)
     n_scan = max(3, min(N_SCAN_SF2, int(math.ceil((u_hi - u_lo) / SF2_SCAN_STEP)) + 1))
     step = (u_hi - u_lo) / (n_scan - 1)
-    best_u, best_f, best_j = u_lo, -np.inf, 0
-    for j in range(n_scan):
-        u = u_lo + j * step
-        f = form_lml(mode, k, u, zi, ei, trend, kappa, n, ld_ref, const, diag, off, vecs, raw_gram, sol, pivots, lower, rows, gram)
-        if f > best_f:
-            best_u, best_f, best_j = u, f, j
+    if trend:
+        best_u, best_f, best_j = u_lo, -np.inf, 0
+        for j in range(n_scan):
+            u = u_lo + j * step
+            f = form_lml(mode, k, u, zi, ei, trend, kappa, n, ld_ref, const, diag, off, vecs, raw_gram, sol, pivots, lower, rows, gram)
+            if f > best_f:
+                best_u, best_f, best_j = u, f, j
+    else:
+        best_u, best_f, best_j = _scan_lanes(mode, k, zi, kappa, n, ld_ref, const, diag, off, vecs, raw_gram, sc.lanes, u_lo, step, n_scan)
     lo = u_lo + max(best_j - 1, 0) * step
     hi = u_lo + min(best_j + 1, n_scan - 1) * step
+    if not trend and best_f > -np.inf:
+        step2 = (hi - lo) / (N_LANES - 1)
+        u2, f2, j2 = _scan_lanes(mode, k, zi, kappa, n, ld_ref, const, diag, off, vecs, raw_gram, sc.lanes, lo, step2, N_LANES)
+        if f2 > best_f:
+            best_u, best_f = u2, f2
+        else:  # the first scan's best (an end of the bracket, or a tie) stays the starting point
+            j2 = int(round((best_u - lo) / step2))
+        lo, hi = lo + max(j2 - 1, 0) * step2, lo + min(j2 + 1, N_LANES - 1) * step2
     brent_start(st, lo, hi, best_u, best_f, SF2_XTOL)
     while True:
         u = brent_propose(st)

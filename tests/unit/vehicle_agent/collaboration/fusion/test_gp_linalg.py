@@ -89,19 +89,54 @@ def test_tridiagonalize_preserves_spectrum_and_forms(k: int) -> None:
         np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12)
 
 
-@pytest.mark.parametrize("s", [0.0, 1e-6, 0.7, 1e3])
-def test_tridiagonal_solve_against_numpy(s: float) -> None:
-    rng = np.random.default_rng(5)
-    k = 12
+def _random_tridiagonal(seed: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
     diag = rng.uniform(0.1, 3.0, k)
     off = rng.uniform(-0.04, 0.04, k)  # diagonally dominant: T positive definite
-    rhs = rng.normal(size=(3, k))
     t = np.diag(diag) + np.diag(off[: k - 1], 1) + np.diag(off[: k - 1], -1)
-    out, pivots, lower = np.zeros((3, k)), np.zeros(k), np.zeros(k)
-    logdet = gp_linalg.tridiagonal_solve(diag, off, k, s, rhs, np.array([2, 0, 1]), 3, out, pivots, lower)
+    return diag, off, t
+
+
+@pytest.mark.parametrize("s", [0.0, 1e-6, 0.7, 1e3])
+def test_tridiagonal_forms_against_numpy(s: float) -> None:
+    k = 12
+    diag, off, t = _random_tridiagonal(5, k)
+    rhs = np.random.default_rng(6).normal(size=(3, k))
+    gram, x, pivots, lower = np.zeros((3, 3)), np.zeros((3, k)), np.zeros(k), np.zeros(k)
+    rows = np.array([2, 0, 1])
+    logdet = gp_linalg.tridiagonal_forms(diag, off, k, s, rhs, rows, 3, gram, x, pivots, lower)
     m = np.eye(k) + s * t
     assert logdet == pytest.approx(np.linalg.slogdet(m)[1], rel=1e-12, abs=1e-12)
-    np.testing.assert_allclose(out, np.linalg.solve(m, rhs[[2, 0, 1]].T).T, rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(gram, rhs[rows] @ np.linalg.solve(m, rhs[rows].T), rtol=1e-11, atol=1e-13)
+
+
+@pytest.mark.parametrize("indefinite", [False, True])
+def test_tridiagonal_quad_lanes_is_tridiagonal_forms_per_lane(indefinite: bool) -> None:
+    """Every lane gives exactly (bit for bit) what the one-value routine gives: over s from 0 to
+    values whose determinants leave the double range, and where a pivot turns non-positive."""
+    k = 40
+    diag, off, _ = _random_tridiagonal(7, k)
+    if indefinite:
+        diag[5] = -0.5  # I + s T loses definiteness for s >= ~2 (the pivot at 5 turns negative)
+    z = np.random.default_rng(8).normal(size=k)
+    s_values = np.concatenate([[0.0, 1e-6, 0.3, 1.0, 2.5], np.geomspace(1e1, 1e9, 11)])
+    lanes = np.zeros((7, gp_linalg.N_LANES))
+    lanes[gp_linalg.LANE_S, : s_values.size] = s_values
+    gp_linalg.tridiagonal_quad_lanes(diag, off, k, s_values.size, z, lanes)
+    gram, x, pivots, lower = np.zeros((1, 1)), np.zeros((1, k)), np.zeros(k), np.zeros(k)
+    for j, s in enumerate(s_values):
+        logdet = gp_linalg.tridiagonal_forms(diag, off, k, s, z[None], np.array([0]), 1, gram, x, pivots, lower)
+        if logdet == -np.inf:
+            assert lanes[gp_linalg.LANE_LOGDET, j] == -np.inf and np.isnan(lanes[gp_linalg.LANE_QUAD, j])
+            continue
+        assert lanes[gp_linalg.LANE_LOGDET, j] == logdet
+        assert lanes[gp_linalg.LANE_QUAD, j] == gram[0, 0]
+        if not indefinite:
+            m = np.eye(k) + s * (np.diag(diag) + np.diag(off[: k - 1], 1) + np.diag(off[: k - 1], -1))
+            assert logdet == pytest.approx(np.linalg.slogdet(m)[1], rel=1e-11)
+    assert np.isinf(lanes[gp_linalg.LANE_LOGDET, s_values.size - 1]) == indefinite
+    if not indefinite:
+        assert lanes[gp_linalg.LANE_LOGDET, s_values.size - 1] > 709.0  # det(I + s T) itself would overflow
 
 
 def test_dot_and_cholesky() -> None:
