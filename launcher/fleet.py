@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from vehicle_agent.codec.signing import derive_private_key, key_from_hex, key_to_hex, public_key_of
-from vehicle_agent.config import AgentConfig, from_mapping
+from vehicle_agent.config import AgentConfig, from_mapping, read_structured_file
 from vehicle_agent.scenario.model import Scenario
 
 # Fields the launcher owns; a fleet file setting them would break the run's wiring.
@@ -43,13 +43,7 @@ class FleetVehicle:
 
 
 def load_fleet_file(path: Path) -> dict[str, Any]:
-    path = Path(path)
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"fleet file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ValueError(f"fleet file {path} is not valid TOML: {error}") from error
+    return read_structured_file(path, "fleet file", tomllib.loads, tomllib.TOMLDecodeError, "TOML")
 
 
 def fleet_vehicles(fleet: dict[str, Any] | None, scenario: Scenario) -> list[FleetVehicle]:

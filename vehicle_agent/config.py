@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -43,15 +44,22 @@ class PredictorKind(str, enum.Enum):
 
 
 
-def read_json_file(path: Path | str, what: str) -> Any:
-    """The JSON value in `path`; FileNotFoundError / ValueError naming `what` and the file."""
+def read_structured_file(path: Path | str, what: str, loads: Callable[[str], Any], decode_error: type[Exception], format_name: str) -> Any:
+    """The value `loads` parses from the text in `path`; FileNotFoundError / ValueError naming `what`,
+    the file and (for a parse error, `decode_error`) the format."""
     path = Path(path)
     try:
-        return json.loads(path.read_text())
+        return loads(path.read_text())
     except FileNotFoundError:
         raise FileNotFoundError(f"{what} {path} does not exist") from None
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{what} {path} is not valid JSON: {error}") from None
+    except decode_error as error:
+        raise ValueError(f"{what} {path} is not valid {format_name}: {error}") from None
+
+
+def read_json_file(path: Path | str, what: str) -> Any:
+    """The JSON value in `path` (`read_structured_file`)."""
+    return read_structured_file(path, what, json.loads, json.JSONDecodeError, "JSON")
+
 
 @dataclasses.dataclass(frozen=True)
 class ClockConfig:

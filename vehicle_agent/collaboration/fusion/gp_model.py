@@ -96,14 +96,6 @@ def _cubic_weights(nodes, n_nodes, t, hi, w):
     first node > t -> the first node's index and the number of nodes used."""
     used = min(n_nodes, 4)
     lo = min(max(hi - 2, 0), n_nodes - used)
-    if used == 4:  # unrolled (the general loop's products in its order: the same weights, bit for bit)
-        x0, x1, x2, x3 = nodes[lo], nodes[lo + 1], nodes[lo + 2], nodes[lo + 3]
-        d0, d1, d2, d3 = t - x0, t - x1, t - x2, t - x3
-        w[0] = (1.0 * d1 * d2 * d3) / (1.0 * (x0 - x1) * (x0 - x2) * (x0 - x3))
-        w[1] = (1.0 * d0 * d2 * d3) / (1.0 * (x1 - x0) * (x1 - x2) * (x1 - x3))
-        w[2] = (1.0 * d0 * d1 * d3) / (1.0 * (x2 - x0) * (x2 - x1) * (x2 - x3))
-        w[3] = (1.0 * d0 * d1 * d2) / (1.0 * (x3 - x0) * (x3 - x1) * (x3 - x2))
-        return lo, used
     for a in range(used):
         num = 1.0
         den = 1.0
@@ -121,12 +113,6 @@ def ego_at(nodes, values, n_nodes, t, hi, node, out, w):
     """The ego trajectory values[node, :n_nodes, :] (on nodes [0, q_1 .. q_H]) at time t, hi the
     first node > t (`first_above`) -> out (2,)."""
     lo, used = _cubic_weights(nodes, n_nodes, t, hi, w)
-    if used == 4:  # unrolled, summed in the general loop's order
-        row = values[node]
-        w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
-        for c in range(2):
-            out[c] = ((w0 * row[lo, c] + w1 * row[lo + 1, c]) + w2 * row[lo + 2, c]) + w3 * row[lo + 3, c]
-        return
     for c in range(2):
         acc = 0.0
         for a in range(used):
