@@ -14,6 +14,8 @@ import time
 from pathlib import Path
 from typing import IO
 
+IMPORT_ROOT = Path(__file__).resolve().parents[1]  # where `launcher` and `vehicle_agent` are imported from
+
 
 @dataclasses.dataclass
 class ManagedProcess:
@@ -44,8 +46,13 @@ class Supervisor:
         # One BLAS thread per agent: the fleet shares the machine's cores.
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env.setdefault(var, "1")
+        # The children import the very package copy the launcher runs from, never one that the
+        # working directory happens to hold (`pip install . && launch-scenario run` from a checkout
+        # would otherwise run the agents from the checkout: other source paths, so another numba
+        # cache than the one the launcher just warmed up, and every agent compiling in its first tick).
+        env["PYTHONPATH"] = os.pathsep.join([str(IMPORT_ROOT)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
         popen = subprocess.Popen(
-            [sys.executable, "-m", module, "--config", str(config_path)],
+            [sys.executable, "-P", "-m", module, "--config", str(config_path)],
             stdout=log_file,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
