@@ -15,13 +15,13 @@ import queue
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import zenoh
 
 from vehicle_agent.process import install_sigterm_exit, log
 from vehicle_agent.transport.keys import COLLECTOR_NAME, RunKeys
-from vehicle_agent.transport.records import RecordError, RecordWriter, decode_record
+from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, MessageError, Stop, decode_message
+from vehicle_agent.transport.records import RecordWriter
 from vehicle_agent.transport.session import client_config
 
 SUMMARY_FILE = "collector_summary.json"
@@ -51,7 +51,7 @@ class Collector:
         out_dir.mkdir(parents=True, exist_ok=True)
         self.writers = {vehicle: RecordWriter(out_dir / f"{vehicle}.rec") for vehicle in config.vehicles}
         self.records = {vehicle: 0 for vehicle in config.vehicles}
-        self.done: dict[str, dict[str, Any]] = {}
+        self.done: dict[str, DoneRecord] = {}
         self.bad_records = 0
         self.unknown_vehicle_records = 0
         self.events: queue.Queue[tuple[str, bytes]] = queue.Queue()
@@ -70,7 +70,7 @@ class Collector:
 
     def _on_clock(self, sample: zenoh.Sample) -> None:
         try:
-            if json.loads(sample.payload.to_bytes()).get("type") == "stop":
+            if isinstance(decode_message(sample.payload.to_bytes()), Stop):  # ticks and starts do not concern the collector
                 self.events.put(("", b"stop"))
         except Exception as error:
             log("clock_callback_error", error=repr(error))
@@ -81,19 +81,19 @@ class Collector:
             self.unknown_vehicle_records += 1
             return
         try:
-            header, _ = decode_record(payload)
-        except RecordError as error:
+            record = decode_message(payload, (ForecastRecord, DoneRecord))
+        except MessageError as error:
             self.bad_records += 1
             log("bad_record", vehicle=vehicle, error=str(error))
             return
-        if header.get("kind") == "done":
+        if isinstance(record, DoneRecord):
             self._confirm(vehicle)
             if vehicle in self.done:
                 return  # a resend whose receipt crossed it
             writer.append(payload)
-            self.done[vehicle] = header
-            if header.get("n_forecast_records") != self.records[vehicle]:
-                log("record_count_mismatch", vehicle=vehicle, announced=header.get("n_forecast_records"), received=self.records[vehicle])
+            self.done[vehicle] = record
+            if record.n_forecast_records != self.records[vehicle]:
+                log("record_count_mismatch", vehicle=vehicle, announced=record.n_forecast_records, received=self.records[vehicle])
         else:
             writer.append(payload)
             self.records[vehicle] += 1

@@ -1,4 +1,4 @@
-"""One run of a scenario: router, collector and one process per vehicle, clock, shutdown, scoring.
+"""One run of a scenario: router, collector and one process per vehicle, clock, shutdown (scoring: launcher/scoring.py).
 
 Run directory layout:
     scenario.npz            the unified scenario every process replays
@@ -11,46 +11,63 @@ Run directory layout:
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import queue
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import zenoh
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from launcher.collector import CollectorConfig
-from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, load_vehicle_outputs, tracking_entry
-from launcher.evaluation.plots import RUNTIME_BOXPLOT_FILE, plot_runtime_boxplot
-from launcher.evaluation.report import write_reports
+from launcher.evaluation.evaluate import EvaluationConfig
 from launcher.fleet import FUSION_OFF, fleet_vehicles, load_fleet_file, resolve_agent_configs, with_channel, with_fusion
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
+from launcher.scoring import FinishedRun, IncompleteRun, merge_profile_runs, score_run
 from launcher.supervisor import Supervisor
-from netem.channel import ChannelParams, make_channel
-from netem.plots import (
-    DELAY_BY_SIZE_CLASS_FILE,
-    DELAY_VS_SIZE_FILE,
-    PACKET_SIZES_FILE,
-    plot_delay_by_size_class,
-    plot_delay_vs_size,
-    plot_packet_sizes,
-)
-from netem.validation import compare_with_model
+from netem.channel import make_channel
 from vehicle_agent import compiled
-from vehicle_agent.prediction.kalman_calibration import load_calibration
 from vehicle_agent.collaboration.layer import warm_up_steps
-from vehicle_agent.config import AgentConfig, RunMode
+from vehicle_agent.config import RunMode
+from vehicle_agent.prediction.kalman_calibration import load_calibration
 from vehicle_agent.process import event_line
 from vehicle_agent.scenario.model import NS_PER_S, Scenario
 from vehicle_agent.transport.keys import COLLECTOR_NAME, RunKeys
+from vehicle_agent.transport.messages import (
+    Ack,
+    AgentEvent,
+    Failed,
+    Finished,
+    Start,
+    Stop,
+    Tick,
+    decode_message,
+    encode_message,
+)
 from vehicle_agent.transport.session import free_tcp_port, router_config
 
 SHUTDOWN_GRACE_S = 20.0
 REALTIME_START_DELAY_S = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class _Liveliness:
+    """A process's ready token appeared (ready=True) or went away, as the router saw it."""
+
+    name: str
+    ready: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class _BadEvent:
+    """A payload on an ack key that is not an agent event."""
+
+    error: str
+
+
+_LauncherEvent = AgentEvent | _Liveliness | _BadEvent
 
 
 class RunFailure(RuntimeError):
@@ -96,7 +113,7 @@ class _Launcher:
             raise ValueError(f"run directory {self.run_dir} is not empty; choose another --out or remove it")
         self.run_id = f"r{os.getpid()}x{time.time_ns() % 10**12}"
         self.keys = RunKeys(self.run_id)
-        self.messages: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
+        self.messages: queue.SimpleQueue[_LauncherEvent] = queue.SimpleQueue()
         self.ready: set[str] = set()
         self.last_sequences: dict[str, int] = {}  # latest acknowledged broadcast sequence per vehicle
         self._log_file: Any = None  # opened once the inputs are valid, so bad input leaves no run dir
@@ -115,16 +132,12 @@ class _Launcher:
     # Zenoh callbacks: enqueue only.
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
-            self.messages.put(json.loads(sample.payload.to_bytes()))
-        except Exception as error:
-            self.messages.put({"type": "bad_ack", "error": repr(error)})
+            self.messages.put(decode_message(sample.payload.to_bytes(), (Ack, Finished, Failed)))
+        except Exception as error:  # a callback must not raise (Zenoh swallows it)
+            self.messages.put(_BadEvent(repr(error)))
 
     def _on_ready(self, sample: zenoh.Sample) -> None:
-        name = RunKeys.last_segment(sample.key_expr)
-        if sample.kind == zenoh.SampleKind.PUT:
-            self.messages.put({"type": "ready", "vehicle": name})
-        else:
-            self.messages.put({"type": "gone", "vehicle": name})
+        self.messages.put(_Liveliness(RunKeys.last_segment(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
 
     def run(self) -> dict[str, Any]:
         try:
@@ -197,7 +210,7 @@ class _Launcher:
             finally:
                 # Stop is idempotent and reaches every process still listening.
                 # Announcing the last sequences lets receivers count every packet before they report.
-                clock.put(json.dumps({"type": "stop", "reason": "end_of_run", "expected": self.last_sequences}).encode())
+                clock.put(encode_message(Stop("end_of_run", self.last_sequences)))
             codes = supervisor.wait_all(SHUTDOWN_GRACE_S)
             failed = {name: code for name, code in codes.items() if code != 0}
             if failed:
@@ -210,13 +223,12 @@ class _Launcher:
             self.log("processes_reaped", exit_codes=final_codes)
         wall_s = time.perf_counter() - started
         timing = {"wall_s": wall_s, "sim_s": scenario.n_frames * scenario.dt_s, "startup_s": startup_s}
-        metrics, runtime_samples, channel_samples = self._score(scenario, configs, supervisor, timing)
-        pooled = {key: np.concatenate([s[key] for s in channel_samples.values()]).astype(dtype, copy=False) for key, dtype in CHANNEL_COLUMNS.items()}
         params = next(iter(channels.values())).params if len(channels) == 1 and "none" not in channels else None  # one model: check it
-        metrics["channel"] = self._channel_report(configs, pooled, params)
-        write_reports(metrics, self.run_dir)
-        plot_runtime_boxplot(runtime_samples, self.run_dir / RUNTIME_BOXPLOT_FILE)
-        self._plot_channel(channel_samples, pooled, params)
+        run = FinishedRun(self.run_dir, scenario, configs, {name: process.pid for name, process in supervisor.processes.items()}, options.seed, options.mode, timing)
+        try:
+            metrics = score_run(run, options.evaluation, params)
+        except IncompleteRun as error:
+            raise RunFailure(str(error)) from error
         self.log("run_end", **timing)
         return metrics
 
@@ -229,27 +241,24 @@ class _Launcher:
                 raise RunFailure(f"{missing} did not come up within {self.options.startup_timeout_s:.0f} s; see {self.run_dir / 'logs'}")
             self._handle(self._next_message(0.1))
 
-    def _next_message(self, timeout_s: float) -> dict[str, Any] | None:
+    def _next_message(self, timeout_s: float) -> _LauncherEvent | None:
         try:
             return self.messages.get(timeout=timeout_s)
         except queue.Empty:
             return None
 
-    def _handle(self, message: dict[str, Any] | None) -> dict[str, Any] | None:
+    def _handle(self, message: _LauncherEvent | None) -> Ack | Finished | None:
         """Book-keep lifecycle messages; return tick-level ones to the caller."""
-        if message is None:
+        if isinstance(message, _Liveliness):
+            if message.ready:
+                self.ready.add(message.name)
+            else:
+                self.ready.discard(message.name)
             return None
-        kind = message.get("type")
-        if kind == "ready":
-            self.ready.add(message["vehicle"])
-            return None
-        if kind == "gone":
-            self.ready.discard(message["vehicle"])
-            return None
-        if kind == "error":
-            raise RunFailure(f"vehicle {message.get('vehicle')!r} failed: {message.get('message')}; see {self.run_dir / 'logs'}")
-        if kind == "bad_ack":
-            self.log("bad_ack", error=message.get("error"))
+        if isinstance(message, Failed):
+            raise RunFailure(f"vehicle {message.vehicle!r} failed: {message.message}; see {self.run_dir / 'logs'}")
+        if isinstance(message, _BadEvent):
+            self.log("bad_ack", error=message.error)
             return None
         return message
 
@@ -271,15 +280,14 @@ class _Launcher:
         with self._progress("lockstep", "{task.completed}/{task.total} ticks") as progress:
             task = progress.add_task("ticks", total=scenario.n_frames)
             for tick, gps_ns in enumerate(scenario.timestamps_ns.tolist()):
-                clock.put(json.dumps({"type": "tick", "tick": tick, "gps_ns": gps_ns, "expected": expected}).encode())
+                clock.put(encode_message(Tick(tick, gps_ns, dict(expected))))
                 pending = set(vehicle_ids)
                 deadline = time.monotonic() + self.options.tick_timeout_s
                 while pending:
                     message = self._handle(self._next_message(0.2))
-                    if message is not None and message.get("type") == "ack" and message.get("tick") == tick:
-                        vehicle = message["vehicle"]
-                        pending.discard(vehicle)
-                        expected[vehicle] = int(message["last_seq"])
+                    if isinstance(message, Ack) and message.tick == tick:
+                        pending.discard(message.vehicle)
+                        expected[message.vehicle] = message.last_seq
                     elif message is None:
                         self._check_processes(supervisor)
                         if time.monotonic() > deadline:
@@ -291,7 +299,7 @@ class _Launcher:
         wall_start_ns = time.time_ns() + int(REALTIME_START_DELAY_S * NS_PER_S)
         gps_start_ns = int(scenario.timestamps_ns[0])
         gps_end_ns = int(scenario.timestamps_ns[-1])
-        clock.put(json.dumps({"type": "start", "wall_start_ns": wall_start_ns, "gps_start_ns": gps_start_ns, "gps_end_ns": gps_end_ns}).encode())
+        clock.put(encode_message(Start(wall_start_ns, gps_start_ns, gps_end_ns)))
         duration_s = (gps_end_ns - gps_start_ns) / NS_PER_S
         deadline = time.monotonic() + REALTIME_START_DELAY_S + duration_s + self.options.tick_timeout_s
         pending = set(vehicle_ids)
@@ -299,102 +307,14 @@ class _Launcher:
             task = progress.add_task("time", total=duration_s)
             while pending:
                 message = self._handle(self._next_message(0.1))
-                if message is not None and message.get("type") == "finished":
-                    pending.discard(message["vehicle"])
-                    self.last_sequences[message["vehicle"]] = int(message["last_seq"])
-                    self.log("vehicle_finished", vehicle=message["vehicle"], late_ticks=message.get("late_ticks"))
+                if isinstance(message, Finished):
+                    pending.discard(message.vehicle)
+                    self.last_sequences[message.vehicle] = message.last_seq
+                    self.log("vehicle_finished", vehicle=message.vehicle, late_ticks=message.late_ticks)
                 self._check_processes(supervisor)
                 if time.monotonic() > deadline:
                     raise RunFailure(f"realtime run: {sorted(pending)} did not finish within {duration_s + self.options.tick_timeout_s:.0f} s")
                 progress.update(task, completed=min(max((time.time_ns() - wall_start_ns) / NS_PER_S, 0.0), duration_s))
-
-    def _channel_report(self, configs: list[AgentConfig], pooled: dict[str, np.ndarray], params: ChannelParams | None) -> dict[str, Any]:
-        """The run's channel profiles, what happened to its packets, and against a single model its delays and drops."""
-        report: dict[str, Any] = {"profiles": sorted({config.channel_profile for config in configs})}
-        report["packets"] = int(pooled["channel_size_bytes"].size)
-        report["delivered"] = int((pooled["channel_delay_ms"] >= 0).sum())
-        report["dropped"] = int(pooled["channel_dropped"].sum())
-        report["out_of_range"] = int(pooled["channel_out_of_range"].sum())
-        if params is not None:
-            # Range losses are not part of the delay/drop model: compare what reached the model's draws.
-            report["model_check"] = compare_with_model(
-                pooled["channel_size_bytes"], pooled["channel_delay_ms"], pooled["channel_dropped"], params, out_of_range=pooled["channel_out_of_range"]
-            )
-        return report
-
-    def _plot_channel(self, samples: dict[str, dict[str, np.ndarray]], pooled: dict[str, np.ndarray], params: ChannelParams | None) -> None:
-        plot_packet_sizes({vehicle: s["sent_bytes"] for vehicle, s in samples.items()}, self.run_dir / PACKET_SIZES_FILE)
-        delivered = pooled["channel_delay_ms"] >= 0
-        sizes, delays = pooled["channel_size_bytes"][delivered], pooled["channel_delay_ms"][delivered]
-        plot_delay_vs_size(sizes, delays, self.run_dir / DELAY_VS_SIZE_FILE, params)  # params: the model's lines
-        plot_delay_by_size_class(sizes, delays, self.run_dir / DELAY_BY_SIZE_CLASS_FILE, params)
-
-    def _score(
-        self, scenario: Scenario, configs: list[AgentConfig], supervisor: Supervisor, timing: dict[str, float]
-    ) -> tuple[dict[str, Any], dict[str, Any], dict[str, dict[str, np.ndarray]]]:
-        vehicles: dict[str, Any] = {}
-        runtime_samples: dict[str, Any] = {}
-        channel_samples: dict[str, dict[str, np.ndarray]] = {}
-        for config in configs:
-            outputs = load_vehicle_outputs(self.run_dir / "collected" / f"{config.vehicle_id}.rec")
-            if outputs.done is None:
-                raise RunFailure(f"the collector has no final statistics of {config.vehicle_id}; see {self.run_dir / 'logs'}")
-            pid = int(outputs.done["pid"])
-            if pid != supervisor.processes[config.vehicle_id].pid or pid == os.getpid():
-                raise RunFailure(f"{config.vehicle_id} reported pid {pid}, but the launcher started pid {supervisor.processes[config.vehicle_id].pid}")
-            scored: dict[str, Any] = {}
-            for setting, records in outputs.forecasts.items():
-                scored |= evaluate_forecast_records(scenario, config.object_id, records, config.evaluation_range_m, self.options.evaluation)
-            settings = {name: scored[name].to_json() for name in sorted(scored, key=_setting_order)}
-            alias = NETEM_SETTING.get(config.channel_profile)
-            if alias is not None and "fusion" in settings:
-                settings[alias] = settings["fusion"]  # paper Table 6: the fused map under this channel
-            vehicles[config.vehicle_id] = {
-                "pid": pid,
-                "object_id": config.object_id,
-                "settings": settings,
-                "packets": outputs.done["packets"],
-                "runtime_ms": outputs.done["runtime_ms"],
-                "collaboration": outputs.done.get("collaboration", {}),
-                "tracking": tracking_entry(outputs.done),
-                "callback_errors": outputs.done.get("callback_errors", 0),  # exceptions caught in the agent's Zenoh callbacks
-                "rss_mb": outputs.done.get("rss_mb"),  # the agent's peak RSS (None from an agent that did not report it)
-            }
-            channel_samples[config.vehicle_id] = {
-                key: np.asarray(outputs.done_arrays.get(key, np.zeros(0, dtype=dtype)), dtype=dtype) for key, dtype in CHANNEL_COLUMNS.items()
-            }
-            runtime_samples[config.vehicle_id] = {
-                "individual": outputs.done_arrays.get("individual_runtime_ms", []),
-                "collaborative": outputs.done_arrays.get("collaborative_runtime_ms", []),
-            }
-        metrics = {
-            "scenario": scenario.name,
-            "seed": self.options.seed,
-            "mode": self.options.mode.value,
-            "run_dir": str(self.run_dir),
-            "evaluation": dataclasses.asdict(self.options.evaluation),
-            "timing": timing,
-            "vehicles": vehicles,
-        }
-        return metrics, runtime_samples, channel_samples
-
-
-_SETTING_ORDER = ("individual", "fusion", "fusion_delay", "fusion_delay_drop", "fusion_L_ego", "fusion_L_fused", "fusion_S")
-# The fused setting of a run under a paper channel profile is also reported under its Table 6 name.
-NETEM_SETTING = {"paper-delay": "fusion_delay", "paper-delay-drop": "fusion_delay_drop"}
-# Per-vehicle arrays of the agents' final records that the channel report and plots pool.
-CHANNEL_COLUMNS = {
-    "sent_bytes": np.int32,
-    "channel_size_bytes": np.int32,
-    "channel_delay_ms": np.float64,
-    "channel_dropped": bool,
-    "channel_out_of_range": bool,
-}
-
-
-def _setting_order(name: str) -> tuple[int, str]:
-    return (_SETTING_ORDER.index(name) if name in _SETTING_ORDER else len(_SETTING_ORDER), name)
-
 
 def run_scenario(options: RunOptions, console: Console | None = None) -> dict[str, Any]:
     """Run one scenario end to end and return its metrics (also written to the run directory)."""
@@ -431,19 +351,7 @@ def run_netem_comparison(options: RunOptions, profiles: list[str], console: Cons
         sub = base / _profile_slug(profile)
         console.print(f"channel profile {profile}: {sub}", markup=False, highlight=False)
         runs[profile] = run_scenario(dataclasses.replace(options, netem_profile=profile, out_dir=sub), console)
-    first = runs[profiles[0]]
-    merged = {**first, "run_dir": str(base), "runs": {profile: metrics["run_dir"] for profile, metrics in runs.items()}}
-    merged["channel"] = {profile: metrics.get("channel") for profile, metrics in runs.items()}
-    merged["vehicles"] = {}
-    for vehicle_id, entry in first["vehicles"].items():
-        settings = dict(entry["settings"])
-        for profile, metrics in runs.items():
-            fused = metrics["vehicles"].get(vehicle_id, {}).get("settings", {}).get("fusion")
-            if fused is not None:
-                settings[NETEM_SETTING.get(profile, "fusion" if profile == "none" else f"fusion@{profile}")] = fused
-        merged["vehicles"][vehicle_id] = {**entry, "settings": {name: settings[name] for name in sorted(settings, key=_setting_order)}}
-    write_reports(merged, base)
-    return merged
+    return merge_profile_runs(runs, profiles, base)
 
 
 def _profile_slug(profile: str) -> str:

@@ -37,7 +37,7 @@ class ScenarioSource:
 
 
 def _builtin(name: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
-    from vehicle_agent.scenario.procedural import generate_urban
+    from vehicle_agent.scenario.urban import generate_urban
 
     if name != "urban":
         raise ValueError(f"unknown built-in scenario {name!r}; available: builtin:urban")

@@ -1,21 +1,21 @@
 """The V2V channel model: when (and whether) a broadcast reaches each receiver.
 
-netem.channel: the models and `make_channel`; netem.profile: TOML profile files;
-netem.validation: model quantiles and checks of recorded deliveries; netem.plots: figures
-(import it explicitly: it pulls in matplotlib).
+netem.channel: the models and `make_channel`; netem.params: the model's parameters and per-link
+overrides; netem.profile: TOML profile files; netem.hashing: the stable hash of vehicle ids that
+keys the seeds; netem.validation: model quantiles and checks of recorded deliveries; netem.plots:
+figures (import it explicitly: it pulls in matplotlib).
 """
 
 from netem.channel import (
     PROFILES,
     ChannelModel,
-    ChannelParams,
     Delivery,
     IdealChannel,
-    LinkOverride,
     NetemChannel,
     make_channel,
-    stable_hash,
 )
+from netem.hashing import stable_hash
+from netem.params import ChannelParams, LinkOverride
 
 __all__ = [
     "PROFILES",

@@ -16,13 +16,12 @@ matplotlib.use("Agg")  # headless: runs write files, never open windows
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from netem.channel import ChannelParams  # noqa: E402
+from netem.params import ChannelParams  # noqa: E402
 from netem.validation import size_class_index, size_class_labels  # noqa: E402
 
 PACKET_SIZES_FILE = "packet_sizes.png"
 DELAY_VS_SIZE_FILE = "delay_vs_size.png"
 DELAY_BY_SIZE_CLASS_FILE = "delay_by_size_class.png"
-BUDGET_BYTES = 1500  # 5G NR-V2X message-size bound the paper compares against
 CLASS_COLORS = ("tab:blue", "tab:orange", "tab:red", "tab:green", "tab:purple", "tab:brown")
 
 
@@ -60,9 +59,12 @@ def _pairs(sizes_bytes: np.ndarray, delays_ms: np.ndarray) -> tuple[np.ndarray, 
     return sizes[keep], delays[keep]
 
 
-def plot_packet_sizes(sizes_by_vehicle: dict[str, np.ndarray], path: str | Path, budget_bytes: float = BUDGET_BYTES) -> None:
+def plot_packet_sizes(sizes_by_vehicle: dict[str, np.ndarray], path: str | Path, budget_bytes_by_vehicle: dict[str, float]) -> None:
     """Per-broadcast packet size per vehicle: boxplots with the mean marked and annotated, and
-    the message-size budget as a dashed line."""
+    each vehicle's message-size budget (the run's link setting) as a dashed line."""
+    missing = sorted(set(sizes_by_vehicle) - set(budget_bytes_by_vehicle))
+    if missing:
+        raise ValueError(f"no packet budget given for {missing}")
     title = "per-broadcast packet size"
     data = {v: np.asarray(s, dtype=np.float64).ravel() for v, s in sizes_by_vehicle.items()}
     data = {v: s[np.isfinite(s)] for v, s in data.items()}
@@ -83,9 +85,15 @@ def plot_packet_sizes(sizes_by_vehicle: dict[str, np.ndarray], path: str | Path,
         ax.annotate(
             label, (k, float(values.max()) if values.size else 0.0), textcoords="offset points", xytext=(0, 6), ha="center", fontsize=8
         )
-    ax.axhline(budget_bytes, color="tab:red", linestyle="--", linewidth=1.2, label=f"budget ({budget_bytes:g} B)")
+    budgets = sorted({float(budget_bytes_by_vehicle[v]) for v in vehicles})
+    if len(budgets) == 1:  # one budget for the fleet: one line across
+        ax.axhline(budgets[0], color="tab:red", linestyle="--", linewidth=1.2, label=f"budget ({budgets[0]:g} B)")
+    else:  # per-vehicle budgets: a segment over each box
+        for k, vehicle in enumerate(vehicles):
+            budget = float(budget_bytes_by_vehicle[vehicle])
+            ax.hlines(budget, k - 0.4, k + 0.4, color="tab:red", linestyle="--", linewidth=1.2, label="budget" if k == 0 else None)
     ax.set_xticks(range(len(vehicles)), vehicles)
-    ax.set_ylim(0, 1.12 * max(top, budget_bytes))
+    ax.set_ylim(0, 1.12 * max(top, budgets[-1]))
     ax.set_ylabel("packet size [bytes]")
     _finish(fig, ax, path, title, "upper right", grid_axis="y")
 

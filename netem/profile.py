@@ -29,7 +29,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from netem.channel import ChannelParams, LinkOverride, validate_param
+from netem.params import ChannelParams, LinkOverride, validate_param
 
 # TOML key -> ChannelParams field
 MODEL_KEYS = {

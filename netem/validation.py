@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from scipy import optimize, stats
 
-from netem.channel import ChannelParams
+from netem.params import ChannelParams
 
 PAPER_PARAMS = ChannelParams()
 

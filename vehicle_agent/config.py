@@ -178,11 +178,13 @@ class TrackerConfig:
     @property
     def measurement_std(self) -> float:
         """The resolved measurement noise (never None after construction)."""
-        assert self.measurement_std_m is not None
+        if self.measurement_std_m is None:
+            raise ValueError("tracker.measurement_std_m is unresolved (the config was built without its __post_init__)")
         return float(self.measurement_std_m)
 
 
-FUSION_METHODS = ("gp", "gp-exact", "ivw", "none")
+FUSION_METHODS = ("gp", "gp-exact", "ivw", "none")  # the fusers of collaboration.fusion.make_fuser
+MAX_PACKET_BYTES = 1500  # the V2V packet budget (5G NR-V2X message size, paper section 5), signature included
 
 
 @dataclasses.dataclass(frozen=True)
@@ -245,7 +247,7 @@ class LinkConfig:
     the launcher from the fleet's keys). Packets from senders without a key are rejected.
     """
 
-    max_packet_bytes: int = 1500  # every broadcast, signature included
+    max_packet_bytes: int = MAX_PACKET_BYTES  # every broadcast, signature included
     signing_key_hex: str | None = None
     peer_public_keys: dict[str, str] = dataclasses.field(default_factory=dict)
     max_packet_age_s: float = 1.0  # older than this (GPS time) when usable: rejected as stale

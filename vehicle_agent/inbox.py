@@ -26,18 +26,13 @@ import time
 import numpy as np
 
 from netem.channel import ChannelModel
+from vehicle_agent.codec.packet import REASONS as DECODE_REASONS
 from vehicle_agent.codec.packet import ForecastPacket, PacketError, decode_packet
 from vehicle_agent.codec.signing import PacketVerifier
 
 # Every reason the receive path can count, so metrics.json lists them all (zeros included).
 REJECTION_REASONS = (
-    "undecodable",
-    "unknown_schema_version",
-    "unknown_dictionary",
-    "inconsistent_lengths",
-    "unknown_sender",
-    "bad_signature",
-    "out_of_range",
+    *DECODE_REASONS,
     "replayed",
     "stale",
     "future",

@@ -9,7 +9,6 @@ close. Any failure is logged, reported on the ack key and ends the process non-z
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import queue
 import resource
@@ -22,20 +21,33 @@ import numpy as np
 import zenoh
 
 from netem.channel import make_channel
-from vehicle_agent.clock import RateGate
 from vehicle_agent import compiled
+from vehicle_agent.clock import RateGate
 from vehicle_agent.codec.packet import ForecastPacket, encode_within_budget
 from vehicle_agent.codec.priority import LeftOutTracker, priority_order
 from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, key_from_hex
 from vehicle_agent.collaboration.layer import CollaborationLayer, CollaborativeOutput
 from vehicle_agent.config import AgentConfig, RunMode
 from vehicle_agent.inbox import Freshness, Inbox
-from vehicle_agent.process import log
 from vehicle_agent.prediction.forecast import ForecastSet
+from vehicle_agent.process import log
 from vehicle_agent.scenario.model import Scenario
 from vehicle_agent.stack import StackOutput, VehicleStack
 from vehicle_agent.transport.keys import COLLECTOR_NAME, RunKeys
-from vehicle_agent.transport.records import encode_record
+from vehicle_agent.transport.messages import (
+    Ack,
+    AgentEvent,
+    ControlMessage,
+    DoneRecord,
+    Failed,
+    Finished,
+    ForecastRecord,
+    Start,
+    Stop,
+    Tick,
+    decode_message,
+    encode_message,
+)
 from vehicle_agent.transport.session import client_config
 
 _SEND_TIME = struct.Struct("<q")  # true GPS send time, carried beside the packet for the channel model
@@ -127,7 +139,7 @@ class AgentRuntime:
         compiled.warm_up(["codec"])  # compiled codec loops ready before the first packet arrives
         self.left_out = LeftOutTracker()
         self.broadcast_gate = RateGate(config.broadcast_rate_hz)
-        self.control: queue.Queue[dict[str, Any]] = queue.Queue()
+        self.control: queue.Queue[ControlMessage] = queue.Queue()
         self.stats = AgentStats()
         self.sequence = 0
         self.latest_forecasts: ForecastSet | None = None
@@ -145,7 +157,7 @@ class AgentRuntime:
 
     def _on_clock(self, sample: zenoh.Sample) -> None:
         try:
-            self.control.put(json.loads(sample.payload.to_bytes()))
+            self.control.put(decode_message(sample.payload.to_bytes(), (Tick, Start, Stop)))
         except Exception as error:
             self.stats.callback_errors += 1
             log("bad_control_message", error=repr(error))
@@ -203,7 +215,7 @@ class AgentRuntime:
                 self._control_loop()
             except Exception as error:
                 log("agent_failed", error=repr(error))
-                self._ack({"type": "error", "message": repr(error)})
+                self._ack(Failed(self.config.vehicle_id, repr(error)))
                 return 1
             finally:
                 self._send_done()
@@ -227,31 +239,26 @@ class AgentRuntime:
     def _control_loop(self) -> None:
         while True:
             message = self.control.get()
-            kind = message.get("type")
-            if kind == "tick":
+            if isinstance(message, Tick):
                 self._on_tick(message)
-            elif kind == "start":
+            elif isinstance(message, Start):
                 self._run_realtime(message)
-            elif kind == "stop":
-                expected = {str(peer): int(seq) for peer, seq in message.get("expected", {}).items()}
-                missing = self.inbox.wait_for(expected, self.config.peer_wait_timeout_s)
-                log("stop", reason=message.get("reason"), missing_at_stop=missing)
-                return
             else:
-                log("unknown_control_message", message=message)
+                missing = self.inbox.wait_for(message.expected, self.config.peer_wait_timeout_s)
+                log("stop", reason=message.reason, missing_at_stop=missing)
+                return
 
     # --- lockstep ------------------------------------------------------------------------------
 
-    def _on_tick(self, message: dict[str, Any]) -> None:
-        tick = int(message["tick"])
-        expected = {str(peer): int(seq) for peer, seq in message.get("expected", {}).items()}
+    def _on_tick(self, message: Tick) -> None:
+        tick, expected = message.tick, message.expected
         started = time.perf_counter()
         missing = self.inbox.wait_for(expected, self.config.peer_wait_timeout_s)
         if missing:
             raise AgentFailure(f"tick {tick}: packets announced by {sorted(missing)} never arrived within {self.config.peer_wait_timeout_s} s")
         waited = time.perf_counter()
-        self._process(int(message["gps_ns"]), tick, announced=expected)
-        self._ack({"type": "ack", "tick": tick, "last_seq": self.sequence - 1})
+        self._process(message.gps_ns, tick, announced=expected)
+        self._ack(Ack(self.config.vehicle_id, tick, self.sequence - 1))
         self.stats.peer_wait_s.append(waited - started)
         self.stats.tick_runtime_s.append(time.perf_counter() - waited)
 
@@ -261,10 +268,8 @@ class AgentRuntime:
         offset = self._realtime_offset_ns
         return time.time_ns() + offset if offset is not None else self.gps_now_ns
 
-    def _run_realtime(self, message: dict[str, Any]) -> None:
-        wall_start_ns = int(message["wall_start_ns"])
-        gps_start_ns = int(message["gps_start_ns"])
-        gps_end_ns = int(message["gps_end_ns"])
+    def _run_realtime(self, start: Start) -> None:
+        wall_start_ns, gps_start_ns, gps_end_ns = start.wall_start_ns, start.gps_start_ns, start.gps_end_ns
         self._realtime_offset_ns = gps_start_ns - wall_start_ns
         cfg = self.config
         period_ns = int(1e9 / max(cfg.frame_rate_hz, cfg.prediction_rate_hz, cfg.broadcast_rate_hz))
@@ -276,7 +281,7 @@ class AgentRuntime:
             if wait_s > 0:
                 try:
                     message = self.control.get(timeout=wait_s)
-                    if message.get("type") == "stop":
+                    if isinstance(message, Stop):
                         self.control.put(message)  # let the control loop see it
                         break
                 except queue.Empty:
@@ -292,7 +297,7 @@ class AgentRuntime:
             late_ticks += max(0, next_tick - tick - 1)
             tick = max(tick + 1, next_tick)
         log("realtime_finished", ticks=tick, late_ticks=late_ticks)
-        self._ack({"type": "finished", "last_seq": self.sequence - 1, "late_ticks": late_ticks})
+        self._ack(Finished(self.config.vehicle_id, self.sequence - 1, late_ticks))
 
     # --- one tick -------------------------------------------------------------------------------
 
@@ -316,7 +321,8 @@ class AgentRuntime:
             self._broadcast(self.latest_forecasts, output)
 
     def _collaborate(self, output: StackOutput) -> CollaborativeOutput:
-        assert self.collaboration is not None and output.forecasts is not None and output.forecast_frame_index is not None
+        if self.collaboration is None or output.forecasts is None or output.forecast_frame_index is None:
+            raise AgentFailure("a collaboration cycle without a collaboration layer or without local forecasts")
         frame_gps_ns = int(self.scenario.timestamps_ns[output.forecast_frame_index])
         prediction_gps_ns = self.stack.clock.to_gps_ns(output.forecasts.prediction_time_ns, frame_gps_ns)
         x, y, _ = self.stack.ego_pose(output.forecast_frame_index)
@@ -351,70 +357,71 @@ class AgentRuntime:
         self.stats.budget_limited += int(encoded.left_out > 0)
 
     def _publish_forecasts(self, output: StackOutput, tick: int, setting: str, forecasts: ForecastSet, fused: CollaborativeOutput | None = None) -> None:
-        assert output.forecast_frame_index is not None
-        header = {
-            "kind": "forecast",
-            "vehicle": self.config.vehicle_id,
-            "setting": setting,
-            "tick": tick,
-            "gps_ns": output.gps_time_ns,
-            "frame_index": output.forecast_frame_index,
-            "prediction_time_ns": forecasts.prediction_time_ns,
-            "step_s": forecasts.step_s,
-        }
-        arrays = {
-            "target_id": forecasts.target_id,
-            "target_class": forecasts.target_class.astype(np.int8),
-            "size_m": forecasts.size_m.astype(np.float32),
-            "state_xy_m": forecasts.state_xy_m,
-            "yaw_rad": forecasts.yaw_rad.astype(np.float32),
-            "mean_xy_m": forecasts.mean_xy_m.astype(np.float32),
-            "var_xy_m2": forecasts.var_xy_m2.astype(np.float32),
-        }
+        if output.forecast_frame_index is None:
+            raise AgentFailure(f"tick {tick}: forecasts without the frame they were made from")
+        fusion_flags: dict[str, Any] = {}
         if fused is not None:
-            arrays |= {
+            fusion_flags = {
                 "category": fused.category,
                 "pooled": fused.pooled,
                 "gate_open": fused.gate_open,
                 "local_mean_xy_m": fused.local_mean_xy_m.astype(np.float32),
                 "local_var_xy_m2": fused.local_var_xy_m2.astype(np.float32),
             }
-        self._out_pub.put(encode_record(header, arrays))
+        record = ForecastRecord(
+            vehicle=self.config.vehicle_id,
+            setting=setting,
+            tick=tick,
+            gps_ns=output.gps_time_ns,
+            frame_index=output.forecast_frame_index,
+            prediction_time_ns=forecasts.prediction_time_ns,
+            step_s=forecasts.step_s,
+            target_id=forecasts.target_id,
+            target_class=forecasts.target_class.astype(np.int8),
+            size_m=forecasts.size_m.astype(np.float32),
+            state_xy_m=forecasts.state_xy_m,
+            yaw_rad=forecasts.yaw_rad.astype(np.float32),
+            mean_xy_m=forecasts.mean_xy_m.astype(np.float32),
+            var_xy_m2=forecasts.var_xy_m2.astype(np.float32),
+            **fusion_flags,
+        )
+        self._out_pub.put(encode_message(record))
         self.stats.forecast_records += 1
 
     def _send_done(self) -> None:
-        header = {
-            "kind": "done",
-            "vehicle": self.config.vehicle_id,
-            "pid": os.getpid(),
-            "n_forecast_records": self.stats.forecast_records,
-            "detections_seen": self.stack.detections_seen,
-            "ego_missing_frames": self.stack.ego_missing_frames,
-            "collaboration": self.collaboration_counters,
-            "tracking": self.stack.tracking_summary(),  # CLEAR MOT of the tracks vs the ground truth in range
-            "rss_mb": peak_rss_mb(),
-            **self.stats.to_json(self.inbox),
-        }
-        samples = {
-            "individual_runtime_ms": np.asarray(self.stats.individual_runtime_s) * 1e3,
-            "collaborative_runtime_ms": np.asarray(self.stats.collaborative_runtime_s) * 1e3,
-            "sent_bytes": np.asarray(self.stats.sent_bytes, dtype=np.int32),  # per broadcast
+        stats = self.stats.to_json(self.inbox)
+        done = DoneRecord(
+            vehicle=self.config.vehicle_id,
+            pid=os.getpid(),
+            n_forecast_records=self.stats.forecast_records,
+            detections_seen=self.stack.detections_seen,
+            ego_missing_frames=self.stack.ego_missing_frames,
+            collaboration=self.collaboration_counters,
+            tracking=self.stack.tracking_summary(),  # CLEAR MOT of the tracks vs the ground truth in range
+            rss_mb=peak_rss_mb(),
+            packets=stats["packets"],
+            runtime_ms=stats["runtime_ms"],
+            callback_errors=stats["callback_errors"],
+            individual_runtime_ms=np.asarray(self.stats.individual_runtime_s) * 1e3,
+            collaborative_runtime_ms=np.asarray(self.stats.collaborative_runtime_s) * 1e3,
+            sent_bytes=np.asarray(self.stats.sent_bytes, dtype=np.int32),  # per broadcast
             **self.inbox.channel_log.arrays(),  # per received packet: size, delay, loss
-        }
-        record = encode_record(header, samples)
+        )
+        summary = {field.name: getattr(done, field.name) for field in dataclasses.fields(done) if not isinstance(getattr(done, field.name), np.ndarray)}  # for the log
+        record = encode_message(done)
         deadline = time.monotonic() + DONE_TIMEOUT_S
         try:
             # Closing a session may drop what is still batched: wait for the collector's receipt.
             while True:
                 self._out_pub.put(record)
                 if self._receipt.wait(DONE_RESEND_S):
-                    log("done", **header)
+                    log("done", **summary)
                     return
                 if time.monotonic() > deadline:
-                    log("done_not_confirmed", timeout_s=DONE_TIMEOUT_S, **header)
+                    log("done_not_confirmed", timeout_s=DONE_TIMEOUT_S, **summary)
                     return
         except Exception as error:
             log("done_not_sent", error=repr(error))
 
-    def _ack(self, message: dict[str, Any]) -> None:
-        self._ack_pub.put(json.dumps({"vehicle": self.config.vehicle_id, **message}).encode())
+    def _ack(self, event: AgentEvent) -> None:
+        self._ack_pub.put(encode_message(event))

@@ -105,7 +105,7 @@ class VehicleStack:
         runtime_s = time.perf_counter() - started
         if tracked_frame is not None:
             tracks = self.tracker.tracks
-            self.tracking_evaluator.update(tracked_frame, tracks.track_id, tracks.x[:, :2])
+            self.tracking_evaluator.update(tracked_frame, tracks.track_id, tracks.state[:, :2])
         return StackOutput(
             gps_time_ns=gps_time_ns,
             local_time_ns=local_ns,
@@ -129,7 +129,8 @@ def make_detector(config: AgentConfig, scenario: Scenario, replay: SceneReplay) 
         return lambda frame: noisy.detect(replay.view(frame), frame)
     if kind is DetectorKind.REPLAY:
         path = config.replay_path
-        assert path is not None  # AgentConfig requires it for this detector
+        if path is None:  # AgentConfig requires it for this detector
+            raise ValueError(f"vehicle {config.vehicle_id!r}: the replay detector needs replay_path")
         detector = ReplayDetector(load_detection_table(path, scenario.timestamps_ns), config.detectors.replay.min_score, config.perception_range_m)
         ego = replay.ego_index
         # No ray casting here: the file already is what the detector saw.

@@ -28,7 +28,8 @@ from launcher.evaluation.metrics import (
     timestamp_metrics,
 )
 from vehicle_agent.scenario.model import NS_PER_S, Scenario
-from vehicle_agent.transport.records import decode_record, read_records
+from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, MessageError, decode_message
+from vehicle_agent.transport.records import read_records
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 DEFAULT_IOU_THRESHOLD = 0.5
@@ -50,21 +51,24 @@ class EvaluationConfig:
 class VehicleOutputs:
     """Everything the collector stored for one vehicle."""
 
-    forecasts: dict[str, list[tuple[dict[str, Any], dict[str, np.ndarray]]]]  # by setting
-    done: dict[str, Any] | None
-    done_arrays: dict[str, np.ndarray]
+    forecasts: dict[str, list[ForecastRecord]]  # by setting
+    done: DoneRecord | None
 
 
 def load_vehicle_outputs(path: Path) -> VehicleOutputs:
-    forecasts: dict[str, list[tuple[dict[str, Any], dict[str, np.ndarray]]]] = collections.defaultdict(list)
-    done, done_arrays = None, {}
-    for record in read_records(path):
-        header, arrays = decode_record(record)
-        if header.get("kind") == "forecast":
-            forecasts[header["setting"]].append((header, arrays))
-        elif header.get("kind") == "done":
-            done, done_arrays = header, arrays
-    return VehicleOutputs(forecasts=dict(forecasts), done=done, done_arrays=done_arrays)
+    """The records of one vehicle's collector file (MessageError, naming the file, on one that is not a record)."""
+    forecasts: dict[str, list[ForecastRecord]] = collections.defaultdict(list)
+    done = None
+    for index, payload in enumerate(read_records(path)):
+        try:
+            record = decode_message(payload, (ForecastRecord, DoneRecord))
+        except MessageError as error:
+            raise MessageError(f"{path}: record {index}: {error}") from error
+        if isinstance(record, ForecastRecord):
+            forecasts[record.setting].append(record)
+        else:
+            done = record
+    return VehicleOutputs(forecasts=dict(forecasts), done=done)
 
 
 def ground_truth_positions(scenario: Scenario, times_ns: NDArrayInt) -> tuple[NDArrayFloat, NDArrayBool]:
@@ -102,8 +106,7 @@ def _with_coverage(metrics: TimestampMetrics, counts: tuple[int, int, int]) -> T
 def score_record(
     scenario: Scenario,
     ego_index: int,
-    header: dict[str, Any],
-    arrays: dict[str, np.ndarray],
+    record: ForecastRecord,
     eval_range_m: float,
     config: EvaluationConfig,
 ) -> dict[str, TimestampMetrics]:
@@ -115,29 +118,31 @@ def score_record(
     received shares, before / after fusion, so both are scored on the same targets) and `fusion_S`.
     With the records' variances, each also counts its calibration (`coverage_counts`).
     """
-    frame = int(header["frame_index"])
-    mean_xy = arrays["mean_xy_m"].astype(np.float64)
+    frame = record.frame_index
+    mean_xy = record.mean_xy_m.astype(np.float64)
     n_steps = mean_xy.shape[1]
     # The forecast's physical anchor is the frame it was made from, whatever its clock said.
-    offsets_ns = np.round(np.arange(1, n_steps + 1) * float(header["step_s"]) * NS_PER_S).astype(np.int64)
+    offsets_ns = np.round(np.arange(1, n_steps + 1) * record.step_s * NS_PER_S).astype(np.int64)
     future_xy, future_valid = ground_truth_positions(scenario, scenario.timestamps_ns[frame] + offsets_ns)
     in_range = np.linalg.norm(scenario.xy[frame] - scenario.xy[frame, ego_index], axis=1) <= eval_range_m
     gt = np.flatnonzero(scenario.valid[frame] & ~scenario.is_iv & in_range & future_valid.all(axis=1))
     gt_boxes = np.column_stack([scenario.xy[frame, gt], scenario.size_m[gt, :2], scenario.yaw_rad[frame, gt]])
-    forecast_boxes = np.column_stack([arrays["state_xy_m"], arrays["size_m"][:, :2].astype(np.float64), arrays["yaw_rad"].astype(np.float64)])
+    forecast_boxes = np.column_stack([record.state_xy_m, record.size_m[:, :2].astype(np.float64), record.yaw_rad.astype(np.float64)])
     match = greedy_match(rotated_bev_iou(gt_boxes, forecast_boxes), config.iou_threshold)
     gt_future = future_xy[gt]
-    setting = str(header["setting"])
-    var_xy = arrays["var_xy_m2"].astype(np.float64) if "var_xy_m2" in arrays else None
+    setting = record.setting
+    var_xy = record.var_xy_m2.astype(np.float64) if record.var_xy_m2 is not None else None
     results = {setting: timestamp_metrics(gt_future, mean_xy, match, config.tsr_threshold_m)}
     if var_xy is not None:
         results[setting] = _with_coverage(results[setting], coverage_counts(gt_future, mean_xy, var_xy, match))
     if setting == "fusion":
-        category = arrays["category"]
-        local_l = (category == _CATEGORY_L) & arrays["pooled"].astype(bool)
-        local_var = arrays["local_var_xy_m2"].astype(np.float64) if "local_var_xy_m2" in arrays else None
+        category, pooled, local_mean = record.category, record.pooled, record.local_mean_xy_m
+        if category is None or pooled is None or local_mean is None:
+            raise MessageError(f"fusion record of {record.vehicle} at tick {record.tick} lacks its node flags (category, pooled, local_mean_xy_m)")
+        local_l = (category == _CATEGORY_L) & pooled.astype(bool)
+        local_var = record.local_var_xy_m2.astype(np.float64) if record.local_var_xy_m2 is not None else None
         subsets = {
-            "fusion_L_ego": (local_l, arrays["local_mean_xy_m"].astype(np.float64), local_var),
+            "fusion_L_ego": (local_l, local_mean.astype(np.float64), local_var),
             "fusion_L_fused": (local_l, mean_xy, var_xy),
             "fusion_S": (category == _CATEGORY_S, mean_xy, var_xy),
         }
@@ -153,7 +158,7 @@ def score_record(
 def evaluate_forecast_records(
     scenario: Scenario,
     ego_object_id: int,
-    records: list[tuple[dict[str, Any], dict[str, np.ndarray]]],
+    records: list[ForecastRecord],
     eval_range_m: float,
     config: EvaluationConfig,
 ) -> dict[str, AggregateMetrics]:
@@ -161,8 +166,8 @@ def evaluate_forecast_records(
     and TSR are NaN: see BREAKDOWN_SETTINGS)."""
     ego = scenario.index_of(ego_object_id)
     per_setting: dict[str, list[TimestampMetrics]] = collections.defaultdict(list)
-    for header, arrays in records:
-        for setting, metrics in score_record(scenario, ego, header, arrays, eval_range_m, config).items():
+    for record in records:
+        for setting, metrics in score_record(scenario, ego, record, eval_range_m, config).items():
             per_setting[setting].append(metrics)
     out = {setting: aggregate(values) for setting, values in per_setting.items()}
     for setting in BREAKDOWN_SETTINGS:
@@ -174,13 +179,12 @@ def evaluate_forecast_records(
 # --- tracking (CLEAR MOT, computed by each agent against the ground truth in its range) ---------
 
 
-def tracking_entry(done: dict[str, Any] | None) -> dict[str, Any] | None:
+def tracking_entry(done: DoneRecord | None) -> dict[str, Any] | None:
     """The per-vehicle `tracking` entry of metrics.json from the agent's final record:
     {tracker, detector, mota, motp_m, id_switches, false_negatives, false_positives, gt_count,
     matches, frames, match_threshold_m} (see vehicle_agent/perception/tracking_metrics.py);
     None when the record has none (an agent of an older version)."""
-    tracking = (done or {}).get("tracking")
-    return dict(tracking) if isinstance(tracking, dict) else None
+    return dict(done.tracking) if done is not None and done.tracking is not None else None
 
 
 def attach_tracking(metrics: dict[str, Any], run_dir: Path) -> None:

@@ -25,7 +25,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from schemas.train_dictionary import replay_forecasts  # noqa: E402
+from launcher.train_dictionary import replay_forecasts  # noqa: E402
 from vehicle_agent.codec.packet import DEFAULT_POSITION_QUANTUM_M, ForecastPacket, decode_packet, encode_packet, encode_within_budget  # noqa: E402
 from vehicle_agent.codec.priority import LeftOutTracker, priority_order  # noqa: E402
 from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, derive_keypair  # noqa: E402

@@ -15,8 +15,8 @@ import pytest
 from tests.integration.support import launch, read_metrics
 from tests.unit.vehicle_agent.collaboration.fusion import test_recorded_cycles as replay
 from vehicle_agent.collaboration.recording import RECORD_ENV, read_cycle
+from vehicle_agent.perception.occlusion_summary import iv_occlusion
 from vehicle_agent.scenario.model import Scenario
-from vehicle_agent.scenario.virtual_ivs import iv_occlusion
 
 pytestmark = pytest.mark.integration
 

@@ -15,7 +15,7 @@ import zstandard
 
 import schemas
 
-# Trained by `python -m schemas.train_dictionary` from the builtin scenario (see that script).
+# Trained by `python -m launcher.train_dictionary` from the builtin scenario (see that script).
 DICTIONARY_PATH = Path(schemas.__file__).resolve().parent / "v2v_targets.zdict"
 COMPRESSION_LEVEL = 9  # 0.8 B a target smaller than level 3 on these planes, for ~12 us a packet
 FRAME_FORMAT = zstandard.FORMAT_ZSTD1_MAGICLESS  # the 4-byte magic number is implied by the packet

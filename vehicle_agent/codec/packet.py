@@ -34,10 +34,11 @@ from schemas.v2v.SignatureScheme import SignatureScheme
 from vehicle_agent.codec import compression, planes
 from vehicle_agent.codec.priority import priority_order as default_priority_order
 from vehicle_agent.codec.signing import SIGNATURE_BYTES, PacketSigner, PacketVerifier
+from vehicle_agent.config import MAX_PACKET_BYTES
 from vehicle_agent.prediction.forecast import ForecastSet
 
 SCHEMA_VERSION = 3
-DEFAULT_MAX_BYTES = 1500
+DEFAULT_MAX_BYTES = MAX_PACKET_BYTES
 DEFAULT_POSITION_QUANTUM_M = 0.08  # forecast positions within 0.04 m
 MAX_POSITION_QUANTUM_M = 0.1  # keeps the stated bound quantum / 2 <= 0.05 m
 MAX_STEP_S = 60.0
@@ -53,20 +54,21 @@ VARIANCE_MAX_M2 = planes.VARIANCE_MAX_M2
 VARIANCE_REL_ERROR = float(np.expm1(VARIANCE_LOG_STEP / 2))
 SIZE_QUANTUM_M = planes.SIZE_QUANTUM_M
 STATE_QUANTUM_M = planes.STATE_QUANTUM_M
-REASONS = (
+REASONS = (  # why a received buffer is rejected while decoding (the inbox counts these and its own)
     "undecodable",
     "unknown_schema_version",
     "unknown_dictionary",
+    "inconsistent_lengths",
     "unknown_sender",
     "bad_signature",
     "out_of_range",
-    "inconsistent_lengths",
 )
 MIN_POSITION_QUANTUM_M = 0.001  # keeps the velocity lead prediction (in quanta) small
 # schemas.v2v.Header in one struct call: the same bytes as the generated CreateHeader and
 # accessors (tests/unit/schemas checks both ways) at a fraction of their 13 calls each.
 HEADER_STRUCT = struct.Struct("<qqqiiIffIhHBB2x")
-assert HEADER_STRUCT.size == Header.SizeOf()
+if HEADER_STRUCT.size != Header.SizeOf():
+    raise ImportError(f"HEADER_STRUCT packs {HEADER_STRUCT.size} bytes, the generated Header {Header.SizeOf()}: regenerate schemas/v2v or mend the struct")
 _MIN_BODY_BYTES = 12  # root offset, vtable, table offset: anything shorter is noise
 _PROPORTIONAL_STEPS = 3  # budget fitting: encodes guided by the size per target, then bisection
 _MAX_FIT_ENCODES = 8
@@ -76,7 +78,8 @@ class PacketError(ValueError):
     """A received buffer that cannot be used; `reason` (one of REASONS) is a short counter key."""
 
     def __init__(self, reason: str, detail: str) -> None:
-        assert reason in REASONS, reason
+        if reason not in REASONS:
+            raise ValueError(f"unknown rejection reason {reason!r} (one of {', '.join(REASONS)})")
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
 

@@ -77,7 +77,7 @@ class CollaborationLayer:
         # never looser than the track's own (calibrated) one-step forecast, which the filtered
         # state is at least as certain as. Raw P overstates the error several times over
         # (prediction/kalman_calibration.py), which let a neighbour's share 1.7 m away through.
-        track_var = np.stack([tracks.p[:, 0, 0], tracks.p[:, 1, 1]], axis=1) if len(tracks) else np.zeros((0, 2))
+        track_var = np.stack([tracks.covariance[:, 0, 0], tracks.covariance[:, 1, 1]], axis=1) if len(tracks) else np.zeros((0, 2))
         if local.n_steps:
             track_var = np.minimum(track_var, local.var_xy_m2[:, 0])
         self.map.update_by_predictor(local, track_var)
@@ -140,7 +140,7 @@ class CollaborationLayer:
         # TrackBank.cov_trace / cov_trace_median in the same pass (the median's numpy sort was
         # most of this step's time); tests check it against the TrackBank properties
         return _kf_gate(
-            kernel_array(track_id, np.int64), kernel_array(tracks.track_id, np.int64), kernel_array(tracks.p), kernel_array(tracks.cov_trace_history),
+            kernel_array(track_id, np.int64), kernel_array(tracks.track_id, np.int64), kernel_array(tracks.covariance), kernel_array(tracks.cov_trace_history),
             kernel_array(tracks.streak, np.int64), int(self.config.min_streak), float(self.config.cov_ratio),
         )  # fmt: skip
 

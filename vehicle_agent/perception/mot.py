@@ -158,7 +158,7 @@ class MultiObjectTracker:
         was_confirmed = bank.hits >= cfg.min_hits
         gates_m = euclidean_gates_m(bank.object_class, was_confirmed, cfg)
         cost, admissible = association_costs(
-            bank.x[:, :2], bank.p[:, :2, :2], bank.object_class, gates_m,
+            bank.state[:, :2], bank.covariance[:, :2, :2], bank.object_class, gates_m,
             detections.xy_m, detections.object_class, cfg.measurement_std, cfg.nis_gate,
         )
         track_rows, det_rows = assign(cost, admissible)

@@ -21,11 +21,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from netem.channel import stable_hash  # the same 64-bit hash seeds the channel's packet draws
+from netem.hashing import stable_hash  # the same 64-bit hash seeds the channel's packet draws
 from vehicle_agent.config import NoisyDetectorConfig
 from vehicle_agent.perception.detections import UNKNOWN_ID, Detections, FrameView
 from vehicle_agent.scenario.model import ObjectClass
-from vehicle_agent.scenario.procedural import CLASS_SPECS
+from vehicle_agent.scenario.urban import CLASS_SPECS
 from vehicle_agent.typing import NDArrayFloat
 
 # Mixed into every seed so that this stream differs from any other consumer of the run seed

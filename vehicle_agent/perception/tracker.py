@@ -30,8 +30,8 @@ class TrackBank:
 
     track_id: NDArrayInt
     object_class: NDArrayInt
-    x: NDArrayFloat  # (K, 6) [x, y, vx, vy, ax, ay]
-    p: NDArrayFloat  # (K, 6, 6)
+    state: NDArrayFloat  # (K, 6) filtered state [x, y, vx, vy, ax, ay]
+    covariance: NDArrayFloat  # (K, 6, 6) its covariance
     last_update_ns: NDArrayInt  # (K,) time the filter was last propagated to
     size_m: NDArrayFloat  # (K, 3) EMA of the detected box size
     yaw_rad: NDArrayFloat  # (K,)
@@ -47,8 +47,8 @@ class TrackBank:
         return cls(
             track_id=np.zeros(0, dtype=np.int64),
             object_class=np.zeros(0, dtype=np.int64),
-            x=np.zeros((0, 6)),
-            p=np.zeros((0, 6, 6)),
+            state=np.zeros((0, 6)),
+            covariance=np.zeros((0, 6, 6)),
             last_update_ns=np.zeros(0, dtype=np.int64),
             size_m=np.zeros((0, 3)),
             yaw_rad=np.zeros(0),
@@ -73,7 +73,7 @@ class TrackBank:
     @property
     def cov_trace(self) -> NDArrayFloat:
         """(K,) trace of the current filter covariance (paper's u)."""
-        return np.einsum("kii->k", self.p)
+        return np.einsum("kii->k", self.covariance)
 
     @property
     def cov_trace_median(self) -> NDArrayFloat:
@@ -146,7 +146,7 @@ def predict_tracks(tracks: TrackBank, frame_time_ns: int, accel_noise_std_mps2: 
     if not len(tracks):
         return
     dt_s = (frame_time_ns - tracks.last_update_ns) / NS_PER_S
-    tracks.x, tracks.p = kalman.predict(tracks.x, tracks.p, dt_s, accel_noise_std_mps2)
+    tracks.state, tracks.covariance = kalman.predict(tracks.state, tracks.covariance, dt_s, accel_noise_std_mps2)
     tracks.last_update_ns = np.full(len(tracks), frame_time_ns, dtype=np.int64)
     tracks.age_frames = tracks.age_frames + 1
 
@@ -155,9 +155,9 @@ def correct_tracks(tracks: TrackBank, track_rows: NDArrayInt, detections: Detect
     """Kalman update of tracks `track_rows` with detections `det_rows` (pairs), box EMA, hits."""
     if not det_rows.size:
         return
-    x_upd, p_upd = kalman.update(tracks.x[track_rows], tracks.p[track_rows], detections.xy_m[det_rows], config.measurement_std)
-    tracks.x[track_rows] = x_upd
-    tracks.p[track_rows] = p_upd
+    x_upd, p_upd = kalman.update(tracks.state[track_rows], tracks.covariance[track_rows], detections.xy_m[det_rows], config.measurement_std)
+    tracks.state[track_rows] = x_upd
+    tracks.covariance[track_rows] = p_upd
     alpha = config.size_ema_alpha
     tracks.size_m[track_rows] = (1 - alpha) * tracks.size_m[track_rows] + alpha * detections.size_m[det_rows]
     tracks.yaw_rad[track_rows] = detections.yaw_rad[det_rows]
@@ -173,7 +173,7 @@ def coast_tracks(tracks: TrackBank, updated_rows: NDArrayInt) -> None:
     tracks.streak = np.where(updated, 0, tracks.streak + 1)
     coasting = ~updated
     if np.any(coasting):
-        velocity = tracks.x[coasting, 2:4]
+        velocity = tracks.state[coasting, 2:4]
         moving = np.linalg.norm(velocity, axis=1) > _MIN_SPEED_FOR_YAW_MPS
         coast_yaw = tracks.yaw_rad[coasting]
         coast_yaw[moving] = np.arctan2(velocity[moving, 1], velocity[moving, 0])
@@ -203,8 +203,8 @@ def new_tracks(
     return TrackBank(
         track_id=np.asarray(track_id, dtype=np.int64).copy(),
         object_class=detections.object_class[rows].copy(),
-        x=x,
-        p=p,
+        state=x,
+        covariance=p,
         last_update_ns=np.full(n, frame_time_ns, dtype=np.int64),
         size_m=detections.size_m[rows].copy(),
         yaw_rad=detections.yaw_rad[rows].copy(),
@@ -224,5 +224,5 @@ def record_history(tracks: TrackBank) -> None:
     tracks.cov_trace_history = np.roll(tracks.cov_trace_history, -1, axis=1)
     tracks.cov_trace_history[:, -1] = tracks.cov_trace
     tracks.history_xy_m = np.roll(tracks.history_xy_m, -1, axis=1)
-    tracks.history_xy_m[:, -1] = tracks.x[:, :2]
+    tracks.history_xy_m[:, -1] = tracks.state[:, :2]
     tracks.history_valid = np.minimum(tracks.history_valid + 1, HISTORY_FRAMES)

@@ -24,7 +24,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from vehicle_agent.prediction.learned import LEARNED_KINDS, ModelConfig, build_network
+from vehicle_agent.prediction.learned import build_network
+from vehicle_agent.prediction.model_config import LEARNED_KINDS, ModelConfig
 
 CHECKPOINT_FORMAT = 1
 SHIPPED_DIR = Path(__file__).resolve().parent / "checkpoints"

@@ -106,8 +106,8 @@ def filtered_tracks(history_xy_m: NDArrayFloat, step_s: float, tracker: TrackerC
     return TrackBank(
         track_id=np.arange(w, dtype=np.int64),
         object_class=np.asarray(object_class, dtype=np.int64).copy(),
-        x=x,
-        p=p,
+        state=x,
+        covariance=p,
         last_update_ns=np.zeros(w, dtype=np.int64),
         size_m=np.ones((w, 3)),
         yaw_rad=np.asarray(yaw_rad, dtype=np.float64).copy(),

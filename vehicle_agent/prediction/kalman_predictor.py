@@ -24,7 +24,7 @@ class KalmanPredictor:
         """Forecast every track from its state at `prediction_time_ns` (all tracks share it)."""
         if len(tracks) == 0:
             return ForecastSet.empty(prediction_time_ns, step_s, n_steps)
-        mean_xy, var_xy = kalman.rollout(tracks.x, tracks.p, step_s, n_steps, self.accel_noise_std_mps2)
+        mean_xy, var_xy = kalman.rollout(tracks.state, tracks.covariance, step_s, n_steps, self.accel_noise_std_mps2)
         var_xy = np.maximum(var_xy, 0.0)
         if self.calibration is not None:
             var_xy = var_xy * self.calibration.scale(tracks.object_class, tracks.hits, np.arange(1, n_steps + 1) * step_s)[:, :, None]

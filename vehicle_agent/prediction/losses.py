@@ -21,9 +21,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from vehicle_agent.prediction.learned import ModelConfig, gaussian_steps
-
-NLL_TARGETS = ("integrated", "steps")
+from vehicle_agent.prediction.learned import gaussian_steps
+from vehicle_agent.prediction.model_config import ModelConfig
+from vehicle_agent.prediction.recipe import NLL_TARGETS
 
 
 def gaussian_nll(target: torch.Tensor, mean: torch.Tensor, log_var: torch.Tensor, beta: float = 0.0) -> torch.Tensor:

@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import torch
 from torch import nn
 
-if TYPE_CHECKING:
-    from vehicle_agent.prediction.learned import ModelConfig
+from vehicle_agent.prediction.model_config import ModelConfig
 
 
 class LstmNet(nn.Module):

@@ -28,93 +28,14 @@ import torch
 
 from vehicle_agent.prediction.checkpoint import Checkpoint
 from vehicle_agent.prediction.encoding import encode_history, rotate_xy
-from vehicle_agent.prediction.learned import KINEMATIC_SKIPS, LEARNED_KINDS, ModelConfig, base_features, build_network, gaussian_steps
-from vehicle_agent.prediction.losses import NLL_TARGETS, prediction_nll, training_loss
+from vehicle_agent.prediction.learned import base_features, build_network, gaussian_steps
+from vehicle_agent.prediction.losses import prediction_nll, training_loss
+from vehicle_agent.prediction.model_config import ModelConfig
+from vehicle_agent.prediction.recipe import TrainingRecipe
 from vehicle_agent.prediction.windows import Windows, split_by_group
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat
 
 MIN_SCALE_M = 1e-3  # keeps the normalisation finite on a data set of parked cars
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainingRecipe:
-    """How a checkpoint is trained (all of it is saved in the checkpoint)."""
-
-    kind: str = "lstm"
-    history_s: float = 1.0  # paper "12": 1 s history, 2 s horizon; "23": 2 s / 3 s
-    horizon_s: float = 2.0
-    step_s: float = 0.1
-    hidden_size: int = 64
-    num_layers: int = 1
-    num_heads: int = 4
-    feedforward_size: int = 128
-    dropout: float = 0.0
-    rotate_to_heading: bool = True
-    kinematic_skip: str = "kf"  # what the mean corrects (see learned.gaussian_steps); "tracker": the Kalman baseline's rollout
-    correction_ramp: bool = True
-    correction_ramp_power: float = 1.0  # the ramp is (k / F)^power
-    nll_target: str = "integrated"
-    beta_nll: float = 0.5  # 0: the plain Gaussian NLL; > 0: beta-NLL weighting (see losses.py)
-    epsilon_m: float = 0.01  # FGSM step on the history positions, in metres
-    adversarial_weight: float = 1.0
-    attack_moves_skip: bool = True  # False: the FGSM history moves the network's input only, the skip stays clean (see losses.py)
-    truncate_probability: float = 0.3
-    # Track wander (see add_wander): real tracks of standing objects drift by centimetres at
-    # ~0.1 m/s while synthetic ones stand perfectly still; a `wander_probability` share of the
-    # synthetic (builtin:) windows gets a slow sinusoidal offset of up to `wander_amplitude_m` each epoch.
-    wander_amplitude_m: float = 0.0
-    wander_probability: float = 0.5
-    min_step_std_m: float = 0.01  # variance floor of one step displacement (see ModelConfig)
-    learning_rate: float = 1e-3
-    gradient_clip_norm: float = 1.0
-    batch_size: int = 256
-    max_epochs: int = 30
-    patience_epochs: int = 5
-    validation_fraction: float = 0.15
-    stride_steps: int = 2  # anchors every this many steps (neighbouring windows are near copies)
-    # Feed the positions a tracker would hold (the default tracker's CA filter run over each
-    # history, as in the agent and in evaluate-predictor) instead of the raw annotations.
-    filter_history: bool = True
-    seed: int = 0
-    threads: int = 2
-
-    def __post_init__(self) -> None:
-        if self.kind not in LEARNED_KINDS:
-            raise ValueError(f"kind must be one of {', '.join(LEARNED_KINDS)}, got {self.kind!r}")
-        if self.kinematic_skip not in KINEMATIC_SKIPS:
-            raise ValueError(f"kinematic_skip must be one of {', '.join(KINEMATIC_SKIPS)}, got {self.kinematic_skip!r}")
-        if self.nll_target not in NLL_TARGETS:
-            raise ValueError(f"nll_target must be one of {', '.join(NLL_TARGETS)}, got {self.nll_target!r}")
-        for name in ("history_s", "horizon_s", "step_s", "learning_rate", "gradient_clip_norm", "min_step_std_m", "correction_ramp_power"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("history_s", "horizon_s"):
-            steps = getattr(self, name) / self.step_s
-            if abs(steps - round(steps)) > 1e-6:
-                raise ValueError(f"{name} ({getattr(self, name)} s) must be a whole number of steps of {self.step_s} s")
-        if self.history_steps < 2:
-            raise ValueError(f"history_s must cover at least 2 steps, got {self.history_steps}")
-        for name in ("hidden_size", "num_layers", "num_heads", "feedforward_size", "batch_size", "max_epochs", "patience_epochs", "stride_steps", "threads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if not 0.0 <= self.beta_nll <= 1.0:
-            raise ValueError(f"beta_nll must be in [0, 1], got {self.beta_nll}")
-        if self.epsilon_m < 0 or self.adversarial_weight < 0:
-            raise ValueError("epsilon_m and adversarial_weight must be >= 0")
-        if self.wander_amplitude_m < 0 or not 0.0 <= self.wander_probability <= 1.0:
-            raise ValueError(f"wander_amplitude_m must be >= 0 and wander_probability in [0, 1], got {self.wander_amplitude_m}, {self.wander_probability}")
-        if not 0.0 <= self.truncate_probability <= 1.0:
-            raise ValueError(f"truncate_probability must be in [0, 1], got {self.truncate_probability}")
-        if not 0.0 < self.validation_fraction < 1.0:
-            raise ValueError(f"validation_fraction must be in (0, 1), got {self.validation_fraction}")
-
-    @property
-    def history_steps(self) -> int:
-        return int(round(self.history_s / self.step_s))
-
-    @property
-    def horizon_steps(self) -> int:
-        return int(round(self.horizon_s / self.step_s))
 
 
 @dataclasses.dataclass(frozen=True)

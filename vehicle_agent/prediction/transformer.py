@@ -3,13 +3,10 @@ current step's token emitting every horizon step's Gaussian displacement at once
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import torch
 from torch import nn
 
-if TYPE_CHECKING:
-    from vehicle_agent.prediction.learned import ModelConfig
+from vehicle_agent.prediction.model_config import ModelConfig
 
 
 class TransformerNet(nn.Module):

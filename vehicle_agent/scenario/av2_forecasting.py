@@ -24,8 +24,8 @@ import numpy as np
 from vehicle_agent.scenario.arrow_tables import checked_table, numbers, strings
 from vehicle_agent.scenario.conversion import FORD_FUSION_HYBRID_SIZE_M, ProgressFn, RawDataError, silent
 from vehicle_agent.scenario.model import ObjectClass, Scenario
-from vehicle_agent.scenario.procedural import CLASS_SPECS
 from vehicle_agent.scenario.tracks import RowIndex, appearance_rank
+from vehicle_agent.scenario.urban import CLASS_SPECS
 from vehicle_agent.scenario.virtual_ivs import DEFAULT_SELECTION, IvSelection, with_virtual_ivs
 
 if TYPE_CHECKING:

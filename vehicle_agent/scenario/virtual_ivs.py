@@ -5,8 +5,8 @@ as IVs: the recording vehicle, plus the K-1 longest-lived vehicle tracks (cars, 
 buses) that stay near it. "Near" means within `near_radius_m` of the recording vehicle (both
 valid) in at least `near_fraction` of the recording's frames. Each IV then perceives the
 scene from its own recorded pose through the same ray-casting occlusion and perception range
-as in the built-in scenario (perception/detections.py SceneReplay); nothing here is specific
-to one dataset.
+as in the built-in scenario (perception/detections.py SceneReplay; how much of each IV's view
+that hides: perception/occlusion_summary.py); nothing here is specific to one dataset.
 
 Ranking among eligible tracks: most valid frames first, then most frames near the recording
 vehicle, then the smallest median distance to it, then the smallest object id (deterministic).
@@ -89,32 +89,3 @@ def choose_virtual_ivs(
 def with_virtual_ivs(scenario: Scenario, recording_id: int, selection: IvSelection, eligible: NDArrayBool | None = None) -> Scenario:
     """The scenario with its IVs chosen by `choose_virtual_ivs`."""
     return dataclasses.replace(scenario, iv_ids=choose_virtual_ivs(scenario, recording_id, selection, eligible))
-
-
-@dataclasses.dataclass(frozen=True)
-class IvOcclusion:
-    """How much of an IV's in-range ground truth its sensor cannot see, pooled over its frames."""
-
-    object_id: int
-    n_frames: int  # frames in which the IV exists
-    n_in_range: int  # target boxes within perception range, summed over those frames
-    n_occluded: int  # of which the occlusion score exceeds the threshold
-
-    @property
-    def occluded_fraction(self) -> float:
-        return self.n_occluded / self.n_in_range if self.n_in_range else 0.0
-
-
-def iv_occlusion(scenario: Scenario, perception_range_m: float, n_rays: int, occlusion_threshold: float) -> list[IvOcclusion]:
-    """Per IV, the in-range targets and those occluded beyond `occlusion_threshold`, exactly as the
-    vehicle's replay computes them (perception/detections.py SceneReplay, ray-casting occlusion)."""
-    from vehicle_agent.perception.detections import SceneReplay  # perception builds on the scenario model, not the reverse
-
-    summaries = []
-    for iv in scenario.iv_ids:
-        replay = SceneReplay(scenario, iv, perception_range_m, n_rays)
-        frames = np.flatnonzero(scenario.valid[:, replay.ego_index])
-        scores = [replay.view(int(frame)).in_range.occlusion for frame in frames]
-        pooled = np.concatenate(scores) if scores else np.zeros(0)
-        summaries.append(IvOcclusion(int(iv), int(frames.size), int(pooled.size), int(np.count_nonzero(pooled > occlusion_threshold))))
-    return summaries

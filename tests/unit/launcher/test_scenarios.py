@@ -12,8 +12,8 @@ from typer.testing import CliRunner
 from launcher.cli import app
 from launcher.scenarios import SOURCES, convert_scenario, resolve_scenario, spec_with_option, split_spec
 from tests.unit.vehicle_agent.scenario.raw_fixtures import REAL_AV2_LOG, REAL_L5KIT, real, write_av2_log, write_eth_ucy, write_l5kit_zarr
+from vehicle_agent.perception.occlusion_summary import iv_occlusion
 from vehicle_agent.scenario.model import Scenario
-from vehicle_agent.scenario.virtual_ivs import iv_occlusion
 
 
 def _tiny() -> Scenario:

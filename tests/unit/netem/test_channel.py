@@ -10,18 +10,16 @@ import numpy as np
 import pytest
 
 from netem.channel import (
-    IDEAL_PARAMS,
     PROFILES,
-    ChannelParams,
     Delivery,
     IdealChannel,
-    LinkOverride,
     NetemChannel,
     _uint32_words,
     make_channel,
     packet_seed_sequence,
-    stable_hash,
 )
+from netem.hashing import stable_hash
+from netem.params import IDEAL_PARAMS, ChannelParams, LinkOverride
 
 SEND_NS = 1_000_000_000
 

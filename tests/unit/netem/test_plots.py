@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from netem.channel import ChannelParams
+from netem.params import ChannelParams
 from netem.plots import plot_delay_by_size_class, plot_delay_vs_size, plot_packet_sizes
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -27,13 +27,21 @@ def packets():
 
 def test_packet_sizes(tmp_path):
     rng = np.random.default_rng(0)
-    plot_packet_sizes({"iv_0": rng.integers(200, 1800, 100), "iv_1": rng.integers(100, 900, 50), "iv_2": np.array([])}, tmp_path / "s.png")
+    sizes = {"iv_0": rng.integers(200, 1800, 100), "iv_1": rng.integers(100, 900, 50), "iv_2": np.array([])}
+    plot_packet_sizes(sizes, tmp_path / "s.png", dict.fromkeys(sizes, 1500))
     assert_png(tmp_path / "s.png")
+    plot_packet_sizes(sizes, tmp_path / "mixed.png", {"iv_0": 1500, "iv_1": 1200, "iv_2": 900})  # per-vehicle link budgets
+    assert_png(tmp_path / "mixed.png")
+
+
+def test_packet_sizes_needs_every_vehicles_budget(tmp_path):
+    with pytest.raises(ValueError, match=r"no packet budget given for \['iv_1'\]"):
+        plot_packet_sizes({"iv_0": np.array([900]), "iv_1": np.array([800])}, tmp_path / "s.png", {"iv_0": 1500})
 
 
 @pytest.mark.parametrize("data", [{}, {"iv_0": np.array([])}, {"iv_0": [np.nan]}])
 def test_packet_sizes_no_data(tmp_path, data):
-    plot_packet_sizes(data, tmp_path / "s.png")
+    plot_packet_sizes(data, tmp_path / "s.png", dict.fromkeys(data, 1500))
     assert_png(tmp_path / "s.png")
 
 

@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from netem.channel import ChannelParams, NetemChannel, make_channel
+from netem.channel import NetemChannel, make_channel
+from netem.params import ChannelParams
 from netem.profile import ProfileError, load_profile
 
 VALID = """

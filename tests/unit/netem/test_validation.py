@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from netem.channel import ChannelParams, make_channel
+from netem.channel import make_channel
+from netem.params import ChannelParams
 from netem.validation import compare_with_model, drop_interval, model_delay_quantile_ms, size_class, size_class_labels
 
 PARAMS = ChannelParams()

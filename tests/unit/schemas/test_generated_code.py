@@ -7,11 +7,11 @@ import shutil
 from pathlib import Path
 
 import flatbuffers
-import numpy as np
 import pytest
 import zstandard
 
-from schemas import generate, train_dictionary
+from launcher.train_dictionary import DICTIONARY_BYTES
+from schemas import generate
 from schemas.v2v import Packet as fb_packet
 from schemas.v2v.Header import CreateHeader, Header
 from schemas.v2v.Packet import Packet
@@ -64,12 +64,5 @@ def test_header_fast_path_reads_what_generated_code_reads() -> None:
 def test_shipped_dictionary_is_package_data_with_a_nonzero_id() -> None:
     assert compression.DICTIONARY_PATH.parent == REPO / "schemas"
     data = compression.DICTIONARY_PATH.read_bytes()
-    assert len(data) == train_dictionary.DICTIONARY_BYTES
+    assert len(data) == DICTIONARY_BYTES
     assert compression.shipped_dictionary_id() == zstandard.ZstdCompressionDict(data).dict_id() != 0
-
-
-def test_dictionary_training_is_deterministic() -> None:
-    rng = np.random.default_rng(0)
-    samples = [bytes(rng.integers(0, 4, size=int(rng.integers(200, 2000)), dtype=np.uint8)) + bytes(50) for _ in range(300)]
-    first, second = train_dictionary.train(samples, 2048), train_dictionary.train(samples, 2048)
-    assert first.as_bytes() == second.as_bytes() and first.dict_id() == second.dict_id()

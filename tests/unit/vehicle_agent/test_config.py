@@ -389,7 +389,7 @@ def test_fleet_file_chooses_the_predictor() -> None:
     import tomllib
 
     from launcher.fleet import fleet_vehicles, resolve_agent_configs
-    from vehicle_agent.scenario.procedural import generate_urban
+    from vehicle_agent.scenario.urban import generate_urban
 
     fleet = tomllib.loads(
         """

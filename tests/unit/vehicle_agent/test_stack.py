@@ -205,7 +205,8 @@ def _random_checkpoint(path: Path, kind: str = "lstm", horizon_steps: int = 20) 
     import torch
 
     from vehicle_agent.prediction.checkpoint import Checkpoint, save_checkpoint
-    from vehicle_agent.prediction.learned import ModelConfig, build_network
+    from vehicle_agent.prediction.learned import build_network
+    from vehicle_agent.prediction.model_config import ModelConfig
 
     config = ModelConfig(kind=kind, history_steps=10, horizon_steps=horizon_steps, step_s=0.1, hidden_size=8, num_heads=2, feedforward_size=16)
     torch.manual_seed(0)

@@ -19,8 +19,9 @@ from vehicle_agent.collaboration.fusion.gp_fuser import GP_REFIT_PERIOD_CYCLES, 
 from vehicle_agent.collaboration.fusion.gp_model import LENGTH_BOUNDS_S, NOISE_FLOOR, SF2_BOUNDS, STD_FLOOR_M
 from vehicle_agent.collaboration.fusion.pooled import LocalNodes, PooledSamples, SharedNodes
 from vehicle_agent.collaboration.fusion.protocol import FusedCycle, Fuser, FuserBase
+from vehicle_agent.config import FUSION_METHODS
 
-FUSER_KINDS = ("gp", "gp-exact", "ivw", "none")
+FUSER_KINDS = FUSION_METHODS  # the configuration's choices (config.FusionConfig.method)
 
 
 def make_fuser(kind: str) -> FuserBase:

@@ -7,6 +7,7 @@ import pytest
 
 from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, ground_truth_positions
 from vehicle_agent.scenario.model import Scenario
+from vehicle_agent.transport.messages import ForecastRecord
 
 DT_NS = 100_000_000
 
@@ -35,16 +36,13 @@ def _scenario() -> Scenario:
     )
 
 
-def _record(frame: int, state_xy: np.ndarray, mean_xy: np.ndarray, step_s: float = 0.1) -> tuple[dict, dict]:
+def _record(frame: int, state_xy: np.ndarray, mean_xy: np.ndarray, step_s: float = 0.1, setting: str = "individual", **fields: object) -> ForecastRecord:
     k = state_xy.shape[0]
-    header = {"frame_index": frame, "step_s": step_s, "setting": "individual"}
-    arrays = {
-        "state_xy_m": state_xy,
-        "size_m": np.tile([4.0, 2.0, 1.5], (k, 1)).astype(np.float32),
-        "yaw_rad": np.zeros(k, dtype=np.float32),
-        "mean_xy_m": mean_xy.astype(np.float32),
-    }
-    return header, arrays
+    return ForecastRecord(
+        vehicle="iv_0", setting=setting, tick=frame, gps_ns=frame * DT_NS, frame_index=frame, prediction_time_ns=frame * DT_NS, step_s=step_s,
+        target_id=np.arange(k), target_class=np.zeros(k, dtype=np.int8), size_m=np.tile([4.0, 2.0, 1.5], (k, 1)).astype(np.float32),
+        state_xy_m=state_xy, yaw_rad=np.zeros(k, dtype=np.float32), mean_xy_m=mean_xy.astype(np.float32), **fields,  # type: ignore[arg-type]
+    )  # fmt: skip
 
 
 def test_interpolates_between_frames_and_flags_the_end() -> None:
@@ -107,17 +105,16 @@ def test_fusion_breakdown_is_scored_on_its_matched_nodes_only() -> None:
     scenario = _scenario()
     steps = np.arange(1, 11) * 0.1
     truth = np.stack([10.0 + 10.0 * steps, np.zeros(10)], axis=1)[None]
-    header, arrays = _record(0, np.array([[10.0, 0.0]]), truth)
-    header["setting"] = "fusion"
-    arrays |= {
-        "var_xy_m2": np.full((1, 10, 2), 0.01, dtype=np.float32),
-        "category": np.array([0], dtype=np.int8),
-        "pooled": np.array([True]),
-        "gate_open": np.array([True]),
-        "local_mean_xy_m": (truth + [0.3, 0.4]).astype(np.float32),
-        "local_var_xy_m2": np.full((1, 10, 2), 0.01, dtype=np.float32),
-    }
-    result = evaluate_forecast_records(scenario, 0, [(header, arrays)], eval_range_m=20.0, config=EvaluationConfig())
+    record = _record(
+        0, np.array([[10.0, 0.0]]), truth, setting="fusion",
+        var_xy_m2=np.full((1, 10, 2), 0.01, dtype=np.float32),
+        category=np.array([0], dtype=np.int8),
+        pooled=np.array([True]),
+        gate_open=np.array([True]),
+        local_mean_xy_m=(truth + [0.3, 0.4]).astype(np.float32),
+        local_var_xy_m2=np.full((1, 10, 2), 0.01, dtype=np.float32),
+    )  # fmt: skip
+    result = evaluate_forecast_records(scenario, 0, [record], eval_range_m=20.0, config=EvaluationConfig())
     assert result["fusion"].mr == 0.0 and result["fusion"].in_2_sigma == 1.0
     ego, fused = result["fusion_L_ego"], result["fusion_L_fused"]
     assert ego.ade_m == pytest.approx(0.5, abs=1e-5) and fused.ade_m == pytest.approx(0.0, abs=1e-5)

@@ -11,7 +11,8 @@ import pytest
 
 from launcher.evaluation.evaluate import attach_tracking, tracking_entry
 from launcher.evaluation.report import tracking_lines, write_reports
-from vehicle_agent.transport.records import RecordWriter, encode_record
+from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, encode_message
+from vehicle_agent.transport.records import RecordWriter
 
 TRACKING = {
     "tracker": "mot", "detector": "noisy", "mota": 0.75, "motp_m": 0.12, "id_switches": 3, "false_negatives": 20,
@@ -31,9 +32,11 @@ def _metrics(*vehicles: str) -> dict[str, Any]:
 def _collected(run_dir: Path, vehicle: str, done: dict[str, Any] | None) -> None:
     (run_dir / "collected").mkdir(parents=True, exist_ok=True)
     writer = RecordWriter(run_dir / "collected" / f"{vehicle}.rec")
-    writer.append(encode_record({"kind": "forecast", "setting": "individual"}, {"mean_xy_m": np.zeros((1, 2, 2))}))
+    one = np.zeros(1)
+    forecast = ForecastRecord(vehicle, "individual", 0, 0, 0, 0, 0.1, one, one.astype(np.int8), np.zeros((1, 3)), np.zeros((1, 2)), one, np.zeros((1, 2, 2)))
+    writer.append(encode_message(forecast))
     if done is not None:
-        writer.append(encode_record({"kind": "done", "vehicle": vehicle, **done}, {"individual_runtime_ms": np.ones(3)}))
+        writer.append(encode_message(DoneRecord(vehicle, individual_runtime_ms=np.ones(3), **done)))
     writer.close()
 
 
@@ -43,7 +46,7 @@ def _collected(run_dir: Path, vehicle: str, done: dict[str, Any] | None) -> None
     ids=["reported", "older-agent", "no-record"],
 )
 def test_tracking_entry(done: dict[str, Any] | None, expected: dict[str, Any] | None) -> None:
-    assert tracking_entry(done) == expected
+    assert tracking_entry(None if done is None else DoneRecord("iv_0", **done)) == expected
 
 
 def test_attach_tracking_reads_each_vehicles_final_record(tmp_path: Path) -> None:

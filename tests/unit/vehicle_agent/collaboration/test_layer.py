@@ -67,8 +67,8 @@ def _tracks(*rows: tuple[int, int, float]) -> TrackBank:
     return TrackBank(
         track_id=np.array([r[0] for r in rows], dtype=np.int64),
         object_class=np.full(k, CAR, dtype=np.int64),
-        x=np.zeros((k, 6)),
-        p=p,
+        state=np.zeros((k, 6)),
+        covariance=p,
         last_update_ns=np.full(k, T_NS, dtype=np.int64),
         size_m=np.tile([4.5, 1.8, 1.5], (k, 1)),
         yaw_rad=np.zeros(k),
@@ -233,7 +233,7 @@ def test_kf_gate_matches_the_track_bank_definition() -> None:
     history = rng.uniform(0.5, 2.0, bank.cov_trace_history.shape)
     history[rng.uniform(size=history.shape) < 0.4] = np.nan  # partly filled histories
     history[0] = np.nan  # nothing filled yet: the ratio test is closed
-    bank = dataclasses.replace(bank, cov_trace_history=history, p=bank.p * rng.uniform(0.5, 2.0, (12, 1, 1)))
+    bank = dataclasses.replace(bank, cov_trace_history=history, covariance=bank.covariance * rng.uniform(0.5, 2.0, (12, 1, 1)))
     config = FusionConfig(enabled=True, method="ivw")
     layer = CollaborationLayer(config)
     node_ids = np.array([105, 100, 999, 111, 103, -1], dtype=np.int64)
@@ -269,7 +269,7 @@ def test_association_gates_l_nodes_by_their_own_forecasts_certainty(forecast_var
     local = _local((1, (10.0, 0.0)))
     local = dataclasses.replace(local, var_xy_m2=np.full_like(local.var_xy_m2, forecast_var_m2))
     tracks = _tracks((1, 5, 1.0))
-    tracks = dataclasses.replace(tracks, p=tracks.p * 200.0)  # P[0, 0] = 2 m^2
+    tracks = dataclasses.replace(tracks, covariance=tracks.covariance * 200.0)  # P[0, 0] = 2 m^2
     output = layer.cycle(local, tracks, [_packet("iv_1", [(51, (10.0, 0.0), (0.0, 1.7))])], T_NS, EGO)
     _check_flags(output, local)
     row = _row(output, 1)

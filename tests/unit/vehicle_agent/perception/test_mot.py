@@ -40,9 +40,9 @@ def _run(tracker: MultiObjectTracker, frames: Sequence[Sequence[Sequence[float]]
 
 def _track_at(tracker: MultiObjectTracker, xy: Sequence[float], tol_m: float = 0.5) -> int:
     """Id of the one confirmed track within `tol_m` of `xy`."""
-    distance = np.linalg.norm(tracker.tracks.x[:, :2] - np.asarray(xy), axis=1)
+    distance = np.linalg.norm(tracker.tracks.state[:, :2] - np.asarray(xy), axis=1)
     rows = np.flatnonzero(distance <= tol_m)
-    assert rows.size == 1, f"{rows.size} confirmed tracks near {xy}: {tracker.tracks.x[:, :2]}"
+    assert rows.size == 1, f"{rows.size} confirmed tracks near {xy}: {tracker.tracks.state[:, :2]}"
     return int(tracker.tracks.track_id[rows[0]])
 
 
@@ -185,7 +185,7 @@ def test_tracker_resolves_an_ambiguous_frame_globally() -> None:
     left, right = _track_at(tracker, [0.0, 0.0]), _track_at(tracker, [2.0, 0.0])
     tracks = tracker.step(_detections([[1.0, 0.0], [3.0, 0.0]]), 5 * FRAME_NS)
     assert len(tracker.bank) == 2 and tracks.streak.tolist() == [0, 0]
-    assert tracks.x[tracks.track_id.tolist().index(left), 0] < tracks.x[tracks.track_id.tolist().index(right), 0]
+    assert tracks.state[tracks.track_id.tolist().index(left), 0] < tracks.state[tracks.track_id.tolist().index(right), 0]
 
 
 def test_detection_ids_are_never_read() -> None:
@@ -196,7 +196,7 @@ def test_detection_ids_are_never_read() -> None:
         a = plain.step(_detections(xy), k * FRAME_NS)
         b = labelled.step(_detections(xy, ids=[7, 9] if k % 2 else [9, 7]), k * FRAME_NS)
     assert a.track_id.tolist() == b.track_id.tolist()
-    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.state, b.state)
 
 
 def test_two_crossing_targets_keep_their_identities() -> None:
@@ -217,7 +217,7 @@ def test_two_crossing_targets_keep_their_identities() -> None:
     assert (_track_at(tracker, truth[0]), _track_at(tracker, truth[1])) == ids_before
     assert len(tracker.bank) == 2  # no spurious tracks on the way
     a_row = tracker.tracks.track_id.tolist().index(ids_before[0])
-    np.testing.assert_allclose(tracker.tracks.x[a_row, 2:4], [10.0, 0.0], atol=1.0)
+    np.testing.assert_allclose(tracker.tracks.state[a_row, 2:4], [10.0, 0.0], atol=1.0)
 
 
 # --- velocity bootstrap ------------------------------------------------------------------------
@@ -230,9 +230,9 @@ def test_velocity_is_bootstrapped_from_the_previous_frame() -> None:
     tracker.step(_detections([[0.0, 0.0]]), 0)
     tracker.step(_detections([[2.5, 0.0]]), FRAME_NS)
     assert len(tracker.bank) == 1  # the first track died at its miss
-    np.testing.assert_allclose(tracker.bank.x[0, 2:4], [25.0, 0.0])
+    np.testing.assert_allclose(tracker.bank.state[0, 2:4], [25.0, 0.0])
     # Its velocity variance is that of a difference of two measurements, 2 R / dt^2.
-    assert tracker.bank.p[0, 2, 2] == pytest.approx(min(2 * 0.2**2 / 0.01, 25.0))
+    assert tracker.bank.covariance[0, 2, 2] == pytest.approx(min(2 * 0.2**2 / 0.01, 25.0))
     tracks = tracker.step(_detections([[5.0, 0.0]]), 2 * FRAME_NS)
     assert len(tracks) == 1 and tracks.streak.tolist() == [0]  # followed at once
 
@@ -241,8 +241,8 @@ def test_without_bootstrap_a_new_track_starts_at_rest() -> None:
     tracker = MultiObjectTracker(_config(min_hits=2, bootstrap_velocity=False))
     tracker.step(_detections([[0.0, 0.0]]), 0)
     tracker.step(_detections([[2.5, 0.0]]), FRAME_NS)
-    np.testing.assert_array_equal(tracker.bank.x[-1, 2:4], [0.0, 0.0])
-    assert tracker.bank.p[-1, 2, 2] == pytest.approx(25.0)
+    np.testing.assert_array_equal(tracker.bank.state[-1, 2:4], [0.0, 0.0])
+    assert tracker.bank.covariance[-1, 2, 2] == pytest.approx(25.0)
 
 
 @pytest.mark.parametrize(
@@ -254,14 +254,14 @@ def test_bootstrap_needs_a_same_class_detection_at_a_plausible_speed(previous_cl
     tracker = MultiObjectTracker(_config(min_hits=2, bootstrap_max_speed_mps=28.0))
     tracker.step(_detections([previous_xy], [previous_class]), 0)
     tracker.step(_detections([[2.5, 0.0]]), FRAME_NS)
-    np.testing.assert_allclose(tracker.bank.x[tracker.bank.object_class == CAR][-1, 2:4], expected_v)
+    np.testing.assert_allclose(tracker.bank.state[tracker.bank.object_class == CAR][-1, 2:4], expected_v)
 
 
 def test_bootstrap_ignores_detections_claimed_by_confirmed_tracks() -> None:
     tracker = MultiObjectTracker(_config(min_hits=2))
     _run(tracker, [[[0.0, 0.0]]] * 3)  # a confirmed parked car at the origin
     tracker.step(_detections([[0.0, 0.0], [1.0, 3.5]]), 3 * FRAME_NS)  # a newcomer 3.6 m away
-    newcomer = tracker.bank.x[tracker.bank.hits == 1]
+    newcomer = tracker.bank.state[tracker.bank.hits == 1]
     np.testing.assert_array_equal(newcomer[:, 2:4], [[0.0, 0.0]])
 
 
@@ -279,7 +279,7 @@ def test_streak_and_covariance_median_while_coasting() -> None:
     assert np.all(np.diff(traces) > 0)
     assert tracks.cov_trace[0] / tracks.cov_trace_median[0] > 1.5
     assert tracks.cov_trace_history[0, -1] == pytest.approx(tracks.cov_trace[0])
-    np.testing.assert_array_equal(tracks.history_xy_m[0, -1], tracks.x[0, :2])
+    np.testing.assert_array_equal(tracks.history_xy_m[0, -1], tracks.state[0, :2])
     tracks = tracker.step(_detections([[36.0, 0.0]]), 36 * FRAME_NS)
     assert tracks.streak.tolist() == [0]
 
@@ -294,4 +294,4 @@ def test_many_targets_are_tracked_in_one_vectorized_pass() -> None:
         tracks = tracker.step(_detections(truth + rng.normal(scale=0.05, size=truth.shape)), frame * FRAME_NS)
     assert len(tracks) == 60 and len(tracker.bank) == 60
     order = np.argsort(tracks.track_id)
-    np.testing.assert_allclose(tracks.x[order, :2], truth, atol=0.3)
+    np.testing.assert_allclose(tracks.state[order, :2], truth, atol=0.3)

@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from netem.hashing import stable_hash
 from vehicle_agent.config import NoisyDetectorConfig
 from vehicle_agent.perception.detections import UNKNOWN_ID, Detections, FrameView
-from vehicle_agent.perception.noisy import NoisyDetector, frame_generator, miss_probability, position_noise_std_m, stable_hash
+from vehicle_agent.perception.noisy import NoisyDetector, frame_generator, miss_probability, position_noise_std_m
 
 RANGE_M = 50.0
 NO_MISSES = {"p_miss_base": 0.0, "p_miss_occlusion": 0.0, "p_miss_range": 0.0}

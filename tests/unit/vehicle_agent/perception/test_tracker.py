@@ -56,7 +56,7 @@ def test_new_id_creates_track_at_detection() -> None:
     tracks = tracker.step(_detections([42], [[3.0, -1.0]], object_class=2, yaw=0.4), 0)
     assert tracks.track_id.tolist() == [42]
     assert tracks.object_class.tolist() == [2]
-    np.testing.assert_array_equal(tracks.x[0], [3.0, -1.0, 0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(tracks.state[0], [3.0, -1.0, 0.0, 0.0, 0.0, 0.0])
     assert tracks.hits[0] == 1 and tracks.streak[0] == 0 and tracks.age_frames[0] == 0
     assert tracks.yaw_rad[0] == pytest.approx(0.4)
     assert tracks.last_update_ns[0] == 0
@@ -68,7 +68,7 @@ def test_same_id_updates_without_duplicating() -> None:
     tracks = tracker.step(_detections([5], [[1.0, 0.0]]), FRAME_NS)
     assert tracks.track_id.tolist() == [5]
     assert tracks.hits[0] == 2 and tracks.age_frames[0] == 1
-    assert 0.0 < tracks.x[0, 0] <= 1.0  # moved toward the new detection
+    assert 0.0 < tracks.state[0, 0] <= 1.0  # moved toward the new detection
     assert tracks.last_update_ns[0] == FRAME_NS
 
 
@@ -82,7 +82,7 @@ def test_detections_associate_by_id_in_any_order(order: list[int]) -> None:
     assert sorted(tracks.track_id.tolist()) == [10, 20, 30]
     for track_id in (10, 20, 30):
         row = _row(tracks, track_id)
-        assert tracks.x[row, 0] == pytest.approx(track_id, abs=1e-6)
+        assert tracks.state[row, 0] == pytest.approx(track_id, abs=1e-6)
         assert tracks.hits[row] == 4
 
 
@@ -93,19 +93,19 @@ def test_new_and_known_ids_in_one_frame() -> None:
     assert sorted(tracks.track_id.tolist()) == [3, 7, 9]
     assert tracks.hits[_row(tracks, 7)] == 2
     assert tracks.hits[_row(tracks, 3)] == 1 and tracks.hits[_row(tracks, 9)] == 1
-    assert tracks.x[_row(tracks, 9), 0] == 9.0 and tracks.x[_row(tracks, 3), 0] == 3.0
+    assert tracks.state[_row(tracks, 9), 0] == 9.0 and tracks.state[_row(tracks, 3), 0] == 3.0
 
 
 def test_missing_detection_coasts_and_counts_streak() -> None:
     tracker = GroundTruthIdTracker(TrackerConfig())
     for frame in range(10):  # 5 m/s along x
         tracker.step(_detections([1], [[0.5 * frame, 0.0]]), frame * FRAME_NS)
-    before = tracker.tracks.x[0].copy()
+    before = tracker.tracks.state[0].copy()
     tracks = tracker.step(_empty(), 10 * FRAME_NS)
     assert tracks.streak[0] == 1 and tracks.hits[0] == 10
     # Coasting is the pure prediction: the position advances by the estimated velocity.
     expected_x = before[0] + before[2] * 0.1 + 0.5 * before[4] * 0.01
-    assert tracks.x[0, 0] == pytest.approx(expected_x, rel=1e-12)
+    assert tracks.state[0, 0] == pytest.approx(expected_x, rel=1e-12)
     tracks = tracker.step(_empty(), 11 * FRAME_NS)
     assert tracks.streak[0] == 2
     tracks = tracker.step(_detections([1], [[5.5, 0.0]]), 12 * FRAME_NS)
@@ -135,7 +135,7 @@ def test_reappearing_id_after_removal_starts_fresh_track() -> None:
     tracks = tracker.step(_detections([4], [[50.0, 50.0]]), 7 * FRAME_NS)
     assert tracks.track_id.tolist() == [4]
     assert tracks.hits[0] == 1 and tracks.age_frames[0] == 0 and tracks.streak[0] == 0
-    np.testing.assert_array_equal(tracks.x[0], [50.0, 50.0, 0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(tracks.state[0], [50.0, 50.0, 0.0, 0.0, 0.0, 0.0])
     assert tracks.history_valid[0] == 1
     assert np.isnan(tracks.cov_trace_history[0, :-1]).all()
 
@@ -158,8 +158,8 @@ def test_constant_velocity_target_velocity_converges() -> None:
         t_s = 0.1 * frame
         z = start + velocity * t_s + rng.normal(scale=cfg.measurement_std_m, size=2)
         tracks = tracker.step(_detections([1], [z]), frame * FRAME_NS)
-    np.testing.assert_allclose(tracks.x[0, 2:4], velocity, atol=0.4)
-    np.testing.assert_allclose(tracks.x[0, :2], start + velocity * 2.0, atol=0.1)
+    np.testing.assert_allclose(tracks.state[0, 2:4], velocity, atol=0.4)
+    np.testing.assert_allclose(tracks.state[0, :2], start + velocity * 2.0, atol=0.1)
 
 
 def test_covariance_trace_grows_while_coasting_and_median_lags() -> None:
@@ -205,7 +205,7 @@ def test_yaw_follows_velocity_while_coasting() -> None:
         tracker.step(_detections([1], [[0.0, 0.5 * frame]], yaw=0.0), frame * FRAME_NS)
     assert tracker.tracks.yaw_rad[0] == 0.0
     tracks = tracker.step(_empty(), 15 * FRAME_NS)
-    vx, vy = tracks.x[0, 2:4]
+    vx, vy = tracks.state[0, 2:4]
     assert tracks.yaw_rad[0] == pytest.approx(np.arctan2(vy, vx))
     assert tracks.yaw_rad[0] == pytest.approx(np.pi / 2, abs=0.05)
 
@@ -224,7 +224,7 @@ def test_history_holds_last_positions_newest_last() -> None:
     for frame in range(n_frames):
         tracks = tracker.step(_detections([1], [[float(frame), 0.0]]), frame * FRAME_NS)
         assert tracks.history_valid[0] == min(frame + 1, HISTORY_FRAMES)
-        np.testing.assert_array_equal(tracks.history_xy_m[0, -1], tracks.x[0, :2])
+        np.testing.assert_array_equal(tracks.history_xy_m[0, -1], tracks.state[0, :2])
     # Tight measurements: the history is the detections of the last HISTORY_FRAMES frames.
     expected = np.arange(n_frames - HISTORY_FRAMES, n_frames, dtype=float)
     np.testing.assert_allclose(tracks.history_xy_m[0, :, 0], expected, atol=0.01)

@@ -16,7 +16,8 @@ from vehicle_agent.prediction.checkpoint import (
     save_checkpoint,
     shipped_checkpoint,
 )
-from vehicle_agent.prediction.learned import ModelConfig, build_network, forecast_windows
+from vehicle_agent.prediction.learned import build_network, forecast_windows
+from vehicle_agent.prediction.model_config import ModelConfig
 
 
 def _checkpoint(kind: str = "lstm") -> Checkpoint:

@@ -67,8 +67,8 @@ def test_filtered_tracks_look_like_the_trackers_bank() -> None:
     bank = filtered_tracks(windows.history_xy_m, 0.1, TrackerConfig(), windows.yaw_rad, windows.object_class)
     assert len(bank) == 8 and np.all(bank.history_valid == 10)
     np.testing.assert_allclose(bank.history_xy_m[:, -10:], windows.history_xy_m, atol=0.05)
-    np.testing.assert_array_equal(bank.history_xy_m[:, -1], bank.x[:, :2])
-    np.testing.assert_allclose(bank.x[:, 2:4], (windows.history_xy_m[:, -1] - windows.history_xy_m[:, -2]) / 0.1, atol=0.5)
+    np.testing.assert_array_equal(bank.history_xy_m[:, -1], bank.state[:, :2])
+    np.testing.assert_allclose(bank.state[:, 2:4], (windows.history_xy_m[:, -1] - windows.history_xy_m[:, -2]) / 0.1, atol=0.5)
 
 
 def test_kalman_baseline_on_constant_velocity_is_nearly_exact_and_covers_the_truth() -> None:

@@ -120,7 +120,7 @@ def test_predictor_scales_its_rollout_variance() -> None:
 
     x = np.array([[0.0, 0.0, 5.0, 0.0, 0.0, 0.0]])
     tracks = TrackBank(
-        track_id=np.array([1]), object_class=np.array([int(ObjectClass.PEDESTRIAN)]), x=x, p=np.eye(6)[None] * 0.1,
+        track_id=np.array([1]), object_class=np.array([int(ObjectClass.PEDESTRIAN)]), state=x, covariance=np.eye(6)[None] * 0.1,
         last_update_ns=np.zeros(1, dtype=np.int64), size_m=np.ones((1, 3)), yaw_rad=np.zeros(1), hits=np.ones(1, dtype=np.int64),
         age_frames=np.ones(1, dtype=np.int64), streak=np.zeros(1, dtype=np.int64), cov_trace_history=np.full((1, 1), np.nan),
         history_xy_m=np.zeros((1, 10, 2)), history_valid=np.ones(1, dtype=np.int64),

@@ -10,7 +10,6 @@ import torch
 from vehicle_agent.perception.tracker import HISTORY_FRAMES, TrackBank
 from vehicle_agent.prediction.learned import (
     LearnedPredictor,
-    ModelConfig,
     base_features,
     build_network,
     expand_features,
@@ -19,6 +18,7 @@ from vehicle_agent.prediction.learned import (
     history_resampler,
     kinematic_fit,
 )
+from vehicle_agent.prediction.model_config import ModelConfig
 
 
 def _config(kind: str, **overrides: object) -> ModelConfig:
@@ -134,7 +134,7 @@ def _bank(history_valid: list[int]) -> TrackBank:
     x[:, :2] = history[:, -1]
     x[:, 2] = 5.0
     return TrackBank(
-        track_id=np.arange(k, dtype=np.int64) + 100, object_class=np.zeros(k, dtype=np.int64), x=x, p=np.tile(np.eye(6), (k, 1, 1)),
+        track_id=np.arange(k, dtype=np.int64) + 100, object_class=np.zeros(k, dtype=np.int64), state=x, covariance=np.tile(np.eye(6), (k, 1, 1)),
         last_update_ns=np.zeros(k, dtype=np.int64), size_m=np.ones((k, 3)), yaw_rad=np.zeros(k), hits=np.ones(k, dtype=np.int64),
         age_frames=np.zeros(k, dtype=np.int64), streak=np.zeros(k, dtype=np.int64), cov_trace_history=np.full((k, 5), np.nan),
         history_xy_m=history, history_valid=np.asarray(history_valid, dtype=np.int64),
@@ -150,7 +150,7 @@ def test_learned_predictor_forecasts_every_track_including_short_histories(kind:
     forecast = predictor.predict(tracks, 123, 0.1, 20)
     assert forecast.n_targets == 4 and forecast.n_steps == 20 and forecast.prediction_time_ns == 123
     np.testing.assert_array_equal(forecast.target_id, tracks.track_id)
-    np.testing.assert_array_equal(forecast.state_xy_m, tracks.x[:, :2])
+    np.testing.assert_array_equal(forecast.state_xy_m, tracks.state[:, :2])
     assert np.all(np.isfinite(forecast.mean_xy_m)) and np.all(forecast.var_xy_m2 > 0)
     # A shorter horizon is the first steps of the model's.
     shorter = predictor.predict(tracks, 123, 0.1, 5)

@@ -7,8 +7,9 @@ import math
 import pytest
 import torch
 
-from vehicle_agent.prediction.learned import ModelConfig, build_network
+from vehicle_agent.prediction.learned import build_network
 from vehicle_agent.prediction.losses import fgsm_perturbation, gaussian_nll, prediction_nll, training_loss
+from vehicle_agent.prediction.model_config import ModelConfig
 
 
 def test_nll_against_a_hand_computed_value() -> None:

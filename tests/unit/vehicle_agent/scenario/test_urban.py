@@ -1,4 +1,4 @@
-"""Acceptance tests of the built-in procedural urban scene (vehicle_agent/scenario/procedural.py)."""
+"""Acceptance tests of the built-in procedural urban scene (vehicle_agent/scenario/urban/)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import shapely
 
 from vehicle_agent.perception.occlusion import box_corners_xy, occlusion_scores
 from vehicle_agent.scenario.model import NS_PER_S, ObjectClass, Scenario
-from vehicle_agent.scenario.procedural import DEFAULT_LAYOUT, SCENARIO_NAME, generate_urban
+from vehicle_agent.scenario.urban import DEFAULT_LAYOUT, SCENARIO_NAME, generate_urban
 
 SEEDS = (0, 1, 2, 3, 4)
 ROAD_VEHICLES = (ObjectClass.CAR, ObjectClass.VAN, ObjectClass.TRUCK, ObjectClass.BUS)

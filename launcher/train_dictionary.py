@@ -9,7 +9,10 @@ dictionary's id (in its header, a hash of the whole dictionary) travels in every
 receiver with another dictionary rejects the packet (`unknown_dictionary`) instead of
 misreading it. Retrain whenever the plane layout in vehicle_agent/codec/planes.py changes.
 
-Run from the repository root: `python -m schemas.train_dictionary` (about half a minute).
+It lives with the launcher, not in schemas/, because it runs whole vehicle stacks; it writes
+where the codec reads (vehicle_agent/codec/compression.py DICTIONARY_PATH).
+
+Run from the repository root: `python -m launcher.train_dictionary` (about half a minute).
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import zstandard  # noqa: E402
 
+from vehicle_agent.codec.compression import COMPRESSION_LEVEL, DICTIONARY_PATH  # noqa: E402
+
 DEFAULT_SEEDS = (1, 2, 3)
 DEFAULT_PREDICTORS = ("kf", "lstm", "transformer")
 DICTIONARY_BYTES = 32768  # 0.2 to 0.9 B a target smaller than 8 KiB with three predictors to cover
@@ -32,7 +37,7 @@ DICTIONARY_BYTES = 32768  # 0.2 to 0.9 B a target smaller than 8 KiB with three 
 COVER_K = 512
 COVER_D = 8
 DICTIONARY_ID_MIN = 2**15  # ids below are reserved by the zstd format
-OUTPUT = Path(__file__).resolve().parent / "v2v_targets.zdict"
+OUTPUT = DICTIONARY_PATH  # schemas/v2v_targets.zdict, package data next to the schema
 
 
 def replay_forecasts(spec: str, seed: int, predictor: str = "kf") -> Iterator[tuple[str, int, int, tuple[float, float, float], object]]:
@@ -77,8 +82,6 @@ def training_samples(seeds: tuple[int, ...] = DEFAULT_SEEDS, predictors: tuple[s
 
 
 def train(samples: list[bytes], size: int = DICTIONARY_BYTES) -> zstandard.ZstdCompressionDict:
-    from vehicle_agent.codec.compression import COMPRESSION_LEVEL
-
     dictionary = zstandard.train_dictionary(size, samples, k=COVER_K, d=COVER_D, level=COMPRESSION_LEVEL, threads=1)
     # zstd derives a default id from the dictionary's content only, not from its entropy tables,
     # so two dictionaries could share an id and decode each other's frames wrongly. The id is

@@ -1,0 +1,178 @@
+"""Scoring a finished run from what the collector stored: metrics.json, metrics.md and the plots.
+
+`score_run` reads every vehicle's collected records (`<run dir>/collected/<vehicle>.rec`),
+scores its forecasts per setting against the scenario's ground truth, pools the channel samples
+of the agents' final records, checks them against the channel model when the run had one, and
+writes the reports and plots. `merge_profile_runs` joins the runs of one scenario under several
+channel profiles (paper Table 6). Orchestration (processes, clock, barrier) is launcher/run.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, load_vehicle_outputs, tracking_entry
+from launcher.evaluation.plots import RUNTIME_BOXPLOT_FILE, plot_runtime_boxplot
+from launcher.evaluation.report import write_reports
+from netem.params import ChannelParams
+from netem.plots import (
+    DELAY_BY_SIZE_CLASS_FILE,
+    DELAY_VS_SIZE_FILE,
+    PACKET_SIZES_FILE,
+    plot_delay_by_size_class,
+    plot_delay_vs_size,
+    plot_packet_sizes,
+)
+from netem.validation import compare_with_model
+from vehicle_agent.config import AgentConfig, RunMode
+from vehicle_agent.scenario.model import Scenario
+from vehicle_agent.transport.messages import DoneRecord
+
+SETTING_ORDER = ("individual", "fusion", "fusion_delay", "fusion_delay_drop", "fusion_L_ego", "fusion_L_fused", "fusion_S")
+# The fused setting of a run under a paper channel profile is also reported under its Table 6 name.
+NETEM_SETTING = {"paper-delay": "fusion_delay", "paper-delay-drop": "fusion_delay_drop"}
+# Per-vehicle arrays of the agents' final records that the channel report and plots pool.
+CHANNEL_COLUMNS = {
+    "sent_bytes": np.int32,
+    "channel_size_bytes": np.int32,
+    "channel_delay_ms": np.float64,
+    "channel_dropped": bool,
+    "channel_out_of_range": bool,
+}
+
+
+class IncompleteRun(RuntimeError):
+    """The collected records cannot be scored (a vehicle's final record is missing or not its own)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FinishedRun:
+    """What scoring needs of a run whose processes have all exited."""
+
+    run_dir: Path
+    scenario: Scenario
+    configs: list[AgentConfig]
+    pids: dict[str, int]  # the launcher's own record of each process it started
+    seed: int
+    mode: RunMode
+    timing: dict[str, float]
+
+
+def score_run(run: FinishedRun, evaluation: EvaluationConfig, channel_params: ChannelParams | None) -> dict[str, Any]:
+    """Score `run`, write metrics.json, metrics.md and the plots into its directory, return the metrics.
+    channel_params: the run's one channel model, checked against what its packets met (None: no check)."""
+    metrics, runtime_samples, channel_samples = _score_vehicles(run, evaluation)
+    pooled = {key: np.concatenate([s[key] for s in channel_samples.values()]).astype(dtype, copy=False) for key, dtype in CHANNEL_COLUMNS.items()}
+    metrics["channel"] = _channel_report(run.configs, pooled, channel_params)
+    write_reports(metrics, run.run_dir)
+    plot_runtime_boxplot(runtime_samples, run.run_dir / RUNTIME_BOXPLOT_FILE)
+    budgets = {config.vehicle_id: config.link.max_packet_bytes for config in run.configs}
+    _plot_channel(run.run_dir, channel_samples, pooled, channel_params, budgets)
+    return metrics
+
+
+def _score_vehicles(run: FinishedRun, evaluation: EvaluationConfig) -> tuple[dict[str, Any], dict[str, Any], dict[str, dict[str, np.ndarray]]]:
+    vehicles: dict[str, Any] = {}
+    runtime_samples: dict[str, Any] = {}
+    channel_samples: dict[str, dict[str, np.ndarray]] = {}
+    for config in run.configs:
+        outputs = load_vehicle_outputs(run.run_dir / "collected" / f"{config.vehicle_id}.rec")
+        if outputs.done is None:
+            raise IncompleteRun(f"the collector has no final statistics of {config.vehicle_id}; see {run.run_dir / 'logs'}")
+        pid = outputs.done.pid
+        if pid != run.pids[config.vehicle_id] or pid == os.getpid():
+            raise IncompleteRun(f"{config.vehicle_id} reported pid {pid}, but the launcher started pid {run.pids[config.vehicle_id]}")
+        scored: dict[str, Any] = {}
+        for records in outputs.forecasts.values():
+            scored |= evaluate_forecast_records(run.scenario, config.object_id, records, config.evaluation_range_m, evaluation)
+        settings = {name: scored[name].to_json() for name in sorted(scored, key=setting_order)}
+        alias = NETEM_SETTING.get(config.channel_profile)
+        if alias is not None and "fusion" in settings:
+            settings[alias] = settings["fusion"]  # paper Table 6: the fused map under this channel
+        vehicles[config.vehicle_id] = {
+            "pid": pid,
+            "object_id": config.object_id,
+            "settings": settings,
+            "packets": outputs.done.packets,
+            "runtime_ms": outputs.done.runtime_ms,
+            "collaboration": outputs.done.collaboration,
+            "tracking": tracking_entry(outputs.done),
+            "callback_errors": outputs.done.callback_errors,  # exceptions caught in the agent's Zenoh callbacks
+            "rss_mb": outputs.done.rss_mb,  # the agent's peak RSS (None from an agent that did not report it)
+        }
+        channel_samples[config.vehicle_id] = {key: _done_array(outputs.done, key, dtype) for key, dtype in CHANNEL_COLUMNS.items()}
+        runtime_samples[config.vehicle_id] = {
+            "individual": _done_array(outputs.done, "individual_runtime_ms", np.float64),
+            "collaborative": _done_array(outputs.done, "collaborative_runtime_ms", np.float64),
+        }
+    metrics = {
+        "scenario": run.scenario.name,
+        "seed": run.seed,
+        "mode": run.mode.value,
+        "run_dir": str(run.run_dir),
+        "evaluation": dataclasses.asdict(evaluation),
+        "timing": run.timing,
+        "vehicles": vehicles,
+    }
+    return metrics, runtime_samples, channel_samples
+
+
+def _channel_report(configs: list[AgentConfig], pooled: dict[str, np.ndarray], params: ChannelParams | None) -> dict[str, Any]:
+    """The run's channel profiles, what happened to its packets, and against a single model its delays and drops."""
+    report: dict[str, Any] = {"profiles": sorted({config.channel_profile for config in configs})}
+    report["packets"] = int(pooled["channel_size_bytes"].size)
+    report["delivered"] = int((pooled["channel_delay_ms"] >= 0).sum())
+    report["dropped"] = int(pooled["channel_dropped"].sum())
+    report["out_of_range"] = int(pooled["channel_out_of_range"].sum())
+    if params is not None:
+        # Range losses are not part of the delay/drop model: compare what reached the model's draws.
+        report["model_check"] = compare_with_model(
+            pooled["channel_size_bytes"], pooled["channel_delay_ms"], pooled["channel_dropped"], params, out_of_range=pooled["channel_out_of_range"]
+        )
+    return report
+
+
+def _plot_channel(
+    run_dir: Path, samples: dict[str, dict[str, np.ndarray]], pooled: dict[str, np.ndarray], params: ChannelParams | None, budgets: dict[str, int]
+) -> None:
+    plot_packet_sizes({vehicle: s["sent_bytes"] for vehicle, s in samples.items()}, run_dir / PACKET_SIZES_FILE, budgets)
+    delivered = pooled["channel_delay_ms"] >= 0
+    sizes, delays = pooled["channel_size_bytes"][delivered], pooled["channel_delay_ms"][delivered]
+    plot_delay_vs_size(sizes, delays, run_dir / DELAY_VS_SIZE_FILE, params)  # params: the model's lines
+    plot_delay_by_size_class(sizes, delays, run_dir / DELAY_BY_SIZE_CLASS_FILE, params)
+
+
+def merge_profile_runs(runs: dict[str, dict[str, Any]], profiles: list[str], base: Path) -> dict[str, Any]:
+    """The metrics of one scenario run once per channel profile (in `profiles` order), merged: per
+    vehicle the first run's entry (its packets and runtimes) with every other run's fused setting
+    added under its Table 6 name (`fusion_delay`, `fusion_delay_drop`, or `fusion@<profile>`), and
+    `runs` naming each run's directory; written to `base` as metrics.json and metrics.md."""
+    first = runs[profiles[0]]
+    merged = {**first, "run_dir": str(base), "runs": {profile: metrics["run_dir"] for profile, metrics in runs.items()}}
+    merged["channel"] = {profile: metrics.get("channel") for profile, metrics in runs.items()}
+    merged["vehicles"] = {}
+    for vehicle_id, entry in first["vehicles"].items():
+        settings = dict(entry["settings"])
+        for profile, metrics in runs.items():
+            fused = metrics["vehicles"].get(vehicle_id, {}).get("settings", {}).get("fusion")
+            if fused is not None:
+                settings[NETEM_SETTING.get(profile, "fusion" if profile == "none" else f"fusion@{profile}")] = fused
+        merged["vehicles"][vehicle_id] = {**entry, "settings": {name: settings[name] for name in sorted(settings, key=setting_order)}}
+    write_reports(merged, base)
+    return merged
+
+
+def setting_order(name: str) -> tuple[int, str]:
+    """Sort key of setting names: the paper's settings in SETTING_ORDER, any other after them by name."""
+    return (SETTING_ORDER.index(name) if name in SETTING_ORDER else len(SETTING_ORDER), name)
+
+
+def _done_array(done: DoneRecord, name: str, dtype: Any) -> np.ndarray:
+    """One per-event column of a final record (empty where the agent did not report it)."""
+    values = getattr(done, name)
+    return np.asarray(values if values is not None else np.zeros(0), dtype=dtype)

@@ -1,0 +1,261 @@
+"""The typed messages between a run's processes, and their one encoding.
+
+Control (launcher -> agents and collector, on the clock key): `Tick` (lockstep), `Start`
+(realtime), `Stop`. Agent events (agent -> launcher, on its ack key): `Ack`, `Finished`,
+`Failed`. Records (agent -> collector, stored as they arrive and read back by the evaluation):
+`ForecastRecord`, `DoneRecord`.
+
+Every message is a frozen dataclass whose class attribute KIND is its type tag. `encode_message`
+writes it as one self-describing record (`records.encode_record`): a JSON header of the tag and
+the JSON fields, and the numpy fields as raw arrays; `decode_message` reads any of them back and
+names what is wrong with a payload that is not one (unknown tag, missing or unknown field, a field
+of the wrong kind). A field renamed on one side fails there, with its name, not later as a
+missing dict key. The V2V forecast packets are not messages of this module (codec/packet.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Mapping
+from typing import Any, ClassVar, TypeVar, Union
+
+import numpy as np
+
+from vehicle_agent.transport.records import RecordError, decode_record, encode_record
+
+KIND_FIELD = "kind"  # the header entry that holds the tag
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message (or not the kind the receiver expects)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Tick:
+    """Lockstep: process frame `tick` at `gps_ns`, once the announced packets are in."""
+
+    KIND: ClassVar[str] = "tick"
+    tick: int
+    gps_ns: int
+    expected: dict[str, int]  # per vehicle, the last broadcast sequence sent before this tick (-1: none)
+
+
+@dataclasses.dataclass(frozen=True)
+class Start:
+    """Realtime: tick on the wall clock from wall_start_ns, GPS time gps_start_ns .. gps_end_ns."""
+
+    KIND: ClassVar[str] = "start"
+    wall_start_ns: int
+    gps_start_ns: int
+    gps_end_ns: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Stop:
+    """End of the run: wait for the announced packets, then send the final record and exit."""
+
+    KIND: ClassVar[str] = "stop"
+    reason: str
+    expected: dict[str, int]  # per vehicle, the last broadcast sequence it acknowledged
+
+
+@dataclasses.dataclass(frozen=True)
+class Ack:
+    """A lockstep tick is done; last_seq: the vehicle's last broadcast sequence (-1: none yet)."""
+
+    KIND: ClassVar[str] = "ack"
+    vehicle: str
+    tick: int
+    last_seq: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Finished:
+    """A realtime run is over for this vehicle."""
+
+    KIND: ClassVar[str] = "finished"
+    vehicle: str
+    last_seq: int
+    late_ticks: int  # ticks skipped because the previous one overran its slot
+
+
+@dataclasses.dataclass(frozen=True)
+class Failed:
+    """The agent failed; the run cannot go on."""
+
+    KIND: ClassVar[str] = "failed"
+    vehicle: str
+    message: str
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ForecastRecord:
+    """One setting's forecasts of one vehicle at one tick (K targets, H steps), as scored."""
+
+    KIND: ClassVar[str] = "forecast"
+    vehicle: str
+    setting: str  # "individual" or "fusion"
+    tick: int
+    gps_ns: int
+    frame_index: int  # the frame the forecast was made from (its physical anchor)
+    prediction_time_ns: int  # on the vehicle's own clock
+    step_s: float
+    target_id: np.ndarray  # (K,)
+    target_class: np.ndarray  # (K,) int8
+    size_m: np.ndarray  # (K, 3) float32
+    state_xy_m: np.ndarray  # (K, 2)
+    yaw_rad: np.ndarray  # (K,) float32
+    mean_xy_m: np.ndarray  # (K, H, 2) float32
+    var_xy_m2: np.ndarray | None = None  # (K, H, 2) float32 (None: a record of an older agent)
+    # the fused map's per-node flags (setting "fusion" only): collaboration.layer.CollaborativeOutput
+    category: np.ndarray | None = None  # (K,) int8
+    pooled: np.ndarray | None = None  # (K,) bool
+    gate_open: np.ndarray | None = None  # (K,) bool
+    local_mean_xy_m: np.ndarray | None = None  # (K, H, 2) float32
+    local_var_xy_m2: np.ndarray | None = None  # (K, H, 2) float32
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DoneRecord:
+    """A vehicle's final statistics and per-event samples (the last record it sends). The
+    fields after `vehicle` default to "not reported", so records of older agents still read."""
+
+    KIND: ClassVar[str] = "done"
+    vehicle: str
+    pid: int = -1
+    n_forecast_records: int = 0
+    detections_seen: int = 0
+    ego_missing_frames: int = 0
+    collaboration: dict[str, int] = dataclasses.field(default_factory=dict)  # the collaboration layer's counters
+    tracking: dict[str, Any] | None = None  # CLEAR MOT of the tracks vs the ground truth in range
+    rss_mb: float | None = None  # peak RSS
+    packets: dict[str, Any] = dataclasses.field(default_factory=dict)  # runtime.AgentStats.to_json
+    runtime_ms: dict[str, float] = dataclasses.field(default_factory=dict)
+    callback_errors: int = 0  # exceptions caught in the agent's Zenoh callbacks
+    individual_runtime_ms: np.ndarray | None = None  # per local prediction
+    collaborative_runtime_ms: np.ndarray | None = None  # per collaboration cycle (stack included)
+    sent_bytes: np.ndarray | None = None  # (int32) per broadcast
+    # per received packet (inbox.ChannelLog)
+    channel_size_bytes: np.ndarray | None = None  # int32
+    channel_delay_ms: np.ndarray | None = None  # float64, negative where lost
+    channel_dropped: np.ndarray | None = None  # bool
+    channel_out_of_range: np.ndarray | None = None  # bool
+
+
+ControlMessage = Tick | Start | Stop
+AgentEvent = Ack | Finished | Failed
+Record = ForecastRecord | DoneRecord
+Message = ControlMessage | AgentEvent | Record
+MESSAGE_TYPES: tuple[type, ...] = (Tick, Start, Stop, Ack, Finished, Failed, ForecastRecord, DoneRecord)
+_BY_KIND: dict[str, type] = {cls.KIND: cls for cls in MESSAGE_TYPES}
+if len(_BY_KIND) != len(MESSAGE_TYPES):
+    raise TypeError("message tags (KIND) must be unique")
+
+
+@dataclasses.dataclass(frozen=True)
+class _FieldSpec:
+    name: str
+    is_array: bool
+    required: bool
+    json_kind: type | tuple[type, ...] | None  # the JSON value's Python type(s); None: not checked
+
+
+def _json_kind(annotation: Any) -> type | tuple[type, ...] | None:
+    """The Python types a decoded JSON value of `annotation` may have (int fields accept no float)."""
+    origin = typing.get_origin(annotation)
+    if origin in (Union, types.UnionType):
+        kinds: list[type] = []
+        for arg in typing.get_args(annotation):
+            kind = _json_kind(arg)
+            if kind is None:
+                return None
+            kinds.extend(kind if isinstance(kind, tuple) else (kind,))
+        return tuple(kinds)
+    base = origin or annotation
+    if base is type(None):
+        return type(None)
+    if base is float:
+        return (float, int)
+    if base in (int, str, bool):
+        return base
+    if base in (dict, Mapping):
+        return dict
+    return None
+
+
+def _specs(cls: type) -> tuple[_FieldSpec, ...]:
+    hints = typing.get_type_hints(cls)
+    specs = []
+    for field in dataclasses.fields(cls):
+        annotation = hints[field.name]
+        args = typing.get_args(annotation)
+        is_array = annotation is np.ndarray or np.ndarray in args
+        required = field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING
+        specs.append(_FieldSpec(field.name, is_array, required, None if is_array else _json_kind(annotation)))
+    return tuple(specs)
+
+
+def _is_kind(value: Any, kind: type | tuple[type, ...] | None) -> bool:
+    if kind is None:
+        return True
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    if isinstance(value, bool):  # JSON true is no number
+        return bool in kinds
+    return isinstance(value, kinds)
+
+
+_SPECS: dict[type, tuple[_FieldSpec, ...]] = {cls: _specs(cls) for cls in MESSAGE_TYPES}
+
+
+def encode_message(message: Message) -> bytes:
+    """One record: the tag and JSON fields in its header, the array fields as arrays (None: left out)."""
+    specs = _SPECS.get(type(message))
+    if specs is None:
+        raise TypeError(f"{type(message).__name__} is not a message type ({', '.join(cls.__name__ for cls in MESSAGE_TYPES)})")
+    header: dict[str, Any] = {KIND_FIELD: message.KIND}
+    arrays: dict[str, np.ndarray] = {}
+    for spec in specs:
+        value = getattr(message, spec.name)
+        if spec.is_array:
+            if value is not None:
+                arrays[spec.name] = np.asarray(value)
+        else:
+            header[spec.name] = value
+    return encode_record(header, arrays)
+
+
+M = TypeVar("M")
+
+
+def decode_message(payload: bytes, expected: type[M] | tuple[type[M], ...] | None = None) -> M:
+    """The message in `payload`; `expected`: the type(s) the receiver accepts (MessageError otherwise)."""
+    try:
+        header, arrays = decode_record(payload)
+    except RecordError as error:
+        raise MessageError(f"not a message: {error}") from error
+    kind = header.get(KIND_FIELD)
+    cls = _BY_KIND.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise MessageError(f"unknown message kind {kind!r} (known: {', '.join(sorted(_BY_KIND))})")
+    if expected is not None and not issubclass(cls, expected):
+        accepted = expected if isinstance(expected, tuple) else (expected,)
+        raise MessageError(f"{cls.__name__} message where {' or '.join(t.__name__ for t in accepted)} was expected")
+    specs = _SPECS[cls]
+    names = {spec.name for spec in specs}
+    unknown = sorted((set(header) - {KIND_FIELD} | set(arrays)) - names)
+    if unknown:
+        raise MessageError(f"{cls.__name__} message has unknown field(s) {unknown}")
+    values: dict[str, Any] = {}
+    for spec in specs:
+        source = arrays if spec.is_array else header
+        if spec.name not in source:
+            if spec.required:
+                raise MessageError(f"{cls.__name__} message lacks field {spec.name!r}")
+            continue
+        value = source[spec.name]
+        if not _is_kind(value, spec.json_kind):
+            raise MessageError(f"{cls.__name__} field {spec.name!r} is {value!r}, not of its type")
+        values[spec.name] = value
+    return typing.cast(M, cls(**values))
