@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import typer
@@ -15,19 +16,28 @@ from launcher.scenarios import DEFAULT_SCENARIO, SOURCES
 from vehicle_agent.config import RunMode
 from vehicle_agent.scenario.model import ObjectClass, Scenario
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Launch a fleet of vehicle-agent processes on a scenario and evaluate it.")
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help="Launch a fleet of vehicle-agent processes on a scenario and evaluate it."
+)
+
+
 @app.command()
 def run(
     scenario: str = typer.Option(DEFAULT_SCENARIO, "--scenario", help="Scenario spec, e.g. builtin:urban or file:scene.npz."),
     seed: int = typer.Option(0, "--seed", help="Run seed: drives the procedural scenario and every random draw."),
-    mode: RunMode = typer.Option(RunMode.LOCKSTEP, "--mode", case_sensitive=False, help="lockstep (deterministic tick barrier) or realtime (wall clock)."),
+    mode: RunMode = typer.Option(
+        RunMode.LOCKSTEP, "--mode", case_sensitive=False, help="lockstep (deterministic tick barrier) or realtime (wall clock)."
+    ),
     out: Path | None = typer.Option(None, "--out", help="Run directory (default: runs/<time>_<scenario>_seed<N>_<mode>)."),
     fleet: Path | None = typer.Option(None, "--fleet", exists=True, dir_okay=False, help="Fleet file (TOML) with per-vehicle settings."),
     fusion: str | None = typer.Option(
-        None, "--fusion", help="Fuser of every vehicle: gp (the default), gp-exact, ivw or none; off: no collaboration layer (individual forecasts only)."
+        None,
+        "--fusion",
+        help="Fuser of every vehicle: gp (the default), gp-exact, ivw or none; off: no collaboration layer (individual forecasts only).",
     ),
     netem: str | None = typer.Option(
-        None, "--netem",
+        None,
+        "--netem",
         help="V2V channel for every vehicle: none, paper-delay, paper-delay-drop or a profile file (TOML). "
         "Several, comma-separated (e.g. none,paper-delay,paper-delay-drop), run once each and merge into one table (paper Table 6).",
     ),
@@ -43,8 +53,15 @@ def run(
     with input_errors_exit():
         try:
             options = RunOptions(
-                scenario=scenario, seed=seed, mode=mode, out_dir=out, fleet_path=fleet, fusion_method=fusion,
-                startup_timeout_s=startup_timeout_s, evaluation=EvaluationConfig(iou_threshold=iou_threshold), show_progress=progress,
+                scenario=scenario,
+                seed=seed,
+                mode=mode,
+                out_dir=out,
+                fleet_path=fleet,
+                fusion_method=fusion,
+                startup_timeout_s=startup_timeout_s,
+                evaluation=EvaluationConfig(iou_threshold=iou_threshold),
+                show_progress=progress,
             )
             profiles = [name.strip() for name in netem.split(",")] if netem else []
             if any(not name for name in profiles):
@@ -64,7 +81,9 @@ def run(
 def convert(
     spec: str = typer.Argument(..., help="Scenario spec to convert, e.g. av2:<log dir>, l5kit:<zarr dir> or ethucy:<file.txt>."),
     out: Path = typer.Argument(..., help="Unified scenario file to write (.npz); an existing file is never overwritten."),
-    ivs: int | None = typer.Option(None, "--ivs", help="Number of virtual IVs K (the recording vehicle + K-1 vehicles near it); default 4."),
+    ivs: int | None = typer.Option(
+        None, "--ivs", help="Number of virtual IVs K (the recording vehicle + K-1 vehicles near it); default 4."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of procedural sources (builtin:urban)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
@@ -86,24 +105,27 @@ def _print_conversion_summary(scenario: Scenario, out: Path) -> None:
 
     per_class = np.bincount(scenario.object_class, minlength=len(ObjectClass))
     counts = ", ".join(f"{int(n)} {cls.name.lower()}" for cls, n in zip(ObjectClass, per_class, strict=True) if n)
-    plain = {"markup": False, "highlight": False}  # paths and names are data, not rich markup
     console.print(
         f"wrote {out}: {scenario.name}, {scenario.n_frames} frames over {scenario.duration_s:.1f} s, "
         f"{scenario.n_objects} objects ({counts or 'none'})",
-        **plain,
+        markup=False,
+        highlight=False,
     )
     if not scenario.iv_ids:
-        console.print("no IVs (nothing for `launch-scenario run`; the file is for predictor training and evaluation)", **plain)
+        console.print(
+            "no IVs (nothing for `launch-scenario run`; the file is for predictor training and evaluation)", markup=False, highlight=False
+        )
         return
-    defaults = {f.name: f.default for f in dataclasses.fields(AgentConfig)}  # the agents' default perception
+    defaults: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(AgentConfig)}  # the agents' default perception
     range_m, threshold = defaults["perception_range_m"], defaults["occlusion_threshold"]
     for summary in iv_occlusion(scenario, range_m, defaults["n_rays"], threshold):
         console.print(
             f"IV {summary.object_id}: in {summary.n_frames} frames, {summary.n_in_range} boxes within {range_m:.0f} m, "
             f"{summary.occluded_fraction:.1%} occluded (score > {threshold})",
-            **plain,
+            markup=False,
+            highlight=False,
         )
-    console.print(f"run it with: launch-scenario run --scenario file:{out}", **plain)
+    console.print(f"run it with: launch-scenario run --scenario file:{out}", markup=False, highlight=False)
 
 
 # --- learned predictors: training and evaluation -----------------------------------------------

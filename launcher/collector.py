@@ -20,7 +20,7 @@ import zenoh
 
 from vehicle_agent.process import install_sigterm_exit, log
 from vehicle_agent.transport.keys import COLLECTOR_NAME, RunKeys
-from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, MessageError, Stop, decode_message
+from vehicle_agent.transport.messages import DoneRecord, MessageError, Stop, decode_message, decode_record_message
 from vehicle_agent.transport.records import RecordWriter
 from vehicle_agent.transport.session import client_config
 
@@ -40,7 +40,9 @@ class CollectorConfig:
     @classmethod
     def load(cls, path: Path) -> CollectorConfig:
         data = json.loads(Path(path).read_text())
-        return cls(run_id=data["run_id"], router_endpoint=data["router_endpoint"], vehicles=tuple(data["vehicles"]), out_dir=data["out_dir"])
+        return cls(
+            run_id=data["run_id"], router_endpoint=data["router_endpoint"], vehicles=tuple(data["vehicles"]), out_dir=data["out_dir"]
+        )
 
 
 class Collector:
@@ -65,14 +67,14 @@ class Collector:
         # Only enqueue here: the main thread owns the files.
         try:
             self.events.put((RunKeys.last_segment(sample.key_expr), sample.payload.to_bytes()))
-        except Exception as error:
+        except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it)
             log("out_callback_error", error=repr(error))
 
     def _on_clock(self, sample: zenoh.Sample) -> None:
         try:
             if isinstance(decode_message(sample.payload.to_bytes()), Stop):  # ticks and starts do not concern the collector
                 self.events.put(("", b"stop"))
-        except Exception as error:
+        except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise
             log("clock_callback_error", error=repr(error))
 
     def handle(self, vehicle: str, payload: bytes) -> None:
@@ -81,7 +83,7 @@ class Collector:
             self.unknown_vehicle_records += 1
             return
         try:
-            record = decode_message(payload, (ForecastRecord, DoneRecord))
+            record = decode_record_message(payload)
         except MessageError as error:
             self.bad_records += 1
             log("bad_record", vehicle=vehicle, error=str(error))

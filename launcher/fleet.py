@@ -90,7 +90,8 @@ def with_fusion(fleet: dict[str, Any] | None, method: str) -> dict[str, Any]:
     fleet["defaults"] = defaults
     if fleet.get("vehicle"):
         fleet["vehicle"] = [
-            {**entry, "fusion": {**entry["fusion"], **setting}} if isinstance(entry.get("fusion"), dict) else dict(entry) for entry in fleet["vehicle"]
+            {**entry, "fusion": {**entry["fusion"], **setting}} if isinstance(entry.get("fusion"), dict) else dict(entry)
+            for entry in fleet["vehicle"]
         ]
     return fleet
 

@@ -43,7 +43,9 @@ DEFAULT_EVAL_SEEDS = "100"  # built-in scenes for evaluation: seeds never used i
 def default_training_specs(datasets_dir: Path) -> list[str]:
     """The shipped LSTM's data: procedural scenes, the Lyft L5 scene, five ETH/UCY files and the AV2 forecasting scenario."""
     return [
-        "builtin:urban", f"l5kit:{datasets_dir / L5_SCENE}", *(f"ethucy:{datasets_dir / 'eth_ucy' / name}.txt" for name in ETH_UCY_TRAIN),
+        "builtin:urban",
+        f"l5kit:{datasets_dir / L5_SCENE}",
+        *(f"ethucy:{datasets_dir / 'eth_ucy' / name}.txt" for name in ETH_UCY_TRAIN),
         f"av2-forecasting:{datasets_dir / AV2_FORECASTING}",
     ]
 
@@ -71,7 +73,9 @@ def _require_real_data(specs: list[str], specs_given: bool, datasets_dir: Path, 
     """FileNotFoundError naming the real-data excerpts among `specs` that are not on this machine."""
     missing = _missing_real_data(specs)
     if missing:
-        hint = f" (expected under {datasets_dir}, relative to {Path.cwd()}); pass --datasets-dir, or {alternative}, e.g. --data builtin:urban"
+        hint = (
+            f" (expected under {datasets_dir}, relative to {Path.cwd()}); pass --datasets-dir, or {alternative}, e.g. --data builtin:urban"
+        )
         raise FileNotFoundError("the real-data excerpts are not on this machine: " + ", ".join(missing) + ("" if specs_given else hint))
 
 
@@ -89,7 +93,7 @@ def _missing_real_data(specs: list[str]) -> list[str]:
 
 def _spec_runs(specs: list[str], seeds: list[int]) -> list[tuple[str, str, int]]:
     """(label, spec, seed) to load: a seeded built-in spec once per seed, any other spec once."""
-    runs = []
+    runs: list[tuple[str, str, int]] = []
     for spec in specs:
         if spec.startswith("builtin:"):
             runs.extend((f"{spec}#seed={seed}", spec, seed) for seed in seeds)
@@ -107,7 +111,9 @@ def _spec_key(label: str) -> str:
     return f"{scheme}:{Path(path).resolve()}{sep}{options}"
 
 
-def _load_windows(runs: list[tuple[str, str, int]], step_s: float, history_steps: int, horizon_steps: int, stride_steps: int, show: bool) -> list[tuple[str, Any]]:
+def _load_windows(
+    runs: list[tuple[str, str, int]], step_s: float, history_steps: int, horizon_steps: int, stride_steps: int, show: bool
+) -> list[tuple[str, Any]]:
     """(label, windows) per loaded scenario, with a progress bar."""
     from launcher.scenarios import resolve_scenario
     from vehicle_agent.prediction.windows import build_windows, resample_scenario
@@ -126,7 +132,14 @@ def _load_windows(runs: list[tuple[str, str, int]], step_s: float, history_steps
 
 def train_predictor_command(
     out: Path = typer.Option(..., "--out", dir_okay=False, help="Checkpoint file to write (.pt)."),
-    data: list[str] | None = typer.Option(None, "--data", help="Scenario spec to train on (repeatable); default: builtin:urban, the Lyft L5 scene, five ETH/UCY files and the AV2 forecasting scenario."),
+    data: list[str] | None = typer.Option(
+        None,
+        "--data",
+        help=(
+            "Scenario spec to train on (repeatable); default: builtin:urban, the Lyft L5 scene, five ETH/UCY files and the AV2 "
+            "forecasting scenario."
+        ),
+    ),
     seeds: str = typer.Option(DEFAULT_TRAIN_SEEDS, "--seeds", help="Seeds of the built-in procedural specs, e.g. 1-8 or 1,3,5."),
     datasets_dir: Path = typer.Option(DATASETS_DIR, "--datasets-dir", help="Where the real excerpts are (for the default --data)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
@@ -148,12 +161,12 @@ def train_predictor_command(
 
     save_checkpoint(out, checkpoint, overwrite=overwrite)
     info = checkpoint.training
-    plain = {"markup": False, "highlight": False}
     console.print(
         f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB): {recipe.kind}, {info['windows']['train']} training / "
         f"{info['windows']['validation']} validation windows, best validation NLL {info['best_validation_nll']:.3f} at epoch "
         f"{info['best_epoch']} of {info['epochs_run']}, {info['training_time_s']:.0f} s",
-        **plain,
+        markup=False,
+        highlight=False,
     )
 
 
@@ -161,7 +174,11 @@ def with_recipe_options(command: Callable[..., None]) -> Callable[..., None]:
     """`command` with its **recipe_fields spelled out for typer: one option per TrainingRecipe field,
     its flag, default and help from the field (vehicle_agent.prediction.recipe.option)."""
     hints = typing.get_type_hints(command)
-    params = [p.replace(annotation=hints.get(p.name, p.annotation)) for p in inspect.signature(command).parameters.values() if p.kind is not p.VAR_KEYWORD]
+    params = [
+        p.replace(annotation=hints.get(p.name, p.annotation))
+        for p in inspect.signature(command).parameters.values()
+        if p.kind is not p.VAR_KEYWORD
+    ]
     recipe_hints = typing.get_type_hints(TrainingRecipe)
     for field in dataclasses.fields(TrainingRecipe):
         option = typer.Option(field.default, field.metadata["flag"], help=field.metadata["help"])
@@ -191,21 +208,29 @@ def _train_with_progress(recipe: Any, loaded: list[tuple[str, Any]], runs: list[
             if done is not None:
                 mark = "*" if done.improved else " "
                 error_console.print(
-                    f"epoch {done.epoch:3d}  loss {done.train_loss:8.3f}  validation NLL {done.val_nll:8.3f}{mark}  FDE {done.val_fde_m:.3f} m",
-                    markup=False, highlight=False,
+                    f"epoch {done.epoch:3d}  loss {done.train_loss:8.3f}  validation NLL {done.val_nll:8.3f}{mark}  FDE "
+                    f"{done.val_fde_m:.3f} m",
+                    markup=False,
+                    highlight=False,
                 )
 
         return train_predictor(windows, recipe, data_specs, report)
 
 
 def calibrate_kalman_command(
-    out: Path = typer.Option(Path("vehicle_agent/prediction/checkpoints/kalman_calibration.json"), "--out", dir_okay=False, help="Calibration file to write."),
-    data: list[str] | None = typer.Option(None, "--data", help="Scenario spec to fit on (repeatable); default: the learned predictors' training data."),
+    out: Path = typer.Option(
+        Path("vehicle_agent/prediction/checkpoints/kalman_calibration.json"), "--out", dir_okay=False, help="Calibration file to write."
+    ),
+    data: list[str] | None = typer.Option(
+        None, "--data", help="Scenario spec to fit on (repeatable); default: the learned predictors' training data."
+    ),
     seeds: str = typer.Option(DEFAULT_TRAIN_SEEDS, "--seeds", help="Seeds of the built-in procedural specs."),
     datasets_dir: Path = typer.Option(DATASETS_DIR, "--datasets-dir", help="Where the real excerpts are (for the default --data)."),
     horizon_s: float = typer.Option(3.0, "--horizon-s", help="Longest horizon the scale table covers (longer ones hold its last value)."),
     step_s: float = typer.Option(0.1, "--step-s", help="Forecast step of the fit."),
-    history_steps: int = typer.Option(10, "--history-steps", help="Track ages fitted: the filter sees the last 1..N positions before each forecast."),
+    history_steps: int = typer.Option(
+        10, "--history-steps", help="Track ages fitted: the filter sees the last 1..N positions before each forecast."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
 ) -> None:
     """Fit the Kalman predictor's variance scales (per horizon step, class group and track age) on training data."""
@@ -228,13 +253,19 @@ def calibrate_kalman_command(
     for _, windows in loaded:
         if len(windows):
             # every window once per track age: filtered from its last 1..history_steps positions
-            m2.append(np.stack([score_predictor(raw, windows.last_history(age), step_s, tracker)[1] for age in range(1, history_steps + 1)]))
+            m2.append(
+                np.stack([score_predictor(raw, windows.last_history(age), step_s, tracker)[1] for age in range(1, history_steps + 1)])
+            )
             classes.append(np.asarray(windows.object_class))
     if not m2:
         error_console.print("[red]error:[/red] no data set gave a window to fit on")
         raise typer.Exit(2)
-    meta = {"data": [label for label, _, _ in runs], "tracker": dataclasses.asdict(tracker), "history_steps": history_steps,
-            "command": "launch-scenario " + " ".join(sys.argv[1:])}
+    meta = {
+        "data": [label for label, _, _ in runs],
+        "tracker": dataclasses.asdict(tracker),
+        "history_steps": history_steps,
+        "command": "launch-scenario " + " ".join(sys.argv[1:]),
+    }
     calibration = fit_calibration(np.concatenate(m2, axis=1), np.concatenate(classes), step_s, meta)
     out.parent.mkdir(parents=True, exist_ok=True)
     calibration.save(out)
@@ -247,17 +278,29 @@ def calibrate_kalman_command(
 
 
 def evaluate_predictor_command(
-    data: list[str] | None = typer.Option(None, "--data", help="Scenario spec to evaluate on (repeatable); default: the held-out real data (AV2 log, three ETH/UCY files)."),
-    checkpoint: list[Path] | None = typer.Option(None, "--checkpoint", help="Learned predictor checkpoint (repeatable); default: the shipped LSTM and Transformer."),
+    data: list[str] | None = typer.Option(
+        None, "--data", help="Scenario spec to evaluate on (repeatable); default: the held-out real data (AV2 log, three ETH/UCY files)."
+    ),
+    checkpoint: list[Path] | None = typer.Option(
+        None, "--checkpoint", help="Learned predictor checkpoint (repeatable); default: the shipped LSTM and Transformer."
+    ),
     seeds: str = typer.Option(DEFAULT_EVAL_SEEDS, "--seeds", help="Seeds of the built-in procedural specs."),
     datasets_dir: Path = typer.Option(DATASETS_DIR, "--datasets-dir", help="Where the real excerpts are (for the default --data)."),
     stride_steps: int = typer.Option(1, "--stride-steps", help="Cut a window every this many steps."),
     moving_speed_mps: float = typer.Option(0.5, "--moving-speed", help="Windows at least this fast also get a 'moving' row."),
-    json_out: Path | None = typer.Option(None, "--json", dir_okay=False, help="Also write the scores (per horizon step) to this JSON file."),
-    kalman_calibration: Path | None = typer.Option(None, "--kalman-calibration", dir_okay=False, help="Calibration of the 'kf' row (default: the shipped one); 'kf (uncalibrated)' is the raw filter."),
+    json_out: Path | None = typer.Option(
+        None, "--json", dir_okay=False, help="Also write the scores (per horizon step) to this JSON file."
+    ),
+    kalman_calibration: Path | None = typer.Option(
+        None,
+        "--kalman-calibration",
+        dir_okay=False,
+        help="Calibration of the 'kf' row (default: the shipped one); 'kf (uncalibrated)' is the raw filter.",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
 ) -> None:
-    """ADE/FDE and calibration (1/2-sigma coverage) of the learned predictors against the Kalman baseline, with and without its variance calibration."""
+    """ADE/FDE and calibration (1/2-sigma coverage) of the learned predictors against the Kalman baseline, with and without its
+    variance calibration."""
     import json
 
     from rich.markup import escape
@@ -275,7 +318,9 @@ def evaluate_predictor_command(
         checkpoints = [(path, load_checkpoint(path)) for path in paths]
         shapes = {(c.config.step_s, c.config.history_steps, c.config.horizon_steps) for _, c in checkpoints}
         if len(shapes) > 1:
-            raise ValueError(f"the checkpoints differ in (step_s, history steps, horizon steps): {sorted(shapes)}; evaluate them separately")
+            raise ValueError(
+                f"the checkpoints differ in (step_s, history steps, horizon steps): {sorted(shapes)}; evaluate them separately"
+            )
         step_s, history_steps, horizon_steps = shapes.pop()
         specs = list(data) if data else default_evaluation_specs(datasets_dir)
         _require_real_data(specs, bool(data), datasets_dir, "--data specs")
@@ -292,7 +337,9 @@ def evaluate_predictor_command(
         seen = {_spec_key(label) for label in ckpt.training.get("data", {}).get("specs", [])}
         for label, _ in loaded:
             if _spec_key(label) in seen:
-                error_console.print(f"[yellow]warning:[/yellow] {escape(label)} is in the training data of {escape(str(path))}: not a held-out evaluation")
+                error_console.print(
+                    f"[yellow]warning:[/yellow] {escape(label)} is in the training data of {escape(str(path))}: not a held-out evaluation"
+                )
     scored = [(label, score_predictors(predictors, windows, step_s, tracker)) for label, windows in loaded if len(windows)]
     for label, windows in loaded:
         if not len(windows):
@@ -305,11 +352,21 @@ def evaluate_predictor_command(
     _print_predictor_tables(scored, list(predictors), step_s, horizon_steps, moving_speed_mps)
     if json_out is not None:
         results = {
-            label: {name: {"all": s.subset(name, step_s).to_json(), "moving": s.subset(name, step_s, moving_speed_mps).to_json()} for name in predictors}
+            label: {
+                name: {"all": s.subset(name, step_s).to_json(), "moving": s.subset(name, step_s, moving_speed_mps).to_json()}
+                for name in predictors
+            }
             for label, s in scored
         }
-        meta = {"step_s": step_s, "history_steps": history_steps, "horizon_steps": horizon_steps, "moving_speed_mps": moving_speed_mps,
-                "checkpoints": [str(p) for p in paths], "tracker": dataclasses.asdict(tracker), "data": [label for label, _, _ in runs]}
+        meta = {
+            "step_s": step_s,
+            "history_steps": history_steps,
+            "horizon_steps": horizon_steps,
+            "moving_speed_mps": moving_speed_mps,
+            "checkpoints": [str(p) for p in paths],
+            "tracker": dataclasses.asdict(tracker),
+            "data": [label for label, _, _ in runs],
+        }
         json_out.write_text(json.dumps({"meta": meta, "results": results}, indent=2, default=str) + "\n")
         console.print(f"scores in {json_out}", markup=False, highlight=False)
 
@@ -325,16 +382,32 @@ def _short_label(label: str) -> str:
     return f"{scheme}:{name}" + (f"?{options}" if options else "")
 
 
-def _print_predictor_tables(scored: list[tuple[str, Any]], names: list[str], step_s: float, horizon_steps: int, moving_speed_mps: float) -> None:
+def _print_predictor_tables(
+    scored: list[tuple[str, Any]], names: list[str], step_s: float, horizon_steps: int, moving_speed_mps: float
+) -> None:
     from rich.table import Table
 
     from vehicle_agent.prediction.evaluation import EXPECTED_IN_1_SIGMA, EXPECTED_IN_2_SIGMA
 
     horizon_s = horizon_steps * step_s
     summary = Table(
-        title=f"Predictors at the {horizon_s:.1f} s horizon (step {step_s} s); calibrated: {EXPECTED_IN_1_SIGMA:.1%} in 1 sigma, {EXPECTED_IN_2_SIGMA:.1%} in 2 sigma",
+        title=(
+            f"Predictors at the {horizon_s:.1f} s horizon (step {step_s} s); "
+            f"calibrated: {EXPECTED_IN_1_SIGMA:.1%} in 1 sigma, {EXPECTED_IN_2_SIGMA:.1%} in 2 sigma"
+        ),
     )
-    for header in ("Data", "Subset", "Predictor", "Windows", "ADE m", f"FDE@{horizon_s:.0f}s m", f"1σ@{horizon_s:.0f}s", f"2σ@{horizon_s:.0f}s", "1σ all steps", "2σ all steps"):
+    for header in (
+        "Data",
+        "Subset",
+        "Predictor",
+        "Windows",
+        "ADE m",
+        f"FDE@{horizon_s:.0f}s m",
+        f"1σ@{horizon_s:.0f}s",
+        f"2σ@{horizon_s:.0f}s",
+        "1σ all steps",
+        "2σ all steps",
+    ):
         summary.add_column(header, justify="left" if header in ("Data", "Subset", "Predictor") else "right")
     times_s = [t for t in (0.5, 1.0, 1.5, 2.0, 2.5, 3.0) if t <= horizon_s + 1e-9]
     per_step = Table(title="Per horizon step (all windows): displacement error m / share in 1 sigma / share in 2 sigma")
@@ -348,8 +421,16 @@ def _print_predictor_tables(scored: list[tuple[str, Any]], names: list[str], ste
                 if s.n_windows == 0:
                     continue
                 summary.add_row(
-                    short, subset, name, str(s.n_windows), f"{s.ade_m:.3f}", f"{s.fde_m:.3f}", f"{s.in_1_sigma[-1]:.1%}", f"{s.in_2_sigma[-1]:.1%}",
-                    f"{s.in_1_sigma.mean():.1%}", f"{s.in_2_sigma.mean():.1%}",
+                    short,
+                    subset,
+                    name,
+                    str(s.n_windows),
+                    f"{s.ade_m:.3f}",
+                    f"{s.fde_m:.3f}",
+                    f"{s.in_1_sigma[-1]:.1%}",
+                    f"{s.in_2_sigma[-1]:.1%}",
+                    f"{s.in_1_sigma.mean():.1%}",
+                    f"{s.in_2_sigma.mean():.1%}",
                 )
         for name in names:
             s = scores.subset(name, step_s)

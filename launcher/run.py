@@ -14,6 +14,7 @@ import dataclasses
 import os
 import queue
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +44,7 @@ from vehicle_agent.transport.messages import (
     Start,
     Stop,
     Tick,
-    decode_message,
+    decode_event,
     encode_message,
 )
 from vehicle_agent.transport.session import free_tcp_port, router_config
@@ -85,7 +86,7 @@ class RunOptions:
     netem_profile: str | None = None  # channel profile for every vehicle (none, paper-delay, paper-delay-drop or a file)
     startup_timeout_s: float = 30.0
     tick_timeout_s: float = 30.0
-    evaluation: EvaluationConfig = EvaluationConfig()
+    evaluation: EvaluationConfig = dataclasses.field(default_factory=EvaluationConfig)
     show_progress: bool = True
 
     def __post_init__(self) -> None:
@@ -121,7 +122,7 @@ class _Launcher:
     def _open_run_dir(self) -> None:
         for sub in ("configs", "logs"):
             (self.run_dir / sub).mkdir(parents=True, exist_ok=True)
-        self._log_file = open(self.run_dir / "logs" / "launcher.log", "a")
+        self._log_file = open(self.run_dir / "logs" / "launcher.log", "a")  # noqa: SIM115 -- open for the whole run, closed in run()
 
     def log(self, event: str, **fields: Any) -> None:
         if self._log_file is None:
@@ -132,8 +133,8 @@ class _Launcher:
     # Zenoh callbacks: enqueue only.
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
-            self.messages.put(decode_message(sample.payload.to_bytes(), (Ack, Finished, Failed)))
-        except Exception as error:  # a callback must not raise (Zenoh swallows it)
+            self.messages.put(decode_event(sample.payload.to_bytes()))
+        except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it)
             self.messages.put(_BadEvent(repr(error)))
 
     def _on_ready(self, sample: zenoh.Sample) -> None:
@@ -162,8 +163,12 @@ class _Launcher:
         vehicles = fleet_vehicles(fleet, scenario)
         endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         configs = resolve_agent_configs(
-            vehicles, run_id=self.run_id, scenario_path=scenario_path.resolve(), router_endpoint=endpoint,
-            mode=options.mode.value, seed=options.seed,
+            vehicles,
+            run_id=self.run_id,
+            scenario_path=scenario_path.resolve(),
+            router_endpoint=endpoint,
+            mode=options.mode.value,
+            seed=options.seed,
         )
         # Every channel model of the run (--netem or the fleet file's), built once: a bad profile
         # fails here, before any process starts.
@@ -173,7 +178,16 @@ class _Launcher:
         self._open_run_dir()
         scenario.save(scenario_path)
         vehicle_ids = [c.vehicle_id for c in configs]
-        self.log("run_start", pid=os.getpid(), run_id=self.run_id, scenario=scenario.name, seed=options.seed, mode=options.mode.value, router=endpoint, vehicles=vehicle_ids)
+        self.log(
+            "run_start",
+            pid=os.getpid(),
+            run_id=self.run_id,
+            scenario=scenario.name,
+            seed=options.seed,
+            mode=options.mode.value,
+            router=endpoint,
+            vehicles=vehicle_ids,
+        )
 
         # every kernel the fleet will run, loaded here (or compiled, once per installation) before
         # any agent starts: agents then load them from the on-disk cache instead of compiling in
@@ -182,7 +196,12 @@ class _Launcher:
         warm_up_started = time.perf_counter()
         with self.console.status("loading the compiled kernels (the first run after an installation compiles them: about a minute)"):
             compiled.warm_up(sorted(steps))
-        self.log("kernels_ready", steps=sorted(steps), seconds=round(time.perf_counter() - warm_up_started, 3), cache=os.environ.get("NUMBA_CACHE_DIR"))
+        self.log(
+            "kernels_ready",
+            steps=sorted(steps),
+            seconds=round(time.perf_counter() - warm_up_started, 3),
+            cache=os.environ.get("NUMBA_CACHE_DIR"),
+        )
         supervisor = Supervisor(self.run_dir / "logs")
         router = zenoh.open(router_config(endpoint))
         try:
@@ -224,7 +243,15 @@ class _Launcher:
         wall_s = time.perf_counter() - started
         timing = {"wall_s": wall_s, "sim_s": scenario.n_frames * scenario.dt_s, "startup_s": startup_s}
         params = next(iter(channels.values())).params if len(channels) == 1 and "none" not in channels else None  # one model: check it
-        run = FinishedRun(self.run_dir, scenario, configs, {name: process.pid for name, process in supervisor.processes.items()}, options.seed, options.mode, timing)
+        run = FinishedRun(
+            self.run_dir,
+            scenario,
+            configs,
+            {name: process.pid for name, process in supervisor.processes.items()},
+            options.seed,
+            options.mode,
+            timing,
+        )
         try:
             metrics = score_run(run, options.evaluation, params)
         except IncompleteRun as error:
@@ -267,8 +294,10 @@ class _Launcher:
         if exited:
             raise RunFailure(self._describe_exits(exited, supervisor, "exited during the run"))
 
-    def _describe_exits(self, exits: dict[str, int | None], supervisor: Supervisor, what: str) -> str:
-        parts = [f"{name} (exit {code}, log {supervisor.processes[name].log_path}):\n{supervisor.log_tail(name)}" for name, code in exits.items()]
+    def _describe_exits(self, exits: Mapping[str, int | None], supervisor: Supervisor, what: str) -> str:
+        parts = [
+            f"{name} (exit {code}, log {supervisor.processes[name].log_path}):\n{supervisor.log_tail(name)}" for name, code in exits.items()
+        ]
         return f"{', '.join(exits)} {what}:\n" + "\n".join(parts)
 
     def _progress(self, label: str, count_format: str) -> Progress:
@@ -291,7 +320,9 @@ class _Launcher:
                     elif message is None:
                         self._check_processes(supervisor)
                         if time.monotonic() > deadline:
-                            raise RunFailure(f"tick {tick}: no acknowledgement from {sorted(pending)} within {self.options.tick_timeout_s:.0f} s")
+                            raise RunFailure(
+                                f"tick {tick}: no acknowledgement from {sorted(pending)} within {self.options.tick_timeout_s:.0f} s"
+                            )
                 progress.update(task, advance=1)
         self.log("lockstep_done", ticks=scenario.n_frames, tick_ms_mean=(time.perf_counter() - loop_started) / scenario.n_frames * 1e3)
 
@@ -313,8 +344,11 @@ class _Launcher:
                     self.log("vehicle_finished", vehicle=message.vehicle, late_ticks=message.late_ticks)
                 self._check_processes(supervisor)
                 if time.monotonic() > deadline:
-                    raise RunFailure(f"realtime run: {sorted(pending)} did not finish within {duration_s + self.options.tick_timeout_s:.0f} s")
+                    raise RunFailure(
+                        f"realtime run: {sorted(pending)} did not finish within {duration_s + self.options.tick_timeout_s:.0f} s"
+                    )
                 progress.update(task, completed=min(max((time.time_ns() - wall_start_ns) / NS_PER_S, 0.0), duration_s))
+
 
 def run_scenario(options: RunOptions, console: Console | None = None) -> dict[str, Any]:
     """Run one scenario end to end and return its metrics (also written to the run directory)."""

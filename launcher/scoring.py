@@ -67,7 +67,9 @@ def score_run(run: FinishedRun, evaluation: EvaluationConfig, channel_params: Ch
     """Score `run`, write metrics.json, metrics.md and the plots into its directory, return the metrics.
     channel_params: the run's one channel model, checked against what its packets met (None: no check)."""
     metrics, runtime_samples, channel_samples = _score_vehicles(run, evaluation)
-    pooled = {key: np.concatenate([s[key] for s in channel_samples.values()]).astype(dtype, copy=False) for key, dtype in CHANNEL_COLUMNS.items()}
+    pooled = {
+        key: np.concatenate([s[key] for s in channel_samples.values()]).astype(dtype, copy=False) for key, dtype in CHANNEL_COLUMNS.items()
+    }
     metrics["channel"] = _channel_report(run.configs, pooled, channel_params)
     write_reports(metrics, run.run_dir)
     plot_runtime_boxplot(runtime_samples, run.run_dir / RUNTIME_BOXPLOT_FILE)
@@ -76,7 +78,9 @@ def score_run(run: FinishedRun, evaluation: EvaluationConfig, channel_params: Ch
     return metrics
 
 
-def _score_vehicles(run: FinishedRun, evaluation: EvaluationConfig) -> tuple[dict[str, Any], dict[str, Any], dict[str, dict[str, np.ndarray]]]:
+def _score_vehicles(
+    run: FinishedRun, evaluation: EvaluationConfig
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, dict[str, np.ndarray]]]:
     vehicles: dict[str, Any] = {}
     runtime_samples: dict[str, Any] = {}
     channel_samples: dict[str, dict[str, np.ndarray]] = {}
@@ -132,13 +136,21 @@ def _channel_report(configs: list[AgentConfig], pooled: dict[str, np.ndarray], p
     if params is not None:
         # Range losses are not part of the delay/drop model: compare what reached the model's draws.
         report["model_check"] = compare_with_model(
-            pooled["channel_size_bytes"], pooled["channel_delay_ms"], pooled["channel_dropped"], params, out_of_range=pooled["channel_out_of_range"]
+            pooled["channel_size_bytes"],
+            pooled["channel_delay_ms"],
+            pooled["channel_dropped"],
+            params,
+            out_of_range=pooled["channel_out_of_range"],
         )
     return report
 
 
 def _plot_channel(
-    run_dir: Path, samples: dict[str, dict[str, np.ndarray]], pooled: dict[str, np.ndarray], params: ChannelParams | None, budgets: dict[str, int]
+    run_dir: Path,
+    samples: dict[str, dict[str, np.ndarray]],
+    pooled: dict[str, np.ndarray],
+    params: ChannelParams | None,
+    budgets: dict[str, int],
 ) -> None:
     plot_packet_sizes({vehicle: s["sent_bytes"] for vehicle, s in samples.items()}, run_dir / PACKET_SIZES_FILE, budgets)
     delivered = pooled["channel_delay_ms"] >= 0

@@ -40,7 +40,7 @@ class Supervisor:
         if name in self.processes:
             raise ValueError(f"a process named {name!r} is already running")
         log_path = self.log_dir / f"{name}.log"
-        log_file = open(log_path, "ab")
+        log_file = open(log_path, "ab")  # noqa: SIM115 -- the child's stdout/stderr for its lifetime, closed when it is reaped
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
         # One BLAS thread per agent: the fleet shares the machine's cores.

@@ -23,12 +23,16 @@ import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import zstandard  # noqa: E402
+import zstandard
 
-from vehicle_agent.codec.compression import COMPRESSION_LEVEL, DICTIONARY_PATH  # noqa: E402
+from vehicle_agent.codec.compression import COMPRESSION_LEVEL, DICTIONARY_PATH
+
+if TYPE_CHECKING:  # the replay's imports load numba and the stack: kept out of --help
+    from vehicle_agent.prediction.forecast import ForecastSet
 
 DEFAULT_SEEDS = (1, 2, 3)
 DEFAULT_PREDICTORS = ("kf", "lstm", "transformer")
@@ -40,10 +44,12 @@ DICTIONARY_ID_MIN = 2**15  # ids below are reserved by the zstd format
 OUTPUT = DICTIONARY_PATH  # schemas/v2v_targets.zdict, package data next to the schema
 
 
-def replay_forecasts(spec: str, seed: int, predictor: str = "kf") -> Iterator[tuple[str, int, int, tuple[float, float, float], object]]:
+def replay_forecasts(
+    spec: str, seed: int, predictor: str = "kf"
+) -> Iterator[tuple[str, int, int, tuple[float, float, float], ForecastSet]]:
     """(vehicle, tick, gps_ns, sender pose, ForecastSet) of every vehicle at every tick of a scenario."""
     from launcher.scenarios import resolve_scenario
-    from vehicle_agent.config import AgentConfig
+    from vehicle_agent.config import AgentConfig, PredictorKind
     from vehicle_agent.stack import VehicleStack
 
     scenario = resolve_scenario(spec, seed)
@@ -57,7 +63,7 @@ def replay_forecasts(spec: str, seed: int, predictor: str = "kf") -> Iterator[tu
             scenario_path="-",
             router_endpoint="-",
             peers=tuple(v for v in ids if v != vehicle),
-            predictor=predictor,
+            predictor=PredictorKind(predictor),
         )
         stacks[vehicle] = VehicleStack(config, scenario)
     for tick, gps_ns in enumerate(scenario.timestamps_ns.tolist()):
@@ -82,7 +88,9 @@ def training_samples(seeds: tuple[int, ...] = DEFAULT_SEEDS, predictors: tuple[s
 
 
 def train(samples: list[bytes], size: int = DICTIONARY_BYTES) -> zstandard.ZstdCompressionDict:
-    dictionary = zstandard.train_dictionary(size, samples, k=COVER_K, d=COVER_D, level=COMPRESSION_LEVEL, threads=1)
+    dictionary = zstandard.train_dictionary(
+        size, list[bytes | bytearray | memoryview](samples), k=COVER_K, d=COVER_D, level=COMPRESSION_LEVEL, threads=1
+    )
     # zstd derives a default id from the dictionary's content only, not from its entropy tables,
     # so two dictionaries could share an id and decode each other's frames wrongly. The id is
     # instead a hash of the whole dictionary, in zstd's unreserved range [2^15, 2^31), written
@@ -105,7 +113,8 @@ def main() -> int:
     data = dictionary.as_bytes()
     args.out.write_bytes(data)
     print(
-        f"{args.out}: {len(data)} bytes, dictionary id {dictionary.dict_id()}, sha256 {hashlib.sha256(data).hexdigest()[:16]}, from {len(samples)} packets"
+        f"{args.out}: {len(data)} bytes, dictionary id {dictionary.dict_id()}, sha256 {hashlib.sha256(data).hexdigest()[:16]}, "
+        f"from {len(samples)} packets"
     )
     return 0
 

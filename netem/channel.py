@@ -57,7 +57,15 @@ class Delivery:
 
 
 class ChannelModel(Protocol):
-    name: str
+    @property
+    def name(self) -> str:
+        """The profile's name."""
+        ...
+
+    @property
+    def params(self) -> ChannelParams:
+        """The parameters of links without an override."""
+        ...
 
     def deliver(self, sender: str, receiver: str, sequence: int, size_bytes: int, send_ns: int, distance_m: float) -> Delivery:
         """Arrival time (or loss) of packet `sequence` from `sender` at `receiver`."""

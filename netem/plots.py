@@ -7,21 +7,24 @@ Every function writes a figure, also for empty inputs (a "no data" figure), and 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Literal
 
 import matplotlib
 
 matplotlib.use("Agg")  # headless: runs write files, never open windows
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from netem.params import ChannelParams  # noqa: E402
-from netem.validation import size_class_index, size_class_labels  # noqa: E402
+from netem.params import ChannelParams
+from netem.validation import size_class_index, size_class_labels
 
 PACKET_SIZES_FILE = "packet_sizes.png"
 DELAY_VS_SIZE_FILE = "delay_vs_size.png"
 DELAY_BY_SIZE_CLASS_FILE = "delay_by_size_class.png"
+LegendLoc = Literal["upper right", "upper left"]  # where the plots put their legends
 CLASS_COLORS = ("tab:blue", "tab:orange", "tab:red", "tab:green", "tab:purple", "tab:brown")
 
 
@@ -33,7 +36,9 @@ def _save(fig: plt.Figure, path: str | Path) -> None:
     plt.close(fig)
 
 
-def _finish(fig: plt.Figure, ax: plt.Axes, path: str | Path, title: str, legend_loc: str, grid_axis: str = "both") -> None:
+def _finish(
+    fig: plt.Figure, ax: plt.Axes, path: str | Path, title: str, legend_loc: LegendLoc, grid_axis: Literal["both", "x", "y"] = "both"
+) -> None:
     """The common tail of every plot: title, legend, light grid, saved and closed."""
     ax.set_title(title)
     ax.legend(loc=legend_loc, fontsize=8)
@@ -59,7 +64,7 @@ def _pairs(sizes_bytes: np.ndarray, delays_ms: np.ndarray) -> tuple[np.ndarray, 
     return sizes[keep], delays[keep]
 
 
-def plot_packet_sizes(sizes_by_vehicle: dict[str, np.ndarray], path: str | Path, budget_bytes_by_vehicle: dict[str, float]) -> None:
+def plot_packet_sizes(sizes_by_vehicle: dict[str, np.ndarray], path: str | Path, budget_bytes_by_vehicle: Mapping[str, float]) -> None:
     """Per-broadcast packet size per vehicle: boxplots with the mean marked and annotated, and
     each vehicle's message-size budget (the run's link setting) as a dashed line."""
     missing = sorted(set(sizes_by_vehicle) - set(budget_bytes_by_vehicle))
@@ -91,7 +96,7 @@ def plot_packet_sizes(sizes_by_vehicle: dict[str, np.ndarray], path: str | Path,
     else:  # per-vehicle budgets: a segment over each box
         for k, vehicle in enumerate(vehicles):
             budget = float(budget_bytes_by_vehicle[vehicle])
-            ax.hlines(budget, k - 0.4, k + 0.4, color="tab:red", linestyle="--", linewidth=1.2, label="budget" if k == 0 else None)
+            ax.hlines(budget, k - 0.4, k + 0.4, color="tab:red", linestyle="--", linewidth=1.2, label="budget" if k == 0 else "_nolegend_")
     ax.set_xticks(range(len(vehicles)), vehicles)
     ax.set_ylim(0, 1.12 * max(top, budgets[-1]))
     ax.set_ylabel("packet size [bytes]")
@@ -144,7 +149,9 @@ def plot_delay_by_size_class(sizes_bytes: np.ndarray, delays_ms: np.ndarray, pat
             continue
         color = CLASS_COLORS[k % len(CLASS_COLORS)]
         median = float(np.median(values))
-        ax.hist(values, bins=bins, density=True, alpha=0.45, color=color, label=f"{label} B (n={values.size}, median {median:.1f} ms)")
+        ax.hist(
+            values, bins=bins.tolist(), density=True, alpha=0.45, color=color, label=f"{label} B (n={values.size}, median {median:.1f} ms)"
+        )
         ax.axvline(median, color=color, linestyle="--", linewidth=1.0)
     ax.set_xlabel("delay [ms]")
     ax.set_ylabel("density")

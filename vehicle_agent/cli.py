@@ -11,7 +11,9 @@ app = typer.Typer(add_completion=False, help="Run one intelligent vehicle of a f
 
 
 @app.command()
-def main(config: Path = typer.Option(..., "--config", exists=True, dir_okay=False, help="Agent config JSON written by the launcher.")) -> None:
+def main(
+    config: Path = typer.Option(..., "--config", exists=True, dir_okay=False, help="Agent config JSON written by the launcher."),
+) -> None:
     from vehicle_agent.config import AgentConfig
     from vehicle_agent.process import install_sigterm_exit, log
     from vehicle_agent.runtime import AgentRuntime

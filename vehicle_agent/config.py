@@ -43,7 +43,6 @@ class PredictorKind(str, enum.Enum):
         return self is not PredictorKind.KALMAN
 
 
-
 def read_structured_file(path: Path | str, what: str, loads: Callable[[str], Any], decode_error: type[Exception], format_name: str) -> Any:
     """The value `loads` parses from the text in `path`; FileNotFoundError / ValueError naming `what`,
     the file and (for a parse error, `decode_error`) the format."""
@@ -109,7 +108,15 @@ class NoisyDetectorConfig:
     false_positives_per_frame: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("sigma_base_m", "sigma_per_m", "yaw_std_rad", "p_miss_base", "p_miss_occlusion", "p_miss_range", "false_positives_per_frame"):
+        for name in (
+            "sigma_base_m",
+            "sigma_per_m",
+            "yaw_std_rad",
+            "p_miss_base",
+            "p_miss_occlusion",
+            "p_miss_range",
+            "false_positives_per_frame",
+        ):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0.0:
                 raise ValueError(f"detectors.noisy.{name} must be a non-negative number, got {value!r}")
@@ -169,7 +176,14 @@ class TrackerConfig:
             raise ValueError(f"tracker.min_hits must be >= 1, got {self.min_hits}")
         if self.tentative_lifetime_frames < 0:
             raise ValueError(f"tracker.tentative_lifetime_frames must be >= 0, got {self.tentative_lifetime_frames}")
-        for name in ("gate_vehicle_tentative_m", "gate_vehicle_confirmed_m", "gate_vru_tentative_m", "gate_vru_confirmed_m", "nis_gate", "bootstrap_max_speed_mps"):
+        for name in (
+            "gate_vehicle_tentative_m",
+            "gate_vehicle_confirmed_m",
+            "gate_vru_tentative_m",
+            "gate_vru_confirmed_m",
+            "nis_gate",
+            "bootstrap_max_speed_mps",
+        ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"tracker.{name} must be positive, got {getattr(self, name)}")
         if not isinstance(self.bootstrap_velocity, bool):
@@ -319,7 +333,15 @@ class AgentConfig:
     def __post_init__(self) -> None:
         if not self.vehicle_id or "/" in self.vehicle_id or "*" in self.vehicle_id:
             raise ValueError(f"vehicle_id must be a non-empty name without '/' or '*', got {self.vehicle_id!r}")
-        for name in ("frame_rate_hz", "prediction_rate_hz", "broadcast_rate_hz", "prediction_horizon_s", "prediction_step_s", "perception_range_m", "position_quantum_m"):
+        for name in (
+            "frame_rate_hz",
+            "prediction_rate_hz",
+            "broadcast_rate_hz",
+            "prediction_horizon_s",
+            "prediction_step_s",
+            "perception_range_m",
+            "position_quantum_m",
+        ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.prediction_step_s > self.prediction_horizon_s:
@@ -338,14 +360,16 @@ class AgentConfig:
             if not self.predictor.learned:
                 learned = " or ".join(repr(kind.value) for kind in PredictorKind if kind.learned)
                 raise ValueError(
-                    f"predictor_checkpoint is set ({self.predictor_checkpoint!r}) but predictor {self.predictor.value!r} reads no checkpoint; "
+                    f"predictor_checkpoint is set ({self.predictor_checkpoint!r}) but predictor {self.predictor.value!r} reads "
+                    "no checkpoint; "
                     f"choose predictor {learned}, or remove predictor_checkpoint"
                 )
         if not isinstance(self.kalman_calibration, str) or not self.kalman_calibration.strip():
             raise ValueError(f"kalman_calibration must be 'shipped', 'off' or a calibration file path, got {self.kalman_calibration!r}")
         if self.kalman_calibration != "shipped" and self.predictor is not PredictorKind.KALMAN:
             raise ValueError(
-                f"kalman_calibration is set ({self.kalman_calibration!r}) but predictor {self.predictor.value!r} is not the Kalman predictor; "
+                f"kalman_calibration is set ({self.kalman_calibration!r}) but predictor {self.predictor.value!r} is not the "
+                "Kalman predictor; "
                 "remove kalman_calibration or use predictor 'kf'"
             )
         if self.tracker.kind is TrackerKind.GT_ID and not self.detector.provides_ids:

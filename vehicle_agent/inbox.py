@@ -130,7 +130,7 @@ class Inbox:
             with self._cond:
                 self.rejected[error.reason] += 1
             return
-        except Exception:  # a decoder bug must not kill the receive thread
+        except Exception:  # noqa: BLE001 -- a decoder bug must not kill the receive thread
             with self._cond:
                 self.rejected["decoder_error"] += 1
             return

@@ -15,6 +15,7 @@ import resource
 import struct
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -45,7 +46,7 @@ from vehicle_agent.transport.messages import (
     Start,
     Stop,
     Tick,
-    decode_message,
+    decode_control,
     encode_message,
 )
 from vehicle_agent.transport.session import client_config
@@ -124,11 +125,13 @@ class AgentRuntime:
     def __init__(self, config: AgentConfig) -> None:
         self.config = config
         self.keys = RunKeys(config.run_id)
-        self.scenario = Scenario.load(config.scenario_path)
+        self.scenario = Scenario.load(Path(config.scenario_path))
         self.stack = VehicleStack(config, self.scenario)
         link = config.link
         if link.signing_key_hex is None:
-            raise AgentFailure(f"vehicle {config.vehicle_id!r} has no signing key (link.signing_key_hex); the launcher sets one for every vehicle")
+            raise AgentFailure(
+                f"vehicle {config.vehicle_id!r} has no signing key (link.signing_key_hex); the launcher sets one for every vehicle"
+            )
         unkeyed = sorted(set(config.peers) - set(link.peer_public_keys))
         if unkeyed:
             raise AgentFailure(f"vehicle {config.vehicle_id!r} has no public key for peers {unkeyed} (link.peer_public_keys)")
@@ -157,8 +160,8 @@ class AgentRuntime:
 
     def _on_clock(self, sample: zenoh.Sample) -> None:
         try:
-            self.control.put(decode_message(sample.payload.to_bytes(), (Tick, Start, Stop)))
-        except Exception as error:
+            self.control.put(decode_control(sample.payload.to_bytes()))
+        except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it): counted and logged
             self.stats.callback_errors += 1
             log("bad_control_message", error=repr(error))
 
@@ -173,7 +176,7 @@ class AgentRuntime:
             received_ns = self._realtime_gps_ns() if self.config.mode is RunMode.REALTIME else None
             send_ns = _SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else (received_ns or self.gps_now_ns)
             self.inbox.accept(sample.payload.to_bytes(), send_ns, self.ego_xy, received_ns=received_ns)
-        except Exception as error:
+        except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it): counted and logged
             self.stats.callback_errors += 1
             log("packet_callback_error", error=repr(error))
 
@@ -186,7 +189,7 @@ class AgentRuntime:
                 else:
                     self._alive_seen.discard(name)
                 self._alive_cond.notify_all()
-        except Exception as error:
+        except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it): counted and logged
             self.stats.callback_errors += 1
             log("alive_callback_error", error=repr(error))
 
@@ -196,9 +199,15 @@ class AgentRuntime:
         cfg = self.config
         session = zenoh.open(client_config(cfg.router_endpoint))
         try:
-            self._pred_pub = session.declare_publisher(self.keys.pred(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-            self._ack_pub = session.declare_publisher(self.keys.ack(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-            self._out_pub = session.declare_publisher(self.keys.out(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            self._pred_pub = session.declare_publisher(
+                self.keys.pred(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+            )
+            self._ack_pub = session.declare_publisher(
+                self.keys.ack(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+            )
+            self._out_pub = session.declare_publisher(
+                self.keys.out(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+            )
             self._receipt = threading.Event()
             subscribers = [
                 session.declare_subscriber(self.keys.receipt(cfg.vehicle_id), lambda sample: self._receipt.set()),
@@ -213,7 +222,7 @@ class AgentRuntime:
             log("ready", vehicle=cfg.vehicle_id)
             try:
                 self._control_loop()
-            except Exception as error:
+            except Exception as error:  # noqa: BLE001 -- any failure is reported to the launcher and ends the agent non-zero
                 log("agent_failed", error=repr(error))
                 self._ack(Failed(self.config.vehicle_id, repr(error)))
                 return 1
@@ -255,7 +264,9 @@ class AgentRuntime:
         started = time.perf_counter()
         missing = self.inbox.wait_for(expected, self.config.peer_wait_timeout_s)
         if missing:
-            raise AgentFailure(f"tick {tick}: packets announced by {sorted(missing)} never arrived within {self.config.peer_wait_timeout_s} s")
+            raise AgentFailure(
+                f"tick {tick}: packets announced by {sorted(missing)} never arrived within {self.config.peer_wait_timeout_s} s"
+            )
         waited = time.perf_counter()
         self._process(message.gps_ns, tick, announced=expected)
         self._ack(Ack(self.config.vehicle_id, tick, self.sequence - 1))
@@ -352,11 +363,13 @@ class AgentRuntime:
         self.sequence += 1
         self.stats.sent += 1
         self.stats.sent_bytes.append(len(encoded.payload))
-        self.stats.sent_targets.append(int(len(encoded.included)))
+        self.stats.sent_targets.append(len(encoded.included))
         self.stats.left_out_targets += int(encoded.left_out)
         self.stats.budget_limited += int(encoded.left_out > 0)
 
-    def _publish_forecasts(self, output: StackOutput, tick: int, setting: str, forecasts: ForecastSet, fused: CollaborativeOutput | None = None) -> None:
+    def _publish_forecasts(
+        self, output: StackOutput, tick: int, setting: str, forecasts: ForecastSet, fused: CollaborativeOutput | None = None
+    ) -> None:
         if output.forecast_frame_index is None:
             raise AgentFailure(f"tick {tick}: forecasts without the frame they were made from")
         fusion_flags: dict[str, Any] = {}
@@ -407,7 +420,11 @@ class AgentRuntime:
             sent_bytes=np.asarray(self.stats.sent_bytes, dtype=np.int32),  # per broadcast
             **self.inbox.channel_log.arrays(),  # per received packet: size, delay, loss
         )
-        summary = {field.name: getattr(done, field.name) for field in dataclasses.fields(done) if not isinstance(getattr(done, field.name), np.ndarray)}  # for the log
+        summary = {
+            field.name: getattr(done, field.name)
+            for field in dataclasses.fields(done)
+            if not isinstance(getattr(done, field.name), np.ndarray)
+        }  # for the log
         record = encode_message(done)
         deadline = time.monotonic() + DONE_TIMEOUT_S
         try:
@@ -420,7 +437,7 @@ class AgentRuntime:
                 if time.monotonic() > deadline:
                     log("done_not_confirmed", timeout_s=DONE_TIMEOUT_S, **summary)
                     return
-        except Exception as error:
+        except Exception as error:  # noqa: BLE001 -- the final record is best effort at shutdown
             log("done_not_sent", error=repr(error))
 
     def _ack(self, event: AgentEvent) -> None:

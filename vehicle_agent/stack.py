@@ -131,7 +131,9 @@ def make_detector(config: AgentConfig, scenario: Scenario, replay: SceneReplay) 
         path = config.replay_path
         if path is None:  # AgentConfig requires it for this detector
             raise ValueError(f"vehicle {config.vehicle_id!r}: the replay detector needs replay_path")
-        detector = ReplayDetector(load_detection_table(path, scenario.timestamps_ns), config.detectors.replay.min_score, config.perception_range_m)
+        detector = ReplayDetector(
+            load_detection_table(path, scenario.timestamps_ns), config.detectors.replay.min_score, config.perception_range_m
+        )
         ego = replay.ego_index
         # No ray casting here: the file already is what the detector saw.
         return lambda frame: detector.detect(frame, scenario.xy[frame, ego])
@@ -174,4 +176,3 @@ def make_tracker(config: AgentConfig) -> Tracker:
     if config.tracker.kind is TrackerKind.MOT:
         return MultiObjectTracker(config.tracker)
     return GroundTruthIdTracker(config.tracker)
-

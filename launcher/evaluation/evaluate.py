@@ -28,7 +28,7 @@ from launcher.evaluation.metrics import (
     timestamp_metrics,
 )
 from vehicle_agent.scenario.model import NS_PER_S, Scenario
-from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, MessageError, decode_message
+from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, MessageError, decode_record_message
 from vehicle_agent.transport.records import read_records
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
@@ -61,7 +61,7 @@ def load_vehicle_outputs(path: Path) -> VehicleOutputs:
     done = None
     for index, payload in enumerate(read_records(path)):
         try:
-            record = decode_message(payload, (ForecastRecord, DoneRecord))
+            record = decode_record_message(payload)
         except MessageError as error:
             raise MessageError(f"{path}: record {index}: {error}") from error
         if isinstance(record, ForecastRecord):
@@ -138,7 +138,9 @@ def score_record(
     if setting == "fusion":
         category, pooled, local_mean = record.category, record.pooled, record.local_mean_xy_m
         if category is None or pooled is None or local_mean is None:
-            raise MessageError(f"fusion record of {record.vehicle} at tick {record.tick} lacks its node flags (category, pooled, local_mean_xy_m)")
+            raise MessageError(
+                f"fusion record of {record.vehicle} at tick {record.tick} lacks its node flags (category, pooled, local_mean_xy_m)"
+            )
         local_l = (category == _CATEGORY_L) & pooled.astype(bool)
         local_var = record.local_var_xy_m2.astype(np.float64) if record.local_var_xy_m2 is not None else None
         subsets = {
@@ -199,6 +201,3 @@ def attach_tracking(metrics: dict[str, Any], run_dir: Path) -> None:
         entry = tracking_entry(load_vehicle_outputs(path).done)
         if entry is not None:
             vehicle["tracking"] = entry
-
-
-

@@ -23,17 +23,11 @@ def _validate_boxes(boxes: NDArrayFloat, name: str) -> NDArrayFloat:
     """Return `boxes` as a float64 (N, 5) array, raising ValueError if it is not one."""
     array = np.asarray(boxes, dtype=np.float64)
     if array.ndim != 2 or array.shape[1] != BOX_DIM:
-        raise ValueError(
-            f"{name} must have shape (N, {BOX_DIM}) as [x, y, length, width, yaw]; "
-            f"got shape {array.shape}."
-        )
+        raise ValueError(f"{name} must have shape (N, {BOX_DIM}) as [x, y, length, width, yaw]; got shape {array.shape}.")
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{name} of shape {array.shape} contains non-finite values.")
     if np.any(array[:, 2:4] <= 0.0):
-        raise ValueError(
-            f"{name} of shape {array.shape} has a non-positive length or width; "
-            "boxes must have positive area."
-        )
+        raise ValueError(f"{name} of shape {array.shape} has a non-positive length or width; boxes must have positive area.")
     return array
 
 
@@ -85,9 +79,7 @@ def rotated_bev_iou(boxes_a: NDArrayFloat, boxes_b: NDArrayFloat) -> NDArrayFloa
     # small coordinates keep GEOS precise even for map frames with centres ~1e5-1e6 m.
     corners_a_m = _corner_offsets_m(boxes_a)[idx_a]  # (K, 4, 2)
     corners_b_m = _corner_offsets_m(boxes_b)[idx_b] + centre_delta_m[idx_a, idx_b][:, None, :]
-    overlap_m2 = shapely.area(
-        shapely.intersection(shapely.polygons(corners_a_m), shapely.polygons(corners_b_m))
-    )
+    overlap_m2 = shapely.area(shapely.intersection(shapely.polygons(corners_a_m), shapely.polygons(corners_b_m)))
 
     # Box areas are exact from the extents; only the overlap needs geometry.
     area_a_m2 = boxes_a[idx_a, 2] * boxes_a[idx_a, 3]

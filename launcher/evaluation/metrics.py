@@ -95,7 +95,11 @@ class TimestampMetrics:
 
 
 def coverage_counts(
-    gt_future_xy: NDArrayFloat, forecast_future_xy: NDArrayFloat, forecast_var_xy: NDArrayFloat, match: NDArrayInt, gt_future_valid: NDArrayBool | None = None
+    gt_future_xy: NDArrayFloat,
+    forecast_future_xy: NDArrayFloat,
+    forecast_var_xy: NDArrayFloat,
+    match: NDArrayInt,
+    gt_future_valid: NDArrayBool | None = None,
 ) -> tuple[int, int, int]:
     """(steps scored, steps inside 1 sigma, inside 2 sigma) of the matched targets: the truth's squared
     Mahalanobis distance m2 = dx^2 / vx + dy^2 / vy under each forecast step's per-axis variances,
@@ -114,13 +118,9 @@ def coverage_counts(
 def _validate_match(match: NDArrayInt, num_gt: int, num_forecast: int) -> NDArrayInt:
     array = np.asarray(match)
     if array.shape != (num_gt,):
-        raise ValueError(
-            f"match must have shape ({num_gt},) to pair with gt_future_xy; got shape {array.shape}."
-        )
+        raise ValueError(f"match must have shape ({num_gt},) to pair with gt_future_xy; got shape {array.shape}.")
     if array.size and not np.issubdtype(array.dtype, np.integer):
-        raise ValueError(
-            f"match of shape {array.shape} must hold integers; got dtype {array.dtype}."
-        )
+        raise ValueError(f"match of shape {array.shape} must hold integers; got dtype {array.dtype}.")
     array = array.astype(np.int64)
     if np.any((array < UNMATCHED) | (array >= num_forecast)):
         raise ValueError(
@@ -129,10 +129,7 @@ def _validate_match(match: NDArrayInt, num_gt: int, num_forecast: int) -> NDArra
         )
     matched = array[array != UNMATCHED]
     if np.unique(matched).size != matched.size:
-        raise ValueError(
-            f"match of shape {array.shape} assigns one forecast to several ground-truth targets; "
-            "matching must be one-to-one."
-        )
+        raise ValueError(f"match of shape {array.shape} assigns one forecast to several ground-truth targets; matching must be one-to-one.")
     return array
 
 
@@ -174,14 +171,11 @@ def timestamp_metrics(
     gt_xy = np.asarray(gt_future_xy, dtype=np.float64)
     forecast_xy = np.asarray(forecast_future_xy, dtype=np.float64)
     if gt_xy.ndim != 3 or gt_xy.shape[2] != 2 or gt_xy.shape[1] < 1:
-        raise ValueError(
-            f"gt_future_xy must have shape (G, T, 2) with T >= 1; got shape {gt_xy.shape}."
-        )
+        raise ValueError(f"gt_future_xy must have shape (G, T, 2) with T >= 1; got shape {gt_xy.shape}.")
     num_gt, horizon = gt_xy.shape[:2]
     if forecast_xy.ndim != 3 or forecast_xy.shape[1:] != (horizon, 2):
         raise ValueError(
-            f"forecast_future_xy must have shape (P, {horizon}, 2) to match gt_future_xy "
-            f"{gt_xy.shape}; got shape {forecast_xy.shape}."
+            f"forecast_future_xy must have shape (P, {horizon}, 2) to match gt_future_xy {gt_xy.shape}; got shape {forecast_xy.shape}."
         )
     match = _validate_match(match, num_gt, forecast_xy.shape[0])
     if not (math.isfinite(tsr_threshold_m) and tsr_threshold_m >= 0.0):
@@ -192,8 +186,7 @@ def timestamp_metrics(
         valid = np.asarray(gt_future_valid)
         if valid.shape != (num_gt, horizon) or valid.dtype != np.bool_:
             raise ValueError(
-                f"gt_future_valid must be a bool array of shape ({num_gt}, {horizon}); "
-                f"got shape {valid.shape} and dtype {valid.dtype}."
+                f"gt_future_valid must be a bool array of shape ({num_gt}, {horizon}); got shape {valid.shape} and dtype {valid.dtype}."
             )
 
     is_matched = match != UNMATCHED
@@ -202,14 +195,9 @@ def timestamp_metrics(
     matched_gt_xy = gt_xy[is_matched]
     matched_forecast_xy = forecast_xy[match[is_matched]]
     if not np.all(np.isfinite(matched_gt_xy[matched_valid])):
-        raise ValueError(
-            f"gt_future_xy of shape {gt_xy.shape} has non-finite values at valid steps."
-        )
+        raise ValueError(f"gt_future_xy of shape {gt_xy.shape} has non-finite values at valid steps.")
     if not np.all(np.isfinite(matched_forecast_xy[matched_valid])):
-        raise ValueError(
-            f"forecast_future_xy of shape {forecast_xy.shape} has non-finite values at steps "
-            "used by matched targets."
-        )
+        raise ValueError(f"forecast_future_xy of shape {forecast_xy.shape} has non-finite values at steps used by matched targets.")
 
     # Invalid steps are zeroed before the norm so NaN placeholders cannot leak into sums.
     diff_m = np.where(matched_valid[..., None], matched_forecast_xy - matched_gt_xy, 0.0)
@@ -227,9 +215,7 @@ def timestamp_metrics(
         tsr = int(np.count_nonzero(final_error_m <= tsr_threshold_m)) / num_gt
     else:
         mr = tsr = math.nan
-    return TimestampMetrics(
-        ade_m=ade_m, fde_m=fde_m, mr=mr, tsr=tsr, n_gt=num_gt, n_matched=num_matched
-    )
+    return TimestampMetrics(ade_m=ade_m, fde_m=fde_m, mr=mr, tsr=tsr, n_gt=num_gt, n_matched=num_matched)
 
 
 def _json_float(value: float) -> float | None:
@@ -280,6 +266,7 @@ def aggregate(per_timestamp: Sequence[TimestampMetrics]) -> AggregateMetrics:
     it is defined (not NaN), so a timestamp with many targets weighs as much as one with few.
     A metric defined at no timestamp (or an empty sequence) is NaN.
     """
+
     def column(name: str) -> NDArrayFloat:
         return np.array([getattr(m, name) for m in per_timestamp], dtype=np.float64)
 

@@ -33,8 +33,14 @@ SETTING_LEGEND = {
     **{f"{name}{BREAKDOWN_MARK}": text for name, text in BREAKDOWN_SETTINGS.items()},
 }
 LEGEND_FOOTNOTES = (
-    f"{BREAKDOWN_MARK} node breakdown (paper Table 3): ADE, FDE and the matched count on the ground truth matched to those nodes; MR and TSR do not apply (-).",
-    "in 2σ: share of the matched forecasts' steps whose truth lies inside the forecast's 2-sigma ellipse (86.5 % for calibrated variances).",
+    (
+        f"{BREAKDOWN_MARK} node breakdown (paper Table 3): ADE, FDE and the matched count on the ground truth matched to those "
+        "nodes; MR and TSR do not apply (-)."
+    ),
+    (
+        "in 2σ: share of the matched forecasts' steps whose truth lies inside the forecast's 2-sigma ellipse (86.5 % for calibrated "
+        "variances)."
+    ),
 )
 
 
@@ -72,7 +78,11 @@ def table_rows(metrics: dict[str, Any]) -> list[list[str]]:
                 [vehicle_id]
                 + [_setting_label(setting)]
                 + [_fmt(values.get(key)) for key, _ in _COLUMNS[1:]]
-                + [f"{packets['sent']}/{packets['received']}", f"{packets['bytes_mean']:.0f}", f"{runtime['individual_p50']:.2f}/{runtime.get('collaborative_p50', 0.0):.2f}"]
+                + [
+                    f"{packets['sent']}/{packets['received']}",
+                    f"{packets['bytes_mean']:.0f}",
+                    f"{runtime['individual_p50']:.2f}/{runtime.get('collaborative_p50', 0.0):.2f}",
+                ]
             )
     return rows
 
@@ -118,7 +128,8 @@ def channel_lines(metrics: dict[str, Any]) -> list[str]:
             if not entry.get("n"):
                 continue
             lines.append(
-                f"channel {name} {size_class} B: n {entry['n']}, delay p50 {_fmt(entry['measured_p50_ms'])} (model {_fmt(entry['model_p50_ms'])}), "
+                f"channel {name} {size_class} B: n {entry['n']}, delay p50 {_fmt(entry['measured_p50_ms'])} (model "
+                f"{_fmt(entry['model_p50_ms'])}), "
                 f"p95 {_fmt(entry['measured_p95_ms'])} (model {_fmt(entry['model_p95_ms'])}) ms, "
                 f"drop rate {_fmt(entry['measured_drop_rate'])} (model {_fmt(entry['model_drop_rate'])}); "
                 f"within the model: p50 {entry['p50_pass']}, p95 {entry['p95_pass']}, drops {entry['drop_pass']}"
@@ -163,4 +174,6 @@ def print_table(metrics: dict[str, Any], console: Console) -> None:
         console.print(line, markup=False, highlight=False)
     timing = metrics["timing"]
     speed = timing["sim_s"] / max(timing["wall_s"] - timing["startup_s"], 1e-9)
-    console.print(f"wall {timing['wall_s']:.2f} s | simulated {timing['sim_s']:.2f} s | start-up {timing['startup_s']:.2f} s | {speed:.1f}x real time")
+    console.print(
+        f"wall {timing['wall_s']:.2f} s | simulated {timing['sim_s']:.2f} s | start-up {timing['startup_s']:.2f} s | {speed:.1f}x real time"
+    )

@@ -4,8 +4,9 @@ Replays the default scenario (builtin:urban, seed 0) and, when their excerpts ar
 Argoverse 2 log and the Lyft L5 scene, takes every vehicle's forecasts at every tick as it would broadcast them
 (signed, within the 1500-byte budget, priority by the nearest peer with the staleness credit),
 and prints the mean bytes per target (packet bytes / targets, header and signature included;
-pooled over the vehicles, then the range of the vehicles' own figures), the packet sizes, the part of a packet that does not depend on its targets (B fixed: header,
-sender id, signature) and the bytes per target beyond it (B/tgt net), how often the budget rule had to leave targets out, and the time of codec
+pooled over the vehicles, then the range of the vehicles' own figures), the packet sizes, the part of a
+packet that does not depend on its targets (B fixed: header, sender id, signature) and the bytes per
+target beyond it (B/tgt net), how often the budget rule had to leave targets out, and the time of codec
 encode, codec decode, Ed25519 sign and verify for a 50-target, 20-step packet.
 Usage: python tests/benchmarks/bench_codec.py [--seed 0] [--predictor kf|lstm|transformer] [--max-bytes 1500] [--repeats 7]
 """
@@ -23,13 +24,13 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from launcher.train_dictionary import replay_forecasts  # noqa: E402
-from vehicle_agent.codec.packet import DEFAULT_POSITION_QUANTUM_M, ForecastPacket, decode_packet, encode_packet, encode_within_budget  # noqa: E402
-from vehicle_agent.codec.priority import LeftOutTracker, priority_order  # noqa: E402
-from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, derive_keypair  # noqa: E402
-from vehicle_agent.prediction.forecast import ForecastSet  # noqa: E402
+from launcher.train_dictionary import replay_forecasts
+from vehicle_agent.codec.packet import DEFAULT_POSITION_QUANTUM_M, ForecastPacket, decode_packet, encode_packet, encode_within_budget
+from vehicle_agent.codec.priority import LeftOutTracker, priority_order
+from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, derive_keypair
+from vehicle_agent.prediction.forecast import ForecastSet
 
 DATASETS = Path(__file__).resolve().parents[2].parent / "shared" / "datasets"
 AV2_LOG = DATASETS / "av2" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
@@ -128,17 +129,24 @@ def main() -> int:
         specs.append((f"av2:{AV2_LOG}", "av2 7fab2350"))
     if L5_SCENE.exists():
         specs.append((f"l5kit:{L5_SCENE}", "l5kit single scene"))
-    print(f"predictor {args.predictor}, max_bytes {args.max_bytes}, forecast quantum {args.quantum} m (max position error {args.quantum / 2:.3f} m), signed (Ed25519)")
     print(
-        f"{'scenario':>24} {'packets':>7} {'tgt/pkt':>7} {'tgt max':>7} {'B/target':>8} {'per vehicle':>11} {'B/tgt/pkt':>9} {'B mean':>7} {'B max':>6} {'B fixed':>7} {'B/tgt net':>9} {'budget':>7} {'left out':>8}"
+        f"predictor {args.predictor}, max_bytes {args.max_bytes}, forecast quantum {args.quantum} m (max position error "
+        f"{args.quantum / 2:.3f} m), signed (Ed25519)"
+    )
+    print(
+        f"{'scenario':>24} {'packets':>7} {'tgt/pkt':>7} {'tgt max':>7} {'B/target':>8} {'per vehicle':>11} {'B/tgt/pkt':>9} "
+        f"{'B mean':>7} {'B max':>6} {'B fixed':>7} {'B/tgt net':>9} {'budget':>7} {'left out':>8}"
     )
     urban_records = None
     for spec, label in specs:
         summary, records = replay_sizes(spec, args.seed, args.max_bytes, args.quantum, args.predictor)
         urban_records = urban_records or records
         print(
-            f"{label:>24} {summary['packets']:7d} {summary['targets_mean']:7.1f} {summary['targets_max']:7d} {summary['bytes_per_target']:8.2f} "
-            f"{summary['bytes_per_target_vehicle_min']:5.1f}-{summary['bytes_per_target_vehicle_max']:<5.1f} {summary['bytes_per_target_packet_mean']:9.2f} {summary['bytes_mean']:7.0f} {summary['bytes_max']:6d} {summary['fixed_bytes_mean']:7.1f} {summary['target_bytes']:9.2f} {summary['budget_share']:7.1%} {summary['left_out']:8d}"
+            f"{label:>24} {summary['packets']:7d} {summary['targets_mean']:7.1f} {summary['targets_max']:7d} "
+            f"{summary['bytes_per_target']:8.2f} "
+            f"{summary['bytes_per_target_vehicle_min']:5.1f}-{summary['bytes_per_target_vehicle_max']:<5.1f} "
+            f"{summary['bytes_per_target_packet_mean']:9.2f} {summary['bytes_mean']:7.0f} {summary['bytes_max']:6d} "
+            f"{summary['fixed_bytes_mean']:7.1f} {summary['target_bytes']:9.2f} {summary['budget_share']:7.1%} {summary['left_out']:8d}"
         )
 
     assert urban_records is not None
@@ -157,7 +165,8 @@ def main() -> int:
         "Ed25519 verify": timed_us(lambda: verifier.verify("iv_0", body, signature), args.repeats, number),
     }
     print(
-        f"\n{forecasts.n_targets} targets x {forecasts.n_steps} steps: {len(payload)} bytes unsigned, {len(signed)} signed ({len(signed) / forecasts.n_targets:.1f} B/target)"
+        f"\n{forecasts.n_targets} targets x {forecasts.n_steps} steps: {len(payload)} bytes unsigned, {len(signed)} signed "
+        f"({len(signed) / forecasts.n_targets:.1f} B/target)"
     )
     for name, (best, median) in timings.items():
         print(f"{name:>16}: best {best:7.1f} us, median {median:7.1f} us")

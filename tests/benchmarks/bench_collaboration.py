@@ -39,7 +39,15 @@ def replay(seed: int, method: str, phases: str = "aligned") -> dict[str, tuple[n
     phase_ns = {v: int(rng.uniform(0.0, 100e6)) if phases == "random" else 0 for v in ids}
     stacks, layers = {}, {}
     for vehicle, object_id in zip(ids, scenario.iv_ids):
-        config = AgentConfig(run_id="bench", vehicle_id=vehicle, object_id=object_id, scenario_path="-", router_endpoint="-", peers=tuple(v for v in ids if v != vehicle), fusion=FusionConfig(method=method))
+        config = AgentConfig(
+            run_id="bench",
+            vehicle_id=vehicle,
+            object_id=object_id,
+            scenario_path="-",
+            router_endpoint="-",
+            peers=tuple(v for v in ids if v != vehicle),
+            fusion=FusionConfig(method=method),
+        )
         stacks[vehicle] = VehicleStack(config, scenario)
         layers[vehicle] = CollaborationLayer(config.fusion)
     timings = {v: ([], []) for v in ids}
@@ -78,7 +86,10 @@ def main() -> int:
     print(f"{'vehicle':>8} {'ind p50':>8} {'ind p95':>8} {'col p50':>8} {'col p95':>8} {'ratio p50':>9}")
     for vehicle, (individual, collaborative) in timings.items():
         i50, c50 = np.percentile(individual, 50), np.percentile(collaborative, 50)
-        print(f"{vehicle:>8} {i50:8.2f} {np.percentile(individual, 95):8.2f} {c50:8.2f} {np.percentile(collaborative, 95):8.2f} {c50 / i50:9.2f}")
+        print(
+            f"{vehicle:>8} {i50:8.2f} {np.percentile(individual, 95):8.2f} {c50:8.2f} {np.percentile(collaborative, 95):8.2f} "
+            f"{c50 / i50:9.2f}"
+        )
     return 0
 
 

@@ -67,7 +67,14 @@ def build_workload(n: int, shares: int, steps: int, jitter_s: float, seed: int) 
             obs = position(i, t) + bias + rng.normal(0.0, 1.0, (steps, 2)) * np.sqrt(var) * 0.5
             t_i.append(t[keep]), m_i.append(obs[keep]), v_i.append(var[keep])
         times.append(np.concatenate(t_i)), means.append(np.concatenate(m_i)), variances.append(np.concatenate(v_i))
-    return {"query": query, "truth": truth, "ego": ego, "ego_state": ego_state, "ego_var": ego_var, "pool": PooledSamples.from_lists(times, means, variances)}
+    return {
+        "query": query,
+        "truth": truth,
+        "ego": ego,
+        "ego_state": ego_state,
+        "ego_var": ego_var,
+        "pool": PooledSamples.from_lists(times, means, variances),
+    }
 
 
 def perturbed(pool: PooledSamples, rng: np.random.Generator) -> PooledSamples:
@@ -116,7 +123,9 @@ def run_cycle_kind(kind: str, work: dict, pools: list[PooledSamples]) -> dict[st
     local_keys, shared_keys = list(range(n)), list(range(n, 2 * n))
 
     def call(f: Fuser, pool: PooledSamples) -> tuple[NDArrayFloat, ...]:
-        return f.fuse_cycle(work["query"], LocalNodes(local_keys, work["ego_state"], work["ego"], work["ego_var"], pool), SharedNodes(shared_keys, pool))
+        return f.fuse_cycle(
+            work["query"], LocalNodes(local_keys, work["ego_state"], work["ego"], work["ego_var"], pool), SharedNodes(shared_keys, pool)
+        )
 
     fuser = make_fuser(kind)
     return _timed_calls(fuser, call, work, pools)
@@ -125,7 +134,9 @@ def run_cycle_kind(kind: str, work: dict, pools: list[PooledSamples]) -> dict[st
 def report_cycle(work: dict, pools: list[PooledSamples], exact_repeats: int) -> None:
     """fuse_cycle of "gp" and "gp-exact": ms per cycle (cold, steady), ADE per category, gp vs gp-exact."""
     print()
-    print(f"{'fuse_cycle':<10} {'kind':<10} {'cold ms':>9} {'steady ms (median)':>19} {'steady ms (mean)':>17} {'ADE L m':>8} {'ADE S m':>8}")
+    print(
+        f"{'fuse_cycle':<10} {'kind':<10} {'cold ms':>9} {'steady ms (median)':>19} {'steady ms (mean)':>17} {'ADE L m':>8} {'ADE S m':>8}"
+    )
     results = {}
     for kind in ("gp", "gp-exact"):
         res = run_cycle_kind(kind, work, pools[:exact_repeats] if kind == "gp-exact" else pools)

@@ -14,12 +14,12 @@ import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from launcher.scenarios import resolve_scenario  # noqa: E402
-from vehicle_agent.codec.packet import ForecastPacket, decode_packet, encode_packet  # noqa: E402
-from vehicle_agent.config import AgentConfig  # noqa: E402
-from vehicle_agent.stack import VehicleStack  # noqa: E402
+from launcher.scenarios import resolve_scenario
+from vehicle_agent.codec.packet import ForecastPacket, decode_packet, encode_packet
+from vehicle_agent.config import AgentConfig
+from vehicle_agent.stack import VehicleStack
 
 
 def timed(fn, repeats: int) -> float:
@@ -41,13 +41,19 @@ def main() -> int:
     frames = range(scenario.n_frames)
     per_frame = [stack.step(int(scenario.timestamps_ns[f])) for f in frames]
     stack_ms = np.array([o.runtime_s for o in per_frame]) * 1e3
-    print(f"individual stack per tick: p50 {np.percentile(stack_ms, 50):.2f} ms, p95 {np.percentile(stack_ms, 95):.2f} ms, mean tracks {np.mean([o.forecasts.n_targets for o in per_frame]):.1f}")
+    print(
+        f"individual stack per tick: p50 {np.percentile(stack_ms, 50):.2f} ms, p95 {np.percentile(stack_ms, 95):.2f} ms, mean "
+        f"tracks {np.mean([o.forecasts.n_targets for o in per_frame]):.1f}"
+    )
     frame = scenario.n_frames // 2
     print(f"occlusion + detection of one frame: {timed(lambda: stack.detect(frame), 200):.3f} ms")
     forecasts = per_frame[frame].forecasts
     packet = ForecastPacket("iv_0", 1, 0, (0.0, 0.0, 0.0), forecasts)
     payload = encode_packet(packet)
-    print(f"packet of {forecasts.n_targets} targets: {len(payload)} bytes, encode {timed(lambda: encode_packet(packet), 500):.3f} ms, decode {timed(lambda: decode_packet(payload), 500):.3f} ms")
+    print(
+        f"packet of {forecasts.n_targets} targets: {len(payload)} bytes, encode {timed(lambda: encode_packet(packet), 500):.3f} "
+        f"ms, decode {timed(lambda: decode_packet(payload), 500):.3f} ms"
+    )
     return 0
 
 

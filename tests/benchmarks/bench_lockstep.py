@@ -25,8 +25,22 @@ def main() -> int:
     print(f"{'seed':>4} {'sim_s':>7} {'wall_s':>7} {'startup_s':>9} {'speed-up':>8}")
     for seed in args.seeds:
         with tempfile.TemporaryDirectory() as out:
-            cmd = [sys.executable, "-m", "launcher", "run", "--scenario", args.scenario, "--seed", str(seed), "--mode", args.mode, "--out", out, "--no-progress"]
-            result = subprocess.run(cmd, capture_output=True, text=True)
+            cmd = [
+                sys.executable,
+                "-m",
+                "launcher",
+                "run",
+                "--scenario",
+                args.scenario,
+                "--seed",
+                str(seed),
+                "--mode",
+                args.mode,
+                "--out",
+                out,
+                "--no-progress",
+            ]
+            result = subprocess.run(cmd, capture_output=True, text=True, check=False)
             if result.returncode != 0:
                 print(result.stderr, file=sys.stderr)
                 return 1

@@ -54,7 +54,15 @@ def logged_pids(run_dir: Path) -> dict[str, int]:
 def launch(args: list[str], timeout_s: float = 240.0, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     """`python -m launcher ARGS` with extra environment variables `env`."""
     full_env = {**os.environ, **env} if env else None
-    return subprocess.run([sys.executable, "-m", "launcher", *args], capture_output=True, text=True, timeout=timeout_s, stdin=subprocess.DEVNULL, env=full_env)
+    return subprocess.run(
+        [sys.executable, "-m", "launcher", *args],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=timeout_s,
+        stdin=subprocess.DEVNULL,
+        env=full_env,
+    )
 
 
 def read_metrics(run_dir: Path) -> dict[str, Any]:

@@ -106,7 +106,10 @@ def test_realtime_run_keeps_to_the_wall_clock(tmp_path: Path) -> None:
 def test_a_crashed_agent_fails_the_run_and_nothing_is_orphaned(tmp_path: Path) -> None:
     launcher = subprocess.Popen(
         [sys.executable, "-m", "launcher", "run", "--mode", "realtime", "--out", str(tmp_path), "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        stdin=subprocess.DEVNULL,
     )
     try:
         launcher_log = tmp_path / "logs" / "launcher.log"
@@ -154,7 +157,8 @@ def test_fleet_file_sets_per_vehicle_rates(tmp_path: Path) -> None:
     fleet.write_text(
         "[defaults]\nperception_range_m = 45.0\n"
         '[[vehicle]]\nid = "fast"\niv_index = 0\n'
-        '[[vehicle]]\nid = "slow"\niv_index = 1\nframe_rate_hz = 5.0\nprediction_rate_hz = 5.0\nbroadcast_rate_hz = 5.0\nprediction_horizon_s = 3.0\n'
+        '[[vehicle]]\nid = "slow"\niv_index = 1\nframe_rate_hz = 5.0\nprediction_rate_hz = 5.0\nbroadcast_rate_hz = '
+        "5.0\nprediction_horizon_s = 3.0\n"
         "clock = { offset_s = 0.02, drift_ppm = 50.0 }\n"
     )
     result = launch(["run", "--fleet", str(fleet), "--out", str(tmp_path / "run"), "--no-progress"])

@@ -26,7 +26,9 @@ PROFILES = ("none", "paper-delay", "paper-delay-drop")
 @pytest.fixture(scope="module")
 def table6_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess[str], Path]:
     out = tmp_path_factory.mktemp("table6")
-    result = launch(["run", "--seed", "0", "--fusion", "gp", "--netem", ",".join(PROFILES), "--out", str(out), "--no-progress"], timeout_s=600)
+    result = launch(
+        ["run", "--seed", "0", "--fusion", "gp", "--netem", ",".join(PROFILES), "--out", str(out), "--no-progress"], timeout_s=600
+    )
     return result, out
 
 
@@ -140,7 +142,7 @@ def test_attacks_on_a_live_run_are_rejected_counted_and_harmless(tmp_path: Path)
             subscriber.undeclare()
         finally:
             session.close()
-        stdout, stderr = run.communicate(timeout=120.0)
+        _stdout, stderr = run.communicate(timeout=120.0)
     finally:
         if run.poll() is None:
             run.kill()

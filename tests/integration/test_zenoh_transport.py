@@ -46,9 +46,16 @@ def _packet(sequence: int) -> bytes:
     k, h = 5, 20
     state = rng.uniform(-50, 50, (k, 2))
     forecasts = ForecastSet(
-        prediction_time_ns=10**18, step_s=0.1, target_id=np.arange(k), target_class=np.zeros(k, dtype=np.int64),
-        size_m=np.tile([4.5, 1.9, 1.5], (k, 1)), state_xy_m=state, velocity_mps=rng.normal(size=(k, 2)), yaw_rad=np.zeros(k),
-        mean_xy_m=state[:, None, :] + rng.normal(size=(k, h, 2)), var_xy_m2=np.full((k, h, 2), 0.25),
+        prediction_time_ns=10**18,
+        step_s=0.1,
+        target_id=np.arange(k),
+        target_class=np.zeros(k, dtype=np.int64),
+        size_m=np.tile([4.5, 1.9, 1.5], (k, 1)),
+        state_xy_m=state,
+        velocity_mps=rng.normal(size=(k, 2)),
+        yaw_rad=np.zeros(k),
+        mean_xy_m=state[:, None, :] + rng.normal(size=(k, h, 2)),
+        var_xy_m2=np.full((k, h, 2), 0.25),
     )
     return encode_packet(ForecastPacket("iv_a", sequence, 10**18, (0.0, 0.0, 0.0), forecasts))
 

@@ -68,7 +68,9 @@ MIN_POSITION_QUANTUM_M = 0.001  # keeps the velocity lead prediction (in quanta)
 # accessors (tests/unit/schemas checks both ways) at a fraction of their 13 calls each.
 HEADER_STRUCT = struct.Struct("<qqqiiIffIhHBB2x")
 if HEADER_STRUCT.size != Header.SizeOf():
-    raise ImportError(f"HEADER_STRUCT packs {HEADER_STRUCT.size} bytes, the generated Header {Header.SizeOf()}: regenerate schemas/v2v or mend the struct")
+    raise ImportError(
+        f"HEADER_STRUCT packs {HEADER_STRUCT.size} bytes, the generated Header {Header.SizeOf()}: regenerate schemas/v2v or mend the struct"
+    )
 _MIN_BODY_BYTES = 12  # root offset, vtable, table offset: anything shorter is noise
 _PROPORTIONAL_STEPS = 3  # budget fitting: encodes guided by the size per target, then bisection
 _MAX_FIT_ENCODES = 8

@@ -44,8 +44,24 @@ def _unzigzag(code: int) -> int:
 
 @njit(cache=True, nogil=True)
 def pack_into(
-    out, rows, ids, classes, state_xy, velocity, yaw, size, mean, var, origin_x, origin_y, basis, half_t2, t_dot_half_t2, half_t2_sq,
-    quantum_m, consts,
+    out,
+    rows,
+    ids,
+    classes,
+    state_xy,
+    velocity,
+    yaw,
+    size,
+    mean,
+    var,
+    origin_x,
+    origin_y,
+    basis,
+    half_t2,
+    t_dot_half_t2,
+    half_t2_sq,
+    quantum_m,
+    consts,
 ):  # pragma: no cover - compiled
     """Fill `out` (uint8, planes_size(n, h)) with the planes of the given targets; returns a status code.
 
@@ -147,8 +163,23 @@ def pack_into(
 
 @njit(cache=True, nogil=True)
 def unpack_from(
-    data, n, h, origin_x, origin_y, basis, quantum_m, consts, n_classes,
-    target_id, target_class, size_m, state_xy, velocity, yaw, mean, var,
+    data,
+    n,
+    h,
+    origin_x,
+    origin_y,
+    basis,
+    quantum_m,
+    consts,
+    n_classes,
+    target_id,
+    target_class,
+    size_m,
+    state_xy,
+    velocity,
+    yaw,
+    mean,
+    var,
 ):  # pragma: no cover - compiled
     """Inverse of `pack_into` into the given output arrays; returns a status code."""
     state_q, velocity_q, yaw_per_rad, size_q = consts[0], consts[1], consts[2], consts[3]

@@ -62,7 +62,9 @@ class CollaborationLayer:
         self.counters: collections.Counter[str] = collections.Counter()
         self.recorder = CycleRecorder.from_environment(name)
 
-    def cycle(self, local: ForecastSet, tracks: TrackBank, packets: list[ForecastPacket], prediction_time_gps_ns: int, ego_xy_m: NDArrayFloat) -> CollaborativeOutput:
+    def cycle(
+        self, local: ForecastSet, tracks: TrackBank, packets: list[ForecastPacket], prediction_time_gps_ns: int, ego_xy_m: NDArrayFloat
+    ) -> CollaborativeOutput:
         """Run one collaboration cycle at the receiver's prediction time (GPS estimate).
 
         `local` must be the forecasts of `tracks` in the same row order (as the predictors make them).
@@ -71,7 +73,7 @@ class CollaborationLayer:
         if self._warm_up is not None:  # the first cycle waits for the kernels (loaded or compiled)
             self._warm_up.join()
             self._warm_up = None
-        query_s = np.arange(1, local.n_steps + 1) * local.step_s
+        query_s = np.arange(1, local.n_steps + 1, dtype=np.float64) * local.step_s
         self._advance_shared_nodes(prediction_time_gps_ns, local.step_s)
         # A node's current-state variance gates association (Mahalanobis): the filter's raw P, but
         # never looser than the track's own (calibrated) one-step forecast, which the filtered
@@ -103,7 +105,9 @@ class CollaborationLayer:
         # L nodes: their ego forecast as a function of time from the track's current state at t = 0,
         # which the residual GP corrects toward the pooled shares (paper, "Fusion for Category L");
         # S nodes: their pools alone
-        local_nodes = LocalNodes(rows.uid[fuse_l].tolist(), rows.state_xy_m[fuse_l], rows.local_mean_xy_m[fuse_l], rows.local_var_xy_m2[fuse_l], inputs.local)
+        local_nodes = LocalNodes(
+            rows.uid[fuse_l].tolist(), rows.state_xy_m[fuse_l], rows.local_mean_xy_m[fuse_l], rows.local_var_xy_m2[fuse_l], inputs.local
+        )
         shared_nodes = SharedNodes(rows.uid[fuse_s].tolist(), inputs.shared_pooled)
         fused = self.fuser.fuse_cycle(query_s, local_nodes, shared_nodes)
         if self.recorder is not None:
@@ -115,11 +119,19 @@ class CollaborationLayer:
         _commit(
             _table_arrays(rows),
             CycleResult(
-                fuse_l, kernel_array(fused.local_mean_xy_m), kernel_array(fused.local_var_xy_m2), fuse_s, kernel_array(fused.shared_mean_xy_m),
-                kernel_array(fused.shared_var_xy_m2), inputs.shared_variance_floor, pools_s.state_xy_m, pools_s.state_var_xy_m2,
+                fuse_l,
+                kernel_array(fused.local_mean_xy_m),
+                kernel_array(fused.local_var_xy_m2),
+                fuse_s,
+                kernel_array(fused.shared_mean_xy_m),
+                kernel_array(fused.shared_var_xy_m2),
+                inputs.shared_variance_floor,
+                pools_s.state_xy_m,
+                pools_s.state_var_xy_m2,
             ),
-            int(prediction_time_gps_ns), int(Category.L),
-        )  # fmt: skip
+            int(prediction_time_gps_ns),
+            int(Category.L),
+        )
         self.counters["fused_l"] += fuse_l.size
         self.counters["fused_s"] += fuse_s.size
 
@@ -140,9 +152,14 @@ class CollaborationLayer:
         # TrackBank.cov_trace / cov_trace_median in the same pass (the median's numpy sort was
         # most of this step's time); tests check it against the TrackBank properties
         return _kf_gate(
-            kernel_array(track_id, np.int64), kernel_array(tracks.track_id, np.int64), kernel_array(tracks.covariance), kernel_array(tracks.cov_trace_history),
-            kernel_array(tracks.streak, np.int64), int(self.config.min_streak), float(self.config.cov_ratio),
-        )  # fmt: skip
+            kernel_array(track_id, np.int64),
+            kernel_array(tracks.track_id, np.int64),
+            kernel_array(tracks.covariance),
+            kernel_array(tracks.cov_trace_history),
+            kernel_array(tracks.streak, np.int64),
+            int(self.config.min_streak),
+            float(self.config.cov_ratio),
+        )
 
     def _advance_shared_nodes(self, now_gps_ns: int, step_s: float) -> None:
         """Move S nodes' fused forecasts onto the new prediction time (for association and output).
@@ -153,7 +170,9 @@ class CollaborationLayer:
         """
         r = self.map.rows
         if len(r) and self.map.n_steps:
-            _advance_kernel(r.category, r.has_fused, r.fused_time_ns, r.state_xy_m, r.fused_mean_xy_m, int(now_gps_ns), float(step_s), int(Category.S))
+            _advance_kernel(
+                r.category, r.has_fused, r.fused_time_ns, r.state_xy_m, r.fused_mean_xy_m, int(now_gps_ns), float(step_s), int(Category.S)
+            )
 
     def _output(self, rows: NodeTable, gate_open: NDArrayBool, local: ForecastSet, started: float) -> CollaborativeOutput:
         if not rows.has_fused.any():
@@ -205,12 +224,23 @@ def warm_up_steps(method: str) -> tuple[str, ...]:
 def warm_up_kernels() -> None:
     """Load (or compile) the layer's kernels, the map's and association's, with the argument types
     of a real cycle."""
-    _kf_gate(np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), np.ones((1, 6, 6)), np.ones((1, 2)), np.zeros(1, dtype=np.int64), 1, 1.0)
+    _kf_gate(
+        np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), np.ones((1, 6, 6)), np.ones((1, 2)), np.zeros(1, dtype=np.int64), 1, 1.0
+    )
     t = NodeTable.blank(1, 1)
     _live_rows(_table_arrays(t), t.pooled, 0.1, int(Category.L))
     none, results, pairs = np.zeros(0, dtype=np.int64), np.zeros((0, 1, 2)), np.zeros((0, 2))
     _commit(_table_arrays(t), CycleResult(none, results, results, none, results, results, pairs, pairs, pairs), 0, int(Category.L))
-    _advance_kernel(np.zeros(0, dtype=np.int8), np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros((0, 1, 2)), 0, 0.1, int(Category.S))
+    _advance_kernel(
+        np.zeros(0, dtype=np.int8),
+        np.zeros(0, dtype=bool),
+        np.zeros(0, dtype=np.int64),
+        np.zeros((0, 2)),
+        np.zeros((0, 1, 2)),
+        0,
+        0.1,
+        int(Category.S),
+    )
     xy = np.zeros((1, 2))
     associate(xy, np.ones((1, 2)), np.zeros(1, dtype=np.int64), xy, np.ones((1, 2)), np.zeros(1, dtype=np.int64), AssociationGate())
     prediction_map.warm_up_kernels()

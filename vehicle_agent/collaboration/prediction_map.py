@@ -132,7 +132,6 @@ class NodeTable:
         return NodeTable(**{f.name: np.concatenate([getattr(self, f.name), getattr(other, f.name)]) for f in dataclasses.fields(self)})
 
 
-
 @dataclasses.dataclass(frozen=True, eq=False)
 class PoolEntry:
     """The shares of one packet that went into pools: share rows -> node rows of the table."""
@@ -227,7 +226,12 @@ class PredictionMap:
             s = entry.shares
             for share_row, uid in zip(entry.share_rows.tolist(), self.rows.uid[entry.node_rows].tolist()):
                 pools.setdefault(uid, {})[s.sender_id] = Share(
-                    s.sender_id, s.times_s, s.mean_xy_m[share_row], s.var_xy_m2[share_row], s.state_xy_m[share_row], s.state_var_xy_m2[share_row]
+                    s.sender_id,
+                    s.times_s,
+                    s.mean_xy_m[share_row],
+                    s.var_xy_m2[share_row],
+                    s.state_xy_m[share_row],
+                    s.state_var_xy_m2[share_row],
                 )
         return pools
 
@@ -311,7 +315,15 @@ class PredictionMap:
     def update_by_association(self, shares: AlignedShares, ego_xy_m: NDArrayFloat) -> tuple[int, int]:
         """Pool matched shares, create S nodes for relevant unmatched ones; (matched, created)."""
         r = self.rows
-        result = associate(r.state_xy_m, r.state_var_xy_m2, r.object_class, shares.state_xy_m, shares.state_var_xy_m2, shares.target_class, self.config.gate)
+        result = associate(
+            r.state_xy_m,
+            r.state_var_xy_m2,
+            r.object_class,
+            shares.state_xy_m,
+            shares.state_var_xy_m2,
+            shares.target_class,
+            self.config.gate,
+        )
         r.unmatched_cycles[result.node_rows] = 0
         r.pooled[result.node_rows] = True
         share_rows, node_rows = [result.share_rows], [result.node_rows]
@@ -378,7 +390,6 @@ class PredictionMap:
         self._entries = []
 
 
-
 class PooledShares(NamedTuple):
     """The shares pooled this cycle, flattened per entry (one packet's aligned shares) for `_gather`:
     per entry e (E,) its sender code, samples S_e and targets K_e; the entries' times (sum S_e,),
@@ -398,7 +409,15 @@ class PooledShares(NamedTuple):
     pair_node: NDArrayInt
 
 
-_NO_SHARES = PooledShares(*(np.zeros(0, dtype=np.int64),) * 3, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), *(np.zeros(0, dtype=np.int64),) * 3)
+_NO_SHARES = PooledShares(
+    *(np.zeros(0, dtype=np.int64),) * 3,
+    np.zeros(0),
+    np.zeros(0),
+    np.zeros(0),
+    np.zeros((0, 2)),
+    np.zeros((0, 2)),
+    *(np.zeros(0, dtype=np.int64),) * 3,
+)
 
 
 class GatherRequest(NamedTuple):
@@ -469,7 +488,9 @@ def _gather(request, shares):
             t = times[t_off[e] + j]
             mx, my = mean[base + 2 * j], mean[base + 2 * j + 1]
             vx, vy = var[base + 2 * j], var[base + 2 * j + 1]
-            valid &= math.isfinite(t) and math.isfinite(mx) and math.isfinite(my) and vx > 0.0 and vy > 0.0 and vx < math.inf and vy < math.inf
+            valid &= (
+                math.isfinite(t) and math.isfinite(mx) and math.isfinite(my) and vx > 0.0 and vy > 0.0 and vx < math.inf and vy < math.inf
+            )
             tt[r, col + j], mm[r, col + j, 0], mm[r, col + j, 1], vv[r, col + j, 0], vv[r, col + j, 1] = t, mx, my, vx, vy
             mk[r, col + j] = True
         share = k_off[e] + pair_share[p]

@@ -14,6 +14,7 @@ import dataclasses
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -114,13 +115,14 @@ class CycleRecorder:
             fuser,
             self.cycles,
             query_s,
-            LocalNodes(keys[0], local.ego_state_xy_m, local.ego_mean_xy_m, local.ego_var_xy_m2, local.pooled),
-            SharedNodes(keys[1], shared.pooled),
+            LocalNodes(keys[0].tolist(), local.ego_state_xy_m, local.ego_mean_xy_m, local.ego_var_xy_m2, local.pooled),
+            SharedNodes(keys[1].tolist(), shared.pooled),
             fused,
         )
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
-            np.savez(self.directory / f"{self.name}_{self.cycles:06d}.npz", **cycle_arrays(record))
+            arrays: dict[str, Any] = cycle_arrays(record)
+            np.savez(self.directory / f"{self.name}_{self.cycles:06d}.npz", **arrays)
         except OSError as error:
             self.failed = True
             print(f"{RECORD_ENV}: cannot write fusion cycles under {self.directory}: {error}; recording stopped", file=sys.stderr)

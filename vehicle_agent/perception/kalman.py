@@ -52,7 +52,6 @@ def process_noise(dt_s: NDArrayFloat, accel_noise_std_mps2: float) -> NDArrayFlo
     return base[None, :, :] * dt[:, None, None] ** _Q_POWERS[None, :, :]
 
 
-
 def predict(x: NDArrayFloat, p: NDArrayFloat, dt_s: NDArrayFloat, accel_noise_std_mps2: float) -> tuple[NDArrayFloat, NDArrayFloat]:
     """Propagate (K, 6) states and (K, 6, 6) covariances by (K,) time steps."""
     f = transition_matrices(dt_s)
@@ -79,7 +78,9 @@ def update(x: NDArrayFloat, p: NDArrayFloat, z: NDArrayFloat, measurement_std_m:
     return x_new, p_new
 
 
-def rollout(x: NDArrayFloat, p: NDArrayFloat, step_s: float, n_steps: int, accel_noise_std_mps2: float) -> tuple[NDArrayFloat, NDArrayFloat]:
+def rollout(
+    x: NDArrayFloat, p: NDArrayFloat, step_s: float, n_steps: int, accel_noise_std_mps2: float
+) -> tuple[NDArrayFloat, NDArrayFloat]:
     """Predict-only rollout: (K, H, 2) mean positions and (K, H, 2) position variances.
 
     Every track shares the step, so the powers F^h and the accumulated noise

@@ -158,8 +158,14 @@ class MultiObjectTracker:
         was_confirmed = bank.hits >= cfg.min_hits
         gates_m = euclidean_gates_m(bank.object_class, was_confirmed, cfg)
         cost, admissible = association_costs(
-            bank.state[:, :2], bank.covariance[:, :2, :2], bank.object_class, gates_m,
-            detections.xy_m, detections.object_class, cfg.measurement_std, cfg.nis_gate,
+            bank.state[:, :2],
+            bank.covariance[:, :2, :2],
+            bank.object_class,
+            gates_m,
+            detections.xy_m,
+            detections.object_class,
+            cfg.measurement_std,
+            cfg.nis_gate,
         )
         track_rows, det_rows = assign(cost, admissible)
         correct_tracks(bank, track_rows, detections, det_rows, cfg)
@@ -189,7 +195,9 @@ class MultiObjectTracker:
         velocity: NDArrayFloat | None = None
         velocity_var: NDArrayFloat | None = None
         if cfg.bootstrap_velocity and self._previous is not None:
-            velocity, found = bootstrap_velocity(detections.xy_m[rows], detections.object_class[rows], self._previous, frame_time_ns, cfg.bootstrap_max_speed_mps)
+            velocity, found = bootstrap_velocity(
+                detections.xy_m[rows], detections.object_class[rows], self._previous, frame_time_ns, cfg.bootstrap_max_speed_mps
+            )
             # A difference of two measurements has per-axis variance 2 R / dt^2; never claim
             # more certainty than that, nor less than the prior.
             dt_s = (frame_time_ns - self._previous.time_ns) / NS_PER_S

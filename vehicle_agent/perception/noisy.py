@@ -46,14 +46,18 @@ def position_noise_std_m(distance_m: NDArrayFloat, config: NoisyDetectorConfig) 
     return config.sigma_base_m + config.sigma_per_m * distance_m
 
 
-def miss_probability(distance_m: NDArrayFloat, occlusion: NDArrayFloat, perception_range_m: float, config: NoisyDetectorConfig) -> NDArrayFloat:
+def miss_probability(
+    distance_m: NDArrayFloat, occlusion: NDArrayFloat, perception_range_m: float, config: NoisyDetectorConfig
+) -> NDArrayFloat:
     """(B,) probability of missing boxes at (B,) distances with (B,) occlusion scores."""
     p = config.p_miss_base + config.p_miss_occlusion * occlusion + config.p_miss_range * distance_m / perception_range_m
     return np.clip(p, 0.0, 1.0)
 
 
 class NoisyDetector:
-    def __init__(self, config: NoisyDetectorConfig, occlusion_threshold: float, perception_range_m: float, run_seed: int, vehicle_id: str) -> None:
+    def __init__(
+        self, config: NoisyDetectorConfig, occlusion_threshold: float, perception_range_m: float, run_seed: int, vehicle_id: str
+    ) -> None:
         if not 0.0 <= occlusion_threshold <= 1.0:
             raise ValueError(f"occlusion_threshold must be in [0, 1], got {occlusion_threshold}")
         if perception_range_m <= 0:
@@ -75,7 +79,9 @@ class NoisyDetector:
         position_noise = rng.standard_normal((n, 2))
         yaw_noise = rng.standard_normal(n)
         distance_m = np.linalg.norm(boxes.xy_m - view.ego_xy_m, axis=1)
-        detected = (boxes.occlusion <= self.occlusion_threshold) & (uniform >= miss_probability(distance_m, boxes.occlusion, self.perception_range_m, cfg))
+        detected = (boxes.occlusion <= self.occlusion_threshold) & (
+            uniform >= miss_probability(distance_m, boxes.occlusion, self.perception_range_m, cfg)
+        )
         sigma_m = position_noise_std_m(distance_m[detected], cfg)
         true_positives = Detections(
             object_id=np.full(int(detected.sum()), UNKNOWN_ID, dtype=np.int64),

@@ -29,7 +29,9 @@ def box_corners_xy(center_xy: NDArrayFloat, length_width_m: NDArrayFloat, yaw_ra
     return np.stack([x, y], axis=-1) + center_xy[:, None, :]
 
 
-def angular_spans(ego_xy: NDArrayFloat, center_xy: NDArrayFloat, length_width_m: NDArrayFloat, yaw_rad: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
+def angular_spans(
+    ego_xy: NDArrayFloat, center_xy: NDArrayFloat, length_width_m: NDArrayFloat, yaw_rad: NDArrayFloat
+) -> tuple[NDArrayFloat, NDArrayFloat]:
     """(B,) theta_L and theta_R of each box seen from `ego_xy`, unwrapped around the box centre."""
     corners = box_corners_xy(center_xy, length_width_m, yaw_rad) - ego_xy
     to_center = center_xy - ego_xy
@@ -85,7 +87,9 @@ def occlusion_scores(
     overlapping = gap <= span_half[:, None] + span_half[None, :] + 1e-9
     target_rows, occluder_rows = np.nonzero(nearer & tall_enough & overlapping)
 
-    hits = _ray_hits_boxes(ego_xy, ray_angle[target_rows], center_xy[occluder_rows], length_width_m[occluder_rows], yaw_rad[occluder_rows])  # (P, R)
+    hits = _ray_hits_boxes(
+        ego_xy, ray_angle[target_rows], center_xy[occluder_rows], length_width_m[occluder_rows], yaw_rad[occluder_rows]
+    )  # (P, R)
     occluded_ray = np.zeros((n_boxes, n_rays), dtype=bool)
     np.logical_or.at(occluded_ray, target_rows, hits)
     return occluded_ray.mean(axis=1)

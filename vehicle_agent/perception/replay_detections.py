@@ -137,7 +137,9 @@ def _read_csv(path: Path) -> _Columns:
         raise DetectionFileError(f"detection file {path} cannot be read: {error}") from error
     lines = [(n + 1, line) for n, line in enumerate(text.splitlines()) if line.strip() and not line.lstrip().startswith("#")]
     if not lines:
-        raise DetectionFileError(f"detection file {path} is empty; it needs a header row with columns {', '.join(REQUIRED_COLUMNS)} and frame or timestamp_ns")
+        raise DetectionFileError(
+            f"detection file {path} is empty; it needs a header row with columns {', '.join(REQUIRED_COLUMNS)} and frame or timestamp_ns"
+        )
     rows = list(csv.reader([line for _, line in lines]))
     header = [name.strip() for name in rows[0]]
     if len(set(header)) != len(header):
@@ -228,13 +230,17 @@ def _classes(path: Path, columns: _Columns) -> NDArrayInt:
                 values[k] = int(text)
             else:
                 known = ", ".join(names)
-                raise DetectionFileError(f"{_where(path, columns, k)}: unknown class {text!r}; known classes: {known} (or their values 0..{len(names) - 1})")
+                raise DetectionFileError(
+                    f"{_where(path, columns, k)}: unknown class {text!r}; known classes: {known} (or their values 0..{len(names) - 1})"
+                )
     else:
         raise DetectionFileError(f"detection file {path}: column 'class' must hold names or integers, got dtype {raw.dtype}")
     unknown = ~np.isin(values, list(_CLASS_VALUES))
     if unknown.any():
         bad = int(np.flatnonzero(unknown)[0])
-        raise DetectionFileError(f"{_where(path, columns, bad)}: class value {int(values[bad])} is not an ObjectClass value (0..{len(_CLASS_VALUES) - 1})")
+        raise DetectionFileError(
+            f"{_where(path, columns, bad)}: class value {int(values[bad])} is not an ObjectClass value (0..{len(_CLASS_VALUES) - 1})"
+        )
     return values
 
 
@@ -242,17 +248,23 @@ def _build_table(path: Path, columns: _Columns, timestamps_ns: NDArrayInt) -> De
     present = set(columns.values)
     missing = [name for name in REQUIRED_COLUMNS if name not in present]
     if missing:
-        raise DetectionFileError(f"detection file {path}: missing columns {missing}; required: {', '.join(REQUIRED_COLUMNS)} and one of frame, timestamp_ns")
+        raise DetectionFileError(
+            f"detection file {path}: missing columns {missing}; required: {', '.join(REQUIRED_COLUMNS)} and one of frame, timestamp_ns"
+        )
     frame_columns = [name for name in FRAME_COLUMNS if name in present]
     if len(frame_columns) != 1:
-        raise DetectionFileError(f"detection file {path}: give exactly one of the columns frame, timestamp_ns (found {frame_columns or 'neither'})")
+        raise DetectionFileError(
+            f"detection file {path}: give exactly one of the columns frame, timestamp_ns (found {frame_columns or 'neither'})"
+        )
     n_frames = int(timestamps_ns.shape[0])
     if frame_columns[0] == "frame":
         frame = _numeric(path, columns, "frame", integer=True)
         outside = (frame < 0) | (frame >= n_frames)
         if outside.any():
             bad = int(np.flatnonzero(outside)[0])
-            raise DetectionFileError(f"{_where(path, columns, bad)}: frame {int(frame[bad])} is outside the scenario's frames 0..{n_frames - 1}")
+            raise DetectionFileError(
+                f"{_where(path, columns, bad)}: frame {int(frame[bad])} is outside the scenario's frames 0..{n_frames - 1}"
+            )
     else:
         stamp = _numeric(path, columns, "timestamp_ns", integer=True)
         frame = np.clip(np.searchsorted(timestamps_ns, stamp), 0, n_frames - 1)
@@ -284,14 +296,31 @@ def _build_table(path: Path, columns: _Columns, timestamps_ns: NDArrayInt) -> De
     )
 
 
-def save_detection_table_csv(path: Path, frame: NDArrayInt, xy_m: NDArrayFloat, yaw_rad: NDArrayFloat, size_m: NDArrayFloat, object_class: NDArrayInt, score: NDArrayFloat) -> None:
+def save_detection_table_csv(
+    path: Path,
+    frame: NDArrayInt,
+    xy_m: NDArrayFloat,
+    yaw_rad: NDArrayFloat,
+    size_m: NDArrayFloat,
+    object_class: NDArrayInt,
+    score: NDArrayFloat,
+) -> None:
     """Write detections in the CSV format above (for tests and conversion scripts)."""
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["frame", *REQUIRED_COLUMNS])
         names = {int(c): c.name.lower() for c in ObjectClass}
         for k in range(int(np.asarray(frame).shape[0])):
-            writer.writerow([
-                int(frame[k]), repr(float(xy_m[k, 0])), repr(float(xy_m[k, 1])), repr(float(yaw_rad[k])),
-                repr(float(size_m[k, 0])), repr(float(size_m[k, 1])), repr(float(size_m[k, 2])), names[int(object_class[k])], repr(float(score[k])),
-            ])
+            writer.writerow(
+                [
+                    int(frame[k]),
+                    repr(float(xy_m[k, 0])),
+                    repr(float(xy_m[k, 1])),
+                    repr(float(yaw_rad[k])),
+                    repr(float(size_m[k, 0])),
+                    repr(float(size_m[k, 1])),
+                    repr(float(size_m[k, 2])),
+                    names[int(object_class[k])],
+                    repr(float(score[k])),
+                ]
+            )

@@ -70,7 +70,9 @@ class ClearMotAccumulator:
         gt_id = np.asarray(gt_id, dtype=np.int64)
         track_id = np.asarray(track_id, dtype=np.int64)
         n_gt, n_tracks = gt_id.shape[0], track_id.shape[0]
-        offset = np.asarray(gt_xy_m, dtype=np.float64).reshape(n_gt, 1, 2) - np.asarray(track_xy_m, dtype=np.float64).reshape(1, n_tracks, 2)
+        offset = np.asarray(gt_xy_m, dtype=np.float64).reshape(n_gt, 1, 2) - np.asarray(track_xy_m, dtype=np.float64).reshape(
+            1, n_tracks, 2
+        )
         distance_m = np.sqrt(np.sum(offset * offset, axis=2))  # (G, H)
         within = distance_m <= self.match_threshold_m
 
@@ -146,7 +148,9 @@ class ClearMotAccumulator:
         if gt_id.size == 0:
             return
         keep = ~np.isin(self._last_gt, gt_id)
-        self._last_gt, self._last_track = _sorted_pairs(np.concatenate([self._last_gt[keep], gt_id]), np.concatenate([self._last_track[keep], track_id]))
+        self._last_gt, self._last_track = _sorted_pairs(
+            np.concatenate([self._last_gt[keep], gt_id]), np.concatenate([self._last_track[keep], track_id])
+        )
 
 
 class TrackingEvaluator:
@@ -168,7 +172,9 @@ class TrackingEvaluator:
         gt = np.flatnonzero(sc.valid[frame_index] & self._is_target & in_range)
         track_xy_m = np.asarray(track_xy_m, dtype=np.float64).reshape(-1, 2)
         track_in_range = np.linalg.norm(track_xy_m - ego_xy, axis=1) <= self.range_m
-        return self.accumulator.update(sc.object_ids[gt], sc.xy[frame_index, gt], np.asarray(track_id)[track_in_range], track_xy_m[track_in_range])
+        return self.accumulator.update(
+            sc.object_ids[gt], sc.xy[frame_index, gt], np.asarray(track_id)[track_in_range], track_xy_m[track_in_range]
+        )
 
     def summary(self) -> dict[str, Any]:
         return self.accumulator.summary()

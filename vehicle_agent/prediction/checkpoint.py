@@ -93,7 +93,7 @@ def load_checkpoint(path: Path | str, expected_kind: str | None = None) -> Check
         raise FileNotFoundError(f"predictor checkpoint {path} does not exist")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises many types for a corrupt or foreign file
+    except Exception as error:  # noqa: BLE001 -- torch raises many types for a corrupt or foreign file
         raise CheckpointError(f"predictor checkpoint {path} is not a readable checkpoint: {type(error).__name__}: {error}") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__

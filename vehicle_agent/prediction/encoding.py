@@ -28,7 +28,9 @@ from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 MIN_TRAVEL_M = 0.5  # below this much travel over the history the motion direction is noise
 
 
-def history_heading_rad(relative_xy_m: NDArrayFloat, valid: NDArrayBool, yaw_rad: NDArrayFloat, min_travel_m: float = MIN_TRAVEL_M) -> NDArrayFloat:
+def history_heading_rad(
+    relative_xy_m: NDArrayFloat, valid: NDArrayBool, yaw_rad: NDArrayFloat, min_travel_m: float = MIN_TRAVEL_M
+) -> NDArrayFloat:
     """(B,) heading of each history: the oldest-valid-to-current direction, or the box yaw.
 
     Args:

@@ -68,8 +68,13 @@ class StepScores:
 
     def to_json(self) -> dict[str, object]:
         return {
-            "windows": self.n_windows, "step_s": self.step_s, "ade_m": self.ade_m, "fde_m": self.fde_m,
-            "error_m": self.error_m.tolist(), "in_1_sigma": self.in_1_sigma.tolist(), "in_2_sigma": self.in_2_sigma.tolist(),
+            "windows": self.n_windows,
+            "step_s": self.step_s,
+            "ade_m": self.ade_m,
+            "fde_m": self.fde_m,
+            "error_m": self.error_m.tolist(),
+            "in_1_sigma": self.in_1_sigma.tolist(),
+            "in_2_sigma": self.in_2_sigma.tolist(),
         }
 
 
@@ -84,7 +89,9 @@ def aggregate(errors_m: NDArrayFloat, m2: NDArrayFloat, step_s: float, rows: NDA
     return StepScores(n, step_s, errors_m.mean(axis=0), (m2 <= 1.0).mean(axis=0), (m2 <= 4.0).mean(axis=0))
 
 
-def filtered_tracks(history_xy_m: NDArrayFloat, step_s: float, tracker: TrackerConfig, yaw_rad: NDArrayFloat, object_class: np.ndarray) -> TrackBank:
+def filtered_tracks(
+    history_xy_m: NDArrayFloat, step_s: float, tracker: TrackerConfig, yaw_rad: NDArrayFloat, object_class: np.ndarray
+) -> TrackBank:
     """A track bank as the tracker would hold it after perceiving each window's H history positions.
 
     Args:

@@ -73,7 +73,9 @@ class ForecastSet:
         return self.prediction_time_ns + np.round(steps).astype(np.int64)
 
     @classmethod
-    def of_tracks(cls, tracks: TrackBank, prediction_time_ns: int, step_s: float, mean_xy_m: NDArrayFloat, var_xy_m2: NDArrayFloat) -> ForecastSet:
+    def of_tracks(
+        cls, tracks: TrackBank, prediction_time_ns: int, step_s: float, mean_xy_m: NDArrayFloat, var_xy_m2: NDArrayFloat
+    ) -> ForecastSet:
         """Forecasts (K, H, 2) of the K tracks, with each track's identity and current state."""
         return cls(
             prediction_time_ns=prediction_time_ns,

@@ -123,7 +123,9 @@ class KalmanCalibration:
             )
         try:
             return cls(
-                np.asarray(data["times_s"]), {g: np.asarray(s) for g, s in data["scales"].items()}, dict(data.get("meta", {})),
+                np.asarray(data["times_s"]),
+                {g: np.asarray(s) for g, s in data["scales"].items()},
+                dict(data.get("meta", {})),
                 np.asarray(data["hits"], dtype=np.int64),
             )
         except (KeyError, TypeError, ValueError) as error:
@@ -156,7 +158,9 @@ def fit_calibration(m2: NDArrayFloat, target_class: NDArrayInt, step_s: float, m
             scales[group] = quantile_scale(rows)
     times = np.arange(1, m2.shape[2] + 1) * step_s
     return KalmanCalibration(
-        times, scales, {**(meta or {}), "windows": int(cls.size), "windows_by_group": counts, "target_in_2_sigma": TARGET_IN_2_SIGMA},
+        times,
+        scales,
+        {**(meta or {}), "windows": int(cls.size), "windows_by_group": counts, "target_in_2_sigma": TARGET_IN_2_SIGMA},
         np.arange(1, m2.shape[0] + 1),
     )
 

@@ -27,5 +27,8 @@ class KalmanPredictor:
         mean_xy, var_xy = kalman.rollout(tracks.state, tracks.covariance, step_s, n_steps, self.accel_noise_std_mps2)
         var_xy = np.maximum(var_xy, 0.0)
         if self.calibration is not None:
-            var_xy = var_xy * self.calibration.scale(tracks.object_class, tracks.hits, np.arange(1, n_steps + 1) * step_s)[:, :, None]
+            var_xy = (
+                var_xy
+                * self.calibration.scale(tracks.object_class, tracks.hits, np.arange(1, n_steps + 1, dtype=np.float64) * step_s)[:, :, None]
+            )
         return ForecastSet.of_tracks(tracks, prediction_time_ns, step_s, mean_xy, var_xy)

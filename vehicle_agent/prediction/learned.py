@@ -83,7 +83,9 @@ def kinematic_fit(positions: torch.Tensor, valid: torch.Tensor) -> tuple[torch.T
     return v, a
 
 
-def _impulse_filter(m: int, step_s: float, measurement_std_m: float, accel_noise_std_mps2: float, velocity_std_mps: float, accel_std_mps2: float) -> tuple[NDArrayFloat, NDArrayFloat]:
+def _impulse_filter(
+    m: int, step_s: float, measurement_std_m: float, accel_noise_std_mps2: float, velocity_std_mps: float, accel_std_mps2: float
+) -> tuple[NDArrayFloat, NDArrayFloat]:
     """The CA Kalman filter run from its first row over m rows of unit impulses (impulse j on x
     at row j, one filter per impulse): (m, STATE_DIM) final states and (m, m) filtered
     positions, [j, i] the position after row i for the impulse at row j."""
@@ -102,7 +104,9 @@ def _impulse_filter(m: int, step_s: float, measurement_std_m: float, accel_noise
 
 
 @functools.lru_cache(maxsize=8)
-def kalman_gains(history_steps: int, step_s: float, measurement_std_m: float, accel_noise_std_mps2: float, velocity_std_mps: float, accel_std_mps2: float) -> NDArrayFloat:
+def kalman_gains(
+    history_steps: int, step_s: float, measurement_std_m: float, accel_noise_std_mps2: float, velocity_std_mps: float, accel_std_mps2: float
+) -> NDArrayFloat:
     """(H, H, 3) weights W[m - 1, j] of history row j (oldest first) in the CA Kalman filter's
     [position, velocity, acceleration] (one axis; m, m/s, m/s^2 per m of input) at the current
     row, after filtering the newest m rows.
@@ -118,7 +122,9 @@ def kalman_gains(history_steps: int, step_s: float, measurement_std_m: float, ac
 
 
 @functools.lru_cache(maxsize=8)
-def tracker_gains(history_steps: int, step_s: float, measurement_std_m: float, accel_noise_std_mps2: float, velocity_std_mps: float, accel_std_mps2: float) -> NDArrayFloat:
+def tracker_gains(
+    history_steps: int, step_s: float, measurement_std_m: float, accel_noise_std_mps2: float, velocity_std_mps: float, accel_std_mps2: float
+) -> NDArrayFloat:
     """(H, H, 3) weights like `kalman_gains`, but of the filter's OWN position estimates: the
     tracker's [position, velocity, acceleration] recovered from the filtered history it keeps.
 
@@ -143,8 +149,12 @@ def _kalman_state(positions: torch.Tensor, valid: torch.Tensor, config: ModelCon
     over them ("kf") or the tracker state they were filtered with ("tracker", see tracker_gains)."""
     gain_fn = tracker_gains if config.kinematic_skip == "tracker" else kalman_gains
     gains = gain_fn(
-        config.history_steps, config.step_s, config.kf_measurement_std_m, config.kf_accel_noise_std_mps2,
-        config.kf_initial_velocity_std_mps, config.kf_initial_accel_std_mps2,
+        config.history_steps,
+        config.step_s,
+        config.kf_measurement_std_m,
+        config.kf_accel_noise_std_mps2,
+        config.kf_initial_velocity_std_mps,
+        config.kf_initial_accel_std_mps2,
     )
     rows = torch.from_numpy(gains).to(positions.dtype)[valid.sum(1) - 1]  # (B, H, 3)
     state = torch.einsum("bhs,bha->bsa", rows, positions)  # (B, 3, 2)
@@ -273,7 +283,9 @@ class LearnedPredictor:
     def check_output(self, step_s: float, n_steps: int) -> None:
         """Fail at start-up, not at the first tick, if the agent asks for what the model cannot give."""
         if not math.isclose(step_s, self.config.step_s, rel_tol=1e-6):
-            raise ValueError(f"prediction_step_s {step_s} s differs from the {self.config.kind} checkpoint's step of {self.config.step_s} s")
+            raise ValueError(
+                f"prediction_step_s {step_s} s differs from the {self.config.kind} checkpoint's step of {self.config.step_s} s"
+            )
         if n_steps > self.config.horizon_steps:
             raise ValueError(
                 f"prediction horizon of {n_steps} steps ({n_steps * step_s:.1f} s) exceeds the {self.config.kind} checkpoint's "

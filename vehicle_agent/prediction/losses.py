@@ -47,7 +47,9 @@ def prediction_nll(
     if nll_target == "steps":
         return gaussian_nll(target_step, mean_step, torch.log(var_step), beta)
     if nll_target == "integrated":
-        return gaussian_nll(torch.cumsum(target_step, dim=1), torch.cumsum(mean_step, dim=1), torch.log(torch.cumsum(var_step, dim=1)), beta)
+        return gaussian_nll(
+            torch.cumsum(target_step, dim=1), torch.cumsum(mean_step, dim=1), torch.log(torch.cumsum(var_step, dim=1)), beta
+        )
     raise ValueError(f"nll_target must be one of {', '.join(NLL_TARGETS)}, got {nll_target!r}")
 
 

@@ -17,7 +17,10 @@ class LstmNet(nn.Module):
         self.horizon_steps = config.horizon_steps
         self.embed = nn.Sequential(nn.Linear(config.n_features, config.hidden_size), nn.ReLU())
         self.encoder = nn.LSTM(
-            config.hidden_size, config.hidden_size, num_layers=config.num_layers, batch_first=True,
+            config.hidden_size,
+            config.hidden_size,
+            num_layers=config.num_layers,
+            batch_first=True,
             dropout=config.dropout if config.num_layers > 1 else 0.0,
         )
         self.head = nn.Sequential(

@@ -113,7 +113,11 @@ def add_wander(windows: Windows, amplitude_m: float, probability: float, step_s:
     A sin(2 pi t / T + phase) along a random direction, A ~ U(0, amplitude_m), T ~ U(WANDER_PERIOD_S),
     on every history and future step of the window, so the truth wanders with it."""
     synthetic = np.array([name.startswith(SYNTHETIC_PREFIX) for name in windows.sources], dtype=bool)
-    chosen = np.flatnonzero(synthetic[windows.source_index] & (rng.random(len(windows)) < probability)) if len(windows) else np.zeros(0, dtype=np.int64)
+    chosen = (
+        np.flatnonzero(synthetic[windows.source_index] & (rng.random(len(windows)) < probability))
+        if len(windows)
+        else np.zeros(0, dtype=np.int64)
+    )
     if amplitude_m <= 0.0 or chosen.size == 0:
         return windows
     h, f = windows.history_steps, windows.horizon_steps
@@ -144,7 +148,9 @@ def _tensors(config: ModelConfig, windows: Windows, valid: NDArrayBool) -> tuple
     return torch.from_numpy(features.astype(np.float32)), torch.from_numpy(valid), torch.from_numpy(targets.astype(np.float32))
 
 
-def _validate(network: torch.nn.Module, config: ModelConfig, data: tuple[torch.Tensor, ...], nll_target: str, batch_size: int) -> tuple[float, float]:
+def _validate(
+    network: torch.nn.Module, config: ModelConfig, data: tuple[torch.Tensor, ...], nll_target: str, batch_size: int
+) -> tuple[float, float]:
     """(validation NLL, final displacement error in m) of `network` on fixed tensors."""
     features, valid, targets = data
     total_nll, total_fde, n = 0.0, 0.0, features.shape[0]
@@ -184,7 +190,7 @@ def train_predictor(
     # for input gradients on every other pass): 30-100x slower per batch here; the native
     # kernels are steady.
     previous_mkldnn = torch.backends.mkldnn.enabled
-    torch.backends.mkldnn.enabled = False
+    torch.backends.mkldnn.enabled = False  # type: ignore[assignment]  # torch types the flag as its descriptor
     try:
         raw = windows
         if recipe.filter_history:
@@ -197,11 +203,22 @@ def train_predictor(
             raise ValueError(f"too few windows to train and validate ({len(windows)}); add data or lower the stride")
         position_scale_m, displacement_scale_m = normalisation(train, recipe.rotate_to_heading)
         config = ModelConfig(
-            kind=recipe.kind, history_steps=recipe.history_steps, horizon_steps=recipe.horizon_steps, step_s=recipe.step_s,
-            hidden_size=recipe.hidden_size, num_layers=recipe.num_layers, num_heads=recipe.num_heads,
-            feedforward_size=recipe.feedforward_size, dropout=recipe.dropout, position_scale_m=position_scale_m,
-            displacement_scale_m=displacement_scale_m, rotate_to_heading=recipe.rotate_to_heading, min_step_std_m=recipe.min_step_std_m,
-            kinematic_skip=recipe.kinematic_skip, correction_ramp=recipe.correction_ramp, correction_ramp_power=recipe.correction_ramp_power,
+            kind=recipe.kind,
+            history_steps=recipe.history_steps,
+            horizon_steps=recipe.horizon_steps,
+            step_s=recipe.step_s,
+            hidden_size=recipe.hidden_size,
+            num_layers=recipe.num_layers,
+            num_heads=recipe.num_heads,
+            feedforward_size=recipe.feedforward_size,
+            dropout=recipe.dropout,
+            position_scale_m=position_scale_m,
+            displacement_scale_m=displacement_scale_m,
+            rotate_to_heading=recipe.rotate_to_heading,
+            min_step_std_m=recipe.min_step_std_m,
+            kinematic_skip=recipe.kinematic_skip,
+            correction_ramp=recipe.correction_ramp,
+            correction_ramp_power=recipe.correction_ramp_power,
         )
         torch.manual_seed(recipe.seed)
         network = build_network(config)
@@ -222,7 +239,9 @@ def train_predictor(
                 epoch_train = dataclasses.replace(train, future_xy_m=epoch_raw.future_xy_m)
                 filtered = filtered_windows(epoch_raw, recipe.step_s).history_xy_m if recipe.filter_history else epoch_raw.history_xy_m
             if recipe.filter_history:
-                epoch_train = dataclasses.replace(epoch_train, history_xy_m=young_track_histories(epoch_raw, filtered, valid, recipe.step_s))
+                epoch_train = dataclasses.replace(
+                    epoch_train, history_xy_m=young_track_histories(epoch_raw, filtered, valid, recipe.step_s)
+                )
             elif recipe.wander_amplitude_m > 0.0:
                 epoch_train = dataclasses.replace(epoch_train, history_xy_m=filtered)
             features, valid_t, targets = _tensors(config, epoch_train, valid)
@@ -231,8 +250,15 @@ def train_predictor(
             for batch in range(n_batches):
                 rows = order[batch * recipe.batch_size : (batch + 1) * recipe.batch_size]
                 loss, _ = training_loss(
-                    network, config, features[rows], valid_t[rows], targets[rows],
-                    nll_target=recipe.nll_target, epsilon=epsilon, adversarial_weight=recipe.adversarial_weight, beta=recipe.beta_nll,
+                    network,
+                    config,
+                    features[rows],
+                    valid_t[rows],
+                    targets[rows],
+                    nll_target=recipe.nll_target,
+                    epsilon=epsilon,
+                    adversarial_weight=recipe.adversarial_weight,
+                    beta=recipe.beta_nll,
                     attack_moves_skip=recipe.attack_moves_skip,
                 )
                 optimiser.zero_grad(set_to_none=True)
@@ -258,7 +284,12 @@ def train_predictor(
     training = {
         "recipe": dataclasses.asdict(recipe),
         "data": data_specs or {},
-        "windows": {"train": len(train), "validation": len(val), "train_objects": int(np.unique(train.group).size), "validation_objects": int(np.unique(val.group).size)},
+        "windows": {
+            "train": len(train),
+            "validation": len(val),
+            "train_objects": int(np.unique(train.group).size),
+            "validation_objects": int(np.unique(val.group).size),
+        },
         "sources": list(windows.sources),
         "epochs_run": len(reports),
         "best_epoch": best_epoch,

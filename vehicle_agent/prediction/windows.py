@@ -43,7 +43,9 @@ class Trajectories:
     object_ids: NDArrayInt
 
 
-def resample_scenario(scenario: Scenario, step_s: float, max_gap_factor: float = DEFAULT_MAX_GAP_FACTOR, source: str | None = None) -> Trajectories:
+def resample_scenario(
+    scenario: Scenario, step_s: float, max_gap_factor: float = DEFAULT_MAX_GAP_FACTOR, source: str | None = None
+) -> Trajectories:
     """`scenario`'s object positions and yaws on a `step_s` grid from its first to its last frame."""
     if not step_s > 0:
         raise ValueError(f"step_s must be positive, got {step_s}")
@@ -76,8 +78,13 @@ def resample_scenario(scenario: Scenario, step_s: float, max_gap_factor: float =
         yaw[covered, obj] = np.interp(at, t, unwrapped)
         valid[covered, obj] = True
     return Trajectories(
-        source=source or scenario.name, step_s=step_s, xy_m=xy, yaw_rad=yaw, valid=valid,
-        object_class=scenario.object_class.copy(), object_ids=scenario.object_ids.copy(),
+        source=source or scenario.name,
+        step_s=step_s,
+        xy_m=xy,
+        yaw_rad=yaw,
+        valid=valid,
+        object_class=scenario.object_class.copy(),
+        object_ids=scenario.object_ids.copy(),
     )
 
 
@@ -116,8 +123,13 @@ class Windows:
 
     def select(self, rows: NDArrayInt | NDArrayBool) -> Windows:
         return Windows(
-            self.history_xy_m[rows], self.future_xy_m[rows], self.yaw_rad[rows], self.object_class[rows],
-            self.group[rows], self.source_index[rows], self.sources,
+            self.history_xy_m[rows],
+            self.future_xy_m[rows],
+            self.yaw_rad[rows],
+            self.object_class[rows],
+            self.group[rows],
+            self.source_index[rows],
+            self.sources,
         )
 
     def last_history(self, n_steps: int) -> Windows:
@@ -128,7 +140,11 @@ class Windows:
 
     def current_speed_mps(self, step_s: float) -> NDArrayFloat:
         """(W,) speed over the last history step."""
-        return np.linalg.norm(self.history_xy_m[:, -1] - self.history_xy_m[:, -2], axis=-1) / step_s if self.history_steps > 1 else np.zeros(len(self))
+        return (
+            np.linalg.norm(self.history_xy_m[:, -1] - self.history_xy_m[:, -2], axis=-1) / step_s
+            if self.history_steps > 1
+            else np.zeros(len(self))
+        )
 
     @staticmethod
     def concat(parts: list[Windows]) -> Windows:
@@ -144,9 +160,13 @@ class Windows:
             source_index.append(part.source_index + len(sources))
             sources.extend(part.sources)
         return Windows(
-            np.concatenate([p.history_xy_m for p in parts]), np.concatenate([p.future_xy_m for p in parts]),
-            np.concatenate([p.yaw_rad for p in parts]), np.concatenate([p.object_class for p in parts]),
-            np.concatenate(groups), np.concatenate(source_index), tuple(sources),
+            np.concatenate([p.history_xy_m for p in parts]),
+            np.concatenate([p.future_xy_m for p in parts]),
+            np.concatenate([p.yaw_rad for p in parts]),
+            np.concatenate([p.object_class for p in parts]),
+            np.concatenate(groups),
+            np.concatenate(source_index),
+            tuple(sources),
         )
 
 
@@ -187,7 +207,9 @@ def windows_from_scenarios(
     scenarios: list[tuple[str, Scenario]], step_s: float, history_steps: int, horizon_steps: int, stride_steps: int = 1
 ) -> Windows:
     """Windows of several (label, scenario) pairs, resampled onto `step_s`."""
-    parts = [build_windows(resample_scenario(s, step_s, source=label), history_steps, horizon_steps, stride_steps) for label, s in scenarios]
+    parts = [
+        build_windows(resample_scenario(s, step_s, source=label), history_steps, horizon_steps, stride_steps) for label, s in scenarios
+    ]
     return Windows.concat(parts)
 
 

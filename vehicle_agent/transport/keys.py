@@ -69,5 +69,6 @@ class RunKeys:
         return f"{self.root}/ready/*"
 
     @staticmethod
-    def last_segment(key: str) -> str:
+    def last_segment(key: object) -> str:
+        """The last segment of a key expression (a str, or a zenoh.KeyExpr: anything whose str() is the key)."""
         return str(key).rsplit("/", 1)[-1]

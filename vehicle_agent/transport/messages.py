@@ -148,8 +148,8 @@ ControlMessage = Tick | Start | Stop
 AgentEvent = Ack | Finished | Failed
 Record = ForecastRecord | DoneRecord
 Message = ControlMessage | AgentEvent | Record
-MESSAGE_TYPES: tuple[type, ...] = (Tick, Start, Stop, Ack, Finished, Failed, ForecastRecord, DoneRecord)
-_BY_KIND: dict[str, type] = {cls.KIND: cls for cls in MESSAGE_TYPES}
+MESSAGE_TYPES: tuple[type[Any], ...] = (Tick, Start, Stop, Ack, Finished, Failed, ForecastRecord, DoneRecord)
+_BY_KIND: dict[str, type[Any]] = {cls.KIND: cls for cls in MESSAGE_TYPES}
 if len(_BY_KIND) != len(MESSAGE_TYPES):
     raise TypeError("message tags (KIND) must be unique")
 
@@ -259,3 +259,18 @@ def decode_message(payload: bytes, expected: type[M] | tuple[type[M], ...] | Non
             raise MessageError(f"{cls.__name__} field {spec.name!r} is {value!r}, not of its type")
         values[spec.name] = value
     return typing.cast(M, cls(**values))
+
+
+def decode_control(payload: bytes) -> ControlMessage:
+    """A message on the clock key (MessageError for anything else)."""
+    return typing.cast(ControlMessage, decode_message(payload, (Tick, Start, Stop)))
+
+
+def decode_event(payload: bytes) -> AgentEvent:
+    """A message on an agent's ack key (MessageError for anything else)."""
+    return typing.cast(AgentEvent, decode_message(payload, (Ack, Finished, Failed)))
+
+
+def decode_record_message(payload: bytes) -> Record:
+    """A record for the collector (MessageError for anything else)."""
+    return typing.cast(Record, decode_message(payload, (ForecastRecord, DoneRecord)))

@@ -41,7 +41,7 @@ def decode_record(buffer: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray]]
     if start > len(buffer):
         raise RecordError(f"record header of {head_len} bytes overruns a {len(buffer)}-byte buffer")
     try:
-        head = json.loads(buffer[_LENGTH.size:start])
+        head = json.loads(buffer[_LENGTH.size : start])
         header = head["header"]
         specs = [(str(name), np.dtype(dtype_str), tuple(shape)) for name, dtype_str, shape in head["arrays"]]
         if not isinstance(header, dict):
@@ -67,7 +67,7 @@ class RecordWriter:
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
-        self._file: BinaryIO = open(self.path, "ab")
+        self._file: BinaryIO = open(self.path, "ab")  # noqa: SIM115 -- open for the writer's lifetime (close())
 
     def append(self, record: bytes) -> None:
         self._file.write(_LENGTH.pack(len(record)))
@@ -87,5 +87,5 @@ def read_records(path: Path) -> Iterator[bytes]:
         start = offset + _LENGTH.size
         if start + length > len(data):
             break
-        yield data[start:start + length]
+        yield data[start : start + length]
         offset = start + length

@@ -31,10 +31,36 @@ def test_every_recipe_field_is_an_option_with_its_default() -> None:
 def test_options_reach_the_saved_recipe(tmp_path: Path) -> None:
     out = tmp_path / "tiny.pt"
     args = [
-        "train-predictor", "--data", "builtin:urban", "--seeds", "1", "--out", str(out), "--no-progress", "--kind", "lstm", "--hidden-size", "8",
-        "--layers", "2", "--dropout", "0.1", "--world-frame", "--epochs", "1", "--batch-size", "512", "--stride-steps", "10", "--epsilon-m", "0",
-        "--gradient-clip-norm", "0.5", "--threads", "1",
-    ]  # fmt: skip
+        "train-predictor",
+        "--data",
+        "builtin:urban",
+        "--seeds",
+        "1",
+        "--out",
+        str(out),
+        "--no-progress",
+        "--kind",
+        "lstm",
+        "--hidden-size",
+        "8",
+        "--layers",
+        "2",
+        "--dropout",
+        "0.1",
+        "--world-frame",
+        "--epochs",
+        "1",
+        "--batch-size",
+        "512",
+        "--stride-steps",
+        "10",
+        "--epsilon-m",
+        "0",
+        "--gradient-clip-norm",
+        "0.5",
+        "--threads",
+        "1",
+    ]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     recipe = load_checkpoint(out).training["recipe"]
@@ -45,5 +71,7 @@ def test_options_reach_the_saved_recipe(tmp_path: Path) -> None:
 
 def test_a_bad_recipe_value_is_refused_by_name(tmp_path: Path) -> None:
     out = tmp_path / "x.pt"
-    result = CliRunner().invoke(app, ["train-predictor", "--data", "builtin:urban", "--out", str(out), "--no-progress", "--kinematic-skip", "spline"])
+    result = CliRunner().invoke(
+        app, ["train-predictor", "--data", "builtin:urban", "--out", str(out), "--no-progress", "--kinematic-skip", "spline"]
+    )
     assert result.exit_code == 2 and "kinematic_skip must be one of" in result.output and not out.exists()

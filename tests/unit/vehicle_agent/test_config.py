@@ -25,14 +25,14 @@ from vehicle_agent.config import (
 
 
 def _base(**overrides: Any) -> dict[str, Any]:
-    data: dict[str, Any] = dict(
-        run_id="run-1",
-        vehicle_id="iv_0",
-        object_id=7,
-        scenario_path="/tmp/scenario.npz",
-        router_endpoint="tcp/127.0.0.1:7447",
-        peers=("iv_1", "iv_2"),
-    )
+    data: dict[str, Any] = {
+        "run_id": "run-1",
+        "vehicle_id": "iv_0",
+        "object_id": 7,
+        "scenario_path": "/tmp/scenario.npz",
+        "router_endpoint": "tcp/127.0.0.1:7447",
+        "peers": ("iv_1", "iv_2"),
+    }
     data.update(overrides)
     return data
 
@@ -219,7 +219,10 @@ def test_detector_and_tracker_choices_round_trip(tmp_path: Path) -> None:
     config = _config(
         detector=DetectorKind.NOISY,
         occlusion_threshold=0.6,
-        detectors=DetectorConfig(noisy=NoisyDetectorConfig(sigma_per_m=0.01, false_positives_per_frame=0.5), replay=ReplayDetectorConfig(path="d/{vehicle_id}.csv", min_score=0.3)),
+        detectors=DetectorConfig(
+            noisy=NoisyDetectorConfig(sigma_per_m=0.01, false_positives_per_frame=0.5),
+            replay=ReplayDetectorConfig(path="d/{vehicle_id}.csv", min_score=0.3),
+        ),
         tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=2, gate_vru_confirmed_m=2.5, bootstrap_velocity=False),
     )
     path = tmp_path / "iv_0.json"
@@ -239,7 +242,12 @@ def test_defaults_are_the_papers_controlled_setup() -> None:
 
 @pytest.mark.parametrize(
     ("tracker", "expected_m"),
-    [({"kind": "gt_id"}, 0.05), ({"kind": "mot"}, 0.2), ({"kind": "mot", "measurement_std_m": 0.4}, 0.4), ({"measurement_std_m": 0.1}, 0.1)],
+    [
+        ({"kind": "gt_id"}, 0.05),
+        ({"kind": "mot"}, 0.2),
+        ({"kind": "mot", "measurement_std_m": 0.4}, 0.4),
+        ({"measurement_std_m": 0.1}, 0.1),
+    ],
     ids=["gt-id-default", "mot-default", "mot-explicit", "gt-id-explicit"],
 )
 def test_measurement_noise_defaults_by_tracker_kind(tracker: dict[str, Any], expected_m: float) -> None:
@@ -261,7 +269,11 @@ def test_replay_detector_needs_a_path() -> None:
 
 
 def test_replay_path_placeholders_are_filled_per_vehicle() -> None:
-    config = _config(detector=DetectorKind.REPLAY, tracker=TrackerConfig(kind=TrackerKind.MOT), detectors=DetectorConfig(replay=ReplayDetectorConfig(path="dets/{vehicle_id}_{object_id}.npz")))
+    config = _config(
+        detector=DetectorKind.REPLAY,
+        tracker=TrackerConfig(kind=TrackerKind.MOT),
+        detectors=DetectorConfig(replay=ReplayDetectorConfig(path="dets/{vehicle_id}_{object_id}.npz")),
+    )
     assert config.replay_path == Path("dets/iv_0_7.npz")
     assert _config().replay_path is None
 
@@ -298,7 +310,18 @@ def test_detector_and_tracker_errors_name_the_field(data: dict[str, Any], messag
         ("bootstrap_velocity", "yes"),
         ("measurement_std_m", 0.0),
     ],
-    ids=["min-hits", "tentative-lifetime", "gate-vehicle-tentative", "gate-vehicle-confirmed", "gate-vru-tentative", "gate-vru-confirmed", "nis", "bootstrap-speed", "bootstrap-flag", "meas-std"],
+    ids=[
+        "min-hits",
+        "tentative-lifetime",
+        "gate-vehicle-tentative",
+        "gate-vehicle-confirmed",
+        "gate-vru-tentative",
+        "gate-vru-confirmed",
+        "nis",
+        "bootstrap-speed",
+        "bootstrap-flag",
+        "meas-std",
+    ],
 )
 def test_mot_tracker_config_validation(field: str, value: Any) -> None:
     with pytest.raises(ValueError, match=f"tracker.{field}"):
@@ -332,11 +355,25 @@ def test_fleet_file_chooses_detector_and_tracker_per_vehicle() -> None:
     )
     n = 3
     scenario = Scenario(
-        name="test:fleet", timestamps_ns=np.array([0, 100_000_000], dtype=np.int64), object_ids=np.arange(n, dtype=np.int64),
-        object_class=np.zeros(n, dtype=np.int64), size_m=np.tile([4.5, 1.9, 1.5], (n, 1)), position_m=np.zeros((2, n, 3)),
-        yaw_rad=np.zeros((2, n)), velocity_mps=np.zeros((2, n, 2)), valid=np.ones((2, n), dtype=bool), iv_ids=(0, 1),
+        name="test:fleet",
+        timestamps_ns=np.array([0, 100_000_000], dtype=np.int64),
+        object_ids=np.arange(n, dtype=np.int64),
+        object_class=np.zeros(n, dtype=np.int64),
+        size_m=np.tile([4.5, 1.9, 1.5], (n, 1)),
+        position_m=np.zeros((2, n, 3)),
+        yaw_rad=np.zeros((2, n)),
+        velocity_mps=np.zeros((2, n, 2)),
+        valid=np.ones((2, n), dtype=bool),
+        iv_ids=(0, 1),
     )
-    a, b = resolve_agent_configs(fleet_vehicles(fleet, scenario), run_id="r", scenario_path=Path("/s.npz"), router_endpoint="tcp/127.0.0.1:1", mode="lockstep", seed=4)
+    a, b = resolve_agent_configs(
+        fleet_vehicles(fleet, scenario),
+        run_id="r",
+        scenario_path=Path("/s.npz"),
+        router_endpoint="tcp/127.0.0.1:1",
+        mode="lockstep",
+        seed=4,
+    )
     assert a.detector is DetectorKind.NOISY and a.tracker.kind is TrackerKind.MOT and a.tracker.min_hits == 2
     assert a.detectors.noisy.sigma_per_m == 0.005 and a.occlusion_threshold == 0.6 and a.seed == 4
     # A vehicle's table is merged key by key over the defaults' table.
@@ -372,7 +409,10 @@ def test_learned_predictor_with_a_checkpoint_round_trips(tmp_path: Path) -> None
 @pytest.mark.parametrize(
     ("data", "message"),
     [
-        ({"predictor": "kf", "predictor_checkpoint": "lstm.pt"}, r"predictor_checkpoint is set \('lstm.pt'\) but predictor 'kf' reads no checkpoint"),
+        (
+            {"predictor": "kf", "predictor_checkpoint": "lstm.pt"},
+            r"predictor_checkpoint is set \('lstm.pt'\) but predictor 'kf' reads no checkpoint",
+        ),
         ({"predictor_checkpoint": "x.pt"}, "predictor 'kf' reads no checkpoint"),
         ({"predictor": "lstm", "predictor_checkpoint": " "}, "predictor_checkpoint must be a file path"),
         ({"predictor": "lstm", "predictor_checkpoint": 3}, "predictor_checkpoint must be a file path"),
@@ -407,5 +447,7 @@ def test_fleet_file_chooses_the_predictor() -> None:
         """
     )
     scenario = generate_urban(0)
-    configs = resolve_agent_configs(fleet_vehicles(fleet, scenario), run_id="r", scenario_path=Path("s.npz"), router_endpoint="tcp/127.0.0.1:1", mode="lockstep", seed=0)
+    configs = resolve_agent_configs(
+        fleet_vehicles(fleet, scenario), run_id="r", scenario_path=Path("s.npz"), router_endpoint="tcp/127.0.0.1:1", mode="lockstep", seed=0
+    )
     assert [c.predictor for c in configs] == [PredictorKind.LSTM, PredictorKind.KALMAN]

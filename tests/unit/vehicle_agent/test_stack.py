@@ -27,9 +27,16 @@ def _scene(t: int = 30) -> Scenario:
     velocity = np.zeros((t, n, 2))
     velocity[:, 1, 0] = 5.0
     return Scenario(
-        name="test:stack", timestamps_ns=np.arange(t, dtype=np.int64) * DT_NS, object_ids=np.array([0, 1], dtype=np.int64),
-        object_class=np.zeros(n, dtype=np.int64), size_m=np.tile([4.5, 1.9, 1.5], (n, 1)), position_m=position,
-        yaw_rad=np.zeros((t, n)), velocity_mps=velocity, valid=np.ones((t, n), dtype=bool), iv_ids=(0,),
+        name="test:stack",
+        timestamps_ns=np.arange(t, dtype=np.int64) * DT_NS,
+        object_ids=np.array([0, 1], dtype=np.int64),
+        object_class=np.zeros(n, dtype=np.int64),
+        size_m=np.tile([4.5, 1.9, 1.5], (n, 1)),
+        position_m=position,
+        yaw_rad=np.zeros((t, n)),
+        velocity_mps=velocity,
+        valid=np.ones((t, n), dtype=bool),
+        iv_ids=(0,),
     )
 
 
@@ -76,7 +83,16 @@ def test_ego_missing_from_a_frame_skips_perception() -> None:
     valid = scene.valid.copy()
     valid[2, 0] = False
     position = scene.position_m.copy()
-    broken = Scenario(**{**{f: getattr(scene, f) for f in ("name", "timestamps_ns", "object_ids", "object_class", "size_m", "yaw_rad", "velocity_mps", "iv_ids")}, "valid": valid, "position_m": position})
+    broken = Scenario(
+        **{
+            **{
+                f: getattr(scene, f)
+                for f in ("name", "timestamps_ns", "object_ids", "object_class", "size_m", "yaw_rad", "velocity_mps", "iv_ids")
+            },
+            "valid": valid,
+            "position_m": position,
+        }
+    )
     stack = VehicleStack(_config(), broken)
     outputs = [stack.step(int(t)) for t in broken.timestamps_ns[:4]]
     assert outputs[2].frame_index is None and stack.ego_missing_frames == 1
@@ -94,9 +110,16 @@ def _occluded_scene(t: int = 5) -> Scenario:
     position[:, :, :2] = xy
     size = np.array([[4.5, 1.9, 1.5], [4.5, 1.9, 1.5], [12.0, 2.6, 3.2]])
     return Scenario(
-        name="test:occluded", timestamps_ns=np.arange(t, dtype=np.int64) * DT_NS, object_ids=np.array([0, 1, 2], dtype=np.int64),
-        object_class=np.zeros(n, dtype=np.int64), size_m=size, position_m=position, yaw_rad=np.zeros((t, n)),
-        velocity_mps=np.zeros((t, n, 2)), valid=np.ones((t, n), dtype=bool), iv_ids=(0, 2),
+        name="test:occluded",
+        timestamps_ns=np.arange(t, dtype=np.int64) * DT_NS,
+        object_ids=np.array([0, 1, 2], dtype=np.int64),
+        object_class=np.zeros(n, dtype=np.int64),
+        size_m=size,
+        position_m=position,
+        yaw_rad=np.zeros((t, n)),
+        velocity_mps=np.zeros((t, n, 2)),
+        valid=np.ones((t, n), dtype=bool),
+        iv_ids=(0, 2),
     )
 
 
@@ -147,11 +170,17 @@ def test_replay_detector_reads_the_vehicles_file(tmp_path: Path) -> None:
     scene = _scene()
     frames = np.arange(scene.n_frames)
     save_detection_table_csv(
-        tmp_path / "iv_0.csv", frames, scene.xy[:, 1], np.zeros(scene.n_frames), np.tile([4.5, 1.9, 1.5], (scene.n_frames, 1)),
-        np.zeros(scene.n_frames, dtype=np.int64), np.full(scene.n_frames, 0.9),
+        tmp_path / "iv_0.csv",
+        frames,
+        scene.xy[:, 1],
+        np.zeros(scene.n_frames),
+        np.tile([4.5, 1.9, 1.5], (scene.n_frames, 1)),
+        np.zeros(scene.n_frames, dtype=np.int64),
+        np.full(scene.n_frames, 0.9),
     )
     config = _config(
-        detector=DetectorKind.REPLAY, tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=2),
+        detector=DetectorKind.REPLAY,
+        tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=2),
         detectors=DetectorConfig(replay=ReplayDetectorConfig(path=str(tmp_path / "{vehicle_id}.csv"))),
     )
     stack = VehicleStack(config, scene)
@@ -168,7 +197,11 @@ def test_replay_detector_reads_the_vehicles_file(tmp_path: Path) -> None:
 
 def test_replay_detector_with_a_bad_file_fails_at_start(tmp_path: Path) -> None:
     (tmp_path / "bad.csv").write_text("frame,x_m\n0,1\n")
-    config = _config(detector=DetectorKind.REPLAY, tracker=TrackerConfig(kind=TrackerKind.MOT), detectors=DetectorConfig(replay=ReplayDetectorConfig(path=str(tmp_path / "bad.csv"))))
+    config = _config(
+        detector=DetectorKind.REPLAY,
+        tracker=TrackerConfig(kind=TrackerKind.MOT),
+        detectors=DetectorConfig(replay=ReplayDetectorConfig(path=str(tmp_path / "bad.csv"))),
+    )
     with pytest.raises(ValueError, match="missing columns"):
         VehicleStack(config, _scene())
 
@@ -195,9 +228,16 @@ def _scene_with_a_newcomer(t: int = 30, born: int = 27) -> Scenario:
     position[:, 2, 1] = -5.0 + 1.2 * np.arange(t) * 0.1
     valid = np.concatenate([base.valid, (np.arange(t) >= born)[:, None]], axis=1)
     return Scenario(
-        name="test:newcomer", timestamps_ns=base.timestamps_ns, object_ids=np.array([0, 1, 2], dtype=np.int64),
-        object_class=np.array([0, 0, 5], dtype=np.int64), size_m=np.array([[4.5, 1.9, 1.5], [4.5, 1.9, 1.5], [0.5, 0.5, 1.75]]),
-        position_m=position, yaw_rad=np.zeros((t, 3)), velocity_mps=np.zeros((t, 3, 2)), valid=valid, iv_ids=(0,),
+        name="test:newcomer",
+        timestamps_ns=base.timestamps_ns,
+        object_ids=np.array([0, 1, 2], dtype=np.int64),
+        object_class=np.array([0, 0, 5], dtype=np.int64),
+        size_m=np.array([[4.5, 1.9, 1.5], [4.5, 1.9, 1.5], [0.5, 0.5, 1.75]]),
+        position_m=position,
+        yaw_rad=np.zeros((t, 3)),
+        velocity_mps=np.zeros((t, 3, 2)),
+        valid=valid,
+        iv_ids=(0,),
     )
 
 
@@ -208,7 +248,9 @@ def _random_checkpoint(path: Path, kind: str = "lstm", horizon_steps: int = 20) 
     from vehicle_agent.prediction.learned import build_network
     from vehicle_agent.prediction.model_config import ModelConfig
 
-    config = ModelConfig(kind=kind, history_steps=10, horizon_steps=horizon_steps, step_s=0.1, hidden_size=8, num_heads=2, feedforward_size=16)
+    config = ModelConfig(
+        kind=kind, history_steps=10, horizon_steps=horizon_steps, step_s=0.1, hidden_size=8, num_heads=2, feedforward_size=16
+    )
     torch.manual_seed(0)
     save_checkpoint(path, Checkpoint(config, build_network(config).state_dict(), {}))
     return path
@@ -247,8 +289,11 @@ def test_learned_stack_forecasts_every_track_including_short_histories(kind: str
 def test_learned_stack_with_the_mot_tracker_forecasts_its_confirmed_tracks(tmp_path: Path) -> None:
     scene = _scene_with_a_newcomer()
     config = _config(
-        predictor="lstm", predictor_checkpoint=str(_random_checkpoint(tmp_path / "tiny.pt")), detector=DetectorKind.NOISY,
-        tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=2), seed=1,
+        predictor="lstm",
+        predictor_checkpoint=str(_random_checkpoint(tmp_path / "tiny.pt")),
+        detector=DetectorKind.NOISY,
+        tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=2),
+        seed=1,
     )
     stack = VehicleStack(config, scene)
     for t in scene.timestamps_ns:

@@ -104,9 +104,23 @@ def fuse_category(inp, out):
     grid = gp_search.GRID_LOG_L_LOCAL if inp.is_local else gp_search.GRID_LOG_L
     for node in range(n_nodes):
         n = working_values(
-            node, inp.times_s, inp.mean_xy_m, inp.var_xy_m2, inp.mask, inp.is_local, inp.ego_nodes_s, inp.ego_values_xy_m, inp.ego_var_xy_m2,
-            t, y, v, scale, merge_const, order, buffer,
-        )  # fmt: skip
+            node,
+            inp.times_s,
+            inp.mean_xy_m,
+            inp.var_xy_m2,
+            inp.mask,
+            inp.is_local,
+            inp.ego_nodes_s,
+            inp.ego_values_xy_m,
+            inp.ego_var_xy_m2,
+            t,
+            y,
+            v,
+            scale,
+            merge_const,
+            order,
+            buffer,
+        )
         out.n_samples[node] = n
         theta = out.theta[node]
         if inp.search[node] and n > 0:

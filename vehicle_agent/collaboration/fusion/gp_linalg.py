@@ -16,11 +16,18 @@ overhead would dominate; each routine is a plain loop nest over caller-owned wor
 from __future__ import annotations
 
 import math
+from typing import TypedDict
 
 import numpy as np
 from numba import njit
 
-JIT_OPTIONS = {"cache": True, "nogil": True}  # deterministic: no parallel reductions, no fastmath
+
+class JitOptions(TypedDict):
+    cache: bool
+    nogil: bool
+
+
+JIT_OPTIONS: JitOptions = {"cache": True, "nogil": True}  # deterministic: no parallel reductions, no fastmath
 
 
 @njit(**JIT_OPTIONS)

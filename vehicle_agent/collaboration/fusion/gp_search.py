@@ -45,6 +45,10 @@ from numba import njit
 
 from vehicle_agent.collaboration.fusion.gp_linalg import (
     JIT_OPTIONS,
+    LANE_LOGDET,
+    LANE_QUAD,
+    LANE_S,
+    N_LANES,
     cholesky,
     dot,
     find_runs,
@@ -52,10 +56,6 @@ from vehicle_agent.collaboration.fusion.gp_linalg import (
     largest_residual,
     pivoted_cholesky,
     se_row,
-    LANE_LOGDET,
-    LANE_QUAD,
-    LANE_S,
-    N_LANES,
     tridiagonal_forms,
     tridiagonal_quad_lanes,
     tridiagonalize,
@@ -134,10 +134,19 @@ def new_scratch(n_max, h):
     total = max(n_max + h, 1)
     cap = rank_cap(total) + 2
     return Scratch(
-        np.zeros((cap, total)), np.zeros((cap, total)), np.zeros((total, total)), np.zeros((3, 4, total)), np.zeros((3, total)),
-        np.zeros((7, N_LANES)), np.zeros((8, total + 2)), np.zeros((4, 4)), np.zeros((3, 3)), np.zeros(3, dtype=np.int64), np.zeros((2, total + 1), dtype=np.int64),
+        np.zeros((cap, total)),
+        np.zeros((cap, total)),
+        np.zeros((total, total)),
+        np.zeros((3, 4, total)),
+        np.zeros((3, total)),
+        np.zeros((7, N_LANES)),
+        np.zeros((8, total + 2)),
+        np.zeros((4, 4)),
+        np.zeros((3, 3)),
+        np.zeros(3, dtype=np.int64),
+        np.zeros((2, total + 1), dtype=np.int64),
         np.zeros(2, dtype=np.int64),
-    )  # fmt: skip
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -361,7 +370,9 @@ def best_sf2(mode, k, zi, ei, trend, kappa, n, ld_ref, const, sc, st, u_lo, u_hi
         sc.small,
     )
     if u_hi <= u_lo:
-        return u_lo, form_lml(mode, k, u_lo, zi, ei, trend, kappa, n, ld_ref, const, diag, off, vecs, raw_gram, sol, pivots, lower, rows, gram)
+        return u_lo, form_lml(
+            mode, k, u_lo, zi, ei, trend, kappa, n, ld_ref, const, diag, off, vecs, raw_gram, sol, pivots, lower, rows, gram
+        )
     n_scan = max(3, min(N_SCAN_SF2, int(math.ceil((u_hi - u_lo) / SF2_SCAN_STEP)) + 1))
     step = (u_hi - u_lo) / (n_scan - 1)
     if trend:
@@ -497,7 +508,9 @@ def search_node(t, n, y, v, merge_const, want_trend, u_lo, u_hi, sc, theta_out, 
                     lam = grid[i] + (2.0 * LENGTH_XTOL if i == 0 else -2.0 * LENGTH_XTOL)
                     mode, k = build_form(lam, t, n, y, v[ref], coords[g], n_coords[g], kernel == 1, lam <= dense_below, sc)
                     counts[mode] += 1
-                    p_u, p_f = best_sf2(mode, k, slot, n_coords[g], kernel == 1, kappa[c], n, ld_ref[g], merge_const[c], sc, st_u, u_lo, u_hi)
+                    p_u, p_f = best_sf2(
+                        mode, k, slot, n_coords[g], kernel == 1, kappa[c], n, ld_ref[g], merge_const[c], sc, st_u, u_lo, u_hi
+                    )
                     if p_f <= f:
                         if f > b_f:
                             b_lam, b_u, b_f = x_lam, x_u, x_f
@@ -581,9 +594,27 @@ def posterior(t, n, y, v, lam, u, trend, tq, rank, mean_out, var_out, prior_out,
     line = sc.line
     if rank >= 0:
         lml = _posterior_low_rank(
-            line[PTS], n, h, rank, y, v, s, trend, mean_out, var_out, sc.g, sc.gw, sc.a, line[RESID], sc.vec[RAW_W, 0], line[HV], line[HP], line[PIVOTS],
-            line[LOWER], want_lml,
-        )  # fmt: skip
+            line[PTS],
+            n,
+            h,
+            rank,
+            y,
+            v,
+            s,
+            trend,
+            mean_out,
+            var_out,
+            sc.g,
+            sc.gw,
+            sc.a,
+            line[RESID],
+            sc.vec[RAW_W, 0],
+            line[HV],
+            line[HP],
+            line[PIVOTS],
+            line[LOWER],
+            want_lml,
+        )
     else:
         sc.n_runs[SAMPLES] = find_runs(t, n, sc.runs[SAMPLES])
         lml = _posterior_dense(

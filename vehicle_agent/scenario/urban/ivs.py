@@ -19,7 +19,9 @@ from vehicle_agent.typing import NDArrayInt
 _TIER_NEVER_ENTERED = 3  # IV preference tiers: 0 best .. 3 never enters the box
 
 
-def _select_ivs(rng: np.random.Generator, track: _Track, n_ivs: int, meta: _RouteMeta, layout: UrbanLayout, traffic: TrafficConfig) -> tuple[NDArrayInt, int]:
+def _select_ivs(
+    rng: np.random.Generator, track: _Track, n_ivs: int, meta: _RouteMeta, layout: UrbanLayout, traffic: TrafficConfig
+) -> tuple[NDArrayInt, int]:
     """Pick `n_ivs` candidate cars as IVs, one per approach in a random order (round robin).
 
     Preferred, in tiers: cars that cross the whole box inside the window and start at least
@@ -40,7 +42,9 @@ def _select_ivs(rng: np.random.Generator, track: _Track, n_ivs: int, meta: _Rout
     entered = in_box.any(axis=0)
     crossed = entered & ~in_box[-1] & (np.maximum(np.abs(x[-1]), np.abs(y[-1])) > box_m + 3.0)
     start_gap_m = meta.stop_s[path] - (track.s_m[0, cand] + 0.5 * track.plan.size_m[cand, 0])
-    tier = np.where(crossed & (start_gap_m >= traffic.iv_min_approach_m), 0, np.where(crossed, 1, np.where(entered, 2, _TIER_NEVER_ENTERED)))
+    tier = np.where(
+        crossed & (start_gap_m >= traffic.iv_min_approach_m), 0, np.where(crossed, 1, np.where(entered, 2, _TIER_NEVER_ENTERED))
+    )
     progress = track.s_m[-1, cand] - track.s_m[0, cand]
     approach = meta.approach[path]
 

@@ -54,7 +54,10 @@ class UrbanLayout:
         if not 0.0 < self.left_start_m < self.stop_line_m:
             raise ValueError("left_radius_m must start the left turn between the centre line and the stop line")
         widest_ped_m = self.ped_keep_right_m[1] + 0.3
-        if not self.cycle_line_m + self.cycle_keep_right_m + 0.3 < self.ped_line_m - widest_ped_m and self.ped_line_m + widest_ped_m < self.sidewalk_width_m:
+        if (
+            not self.cycle_line_m + self.cycle_keep_right_m + 0.3 < self.ped_line_m - widest_ped_m
+            and self.ped_line_m + widest_ped_m < self.sidewalk_width_m
+        ):
             raise ValueError("the cycle track must run between the curb and the pedestrians, and both on the sidewalk")
 
     @property
@@ -75,7 +78,9 @@ class UrbanLayout:
         return self.left_radius_m - self.lane_center_m
 
 
-def _sample_path(start_xy: tuple[float, float], heading_rad: float, pieces: list[tuple[float, float]], spacing_m: float) -> tuple[NDArrayFloat, ...]:
+def _sample_path(
+    start_xy: tuple[float, float], heading_rad: float, pieces: list[tuple[float, float]], spacing_m: float
+) -> tuple[NDArrayFloat, ...]:
     """Sample a path of constant-curvature pieces (length_m, curvature_1pm), turtle style.
 
     Returns (S,) arc length, x, y, heading (continuous, not wrapped) and curvature.
@@ -100,7 +105,9 @@ def _sample_path(start_xy: tuple[float, float], heading_rad: float, pieces: list
     return tuple(np.concatenate(parts) for parts in (s_parts, x_parts, y_parts, h_parts, k_parts))
 
 
-def _transform(start_xy: tuple[float, float], heading_rad: float, pieces: list[tuple[float, float]], quarter_turns: int, mirror: bool) -> tuple[tuple[float, float], float, list[tuple[float, float]]]:
+def _transform(
+    start_xy: tuple[float, float], heading_rad: float, pieces: list[tuple[float, float]], quarter_turns: int, mirror: bool
+) -> tuple[tuple[float, float], float, list[tuple[float, float]]]:
     """Mirror (x -> -x) then rotate a turtle path description by `quarter_turns` * 90 degrees."""
     x, y = start_xy
     if mirror:

@@ -58,4 +58,9 @@ def _place_parked(rng: np.random.Generator, layout: UrbanLayout, traffic: Traffi
                 xys.append((c * lateral - s * along, s * lateral + c * along))
                 yaws.append(float(_wrap(np.asarray(side * 0.5 * math.pi + angle + rng.uniform(-0.01, 0.01)))))
                 cursor += size[0] + rng.uniform(0.8, 3.0)
-    return _Parked(np.asarray(classes, dtype=np.int64), np.asarray(sizes, dtype=np.float64).reshape(-1, 3), np.asarray(xys, dtype=np.float64).reshape(-1, 2), np.asarray(yaws, dtype=np.float64))
+    return _Parked(
+        np.asarray(classes, dtype=np.int64),
+        np.asarray(sizes, dtype=np.float64).reshape(-1, 3),
+        np.asarray(xys, dtype=np.float64).reshape(-1, 2),
+        np.asarray(yaws, dtype=np.float64),
+    )

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 
@@ -60,7 +61,8 @@ class _PathTable:
             lengths.append(float(path[0][-1]))
             offset += lengths[-1] + 10.0  # a gap, so no query interpolates across two paths
         columns = [np.concatenate([path[i] + (starts[p] if i == 0 else 0.0) for p, path in enumerate(samples)]) for i in range(4)]
-        return cls(np.array(starts), np.array(lengths), *columns, np.concatenate(limits))
+        s, x, y, heading = columns
+        return cls(np.array(starts), np.array(lengths), s, x, y, heading, np.concatenate(limits))
 
     def lookup(self, path: NDArrayInt, s_m: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat, NDArrayFloat]:
         """(K,) x, y, heading and speed limit at arc lengths `s_m` along paths `path` (linear between samples)."""
@@ -102,7 +104,9 @@ class _RouteMeta:
 _INT_META = {"approach", "movement", "exit_dir", "cross_axis"}
 
 
-def _vehicle_routes(layout: UrbanLayout, traffic: TrafficConfig, exit_length_m: float) -> tuple[list[tuple[NDArrayFloat, ...]], list[NDArrayFloat], list[dict[str, object]]]:
+def _vehicle_routes(
+    layout: UrbanLayout, traffic: TrafficConfig, exit_length_m: float
+) -> tuple[list[tuple[NDArrayFloat, ...]], list[NDArrayFloat], list[dict[str, Any]]]:
     """The 12 lane paths; geometry is laid out northbound and rotated to the other approaches."""
     lc, ts, road, stop = layout.lane_center_m, layout.turn_start_m, layout.road_length_m, layout.stop_line_m
     r_right, r_left, left_start = layout.right_radius_m, layout.left_radius_m, layout.left_start_m
@@ -132,7 +136,9 @@ def _vehicle_routes(layout: UrbanLayout, traffic: TrafficConfig, exit_length_m: 
     # The front of a waiting left-turner: a little way along the arc, clear of oncoming boxes.
     wait_front = left_arc_s + r_left * math.acos(1.0 - layout.left_wait_front_m / r_left)
     band_lo, band_hi = layout.conflict_band_m
-    samples, limits, rows = [], [], []
+    samples: list[tuple[NDArrayFloat, ...]] = []
+    limits: list[NDArrayFloat] = []
+    rows: list[dict[str, Any]] = []
     for k in range(_N_APPROACHES):
         for m in (_STRAIGHT, _LEFT, _RIGHT):
             s, x, y, h, kappa = _sample_path(*_transform((lc, -road), quarter, pieces[m], k, mirror=False), layout.path_spacing_m)
@@ -191,9 +197,21 @@ def _sidewalk_path(layout: UrbanLayout, route: _SidewalkRoute) -> tuple[tuple[ND
         _LEFT: [(far - c - r, 0.0), (0.5 * math.pi * (r + d), 1.0 / (r + d)), (far + c - r, 0.0)],
         _RIGHT: [(far - c - r, 0.0), (0.5 * math.pi * (r - d), -1.0 / (r - d)), (far - c - r, 0.0)],
     }[route.movement]
-    s, x, y, h, kappa = _sample_path(*_transform((c + d, -far), 0.5 * math.pi, pieces, route.quarter_turns, route.mirror), layout.path_spacing_m)
+    s, x, y, h, kappa = _sample_path(
+        *_transform((c + d, -far), 0.5 * math.pi, pieces, route.quarter_turns, route.mirror), layout.path_spacing_m
+    )
     row: dict[str, object] = {name: math.inf for name in _RouteMeta.__dataclass_fields__}
-    row.update({"approach": -1, "movement": route.movement, "exit_dir": -1, "cross_axis": -1, "despawn_s": float(s[-1]), "cross_a_xy": (0.0, 0.0), "cross_b_xy": (0.0, 0.0)})
+    row.update(
+        {
+            "approach": -1,
+            "movement": route.movement,
+            "exit_dir": -1,
+            "cross_axis": -1,
+            "despawn_s": float(s[-1]),
+            "cross_a_xy": (0.0, 0.0),
+            "cross_b_xy": (0.0, 0.0),
+        }
+    )
     on_road = (np.abs(x) < layout.curb_m) | (np.abs(y) < layout.curb_m)
     if on_road.any():
         first, last = int(np.argmax(on_road)), int(on_road.size - 1 - np.argmax(on_road[::-1]))
@@ -204,7 +222,9 @@ def _sidewalk_path(layout: UrbanLayout, route: _SidewalkRoute) -> tuple[tuple[ND
     return (s, x, y, h), _curve_speed_limit(s, kappa, route.lateral_accel_mps2, 1.0), row
 
 
-def _build_paths(layout: UrbanLayout, traffic: TrafficConfig, exit_length_m: float, sidewalk_routes: list[_SidewalkRoute]) -> tuple[_PathTable, _RouteMeta]:
+def _build_paths(
+    layout: UrbanLayout, traffic: TrafficConfig, exit_length_m: float, sidewalk_routes: list[_SidewalkRoute]
+) -> tuple[_PathTable, _RouteMeta]:
     """The shared vehicle lanes (ids 0 .. 11), then one path per sidewalk route, and their attributes."""
     samples, limits, rows = _vehicle_routes(layout, traffic, exit_length_m)
     for route in sidewalk_routes:
@@ -212,7 +232,7 @@ def _build_paths(layout: UrbanLayout, traffic: TrafficConfig, exit_length_m: flo
         samples.append(path)
         limits.append(limit)
         rows.append(row)
-    arrays = {
+    arrays: dict[str, Any] = {
         name: np.asarray([row[name] for row in rows], dtype=np.int64 if name in _INT_META else np.float64)
         for name in _RouteMeta.__dataclass_fields__
     }
@@ -239,10 +259,12 @@ class _AgentPlan:
     on_sidewalk: NDArrayBool  # pedestrians and cyclists (the others are road vehicles)
 
 
-def _plan_agents(rng: np.random.Generator, duration_s: float, exit_length_m: float, layout: UrbanLayout, traffic: TrafficConfig) -> tuple[_AgentPlan, _PathTable, _RouteMeta]:
+def _plan_agents(
+    rng: np.random.Generator, duration_s: float, exit_length_m: float, layout: UrbanLayout, traffic: TrafficConfig
+) -> tuple[_AgentPlan, _PathTable, _RouteMeta]:
     """Vehicles arriving at each approach (Poisson, over warm-up and window), pedestrians on
     the sidewalks from the start, cyclists entering the cycle tracks; and the paths they use."""
-    rows: list[dict[str, object]] = []
+    rows: list[dict[str, Any]] = []
 
     def add(cls: ObjectClass, path: int, spawn_s: float) -> None:
         spec = CLASS_SPECS[cls]
@@ -290,13 +312,37 @@ def _plan_agents(rng: np.random.Generator, duration_s: float, exit_length_m: flo
     for _ in range(n_peds):
         movement = int(rng.choice([_STRAIGHT, _LEFT])) if rng.random() < traffic.ped_crossing_prob else _RIGHT
         offset = float(rng.uniform(*layout.ped_keep_right_m))
-        routes.append(_SidewalkRoute(layout.ped_line_m, layout.ped_corner_radius_m, offset, int(rng.integers(_N_APPROACHES)), bool(rng.integers(2)), movement, math.inf))
+        routes.append(
+            _SidewalkRoute(
+                layout.ped_line_m,
+                layout.ped_corner_radius_m,
+                offset,
+                int(rng.integers(_N_APPROACHES)),
+                bool(rng.integers(2)),
+                movement,
+                math.inf,
+            )
+        )
         add(ObjectClass.PEDESTRIAN, _N_VEHICLE_PATHS + len(routes) - 1, -traffic.warmup_s)
         arrive_s.append(float(rng.uniform(traffic.ped_corner_window_s[0], duration_s - traffic.ped_corner_window_s[1])))
     for _ in range(int(rng.integers(traffic.n_cyclists[0], traffic.n_cyclists[1] + 1))):
         movement = int(rng.choice(CLASS_SPECS[ObjectClass.CYCLIST].movements))
-        routes.append(_SidewalkRoute(layout.cycle_line_m, layout.cycle_corner_radius_m, layout.cycle_keep_right_m, int(rng.integers(_N_APPROACHES)), bool(rng.integers(2)), movement, traffic.cycle_lateral_accel_mps2))
-        entry_s = float(rng.uniform(traffic.cyclist_entry_window_s[0], max(duration_s - traffic.cyclist_entry_window_s[1], traffic.cyclist_entry_window_s[0])))
+        routes.append(
+            _SidewalkRoute(
+                layout.cycle_line_m,
+                layout.cycle_corner_radius_m,
+                layout.cycle_keep_right_m,
+                int(rng.integers(_N_APPROACHES)),
+                bool(rng.integers(2)),
+                movement,
+                traffic.cycle_lateral_accel_mps2,
+            )
+        )
+        entry_s = float(
+            rng.uniform(
+                traffic.cyclist_entry_window_s[0], max(duration_s - traffic.cyclist_entry_window_s[1], traffic.cyclist_entry_window_s[0])
+            )
+        )
         add(ObjectClass.CYCLIST, _N_VEHICLE_PATHS + len(routes) - 1, entry_s)
     paths, meta = _build_paths(layout, traffic, exit_length_m, routes)
 
@@ -310,10 +356,11 @@ def _plan_agents(rng: np.random.Generator, duration_s: float, exit_length_m: flo
         row["initial_s_m"] = min(max(event_s - travel_m, 0.0), event_s + 25.0)
 
     int_fields, bool_fields = {"object_class", "path"}, {"on_sidewalk"}
-    plan = _AgentPlan(
-        **{
-            name: np.asarray([row[name] for row in rows], dtype=np.int64 if name in int_fields else (np.bool_ if name in bool_fields else np.float64))
-            for name in _AgentPlan.__dataclass_fields__
-        }
-    )
+    columns: dict[str, Any] = {
+        name: np.asarray(
+            [row[name] for row in rows], dtype=np.int64 if name in int_fields else (np.bool_ if name in bool_fields else np.float64)
+        )
+        for name in _AgentPlan.__dataclass_fields__
+    }
+    plan = _AgentPlan(**columns)
     return plan, paths, meta

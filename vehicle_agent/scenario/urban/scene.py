@@ -98,7 +98,9 @@ def _finite_difference_velocity(xy: NDArrayFloat, valid: NDArrayBool, dt_s: floa
     return np.where(valid[..., None], velocity, 0.0)
 
 
-def _assemble(track: _Track, iv_index: NDArrayInt, parked: _Parked, frame_rate_hz: float, start_time_ns: int, traffic: TrafficConfig) -> Scenario:
+def _assemble(
+    track: _Track, iv_index: NDArrayInt, parked: _Parked, frame_rate_hz: float, start_time_ns: int, traffic: TrafficConfig
+) -> Scenario:
     plan = track.plan
     n_frames = track.valid.shape[0]
     is_iv = np.zeros(plan.path.size, dtype=np.bool_)
@@ -111,7 +113,9 @@ def _assemble(track: _Track, iv_index: NDArrayInt, parked: _Parked, frame_rate_h
     n_parked = parked.object_class.size
     size = np.concatenate([plan.size_m[order], parked.size_m])
     valid = np.concatenate([track.valid[:, order], np.ones((n_frames, n_parked), dtype=np.bool_)], axis=1)
-    xy = np.concatenate([np.stack([track.x_m[:, order], track.y_m[:, order]], axis=2), np.broadcast_to(parked.xy_m, (n_frames, n_parked, 2))], axis=1)
+    xy = np.concatenate(
+        [np.stack([track.x_m[:, order], track.y_m[:, order]], axis=2), np.broadcast_to(parked.xy_m, (n_frames, n_parked, 2))], axis=1
+    )
     xy = np.where(valid[..., None], xy, 0.0)
     yaw = np.where(valid, np.concatenate([track.yaw_rad[:, order], np.broadcast_to(parked.yaw_rad, (n_frames, n_parked))], axis=1), 0.0)
     z = np.where(valid, 0.5 * size[None, :, 2], 0.0)  # flat ground: boxes stand on z = 0

@@ -26,6 +26,7 @@ import dataclasses
 import math
 
 import numpy as np
+import numpy.typing as npt
 
 from vehicle_agent.scenario.model import ObjectClass
 from vehicle_agent.scenario.urban.layout import _LEFT, _N_APPROACHES, UrbanLayout, _wrap
@@ -48,7 +49,14 @@ class _Track:
     iv_candidate: NDArrayBool  # (A,) cars kept on the map until the IVs are chosen
 
 
-def _idm_ratio(v: NDArrayFloat, v_lead: NDArrayFloat, gap_m: NDArrayFloat, headway_s: NDArrayFloat, min_gap_m: NDArrayFloat, sqrt_ab: NDArrayFloat) -> NDArrayFloat:
+def _idm_ratio(
+    v: NDArrayFloat,
+    v_lead: NDArrayFloat | float,
+    gap_m: NDArrayFloat,
+    headway_s: NDArrayFloat,
+    min_gap_m: NDArrayFloat,
+    sqrt_ab: NDArrayFloat,
+) -> NDArrayFloat:
     """IDM interaction term s*/s (broadcasting); its square is subtracted from the free-road term."""
     s_star = min_gap_m + np.maximum(0.0, v * headway_s + v * (v - v_lead) / (2.0 * sqrt_ab))
     return s_star / np.maximum(gap_m, 0.05)
@@ -61,7 +69,16 @@ def _idm_accel(v: NDArrayFloat, v0: NDArrayFloat, ratio: NDArrayFloat, a_max: ND
 class _UrbanSimulation:
     """The time-stepped traffic simulation; `run` returns the recorded window."""
 
-    def __init__(self, rng: np.random.Generator, duration_s: float, frame_rate_hz: float, n_frames: int, layout: UrbanLayout, signals: SignalPlan, traffic: TrafficConfig) -> None:
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        duration_s: float,
+        frame_rate_hz: float,
+        n_frames: int,
+        layout: UrbanLayout,
+        signals: SignalPlan,
+        traffic: TrafficConfig,
+    ) -> None:
         self.layout, self.signals, self.traffic = layout, signals, traffic
         frame_dt_s = 1.0 / frame_rate_hz
         self.substeps = max(1, math.ceil(frame_dt_s / traffic.max_step_s - 1e-9))
@@ -128,7 +145,9 @@ class _UrbanSimulation:
             gap_min = np.full(act.size, np.inf)
             road = ~plan.on_sidewalk[act]
             if road.any():
-                accel[road], gap_min[road], lead_gap[act[road]] = self._control_vehicles(act, road, x, y, heading, v_limit, s, v, lead_gap, states)
+                accel[road], gap_min[road], lead_gap[act[road]] = self._control_vehicles(
+                    act, road, x, y, heading, v_limit, s, v, lead_gap, states
+                )
             if (~road).any():
                 accel[~road], gap_min[~road] = self._control_sidewalk(act, road, x, y, heading, v_limit, s, v, clock)
 
@@ -149,7 +168,7 @@ class _UrbanSimulation:
 
         return _Track(plan, rec_x, rec_y, rec_yaw, rec_s, rec_valid, candidate)
 
-    def _spawn_vehicles(self, t_s: float, queues: list[list[int]], status: NDArrayInt, s: NDArrayFloat, v: NDArrayFloat) -> None:
+    def _spawn_vehicles(self, t_s: float, queues: list[list[int]], status: npt.NDArray[np.int8], s: NDArrayFloat, v: NDArrayFloat) -> None:
         """Enter each approach's next vehicle at the road's far end once it is due and there is room."""
         plan = self.plan
         active = np.flatnonzero(status == 1)
@@ -273,7 +292,19 @@ class _UrbanSimulation:
         leader = np.minimum.reduce([gap_lane.min(axis=1), gap_corr.min(axis=1), gap_side])
         return accel, np.minimum(leader, gap_virtual + 0.25), leader
 
-    def _sidewalk_user_gaps(self, act: NDArrayInt, road: NDArrayBool, x: NDArrayFloat, y: NDArrayFloat, heading: NDArrayFloat, v: NDArrayFloat, path: NDArrayInt, sm: NDArrayFloat, lm: NDArrayFloat, wm: NDArrayFloat) -> NDArrayFloat:
+    def _sidewalk_user_gaps(
+        self,
+        act: NDArrayInt,
+        road: NDArrayBool,
+        x: NDArrayFloat,
+        y: NDArrayFloat,
+        heading: NDArrayFloat,
+        v: NDArrayFloat,
+        path: NDArrayInt,
+        sm: NDArrayFloat,
+        lm: NDArrayFloat,
+        wm: NDArrayFloat,
+    ) -> NDArrayFloat:
         """(M,) distance from each vehicle's front to the first pedestrian or cyclist on, or about
         to step onto, its path ahead.
 
@@ -298,7 +329,9 @@ class _UrbanSimulation:
         return np.where(blocked.any(axis=1), ahead_m[np.argmax(blocked, axis=1)] - traffic.side_check_spacing_m, np.inf)
 
     @staticmethod
-    def _sidewalk_leader_gaps(x: NDArrayFloat, y: NDArrayFloat, heading: NDArrayFloat, length: NDArrayFloat, width: NDArrayFloat) -> NDArrayFloat:
+    def _sidewalk_leader_gaps(
+        x: NDArrayFloat, y: NDArrayFloat, heading: NDArrayFloat, length: NDArrayFloat, width: NDArrayFloat
+    ) -> NDArrayFloat:
         """(Q, Q) gap from each walker/cyclist to those ahead of it, going the same way, in its lane."""
         dx, dy = x[None, :] - x[:, None], y[None, :] - y[:, None]
         cos_h, sin_h = np.cos(heading)[:, None], np.sin(heading)[:, None]
@@ -307,7 +340,9 @@ class _UrbanSimulation:
         ahead = same_way & (lon > 0.0) & (np.abs(lat) < 0.5 * (width[:, None] + width[None, :]) + 0.1) & (lon < 15.0)
         return np.where(ahead, lon - 0.5 * (length[:, None] + length[None, :]), np.inf)
 
-    def _crosswalk_busy(self, vehicles: NDArrayInt, s: NDArrayFloat, v: NDArrayFloat, a_xy: NDArrayFloat, b_xy: NDArrayFloat) -> NDArrayBool:
+    def _crosswalk_busy(
+        self, vehicles: NDArrayInt, s: NDArrayFloat, v: NDArrayFloat, a_xy: NDArrayFloat, b_xy: NDArrayFloat
+    ) -> NDArrayBool:
         """(C,) whether a vehicle box (a capsule of three discs) is within reach of each (C, 2)
         crosswalk segment a-b now or during the next seconds, driving on at its speed."""
         plan, traffic = self.plan, self.traffic
@@ -327,7 +362,18 @@ class _UrbanSimulation:
         dist = np.hypot(rel_x - u * ab[:, :1], rel_y - u * ab[:, 1:])  # (C, discs)
         return np.any(dist < radius[None, :], axis=1)
 
-    def _control_sidewalk(self, act: NDArrayInt, road: NDArrayBool, x: NDArrayFloat, y: NDArrayFloat, heading: NDArrayFloat, v_limit: NDArrayFloat, s: NDArrayFloat, v: NDArrayFloat, clock: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
+    def _control_sidewalk(
+        self,
+        act: NDArrayInt,
+        road: NDArrayBool,
+        x: NDArrayFloat,
+        y: NDArrayFloat,
+        heading: NDArrayFloat,
+        v_limit: NDArrayFloat,
+        s: NDArrayFloat,
+        v: NDArrayFloat,
+        clock: NDArrayFloat,
+    ) -> tuple[NDArrayFloat, NDArrayFloat]:
         """Pedestrians and cyclists keep their speed, and wait at the curb unless they may cross now. (Q,) each."""
         plan, meta, signals = self.plan, self.meta, self.signals
         idx = act[~road]
@@ -337,12 +383,16 @@ class _UrbanSimulation:
         gate_s = np.where(crosses, meta.cross_start_s[path] - 0.6, np.inf)
         before_gate = crosses & (front < gate_s + 0.2)
         axis = np.maximum(meta.cross_axis[path], 0)
-        cross_time_s = np.where(crosses, meta.cross_end_s[path] - np.where(crosses, meta.cross_start_s[path], 0.0), 0.0) / plan.desired_speed_mps[idx]
+        cross_time_s = (
+            np.where(crosses, meta.cross_end_s[path] - np.where(crosses, meta.cross_start_s[path], 0.0), 0.0) / plan.desired_speed_mps[idx]
+        )
         # Cross from the all-red before the parallel green (a leading interval gets people off the
         # turning vehicles' exit lanes sooner) until that green ends, and only if the crossing
         # ends before the cross traffic's green.
         since_green_s = clock[axis]
-        since_green_s = np.where(since_green_s >= 2.0 * signals.half_cycle_s - signals.all_red_s, since_green_s - 2.0 * signals.half_cycle_s, since_green_s)
+        since_green_s = np.where(
+            since_green_s >= 2.0 * signals.half_cycle_s - signals.all_red_s, since_green_s - 2.0 * signals.half_cycle_s, since_green_s
+        )
         allowed = (since_green_s <= signals.green_s) & (since_green_s + cross_time_s <= signals.half_cycle_s - 0.5)
         deciding = before_gate & allowed & (gate_s - front < 3.0)
         if deciding.any() and road.any():

@@ -36,13 +36,26 @@ def _scenario() -> Scenario:
     )
 
 
-def _record(frame: int, state_xy: np.ndarray, mean_xy: np.ndarray, step_s: float = 0.1, setting: str = "individual", **fields: object) -> ForecastRecord:
+def _record(
+    frame: int, state_xy: np.ndarray, mean_xy: np.ndarray, step_s: float = 0.1, setting: str = "individual", **fields: object
+) -> ForecastRecord:
     k = state_xy.shape[0]
     return ForecastRecord(
-        vehicle="iv_0", setting=setting, tick=frame, gps_ns=frame * DT_NS, frame_index=frame, prediction_time_ns=frame * DT_NS, step_s=step_s,
-        target_id=np.arange(k), target_class=np.zeros(k, dtype=np.int8), size_m=np.tile([4.0, 2.0, 1.5], (k, 1)).astype(np.float32),
-        state_xy_m=state_xy, yaw_rad=np.zeros(k, dtype=np.float32), mean_xy_m=mean_xy.astype(np.float32), **fields,  # type: ignore[arg-type]
-    )  # fmt: skip
+        vehicle="iv_0",
+        setting=setting,
+        tick=frame,
+        gps_ns=frame * DT_NS,
+        frame_index=frame,
+        prediction_time_ns=frame * DT_NS,
+        step_s=step_s,
+        target_id=np.arange(k),
+        target_class=np.zeros(k, dtype=np.int8),
+        size_m=np.tile([4.0, 2.0, 1.5], (k, 1)).astype(np.float32),
+        state_xy_m=state_xy,
+        yaw_rad=np.zeros(k, dtype=np.float32),
+        mean_xy_m=mean_xy.astype(np.float32),
+        **fields,  # type: ignore[arg-type]
+    )
 
 
 def test_interpolates_between_frames_and_flags_the_end() -> None:
@@ -57,7 +70,7 @@ def test_perfect_forecast_scores_zero_error_and_full_success() -> None:
     scenario = _scenario()
     steps = np.arange(1, 11) * 0.1
     records = []
-    for frame in range(0, 20):
+    for frame in range(20):
         x0 = 10.0 + frame
         mean = np.stack([x0 + 10.0 * steps, np.zeros(10)], axis=1)[None]
         records.append(_record(frame, np.array([[x0, 0.0]]), mean))
@@ -76,7 +89,9 @@ def test_constant_offset_forecast_and_missed_target() -> None:
     mean = np.stack([10.0 + 10.0 * steps + 0.3, np.full(10, 0.4)], axis=1)[None]  # 0.5 m off everywhere
     with_target = _record(0, np.array([[10.0, 0.0]]), mean)
     without_target = _record(1, np.zeros((0, 2)), np.zeros((0, 10, 2)))
-    result = evaluate_forecast_records(scenario, 0, [with_target, without_target], eval_range_m=20.0, config=EvaluationConfig())["individual"]
+    result = evaluate_forecast_records(scenario, 0, [with_target, without_target], eval_range_m=20.0, config=EvaluationConfig())[
+        "individual"
+    ]
     assert result.ade_m == pytest.approx(0.5, abs=1e-5) and result.fde_m == pytest.approx(0.5, abs=1e-5)
     assert result.mr == pytest.approx(0.5)  # matched at frame 0, missed at frame 1
     assert result.tsr_0_5 == pytest.approx(0.5, abs=1e-6)  # FDE 0.5 <= 0.5 counts at frame 0

@@ -64,9 +64,7 @@ def test_pair_iou(box_a: list[float], box_b: list[float], expected_iou: float) -
 
 def test_matrix_layout() -> None:
     boxes_a = np.array([[0.0, 0.0, 1.0, 1.0, 0.0], [10.0, 0.0, 4.0, 2.0, 0.0]])
-    boxes_b = np.array(
-        [[10.0, 0.0, 4.0, 2.0, HALF_PI], [0.5, 0.0, 1.0, 1.0, 0.0], [50.0, 50.0, 1.0, 1.0, 0.0]]
-    )
+    boxes_b = np.array([[10.0, 0.0, 4.0, 2.0, HALF_PI], [0.5, 0.0, 1.0, 1.0, 0.0], [50.0, 50.0, 1.0, 1.0, 0.0]])
     expected = np.array([[0.0, 1.0 / 3.0, 0.0], [1.0 / 3.0, 0.0, 0.0]])
     np.testing.assert_allclose(rotated_bev_iou(boxes_a, boxes_b), expected, atol=1e-9)
 
@@ -115,9 +113,7 @@ def test_candidate_filter_matches_brute_force() -> None:
     rng = np.random.default_rng(1)
     boxes_a = _random_boxes(rng, 40, 25.0)
     boxes_b = _random_boxes(rng, 40, 25.0)
-    np.testing.assert_allclose(
-        rotated_bev_iou(boxes_a, boxes_b), _brute_force_iou(boxes_a, boxes_b), atol=1e-9
-    )
+    np.testing.assert_allclose(rotated_bev_iou(boxes_a, boxes_b), _brute_force_iou(boxes_a, boxes_b), atol=1e-9)
 
 
 @pytest.mark.parametrize(

@@ -10,10 +10,10 @@ import pytest
 
 from launcher.evaluation.iou import rotated_bev_iou
 from launcher.evaluation.metrics import (
-    coverage_counts,
     AggregateMetrics,
     TimestampMetrics,
     aggregate,
+    coverage_counts,
     greedy_match,
     timestamp_metrics,
 )
@@ -75,9 +75,7 @@ def test_greedy_match_empty(shape: tuple[int, int], expected: list[int]) -> None
     np.testing.assert_array_equal(match, expected)
 
 
-@pytest.mark.parametrize(
-    "threshold", [0.0, -0.1, 1.5, NAN], ids=["zero", "negative", "above-one", "nan"]
-)
+@pytest.mark.parametrize("threshold", [0.0, -0.1, 1.5, NAN], ids=["zero", "negative", "above-one", "nan"])
 def test_greedy_match_rejects_threshold(threshold: float) -> None:
     with pytest.raises(ValueError, match="threshold"):
         greedy_match(np.ones((2, 2)), threshold)
@@ -124,9 +122,7 @@ FORECAST_XY = np.array(
     ],
     ids=["two-of-three", "tsr-stricter", "one-of-three", "none-matched"],
 )
-def test_timestamp_metrics(
-    match: list[int], tsr_threshold_m: float, expected: TimestampMetrics
-) -> None:
+def test_timestamp_metrics(match: list[int], tsr_threshold_m: float, expected: TimestampMetrics) -> None:
     got = timestamp_metrics(GT_XY, FORECAST_XY, np.array(match), tsr_threshold_m)
     _assert_metrics_equal(got, expected)
 
@@ -193,17 +189,13 @@ MASK_FORECAST_XY = np.array(
     ids=["partial-gaps", "one-target-all-missing", "all-missing"],
 )
 def test_validity_mask(valid: np.ndarray, expected: TimestampMetrics) -> None:
-    got = timestamp_metrics(
-        MASK_GT_XY, MASK_FORECAST_XY, np.array([0, 1]), gt_future_valid=valid
-    )
+    got = timestamp_metrics(MASK_GT_XY, MASK_FORECAST_XY, np.array([0, 1]), gt_future_valid=valid)
     _assert_metrics_equal(got, expected)
 
 
 def test_all_valid_mask_equals_no_mask() -> None:
     match = np.array([1, 0, -1])
-    with_mask = timestamp_metrics(
-        GT_XY, FORECAST_XY, match, gt_future_valid=np.ones((3, 2), dtype=bool)
-    )
+    with_mask = timestamp_metrics(GT_XY, FORECAST_XY, match, gt_future_valid=np.ones((3, 2), dtype=bool))
     assert with_mask == timestamp_metrics(GT_XY, FORECAST_XY, match)
 
 
@@ -311,9 +303,7 @@ def test_aggregate_is_unweighted_over_timestamps() -> None:
 
 
 def test_to_json() -> None:
-    metrics = AggregateMetrics(
-        ade_m=1 / 3, fde_m=NAN, mr=0.25, tsr_0_5=2 / 3, n_gt=12, n_matched=9, n_timestamps=4
-    )
+    metrics = AggregateMetrics(ade_m=1 / 3, fde_m=NAN, mr=0.25, tsr_0_5=2 / 3, n_gt=12, n_matched=9, n_timestamps=4)
     assert metrics.to_json() == {
         "ade_m": 0.333333,
         "fde_m": None,

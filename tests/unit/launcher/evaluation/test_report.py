@@ -15,25 +15,44 @@ from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, encode_
 from vehicle_agent.transport.records import RecordWriter
 
 TRACKING = {
-    "tracker": "mot", "detector": "noisy", "mota": 0.75, "motp_m": 0.12, "id_switches": 3, "false_negatives": 20,
-    "false_positives": 2, "gt_count": 100, "matches": 80, "frames": 10, "match_threshold_m": 2.0,
+    "tracker": "mot",
+    "detector": "noisy",
+    "mota": 0.75,
+    "motp_m": 0.12,
+    "id_switches": 3,
+    "false_negatives": 20,
+    "false_positives": 2,
+    "gt_count": 100,
+    "matches": 80,
+    "frames": 10,
+    "match_threshold_m": 2.0,
 }
 
 
 def _metrics(*vehicles: str) -> dict[str, Any]:
     entry = {
-        "pid": 1, "object_id": 3,
+        "pid": 1,
+        "object_id": 3,
         "settings": {"individual": {"ade_m": 0.1, "fde_m": 0.2, "mr": 0.3, "tsr_0_5": 0.4, "n_gt": 10, "n_matched": 7}},
-        "packets": {"sent": 5, "received": 6, "bytes_mean": 100.0}, "runtime_ms": {"individual_p50": 1.0, "collaborative_p50": 0.0},
+        "packets": {"sent": 5, "received": 6, "bytes_mean": 100.0},
+        "runtime_ms": {"individual_p50": 1.0, "collaborative_p50": 0.0},
     }
-    return {"scenario": "test", "seed": 0, "mode": "lockstep", "timing": {"wall_s": 2.0, "sim_s": 1.0, "startup_s": 0.5}, "vehicles": {v: dict(entry) for v in vehicles}}
+    return {
+        "scenario": "test",
+        "seed": 0,
+        "mode": "lockstep",
+        "timing": {"wall_s": 2.0, "sim_s": 1.0, "startup_s": 0.5},
+        "vehicles": {v: dict(entry) for v in vehicles},
+    }
 
 
 def _collected(run_dir: Path, vehicle: str, done: dict[str, Any] | None) -> None:
     (run_dir / "collected").mkdir(parents=True, exist_ok=True)
     writer = RecordWriter(run_dir / "collected" / f"{vehicle}.rec")
     one = np.zeros(1)
-    forecast = ForecastRecord(vehicle, "individual", 0, 0, 0, 0, 0.1, one, one.astype(np.int8), np.zeros((1, 3)), np.zeros((1, 2)), one, np.zeros((1, 2, 2)))
+    forecast = ForecastRecord(
+        vehicle, "individual", 0, 0, 0, 0, 0.1, one, one.astype(np.int8), np.zeros((1, 3)), np.zeros((1, 2)), one, np.zeros((1, 2, 2))
+    )
     writer.append(encode_message(forecast))
     if done is not None:
         writer.append(encode_message(DoneRecord(vehicle, individual_runtime_ms=np.ones(3), **done)))

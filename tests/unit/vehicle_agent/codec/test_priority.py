@@ -12,10 +12,17 @@ def _at(xy: list[tuple[float, float]], ids: list[int] | None = None) -> Forecast
     n = len(xy)
     state = np.array(xy, dtype=np.float64).reshape(n, 2)
     return ForecastSet(
-        prediction_time_ns=0, step_s=0.1, target_id=np.array(ids if ids is not None else range(n), dtype=np.int64), target_class=np.zeros(n, dtype=np.int64),
-        size_m=np.ones((n, 3)), state_xy_m=state, velocity_mps=np.zeros((n, 2)), yaw_rad=np.zeros(n),
-        mean_xy_m=np.repeat(state[:, None, :], 3, axis=1), var_xy_m2=np.ones((n, 3, 2)),
-    )  # fmt: skip
+        prediction_time_ns=0,
+        step_s=0.1,
+        target_id=np.array(ids if ids is not None else range(n), dtype=np.int64),
+        target_class=np.zeros(n, dtype=np.int64),
+        size_m=np.ones((n, 3)),
+        state_xy_m=state,
+        velocity_mps=np.zeros((n, 2)),
+        yaw_rad=np.zeros(n),
+        mean_xy_m=np.repeat(state[:, None, :], 3, axis=1),
+        var_xy_m2=np.ones((n, 3, 2)),
+    )
 
 
 def test_nearest_to_the_nearest_peer_first() -> None:

@@ -46,14 +46,16 @@ def test_transition_matrix_applies_constant_acceleration_kinematics() -> None:
     state = np.array([1.0, -2.0, 3.0, 4.0, 2.0, -1.0])
     f = kalman.transition_matrices(np.array([dt]))
     assert f.shape == (1, 6, 6)
-    expected = np.array([
-        1.0 + 3.0 * 0.5 + 0.5 * 2.0 * 0.25,  # 2.75
-        -2.0 + 4.0 * 0.5 + 0.5 * -1.0 * 0.25,  # -0.125
-        3.0 + 2.0 * 0.5,  # 4.0
-        4.0 + -1.0 * 0.5,  # 3.5
-        2.0,
-        -1.0,
-    ])
+    expected = np.array(
+        [
+            1.0 + 3.0 * 0.5 + 0.5 * 2.0 * 0.25,  # 2.75
+            -2.0 + 4.0 * 0.5 + 0.5 * -1.0 * 0.25,  # -0.125
+            3.0 + 2.0 * 0.5,  # 4.0
+            4.0 + -1.0 * 0.5,  # 3.5
+            2.0,
+            -1.0,
+        ]
+    )
     np.testing.assert_allclose(f[0] @ state, expected, rtol=0, atol=1e-12)
 
 

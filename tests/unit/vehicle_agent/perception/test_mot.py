@@ -150,8 +150,14 @@ def test_nis_gate_rejects_a_detection_the_filter_deems_implausible() -> None:
 def test_association_costs_are_the_normalized_innovation_squared() -> None:
     cov = np.array([[[0.5, 0.1], [0.1, 0.3]]])
     cost, admissible = association_costs(
-        np.array([[1.0, 2.0]]), cov, np.array([CAR]), np.array([10.0]),
-        np.array([[1.5, 1.0], [1.0, 2.0]]), np.array([CAR, PEDESTRIAN]), 0.2, 13.8,
+        np.array([[1.0, 2.0]]),
+        cov,
+        np.array([CAR]),
+        np.array([10.0]),
+        np.array([[1.5, 1.0], [1.0, 2.0]]),
+        np.array([CAR, PEDESTRIAN]),
+        0.2,
+        13.8,
     )
     s = cov[0] + 0.04 * np.eye(2)
     innovation = np.array([0.5, -1.0])
@@ -202,9 +208,11 @@ def test_detection_ids_are_never_read() -> None:
 def test_two_crossing_targets_keep_their_identities() -> None:
     rng = np.random.default_rng(5)
     tracker = MultiObjectTracker(_config(min_hits=2, measurement_std_m=0.1))
+
     # A drives east along y = 0, B north along x = 0.3; they pass the origin 0.1 s apart.
     def positions(t_s: float) -> list[list[float]]:
         return [[-20.0 + 10.0 * t_s, 0.0], [0.3, -19.0 + 10.0 * t_s]]
+
     ids_before: tuple[int, int] | None = None
     for frame in range(41):
         t_s = 0.1 * frame
@@ -250,7 +258,9 @@ def test_without_bootstrap_a_new_track_starts_at_rest() -> None:
     [(CAR, [0.0, 0.0], [25.0, 0.0]), (PEDESTRIAN, [0.0, 0.0], [0.0, 0.0]), (CAR, [-0.5, 0.0], [0.0, 0.0])],
     ids=["same-class", "other-class", "implausible-speed"],
 )
-def test_bootstrap_needs_a_same_class_detection_at_a_plausible_speed(previous_class: int, previous_xy: list[float], expected_v: list[float]) -> None:
+def test_bootstrap_needs_a_same_class_detection_at_a_plausible_speed(
+    previous_class: int, previous_xy: list[float], expected_v: list[float]
+) -> None:
     tracker = MultiObjectTracker(_config(min_hits=2, bootstrap_max_speed_mps=28.0))
     tracker.step(_detections([previous_xy], [previous_class]), 0)
     tracker.step(_detections([[2.5, 0.0]]), FRAME_NS)

@@ -41,7 +41,10 @@ def _detector(config: NoisyDetectorConfig | None = None, *, seed: int = 0, vehic
 
 
 def _same(a: Detections, b: Detections) -> bool:
-    return len(a) == len(b) and all(np.array_equal(getattr(a, f), getattr(b, f), equal_nan=f != "object_id") for f in ("object_id", "object_class", "xy_m", "size_m", "yaw_rad", "occlusion"))
+    return len(a) == len(b) and all(
+        np.array_equal(getattr(a, f), getattr(b, f), equal_nan=f != "object_id")
+        for f in ("object_id", "object_class", "xy_m", "size_m", "yaw_rad", "occlusion")
+    )
 
 
 def test_identical_seeds_give_identical_detections() -> None:
@@ -51,7 +54,9 @@ def test_identical_seeds_give_identical_detections() -> None:
         assert _same(_detector(config).detect(view, frame), _detector(config).detect(view, frame))
 
 
-@pytest.mark.parametrize(("seed", "vehicle", "frame"), [(1, "iv_0", 3), (0, "iv_1", 3), (0, "iv_0", 4)], ids=["other-seed", "other-vehicle", "other-frame"])
+@pytest.mark.parametrize(
+    ("seed", "vehicle", "frame"), [(1, "iv_0", 3), (0, "iv_1", 3), (0, "iv_0", 4)], ids=["other-seed", "other-vehicle", "other-frame"]
+)
 def test_each_seed_vehicle_and_frame_has_its_own_stream(seed: int, vehicle: str, frame: int) -> None:
     view = _view(_ring(20.0, 30))
     reference = _detector(seed=0, vehicle="iv_0").detect(view, 3)
@@ -151,7 +156,9 @@ def test_clutter_count_is_poisson_and_inside_the_range() -> None:
     assert np.mean(counts) == pytest.approx(3.0, abs=0.3)
 
 
-@pytest.mark.parametrize("field", ["sigma_base_m", "sigma_per_m", "yaw_std_rad", "p_miss_base", "p_miss_occlusion", "p_miss_range", "false_positives_per_frame"])
+@pytest.mark.parametrize(
+    "field", ["sigma_base_m", "sigma_per_m", "yaw_std_rad", "p_miss_base", "p_miss_occlusion", "p_miss_range", "false_positives_per_frame"]
+)
 def test_negative_parameters_are_rejected_with_their_name(field: str) -> None:
     with pytest.raises(ValueError, match=f"detectors.noisy.{field}"):
         NoisyDetectorConfig(**{field: -0.1})

@@ -120,5 +120,7 @@ def test_vectorized_matches_literal_algorithm(seed: int) -> None:
     centers = rng.uniform(-40.0, 40.0, size=(n, 2))
     centers = centers[np.linalg.norm(centers, axis=1) > 4.0]  # keep the ego outside every box
     k = len(centers)
-    boxes = np.column_stack([centers, rng.uniform(0.6, 8.0, k), rng.uniform(0.6, 2.6, k), rng.uniform(1.0, 3.5, k), rng.uniform(-np.pi, np.pi, k)])
+    boxes = np.column_stack(
+        [centers, rng.uniform(0.6, 8.0, k), rng.uniform(0.6, 2.6, k), rng.uniform(1.0, 3.5, k), rng.uniform(-np.pi, np.pi, k)]
+    )
     np.testing.assert_allclose(scores(boxes.tolist(), n_rays=12), _reference_scores(boxes, 12))

@@ -44,7 +44,9 @@ def test_csv_rows_are_grouped_by_frame_in_any_order(tmp_path: Path) -> None:
 
 def test_timestamp_column_maps_onto_frames(tmp_path: Path) -> None:
     stamp = int(TIMESTAMPS_NS[3])  # beyond float64 precision: parsed exactly
-    path = _csv(tmp_path, "timestamp_ns,x_m,y_m,yaw_rad,length_m,width_m,height_m,class,score,extra", f"{stamp},1,2,0,4,2,1.5,van,1.0,ignored")
+    path = _csv(
+        tmp_path, "timestamp_ns,x_m,y_m,yaw_rad,length_m,width_m,height_m,class,score,extra", f"{stamp},1,2,0,4,2,1.5,van,1.0,ignored"
+    )
     table = load_detection_table(path, TIMESTAMPS_NS)
     assert table.frame.tolist() == [3] and table.object_class.tolist() == [ObjectClass.VAN]
 
@@ -52,8 +54,15 @@ def test_timestamp_column_maps_onto_frames(tmp_path: Path) -> None:
 def test_npz_with_integer_classes(tmp_path: Path) -> None:
     path = tmp_path / "dets.npz"
     np.savez(
-        path, frame=np.array([1, 0]), x_m=np.array([1.0, 2.0]), y_m=np.array([0.0, 0.0]), yaw_rad=np.zeros(2),
-        length_m=np.full(2, 4.0), width_m=np.full(2, 2.0), height_m=np.full(2, 1.5), score=np.array([0.7, 0.4]),
+        path,
+        frame=np.array([1, 0]),
+        x_m=np.array([1.0, 2.0]),
+        y_m=np.array([0.0, 0.0]),
+        yaw_rad=np.zeros(2),
+        length_m=np.full(2, 4.0),
+        width_m=np.full(2, 2.0),
+        height_m=np.full(2, 1.5),
+        score=np.array([0.7, 0.4]),
         **{"class": np.array([0, 4])},
     )
     table = load_detection_table(path, TIMESTAMPS_NS)
@@ -64,8 +73,16 @@ def test_npz_with_integer_classes(tmp_path: Path) -> None:
 def test_npz_with_class_names_and_float_frames(tmp_path: Path) -> None:
     path = tmp_path / "dets.npz"
     np.savez(
-        path, frame=np.array([2.0]), x_m=np.array([1.0]), y_m=np.array([0.0]), yaw_rad=np.zeros(1), length_m=np.ones(1),
-        width_m=np.ones(1), height_m=np.ones(1), score=np.ones(1), **{"class": np.array(["truck"])},
+        path,
+        frame=np.array([2.0]),
+        x_m=np.array([1.0]),
+        y_m=np.array([0.0]),
+        yaw_rad=np.zeros(1),
+        length_m=np.ones(1),
+        width_m=np.ones(1),
+        height_m=np.ones(1),
+        score=np.ones(1),
+        **{"class": np.array(["truck"])},
     )
     assert load_detection_table(path, TIMESTAMPS_NS).object_class.tolist() == [ObjectClass.TRUCK]
 
@@ -79,7 +96,8 @@ def test_header_only_file_has_no_detections(tmp_path: Path) -> None:
 
 def test_detector_filters_by_score_and_range_and_hides_ids(tmp_path: Path) -> None:
     path = _csv(
-        tmp_path, HEADER,
+        tmp_path,
+        HEADER,
         "1,10.0,0.0,0.0,4.5,1.9,1.5,car,0.49",  # below the score threshold
         "1,10.0,1.0,0.0,4.5,1.9,1.5,car,0.5",  # at the threshold: kept
         "1,70.0,0.0,0.0,4.5,1.9,1.5,car,0.99",  # beyond 50 m of the ego
@@ -112,7 +130,10 @@ def test_save_and_load_round_trip(tmp_path: Path) -> None:
     [
         ((), "is empty"),
         (("frame,x_m,y_m,yaw_rad,length_m,width_m,height_m,score", "0,1,1,0,1,1,1,0.5"), r"missing columns \['class'\]"),
-        (("x_m,y_m,yaw_rad,length_m,width_m,height_m,class,score", "1,1,0,1,1,1,car,0.5"), "exactly one of the columns frame, timestamp_ns"),
+        (
+            ("x_m,y_m,yaw_rad,length_m,width_m,height_m,class,score", "1,1,0,1,1,1,car,0.5"),
+            "exactly one of the columns frame, timestamp_ns",
+        ),
         (("frame,timestamp_ns,x_m,y_m,yaw_rad,length_m,width_m,height_m,class,score",), "exactly one of the columns"),
         ((HEADER, "0,1,1,0,1,1,1,car,0.5", "0,abc,1,0,1,1,1,car,0.5"), r"line 3: column 'x_m' value 'abc' is not a number"),
         ((HEADER, "0.5,1,1,0,1,1,1,car,0.5"), r"line 2: column 'frame' value '0.5' is not an integer"),
@@ -124,13 +145,29 @@ def test_save_and_load_round_trip(tmp_path: Path) -> None:
         ((HEADER, "0,1,1,0,1,1,1,9,0.5"), "line 2: class value 9 is not an ObjectClass value"),
         ((HEADER, "4,1,1,0,1,1,1,car,0.5"), r"line 2: frame 4 is outside the scenario's frames 0\.\.3"),
         ((HEADER, "-1,1,1,0,1,1,1,car,0.5"), "frame -1 is outside"),
-        (("timestamp_ns,x_m,y_m,yaw_rad,length_m,width_m,height_m,class,score", "1700000000000000001,1,1,0,1,1,1,car,0.5"), "timestamp_ns 1700000000000000001 is not the time of any scenario frame"),
+        (
+            ("timestamp_ns,x_m,y_m,yaw_rad,length_m,width_m,height_m,class,score", "1700000000000000001,1,1,0,1,1,1,car,0.5"),
+            "timestamp_ns 1700000000000000001 is not the time of any scenario frame",
+        ),
         (("frame,frame,x_m",), "duplicate column names"),
     ],
     ids=[
-        "empty", "missing-class", "no-frame-column", "both-frame-columns", "not-a-number", "fractional-frame", "nan",
-        "ragged-row", "zero-size", "score-above-one", "unknown-class-name", "unknown-class-value", "frame-too-large",
-        "negative-frame", "timestamp-off-grid", "duplicate-columns",
+        "empty",
+        "missing-class",
+        "no-frame-column",
+        "both-frame-columns",
+        "not-a-number",
+        "fractional-frame",
+        "nan",
+        "ragged-row",
+        "zero-size",
+        "score-above-one",
+        "unknown-class-name",
+        "unknown-class-value",
+        "frame-too-large",
+        "negative-frame",
+        "timestamp-off-grid",
+        "duplicate-columns",
     ],
 )
 def test_bad_csv_files_fail_with_the_file_line_and_column(tmp_path: Path, lines: tuple[str, ...], message: str) -> None:

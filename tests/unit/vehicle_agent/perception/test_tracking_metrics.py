@@ -18,8 +18,10 @@ def _score(frames: list[Frame], threshold_m: float = 2.0) -> ClearMotAccumulator
     accumulator = ClearMotAccumulator(threshold_m)
     for gt, tracks in frames:
         accumulator.update(
-            np.array(list(gt), dtype=np.int64), np.array(list(gt.values()), dtype=np.float64).reshape(-1, 2),
-            np.array(list(tracks), dtype=np.int64), np.array(list(tracks.values()), dtype=np.float64).reshape(-1, 2),
+            np.array(list(gt), dtype=np.int64),
+            np.array(list(gt.values()), dtype=np.float64).reshape(-1, 2),
+            np.array(list(tracks), dtype=np.int64),
+            np.array(list(tracks.values()), dtype=np.float64).reshape(-1, 2),
         )
     return accumulator
 
@@ -30,28 +32,62 @@ CASES: list[tuple[list[Frame], dict[str, Any]]] = [
     # Every object tracked by one track throughout.
     ([({1: A, 2: B}, {10: A, 20: B})] * 3, {"gt_count": 6, "false_negatives": 0, "false_positives": 0, "id_switches": 0, "mota": 1.0}),
     # The two tracks swap objects in the last frame: two switches.
-    ([({1: A, 2: B}, {10: A, 20: B})] * 2 + [({1: A, 2: B}, {10: B, 20: A})], {"gt_count": 6, "false_negatives": 0, "false_positives": 0, "id_switches": 2, "mota": 1 - 2 / 6}),
+    (
+        [({1: A, 2: B}, {10: A, 20: B})] * 2 + [({1: A, 2: B}, {10: B, 20: A})],
+        {"gt_count": 6, "false_negatives": 0, "false_positives": 0, "id_switches": 2, "mota": 1 - 2 / 6},
+    ),
     # A track 3 m off is no match (FN + FP), then it converges.
-    ([({1: A}, {10: (3.0, 0.0)}), ({1: A}, {10: (0.5, 0.0)})], {"gt_count": 2, "false_negatives": 1, "false_positives": 1, "id_switches": 0, "mota": 0.0}),
+    (
+        [({1: A}, {10: (3.0, 0.0)}), ({1: A}, {10: (0.5, 0.0)})],
+        {"gt_count": 2, "false_negatives": 1, "false_positives": 1, "id_switches": 0, "mota": 0.0},
+    ),
     # Lost for a frame and re-acquired by a new track: one switch.
-    ([({1: A}, {10: A}), ({1: A}, {}), ({1: A}, {11: A})], {"gt_count": 3, "false_negatives": 1, "false_positives": 0, "id_switches": 1, "mota": 1 / 3}),
+    (
+        [({1: A}, {10: A}), ({1: A}, {}), ({1: A}, {11: A})],
+        {"gt_count": 3, "false_negatives": 1, "false_positives": 0, "id_switches": 1, "mota": 1 / 3},
+    ),
     # Lost for a frame and re-acquired by the same track: no switch.
-    ([({1: A}, {10: A}), ({1: A}, {}), ({1: A}, {10: A})], {"gt_count": 3, "false_negatives": 1, "false_positives": 0, "id_switches": 0, "mota": 2 / 3}),
+    (
+        [({1: A}, {10: A}), ({1: A}, {}), ({1: A}, {10: A})],
+        {"gt_count": 3, "false_negatives": 1, "false_positives": 0, "id_switches": 0, "mota": 2 / 3},
+    ),
     # The previous correspondence is kept while within the threshold, though another track is nearer.
-    ([({1: A}, {10: (0.5, 0.0)}), ({1: A}, {10: (1.5, 0.0), 11: (0.1, 0.0)})], {"gt_count": 2, "false_negatives": 0, "false_positives": 1, "id_switches": 0, "mota": 0.5}),
+    (
+        [({1: A}, {10: (0.5, 0.0)}), ({1: A}, {10: (1.5, 0.0), 11: (0.1, 0.0)})],
+        {"gt_count": 2, "false_negatives": 0, "false_positives": 1, "id_switches": 0, "mota": 0.5},
+    ),
     # Global matching: nearest-first would pair (1, 10) and leave object 2 and track 11 unmatched.
-    ([({1: A, 2: (2.5, 0.0)}, {10: (1.0, 0.0), 11: (-1.5, 0.0)})], {"gt_count": 2, "false_negatives": 0, "false_positives": 0, "id_switches": 0, "mota": 1.0}),
+    (
+        [({1: A, 2: (2.5, 0.0)}, {10: (1.0, 0.0), 11: (-1.5, 0.0)})],
+        {"gt_count": 2, "false_negatives": 0, "false_positives": 0, "id_switches": 0, "mota": 1.0},
+    ),
     # Clutter can make MOTA negative.
-    ([({1: A}, {10: A, 11: (20.0, 0.0), 12: (-20.0, 0.0)})], {"gt_count": 1, "false_negatives": 0, "false_positives": 2, "id_switches": 0, "mota": -1.0}),
+    (
+        [({1: A}, {10: A, 11: (20.0, 0.0), 12: (-20.0, 0.0)})],
+        {"gt_count": 1, "false_negatives": 0, "false_positives": 2, "id_switches": 0, "mota": -1.0},
+    ),
     # A switch back to the first track after an excursion counts again.
-    ([({1: A}, {10: A}), ({1: A}, {11: A}), ({1: A}, {10: A})], {"gt_count": 3, "false_negatives": 0, "false_positives": 0, "id_switches": 2, "mota": 1 / 3}),
+    (
+        [({1: A}, {10: A}), ({1: A}, {11: A}), ({1: A}, {10: A})],
+        {"gt_count": 3, "false_negatives": 0, "false_positives": 0, "id_switches": 2, "mota": 1 / 3},
+    ),
 ]
 
 
 @pytest.mark.parametrize(
     ("frames", "expected"),
     CASES,
-    ids=["perfect", "swap", "beyond-threshold", "reacquired-new-id", "reacquired-same-id", "keeps-correspondence", "global-matching", "negative", "switch-back"],
+    ids=[
+        "perfect",
+        "swap",
+        "beyond-threshold",
+        "reacquired-new-id",
+        "reacquired-same-id",
+        "keeps-correspondence",
+        "global-matching",
+        "negative",
+        "switch-back",
+    ],
 )
 def test_clear_mot_counts(frames: list[Frame], expected: dict[str, Any]) -> None:
     summary = _score(frames).summary()
@@ -85,9 +121,16 @@ def _scene() -> Scenario:
     valid = np.ones((t, n), dtype=bool)
     valid[:, 4] = False
     return Scenario(
-        name="test:mot", timestamps_ns=np.array([0, 100_000_000], dtype=np.int64), object_ids=np.arange(n, dtype=np.int64),
-        object_class=np.zeros(n, dtype=np.int64), size_m=np.tile([4.5, 1.9, 1.5], (n, 1)), position_m=position,
-        yaw_rad=np.zeros((t, n)), velocity_mps=np.zeros((t, n, 2)), valid=valid, iv_ids=(0, 1),
+        name="test:mot",
+        timestamps_ns=np.array([0, 100_000_000], dtype=np.int64),
+        object_ids=np.arange(n, dtype=np.int64),
+        object_class=np.zeros(n, dtype=np.int64),
+        size_m=np.tile([4.5, 1.9, 1.5], (n, 1)),
+        position_m=position,
+        yaw_rad=np.zeros((t, n)),
+        velocity_mps=np.zeros((t, n, 2)),
+        valid=valid,
+        iv_ids=(0, 1),
     )
 
 

@@ -21,10 +21,14 @@ from vehicle_agent.prediction.model_config import ModelConfig
 
 
 def _checkpoint(kind: str = "lstm") -> Checkpoint:
-    config = ModelConfig(kind=kind, history_steps=10, horizon_steps=20, step_s=0.1, hidden_size=16, position_scale_m=2.5, displacement_scale_m=0.3)
+    config = ModelConfig(
+        kind=kind, history_steps=10, horizon_steps=20, step_s=0.1, hidden_size=16, position_scale_m=2.5, displacement_scale_m=0.3
+    )
     torch.manual_seed(0)
     network = build_network(config)
-    return Checkpoint(config=config, state_dict=network.state_dict(), training={"recipe": {"seed": 3}, "data": {"specs": ["builtin:urban#seed=1"]}})
+    return Checkpoint(
+        config=config, state_dict=network.state_dict(), training={"recipe": {"seed": 3}, "data": {"specs": ["builtin:urban#seed=1"]}}
+    )
 
 
 @pytest.mark.parametrize("kind", ["lstm", "transformer"])
@@ -37,7 +41,9 @@ def test_round_trip_carries_config_training_and_weights(tmp_path: Path, kind: st
     assert loaded.training == original.training
     history = np.cumsum(np.ones((2, 10, 2)), axis=1)
     args = (history, np.ones((2, 10), dtype=bool), np.zeros(2), np.zeros(2, dtype=np.int64))
-    np.testing.assert_array_equal(forecast_windows(loaded.network(), loaded.config, *args)[0], forecast_windows(original.network(), original.config, *args)[0])
+    np.testing.assert_array_equal(
+        forecast_windows(loaded.network(), loaded.config, *args)[0], forecast_windows(original.network(), original.config, *args)[0]
+    )
 
 
 def test_save_refuses_to_overwrite_unless_asked(tmp_path: Path) -> None:
@@ -85,7 +91,9 @@ def test_wrong_kind_and_mismatched_weights_are_refused(tmp_path: Path) -> None:
 def test_invalid_model_config_in_a_file_is_refused(tmp_path: Path) -> None:
     original = _checkpoint()
     path = tmp_path / "odd.pt"
-    torch.save({"format": 1, "model": {**original.config.to_json(), "colour": "red"}, "training": {}, "state_dict": original.state_dict}, path)
+    torch.save(
+        {"format": 1, "model": {**original.config.to_json(), "colour": "red"}, "training": {}, "state_dict": original.state_dict}, path
+    )
     with pytest.raises(CheckpointError, match="unknown model config keys"):
         load_checkpoint(path)
 

@@ -29,7 +29,7 @@ def test_history_is_relative_to_the_current_position_and_rotated_to_the_heading(
 
 def test_translation_only_keeps_world_axes() -> None:
     history = np.array([[[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]])
-    relative, origin, heading = encode_history(history, np.ones((1, 3), dtype=bool), np.array([0.3]), rotate=False)
+    relative, _origin, heading = encode_history(history, np.ones((1, 3), dtype=bool), np.array([0.3]), rotate=False)
     assert heading[0] == 0.0
     np.testing.assert_allclose(relative[0], [[-2.0, -2.0], [-1.0, -1.0], [0.0, 0.0]])
 

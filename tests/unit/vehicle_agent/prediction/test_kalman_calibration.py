@@ -105,7 +105,7 @@ def test_shipped_calibration_loads_and_shrinks_the_filter_variances() -> None:
 
 
 def test_agent_config_checks_the_calibration_setting() -> None:
-    base = dict(run_id="r", vehicle_id="v", object_id=0, scenario_path="s", router_endpoint="e", peers=())
+    base = {"run_id": "r", "vehicle_id": "v", "object_id": 0, "scenario_path": "s", "router_endpoint": "e", "peers": ()}
     assert AgentConfig(**base).kalman_calibration == "shipped"
     assert AgentConfig(**base, kalman_calibration="off").kalman_calibration == "off"
     with pytest.raises(ValueError, match="kalman_calibration must be"):

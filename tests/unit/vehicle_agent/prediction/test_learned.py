@@ -22,7 +22,9 @@ from vehicle_agent.prediction.model_config import ModelConfig
 
 
 def _config(kind: str, **overrides: object) -> ModelConfig:
-    return ModelConfig(kind=kind, history_steps=10, horizon_steps=20, step_s=0.1, hidden_size=16, num_heads=4, feedforward_size=32, **overrides)  # type: ignore[arg-type]
+    return ModelConfig(
+        kind=kind, history_steps=10, horizon_steps=20, step_s=0.1, hidden_size=16, num_heads=4, feedforward_size=32, **overrides
+    )  # type: ignore[arg-type]
 
 
 def _histories(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -133,12 +135,25 @@ def _bank(history_valid: list[int]) -> TrackBank:
     x = np.zeros((k, 6))
     x[:, :2] = history[:, -1]
     x[:, 2] = 5.0
-    return TrackBank(
-        track_id=np.arange(k, dtype=np.int64) + 100, object_class=np.zeros(k, dtype=np.int64), state=x, covariance=np.tile(np.eye(6), (k, 1, 1)),
-        last_update_ns=np.zeros(k, dtype=np.int64), size_m=np.ones((k, 3)), yaw_rad=np.zeros(k), hits=np.ones(k, dtype=np.int64),
-        age_frames=np.zeros(k, dtype=np.int64), streak=np.zeros(k, dtype=np.int64), cov_trace_history=np.full((k, 5), np.nan),
-        history_xy_m=history, history_valid=np.asarray(history_valid, dtype=np.int64),
-    ) if k else bank
+    return (
+        TrackBank(
+            track_id=np.arange(k, dtype=np.int64) + 100,
+            object_class=np.zeros(k, dtype=np.int64),
+            state=x,
+            covariance=np.tile(np.eye(6), (k, 1, 1)),
+            last_update_ns=np.zeros(k, dtype=np.int64),
+            size_m=np.ones((k, 3)),
+            yaw_rad=np.zeros(k),
+            hits=np.ones(k, dtype=np.int64),
+            age_frames=np.zeros(k, dtype=np.int64),
+            streak=np.zeros(k, dtype=np.int64),
+            cov_trace_history=np.full((k, 5), np.nan),
+            history_xy_m=history,
+            history_valid=np.asarray(history_valid, dtype=np.int64),
+        )
+        if k
+        else bank
+    )
 
 
 @pytest.mark.parametrize("kind", ["lstm", "transformer"])
@@ -185,7 +200,9 @@ def test_kalman_skip_is_the_kalman_predictors_rollout_of_the_same_history() -> N
 
     rng = np.random.default_rng(3)
     t = np.arange(10)[None, :, None] * 0.1
-    history = rng.normal(scale=20.0, size=(6, 1, 2)) + rng.normal(scale=5.0, size=(6, 1, 2)) * t + rng.normal(scale=1.0, size=(6, 1, 2)) * t**2
+    history = (
+        rng.normal(scale=20.0, size=(6, 1, 2)) + rng.normal(scale=5.0, size=(6, 1, 2)) * t + rng.normal(scale=1.0, size=(6, 1, 2)) * t**2
+    )
     history += rng.normal(scale=0.05, size=history.shape)
     yaw, object_class = rng.uniform(-3, 3, size=6), np.zeros(6, dtype=np.int64)
     config = _config("lstm", kinematic_skip="kf")
@@ -219,7 +236,9 @@ def test_tracker_skip_is_the_kalman_predictors_rollout_of_the_filtered_history_t
 
     rng = np.random.default_rng(4)
     t = np.arange(10)[None, :, None] * 0.1
-    history = rng.normal(scale=20.0, size=(6, 1, 2)) + rng.normal(scale=5.0, size=(6, 1, 2)) * t + rng.normal(scale=2.0, size=(6, 1, 2)) * t**2
+    history = (
+        rng.normal(scale=20.0, size=(6, 1, 2)) + rng.normal(scale=5.0, size=(6, 1, 2)) * t + rng.normal(scale=2.0, size=(6, 1, 2)) * t**2
+    )
     history += rng.normal(scale=0.05, size=history.shape)
     yaw, object_class = rng.uniform(-3, 3, size=6), np.zeros(6, dtype=np.int64)
     errors = {}

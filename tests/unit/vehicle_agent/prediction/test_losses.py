@@ -73,8 +73,14 @@ def test_adversarial_term_adds_the_loss_of_the_sign_gradient_perturbed_input() -
     from vehicle_agent.prediction.learned import gaussian_steps
 
     config, network, base, valid, target = _batch()
-    clean_total, clean = (t.detach() for t in training_loss(network, config, base, valid, target, nll_target="integrated", epsilon=0.0, adversarial_weight=1.0))
-    total, clean_again = (t.detach() for t in training_loss(network, config, base, valid, target, nll_target="integrated", epsilon=0.05, adversarial_weight=0.5))
+    clean_total, clean = (
+        t.detach()
+        for t in training_loss(network, config, base, valid, target, nll_target="integrated", epsilon=0.0, adversarial_weight=1.0)
+    )
+    total, clean_again = (
+        t.detach()
+        for t in training_loss(network, config, base, valid, target, nll_target="integrated", epsilon=0.05, adversarial_weight=0.5)
+    )
     assert float(clean_total) == pytest.approx(float(clean)) and float(clean_again) == pytest.approx(float(clean))
     assert float(total) != pytest.approx(float(clean))
 

@@ -18,8 +18,21 @@ def _windows(n_scenes: int = 6) -> Windows:
 
 
 def _recipe(kind: str = "lstm", **overrides: object) -> TrainingRecipe:
-    base = dict(kind=kind, history_s=0.4, horizon_s=0.3, hidden_size=8, feedforward_size=16, num_heads=2, batch_size=32, max_epochs=3,
-                patience_epochs=2, validation_fraction=0.3, stride_steps=1, threads=1, epsilon_m=0.02)
+    base = {
+        "kind": kind,
+        "history_s": 0.4,
+        "horizon_s": 0.3,
+        "hidden_size": 8,
+        "feedforward_size": 16,
+        "num_heads": 2,
+        "batch_size": 32,
+        "max_epochs": 3,
+        "patience_epochs": 2,
+        "validation_fraction": 0.3,
+        "stride_steps": 1,
+        "threads": 1,
+        "epsilon_m": 0.02,
+    }
     return TrainingRecipe(**{**base, **overrides})  # type: ignore[arg-type]
 
 
@@ -56,8 +69,15 @@ def test_windows_must_match_the_recipe() -> None:
 
 @pytest.mark.parametrize(
     ("field", "value", "message"),
-    [("kind", "gru", "kind"), ("history_s", 0.25, "whole number of steps"), ("nll_target", "mse", "nll_target"), ("beta_nll", 2.0, "beta_nll"),
-     ("epsilon_m", -0.1, "epsilon_m"), ("validation_fraction", 0.0, "validation_fraction"), ("kinematic_skip", "jerk", "kinematic_skip")],
+    [
+        ("kind", "gru", "kind"),
+        ("history_s", 0.25, "whole number of steps"),
+        ("nll_target", "mse", "nll_target"),
+        ("beta_nll", 2.0, "beta_nll"),
+        ("epsilon_m", -0.1, "epsilon_m"),
+        ("validation_fraction", 0.0, "validation_fraction"),
+        ("kinematic_skip", "jerk", "kinematic_skip"),
+    ],
     ids=["kind", "history", "nll-target", "beta", "epsilon", "validation", "skip"],
 )
 def test_recipe_validation(field: str, value: object, message: str) -> None:
@@ -86,7 +106,9 @@ def test_cut_histories_are_filtered_from_their_first_kept_row_as_the_tracker_wou
     np.testing.assert_array_equal(history[kept == 10], full[kept == 10])
     for row in np.flatnonzero(kept < 10)[:5]:
         m = int(kept[row])
-        bank = filtered_tracks(raw.history_xy_m[row : row + 1, 10 - m :], 0.1, TrackerConfig(), raw.yaw_rad[row : row + 1], raw.object_class[row : row + 1])
+        bank = filtered_tracks(
+            raw.history_xy_m[row : row + 1, 10 - m :], 0.1, TrackerConfig(), raw.yaw_rad[row : row + 1], raw.object_class[row : row + 1]
+        )
         np.testing.assert_allclose(history[row, 10 - m :], bank.history_xy_m[0, -m:], atol=1e-12)
 
 

@@ -19,10 +19,16 @@ def tiny_scenario(n_frames: int = 12, dt_s: float = 0.1, gap_frames: tuple[int, 
     valid = np.ones((n_frames, 2), dtype=bool)
     valid[list(gap_frames), 1] = False
     return Scenario(
-        name="test:tiny", timestamps_ns=np.round(t * NS_PER_S).astype(np.int64), object_ids=np.array([5, 9], dtype=np.int64),
-        object_class=np.array([ObjectClass.CAR, ObjectClass.PEDESTRIAN], dtype=np.int64), size_m=np.tile([4.0, 2.0, 1.5], (2, 1)),
-        position_m=position, yaw_rad=np.tile([0.0, np.pi / 2], (n_frames, 1)), velocity_mps=np.zeros((n_frames, 2, 2)),
-        valid=valid, iv_ids=(),
+        name="test:tiny",
+        timestamps_ns=np.round(t * NS_PER_S).astype(np.int64),
+        object_ids=np.array([5, 9], dtype=np.int64),
+        object_class=np.array([ObjectClass.CAR, ObjectClass.PEDESTRIAN], dtype=np.int64),
+        size_m=np.tile([4.0, 2.0, 1.5], (2, 1)),
+        position_m=position,
+        yaw_rad=np.tile([0.0, np.pi / 2], (n_frames, 1)),
+        velocity_mps=np.zeros((n_frames, 2, 2)),
+        valid=valid,
+        iv_ids=(),
     )
 
 

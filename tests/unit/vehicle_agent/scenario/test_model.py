@@ -15,11 +15,18 @@ def _fields() -> dict:
     t, n = 4, 3
     position = np.zeros((t, n, 3))
     position[:, :, 0] = np.arange(n) * 10.0
-    return dict(
-        name="test:model", timestamps_ns=np.arange(t, dtype=np.int64) * 100_000_000 + 5, object_ids=np.array([7, 8, 9], dtype=np.int64),
-        object_class=np.array([0, 3, 5], dtype=np.int64), size_m=np.tile([4.5, 1.9, 1.5], (n, 1)), position_m=position,
-        yaw_rad=np.zeros((t, n)), velocity_mps=np.zeros((t, n, 2)), valid=np.ones((t, n), dtype=bool), iv_ids=(7,),
-    )
+    return {
+        "name": "test:model",
+        "timestamps_ns": np.arange(t, dtype=np.int64) * 100_000_000 + 5,
+        "object_ids": np.array([7, 8, 9], dtype=np.int64),
+        "object_class": np.array([0, 3, 5], dtype=np.int64),
+        "size_m": np.tile([4.5, 1.9, 1.5], (n, 1)),
+        "position_m": position,
+        "yaw_rad": np.zeros((t, n)),
+        "velocity_mps": np.zeros((t, n, 2)),
+        "valid": np.ones((t, n), dtype=bool),
+        "iv_ids": (7,),
+    }
 
 
 def test_properties() -> None:

@@ -27,14 +27,27 @@ from vehicle_agent.transport.records import encode_record
 
 def _forecast(**fields: object) -> ForecastRecord:
     k, h = 3, 4
-    values: dict[str, object] = dict(
-        vehicle="iv_1", setting="fusion", tick=7, gps_ns=1_700_000_000_123_456_789, frame_index=7, prediction_time_ns=1_700_000_000_100_000_000,
-        step_s=0.1, target_id=np.array([4, 9, 11]), target_class=np.array([0, 1, 0], dtype=np.int8), size_m=np.ones((k, 3), dtype=np.float32),
-        state_xy_m=np.arange(2 * k, dtype=np.float64).reshape(k, 2), yaw_rad=np.zeros(k, dtype=np.float32),
-        mean_xy_m=np.arange(k * h * 2, dtype=np.float32).reshape(k, h, 2), var_xy_m2=np.full((k, h, 2), 0.25, dtype=np.float32),
-        category=np.array([0, 1, 0], dtype=np.int8), pooled=np.array([True, False, True]), gate_open=np.array([True, False, False]),
-        local_mean_xy_m=np.zeros((k, h, 2), dtype=np.float32), local_var_xy_m2=np.ones((k, h, 2), dtype=np.float32),
-    )  # fmt: skip
+    values: dict[str, object] = {
+        "vehicle": "iv_1",
+        "setting": "fusion",
+        "tick": 7,
+        "gps_ns": 1_700_000_000_123_456_789,
+        "frame_index": 7,
+        "prediction_time_ns": 1_700_000_000_100_000_000,
+        "step_s": 0.1,
+        "target_id": np.array([4, 9, 11]),
+        "target_class": np.array([0, 1, 0], dtype=np.int8),
+        "size_m": np.ones((k, 3), dtype=np.float32),
+        "state_xy_m": np.arange(2 * k, dtype=np.float64).reshape(k, 2),
+        "yaw_rad": np.zeros(k, dtype=np.float32),
+        "mean_xy_m": np.arange(k * h * 2, dtype=np.float32).reshape(k, h, 2),
+        "var_xy_m2": np.full((k, h, 2), 0.25, dtype=np.float32),
+        "category": np.array([0, 1, 0], dtype=np.int8),
+        "pooled": np.array([True, False, True]),
+        "gate_open": np.array([True, False, False]),
+        "local_mean_xy_m": np.zeros((k, h, 2), dtype=np.float32),
+        "local_var_xy_m2": np.ones((k, h, 2), dtype=np.float32),
+    }
     values.update(fields)
     return ForecastRecord(**values)  # type: ignore[arg-type]
 
@@ -85,7 +98,9 @@ def test_round_trip(message: object) -> None:
 
 
 def test_optional_arrays_are_left_out_and_read_back_as_none() -> None:
-    record = _forecast(var_xy_m2=None, category=None, pooled=None, gate_open=None, local_mean_xy_m=None, local_var_xy_m2=None, setting="individual")
+    record = _forecast(
+        var_xy_m2=None, category=None, pooled=None, gate_open=None, local_mean_xy_m=None, local_var_xy_m2=None, setting="individual"
+    )
     decoded = decode_message(encode_message(record), ForecastRecord)
     assert decoded.var_xy_m2 is None and decoded.category is None and decoded.mean_xy_m.shape == (3, 4, 2)
 

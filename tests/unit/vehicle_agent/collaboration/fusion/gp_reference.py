@@ -81,7 +81,9 @@ def exhaustive_search(t, y, v, trend=False, n_grid=120, bounds=LOG_BOUNDS) -> tu
     best = (ls[0], us[0], -np.inf)
     for i, j in zip(*np.nonzero(peaks)):
         if fixed_sf2:
-            res = scipy.optimize.minimize(lambda x: -lml(t, y, v, x[0], us[0], trend), [ls[i]], method="L-BFGS-B", bounds=[tuple(bounds[0])])
+            res = scipy.optimize.minimize(
+                lambda x: -lml(t, y, v, x[0], us[0], trend), [ls[i]], method="L-BFGS-B", bounds=[tuple(bounds[0])]
+            )
             cand = (float(res.x[0]), float(us[0]), -float(res.fun))
         else:
             res = scipy.optimize.minimize(

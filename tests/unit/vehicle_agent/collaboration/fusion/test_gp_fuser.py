@@ -126,9 +126,7 @@ def test_an_agreeing_share_leaves_the_ego_unchanged(kind: str, offset_s: float, 
 
 
 @pytest.mark.parametrize("offset_s", [0.0, -0.037, -0.1])
-@pytest.mark.parametrize(
-    "ego_var_name, max_ade_m, max_fde_m", [("constant", 0.13, 1.05), ("growing", 0.05, 0.3)]
-)
+@pytest.mark.parametrize("ego_var_name, max_ade_m, max_fde_m", [("constant", 0.13, 1.05), ("growing", 0.05, 0.3)])
 def test_a_correction_is_carried_to_the_end_of_the_horizon(offset_s: float, ego_var_name: str, max_ade_m: float, max_fde_m: float) -> None:
     """The ego coasts straight, the truth curves away at 2 m/s^2, one share (a frame old, variance
     0.01 m^2) follows the truth. The correction is modelled in units of the ego's std at each time,

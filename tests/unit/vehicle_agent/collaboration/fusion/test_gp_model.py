@@ -24,9 +24,23 @@ def _working(pool: PooledSamples, node: int, is_local: bool, query_s: np.ndarray
     t, y, v = np.empty(m), np.empty((2, m)), np.empty((2, m))
     scale, merge_const = np.empty((2, 2)), np.empty(2)
     n = gp_model.working_values(
-        node, pool.times_s, pool.mean_xy_m, pool.var_xy_m2, pool.mask, is_local, nodes, np.ascontiguousarray(values), np.ascontiguousarray(ego_var), t, y, v, scale, merge_const,
-        np.empty(m, dtype=np.int64), np.empty(2 * m, dtype=np.int64),
-    )  # fmt: skip
+        node,
+        pool.times_s,
+        pool.mean_xy_m,
+        pool.var_xy_m2,
+        pool.mask,
+        is_local,
+        nodes,
+        np.ascontiguousarray(values),
+        np.ascontiguousarray(ego_var),
+        t,
+        y,
+        v,
+        scale,
+        merge_const,
+        np.empty(m, dtype=np.int64),
+        np.empty(2 * m, dtype=np.int64),
+    )
     return t[:n], y[:, :n], v[:, :n], scale, merge_const
 
 

@@ -88,7 +88,8 @@ def _check_entry(last, c: int, category: str, working, scale, mean, var, seed: i
     # in units of the ego's variance)
     kernels, sf2_bounds = (ref.LOCAL_KERNELS, ref.LOCAL_SF2_BOUNDS) if category == "L" else ((False,), ref.SF2_BOUNDS)
     sk_best = max(
-        ref.sklearn_fit(mt, my, mv, trend=tr, restarts=SK_RESTARTS, seed=seed, sf2_bounds=sf2_bounds).log_marginal_likelihood_value_ for tr in kernels
+        ref.sklearn_fit(mt, my, mv, trend=tr, restarts=SK_RESTARTS, seed=seed, sf2_bounds=sf2_bounds).log_marginal_likelihood_value_
+        for tr in kernels
     )
     assert last.lml[0, c] >= sk_best + const - _tolerance(sk_best, 1e-3), (last.theta[0, c], last.lml[0, c], sk_best + const)
     # at the fusers' hyperparameters: the same LML and posterior
@@ -100,7 +101,9 @@ def _check_entry(last, c: int, category: str, working, scale, mean, var, seed: i
         np.testing.assert_allclose(mean[:, c], sk_mean * std[c] + mu[c], rtol=1e-6, atol=1e-6 * max(std[c], 1.0))
         # the posterior variance is a difference of two terms near the prior (scikit-learn's form):
         # compare to 1e-7 of the prior variance
-        np.testing.assert_allclose(var[:, c], np.maximum(sk_std**2, 1e-9 * math.exp(log_sf2)) * std[c] ** 2, rtol=1e-4, atol=1e-7 * math.exp(log_sf2) * std[c] ** 2)
+        np.testing.assert_allclose(
+            var[:, c], np.maximum(sk_std**2, 1e-9 * math.exp(log_sf2)) * std[c] ** 2, rtol=1e-4, atol=1e-7 * math.exp(log_sf2) * std[c] ** 2
+        )
     else:
         prior = math.exp(log_sf2) * (1.0 + ((1.0 + Q**2) if trend else 0.0))
         want_mean, want_var = ref.local_fused(ego[:, c], ego_var[:, c], sk_mean, np.maximum(sk_std**2, 1e-9 * prior), prior)

@@ -101,5 +101,7 @@ def check_cycles(cycles: list[CycleRecord], label: str) -> None:
             # the merge's constant is the same for every hyperparameter: compare LMLs on the merged samples
             ours_merged = at_ours.log_marginal_likelihood_value_
             kernels, sf2_bounds = (ref.LOCAL_KERNELS, ref.LOCAL_SF2_BOUNDS) if category == "L" else ((False,), ref.SF2_BOUNDS)
-            best = max(ref.sklearn_fit(mt, my, mv, trend=tr, restarts=6, sf2_bounds=sf2_bounds).log_marginal_likelihood_value_ for tr in kernels)
+            best = max(
+                ref.sklearn_fit(mt, my, mv, trend=tr, restarts=6, sf2_bounds=sf2_bounds).log_marginal_likelihood_value_ for tr in kernels
+            )
             assert ours_merged >= best - 1e-3, (label, category, node, c, last.theta[node, c])
