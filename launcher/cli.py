@@ -12,6 +12,7 @@ import typer
 
 from launcher import predictor_cli
 from launcher.cli_support import console, error_console, input_errors_exit, progress_bar_on_stderr
+from launcher.fleet import FusionChoice
 from launcher.scenarios import DEFAULT_SCENARIO, SOURCES
 from vehicle_agent.config import RunMode
 from vehicle_agent.scenario.model import ObjectClass, Scenario
@@ -30,10 +31,11 @@ def run(
     ),
     out: Path | None = typer.Option(None, "--out", help="Run directory (default: runs/<time>_<scenario>_seed<N>_<mode>)."),
     fleet: Path | None = typer.Option(None, "--fleet", exists=True, dir_okay=False, help="Fleet file (TOML) with per-vehicle settings."),
-    fusion: str | None = typer.Option(
+    fusion: FusionChoice | None = typer.Option(
         None,
         "--fusion",
-        help="Fuser of every vehicle: gp (the default), gp-exact, ivw or none; off: no collaboration layer (individual forecasts only).",
+        case_sensitive=False,
+        help="Fuser of every vehicle (default: the fleet's, else gp); off: no collaboration layer (individual forecasts only).",
     ),
     netem: str | None = typer.Option(
         None,
@@ -58,7 +60,7 @@ def run(
                 mode=mode,
                 out_dir=out,
                 fleet_path=fleet,
-                fusion_method=fusion,
+                fusion_method=fusion.value if fusion is not None else None,
                 startup_timeout_s=startup_timeout_s,
                 evaluation=EvaluationConfig(iou_threshold=iou_threshold),
                 show_progress=progress,

@@ -23,12 +23,14 @@ Without a fleet file (or without [[vehicle]] tables) every IV of the scenario ru
 from __future__ import annotations
 
 import dataclasses
+import enum
 import tomllib
+import typing
 from pathlib import Path
 from typing import Any
 
 from vehicle_agent.codec.signing import derive_private_key, key_from_hex, key_to_hex, public_key_of
-from vehicle_agent.config import AgentConfig, from_mapping, read_structured_file
+from vehicle_agent.config import AgentConfig, FusionMethod, from_mapping, read_structured_file
 from vehicle_agent.scenario.model import Scenario
 
 # Fields the launcher owns; a fleet file setting them would break the run's wiring.
@@ -40,42 +42,57 @@ class FleetVehicle:
     vehicle_id: str
     object_id: int
     settings: dict[str, Any]
+    source: str = "fleet file"  # where its settings were read, for error messages: "<file> [[vehicle]] #2 (with [defaults])"
 
 
 def load_fleet_file(path: Path) -> dict[str, Any]:
     return read_structured_file(path, "fleet file", tomllib.loads, tomllib.TOMLDecodeError, "TOML")
 
 
-def fleet_vehicles(fleet: dict[str, Any] | None, scenario: Scenario) -> list[FleetVehicle]:
-    """The vehicles of a parsed fleet file (or all of the scenario's IVs), validated."""
+def fleet_vehicles(fleet: dict[str, Any] | None, scenario: Scenario, source: str = "fleet file") -> list[FleetVehicle]:
+    """The vehicles of a parsed fleet file (or all of the scenario's IVs), validated. source: what
+    the errors call the file ("fleet file <path>"); an error names it, the table and the key."""
     fleet = fleet or {}
     unknown = set(fleet) - {"defaults", "vehicle"}
     if unknown:
-        raise ValueError(f"fleet file: unknown top-level keys {sorted(unknown)}; expected [defaults] and [[vehicle]]")
+        raise ValueError(f"{source}: unknown top-level keys {sorted(unknown)}; expected [defaults] and [[vehicle]]")
     defaults = dict(fleet.get("defaults", {}))
-    _check_reserved(defaults, "[defaults]")
+    _check_reserved(defaults, f"{source} [defaults]")
+    _check_keys(defaults, AgentConfig, f"{source} [defaults]", RESERVED_FIELDS)
     entries = fleet.get("vehicle") or [{"id": f"iv_{k}", "iv_index": k} for k in range(len(scenario.iv_ids))]
     if not scenario.iv_ids:
         raise ValueError(f"scenario {scenario.name!r} has no intelligent vehicles to run")
     vehicles: list[FleetVehicle] = []
     for n, entry in enumerate(entries):
-        where = f"[[vehicle]] #{n + 1}"
+        where = f"{source} [[vehicle]] #{n + 1}"
         entry = dict(entry)
         vehicle_id = str(entry.pop("id", f"iv_{n}"))
         object_id = _object_id(entry, scenario, where)
         _check_reserved(entry, where)
+        _check_keys(entry, AgentConfig, where, RESERVED_FIELDS)
         settings = _merge(defaults, entry)
-        vehicles.append(FleetVehicle(vehicle_id, object_id, settings))
+        origin = f"{where} (id {vehicle_id!r}{', with [defaults]' if defaults else ''})"
+        vehicles.append(FleetVehicle(vehicle_id, object_id, settings, origin))
     ids = [v.vehicle_id for v in vehicles]
     if len(set(ids)) != len(ids):
-        raise ValueError(f"fleet file: vehicle ids must be unique, got {ids}")
+        raise ValueError(f"{source}: vehicle ids must be unique, got {ids}")
     objects = [v.object_id for v in vehicles]
     if len(set(objects)) != len(objects):
-        raise ValueError(f"fleet file: two vehicles drive the same scenario object: {objects}")
+        raise ValueError(f"{source}: two vehicles drive the same scenario object: {objects}")
     return vehicles
 
 
 FUSION_OFF = "off"
+
+
+class FusionChoice(enum.StrEnum):
+    """--fusion: every vehicle's fuser (config.FusionMethod), or off: no collaboration layer."""
+
+    GP = FusionMethod.GP.value
+    GP_EXACT = FusionMethod.GP_EXACT.value
+    IVW = FusionMethod.IVW.value
+    NONE = FusionMethod.NONE.value
+    OFF = FUSION_OFF
 
 
 def with_fusion(fleet: dict[str, Any] | None, method: str) -> dict[str, Any]:
@@ -133,7 +150,7 @@ def resolve_agent_configs(
             "mode": mode,
             "seed": seed,
         }
-        configs.append(from_mapping(AgentConfig, data, f"vehicle {vehicle.vehicle_id!r}"))
+        configs.append(from_mapping(AgentConfig, data, vehicle.source))
     return _with_fleet_keys(configs, seed)
 
 
@@ -153,25 +170,36 @@ def _with_fleet_keys(configs: list[AgentConfig], seed: int) -> list[AgentConfig]
 
 def _object_id(entry: dict[str, Any], scenario: Scenario, where: str) -> int:
     if "object_id" in entry and "iv_index" in entry:
-        raise ValueError(f"fleet file {where}: give either object_id or iv_index, not both")
+        raise ValueError(f"{where}: give either object_id or iv_index, not both")
     if "object_id" in entry:
         object_id = int(entry.pop("object_id"))
         if object_id not in scenario.iv_ids:
-            raise ValueError(f"fleet file {where}: object_id {object_id} is not an IV of {scenario.name!r} (IVs: {list(scenario.iv_ids)})")
+            raise ValueError(f"{where}: object_id {object_id} is not an IV of {scenario.name!r} (IVs: {list(scenario.iv_ids)})")
         return object_id
     index = int(entry.pop("iv_index", -1))
     if not 0 <= index < len(scenario.iv_ids):
-        raise ValueError(f"fleet file {where}: iv_index must be in 0..{len(scenario.iv_ids) - 1} for {scenario.name!r}")
+        raise ValueError(f"{where}: iv_index must be in 0..{len(scenario.iv_ids) - 1} for {scenario.name!r}")
     return int(scenario.iv_ids[index])
 
 
 def _check_reserved(settings: dict[str, Any], where: str) -> None:
     reserved = RESERVED_FIELDS & set(settings)
     if reserved:
-        raise ValueError(f"fleet file {where}: {sorted(reserved)} are set by the launcher, not the fleet file")
+        raise ValueError(f"{where}: {sorted(reserved)} are set by the launcher, not the fleet file")
     link = settings.get("link")
     if isinstance(link, dict) and "peer_public_keys" in link:
-        raise ValueError(f"fleet file {where}: link.peer_public_keys is set by the launcher from the vehicles' signing keys")
+        raise ValueError(f"{where}: link.peer_public_keys is set by the launcher from the vehicles' signing keys")
+
+
+def _check_keys(settings: dict[str, Any], cls: Any, where: str, reserved: frozenset[str] = frozenset(), prefix: str = "") -> None:
+    """Every key of a settings table (and of its nested tables) names a field of `cls` a fleet file may set."""
+    fields = {field.name for field in dataclasses.fields(cls)} - reserved
+    hints = typing.get_type_hints(cls)
+    for key, value in settings.items():
+        if key not in fields:
+            raise ValueError(f"{where}: unknown key {prefix + key!r}; the keys of {prefix.rstrip('.') or 'a vehicle'}: {sorted(fields)}")
+        if dataclasses.is_dataclass(hints[key]) and isinstance(value, dict):
+            _check_keys(value, hints[key], where, prefix=f"{prefix}{key}.")
 
 
 def _merge(defaults: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:

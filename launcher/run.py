@@ -160,7 +160,7 @@ class _Launcher:
             fleet = with_fusion(fleet, options.fusion_method)
         if options.netem_profile is not None:
             fleet = with_channel(fleet, options.netem_profile)
-        vehicles = fleet_vehicles(fleet, scenario)
+        vehicles = fleet_vehicles(fleet, scenario, f"fleet file {options.fleet_path}" if options.fleet_path else "fleet")
         endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         configs = resolve_agent_configs(
             vehicles,

@@ -197,7 +197,16 @@ class TrackerConfig:
         return float(self.measurement_std_m)
 
 
-FUSION_METHODS = ("gp", "gp-exact", "ivw", "none")  # the fusers of collaboration.fusion.make_fuser
+class FusionMethod(enum.StrEnum):
+    """The fusers of collaboration.fusion.make_fuser (the CLI's --fusion offers them, and off)."""
+
+    GP = "gp"  # GP fusion, hyperparameters searched for new nodes and every 5th cycle
+    GP_EXACT = "gp-exact"  # GP fusion, searched at every cycle (the paper's)
+    IVW = "ivw"  # inverse-variance weighting (baseline)
+    NONE = "none"  # the local forecast where there is one (baseline)
+
+
+FUSION_METHODS = tuple(method.value for method in FusionMethod)
 MAX_PACKET_BYTES = 1500  # the V2V packet budget (5G NR-V2X message size, paper section 5), signature included
 
 
@@ -239,7 +248,7 @@ class FusionConfig:
     """
 
     enabled: bool = True
-    method: str = "gp"  # one of FUSION_METHODS
+    method: FusionMethod = FusionMethod.GP
     min_streak: int = 1  # lambda_min_streak: open the gate after this many predict-only frames
     cov_ratio: float = 1.5  # lambda_cov_ratio: or when trace(P) / running median reaches this
     map: MapConfig = MapConfig()
@@ -247,6 +256,7 @@ class FusionConfig:
     def __post_init__(self) -> None:
         if self.method not in FUSION_METHODS:
             raise ValueError(f"fusion.method must be one of {', '.join(FUSION_METHODS)}, got {self.method!r}")
+        object.__setattr__(self, "method", FusionMethod(self.method))  # a plain string from code reads as its member
         if self.min_streak < 1 or self.cov_ratio <= 0:
             raise ValueError("fusion.min_streak must be >= 1 and fusion.cov_ratio positive")
 
@@ -436,10 +446,11 @@ def from_mapping(cls: Any, data: dict[str, Any], where: str) -> Any:
     hints = _resolved_types(cls)
     for name, value in data.items():
         kind = hints[name]
+        if dataclasses.is_dataclass(kind):
+            kwargs[name] = from_mapping(kind, value, f"{where}.{name}")  # its errors name their own place
+            continue
         try:
-            if dataclasses.is_dataclass(kind):
-                kwargs[name] = from_mapping(kind, value, f"{where}.{name}")
-            elif isinstance(kind, type) and issubclass(kind, enum.Enum):
+            if isinstance(kind, type) and issubclass(kind, enum.Enum):
                 kwargs[name] = _enum_value(kind, value)
             elif name == "peers":
                 kwargs[name] = tuple(str(peer) for peer in value)
@@ -449,7 +460,7 @@ def from_mapping(cls: Any, data: dict[str, Any], where: str) -> Any:
             raise ValueError(f"{where}.{name}: {error}") from error
     try:
         return cls(**kwargs)
-    except TypeError as error:
+    except (TypeError, ValueError) as error:  # a missing field, or a value its __post_init__ refuses
         raise ValueError(f"{where}: {error}") from error
 
 

@@ -8,8 +8,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from launcher.fleet import FleetVehicle, fleet_vehicles, load_fleet_file, resolve_agent_configs
-from vehicle_agent.config import AgentConfig, ClockConfig, RunMode
+from launcher.fleet import FUSION_OFF, FleetVehicle, FusionChoice, fleet_vehicles, load_fleet_file, resolve_agent_configs
+from vehicle_agent.config import FUSION_METHODS, AgentConfig, ClockConfig, RunMode
 from vehicle_agent.scenario.model import Scenario
 
 IV_IDS = (10, 20, 30)
@@ -139,14 +139,33 @@ def test_scenario_without_ivs_rejected() -> None:
 
 
 @pytest.mark.parametrize(
+    ("fleet", "match"),
+    [
+        ({"defaults": {"frame_rat_hz": 20.0}}, r"fleet file f.toml \[defaults\]: unknown key 'frame_rat_hz'; the keys of a vehicle: \["),
+        (
+            {"defaults": {"clock": {"offset": 0.1}}},
+            r"fleet file f.toml \[defaults\]: unknown key 'clock.offset'; the keys of clock: \['drift_ppm'",
+        ),
+        (
+            {"vehicle": [{"id": "a", "iv_index": 0}, {"id": "b", "iv_index": 1, "fusion": {"metod": "ivw"}}]},
+            r"\[\[vehicle\]\] #2: unknown key 'fusion.metod'",
+        ),
+    ],
+    ids=["typo-defaults", "typo-nested", "typo-vehicle-nested"],
+)
+def test_unknown_keys_name_the_file_the_table_and_the_key(fleet: dict[str, Any], match: str, scenario: Scenario) -> None:
+    with pytest.raises(ValueError, match=match) as error:
+        fleet_vehicles(fleet, scenario, "fleet file f.toml")
+    assert "run_id" not in str(error.value) and "peers" not in str(error.value)  # the launcher's keys are no settings
+
+
+@pytest.mark.parametrize(
     ("settings", "match"),
     [
-        ({"frame_rat_hz": 20.0}, "frame_rat_hz"),
-        ({"clock": {"offset": 0.1}}, "offset"),
-        ({"detector": "lidar"}, "detector"),
-        ({"frame_rate_hz": 0.0}, "frame_rate_hz"),
+        ({"detector": "lidar"}, r"\[\[vehicle\]\] #1 \(id 'iv_0', with \[defaults\]\)\.detector: 'lidar' is not one of"),
+        ({"frame_rate_hz": 0.0}, r"\(id 'iv_0', with \[defaults\]\): frame_rate_hz"),
     ],
-    ids=["typo-top-level", "typo-nested", "bad-enum", "invalid-value"],
+    ids=["bad-enum", "invalid-value"],
 )
 def test_bad_agent_settings_rejected_at_resolve(settings: dict[str, Any], match: str, scenario: Scenario) -> None:
     vehicles = fleet_vehicles({"defaults": settings}, scenario)
@@ -241,3 +260,7 @@ def test_with_channel_sets_every_vehicle_profile(scenario: Scenario) -> None:
     configs = _resolve(fleet_vehicles(with_channel(fleet, "paper-delay"), scenario))
     assert [c.channel_profile for c in configs] == ["paper-delay", "paper-delay"]
     assert fleet["vehicle"][0]["channel_profile"] == "none"  # the caller's fleet is not modified
+
+
+def test_fusion_choices_are_the_fusers_and_off() -> None:
+    assert [choice.value for choice in FusionChoice] == [*FUSION_METHODS, FUSION_OFF]
