@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import typer
@@ -102,7 +101,7 @@ def convert(
 
 def _print_conversion_summary(scenario: Scenario, out: Path) -> None:
     """What was written, and per IV how much of its in-range ground truth a default run will miss to occlusion."""
-    from vehicle_agent.config import AgentConfig
+    from vehicle_agent.config import PerceptionConfig
     from vehicle_agent.perception.occlusion_summary import iv_occlusion
 
     per_class = np.bincount(scenario.object_class, minlength=len(ObjectClass))
@@ -118,9 +117,9 @@ def _print_conversion_summary(scenario: Scenario, out: Path) -> None:
             "no IVs (nothing for `launch-scenario run`; the file is for predictor training and evaluation)", markup=False, highlight=False
         )
         return
-    defaults: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(AgentConfig)}  # the agents' default perception
-    range_m, threshold = defaults["perception_range_m"], defaults["occlusion_threshold"]
-    for summary in iv_occlusion(scenario, range_m, defaults["n_rays"], threshold):
+    perception = PerceptionConfig()  # the agents' default perception
+    range_m, threshold = perception.range_m, perception.occlusion_threshold
+    for summary in iv_occlusion(scenario, range_m, perception.n_rays, threshold):
         console.print(
             f"IV {summary.object_id}: in {summary.n_frames} frames, {summary.n_in_range} boxes within {range_m:.0f} m, "
             f"{summary.occluded_fraction:.1%} occluded (score > {threshold})",

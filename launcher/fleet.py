@@ -3,7 +3,7 @@
 A fleet file is TOML:
 
     [defaults]                    # any AgentConfig field, for every vehicle
-    perception_range_m = 50.0
+    perception = { range_m = 50.0, detector = "gt_occ" }
 
     [[vehicle]]
     id = "iv_north"
@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from vehicle_agent.codec.signing import derive_private_key, key_from_hex, key_to_hex, public_key_of
-from vehicle_agent.config import AgentConfig, FusionMethod, from_mapping, read_structured_file
+from vehicle_agent.config import AgentConfig, FusionMethod, from_mapping, moved_key_message, read_structured_file
 from vehicle_agent.scenario.model import Scenario
 
 # Fields the launcher owns; a fleet file setting them would break the run's wiring.
@@ -196,6 +196,9 @@ def _check_keys(settings: dict[str, Any], cls: Any, where: str, reserved: frozen
     fields = {field.name for field in dataclasses.fields(cls)} - reserved
     hints = typing.get_type_hints(cls)
     for key, value in settings.items():
+        moved = moved_key_message([key]) if not prefix and cls is AgentConfig else None
+        if moved:
+            raise ValueError(f"{where}: {moved}")
         if key not in fields:
             raise ValueError(f"{where}: unknown key {prefix + key!r}; the keys of {prefix.rstrip('.') or 'a vehicle'}: {sorted(fields)}")
         if dataclasses.is_dataclass(hints[key]) and isinstance(value, dict):
@@ -203,10 +206,11 @@ def _check_keys(settings: dict[str, Any], cls: Any, where: str, reserved: frozen
 
 
 def _merge(defaults: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """`overrides` over `defaults`, table by table at every depth (neither is modified)."""
     merged = dict(defaults)
     for key, value in overrides.items():
         if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = {**merged[key], **value}
+            merged[key] = _merge(merged[key], value)
         else:
             merged[key] = value
     return merged

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -75,26 +75,26 @@ class ClockConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ReplayDetectorConfig:
-    """`detector = "replay"`: per-frame detections from a file (format in replay_detections.py)."""
+    """`perception.detector = "replay"`: per-frame detections from a file (format in replay_detections.py)."""
 
     path: str | None = None  # .csv or .npz; "{vehicle_id}" and "{object_id}" are filled in per vehicle
     min_score: float = 0.5  # drop detections less confident than this (paper 4.1.2: 0.5)
 
     def __post_init__(self) -> None:
         if self.path is not None and not str(self.path).strip():
-            raise ValueError("detectors.replay.path must be a file path or unset, got an empty string")
+            raise ValueError("perception.replay.path must be a file path or unset, got an empty string")
         if not 0.0 <= self.min_score <= 1.0:
-            raise ValueError(f"detectors.replay.min_score must be in [0, 1], got {self.min_score}")
+            raise ValueError(f"perception.replay.min_score must be in [0, 1], got {self.min_score}")
 
 
 @dataclasses.dataclass(frozen=True)
 class NoisyDetectorConfig:
-    """`detector = "noisy"`: the gt_occ boxes seen through a simple detector model.
+    """`perception.detector = "noisy"`: the gt_occ boxes seen through a simple detector model.
 
     For a box at distance d (m) from the sensor with occlusion score o:
         position noise per axis  sigma_m = sigma_base_m + sigma_per_m * d
         miss probability         p_miss  = clip(p_miss_base + p_miss_occlusion * o
-                                                + p_miss_range * d / perception_range_m, 0, 1)
+                                                + p_miss_range * d / range_m, 0, 1)
     Boxes above the occlusion threshold are never detected (as with gt_occ); clutter adds a
     Poisson number of false boxes per frame, uniform over the perception disc.
     """
@@ -119,15 +119,31 @@ class NoisyDetectorConfig:
         ):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0.0:
-                raise ValueError(f"detectors.noisy.{name} must be a non-negative number, got {value!r}")
+                raise ValueError(f"perception.noisy.{name} must be a non-negative number, got {value!r}")
 
 
 @dataclasses.dataclass(frozen=True)
-class DetectorConfig:
-    """Settings of the detectors that have any; only those of the chosen `detector` are used."""
+class PerceptionConfig:
+    """What one vehicle perceives (fleet table `perception`): the detector, the settings of the
+    detectors that have any (only the chosen one's are used), the range and the occlusion rays."""
 
+    detector: DetectorKind = DetectorKind.GT_OCC
+    range_m: float = 50.0  # targets farther from the sensor are not perceived
+    occlusion_threshold: float = 0.75  # gt_occ and noisy: boxes scoring above this are not detected
+    n_rays: int = 16  # rays cast per target by the occlusion test (paper Algorithm 3)
     replay: ReplayDetectorConfig = ReplayDetectorConfig()
     noisy: NoisyDetectorConfig = NoisyDetectorConfig()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "detector", DetectorKind(self.detector))
+        if not self.range_m > 0:
+            raise ValueError(f"perception.range_m must be positive, got {self.range_m}")
+        if not 0.0 <= self.occlusion_threshold <= 1.0:
+            raise ValueError(f"perception.occlusion_threshold must be in [0, 1], got {self.occlusion_threshold}")
+        if self.n_rays < 1:
+            raise ValueError(f"perception.n_rays must be >= 1, got {self.n_rays}")
+        if self.detector is DetectorKind.REPLAY and self.replay.path is None:
+            raise ValueError("perception.detector 'replay' needs perception.replay.path (the detection file)")
 
 
 # Measurement noise the filter assumes when `measurement_std_m` is not given: the ground-truth
@@ -300,6 +316,25 @@ def _check_key_hex(value: object, name: str) -> None:
         raise ValueError(f"{name} must be 64 hex digits (a 32-byte Ed25519 key)")
 
 
+# Settings that moved into a subsystem's table: a fleet file or agent config of an earlier version
+# gets an error that names the new place (`moved_key_message`).
+MOVED_KEYS = {
+    "detector": "perception.detector",
+    "perception_range_m": "perception.range_m",
+    "occlusion_threshold": "perception.occlusion_threshold",
+    "n_rays": "perception.n_rays",
+    "detectors": "perception.replay and perception.noisy",
+}
+
+
+def moved_key_message(keys: Iterable[str]) -> str | None:
+    """'x is now y' for the first of `keys` (top-level settings of a vehicle) that moved; None if none did."""
+    for key in sorted(keys):
+        if key in MOVED_KEYS:
+            return f"{key!r} is now {MOVED_KEYS[key]} (a table of its subsystem, e.g. [defaults.perception] in a fleet file)"
+    return None
+
+
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
     """Everything one `vehicle-agent` process needs; the launcher resolves it from the fleet file."""
@@ -317,12 +352,8 @@ class AgentConfig:
     prediction_horizon_s: float = 2.0
     prediction_step_s: float = 0.1
     broadcast_rate_hz: float = 10.0
-    perception_range_m: float = 50.0
-    eval_range_m: float | None = None  # ground truth scored for this vehicle; None: perception range
-    detector: DetectorKind = DetectorKind.GT_OCC
-    occlusion_threshold: float = 0.75  # gt_occ and noisy: boxes scoring above this are not detected
-    detectors: DetectorConfig = DetectorConfig()
-    n_rays: int = 16
+    eval_range_m: float | None = None  # ground truth scored for this vehicle; None: perception.range_m
+    perception: PerceptionConfig = PerceptionConfig()
     predictor: PredictorKind = PredictorKind.KALMAN
     # Learned predictors: the checkpoint file (.pt, relative paths from the working directory);
     # None: the checkpoint shipped for the kind (vehicle_agent/prediction/checkpoints/).
@@ -349,20 +380,14 @@ class AgentConfig:
             "broadcast_rate_hz",
             "prediction_horizon_s",
             "prediction_step_s",
-            "perception_range_m",
             "position_quantum_m",
         ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.prediction_step_s > self.prediction_horizon_s:
             raise ValueError(f"prediction_step_s ({self.prediction_step_s}) exceeds prediction_horizon_s ({self.prediction_horizon_s})")
-        if not 0.0 <= self.occlusion_threshold <= 1.0:
-            raise ValueError(f"occlusion_threshold must be in [0, 1], got {self.occlusion_threshold}")
-        if self.n_rays < 1:
-            raise ValueError(f"n_rays must be >= 1, got {self.n_rays}")
         if self.vehicle_id in self.peers:
             raise ValueError(f"vehicle {self.vehicle_id!r} lists itself among its peers")
-        object.__setattr__(self, "detector", DetectorKind(self.detector))
         object.__setattr__(self, "predictor", PredictorKind(self.predictor))
         if self.predictor_checkpoint is not None:
             if not isinstance(self.predictor_checkpoint, str) or not self.predictor_checkpoint.strip():
@@ -382,25 +407,23 @@ class AgentConfig:
                 "Kalman predictor; "
                 "remove kalman_calibration or use predictor 'kf'"
             )
-        if self.tracker.kind is TrackerKind.GT_ID and not self.detector.provides_ids:
+        if self.tracker.kind is TrackerKind.GT_ID and not self.perception.detector.provides_ids:
             raise ValueError(
-                f"tracker.kind 'gt_id' associates by ground-truth id, which detector {self.detector.value!r} does not provide; "
-                "use tracker.kind = 'mot'"
+                f"tracker.kind 'gt_id' associates by ground-truth id, which perception.detector {self.perception.detector.value!r} "
+                "does not provide; use tracker.kind = 'mot'"
             )
-        if self.detector is DetectorKind.REPLAY and self.detectors.replay.path is None:
-            raise ValueError("detector 'replay' needs detectors.replay.path (the detection file)")
 
     @property
     def replay_path(self) -> Path | None:
         """The replay detector's file for this vehicle, placeholders filled in."""
-        path = self.detectors.replay.path
+        path = self.perception.replay.path
         if path is None:
             return None
         return Path(str(path).replace("{vehicle_id}", self.vehicle_id).replace("{object_id}", str(self.object_id)))
 
     @property
     def evaluation_range_m(self) -> float:
-        return self.perception_range_m if self.eval_range_m is None else self.eval_range_m
+        return self.perception.range_m if self.eval_range_m is None else self.eval_range_m
 
     @property
     def horizon_steps(self) -> int:
@@ -440,6 +463,9 @@ def from_mapping(cls: Any, data: dict[str, Any], where: str) -> Any:
         raise ValueError(f"{where} must be a mapping, got {type(data).__name__}")
     fields = {field.name: field for field in dataclasses.fields(cls)}
     unknown = set(data) - set(fields)
+    moved = moved_key_message(unknown) if cls is AgentConfig else None
+    if moved:
+        raise ValueError(f"{where}: {moved}")
     if unknown:
         raise ValueError(f"{where}: unknown keys {sorted(unknown)}; known keys: {sorted(fields)}")
     kwargs: dict[str, Any] = {}

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from vehicle_agent.clock import LocalClock, RateGate
-from vehicle_agent.config import AgentConfig, DetectorKind, PredictorKind, TrackerKind
+from vehicle_agent.config import AgentConfig, DetectorKind, PerceptionConfig, PredictorKind, TrackerKind
 from vehicle_agent.perception.detections import Detections, SceneReplay, detect_gt, detect_gt_occluded
 from vehicle_agent.perception.mot import MultiObjectTracker
 from vehicle_agent.perception.noisy import NoisyDetector
@@ -43,11 +43,11 @@ class VehicleStack:
         self.config = config
         self.scenario = scenario
         self.ego_index = scenario.index_of(config.object_id)
-        self.replay = SceneReplay(scenario, config.object_id, config.perception_range_m, config.n_rays)
-        self._detect = make_detector(config, scenario, self.replay)
+        self.replay = SceneReplay(scenario, config.object_id, config.perception.range_m, config.perception.n_rays)
+        self._detect = make_detector(config.perception, config.replay_path, config.seed, config.vehicle_id, scenario, self.replay)
         self.tracker = make_tracker(config)
         # Scored outside the timed part of a step: evaluation is not part of the vehicle's cycle.
-        self.tracking_evaluator = TrackingEvaluator(scenario, config.object_id, config.perception_range_m)
+        self.tracking_evaluator = TrackingEvaluator(scenario, config.object_id, config.perception.range_m)
         self.predictor = make_predictor(config)
         self.clock = LocalClock(config.clock, int(scenario.timestamps_ns[0]))
         self.frame_gate = RateGate(config.frame_rate_hz)
@@ -70,7 +70,11 @@ class VehicleStack:
 
     def tracking_summary(self) -> dict[str, Any]:
         """CLEAR MOT scores of this vehicle's tracks so far, with the tracker and detector used."""
-        return {"tracker": self.config.tracker.kind.value, "detector": self.config.detector.value, **self.tracking_evaluator.summary()}
+        return {
+            "tracker": self.config.tracker.kind.value,
+            "detector": self.config.perception.detector.value,
+            **self.tracking_evaluator.summary(),
+        }
 
     def step(self, gps_time_ns: int) -> StackOutput:
         """Run whatever is due at GPS time `gps_time_ns` on this vehicle's local clock."""
@@ -116,23 +120,26 @@ class VehicleStack:
         )
 
 
-def make_detector(config: AgentConfig, scenario: Scenario, replay: SceneReplay) -> Callable[[int], Detections]:
-    """The configured detector as a function of the frame index."""
-    kind = config.detector
+def make_detector(
+    perception: PerceptionConfig, replay_path: Path | None, run_seed: int, vehicle_id: str, scenario: Scenario, replay: SceneReplay
+) -> Callable[[int], Detections]:
+    """The configured detector as a function of the frame index. replay_path: the replay
+    detector's file for this vehicle (AgentConfig.replay_path); run_seed and vehicle_id seed the
+    noisy detector's draws."""
+    kind = perception.detector
     if kind is DetectorKind.GT:
         return lambda frame: detect_gt(replay.view(frame))
     if kind is DetectorKind.GT_OCC:
-        threshold = config.occlusion_threshold
+        threshold = perception.occlusion_threshold
         return lambda frame: detect_gt_occluded(replay.view(frame), threshold)
     if kind is DetectorKind.NOISY:
-        noisy = NoisyDetector(config.detectors.noisy, config.occlusion_threshold, config.perception_range_m, config.seed, config.vehicle_id)
+        noisy = NoisyDetector(perception.noisy, perception.occlusion_threshold, perception.range_m, run_seed, vehicle_id)
         return lambda frame: noisy.detect(replay.view(frame), frame)
     if kind is DetectorKind.REPLAY:
-        path = config.replay_path
-        if path is None:  # AgentConfig requires it for this detector
-            raise ValueError(f"vehicle {config.vehicle_id!r}: the replay detector needs replay_path")
+        if replay_path is None:  # PerceptionConfig requires perception.replay.path for this detector
+            raise ValueError(f"vehicle {vehicle_id!r}: the replay detector needs perception.replay.path")
         detector = ReplayDetector(
-            load_detection_table(path, scenario.timestamps_ns), config.detectors.replay.min_score, config.perception_range_m
+            load_detection_table(replay_path, scenario.timestamps_ns), perception.replay.min_score, perception.range_m
         )
         ego = replay.ego_index
         # No ray casting here: the file already is what the detector saw.

@@ -155,7 +155,7 @@ def test_list_shows_the_builtin_scenario() -> None:
 def test_fleet_file_sets_per_vehicle_rates(tmp_path: Path) -> None:
     fleet = tmp_path / "fleet.toml"
     fleet.write_text(
-        "[defaults]\nperception_range_m = 45.0\n"
+        "[defaults]\nperception = { range_m = 45.0 }\n"
         '[[vehicle]]\nid = "fast"\niv_index = 0\n'
         '[[vehicle]]\nid = "slow"\niv_index = 1\nframe_rate_hz = 5.0\nprediction_rate_hz = 5.0\nbroadcast_rate_hz = '
         "5.0\nprediction_horizon_s = 3.0\n"
@@ -168,4 +168,4 @@ def test_fleet_file_sets_per_vehicle_rates(tmp_path: Path) -> None:
     assert slow["packets"]["sent"] == pytest.approx(fast["packets"]["sent"] / 2, abs=2)
     assert fast["packets"]["received_by_sender"]["slow"] == slow["packets"]["sent"]
     config = json.loads((tmp_path / "run" / "configs" / "slow.json").read_text())
-    assert config["perception_range_m"] == 45.0 and config["clock"]["offset_s"] == 0.02
+    assert config["perception"]["range_m"] == 45.0 and config["clock"]["offset_s"] == 0.02

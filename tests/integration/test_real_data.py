@@ -78,7 +78,8 @@ def test_every_real_iv_has_occluded_ground_truth(real_runs, scheme: str) -> None
     scenario = Scenario.load(out / "scenario.npz")
     # The run's own perception settings (every vehicle has the defaults: 50 m, 16 rays, > 0.75 missed).
     config = json.loads((out / "configs" / "iv_0.json").read_text())
-    for summary in iv_occlusion(scenario, config["perception_range_m"], config["n_rays"], config["occlusion_threshold"]):
+    perception = config["perception"]
+    for summary in iv_occlusion(scenario, perception["range_m"], perception["n_rays"], perception["occlusion_threshold"]):
         print(f"{scenario.name} IV {summary.object_id}: {summary.occluded_fraction:.1%} of {summary.n_in_range} in-range boxes occluded")
         assert summary.occluded_fraction >= MIN_OCCLUDED_FRACTION, summary
 

@@ -114,6 +114,4 @@ def detect_gt(view: FrameView) -> Detections:
 
 def detect_gt_occluded(view: FrameView, occlusion_threshold: float) -> Detections:
     """Boxes in range whose occlusion score is at most the threshold (paper: drop > 0.75)."""
-    if not 0.0 <= occlusion_threshold <= 1.0:
-        raise ValueError(f"occlusion_threshold must be in [0, 1], got {occlusion_threshold}")
     return view.in_range.select(view.in_range.occlusion <= occlusion_threshold)

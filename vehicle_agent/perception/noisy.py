@@ -58,10 +58,6 @@ class NoisyDetector:
     def __init__(
         self, config: NoisyDetectorConfig, occlusion_threshold: float, perception_range_m: float, run_seed: int, vehicle_id: str
     ) -> None:
-        if not 0.0 <= occlusion_threshold <= 1.0:
-            raise ValueError(f"occlusion_threshold must be in [0, 1], got {occlusion_threshold}")
-        if perception_range_m <= 0:
-            raise ValueError(f"perception_range_m must be positive, got {perception_range_m}")
         self.config = config
         self.occlusion_threshold = occlusion_threshold
         self.perception_range_m = perception_range_m

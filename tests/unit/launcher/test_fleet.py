@@ -62,7 +62,7 @@ def test_no_vehicles_runs_every_iv(fleet: dict[str, Any] | None, scenario: Scena
 
 def test_defaults_apply_and_vehicle_overrides_win(scenario: Scenario) -> None:
     fleet = {
-        "defaults": {"perception_range_m": 60.0, "prediction_horizon_s": 2.0, "clock": {"offset_s": 0.01, "drift_ppm": 5.0}},
+        "defaults": {"perception": {"range_m": 60.0}, "prediction_horizon_s": 2.0, "clock": {"offset_s": 0.01, "drift_ppm": 5.0}},
         "vehicle": [
             {"id": "north", "iv_index": 0, "prediction_horizon_s": 3.0, "clock": {"drift_ppm": 20.0}},
             {"id": "south", "iv_index": 2},
@@ -71,14 +71,14 @@ def test_defaults_apply_and_vehicle_overrides_win(scenario: Scenario) -> None:
     north, south = fleet_vehicles(fleet, scenario)
     assert (north.vehicle_id, north.object_id) == ("north", 10)
     assert (south.vehicle_id, south.object_id) == ("south", 30)
-    assert north.settings == {"perception_range_m": 60.0, "prediction_horizon_s": 3.0, "clock": {"offset_s": 0.01, "drift_ppm": 20.0}}
+    assert north.settings == {"perception": {"range_m": 60.0}, "prediction_horizon_s": 3.0, "clock": {"offset_s": 0.01, "drift_ppm": 20.0}}
     assert south.settings == fleet["defaults"]
     # The merge must not write the override back into the shared defaults.
     assert fleet["defaults"]["clock"] == {"offset_s": 0.01, "drift_ppm": 5.0}
     configs = _resolve([north, south])
     assert configs[0].clock == ClockConfig(offset_s=0.01, drift_ppm=20.0)
     assert configs[0].prediction_horizon_s == 3.0 and configs[1].prediction_horizon_s == 2.0
-    assert configs[0].perception_range_m == configs[1].perception_range_m == 60.0
+    assert configs[0].perception.range_m == configs[1].perception.range_m == 60.0
 
 
 def test_select_by_object_id(scenario: Scenario) -> None:
@@ -162,7 +162,10 @@ def test_unknown_keys_name_the_file_the_table_and_the_key(fleet: dict[str, Any],
 @pytest.mark.parametrize(
     ("settings", "match"),
     [
-        ({"detector": "lidar"}, r"\[\[vehicle\]\] #1 \(id 'iv_0', with \[defaults\]\)\.detector: 'lidar' is not one of"),
+        (
+            {"perception": {"detector": "lidar"}},
+            r"\[\[vehicle\]\] #1 \(id 'iv_0', with \[defaults\]\)\.perception\.detector: 'lidar' is not one of",
+        ),
         ({"frame_rate_hz": 0.0}, r"\(id 'iv_0', with \[defaults\]\): frame_rate_hz"),
     ],
     ids=["bad-enum", "invalid-value"],
@@ -195,7 +198,7 @@ def test_load_fleet_file(tmp_path: Path, scenario: Scenario) -> None:
     path = tmp_path / "fleet.toml"
     path.write_text(
         "[defaults]\n"
-        "perception_range_m = 40.0\n"
+        "perception = { range_m = 40.0 }\n"
         "\n"
         "[[vehicle]]\n"
         'id = "iv_north"\n'
@@ -211,7 +214,7 @@ def test_load_fleet_file(tmp_path: Path, scenario: Scenario) -> None:
     assert [(c.vehicle_id, c.object_id) for c in configs] == [("iv_north", 10), ("iv_east", 30)]
     assert configs[0].clock == ClockConfig(offset_s=0.05, drift_ppm=20.0)
     assert configs[1].clock == ClockConfig()
-    assert all(c.perception_range_m == 40.0 for c in configs)
+    assert all(c.perception.range_m == 40.0 for c in configs)
 
 
 def test_load_fleet_file_invalid_toml(tmp_path: Path) -> None:

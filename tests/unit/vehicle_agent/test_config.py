@@ -13,9 +13,9 @@ import pytest
 from vehicle_agent.config import (
     AgentConfig,
     ClockConfig,
-    DetectorConfig,
     DetectorKind,
     NoisyDetectorConfig,
+    PerceptionConfig,
     PredictorKind,
     ReplayDetectorConfig,
     RunMode,
@@ -44,7 +44,7 @@ def _config(**overrides: Any) -> AgentConfig:
 def test_save_load_round_trip_with_nested_configs_and_enums(tmp_path: Path) -> None:
     config = _config(
         mode=RunMode.REALTIME,
-        detector=DetectorKind.GT,
+        perception=PerceptionConfig(detector=DetectorKind.GT),
         predictor=PredictorKind.KALMAN,
         eval_range_m=80.0,
         prediction_horizon_s=3.0,
@@ -66,7 +66,7 @@ def test_saved_json_is_plain(tmp_path: Path) -> None:
     _config(mode=RunMode.LOCKSTEP).save(path)
     data = json.loads(path.read_text())
     # Enums are written by value and nested dataclasses as objects: readable by non-Python tools.
-    assert data["mode"] == "lockstep" and data["detector"] == "gt_occ" and data["predictor"] == "kf"
+    assert data["mode"] == "lockstep" and data["perception"]["detector"] == "gt_occ" and data["predictor"] == "kf"
     assert data["peers"] == ["iv_1", "iv_2"]
     assert data["clock"] == {"offset_s": 0.0, "drift_ppm": 0.0, "offset_known": True}
     assert data["tracker"]["lifetime_frames"] == 5
@@ -89,7 +89,6 @@ def test_from_json_defaults_for_missing_optional_fields() -> None:
         "broadcast_rate_hz",
         "prediction_horizon_s",
         "prediction_step_s",
-        "perception_range_m",
         "position_quantum_m",
     ],
 )
@@ -110,13 +109,36 @@ def test_horizon_equal_to_step_is_one_step() -> None:
 
 @pytest.mark.parametrize("threshold", [-0.01, 1.01], ids=["below", "above"])
 def test_occlusion_threshold_outside_unit_interval_rejected(threshold: float) -> None:
-    with pytest.raises(ValueError, match="occlusion_threshold"):
-        _config(occlusion_threshold=threshold)
+    with pytest.raises(ValueError, match="perception.occlusion_threshold"):
+        PerceptionConfig(occlusion_threshold=threshold)
 
 
 @pytest.mark.parametrize("threshold", [0.0, 1.0], ids=["zero", "one"])
 def test_occlusion_threshold_bounds_accepted(threshold: float) -> None:
-    assert _config(occlusion_threshold=threshold).occlusion_threshold == threshold
+    assert PerceptionConfig(occlusion_threshold=threshold).occlusion_threshold == threshold
+
+
+@pytest.mark.parametrize(
+    ("field", "value"), [("range_m", 0.0), ("range_m", -5.0), ("n_rays", 0)], ids=["range-zero", "range-negative", "rays"]
+)
+def test_perception_values_refused_with_their_place(field: str, value: float) -> None:
+    with pytest.raises(ValueError, match=f"agent config.perception: perception.{field}"):
+        AgentConfig.from_json({**_base(peers=["iv_1"]), "perception": {field: value}})
+
+
+@pytest.mark.parametrize(
+    ("key", "place"),
+    [
+        ("detector", "perception.detector"),
+        ("perception_range_m", "perception.range_m"),
+        ("occlusion_threshold", "perception.occlusion_threshold"),
+        ("n_rays", "perception.n_rays"),
+        ("detectors", "perception.replay and perception.noisy"),
+    ],
+)
+def test_a_setting_that_moved_names_its_new_place(key: str, place: str) -> None:
+    with pytest.raises(ValueError, match=f"'{key}' is now {place}"):
+        AgentConfig.from_json({**_base(peers=["iv_1"]), key: 1})
 
 
 def test_vehicle_listing_itself_as_peer_rejected() -> None:
@@ -140,12 +162,15 @@ def test_unknown_nested_key_rejected_with_its_path() -> None:
         AgentConfig.from_json({**_base(peers=["iv_1"]), "clock": {"drift_pmm": 3.0}})
 
 
-@pytest.mark.parametrize(
-    ("field", "value"), [("mode", "fast"), ("detector", "yolo"), ("predictor", "gru")], ids=["mode", "detector", "predictor"]
-)
+@pytest.mark.parametrize(("field", "value"), [("mode", "fast"), ("predictor", "gru")], ids=["mode", "predictor"])
 def test_bad_enum_value_rejected_with_field_name(field: str, value: str) -> None:
     with pytest.raises(ValueError, match=field):
         AgentConfig.from_json({**_base(peers=["iv_1"]), field: value})
+
+
+def test_bad_detector_rejected_with_its_place() -> None:
+    with pytest.raises(ValueError, match="perception.detector: 'yolo' is not one of"):
+        AgentConfig.from_json({**_base(peers=["iv_1"]), "perception": {"detector": "yolo"}})
 
 
 def test_missing_required_field_is_value_error() -> None:
@@ -203,8 +228,8 @@ def test_horizon_steps(horizon_s: float, step_s: float, steps: int) -> None:
 
 
 def test_evaluation_range_defaults_to_perception_range() -> None:
-    assert _config(perception_range_m=70.0).evaluation_range_m == 70.0
-    assert _config(perception_range_m=70.0, eval_range_m=100.0).evaluation_range_m == 100.0
+    assert _config(perception=PerceptionConfig(range_m=70.0)).evaluation_range_m == 70.0
+    assert _config(perception=PerceptionConfig(range_m=70.0), eval_range_m=100.0).evaluation_range_m == 100.0
 
 
 def test_config_is_frozen() -> None:
@@ -217,9 +242,9 @@ def test_config_is_frozen() -> None:
 
 def test_detector_and_tracker_choices_round_trip(tmp_path: Path) -> None:
     config = _config(
-        detector=DetectorKind.NOISY,
-        occlusion_threshold=0.6,
-        detectors=DetectorConfig(
+        perception=PerceptionConfig(
+            detector=DetectorKind.NOISY,
+            occlusion_threshold=0.6,
             noisy=NoisyDetectorConfig(sigma_per_m=0.01, false_positives_per_frame=0.5),
             replay=ReplayDetectorConfig(path="d/{vehicle_id}.csv", min_score=0.3),
         ),
@@ -228,16 +253,16 @@ def test_detector_and_tracker_choices_round_trip(tmp_path: Path) -> None:
     path = tmp_path / "iv_0.json"
     config.save(path)
     data = json.loads(path.read_text())
-    assert data["detector"] == "noisy" and data["tracker"]["kind"] == "mot"
-    assert data["detectors"]["noisy"]["sigma_per_m"] == 0.01 and data["detectors"]["replay"]["min_score"] == 0.3
+    assert data["perception"]["detector"] == "noisy" and data["tracker"]["kind"] == "mot"
+    assert data["perception"]["noisy"]["sigma_per_m"] == 0.01 and data["perception"]["replay"]["min_score"] == 0.3
     assert AgentConfig.load(path) == config
 
 
 def test_defaults_are_the_papers_controlled_setup() -> None:
     config = _config()
-    assert config.detector is DetectorKind.GT_OCC and config.occlusion_threshold == 0.75
+    assert config.perception.detector is DetectorKind.GT_OCC and config.perception.occlusion_threshold == 0.75
     assert config.tracker.kind is TrackerKind.GT_ID and config.tracker.measurement_std_m == 0.05
-    assert config.detectors == DetectorConfig()
+    assert config.perception == PerceptionConfig()
 
 
 @pytest.mark.parametrize(
@@ -251,28 +276,27 @@ def test_defaults_are_the_papers_controlled_setup() -> None:
     ids=["gt-id-default", "mot-default", "mot-explicit", "gt-id-explicit"],
 )
 def test_measurement_noise_defaults_by_tracker_kind(tracker: dict[str, Any], expected_m: float) -> None:
-    config = AgentConfig.from_json({**_base(peers=["iv_1"]), "tracker": tracker, "detector": "gt"})
+    config = AgentConfig.from_json({**_base(peers=["iv_1"]), "tracker": tracker, "perception": {"detector": "gt"}})
     assert config.tracker.measurement_std_m == expected_m
 
 
 @pytest.mark.parametrize("detector", ["noisy", "replay"])
 def test_ground_truth_id_tracker_needs_ground_truth_ids(detector: str) -> None:
-    data = {**_base(peers=["iv_1"]), "detector": detector, "detectors": {"replay": {"path": "x.csv"}}}
+    data = {**_base(peers=["iv_1"]), "perception": {"detector": detector, "replay": {"path": "x.csv"}}}
     with pytest.raises(ValueError, match=rf"tracker.kind 'gt_id'.*{detector!r}.*'mot'"):
         AgentConfig.from_json(data)
-    assert AgentConfig.from_json({**data, "tracker": {"kind": "mot"}}).detector.value == detector
+    assert AgentConfig.from_json({**data, "tracker": {"kind": "mot"}}).perception.detector.value == detector
 
 
 def test_replay_detector_needs_a_path() -> None:
-    with pytest.raises(ValueError, match="detectors.replay.path"):
-        AgentConfig.from_json({**_base(peers=["iv_1"]), "detector": "replay", "tracker": {"kind": "mot"}})
+    with pytest.raises(ValueError, match="perception.replay.path"):
+        AgentConfig.from_json({**_base(peers=["iv_1"]), "perception": {"detector": "replay"}, "tracker": {"kind": "mot"}})
 
 
 def test_replay_path_placeholders_are_filled_per_vehicle() -> None:
     config = _config(
-        detector=DetectorKind.REPLAY,
+        perception=PerceptionConfig(detector=DetectorKind.REPLAY, replay=ReplayDetectorConfig(path="dets/{vehicle_id}_{object_id}.npz")),
         tracker=TrackerConfig(kind=TrackerKind.MOT),
-        detectors=DetectorConfig(replay=ReplayDetectorConfig(path="dets/{vehicle_id}_{object_id}.npz")),
     )
     assert config.replay_path == Path("dets/iv_0_7.npz")
     assert _config().replay_path is None
@@ -281,13 +305,13 @@ def test_replay_path_placeholders_are_filled_per_vehicle() -> None:
 @pytest.mark.parametrize(
     ("data", "message"),
     [
-        ({"detector": "lidar"}, r"detector: 'lidar' is not one of 'gt', 'gt_occ', 'replay', 'noisy'"),
+        ({"perception": {"detector": "lidar"}}, r"perception.detector: 'lidar' is not one of 'gt', 'gt_occ', 'replay', 'noisy'"),
         ({"tracker": {"kind": "sort"}}, r"tracker.kind: 'sort' is not one of 'gt_id', 'mot'"),
-        ({"detectors": {"noisy": {"sigma": 0.1}}}, r"detectors.noisy: unknown keys \['sigma'\]"),
-        ({"detectors": {"noisy": {"p_miss_base": -0.1}}}, "detectors.noisy.p_miss_base must be a non-negative number"),
-        ({"detectors": {"replay": {"min_score": 2.0}}}, r"detectors.replay.min_score must be in \[0, 1\]"),
-        ({"detectors": {"replay": {"path": " "}}}, "detectors.replay.path must be a file path"),
-        ({"detectors": {"lidar": {}}}, r"detectors: unknown keys \['lidar'\]"),
+        ({"perception": {"noisy": {"sigma": 0.1}}}, r"perception.noisy: unknown keys \['sigma'\]"),
+        ({"perception": {"noisy": {"p_miss_base": -0.1}}}, "perception.noisy.p_miss_base must be a non-negative number"),
+        ({"perception": {"replay": {"min_score": 2.0}}}, r"perception.replay.min_score must be in \[0, 1\]"),
+        ({"perception": {"replay": {"path": " "}}}, "perception.replay.path must be a file path"),
+        ({"perception": {"lidar": {}}}, r"perception: unknown keys \['lidar'\]"),
     ],
     ids=["detector-kind", "tracker-kind", "noisy-unknown-key", "noisy-negative", "replay-score", "replay-empty-path", "detectors-unknown"],
 )
@@ -337,10 +361,12 @@ def test_fleet_file_chooses_detector_and_tracker_per_vehicle() -> None:
     fleet = tomllib.loads(
         """
         [defaults]
+        tracker = { kind = "mot", min_hits = 2 }
+
+        [defaults.perception]
         detector = "noisy"
         occlusion_threshold = 0.6
-        tracker = { kind = "mot", min_hits = 2 }
-        detectors = { noisy = { sigma_per_m = 0.005 } }
+        noisy = { sigma_per_m = 0.005 }
 
         [[vehicle]]
         id = "a"
@@ -349,7 +375,7 @@ def test_fleet_file_chooses_detector_and_tracker_per_vehicle() -> None:
         [[vehicle]]
         id = "b"
         iv_index = 1
-        detector = "gt_occ"
+        perception = { detector = "gt_occ" }
         tracker = { kind = "gt_id" }
         """
     )
@@ -374,10 +400,11 @@ def test_fleet_file_chooses_detector_and_tracker_per_vehicle() -> None:
         mode="lockstep",
         seed=4,
     )
-    assert a.detector is DetectorKind.NOISY and a.tracker.kind is TrackerKind.MOT and a.tracker.min_hits == 2
-    assert a.detectors.noisy.sigma_per_m == 0.005 and a.occlusion_threshold == 0.6 and a.seed == 4
-    # A vehicle's table is merged key by key over the defaults' table.
-    assert b.detector is DetectorKind.GT_OCC and b.tracker == TrackerConfig(kind=TrackerKind.GT_ID, min_hits=2)
+    assert a.perception.detector is DetectorKind.NOISY and a.tracker.kind is TrackerKind.MOT and a.tracker.min_hits == 2
+    assert a.perception.noisy.sigma_per_m == 0.005 and a.perception.occlusion_threshold == 0.6 and a.seed == 4
+    # A vehicle's table is merged key by key over the defaults' table, at every depth.
+    assert b.perception.detector is DetectorKind.GT_OCC and b.tracker == TrackerConfig(kind=TrackerKind.GT_ID, min_hits=2)
+    assert b.perception.noisy.sigma_per_m == 0.005 and b.perception.occlusion_threshold == 0.6
 
 
 # --- predictor choice ---------------------------------------------------------------------------------

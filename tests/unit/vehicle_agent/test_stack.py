@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vehicle_agent.config import AgentConfig, ClockConfig, DetectorConfig, DetectorKind, ReplayDetectorConfig, TrackerConfig, TrackerKind
+from vehicle_agent.config import AgentConfig, ClockConfig, DetectorKind, PerceptionConfig, ReplayDetectorConfig, TrackerConfig, TrackerKind
 from vehicle_agent.perception.detections import UNKNOWN_ID
 from vehicle_agent.perception.mot import MultiObjectTracker
 from vehicle_agent.perception.replay_detections import save_detection_table_csv
@@ -125,18 +125,20 @@ def _occluded_scene(t: int = 5) -> Scenario:
 
 @pytest.mark.parametrize(("threshold", "seen"), [(0.75, []), (1.0, [1])], ids=["default-drops-hidden", "one-keeps-all"])
 def test_gt_occ_threshold_comes_from_the_config(threshold: float, seen: list[int]) -> None:
-    stack = VehicleStack(_config(occlusion_threshold=threshold), _occluded_scene())
+    stack = VehicleStack(_config(perception=PerceptionConfig(occlusion_threshold=threshold)), _occluded_scene())
     assert stack.detect(0).object_id.tolist() == seen
 
 
 def test_gt_detector_ignores_occlusion() -> None:
-    stack = VehicleStack(_config(detector=DetectorKind.GT), _occluded_scene())
+    stack = VehicleStack(_config(perception=PerceptionConfig(detector=DetectorKind.GT)), _occluded_scene())
     assert stack.detect(0).object_id.tolist() == [1]
 
 
 def test_noisy_detector_with_mot_tracker_tracks_without_ground_truth_ids() -> None:
     scene = _scene()
-    config = _config(detector=DetectorKind.NOISY, tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=3), seed=3)
+    config = _config(
+        perception=PerceptionConfig(detector=DetectorKind.NOISY), tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=3), seed=3
+    )
     stack = VehicleStack(config, scene)
     assert isinstance(stack.tracker, MultiObjectTracker)
     assert stack.detect(0).object_id.tolist() in ([UNKNOWN_ID], [])
@@ -154,7 +156,9 @@ def test_noisy_stacks_are_reproducible_per_seed() -> None:
     scene = _scene()
 
     def run(seed: int) -> np.ndarray:
-        stack = VehicleStack(_config(detector=DetectorKind.NOISY, tracker=TrackerConfig(kind=TrackerKind.MOT), seed=seed), scene)
+        stack = VehicleStack(
+            _config(perception=PerceptionConfig(detector=DetectorKind.NOISY), tracker=TrackerConfig(kind=TrackerKind.MOT), seed=seed), scene
+        )
         states = []
         for t in scene.timestamps_ns:
             forecasts = stack.step(int(t)).forecasts
@@ -179,9 +183,8 @@ def test_replay_detector_reads_the_vehicles_file(tmp_path: Path) -> None:
         np.full(scene.n_frames, 0.9),
     )
     config = _config(
-        detector=DetectorKind.REPLAY,
+        perception=PerceptionConfig(detector=DetectorKind.REPLAY, replay=ReplayDetectorConfig(path=str(tmp_path / "{vehicle_id}.csv"))),
         tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=2),
-        detectors=DetectorConfig(replay=ReplayDetectorConfig(path=str(tmp_path / "{vehicle_id}.csv"))),
     )
     stack = VehicleStack(config, scene)
     detections = stack.detect(4)
@@ -198,9 +201,8 @@ def test_replay_detector_reads_the_vehicles_file(tmp_path: Path) -> None:
 def test_replay_detector_with_a_bad_file_fails_at_start(tmp_path: Path) -> None:
     (tmp_path / "bad.csv").write_text("frame,x_m\n0,1\n")
     config = _config(
-        detector=DetectorKind.REPLAY,
+        perception=PerceptionConfig(detector=DetectorKind.REPLAY, replay=ReplayDetectorConfig(path=str(tmp_path / "bad.csv"))),
         tracker=TrackerConfig(kind=TrackerKind.MOT),
-        detectors=DetectorConfig(replay=ReplayDetectorConfig(path=str(tmp_path / "bad.csv"))),
     )
     with pytest.raises(ValueError, match="missing columns"):
         VehicleStack(config, _scene())
@@ -291,7 +293,7 @@ def test_learned_stack_with_the_mot_tracker_forecasts_its_confirmed_tracks(tmp_p
     config = _config(
         predictor="lstm",
         predictor_checkpoint=str(_random_checkpoint(tmp_path / "tiny.pt")),
-        detector=DetectorKind.NOISY,
+        perception=PerceptionConfig(detector=DetectorKind.NOISY),
         tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=2),
         seed=1,
     )

@@ -69,13 +69,6 @@ def test_partially_hidden_box_flips_at_its_score() -> None:
     assert detect_gt_occluded(partial, 0.5).object_id.tolist() == [12, 13]
 
 
-@pytest.mark.parametrize("threshold", [-0.1, 1.1], ids=["negative", "above-one"])
-def test_gt_occ_rejects_thresholds_outside_the_unit_interval(threshold: float) -> None:
-    view = SceneReplay(_scene(), ego_object_id=10, perception_range_m=50.0, n_rays=16).view(0)
-    with pytest.raises(ValueError, match="occlusion_threshold"):
-        detect_gt_occluded(view, threshold)
-
-
 def test_select_and_empty() -> None:
     view = SceneReplay(_scene(), ego_object_id=10, perception_range_m=50.0, n_rays=16).view(0)
     assert view.in_range.select(np.array([1])).object_id.tolist() == [13]

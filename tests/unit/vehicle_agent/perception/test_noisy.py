@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from netem.hashing import stable_hash
-from vehicle_agent.config import NoisyDetectorConfig
+from vehicle_agent.config import NoisyDetectorConfig, PerceptionConfig
 from vehicle_agent.perception.detections import UNKNOWN_ID, Detections, FrameView
 from vehicle_agent.perception.noisy import NoisyDetector, frame_generator, miss_probability, position_noise_std_m
 
@@ -160,12 +160,12 @@ def test_clutter_count_is_poisson_and_inside_the_range() -> None:
     "field", ["sigma_base_m", "sigma_per_m", "yaw_std_rad", "p_miss_base", "p_miss_occlusion", "p_miss_range", "false_positives_per_frame"]
 )
 def test_negative_parameters_are_rejected_with_their_name(field: str) -> None:
-    with pytest.raises(ValueError, match=f"detectors.noisy.{field}"):
+    with pytest.raises(ValueError, match=f"perception.noisy.{field}"):
         NoisyDetectorConfig(**{field: -0.1})
 
 
-def test_detector_rejects_bad_threshold_and_range() -> None:
-    with pytest.raises(ValueError, match="occlusion_threshold"):
-        NoisyDetector(NoisyDetectorConfig(), 1.5, RANGE_M, 0, "iv_0")
-    with pytest.raises(ValueError, match="perception_range_m"):
-        NoisyDetector(NoisyDetectorConfig(), 0.75, 0.0, 0, "iv_0")
+def test_bad_threshold_and_range_are_refused_where_perception_is_configured() -> None:
+    with pytest.raises(ValueError, match=r"perception.occlusion_threshold must be in \[0, 1\], got 1.5"):
+        PerceptionConfig(detector="noisy", occlusion_threshold=1.5)
+    with pytest.raises(ValueError, match="perception.range_m must be positive, got 0.0"):
+        PerceptionConfig(detector="noisy", range_m=0.0)
