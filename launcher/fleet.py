@@ -12,6 +12,9 @@ A fleet file is TOML:
     clock = { offset_s = 0.05, drift_ppm = 20.0 }
     link = { signing_key_hex = "<64 hex digits>" }   # this vehicle's Ed25519 private key
 
+Command-line overrides (--fusion, --netem) apply to the resolved configs (`with_fusion`,
+`with_channel`), after the file's own settings are checked.
+
 Every vehicle signs its packets with its own Ed25519 key: the one its [[vehicle]] table (or
 [defaults], for a one-vehicle fleet) names in `link.signing_key_hex`, otherwise one derived from
 the run seed and the vehicle id. Each vehicle is given the public keys of all its peers.
@@ -26,6 +29,7 @@ import dataclasses
 import enum
 import tomllib
 import typing
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -38,47 +42,89 @@ RESERVED_FIELDS = frozenset({"run_id", "vehicle_id", "object_id", "scenario_path
 
 
 @dataclasses.dataclass(frozen=True)
+class VehicleEntry:
+    """One [[vehicle]] table of a fleet file, its keys checked: the vehicle's id, the IV it drives
+    (by object id or by index among the scenario's IVs) and its own settings."""
+
+    where: str  # "<source> [[vehicle]] #n", for error messages
+    vehicle_id: str
+    object_id: int | None
+    iv_index: int | None
+    settings: Mapping[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class FleetSpec:
+    """A fleet file parsed once (`FleetSpec.load`), every key checked: the [defaults] settings and
+    the [[vehicle]] tables (none: every IV of the scenario as iv_<k> with the defaults). What needs
+    the scenario (the IVs the tables name) is resolved by `fleet_vehicles`; the settings become typed
+    AgentConfigs in `resolve_agent_configs`, where command-line overrides then apply (`with_fusion`,
+    `with_channel`)."""
+
+    source: str  # what errors call it: "fleet file <path>"
+    defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    vehicles: tuple[VehicleEntry, ...] = ()
+
+    @classmethod
+    def load(cls, path: Path) -> FleetSpec:
+        return cls.parse(read_structured_file(path, "fleet file", tomllib.loads, tomllib.TOMLDecodeError, "TOML"), f"fleet file {path}")
+
+    @classmethod
+    def parse(cls, data: Mapping[str, Any] | None, source: str = "fleet file") -> FleetSpec:
+        """The fleet in `data` (a parsed TOML document); ValueError naming the source, the table and the key."""
+        data = data or {}
+        unknown = set(data) - {"defaults", "vehicle"}
+        if unknown:
+            raise ValueError(f"{source}: unknown top-level keys {sorted(unknown)}; expected [defaults] and [[vehicle]]")
+        defaults = dict(data.get("defaults", {}))
+        _check_reserved(defaults, f"{source} [defaults]")
+        _check_keys(defaults, AgentConfig, f"{source} [defaults]", RESERVED_FIELDS)
+        entries = []
+        for n, table in enumerate(data.get("vehicle") or []):
+            where = f"{source} [[vehicle]] #{n + 1}"
+            settings = dict(table)
+            vehicle_id = str(settings.pop("id", f"iv_{n}"))
+            if "object_id" in settings and "iv_index" in settings:
+                raise ValueError(f"{where}: give either object_id or iv_index, not both")
+            object_id = int(settings.pop("object_id")) if "object_id" in settings else None
+            iv_index = int(settings.pop("iv_index")) if "iv_index" in settings else None
+            if object_id is None and iv_index is None:
+                raise ValueError(f"{where}: name the IV it drives with iv_index (or object_id)")
+            _check_reserved(settings, where)
+            _check_keys(settings, AgentConfig, where, RESERVED_FIELDS)
+            entries.append(VehicleEntry(where, vehicle_id, object_id, iv_index, settings))
+        ids = [entry.vehicle_id for entry in entries]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"{source}: vehicle ids must be unique, got {ids}")
+        return cls(source, defaults, tuple(entries))
+
+
+@dataclasses.dataclass(frozen=True)
 class FleetVehicle:
     vehicle_id: str
     object_id: int
-    settings: dict[str, Any]
+    settings: dict[str, Any]  # the vehicle's table over [defaults]
     source: str = "fleet file"  # where its settings were read, for error messages: "<file> [[vehicle]] #2 (with [defaults])"
 
 
-def load_fleet_file(path: Path) -> dict[str, Any]:
-    return read_structured_file(path, "fleet file", tomllib.loads, tomllib.TOMLDecodeError, "TOML")
-
-
-def fleet_vehicles(fleet: dict[str, Any] | None, scenario: Scenario, source: str = "fleet file") -> list[FleetVehicle]:
-    """The vehicles of a parsed fleet file (or all of the scenario's IVs), validated. source: what
-    the errors call the file ("fleet file <path>"); an error names it, the table and the key."""
-    fleet = fleet or {}
-    unknown = set(fleet) - {"defaults", "vehicle"}
-    if unknown:
-        raise ValueError(f"{source}: unknown top-level keys {sorted(unknown)}; expected [defaults] and [[vehicle]]")
-    defaults = dict(fleet.get("defaults", {}))
-    _check_reserved(defaults, f"{source} [defaults]")
-    _check_keys(defaults, AgentConfig, f"{source} [defaults]", RESERVED_FIELDS)
-    entries = fleet.get("vehicle") or [{"id": f"iv_{k}", "iv_index": k} for k in range(len(scenario.iv_ids))]
+def fleet_vehicles(fleet: FleetSpec | None, scenario: Scenario) -> list[FleetVehicle]:
+    """The vehicles of a fleet on `scenario` (no fleet, or one without [[vehicle]] tables: every
+    IV of the scenario), each vehicle's table merged over the defaults."""
+    fleet = fleet or FleetSpec("fleet")
     if not scenario.iv_ids:
         raise ValueError(f"scenario {scenario.name!r} has no intelligent vehicles to run")
+    entries = fleet.vehicles or tuple(
+        VehicleEntry(f"{fleet.source} [defaults]", f"iv_{k}", None, k, {}) for k in range(len(scenario.iv_ids))
+    )
     vehicles: list[FleetVehicle] = []
-    for n, entry in enumerate(entries):
-        where = f"{source} [[vehicle]] #{n + 1}"
-        entry = dict(entry)
-        vehicle_id = str(entry.pop("id", f"iv_{n}"))
-        object_id = _object_id(entry, scenario, where)
-        _check_reserved(entry, where)
-        _check_keys(entry, AgentConfig, where, RESERVED_FIELDS)
-        settings = _merge(defaults, entry)
-        origin = f"{where} (id {vehicle_id!r}{', with [defaults]' if defaults else ''})"
-        vehicles.append(FleetVehicle(vehicle_id, object_id, settings, origin))
-    ids = [v.vehicle_id for v in vehicles]
-    if len(set(ids)) != len(ids):
-        raise ValueError(f"{source}: vehicle ids must be unique, got {ids}")
+    for entry in entries:
+        object_id = _object_id(entry, scenario)
+        with_defaults = ", with [defaults]" if fleet.defaults and fleet.vehicles else ""
+        origin = f"{entry.where} (vehicle {entry.vehicle_id!r}{with_defaults})"
+        vehicles.append(FleetVehicle(entry.vehicle_id, object_id, _merge(dict(fleet.defaults), dict(entry.settings)), origin))
     objects = [v.object_id for v in vehicles]
     if len(set(objects)) != len(objects):
-        raise ValueError(f"{source}: two vehicles drive the same scenario object: {objects}")
+        raise ValueError(f"{fleet.source}: two vehicles drive the same scenario object: {objects}")
     return vehicles
 
 
@@ -95,36 +141,21 @@ class FusionChoice(enum.StrEnum):
     OFF = FUSION_OFF
 
 
-def with_fusion(fleet: dict[str, Any] | None, method: str) -> dict[str, Any]:
-    """The fleet with every vehicle fusing with `method`, or not fusing for "off" (the --fusion option).
-
-    The command line wins over per-vehicle fusion settings of the fleet file.
-    """
-    fleet = dict(fleet or {})
-    setting = {"enabled": False} if method == FUSION_OFF else {"enabled": True, "method": method}
-    defaults = dict(fleet.get("defaults", {}))
-    defaults["fusion"] = {**defaults.get("fusion", {}), **setting}
-    fleet["defaults"] = defaults
-    if fleet.get("vehicle"):
-        fleet["vehicle"] = [
-            {**entry, "fusion": {**entry["fusion"], **setting}} if isinstance(entry.get("fusion"), dict) else dict(entry)
-            for entry in fleet["vehicle"]
-        ]
-    return fleet
+def with_fusion(configs: list[AgentConfig], choice: str) -> list[AgentConfig]:
+    """Every vehicle fusing with the fuser `choice`, or not fusing for "off" (the --fusion option):
+    the command line wins over the fleet file's fusion settings."""
+    if choice == FUSION_OFF:
+        return [dataclasses.replace(c, fusion=dataclasses.replace(c.fusion, enabled=False)) for c in configs]
+    method = FusionMethod(choice)
+    return [dataclasses.replace(c, fusion=dataclasses.replace(c.fusion, enabled=True, method=method)) for c in configs]
 
 
-def with_channel(fleet: dict[str, Any] | None, profile: str) -> dict[str, Any]:
-    """The fleet with every vehicle receiving through channel `profile` (the --netem option)."""
-    fleet = dict(fleet or {})
+def with_channel(configs: list[AgentConfig], profile: str) -> list[AgentConfig]:
+    """Every vehicle receiving through channel `profile` (the --netem option): the command line wins
+    over the fleet file's link.channel_profile."""
     if Path(profile).is_file():
         profile = str(Path(profile).resolve())  # agents may run from another directory
-    fleet["defaults"] = {**fleet.get("defaults", {}), "channel_profile": profile}
-    vehicles = [dict(entry) for entry in fleet.get("vehicle", [])]
-    for entry in vehicles:
-        entry.pop("channel_profile", None)  # the command line wins over per-vehicle profiles
-    if vehicles:
-        fleet["vehicle"] = vehicles
-    return fleet
+    return [dataclasses.replace(c, link=dataclasses.replace(c.link, channel_profile=profile)) for c in configs]
 
 
 def resolve_agent_configs(
@@ -168,17 +199,15 @@ def _with_fleet_keys(configs: list[AgentConfig], seed: int) -> list[AgentConfig]
     return keyed
 
 
-def _object_id(entry: dict[str, Any], scenario: Scenario, where: str) -> int:
-    if "object_id" in entry and "iv_index" in entry:
-        raise ValueError(f"{where}: give either object_id or iv_index, not both")
-    if "object_id" in entry:
-        object_id = int(entry.pop("object_id"))
-        if object_id not in scenario.iv_ids:
-            raise ValueError(f"{where}: object_id {object_id} is not an IV of {scenario.name!r} (IVs: {list(scenario.iv_ids)})")
-        return object_id
-    index = int(entry.pop("iv_index", -1))
+def _object_id(entry: VehicleEntry, scenario: Scenario) -> int:
+    """The scenario object the entry drives, checked against the scenario's IVs."""
+    if entry.object_id is not None:
+        if entry.object_id not in scenario.iv_ids:
+            raise ValueError(f"{entry.where}: object_id {entry.object_id} is not an IV of {scenario.name!r} (IVs: {list(scenario.iv_ids)})")
+        return entry.object_id
+    index = -1 if entry.iv_index is None else entry.iv_index
     if not 0 <= index < len(scenario.iv_ids):
-        raise ValueError(f"{where}: iv_index must be in 0..{len(scenario.iv_ids) - 1} for {scenario.name!r}")
+        raise ValueError(f"{entry.where}: iv_index must be in 0..{len(scenario.iv_ids) - 1} for {scenario.name!r}")
     return int(scenario.iv_ids[index])
 
 

@@ -24,7 +24,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from launcher.collector import CollectorConfig
 from launcher.evaluation.evaluate import EvaluationConfig
-from launcher.fleet import FUSION_OFF, fleet_vehicles, load_fleet_file, resolve_agent_configs, with_channel, with_fusion
+from launcher.fleet import FUSION_OFF, FleetSpec, fleet_vehicles, resolve_agent_configs, with_channel, with_fusion
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
 from launcher.scoring import FinishedRun, IncompleteRun, merge_profile_runs, score_run
 from launcher.supervisor import Supervisor
@@ -153,14 +153,10 @@ class _Launcher:
     def _run(self) -> dict[str, Any]:
         started = time.perf_counter()
         options = self.options
+        fleet = FleetSpec.load(options.fleet_path) if options.fleet_path else None  # a bad fleet file fails before the data loads
         scenario = resolve_scenario(options.scenario, options.seed)
         scenario_path = self.run_dir / "scenario.npz"
-        fleet = load_fleet_file(options.fleet_path) if options.fleet_path else None
-        if options.fusion_method is not None:
-            fleet = with_fusion(fleet, options.fusion_method)
-        if options.netem_profile is not None:
-            fleet = with_channel(fleet, options.netem_profile)
-        vehicles = fleet_vehicles(fleet, scenario, f"fleet file {options.fleet_path}" if options.fleet_path else "fleet")
+        vehicles = fleet_vehicles(fleet, scenario)
         endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         configs = resolve_agent_configs(
             vehicles,
@@ -170,10 +166,14 @@ class _Launcher:
             mode=options.mode.value,
             seed=options.seed,
         )
+        if options.fusion_method is not None:
+            configs = with_fusion(configs, options.fusion_method)
+        if options.netem_profile is not None:
+            configs = with_channel(configs, options.netem_profile)
         # Every channel model of the run (--netem or the fleet file's), built once: a bad profile
         # fails here, before any process starts.
-        channels = {profile: make_channel(profile, options.seed) for profile in sorted({c.channel_profile for c in configs})}
-        for setting in sorted({c.kalman_calibration for c in configs}):  # a bad calibration file fails here too
+        channels = {profile: make_channel(profile, options.seed) for profile in sorted({c.link.channel_profile for c in configs})}
+        for setting in sorted({c.prediction.kalman_calibration for c in configs}):  # a bad calibration file fails here too
             load_calibration(setting)
         self._open_run_dir()
         scenario.save(scenario_path)

@@ -95,7 +95,7 @@ def _score_vehicles(
         for records in outputs.forecasts.values():
             scored |= evaluate_forecast_records(run.scenario, config.object_id, records, config.evaluation_range_m, evaluation)
         settings = {name: scored[name].to_json() for name in sorted(scored, key=setting_order)}
-        alias = NETEM_SETTING.get(config.channel_profile)
+        alias = NETEM_SETTING.get(config.link.channel_profile)
         if alias is not None and "fusion" in settings:
             settings[alias] = settings["fusion"]  # paper Table 6: the fused map under this channel
         vehicles[config.vehicle_id] = {
@@ -128,7 +128,7 @@ def _score_vehicles(
 
 def _channel_report(configs: list[AgentConfig], pooled: dict[str, np.ndarray], params: ChannelParams | None) -> dict[str, Any]:
     """The run's channel profiles, what happened to its packets, and against a single model its delays and drops."""
-    report: dict[str, Any] = {"profiles": sorted({config.channel_profile for config in configs})}
+    report: dict[str, Any] = {"profiles": sorted({config.link.channel_profile for config in configs})}
     report["packets"] = int(pooled["channel_size_bytes"].size)
     report["delivered"] = int((pooled["channel_delay_ms"] >= 0).sum())
     report["dropped"] = int(pooled["channel_dropped"].sum())

@@ -49,7 +49,7 @@ def replay_forecasts(
 ) -> Iterator[tuple[str, int, int, tuple[float, float, float], ForecastSet]]:
     """(vehicle, tick, gps_ns, sender pose, ForecastSet) of every vehicle at every tick of a scenario."""
     from launcher.scenarios import resolve_scenario
-    from vehicle_agent.config import AgentConfig, PredictorKind
+    from vehicle_agent.config import AgentConfig, PredictionConfig, PredictorKind
     from vehicle_agent.stack import VehicleStack
 
     scenario = resolve_scenario(spec, seed)
@@ -63,7 +63,7 @@ def replay_forecasts(
             scenario_path="-",
             router_endpoint="-",
             peers=tuple(v for v in ids if v != vehicle),
-            predictor=PredictorKind(predictor),
+            prediction=PredictionConfig(kind=PredictorKind(predictor)),
         )
         stacks[vehicle] = VehicleStack(config, scenario)
     for tick, gps_ns in enumerate(scenario.timestamps_ns.tolist()):

@@ -279,7 +279,9 @@ class FusionConfig:
 
 @dataclasses.dataclass(frozen=True)
 class LinkConfig:
-    """The V2V link as one vehicle sees it: packet budget, signing keys and freshness limits.
+    """The V2V link as one vehicle sees it (fleet table `link`): how often and how finely it
+    broadcasts, the packet budget, the channel model of what it receives, signing keys and
+    freshness limits.
 
     Keys are Ed25519, hex-encoded: `signing_key_hex` is the 32-byte private seed of this vehicle
     (from the fleet file, or derived by the launcher from the run seed and the vehicle id when
@@ -287,13 +289,21 @@ class LinkConfig:
     the launcher from the fleet's keys). Packets from senders without a key are rejected.
     """
 
+    broadcast_rate_hz: float = 10.0
+    position_quantum_m: float = 0.08  # forecast offsets on the wire: max reconstruction error = quantum / 2 = 0.04 m
     max_packet_bytes: int = MAX_PACKET_BYTES  # every broadcast, signature included
+    channel_profile: str = "none"  # netem profile applied to packets this vehicle receives (netem.channel.make_channel)
     signing_key_hex: str | None = None
     peer_public_keys: dict[str, str] = dataclasses.field(default_factory=dict)
     max_packet_age_s: float = 1.0  # older than this (GPS time) when usable: rejected as stale
     future_tolerance_s: float = 0.2  # dated further ahead than this: rejected as future
 
     def __post_init__(self) -> None:
+        for name in ("broadcast_rate_hz", "position_quantum_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"link.{name} must be positive, got {getattr(self, name)}")
+        if not isinstance(self.channel_profile, str) or not self.channel_profile.strip():
+            raise ValueError(f"link.channel_profile must be a profile name or file, got {self.channel_profile!r}")
         if self.max_packet_bytes < 256:
             raise ValueError(f"link.max_packet_bytes must be at least 256 (header and signature), got {self.max_packet_bytes}")
         if self.max_packet_age_s <= 0 or self.future_tolerance_s < 0:
@@ -316,6 +326,54 @@ def _check_key_hex(value: object, name: str) -> None:
         raise ValueError(f"{name} must be 64 hex digits (a 32-byte Ed25519 key)")
 
 
+@dataclasses.dataclass(frozen=True)
+class PredictionConfig:
+    """How one vehicle forecasts (fleet table `prediction`): the predictor, what it reads, how often
+    and how far ahead."""
+
+    kind: PredictorKind = PredictorKind.KALMAN
+    # Learned predictors: the checkpoint file (.pt, relative paths from the working directory);
+    # None: the checkpoint shipped for the kind (vehicle_agent/prediction/checkpoints/).
+    checkpoint: str | None = None
+    # Kalman predictor: its forecast variances' calibration, "shipped" (fitted for this release,
+    # vehicle_agent/prediction/checkpoints/kalman_calibration.json), "off" (the filter's raw
+    # variances) or a calibration file written by `launch-scenario calibrate-kalman`.
+    kalman_calibration: str = "shipped"
+    rate_hz: float = 10.0  # forecasts per second
+    horizon_s: float = 2.0
+    step_s: float = 0.1  # between forecast samples
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "kind", PredictorKind(self.kind))
+        for name in ("rate_hz", "horizon_s", "step_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"prediction.{name} must be positive, got {getattr(self, name)}")
+        if self.step_s > self.horizon_s:
+            raise ValueError(f"prediction.step_s ({self.step_s}) exceeds prediction.horizon_s ({self.horizon_s})")
+        if self.checkpoint is not None:
+            if not isinstance(self.checkpoint, str) or not self.checkpoint.strip():
+                raise ValueError(f"prediction.checkpoint must be a file path or unset, got {self.checkpoint!r}")
+            if not self.kind.learned:
+                learned = " or ".join(repr(kind.value) for kind in PredictorKind if kind.learned)
+                raise ValueError(
+                    f"prediction.checkpoint is set ({self.checkpoint!r}) but prediction.kind {self.kind.value!r} reads no checkpoint; "
+                    f"choose kind {learned}, or remove the checkpoint"
+                )
+        if not isinstance(self.kalman_calibration, str) or not self.kalman_calibration.strip():
+            raise ValueError(
+                f"prediction.kalman_calibration must be 'shipped', 'off' or a calibration file path, got {self.kalman_calibration!r}"
+            )
+        if self.kalman_calibration != "shipped" and self.kind is not PredictorKind.KALMAN:
+            raise ValueError(
+                f"prediction.kalman_calibration is set ({self.kalman_calibration!r}) but prediction.kind {self.kind.value!r} is not "
+                "the Kalman predictor; remove kalman_calibration or use kind 'kf'"
+            )
+
+    @property
+    def horizon_steps(self) -> int:
+        return int(round(self.horizon_s / self.step_s))
+
+
 # Settings that moved into a subsystem's table: a fleet file or agent config of an earlier version
 # gets an error that names the new place (`moved_key_message`).
 MOVED_KEYS = {
@@ -324,6 +382,15 @@ MOVED_KEYS = {
     "occlusion_threshold": "perception.occlusion_threshold",
     "n_rays": "perception.n_rays",
     "detectors": "perception.replay and perception.noisy",
+    "predictor": "prediction.kind",
+    "predictor_checkpoint": "prediction.checkpoint",
+    "kalman_calibration": "prediction.kalman_calibration",
+    "prediction_rate_hz": "prediction.rate_hz",
+    "prediction_horizon_s": "prediction.horizon_s",
+    "prediction_step_s": "prediction.step_s",
+    "broadcast_rate_hz": "link.broadcast_rate_hz",
+    "position_quantum_m": "link.position_quantum_m",
+    "channel_profile": "link.channel_profile",
 }
 
 
@@ -331,7 +398,8 @@ def moved_key_message(keys: Iterable[str]) -> str | None:
     """'x is now y' for the first of `keys` (top-level settings of a vehicle) that moved; None if none did."""
     for key in sorted(keys):
         if key in MOVED_KEYS:
-            return f"{key!r} is now {MOVED_KEYS[key]} (a table of its subsystem, e.g. [defaults.perception] in a fleet file)"
+            table = MOVED_KEYS[key].split(".")[0]
+            return f"{key!r} is now {MOVED_KEYS[key]} (a table of its subsystem, e.g. [defaults.{table}] in a fleet file)"
     return None
 
 
@@ -348,22 +416,9 @@ class AgentConfig:
     mode: RunMode = RunMode.LOCKSTEP
     seed: int = 0
     frame_rate_hz: float = 10.0
-    prediction_rate_hz: float = 10.0
-    prediction_horizon_s: float = 2.0
-    prediction_step_s: float = 0.1
-    broadcast_rate_hz: float = 10.0
     eval_range_m: float | None = None  # ground truth scored for this vehicle; None: perception.range_m
     perception: PerceptionConfig = PerceptionConfig()
-    predictor: PredictorKind = PredictorKind.KALMAN
-    # Learned predictors: the checkpoint file (.pt, relative paths from the working directory);
-    # None: the checkpoint shipped for the kind (vehicle_agent/prediction/checkpoints/).
-    predictor_checkpoint: str | None = None
-    # Kalman predictor: its forecast variances' calibration, "shipped" (fitted for this release,
-    # vehicle_agent/prediction/checkpoints/kalman_calibration.json), "off" (the filter's raw
-    # variances) or a calibration file written by `launch-scenario calibrate-kalman`.
-    kalman_calibration: str = "shipped"
-    position_quantum_m: float = 0.08  # forecast offsets on the wire: max reconstruction error = quantum / 2 = 0.04 m
-    channel_profile: str = "none"  # netem profile applied to packets this vehicle receives
+    prediction: PredictionConfig = PredictionConfig()
     link: LinkConfig = LinkConfig()
     clock: ClockConfig = ClockConfig()
     tracker: TrackerConfig = TrackerConfig()
@@ -374,39 +429,10 @@ class AgentConfig:
     def __post_init__(self) -> None:
         if not self.vehicle_id or "/" in self.vehicle_id or "*" in self.vehicle_id:
             raise ValueError(f"vehicle_id must be a non-empty name without '/' or '*', got {self.vehicle_id!r}")
-        for name in (
-            "frame_rate_hz",
-            "prediction_rate_hz",
-            "broadcast_rate_hz",
-            "prediction_horizon_s",
-            "prediction_step_s",
-            "position_quantum_m",
-        ):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.prediction_step_s > self.prediction_horizon_s:
-            raise ValueError(f"prediction_step_s ({self.prediction_step_s}) exceeds prediction_horizon_s ({self.prediction_horizon_s})")
+        if not self.frame_rate_hz > 0:
+            raise ValueError(f"frame_rate_hz must be positive, got {self.frame_rate_hz}")
         if self.vehicle_id in self.peers:
             raise ValueError(f"vehicle {self.vehicle_id!r} lists itself among its peers")
-        object.__setattr__(self, "predictor", PredictorKind(self.predictor))
-        if self.predictor_checkpoint is not None:
-            if not isinstance(self.predictor_checkpoint, str) or not self.predictor_checkpoint.strip():
-                raise ValueError(f"predictor_checkpoint must be a file path or unset, got {self.predictor_checkpoint!r}")
-            if not self.predictor.learned:
-                learned = " or ".join(repr(kind.value) for kind in PredictorKind if kind.learned)
-                raise ValueError(
-                    f"predictor_checkpoint is set ({self.predictor_checkpoint!r}) but predictor {self.predictor.value!r} reads "
-                    "no checkpoint; "
-                    f"choose predictor {learned}, or remove predictor_checkpoint"
-                )
-        if not isinstance(self.kalman_calibration, str) or not self.kalman_calibration.strip():
-            raise ValueError(f"kalman_calibration must be 'shipped', 'off' or a calibration file path, got {self.kalman_calibration!r}")
-        if self.kalman_calibration != "shipped" and self.predictor is not PredictorKind.KALMAN:
-            raise ValueError(
-                f"kalman_calibration is set ({self.kalman_calibration!r}) but predictor {self.predictor.value!r} is not the "
-                "Kalman predictor; "
-                "remove kalman_calibration or use predictor 'kf'"
-            )
         if self.tracker.kind is TrackerKind.GT_ID and not self.perception.detector.provides_ids:
             raise ValueError(
                 f"tracker.kind 'gt_id' associates by ground-truth id, which perception.detector {self.perception.detector.value!r} "
@@ -424,10 +450,6 @@ class AgentConfig:
     @property
     def evaluation_range_m(self) -> float:
         return self.perception.range_m if self.eval_range_m is None else self.eval_range_m
-
-    @property
-    def horizon_steps(self) -> int:
-        return int(round(self.prediction_horizon_s / self.prediction_step_s))
 
     def to_json(self) -> dict[str, Any]:
         return _jsonable(dataclasses.asdict(self))

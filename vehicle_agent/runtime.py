@@ -138,10 +138,10 @@ class AgentRuntime:
         self.signer = PacketSigner(key_from_hex(link.signing_key_hex))
         verifier = PacketVerifier({peer: key_from_hex(key) for peer, key in link.peer_public_keys.items() if peer in config.peers})
         freshness = Freshness(max_age_ns=int(link.max_packet_age_s * 1e9), future_tolerance_ns=int(link.future_tolerance_s * 1e9))
-        self.inbox = Inbox(config.vehicle_id, config.peers, make_channel(config.channel_profile, config.seed), verifier, freshness)
+        self.inbox = Inbox(config.vehicle_id, config.peers, make_channel(config.link.channel_profile, config.seed), verifier, freshness)
         compiled.warm_up(["codec"])  # compiled codec loops ready before the first packet arrives
         self.left_out = LeftOutTracker()
-        self.broadcast_gate = RateGate(config.broadcast_rate_hz)
+        self.broadcast_gate = RateGate(config.link.broadcast_rate_hz)
         self.control: queue.Queue[ControlMessage] = queue.Queue()
         self.stats = AgentStats()
         self.sequence = 0
@@ -283,7 +283,7 @@ class AgentRuntime:
         wall_start_ns, gps_start_ns, gps_end_ns = start.wall_start_ns, start.gps_start_ns, start.gps_end_ns
         self._realtime_offset_ns = gps_start_ns - wall_start_ns
         cfg = self.config
-        period_ns = int(1e9 / max(cfg.frame_rate_hz, cfg.prediction_rate_hz, cfg.broadcast_rate_hz))
+        period_ns = int(1e9 / max(cfg.frame_rate_hz, cfg.prediction.rate_hz, cfg.link.broadcast_rate_hz))
         tick = 0
         late_ticks = 0
         while True:
@@ -352,7 +352,7 @@ class AgentRuntime:
             gps_send_time_ns=output.local_time_ns,  # stamped with the local clock ...
             sender_pose=pose,
             forecasts=forecasts,
-            position_quantum_m=self.config.position_quantum_m,
+            position_quantum_m=self.config.link.position_quantum_m,
             clock_offset_ns=self.stack.clock.stated_offset_ns(output.gps_time_ns),  # ... and its stated offset
         )
         peers_xy = np.array(list(self.inbox.peer_xy.values()), dtype=np.float64).reshape(-1, 2)

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from vehicle_agent.clock import LocalClock, RateGate
-from vehicle_agent.config import AgentConfig, DetectorKind, PerceptionConfig, PredictorKind, TrackerKind
+from vehicle_agent.config import AgentConfig, DetectorKind, PerceptionConfig, PredictionConfig, PredictorKind, TrackerConfig, TrackerKind
 from vehicle_agent.perception.detections import Detections, SceneReplay, detect_gt, detect_gt_occluded
 from vehicle_agent.perception.mot import MultiObjectTracker
 from vehicle_agent.perception.noisy import NoisyDetector
@@ -45,13 +45,13 @@ class VehicleStack:
         self.ego_index = scenario.index_of(config.object_id)
         self.replay = SceneReplay(scenario, config.object_id, config.perception.range_m, config.perception.n_rays)
         self._detect = make_detector(config.perception, config.replay_path, config.seed, config.vehicle_id, scenario, self.replay)
-        self.tracker = make_tracker(config)
+        self.tracker = make_tracker(config.tracker)
         # Scored outside the timed part of a step: evaluation is not part of the vehicle's cycle.
         self.tracking_evaluator = TrackingEvaluator(scenario, config.object_id, config.perception.range_m)
-        self.predictor = make_predictor(config)
+        self.predictor = make_predictor(config.prediction, config.tracker.accel_noise_std_mps2, config.frame_rate_hz)
         self.clock = LocalClock(config.clock, int(scenario.timestamps_ns[0]))
         self.frame_gate = RateGate(config.frame_rate_hz)
-        self.prediction_gate = RateGate(config.prediction_rate_hz)
+        self.prediction_gate = RateGate(config.prediction.rate_hz)
         self.last_frame_index: int | None = None
         self.last_frame_local_ns: int | None = None
         self.detections_seen = 0
@@ -103,8 +103,8 @@ class VehicleStack:
             forecasts = self.predictor.predict(
                 self.tracker.tracks,
                 self.last_frame_local_ns,
-                self.config.prediction_step_s,
-                self.config.horizon_steps,
+                self.config.prediction.step_s,
+                self.config.prediction.horizon_steps,
             )
         runtime_s = time.perf_counter() - started
         if tracked_frame is not None:
@@ -147,20 +147,21 @@ def make_detector(
     raise ValueError(f"unknown detector {kind!r}")
 
 
-def predictor_checkpoint_path(config: AgentConfig) -> Path:
+def predictor_checkpoint_path(prediction: PredictionConfig) -> Path:
     """The checkpoint a learned predictor reads: the configured one, else the one shipped for its kind."""
-    if config.predictor_checkpoint is not None:
-        return Path(config.predictor_checkpoint)
+    if prediction.checkpoint is not None:
+        return Path(prediction.checkpoint)
     from vehicle_agent.prediction.checkpoint import shipped_checkpoint
 
-    return shipped_checkpoint(config.predictor.value)
+    return shipped_checkpoint(prediction.kind.value)
 
 
-def make_predictor(config: AgentConfig) -> Predictor:
+def make_predictor(prediction: PredictionConfig, accel_noise_std_mps2: float, frame_rate_hz: float) -> Predictor:
     """The configured predictor; a learned one is loaded and checked against the agent's step,
-    horizon and frame rate here, so a bad checkpoint fails the agent at start-up."""
-    if config.predictor is PredictorKind.KALMAN:
-        return KalmanPredictor(config.tracker.accel_noise_std_mps2, load_calibration(config.kalman_calibration))
+    horizon and frame rate here, so a bad checkpoint fails the agent at start-up.
+    accel_noise_std_mps2: the tracker's process noise, which the Kalman rollout continues."""
+    if prediction.kind is PredictorKind.KALMAN:
+        return KalmanPredictor(accel_noise_std_mps2, load_calibration(prediction.kalman_calibration))
     # torch is imported only for the learned predictors: a KF agent stays small and starts fast.
     import torch
 
@@ -169,17 +170,18 @@ def make_predictor(config: AgentConfig) -> Predictor:
 
     # One process per vehicle on a shared machine: intra-op threads would only contend.
     torch.set_num_threads(1)
-    path = predictor_checkpoint_path(config)
-    checkpoint = load_checkpoint(path, expected_kind=config.predictor.value)
+    path = predictor_checkpoint_path(prediction)
+    checkpoint = load_checkpoint(path, expected_kind=prediction.kind.value)
     try:
-        predictor = LearnedPredictor(checkpoint.network(path), checkpoint.config, frame_period_s=1.0 / config.frame_rate_hz)
-        predictor.check_output(config.prediction_step_s, config.horizon_steps)
+        predictor = LearnedPredictor(checkpoint.network(path), checkpoint.config, frame_period_s=1.0 / frame_rate_hz)
+        predictor.check_output(prediction.step_s, prediction.horizon_steps)
     except ValueError as error:
         raise ValueError(f"predictor checkpoint {path}: {error}") from None
     return predictor
 
 
-def make_tracker(config: AgentConfig) -> Tracker:
-    if config.tracker.kind is TrackerKind.MOT:
-        return MultiObjectTracker(config.tracker)
-    return GroundTruthIdTracker(config.tracker)
+def make_tracker(tracker: TrackerConfig) -> Tracker:
+    """The configured tracker: by ground-truth id, or detection-based (MOT)."""
+    if tracker.kind is TrackerKind.MOT:
+        return MultiObjectTracker(tracker)
+    return GroundTruthIdTracker(tracker)

@@ -96,7 +96,7 @@ def test_a_bad_channel_profile_is_refused_before_anything_starts(tmp_path: Path)
     unknown = launch(["run", "--netem", "carrier-pigeon", "--out", str(tmp_path / "run"), "--no-progress"])
     assert unknown.returncode == 2 and "carrier-pigeon" in unknown.stderr
     fleet = tmp_path / "fleet.toml"  # the same profile from a fleet file: refused as early
-    fleet.write_text(f'[defaults]\nchannel_profile = "{bad}"\n')
+    fleet.write_text(f'[defaults]\nlink = {{ channel_profile = "{bad}" }}\n')
     from_fleet = launch(["run", "--fleet", str(fleet), "--out", str(tmp_path / "run"), "--no-progress"])
     assert from_fleet.returncode == 2 and "range_m" in from_fleet.stderr
     assert not (tmp_path / "run").exists()

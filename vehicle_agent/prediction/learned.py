@@ -284,7 +284,7 @@ class LearnedPredictor:
         """Fail at start-up, not at the first tick, if the agent asks for what the model cannot give."""
         if not math.isclose(step_s, self.config.step_s, rel_tol=1e-6):
             raise ValueError(
-                f"prediction_step_s {step_s} s differs from the {self.config.kind} checkpoint's step of {self.config.step_s} s"
+                f"prediction.step_s {step_s} s differs from the {self.config.kind} checkpoint's step of {self.config.step_s} s"
             )
         if n_steps > self.config.horizon_steps:
             raise ValueError(

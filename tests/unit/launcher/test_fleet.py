@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from launcher.fleet import FUSION_OFF, FleetVehicle, FusionChoice, fleet_vehicles, load_fleet_file, resolve_agent_configs
+from launcher.fleet import FUSION_OFF, FleetSpec, FleetVehicle, FusionChoice, fleet_vehicles, resolve_agent_configs
 from vehicle_agent.config import FUSION_METHODS, AgentConfig, ClockConfig, RunMode
 from vehicle_agent.scenario.model import Scenario
 
@@ -55,40 +55,44 @@ def _resolve(vehicles: list[FleetVehicle]) -> list[AgentConfig]:
     "fleet", [None, {}, {"defaults": {}}, {"vehicle": []}], ids=["none", "empty", "defaults-only", "empty-vehicle-list"]
 )
 def test_no_vehicles_runs_every_iv(fleet: dict[str, Any] | None, scenario: Scenario) -> None:
-    vehicles = fleet_vehicles(fleet, scenario)
+    vehicles = fleet_vehicles(FleetSpec.parse(fleet), scenario)
     assert [(v.vehicle_id, v.object_id) for v in vehicles] == [("iv_0", 10), ("iv_1", 20), ("iv_2", 30)]
     assert all(v.settings == {} for v in vehicles)
 
 
 def test_defaults_apply_and_vehicle_overrides_win(scenario: Scenario) -> None:
     fleet = {
-        "defaults": {"perception": {"range_m": 60.0}, "prediction_horizon_s": 2.0, "clock": {"offset_s": 0.01, "drift_ppm": 5.0}},
+        "defaults": {"perception": {"range_m": 60.0}, "prediction": {"horizon_s": 2.0}, "clock": {"offset_s": 0.01, "drift_ppm": 5.0}},
         "vehicle": [
-            {"id": "north", "iv_index": 0, "prediction_horizon_s": 3.0, "clock": {"drift_ppm": 20.0}},
+            {"id": "north", "iv_index": 0, "prediction": {"horizon_s": 3.0}, "clock": {"drift_ppm": 20.0}},
             {"id": "south", "iv_index": 2},
         ],
     }
-    north, south = fleet_vehicles(fleet, scenario)
+    north, south = fleet_vehicles(FleetSpec.parse(fleet), scenario)
     assert (north.vehicle_id, north.object_id) == ("north", 10)
     assert (south.vehicle_id, south.object_id) == ("south", 30)
-    assert north.settings == {"perception": {"range_m": 60.0}, "prediction_horizon_s": 3.0, "clock": {"offset_s": 0.01, "drift_ppm": 20.0}}
+    assert north.settings == {
+        "perception": {"range_m": 60.0},
+        "prediction": {"horizon_s": 3.0},
+        "clock": {"offset_s": 0.01, "drift_ppm": 20.0},
+    }
     assert south.settings == fleet["defaults"]
     # The merge must not write the override back into the shared defaults.
     assert fleet["defaults"]["clock"] == {"offset_s": 0.01, "drift_ppm": 5.0}
     configs = _resolve([north, south])
     assert configs[0].clock == ClockConfig(offset_s=0.01, drift_ppm=20.0)
-    assert configs[0].prediction_horizon_s == 3.0 and configs[1].prediction_horizon_s == 2.0
+    assert configs[0].prediction.horizon_s == 3.0 and configs[1].prediction.horizon_s == 2.0
     assert configs[0].perception.range_m == configs[1].perception.range_m == 60.0
 
 
 def test_select_by_object_id(scenario: Scenario) -> None:
-    vehicles = fleet_vehicles({"vehicle": [{"id": "a", "object_id": 30}, {"id": "b", "object_id": 10}]}, scenario)
+    vehicles = fleet_vehicles(FleetSpec.parse({"vehicle": [{"id": "a", "object_id": 30}, {"id": "b", "object_id": 10}]}), scenario)
     assert [(v.vehicle_id, v.object_id) for v in vehicles] == [("a", 30), ("b", 10)]
     assert all("object_id" not in v.settings for v in vehicles)
 
 
 def test_vehicle_without_id_is_named_by_position(scenario: Scenario) -> None:
-    vehicles = fleet_vehicles({"vehicle": [{"iv_index": 1}, {"id": "x", "iv_index": 0}]}, scenario)
+    vehicles = fleet_vehicles(FleetSpec.parse({"vehicle": [{"iv_index": 1}, {"id": "x", "iv_index": 0}]}), scenario)
     assert [v.vehicle_id for v in vehicles] == ["iv_0", "x"]
     assert vehicles[0].object_id == 20
 
@@ -130,7 +134,7 @@ def test_vehicle_without_id_is_named_by_position(scenario: Scenario) -> None:
 )
 def test_invalid_fleets_rejected(fleet: dict[str, Any], match: str, scenario: Scenario) -> None:
     with pytest.raises(ValueError, match=match):
-        fleet_vehicles(fleet, scenario)
+        fleet_vehicles(FleetSpec.parse(fleet), scenario)
 
 
 def test_scenario_without_ivs_rejected() -> None:
@@ -155,7 +159,7 @@ def test_scenario_without_ivs_rejected() -> None:
 )
 def test_unknown_keys_name_the_file_the_table_and_the_key(fleet: dict[str, Any], match: str, scenario: Scenario) -> None:
     with pytest.raises(ValueError, match=match) as error:
-        fleet_vehicles(fleet, scenario, "fleet file f.toml")
+        fleet_vehicles(FleetSpec.parse(fleet, "fleet file f.toml"), scenario)
     assert "run_id" not in str(error.value) and "peers" not in str(error.value)  # the launcher's keys are no settings
 
 
@@ -164,14 +168,14 @@ def test_unknown_keys_name_the_file_the_table_and_the_key(fleet: dict[str, Any],
     [
         (
             {"perception": {"detector": "lidar"}},
-            r"\[\[vehicle\]\] #1 \(id 'iv_0', with \[defaults\]\)\.perception\.detector: 'lidar' is not one of",
+            r"\[defaults\] \(vehicle 'iv_0'\)\.perception\.detector: 'lidar' is not one of",
         ),
-        ({"frame_rate_hz": 0.0}, r"\(id 'iv_0', with \[defaults\]\): frame_rate_hz"),
+        ({"frame_rate_hz": 0.0}, r"\[defaults\] \(vehicle 'iv_0'\): frame_rate_hz"),
     ],
     ids=["bad-enum", "invalid-value"],
 )
 def test_bad_agent_settings_rejected_at_resolve(settings: dict[str, Any], match: str, scenario: Scenario) -> None:
-    vehicles = fleet_vehicles({"defaults": settings}, scenario)
+    vehicles = fleet_vehicles(FleetSpec.parse({"defaults": settings}), scenario)
     with pytest.raises(ValueError, match=match):
         _resolve(vehicles)
 
@@ -189,7 +193,7 @@ def test_resolve_gives_each_vehicle_the_others_as_peers(scenario: Scenario) -> N
 
 
 def test_single_vehicle_has_no_peers(scenario: Scenario) -> None:
-    (config,) = _resolve(fleet_vehicles({"vehicle": [{"id": "solo", "object_id": 20}]}, scenario))
+    (config,) = _resolve(fleet_vehicles(FleetSpec.parse({"vehicle": [{"id": "solo", "object_id": 20}]}), scenario))
     assert config.peers == ()
     assert config.object_id == 20
 
@@ -209,7 +213,8 @@ def test_load_fleet_file(tmp_path: Path, scenario: Scenario) -> None:
         'id = "iv_east"\n'
         "object_id = 30\n"
     )
-    fleet = load_fleet_file(path)
+    fleet = FleetSpec.load(path)
+    assert fleet.source == f"fleet file {path}" and [v.vehicle_id for v in fleet.vehicles] == ["iv_north", "iv_east"]
     configs = _resolve(fleet_vehicles(fleet, scenario))
     assert [(c.vehicle_id, c.object_id) for c in configs] == [("iv_north", 10), ("iv_east", 30)]
     assert configs[0].clock == ClockConfig(offset_s=0.05, drift_ppm=20.0)
@@ -221,12 +226,12 @@ def test_load_fleet_file_invalid_toml(tmp_path: Path) -> None:
     path = tmp_path / "bad.toml"
     path.write_text("[[vehicle]\nid = \n")
     with pytest.raises(ValueError, match="not valid TOML"):
-        load_fleet_file(path)
+        FleetSpec.load(path)
 
 
 def test_load_fleet_file_missing(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        load_fleet_file(tmp_path / "missing.toml")
+        FleetSpec.load(tmp_path / "missing.toml")
 
 
 def test_every_vehicle_gets_its_own_key_and_its_peers_public_keys(scenario: Scenario) -> None:
@@ -246,24 +251,55 @@ def test_every_vehicle_gets_its_own_key_and_its_peers_public_keys(scenario: Scen
 def test_fleet_file_key_is_used_and_a_shared_key_is_refused(scenario: Scenario) -> None:
     key = "11" * 32
     fleet = {"vehicle": [{"id": "a", "iv_index": 0, "link": {"signing_key_hex": key}}, {"id": "b", "iv_index": 1}]}
-    a, b = _resolve(fleet_vehicles(fleet, scenario))
+    a, b = _resolve(fleet_vehicles(FleetSpec.parse(fleet), scenario))
     assert a.link.signing_key_hex == key and b.link.signing_key_hex != key
     with pytest.raises(ValueError, match="share a signing key"):
-        _resolve(fleet_vehicles({"defaults": {"link": {"signing_key_hex": key}}}, scenario))
+        _resolve(fleet_vehicles(FleetSpec.parse({"defaults": {"link": {"signing_key_hex": key}}}), scenario))
     with pytest.raises(ValueError, match="peer_public_keys is set by the launcher"):
-        fleet_vehicles({"vehicle": [{"id": "a", "iv_index": 0, "link": {"peer_public_keys": {}}}]}, scenario)
+        fleet_vehicles(FleetSpec.parse({"vehicle": [{"id": "a", "iv_index": 0, "link": {"peer_public_keys": {}}}]}), scenario)
     with pytest.raises(ValueError, match="64 hex digits"):
-        _resolve(fleet_vehicles({"vehicle": [{"id": "a", "iv_index": 0, "link": {"signing_key_hex": "abc"}}]}, scenario))
+        _resolve(fleet_vehicles(FleetSpec.parse({"vehicle": [{"id": "a", "iv_index": 0, "link": {"signing_key_hex": "abc"}}]}), scenario))
 
 
 def test_with_channel_sets_every_vehicle_profile(scenario: Scenario) -> None:
     from launcher.fleet import with_channel
 
-    fleet = {"vehicle": [{"id": "a", "iv_index": 0, "channel_profile": "none"}, {"id": "b", "iv_index": 1}]}
-    configs = _resolve(fleet_vehicles(with_channel(fleet, "paper-delay"), scenario))
-    assert [c.channel_profile for c in configs] == ["paper-delay", "paper-delay"]
-    assert fleet["vehicle"][0]["channel_profile"] == "none"  # the caller's fleet is not modified
+    fleet = {"vehicle": [{"id": "a", "iv_index": 0, "link": {"channel_profile": "none"}}, {"id": "b", "iv_index": 1}]}
+    configs = _resolve(fleet_vehicles(FleetSpec.parse(fleet), scenario))
+    overridden = with_channel(configs, "paper-delay")
+    assert [c.link.channel_profile for c in overridden] == ["paper-delay", "paper-delay"]
+    assert [c.link.channel_profile for c in configs] == ["none", "none"]  # the resolved configs are not modified
+    assert [c.link.signing_key_hex for c in overridden] == [c.link.signing_key_hex for c in configs]
+
+
+@pytest.mark.parametrize(("choice", "enabled", "method"), [("ivw", True, "ivw"), ("gp-exact", True, "gp-exact"), ("off", False, "none")])
+def test_with_fusion_sets_every_vehicle_fuser(choice: str, enabled: bool, method: str, scenario: Scenario) -> None:
+    from launcher.fleet import with_fusion
+
+    fleet = {"vehicle": [{"id": "a", "iv_index": 0, "fusion": {"method": "none", "min_streak": 3}}, {"id": "b", "iv_index": 1}]}
+    configs = with_fusion(_resolve(fleet_vehicles(FleetSpec.parse(fleet), scenario)), choice)
+    assert [c.fusion.enabled for c in configs] == [enabled, enabled]
+    if enabled:
+        assert [c.fusion.method for c in configs] == [method, method]
+    assert configs[0].fusion.min_streak == 3  # the vehicle's other fusion settings stay
 
 
 def test_fusion_choices_are_the_fusers_and_off() -> None:
     assert [choice.value for choice in FusionChoice] == [*FUSION_METHODS, FUSION_OFF]
+
+
+def test_a_bad_fleet_file_is_refused_before_any_scenario(tmp_path: Path) -> None:
+    path = tmp_path / "fleet.toml"
+    path.write_text("[defaults]\nperception = { rang_m = 40.0 }\n")
+    with pytest.raises(ValueError, match=rf"fleet file {path} \[defaults\]: unknown key 'perception.rang_m'"):
+        FleetSpec.load(path)  # no scenario is needed to find it
+
+
+def test_a_bad_value_in_a_vehicle_table_names_that_table(scenario: Scenario) -> None:
+    tables = {
+        "defaults": {"frame_rate_hz": 20.0},
+        "vehicle": [{"id": "a", "iv_index": 0}, {"id": "b", "iv_index": 1, "frame_rate_hz": -1.0}],
+    }
+    fleet = FleetSpec.parse(tables, "fleet file f.toml")
+    with pytest.raises(ValueError, match=r"f.toml \[\[vehicle\]\] #2 \(vehicle 'b', with \[defaults\]\): frame_rate_hz must be positive"):
+        _resolve(fleet_vehicles(fleet, scenario))

@@ -16,6 +16,7 @@ from vehicle_agent.config import (
     DetectorKind,
     NoisyDetectorConfig,
     PerceptionConfig,
+    PredictionConfig,
     PredictorKind,
     ReplayDetectorConfig,
     RunMode,
@@ -45,9 +46,8 @@ def test_save_load_round_trip_with_nested_configs_and_enums(tmp_path: Path) -> N
     config = _config(
         mode=RunMode.REALTIME,
         perception=PerceptionConfig(detector=DetectorKind.GT),
-        predictor=PredictorKind.KALMAN,
+        prediction=PredictionConfig(kind=PredictorKind.KALMAN, horizon_s=3.0),
         eval_range_m=80.0,
-        prediction_horizon_s=3.0,
         clock=ClockConfig(offset_s=0.05, drift_ppm=-12.5),
         tracker=TrackerConfig(lifetime_frames=3, size_ema_alpha=0.5, cov_trace_history=20),
     )
@@ -66,7 +66,7 @@ def test_saved_json_is_plain(tmp_path: Path) -> None:
     _config(mode=RunMode.LOCKSTEP).save(path)
     data = json.loads(path.read_text())
     # Enums are written by value and nested dataclasses as objects: readable by non-Python tools.
-    assert data["mode"] == "lockstep" and data["perception"]["detector"] == "gt_occ" and data["predictor"] == "kf"
+    assert data["mode"] == "lockstep" and data["perception"]["detector"] == "gt_occ" and data["prediction"]["kind"] == "kf"
     assert data["peers"] == ["iv_1", "iv_2"]
     assert data["clock"] == {"offset_s": 0.0, "drift_ppm": 0.0, "offset_known": True}
     assert data["tracker"]["lifetime_frames"] == 5
@@ -81,30 +81,29 @@ def test_from_json_defaults_for_missing_optional_fields() -> None:
     assert config.mode is RunMode.LOCKSTEP
 
 
-@pytest.mark.parametrize(
-    "field",
-    [
-        "frame_rate_hz",
-        "prediction_rate_hz",
-        "broadcast_rate_hz",
-        "prediction_horizon_s",
-        "prediction_step_s",
-        "position_quantum_m",
-    ],
-)
 @pytest.mark.parametrize("value", [0.0, -1.0], ids=["zero", "negative"])
-def test_non_positive_values_rejected(field: str, value: float) -> None:
-    with pytest.raises(ValueError, match=field):
-        _config(**{field: value})
+def test_non_positive_values_rejected(value: float) -> None:
+    with pytest.raises(ValueError, match="frame_rate_hz must be positive"):
+        _config(frame_rate_hz=value)
+    for field in ("broadcast_rate_hz", "position_quantum_m"):
+        with pytest.raises(ValueError, match=f"agent config.link: link.{field} must be positive"):
+            AgentConfig.from_json({**_base(peers=["iv_1"]), "link": {field: value}})
+
+
+@pytest.mark.parametrize("field", ["rate_hz", "horizon_s", "step_s"])
+@pytest.mark.parametrize("value", [0.0, -1.0], ids=["zero", "negative"])
+def test_non_positive_prediction_values_rejected_with_their_place(field: str, value: float) -> None:
+    with pytest.raises(ValueError, match=f"agent config.prediction: prediction.{field} must be positive"):
+        AgentConfig.from_json({**_base(peers=["iv_1"]), "prediction": {field: value}})
 
 
 def test_horizon_shorter_than_step_rejected() -> None:
-    with pytest.raises(ValueError, match="prediction_step_s"):
-        _config(prediction_horizon_s=0.05, prediction_step_s=0.1)
+    with pytest.raises(ValueError, match=r"prediction.step_s \(0.1\) exceeds prediction.horizon_s"):
+        PredictionConfig(horizon_s=0.05, step_s=0.1)
 
 
 def test_horizon_equal_to_step_is_one_step() -> None:
-    assert _config(prediction_horizon_s=0.5, prediction_step_s=0.5).horizon_steps == 1
+    assert PredictionConfig(horizon_s=0.5, step_s=0.5).horizon_steps == 1
 
 
 @pytest.mark.parametrize("threshold", [-0.01, 1.01], ids=["below", "above"])
@@ -134,6 +133,15 @@ def test_perception_values_refused_with_their_place(field: str, value: float) ->
         ("occlusion_threshold", "perception.occlusion_threshold"),
         ("n_rays", "perception.n_rays"),
         ("detectors", "perception.replay and perception.noisy"),
+        ("predictor", "prediction.kind"),
+        ("predictor_checkpoint", "prediction.checkpoint"),
+        ("kalman_calibration", "prediction.kalman_calibration"),
+        ("prediction_rate_hz", "prediction.rate_hz"),
+        ("prediction_horizon_s", "prediction.horizon_s"),
+        ("prediction_step_s", "prediction.step_s"),
+        ("broadcast_rate_hz", "link.broadcast_rate_hz"),
+        ("position_quantum_m", "link.position_quantum_m"),
+        ("channel_profile", "link.channel_profile"),
     ],
 )
 def test_a_setting_that_moved_names_its_new_place(key: str, place: str) -> None:
@@ -162,10 +170,11 @@ def test_unknown_nested_key_rejected_with_its_path() -> None:
         AgentConfig.from_json({**_base(peers=["iv_1"]), "clock": {"drift_pmm": 3.0}})
 
 
-@pytest.mark.parametrize(("field", "value"), [("mode", "fast"), ("predictor", "gru")], ids=["mode", "predictor"])
-def test_bad_enum_value_rejected_with_field_name(field: str, value: str) -> None:
-    with pytest.raises(ValueError, match=field):
-        AgentConfig.from_json({**_base(peers=["iv_1"]), field: value})
+def test_bad_enum_value_rejected_with_field_name() -> None:
+    with pytest.raises(ValueError, match="mode"):
+        AgentConfig.from_json({**_base(peers=["iv_1"]), "mode": "fast"})
+    with pytest.raises(ValueError, match="prediction.kind: 'gru' is not one of"):
+        AgentConfig.from_json({**_base(peers=["iv_1"]), "prediction": {"kind": "gru"}})
 
 
 def test_bad_detector_rejected_with_its_place() -> None:
@@ -224,7 +233,7 @@ def test_non_mapping_rejected() -> None:
     ids=["2s", "3s", "quarter-steps", "float-rounding"],
 )
 def test_horizon_steps(horizon_s: float, step_s: float, steps: int) -> None:
-    assert _config(prediction_horizon_s=horizon_s, prediction_step_s=step_s).horizon_steps == steps
+    assert PredictionConfig(horizon_s=horizon_s, step_s=step_s).horizon_steps == steps
 
 
 def test_evaluation_range_defaults_to_perception_range() -> None:
@@ -355,7 +364,7 @@ def test_mot_tracker_config_validation(field: str, value: Any) -> None:
 def test_fleet_file_chooses_detector_and_tracker_per_vehicle() -> None:
     import tomllib
 
-    from launcher.fleet import fleet_vehicles, resolve_agent_configs
+    from launcher.fleet import FleetSpec, fleet_vehicles, resolve_agent_configs
     from vehicle_agent.scenario.model import Scenario
 
     fleet = tomllib.loads(
@@ -393,7 +402,7 @@ def test_fleet_file_chooses_detector_and_tracker_per_vehicle() -> None:
         iv_ids=(0, 1),
     )
     a, b = resolve_agent_configs(
-        fleet_vehicles(fleet, scenario),
+        fleet_vehicles(FleetSpec.parse(fleet), scenario),
         run_id="r",
         scenario_path=Path("/s.npz"),
         router_endpoint="tcp/127.0.0.1:1",
@@ -412,24 +421,24 @@ def test_fleet_file_chooses_detector_and_tracker_per_vehicle() -> None:
 
 @pytest.mark.parametrize("kind", ["kf", "lstm", "transformer"])
 def test_predictor_kinds_parse_and_round_trip(tmp_path: Path, kind: str) -> None:
-    config = AgentConfig.from_json({**_base(peers=["iv_1"]), "predictor": kind})
-    assert config.predictor is PredictorKind(kind) and config.predictor_checkpoint is None
-    assert config.predictor.learned == (kind != "kf")
+    config = AgentConfig.from_json({**_base(peers=["iv_1"]), "prediction": {"kind": kind}})
+    assert config.prediction.kind is PredictorKind(kind) and config.prediction.checkpoint is None
+    assert config.prediction.kind.learned == (kind != "kf")
     path = tmp_path / "cfg.json"
     config.save(path)
     assert AgentConfig.load(path) == config
 
 
 def test_kalman_predictor_is_the_default() -> None:
-    assert _config().predictor is PredictorKind.KALMAN
+    assert _config().prediction.kind is PredictorKind.KALMAN
 
 
 def test_learned_predictor_with_a_checkpoint_round_trips(tmp_path: Path) -> None:
-    config = AgentConfig.from_json({**_base(peers=["iv_1"]), "predictor": "lstm", "predictor_checkpoint": "models/lstm_23.pt"})
-    assert config.predictor is PredictorKind.LSTM and config.predictor_checkpoint == "models/lstm_23.pt"
+    config = AgentConfig.from_json({**_base(peers=["iv_1"]), "prediction": {"kind": "lstm", "checkpoint": "models/lstm_23.pt"}})
+    assert config.prediction.kind is PredictorKind.LSTM and config.prediction.checkpoint == "models/lstm_23.pt"
     path = tmp_path / "cfg.json"
     config.save(path)
-    assert json.loads(path.read_text())["predictor_checkpoint"] == "models/lstm_23.pt"
+    assert json.loads(path.read_text())["prediction"]["checkpoint"] == "models/lstm_23.pt"
     assert AgentConfig.load(path) == config
 
 
@@ -437,31 +446,31 @@ def test_learned_predictor_with_a_checkpoint_round_trips(tmp_path: Path) -> None
     ("data", "message"),
     [
         (
-            {"predictor": "kf", "predictor_checkpoint": "lstm.pt"},
-            r"predictor_checkpoint is set \('lstm.pt'\) but predictor 'kf' reads no checkpoint",
+            {"kind": "kf", "checkpoint": "lstm.pt"},
+            r"prediction.checkpoint is set \('lstm.pt'\) but prediction.kind 'kf' reads no checkpoint",
         ),
-        ({"predictor_checkpoint": "x.pt"}, "predictor 'kf' reads no checkpoint"),
-        ({"predictor": "lstm", "predictor_checkpoint": " "}, "predictor_checkpoint must be a file path"),
-        ({"predictor": "lstm", "predictor_checkpoint": 3}, "predictor_checkpoint must be a file path"),
-        ({"predictor": "rnn"}, r"predictor: 'rnn' is not one of 'kf', 'lstm', 'transformer'"),
+        ({"checkpoint": "x.pt"}, "prediction.kind 'kf' reads no checkpoint"),
+        ({"kind": "lstm", "checkpoint": " "}, "prediction.checkpoint must be a file path"),
+        ({"kind": "lstm", "checkpoint": 3}, "prediction.checkpoint must be a file path"),
+        ({"kind": "rnn"}, r"prediction.kind: 'rnn' is not one of 'kf', 'lstm', 'transformer'"),
     ],
     ids=["kf-with-checkpoint", "default-kf-with-checkpoint", "empty-path", "not-a-string", "unknown-kind"],
 )
 def test_predictor_errors_name_the_field(data: dict[str, Any], message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        AgentConfig.from_json({**_base(peers=["iv_1"]), **data})
+        AgentConfig.from_json({**_base(peers=["iv_1"]), "prediction": data})
 
 
 def test_fleet_file_chooses_the_predictor() -> None:
     import tomllib
 
-    from launcher.fleet import fleet_vehicles, resolve_agent_configs
+    from launcher.fleet import FleetSpec, fleet_vehicles, resolve_agent_configs
     from vehicle_agent.scenario.urban import generate_urban
 
     fleet = tomllib.loads(
         """
         [defaults]
-        predictor = "lstm"
+        prediction = { kind = "lstm" }
 
         [[vehicle]]
         id = "a"
@@ -470,11 +479,16 @@ def test_fleet_file_chooses_the_predictor() -> None:
         [[vehicle]]
         id = "b"
         iv_index = 1
-        predictor = "kf"
+        prediction = { kind = "kf" }
         """
     )
     scenario = generate_urban(0)
     configs = resolve_agent_configs(
-        fleet_vehicles(fleet, scenario), run_id="r", scenario_path=Path("s.npz"), router_endpoint="tcp/127.0.0.1:1", mode="lockstep", seed=0
+        fleet_vehicles(FleetSpec.parse(fleet), scenario),
+        run_id="r",
+        scenario_path=Path("s.npz"),
+        router_endpoint="tcp/127.0.0.1:1",
+        mode="lockstep",
+        seed=0,
     )
-    assert [c.predictor for c in configs] == [PredictorKind.LSTM, PredictorKind.KALMAN]
+    assert [c.prediction.kind for c in configs] == [PredictorKind.LSTM, PredictorKind.KALMAN]

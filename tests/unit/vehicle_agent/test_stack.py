@@ -7,7 +7,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vehicle_agent.config import AgentConfig, ClockConfig, DetectorKind, PerceptionConfig, ReplayDetectorConfig, TrackerConfig, TrackerKind
+from vehicle_agent.config import (
+    AgentConfig,
+    ClockConfig,
+    DetectorKind,
+    PerceptionConfig,
+    PredictionConfig,
+    ReplayDetectorConfig,
+    TrackerConfig,
+    TrackerKind,
+)
 from vehicle_agent.perception.detections import UNKNOWN_ID
 from vehicle_agent.perception.mot import MultiObjectTracker
 from vehicle_agent.perception.replay_detections import save_detection_table_csv
@@ -60,7 +69,7 @@ def test_every_tick_perceives_and_predicts_at_10_hz() -> None:
 
 def test_lower_rates_skip_ticks() -> None:
     scene = _scene()
-    stack = VehicleStack(_config(frame_rate_hz=5.0, prediction_rate_hz=2.5), scene)
+    stack = VehicleStack(_config(frame_rate_hz=5.0, prediction=PredictionConfig(rate_hz=2.5)), scene)
     outputs = [stack.step(int(t)) for t in scene.timestamps_ns]
     frames = [o.frame_index for o in outputs if o.frame_index is not None]
     predictions = [k for k, o in enumerate(outputs) if o.forecasts is not None]
@@ -269,7 +278,7 @@ def test_learned_stack_forecasts_every_track_including_short_histories(kind: str
     from vehicle_agent.prediction.learned import LearnedPredictor
 
     scene = _scene_with_a_newcomer()
-    stack = VehicleStack(_config(predictor=kind), scene)  # the shipped checkpoint
+    stack = VehicleStack(_config(prediction=PredictionConfig(kind=kind)), scene)  # the shipped checkpoint
     assert isinstance(stack.predictor, LearnedPredictor) and stack.predictor.config.kind == kind
     outputs = [stack.step(int(t)) for t in scene.timestamps_ns]
     assert all(o.forecasts is not None for o in outputs)
@@ -291,8 +300,7 @@ def test_learned_stack_forecasts_every_track_including_short_histories(kind: str
 def test_learned_stack_with_the_mot_tracker_forecasts_its_confirmed_tracks(tmp_path: Path) -> None:
     scene = _scene_with_a_newcomer()
     config = _config(
-        predictor="lstm",
-        predictor_checkpoint=str(_random_checkpoint(tmp_path / "tiny.pt")),
+        prediction=PredictionConfig(kind="lstm", checkpoint=str(_random_checkpoint(tmp_path / "tiny.pt"))),
         perception=PerceptionConfig(detector=DetectorKind.NOISY),
         tracker=TrackerConfig(kind=TrackerKind.MOT, min_hits=2),
         seed=1,
@@ -308,22 +316,22 @@ def test_learned_stack_with_the_mot_tracker_forecasts_its_confirmed_tracks(tmp_p
 def test_missing_checkpoint_fails_the_stack_naming_the_path(tmp_path: Path) -> None:
     path = tmp_path / "absent.pt"
     with pytest.raises(FileNotFoundError, match=f"predictor checkpoint {path} does not exist"):
-        VehicleStack(_config(predictor="lstm", predictor_checkpoint=str(path)), _scene())
+        VehicleStack(_config(prediction=PredictionConfig(kind="lstm", checkpoint=str(path))), _scene())
 
 
 def test_corrupt_or_wrong_kind_checkpoint_fails_the_stack_naming_the_path(tmp_path: Path) -> None:
     bad = tmp_path / "bad.pt"
     bad.write_text("not a checkpoint")
     with pytest.raises(ValueError, match=f"predictor checkpoint {bad} is not a readable checkpoint"):
-        VehicleStack(_config(predictor="lstm", predictor_checkpoint=str(bad)), _scene())
+        VehicleStack(_config(prediction=PredictionConfig(kind="lstm", checkpoint=str(bad))), _scene())
     lstm = _random_checkpoint(tmp_path / "lstm.pt")
     with pytest.raises(ValueError, match=f"predictor checkpoint {lstm} holds a 'lstm' model"):
-        VehicleStack(_config(predictor="transformer", predictor_checkpoint=str(lstm)), _scene())
+        VehicleStack(_config(prediction=PredictionConfig(kind="transformer", checkpoint=str(lstm))), _scene())
 
 
 def test_checkpoint_that_cannot_serve_the_agents_step_or_horizon_fails_at_start(tmp_path: Path) -> None:
     short = _random_checkpoint(tmp_path / "short.pt", horizon_steps=10)
     with pytest.raises(ValueError, match=f"predictor checkpoint {short}: prediction horizon of 20 steps"):
-        VehicleStack(_config(predictor="lstm", predictor_checkpoint=str(short)), _scene())
+        VehicleStack(_config(prediction=PredictionConfig(kind="lstm", checkpoint=str(short))), _scene())
     with pytest.raises(ValueError, match="differs from the lstm checkpoint's step"):
-        VehicleStack(_config(predictor="lstm", predictor_checkpoint=str(short), prediction_step_s=0.2), _scene())
+        VehicleStack(_config(prediction=PredictionConfig(kind="lstm", checkpoint=str(short), step_s=0.2)), _scene())

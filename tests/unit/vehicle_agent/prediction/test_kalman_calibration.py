@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vehicle_agent.config import AgentConfig
+from vehicle_agent.config import AgentConfig, PredictionConfig
 from vehicle_agent.prediction.kalman_calibration import (
     ALL_CLASSES,
     SHIPPED_PATH,
@@ -106,12 +106,12 @@ def test_shipped_calibration_loads_and_shrinks_the_filter_variances() -> None:
 
 def test_agent_config_checks_the_calibration_setting() -> None:
     base = {"run_id": "r", "vehicle_id": "v", "object_id": 0, "scenario_path": "s", "router_endpoint": "e", "peers": ()}
-    assert AgentConfig(**base).kalman_calibration == "shipped"
-    assert AgentConfig(**base, kalman_calibration="off").kalman_calibration == "off"
-    with pytest.raises(ValueError, match="kalman_calibration must be"):
-        AgentConfig(**base, kalman_calibration="  ")
+    assert AgentConfig(**base).prediction.kalman_calibration == "shipped"
+    assert AgentConfig.from_json({**base, "prediction": {"kalman_calibration": "off"}}).prediction.kalman_calibration == "off"
+    with pytest.raises(ValueError, match="prediction.kalman_calibration must be"):
+        PredictionConfig(kalman_calibration="  ")
     with pytest.raises(ValueError, match="is not the Kalman predictor"):
-        AgentConfig(**base, predictor="lstm", kalman_calibration="off")
+        PredictionConfig(kind="lstm", kalman_calibration="off")
 
 
 def test_predictor_scales_its_rollout_variance() -> None:
