@@ -8,7 +8,7 @@ A fleet file is TOML:
     [[vehicle]]
     id = "iv_north"
     iv_index = 0                  # the scenario's first IV (or: object_id = 17)
-    prediction_horizon_s = 3.0
+    prediction = { horizon_s = 3.0 }
     clock = { offset_s = 0.05, drift_ppm = 20.0 }
     link = { signing_key_hex = "<64 hex digits>" }   # this vehicle's Ed25519 private key
 
