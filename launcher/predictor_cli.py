@@ -4,6 +4,7 @@ evaluate-predictor, with the data they load (procedural seeds and the real excer
 from __future__ import annotations
 
 import dataclasses
+import enum
 import functools
 import inspect
 import sys
@@ -170,6 +171,11 @@ def train_predictor_command(
     )
 
 
+def _choice_type(name: str, values: tuple[str, ...]) -> Any:
+    """An enum of `values`: typer lists an enum option's values as its choices and refuses others."""
+    return enum.StrEnum(name, [(value, value) for value in values])
+
+
 def with_recipe_options(command: Callable[..., None]) -> Callable[..., None]:
     """`command` with its **recipe_fields spelled out for typer: one option per TrainingRecipe field,
     its flag, default and help from the field (vehicle_agent.prediction.recipe.option)."""
@@ -181,12 +187,17 @@ def with_recipe_options(command: Callable[..., None]) -> Callable[..., None]:
     ]
     recipe_hints = typing.get_type_hints(TrainingRecipe)
     for field in dataclasses.fields(TrainingRecipe):
-        option = typer.Option(field.default, field.metadata["flag"], help=field.metadata["help"])
-        params.append(inspect.Parameter(field.name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=recipe_hints[field.name]))
+        annotation: Any = recipe_hints[field.name]
+        default = field.default
+        if field.metadata["choices"]:  # an enum of the field's values, so --help lists them and typer checks them
+            annotation = _choice_type(f"{field.name}_choice", field.metadata["choices"])
+            default = annotation(field.default)
+        option = typer.Option(default, field.metadata["flag"], help=field.metadata["help"])
+        params.append(inspect.Parameter(field.name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=annotation))
 
     @functools.wraps(command)
     def spelled_out(**options: Any) -> None:
-        command(**options)
+        command(**{name: value.value if isinstance(value, enum.Enum) else value for name, value in options.items()})
 
     spelled_out.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     spelled_out.__annotations__ = {p.name: p.annotation for p in params}

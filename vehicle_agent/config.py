@@ -128,6 +128,7 @@ class PerceptionConfig:
     detectors that have any (only the chosen one's are used), the range and the occlusion rays."""
 
     detector: DetectorKind = DetectorKind.GT_OCC
+    frame_rate_hz: float = 10.0  # frames perceived per second (of the vehicle's own clock)
     range_m: float = 50.0  # targets farther from the sensor are not perceived
     occlusion_threshold: float = 0.75  # gt_occ and noisy: boxes scoring above this are not detected
     n_rays: int = 16  # rays cast per target by the occlusion test (paper Algorithm 3)
@@ -136,8 +137,9 @@ class PerceptionConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "detector", DetectorKind(self.detector))
-        if not self.range_m > 0:
-            raise ValueError(f"perception.range_m must be positive, got {self.range_m}")
+        for name in ("frame_rate_hz", "range_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"perception.{name} must be positive, got {getattr(self, name)}")
         if not 0.0 <= self.occlusion_threshold <= 1.0:
             raise ValueError(f"perception.occlusion_threshold must be in [0, 1], got {self.occlusion_threshold}")
         if self.n_rays < 1:
@@ -378,6 +380,7 @@ class PredictionConfig:
 # gets an error that names the new place (`moved_key_message`).
 MOVED_KEYS = {
     "detector": "perception.detector",
+    "frame_rate_hz": "perception.frame_rate_hz",
     "perception_range_m": "perception.range_m",
     "occlusion_threshold": "perception.occlusion_threshold",
     "n_rays": "perception.n_rays",
@@ -415,7 +418,6 @@ class AgentConfig:
     peers: tuple[str, ...]  # vehicle ids of the other IVs of the run
     mode: RunMode = RunMode.LOCKSTEP
     seed: int = 0
-    frame_rate_hz: float = 10.0
     eval_range_m: float | None = None  # ground truth scored for this vehicle; None: perception.range_m
     perception: PerceptionConfig = PerceptionConfig()
     prediction: PredictionConfig = PredictionConfig()
@@ -429,8 +431,6 @@ class AgentConfig:
     def __post_init__(self) -> None:
         if not self.vehicle_id or "/" in self.vehicle_id or "*" in self.vehicle_id:
             raise ValueError(f"vehicle_id must be a non-empty name without '/' or '*', got {self.vehicle_id!r}")
-        if not self.frame_rate_hz > 0:
-            raise ValueError(f"frame_rate_hz must be positive, got {self.frame_rate_hz}")
         if self.vehicle_id in self.peers:
             raise ValueError(f"vehicle {self.vehicle_id!r} lists itself among its peers")
         if self.tracker.kind is TrackerKind.GT_ID and not self.perception.detector.provides_ids:

@@ -283,7 +283,7 @@ class AgentRuntime:
         wall_start_ns, gps_start_ns, gps_end_ns = start.wall_start_ns, start.gps_start_ns, start.gps_end_ns
         self._realtime_offset_ns = gps_start_ns - wall_start_ns
         cfg = self.config
-        period_ns = int(1e9 / max(cfg.frame_rate_hz, cfg.prediction.rate_hz, cfg.link.broadcast_rate_hz))
+        period_ns = int(1e9 / max(cfg.perception.frame_rate_hz, cfg.prediction.rate_hz, cfg.link.broadcast_rate_hz))
         tick = 0
         late_ticks = 0
         while True:

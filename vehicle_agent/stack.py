@@ -48,9 +48,9 @@ class VehicleStack:
         self.tracker = make_tracker(config.tracker)
         # Scored outside the timed part of a step: evaluation is not part of the vehicle's cycle.
         self.tracking_evaluator = TrackingEvaluator(scenario, config.object_id, config.perception.range_m)
-        self.predictor = make_predictor(config.prediction, config.tracker.accel_noise_std_mps2, config.frame_rate_hz)
+        self.predictor = make_predictor(config.prediction, config.tracker.accel_noise_std_mps2, config.perception.frame_rate_hz)
         self.clock = LocalClock(config.clock, int(scenario.timestamps_ns[0]))
-        self.frame_gate = RateGate(config.frame_rate_hz)
+        self.frame_gate = RateGate(config.perception.frame_rate_hz)
         self.prediction_gate = RateGate(config.prediction.rate_hz)
         self.last_frame_index: int | None = None
         self.last_frame_local_ns: int | None = None

@@ -157,7 +157,7 @@ def test_fleet_file_sets_per_vehicle_rates(tmp_path: Path) -> None:
     fleet.write_text(
         "[defaults]\nperception = { range_m = 45.0 }\n"
         '[[vehicle]]\nid = "fast"\niv_index = 0\n'
-        '[[vehicle]]\nid = "slow"\niv_index = 1\nframe_rate_hz = 5.0\nlink = { broadcast_rate_hz = 5.0 }\n'
+        '[[vehicle]]\nid = "slow"\niv_index = 1\nperception = { frame_rate_hz = 5.0 }\nlink = { broadcast_rate_hz = 5.0 }\n'
         "prediction = { rate_hz = 5.0, horizon_s = 3.0 }\n"
         "clock = { offset_s = 0.02, drift_ppm = 50.0 }\n"
     )

@@ -15,16 +15,17 @@ from vehicle_agent.prediction.model_config import KINEMATIC_SKIPS, LEARNED_KINDS
 NLL_TARGETS = ("integrated", "steps")  # what the Gaussian NLL is taken on (losses.training_loss)
 
 
-def option(default: Any, flag: str, help_text: str) -> Any:
-    """A recipe field with its command-line flag ("--name", or "--on/--off" for a switch) and help."""
-    return dataclasses.field(default=default, metadata={"flag": flag, "help": help_text})
+def option(default: Any, flag: str, help_text: str, choices: tuple[str, ...] = ()) -> Any:
+    """A recipe field with its command-line flag ("--name", or "--on/--off" for a switch), help and,
+    for a field with a fixed set of values, those values (the CLI offers them as choices)."""
+    return dataclasses.field(default=default, metadata={"flag": flag, "help": help_text, "choices": choices})
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainingRecipe:
     """How a checkpoint is trained (all of it is saved in the checkpoint)."""
 
-    kind: str = option("lstm", "--kind", "Model: lstm or transformer.")
+    kind: str = option("lstm", "--kind", "Model: lstm or transformer.", LEARNED_KINDS)
     history_s: float = option(1.0, "--history-s", "History fed to the model (paper '12': 1 s, '23': 2 s).")
     horizon_s: float = option(2.0, "--horizon-s", "Forecast horizon (paper '12': 2 s, '23': 3 s).")
     step_s: float = option(0.1, "--step-s", "Model time step; data is resampled onto it.")
@@ -42,13 +43,14 @@ class TrainingRecipe:
         "--kinematic-skip",
         "The mean corrects this continuation of the history: tracker (the tracker's CA Kalman rollout, the baseline's mean), kf "
         "(a CA filter run again over the filtered history), cv, ca (least-squares fit) or none.",
+        KINEMATIC_SKIPS,
     )
     correction_ramp: bool = option(
         True, "--correction-ramp/--no-correction-ramp", "Scale the network's mean correction at step k by (k/F)^power."
     )
     correction_ramp_power: float = option(1.0, "--correction-ramp-power", "Power of the correction ramp (above 1: later onset).")
     nll_target: str = option(
-        "integrated", "--nll-target", "NLL on integrated positions or on each step's displacement: integrated or steps."
+        "integrated", "--nll-target", "NLL on integrated positions or on each step's displacement: integrated or steps.", NLL_TARGETS
     )
     beta_nll: float = option(0.5, "--beta-nll", "beta-NLL weighting in [0, 1] (0: the plain Gaussian NLL).")
     epsilon_m: float = option(0.01, "--epsilon-m", "FGSM step on the history positions, metres (0: no adversarial term).")

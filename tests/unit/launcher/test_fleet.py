@@ -170,7 +170,7 @@ def test_unknown_keys_name_the_file_the_table_and_the_key(fleet: dict[str, Any],
             {"perception": {"detector": "lidar"}},
             r"\[defaults\] \(vehicle 'iv_0'\)\.perception\.detector: 'lidar' is not one of",
         ),
-        ({"frame_rate_hz": 0.0}, r"\[defaults\] \(vehicle 'iv_0'\): frame_rate_hz"),
+        ({"perception": {"frame_rate_hz": 0.0}}, r"\[defaults\] \(vehicle 'iv_0'\)\.perception: perception\.frame_rate_hz"),
     ],
     ids=["bad-enum", "invalid-value"],
 )
@@ -297,9 +297,12 @@ def test_a_bad_fleet_file_is_refused_before_any_scenario(tmp_path: Path) -> None
 
 def test_a_bad_value_in_a_vehicle_table_names_that_table(scenario: Scenario) -> None:
     tables = {
-        "defaults": {"frame_rate_hz": 20.0},
-        "vehicle": [{"id": "a", "iv_index": 0}, {"id": "b", "iv_index": 1, "frame_rate_hz": -1.0}],
+        "defaults": {"perception": {"frame_rate_hz": 20.0}},
+        "vehicle": [{"id": "a", "iv_index": 0}, {"id": "b", "iv_index": 1, "perception": {"frame_rate_hz": -1.0}}],
     }
     fleet = FleetSpec.parse(tables, "fleet file f.toml")
-    with pytest.raises(ValueError, match=r"f.toml \[\[vehicle\]\] #2 \(vehicle 'b', with \[defaults\]\): frame_rate_hz must be positive"):
+    with pytest.raises(
+        ValueError,
+        match=r"f.toml \[\[vehicle\]\] #2 \(vehicle 'b', with \[defaults\]\)\.perception: perception\.frame_rate_hz must be positive",
+    ):
         _resolve(fleet_vehicles(fleet, scenario))

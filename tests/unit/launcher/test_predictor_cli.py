@@ -11,7 +11,8 @@ from typer.testing import CliRunner
 
 from launcher.cli import app
 from vehicle_agent.prediction.checkpoint import load_checkpoint
-from vehicle_agent.prediction.recipe import TrainingRecipe
+from vehicle_agent.prediction.model_config import KINEMATIC_SKIPS, LEARNED_KINDS
+from vehicle_agent.prediction.recipe import NLL_TARGETS, TrainingRecipe
 
 
 def _train_command_options() -> dict[str, list[str]]:
@@ -74,4 +75,11 @@ def test_a_bad_recipe_value_is_refused_by_name(tmp_path: Path) -> None:
     result = CliRunner().invoke(
         app, ["train-predictor", "--data", "builtin:urban", "--out", str(out), "--no-progress", "--kinematic-skip", "spline"]
     )
-    assert result.exit_code == 2 and "kinematic_skip must be one of" in result.output and not out.exists()
+    assert result.exit_code == 2 and "--kinematic-skip" in result.output and "'spline' is not one of" in result.output and not out.exists()
+
+
+def test_choice_fields_list_their_values_in_help() -> None:
+    result = CliRunner().invoke(app, ["train-predictor", "--help"], env={"COLUMNS": "400"})
+    assert result.exit_code == 0
+    for values in (LEARNED_KINDS, KINEMATIC_SKIPS, NLL_TARGETS):
+        assert "|".join(values) in result.output

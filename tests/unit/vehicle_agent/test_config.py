@@ -83,8 +83,8 @@ def test_from_json_defaults_for_missing_optional_fields() -> None:
 
 @pytest.mark.parametrize("value", [0.0, -1.0], ids=["zero", "negative"])
 def test_non_positive_values_rejected(value: float) -> None:
-    with pytest.raises(ValueError, match="frame_rate_hz must be positive"):
-        _config(frame_rate_hz=value)
+    with pytest.raises(ValueError, match="perception.frame_rate_hz must be positive"):
+        PerceptionConfig(frame_rate_hz=value)
     for field in ("broadcast_rate_hz", "position_quantum_m"):
         with pytest.raises(ValueError, match=f"agent config.link: link.{field} must be positive"):
             AgentConfig.from_json({**_base(peers=["iv_1"]), "link": {field: value}})
@@ -129,6 +129,7 @@ def test_perception_values_refused_with_their_place(field: str, value: float) ->
     ("key", "place"),
     [
         ("detector", "perception.detector"),
+        ("frame_rate_hz", "perception.frame_rate_hz"),
         ("perception_range_m", "perception.range_m"),
         ("occlusion_threshold", "perception.occlusion_threshold"),
         ("n_rays", "perception.n_rays"),

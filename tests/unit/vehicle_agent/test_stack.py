@@ -69,7 +69,7 @@ def test_every_tick_perceives_and_predicts_at_10_hz() -> None:
 
 def test_lower_rates_skip_ticks() -> None:
     scene = _scene()
-    stack = VehicleStack(_config(frame_rate_hz=5.0, prediction=PredictionConfig(rate_hz=2.5)), scene)
+    stack = VehicleStack(_config(perception=PerceptionConfig(frame_rate_hz=5.0), prediction=PredictionConfig(rate_hz=2.5)), scene)
     outputs = [stack.step(int(t)) for t in scene.timestamps_ns]
     frames = [o.frame_index for o in outputs if o.frame_index is not None]
     predictions = [k for k, o in enumerate(outputs) if o.forecasts is not None]
