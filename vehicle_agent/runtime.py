@@ -48,6 +48,7 @@ from vehicle_agent.transport.messages import (
     Tick,
     decode_control,
     encode_message,
+    json_fields,
 )
 from vehicle_agent.transport.session import client_config
 
@@ -420,11 +421,7 @@ class AgentRuntime:
             sent_bytes=np.asarray(self.stats.sent_bytes, dtype=np.int32),  # per broadcast
             **self.inbox.channel_log.arrays(),  # per received packet: size, delay, loss
         )
-        summary = {
-            field.name: getattr(done, field.name)
-            for field in dataclasses.fields(done)
-            if not isinstance(getattr(done, field.name), np.ndarray)
-        }  # for the log
+        summary = json_fields(done)  # for the log
         record = encode_message(done)
         deadline = time.monotonic() + DONE_TIMEOUT_S
         try:

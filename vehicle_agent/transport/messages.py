@@ -209,21 +209,26 @@ def _is_kind(value: Any, kind: type | tuple[type, ...] | None) -> bool:
 _SPECS: dict[type, tuple[_FieldSpec, ...]] = {cls: _specs(cls) for cls in MESSAGE_TYPES}
 
 
-def encode_message(message: Message) -> bytes:
-    """One record: the tag and JSON fields in its header, the array fields as arrays (None: left out)."""
+def _specs_of(message: Message) -> tuple[_FieldSpec, ...]:
     specs = _SPECS.get(type(message))
     if specs is None:
         raise TypeError(f"{type(message).__name__} is not a message type ({', '.join(cls.__name__ for cls in MESSAGE_TYPES)})")
-    header: dict[str, Any] = {KIND_FIELD: message.KIND}
+    return specs
+
+
+def json_fields(message: Message) -> dict[str, Any]:
+    """The message's JSON fields (every field but the arrays), as its record's header carries them."""
+    return {spec.name: getattr(message, spec.name) for spec in _specs_of(message) if not spec.is_array}
+
+
+def encode_message(message: Message) -> bytes:
+    """One record: the tag and JSON fields in its header, the array fields as arrays (None: left out)."""
     arrays: dict[str, np.ndarray] = {}
-    for spec in specs:
+    for spec in _specs_of(message):
         value = getattr(message, spec.name)
-        if spec.is_array:
-            if value is not None:
-                arrays[spec.name] = np.asarray(value)
-        else:
-            header[spec.name] = value
-    return encode_record(header, arrays)
+        if spec.is_array and value is not None:
+            arrays[spec.name] = np.asarray(value)
+    return encode_record({KIND_FIELD: message.KIND, **json_fields(message)}, arrays)
 
 
 M = TypeVar("M")

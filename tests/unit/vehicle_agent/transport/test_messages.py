@@ -21,6 +21,7 @@ from vehicle_agent.transport.messages import (
     Tick,
     decode_message,
     encode_message,
+    json_fields,
 )
 from vehicle_agent.transport.records import encode_record
 
@@ -142,3 +143,9 @@ def test_the_receiver_names_the_kinds_it_accepts() -> None:
 def test_only_message_types_encode() -> None:
     with pytest.raises(TypeError, match="not a message type"):
         encode_message({"kind": "tick"})  # type: ignore[arg-type]
+
+
+def test_json_fields_are_the_header_without_the_arrays() -> None:
+    done = _done()
+    fields = json_fields(done)
+    assert fields["vehicle"] == "iv_0" and fields["rss_mb"] == 210.5 and "sent_bytes" not in fields and "kind" not in fields
