@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import cProfile
+import os
 import sys
 from pathlib import Path
 
@@ -24,11 +26,21 @@ def main(
     except (ValueError, FileNotFoundError) as error:
         typer.echo(f"vehicle-agent: {error}", err=True)
         raise typer.Exit(2) from error
+    # VEHICLE_AGENT_PROFILE=DIR: each agent writes a cProfile of its run to DIR/<vehicle>.prof
+    profile_dir = os.environ.get("VEHICLE_AGENT_PROFILE")
+    profiler = cProfile.Profile() if profile_dir else None
     try:
+        if profiler is not None:
+            profiler.enable()
         code = AgentRuntime(agent_config).run()
     except Exception as error:
         log("agent_crashed", error=repr(error))
         raise
+    finally:
+        if profiler is not None and profile_dir:
+            profiler.disable()
+            Path(profile_dir).mkdir(parents=True, exist_ok=True)
+            profiler.dump_stats(Path(profile_dir) / f"{agent_config.vehicle_id}.prof")
     sys.exit(code)
 
 

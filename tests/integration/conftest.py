@@ -7,15 +7,21 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.support import launch
+from tests.integration.support import AttackedRun, launch_concurrently, run_realtime_under_attack
 
 
 @pytest.fixture(scope="session")
 def lockstep_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[subprocess.CompletedProcess[str], Path]]:
-    """The default scenario in lockstep with GP fusion on: seed 0 twice, seeds 1 and 2 once."""
-    runs = {}
-    for name, seed in (("seed0_a", 0), ("seed0_b", 0), ("seed1", 1), ("seed2", 2)):
-        out = tmp_path_factory.mktemp(name)
-        result = launch(["run", "--seed", str(seed), "--mode", "lockstep", "--fusion", "gp", "--out", str(out), "--no-progress"])
-        runs[name] = (result, out)
-    return runs
+    """The default scenario in lockstep with GP fusion on: seed 0 twice, seeds 1 and 2 once (two
+    at a time: the two seed-0 runs share the machine with different neighbours, and must agree)."""
+    plan = {name: (seed, tmp_path_factory.mktemp(name)) for name, seed in (("seed0_a", 0), ("seed1", 1), ("seed0_b", 0), ("seed2", 2))}
+    command = ["run", "--mode", "lockstep", "--fusion", "gp", "--no-progress"]
+    results = launch_concurrently([[*command, "--seed", str(seed), "--out", str(out)] for seed, out in plan.values()])
+    return {name: (result, out) for (name, (_, out)), result in zip(plan.items(), results, strict=True)}
+
+
+@pytest.fixture(scope="session")
+def attacked_realtime_run(tmp_path_factory: pytest.TempPathFactory) -> AttackedRun:
+    """The default scenario in realtime with an intruder's six packets in it (one realtime run
+    serves the pace checks and the attack checks)."""
+    return run_realtime_under_attack(tmp_path_factory.mktemp("realtime") / "run")

@@ -2,14 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import queue
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
+
+import zenoh
+
+from vehicle_agent.codec.packet import decode_packet, encode_packet
+from vehicle_agent.transport.keys import RunKeys
+from vehicle_agent.transport.session import client_config
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float, interval_s: float = 0.05) -> bool:
@@ -65,5 +74,79 @@ def launch(args: list[str], timeout_s: float = 240.0, env: dict[str, str] | None
     )
 
 
+def launch_concurrently(
+    arg_lists: Sequence[list[str]], timeout_s: float = 360.0, workers: int = 2, envs: Sequence[dict[str, str] | None] | None = None
+) -> list[subprocess.CompletedProcess[str]]:
+    """`launch` each of `arg_lists` (with the matching extra environment of `envs`), `workers` at
+    a time, results in the same order. Lockstep metrics do not depend on the OS scheduling, so
+    runs that share the machine stay comparable; a run's serial phases (imports, scoring) overlap
+    with another's."""
+    jobs = list(zip(arg_lists, envs if envs is not None else [None] * len(arg_lists), strict=True))
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(lambda job: launch(job[0], timeout_s=timeout_s, env=job[1]), jobs))
+
+
 def read_metrics(run_dir: Path) -> dict[str, Any]:
     return json.loads((run_dir / "metrics.json").read_text())
+
+
+def launcher_event(run_dir: Path, event: str) -> dict[str, Any] | None:
+    """The first `event` entry of the run's launcher log (None until it is written)."""
+    log = run_dir / "logs" / "launcher.log"
+    if not log.is_file():
+        return None
+    for line in log.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except ValueError:
+            continue
+        if entry.get("event") == event:
+            return dict(entry)
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class AttackedRun:
+    """A realtime run of the default scenario into which an intruder put `attacks` on `sender`'s key."""
+
+    result: subprocess.CompletedProcess[str]
+    out: Path
+    sender: str
+    attacks: list[bytes]
+
+
+def run_realtime_under_attack(out: Path) -> AttackedRun:
+    """Start the default scenario in realtime; once a genuine packet is on the wire, an intruder
+    session on the run's router sends, on that sender's key: an empty buffer, zeros, garbage, a
+    copy with a flipped signature bit, a replay of the genuine packet and the packet re-encoded
+    under an unknown sender id."""
+    command = [sys.executable, "-m", "launcher", "run", "--mode", "realtime", "--out", str(out), "--no-progress"]
+    run = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+    try:
+        assert wait_for(lambda: launcher_event(out, "all_ready") is not None, timeout_s=90.0), "the run never got ready"
+        start = launcher_event(out, "run_start")
+        assert start is not None
+        keys = RunKeys(start["run_id"])
+        captured: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        session = zenoh.open(client_config(start["router"]))
+        try:
+            subscriber = session.declare_subscriber(
+                keys.pred_all, lambda sample: captured.put((RunKeys.last_segment(sample.key_expr), sample.payload.to_bytes()))
+            )
+            sender, genuine = captured.get(timeout=30.0)
+            forged = bytearray(genuine)
+            forged[-10] ^= 0x40  # inside the signature
+            unknown = encode_packet(dataclasses.replace(decode_packet(genuine), sender_id="iv_9"))
+            attacks = [b"", b"\x00" * 40, bytes(range(200)), bytes(forged), genuine, unknown]
+            for payload in attacks:
+                session.put(keys.pred(sender), payload)
+            subscriber.undeclare()
+            # the session stays open until the run ends: closing it at once can drop puts still queued
+            stdout, stderr = run.communicate(timeout=120.0)
+        finally:
+            session.close()
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.communicate()
+    return AttackedRun(subprocess.CompletedProcess(command, run.returncode, stdout, stderr), out, sender, attacks)

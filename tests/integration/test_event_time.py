@@ -16,7 +16,7 @@ import pytest
 
 from launcher.evaluation.evaluate import load_vehicle_outputs
 from launcher.run import vehicle_schedule
-from tests.integration.support import launch, read_metrics
+from tests.integration.support import launch_concurrently, read_metrics
 from vehicle_agent.config import AgentConfig
 from vehicle_agent.scenario.model import NS_PER_S, ObjectClass, Scenario
 
@@ -74,16 +74,16 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[float, Path]:
     """One run per compute latency (10 ms and none), same phases and channel."""
     base = tmp_path_factory.mktemp("event_time")
     scenario = _scenario(base / "scene.npz")
-    out = {}
+    out, arg_lists = {}, []
     for latency_ms in (10.0, 0.0):
         tmp = base / f"latency{latency_ms:g}"
         tmp.mkdir()
         fleet, profile = _files(tmp, latency_ms)
-        run_dir = tmp / "run"
-        args = ["run", "--scenario", f"file:{scenario}", "--fleet", str(fleet), "--netem", str(profile), "--out", str(run_dir)]
-        result = launch([*args, "--no-progress"])
+        out[latency_ms] = tmp / "run"
+        arg_lists.append(["run", "--scenario", f"file:{scenario}", "--fleet", str(fleet), "--netem", str(profile)])
+        arg_lists[-1] += ["--out", str(out[latency_ms]), "--no-progress"]
+    for result in launch_concurrently(arg_lists):
         assert result.returncode == 0, result.stderr[-3000:]
-        out[latency_ms] = run_dir
     return out
 
 

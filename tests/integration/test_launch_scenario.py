@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.support import launch, logged_pids, pid_alive, read_metrics, wait_for
+from tests.integration.support import AttackedRun, launch, logged_pids, pid_alive, read_metrics, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -97,10 +97,11 @@ def test_fusion_sees_more_and_never_worsens_local_forecasts(lockstep_runs, run: 
     assert (out / "runtime_boxplot.png").stat().st_size > 0
 
 
-def test_realtime_run_keeps_to_the_wall_clock(tmp_path: Path) -> None:
-    result = launch(["run", "--mode", "realtime", "--out", str(tmp_path), "--no-progress"])
+def test_realtime_run_keeps_to_the_wall_clock(attacked_realtime_run: AttackedRun) -> None:
+    """The realtime run (an intruder's six packets in it: see test_v2v_link) keeps its pace."""
+    result = attacked_realtime_run.result
     assert result.returncode == 0, result.stderr[-3000:]
-    metrics = read_metrics(tmp_path)
+    metrics = read_metrics(attacked_realtime_run.out)
     timing = metrics["timing"]
     pace = timing["sim_s"] / (timing["wall_s"] - timing["startup_s"])
     assert 0.75 <= pace <= 1.25, timing

@@ -7,12 +7,11 @@ from __future__ import annotations
 
 import json
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
 
-from tests.integration.support import launch, read_metrics
+from tests.integration.support import launch, launch_concurrently, read_metrics
 from tests.unit.vehicle_agent.collaboration.fusion import test_recorded_cycles as replay
 from vehicle_agent.collaboration.recording import RECORD_ENV, read_cycle
 from vehicle_agent.perception.occlusion_summary import iv_occlusion
@@ -37,25 +36,22 @@ def _recording(scheme: str) -> Path:
 
 
 @pytest.fixture(scope="module")
-def real_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[subprocess.CompletedProcess[str], Path, float]]:
-    """One lockstep run per recording (fusion on, the default), with its wall time in seconds; the
-    AV2 run records its fusion cycles under <out>/cycles."""
-    runs = {}
-    for scheme, path in RECORDINGS.items():
-        if not path.exists():
-            continue
-        out = tmp_path_factory.mktemp(f"real_{scheme}")
-        started = time.perf_counter()
-        env = {RECORD_ENV: str(out / "cycles")} if scheme == "av2" else None
-        result = launch(["run", "--scenario", f"{scheme}:{path}", "--mode", "lockstep", "--out", str(out), "--no-progress"], env=env)
-        runs[scheme] = (result, out, time.perf_counter() - started)
-    return runs
+def real_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[subprocess.CompletedProcess[str], Path]]:
+    """One lockstep run per recording (fusion on, the default), side by side; the AV2 run records
+    its fusion cycles under <out>/cycles."""
+    plan = {scheme: (path, tmp_path_factory.mktemp(f"real_{scheme}")) for scheme, path in RECORDINGS.items() if path.exists()}
+    command = ["run", "--mode", "lockstep", "--no-progress"]
+    results = launch_concurrently(
+        [[*command, "--scenario", f"{scheme}:{path}", "--out", str(out)] for scheme, (path, out) in plan.items()],
+        envs=[{RECORD_ENV: str(out / "cycles")} if scheme == "av2" else None for scheme, (_, out) in plan.items()],
+    )
+    return {scheme: (result, out) for (scheme, (_, out)), result in zip(plan.items(), results, strict=True)}
 
 
 @pytest.mark.parametrize("scheme", list(RECORDINGS))
 def test_real_recording_runs_with_every_virtual_iv(real_runs, scheme: str) -> None:
     _recording(scheme)
-    result, out, wall_s = real_runs[scheme]
+    result, out = real_runs[scheme]
     assert result.returncode == 0, result.stderr[-3000:]
     scenario = Scenario.load(out / "scenario.npz")
     metrics = read_metrics(out)
@@ -67,13 +63,13 @@ def test_real_recording_runs_with_every_virtual_iv(real_runs, scheme: str) -> No
         individual = vehicle["settings"]["individual"]
         assert individual["n_gt"] > 0 and individual["n_matched"] > 0, name
         assert vehicle["packets"]["sent"] > 0 and set(vehicle["packets"]["received_by_sender"]) == set(vehicles) - {name}
-    print(f"\n{scenario.name}: {len(vehicles)} IVs, run wall {wall_s:.1f} s (launcher timing {metrics['timing']})")
+    print(f"\n{scenario.name}: {len(vehicles)} IVs, launcher timing {metrics['timing']}")
 
 
 @pytest.mark.parametrize("scheme", list(RECORDINGS))
 def test_every_real_iv_has_occluded_ground_truth(real_runs, scheme: str) -> None:
     _recording(scheme)
-    result, out, _ = real_runs[scheme]
+    result, out = real_runs[scheme]
     assert result.returncode == 0, result.stderr[-3000:]
     scenario = Scenario.load(out / "scenario.npz")
     # The run's own perception settings (every vehicle has the defaults: 50 m, 16 rays, > 0.75 missed).
@@ -88,7 +84,7 @@ def test_av2_fusion_cycles_replay_to_the_independent_optimum(real_runs) -> None:
     """The AV2 log's recorded cycles (its shares are ~1 ms off the receivers' grid: real
     timestamps jitter): the largest pools fuse to scikit-learn's optimum and posterior."""
     _recording("av2")
-    result, out, _ = real_runs["av2"]
+    result, out = real_runs["av2"]
     assert result.returncode == 0, result.stderr[-3000:]
     files = sorted((out / "cycles").glob("*.npz"))
     assert files, "the AV2 run recorded no fusion cycle"

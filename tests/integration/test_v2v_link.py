@@ -3,20 +3,12 @@ real agent processes (paper Table 6 and Figs. 4-9)."""
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import queue
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-import zenoh
 
-from tests.integration.support import launch, read_metrics, wait_for
-from vehicle_agent.codec.packet import decode_packet, encode_packet
-from vehicle_agent.transport.keys import RunKeys
-from vehicle_agent.transport.session import client_config
+from tests.integration.support import AttackedRun, launch, launch_concurrently, read_metrics
 
 pytestmark = pytest.mark.integration
 
@@ -24,12 +16,21 @@ PROFILES = ("none", "paper-delay", "paper-delay-drop")
 
 
 @pytest.fixture(scope="module")
-def table6_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess[str], Path]:
-    out = tmp_path_factory.mktemp("table6")
-    result = launch(
-        ["run", "--seed", "0", "--fusion", "gp", "--netem", ",".join(PROFILES), "--out", str(out), "--no-progress"], timeout_s=600
-    )
-    return result, out
+def table6_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[subprocess.CompletedProcess[str], Path]]:
+    """Seed 0 with every profile of PROFILES in one comparison ("table6"), and the lossy profile
+    alone again ("again"), run side by side."""
+    plan = {
+        "table6": (",".join(PROFILES), tmp_path_factory.mktemp("table6")),
+        "again": ("paper-delay-drop", tmp_path_factory.mktemp("again")),
+    }
+    command = ["run", "--seed", "0", "--fusion", "gp", "--no-progress"]
+    results = launch_concurrently([[*command, "--netem", profiles, "--out", str(out)] for profiles, out in plan.values()], timeout_s=600)
+    return {name: (result, out) for (name, (_, out)), result in zip(plan.items(), results, strict=True)}
+
+
+@pytest.fixture(scope="module")
+def table6_run(table6_runs) -> tuple[subprocess.CompletedProcess[str], Path]:
+    return table6_runs["table6"]
 
 
 def test_comparison_merges_the_fused_setting_of_every_profile(table6_run) -> None:
@@ -74,12 +75,11 @@ def test_paper_channel_delays_and_drops_match_the_model(table6_run) -> None:
         assert (out / "paper-delay-drop" / plot).stat().st_size > 0
 
 
-def test_same_seed_gives_identical_deliveries(table6_run, tmp_path: Path) -> None:
-    result, out = table6_run
+def test_same_seed_gives_identical_deliveries(table6_runs) -> None:
+    (result, out), (again, again_out) = table6_runs["table6"], table6_runs["again"]
     assert result.returncode == 0, result.stderr[-3000:]
-    again = launch(["run", "--seed", "0", "--fusion", "gp", "--netem", "paper-delay-drop", "--out", str(tmp_path), "--no-progress"])
     assert again.returncode == 0, again.stderr[-3000:]
-    first, second = read_metrics(out / "paper-delay-drop"), read_metrics(tmp_path)
+    first, second = read_metrics(out / "paper-delay-drop"), read_metrics(again_out)
     for name in first["vehicles"]:
         a, b = first["vehicles"][name], second["vehicles"][name]
         assert a["settings"] == b["settings"], name
@@ -102,52 +102,12 @@ def test_a_bad_channel_profile_is_refused_before_anything_starts(tmp_path: Path)
     assert not (tmp_path / "run").exists()
 
 
-def _launcher_event(run_dir: Path, event: str) -> dict | None:
-    log = run_dir / "logs" / "launcher.log"
-    if not log.is_file():
-        return None
-    for line in log.read_text().splitlines():
-        try:
-            entry = json.loads(line)
-        except ValueError:
-            continue
-        if entry.get("event") == event:
-            return entry
-    return None
-
-
-def test_attacks_on_a_live_run_are_rejected_counted_and_harmless(tmp_path: Path) -> None:
+def test_attacks_on_a_live_run_are_rejected_counted_and_harmless(attacked_realtime_run: AttackedRun) -> None:
     """An intruder on the run's router sends garbage, a forged copy and a replay of a genuine
     packet and an unknown sender's packet; every agent keeps running and counts each by reason."""
-    out = tmp_path / "run"
-    command = [sys.executable, "-m", "launcher", "run", "--mode", "realtime", "--out", str(out), "--no-progress"]
-    run = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
-    try:
-        assert wait_for(lambda: _launcher_event(out, "all_ready") is not None, timeout_s=90.0), "the run never got ready"
-        start = _launcher_event(out, "run_start")
-        keys = RunKeys(start["run_id"])
-        captured: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
-        session = zenoh.open(client_config(start["router"]))
-        try:
-            subscriber = session.declare_subscriber(
-                keys.pred_all, lambda sample: captured.put((RunKeys.last_segment(sample.key_expr), sample.payload.to_bytes()))
-            )
-            sender, genuine = captured.get(timeout=30.0)
-            forged = bytearray(genuine)
-            forged[-10] ^= 0x40  # inside the signature
-            unknown = encode_packet(dataclasses.replace(decode_packet(genuine), sender_id="iv_9"))
-            attacks = [b"", b"\x00" * 40, bytes(range(200)), bytes(forged), genuine, unknown]
-            for payload in attacks:
-                session.put(keys.pred(sender), payload)
-            subscriber.undeclare()
-        finally:
-            session.close()
-        _stdout, stderr = run.communicate(timeout=120.0)
-    finally:
-        if run.poll() is None:
-            run.kill()
-            run.communicate()
-    assert run.returncode == 0, stderr[-3000:]
+    run = attacked_realtime_run
+    assert run.result.returncode == 0, run.result.stderr[-3000:]
+    out, sender, attacks = run.out, run.sender, run.attacks
     vehicles = read_metrics(out)["vehicles"]
     receivers = [name for name in vehicles if name != sender]
     for name in receivers:
