@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import typer
@@ -12,6 +13,7 @@ import typer
 from launcher import predictor_cli
 from launcher.cli_support import console, error_console, input_errors_exit, progress_bar_on_stderr
 from launcher.fleet import FusionChoice, PhaseChoice
+from launcher.lifecycle import FailurePolicy
 from launcher.scenarios import DEFAULT_SCENARIO, SOURCES
 from vehicle_agent.config import RunMode
 from vehicle_agent.scenario.model import ObjectClass, Scenario
@@ -51,12 +53,20 @@ def run(
     ),
     iou_threshold: float = typer.Option(0.5, "--iou-threshold", help="BEV IoU needed to match a forecast box to a ground-truth box."),
     startup_timeout_s: float = typer.Option(30.0, "--startup-timeout", help="Seconds every process gets to come up."),
+    on_failure: FailurePolicy = typer.Option(
+        FailurePolicy.CONTINUE,
+        "--on-failure",
+        case_sensitive=False,
+        help="A vehicle that dies: continue (the run goes on without it; its records until then are scored, marked died) "
+        "or abort (stop the fleet, score what was collected, exit 1).",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
-    """Run one scenario with one OS process per intelligent vehicle, then print its results table."""
+    """Run one scenario with one OS process per intelligent vehicle, then print its results table.
+
+    Ctrl-C stops the fleet gracefully and scores what was collected (exit 130)."""
     from launcher.evaluation.evaluate import EvaluationConfig
-    from launcher.evaluation.report import print_table
-    from launcher.run import RunFailure, RunOptions, run_netem_comparison, run_scenario
+    from launcher.run import RunFailure, RunInterrupted, RunOptions, run_netem_comparison, run_scenario
 
     with input_errors_exit():
         try:
@@ -71,6 +81,7 @@ def run(
                 startup_timeout_s=startup_timeout_s,
                 evaluation=EvaluationConfig(iou_threshold=iou_threshold),
                 show_progress=progress,
+                on_failure=on_failure,
             )
             profiles = [name.strip() for name in netem.split(",")] if netem else []
             if any(not name for name in profiles):
@@ -79,13 +90,46 @@ def run(
                 metrics = run_netem_comparison(options, profiles, error_console)
             else:
                 metrics = run_scenario(dataclasses.replace(options, netem_profile=profiles[0] if profiles else None), error_console)
+        except RunInterrupted as interrupted:
+            if interrupted.metrics is not None:
+                _print_results(interrupted.metrics)
+            when = "" if interrupted.metrics is not None else " before it started"
+            error_console.print(f"[yellow]interrupted[/yellow]: the fleet was stopped{when}")
+            raise typer.Exit(130) from interrupted
         except RunFailure as error:
+            if error.metrics is not None:
+                _print_results(error.metrics)
             error_console.print(f"[red]run failed:[/red] {error}")
             raise typer.Exit(1) from error
+    _print_results(metrics)
+
+
+def _print_results(metrics: dict[str, Any]) -> None:
+    from launcher.evaluation.report import print_table
+
     print_table(metrics, console)
     for warning in metrics.get("warnings", []):
         error_console.print(f"[yellow]warning:[/yellow] {warning}", highlight=False)
     console.print(f"results in {metrics['run_dir']}/metrics.json")
+
+
+@app.command()
+def score(
+    run_dir: Path = typer.Argument(..., exists=True, file_okay=False, help="A run directory (complete, interrupted or killed)."),
+    iou_threshold: float | None = typer.Option(None, "--iou-threshold", help="BEV IoU to match with (default: the run's own)."),
+) -> None:
+    """Score a run again from the records its collector stored: metrics.json, metrics.md and the plots are rewritten.
+
+    Works on any run: one that completed, was interrupted, or whose launcher was killed; a vehicle
+    without a final record is scored on the forecast records it sent and marked."""
+    from launcher.scoring import IncompleteRun, rescore_run_dir
+
+    with input_errors_exit():
+        try:
+            metrics = rescore_run_dir(run_dir, iou_threshold)
+        except IncompleteRun as error:
+            raise ValueError(str(error)) from error
+    _print_results(metrics)
 
 
 @app.command()

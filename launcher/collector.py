@@ -1,8 +1,14 @@
 """The collector process: gathers every vehicle's outputs and appends them to disk on arrival.
 
 Each vehicle's records go to `<out_dir>/<vehicle>.rec` (length-prefixed, flushed per record), so
-a crash loses nothing already received. The collector exits 0 once every vehicle's final
-`done` record has arrived and the record counts agree, or when the launcher says stop.
+a crash loses nothing already received. It stores each vehicle's numbered forecast records once
+and in order (an index already stored is a resend; one beyond the next is left for the resend
+that fills the gap) and confirms them with cumulative receipts (`Receipt`), which let the agent
+forget them (vehicle_agent/transport/outbox.py). A restarted collector reads back what its files
+hold and goes on from there; the agents resend what it missed. The final record is confirmed
+once every forecast record it announces is stored. The collector exits 0 once every vehicle's
+final record has arrived, those of the vehicles the launcher's stop names as departed (dead: no
+final record comes) excepted; after a stop it waits a bounded time for the rest.
 """
 
 from __future__ import annotations
@@ -20,11 +26,21 @@ import zenoh
 
 from vehicle_agent.process import install_sigterm_exit, log
 from vehicle_agent.transport.keys import COLLECTOR_NAME, RunKeys
-from vehicle_agent.transport.messages import DoneRecord, MessageError, Stop, decode_message, decode_record_message
-from vehicle_agent.transport.records import RecordWriter
+from vehicle_agent.transport.messages import (
+    DoneRecord,
+    MessageError,
+    Receipt,
+    Stop,
+    decode_control,
+    decode_message,
+    decode_record_message,
+    encode_message,
+)
+from vehicle_agent.transport.records import RecordWriter, read_records
 from vehicle_agent.transport.session import client_config
 
 SUMMARY_FILE = "collector_summary.json"
+RECEIPT_INTERVAL_S = 0.5  # receipts are cumulative: one per vehicle this often is enough
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,17 +67,46 @@ class Collector:
         self.keys = RunKeys(config.run_id)
         out_dir = Path(config.out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        self.writers = {vehicle: RecordWriter(out_dir / f"{vehicle}.rec") for vehicle in config.vehicles}
-        self.records = {vehicle: 0 for vehicle in config.vehicles}
+        self.records = {vehicle: 0 for vehicle in config.vehicles}  # forecast records stored (the next index expected)
         self.done: dict[str, DoneRecord] = {}
+        self.recovered = self._read_back(out_dir)  # a restarted collector: what its files already hold
+        self.writers = {vehicle: RecordWriter(out_dir / f"{vehicle}.rec") for vehicle in config.vehicles}
+        self.duplicates = 0  # resent records already stored
+        self.out_of_order = 0  # records beyond the next index, left for the resend
+        self._unconfirmed_since: dict[str, float] = {}  # vehicles with records stored but not yet confirmed
+        self.departed: set[str] = set()  # named by the launcher's stop: no final record will come
         self.bad_records = 0
         self.unknown_vehicle_records = 0
         self.events: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self.session: zenoh.Session | None = None
 
+    def _read_back(self, out_dir: Path) -> int:
+        """Count the records already on disk (a restart); returns how many there were."""
+        total = 0
+        for vehicle in self.config.vehicles:
+            path = out_dir / f"{vehicle}.rec"
+            if not path.is_file():
+                continue
+            for payload in read_records(path):
+                record = decode_record_message(payload)
+                if isinstance(record, DoneRecord):
+                    self.done[vehicle] = record
+                else:
+                    self.records[vehicle] += 1
+                total += 1
+        return total
+
     def _confirm(self, vehicle: str) -> None:
+        self._unconfirmed_since.pop(vehicle, None)
         if self.session is not None:
-            self.session.put(self.keys.receipt(vehicle), b"ok", express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+            receipt = Receipt(vehicle, self.records[vehicle], vehicle in self.done)
+            self.session.put(self.keys.receipt(vehicle), encode_message(receipt), congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def confirm_due(self, now: float) -> None:
+        """Cumulative receipts, at most one per vehicle every RECEIPT_INTERVAL_S."""
+        for vehicle, since in list(self._unconfirmed_since.items()):
+            if now - since >= RECEIPT_INTERVAL_S:
+                self._confirm(vehicle)
 
     def _on_out(self, sample: zenoh.Sample) -> None:
         # Only enqueue here: the main thread owns the files.
@@ -72,8 +117,9 @@ class Collector:
 
     def _on_clock(self, sample: zenoh.Sample) -> None:
         try:
-            if isinstance(decode_message(sample.payload.to_bytes()), Stop):  # ticks and starts do not concern the collector
-                self.events.put(("", b"stop"))
+            message = decode_control(sample.payload.to_bytes())
+            if isinstance(message, Stop):  # ticks and starts do not concern the collector
+                self.events.put(("", encode_message(message)))
         except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise
             log("clock_callback_error", error=repr(error))
 
@@ -89,20 +135,28 @@ class Collector:
             log("bad_record", vehicle=vehicle, error=str(error))
             return
         if isinstance(record, DoneRecord):
+            if vehicle not in self.done and record.n_forecast_records <= self.records[vehicle]:
+                writer.append(payload)
+                self.done[vehicle] = record
+                if record.n_forecast_records != self.records[vehicle]:
+                    log("record_count_mismatch", vehicle=vehicle, announced=record.n_forecast_records, received=self.records[vehicle])
+            # not stored while records it announces are missing: the receipt says which, the agent resends
             self._confirm(vehicle)
-            if vehicle in self.done:
-                return  # a resend whose receipt crossed it
-            writer.append(payload)
-            self.done[vehicle] = record
-            if record.n_forecast_records != self.records[vehicle]:
-                log("record_count_mismatch", vehicle=vehicle, announced=record.n_forecast_records, received=self.records[vehicle])
-        else:
-            writer.append(payload)
-            self.records[vehicle] += 1
+            return
+        if record.index >= 0 and record.index != self.records[vehicle]:
+            if record.index < self.records[vehicle]:
+                self.duplicates += 1
+                self._unconfirmed_since.setdefault(vehicle, 0.0)  # confirm at once: the agent is resending
+            else:
+                self.out_of_order += 1
+            return
+        writer.append(payload)
+        self.records[vehicle] += 1
+        self._unconfirmed_since.setdefault(vehicle, time.monotonic())
 
     @property
     def complete(self) -> bool:
-        return set(self.done) == set(self.config.vehicles)
+        return set(self.done) >= set(self.config.vehicles) - self.departed
 
     def run(self) -> int:
         session = self.session = zenoh.open(client_config(self.config.router_endpoint))
@@ -122,11 +176,13 @@ class Collector:
                     vehicle, payload = "", b""
                 if vehicle:
                     self.handle(vehicle, payload)
-                elif payload == b"stop" and stop_seen_at is None:
-                    stop_seen_at = time.monotonic()
+                elif payload:
+                    self.departed |= set(decode_message(payload, Stop).departed)
+                    stop_seen_at = stop_seen_at if stop_seen_at is not None else time.monotonic()
+                self.confirm_due(time.monotonic())
                 # After stop, agents send their final records at once; wait a bounded time.
                 if stop_seen_at is not None and time.monotonic() - stop_seen_at > 15.0:
-                    log("incomplete", missing=sorted(set(self.config.vehicles) - set(self.done)))
+                    log("incomplete", missing=sorted(set(self.config.vehicles) - self.departed - set(self.done)))
                     break
             for subscriber in subscribers:
                 subscriber.undeclare()
@@ -144,6 +200,10 @@ class Collector:
             "complete": self.complete,
             "records": self.records,
             "done": sorted(self.done),
+            "departed": sorted(self.departed),
+            "recovered_at_start": self.recovered,
+            "duplicates": self.duplicates,
+            "out_of_order": self.out_of_order,
             "bad_records": self.bad_records,
             "unknown_vehicle_records": self.unknown_vehicle_records,
         }

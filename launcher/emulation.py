@@ -30,6 +30,11 @@ function of the timelines and the channel model alone, whatever the OS schedulin
 for itself: the collaboration of (v, k) waits only for local halves that leave before s_v(k), and
 those wait only for collaborations of cycles that start earlier still.
 
+A vehicle whose process dies is removed (`remove`): it gets no more messages and gates no one's
+collaboration; the last sequence it acknowledged stays in every `expected`, and receivers take
+of its packets only those (Inbox.drain's max_sequence), so what the survivors fuse depends on
+where it died, never on whether its last, unannounced broadcast happened to get out.
+
 ```
 launcher                          iv_0                          iv_1
    |-- Tick(0) -------------------->|                              |
@@ -70,6 +75,7 @@ class _Cursor:
     collaborations_acked: int = 0
     in_flight: Tick | Collaborate | None = None  # one message at a time per vehicle
     last_seq: int = -1
+    departed: bool = False  # removed (its process died): gets nothing, gates nobody
 
     @property
     def n_cycles(self) -> int:
@@ -95,12 +101,17 @@ class LockstepEmulation:
 
     @property
     def done(self) -> bool:
-        return all(c.collaborations_acked == c.n_cycles for c in self._cursors.values())
+        return all(c.collaborations_acked == c.n_cycles for c in self._cursors.values() if not c.departed)
 
     @property
     def in_flight(self) -> int:
-        """Messages sent and not yet acknowledged."""
-        return sum(c.in_flight is not None for c in self._cursors.values())
+        """Messages sent and not yet acknowledged (by vehicles still in the run)."""
+        return sum(c.in_flight is not None for c in self._cursors.values() if not c.departed)
+
+    @property
+    def departed(self) -> list[str]:
+        """The vehicles removed from the run, in name order."""
+        return [vehicle for vehicle, cursor in self._cursors.items() if cursor.departed]
 
     @property
     def steps_done(self) -> int:
@@ -111,11 +122,30 @@ class LockstepEmulation:
         """Every vehicle's first message (the local half of its cycle 0)."""
         return self._ready_steps()
 
+    def remove(self, vehicle: str) -> list[tuple[str, Tick | Collaborate]]:
+        """Take a vehicle out of the run (its process died): it gets no more messages and no one
+        waits for its broadcasts; the last sequence it acknowledged stays announced, so its peers
+        use exactly the packets it announced. Returns the messages that may be sent now."""
+        cursor = self._cursors.get(vehicle)
+        if cursor is None:
+            raise EmulationError(f"cannot remove {vehicle!r}: not a vehicle of this run")
+        if cursor.departed:
+            return []
+        cursor.departed = True
+        cursor.in_flight = None
+        steps = self._ready_steps()
+        if not steps and not self.in_flight and not self.done:
+            raise EmulationError(f"the emulation cannot advance without {vehicle}: {self._describe()}")
+        return steps
+
     def acknowledge(self, ack: Ack) -> list[tuple[str, Tick | Collaborate]]:
-        """Book an acknowledgement; return the messages that may be sent now, in a stable order."""
+        """Book an acknowledgement; return the messages that may be sent now, in a stable order.
+        A late acknowledgement of a removed vehicle changes nothing."""
         cursor = self._cursors.get(ack.vehicle)
         if cursor is None:
             raise EmulationError(f"acknowledgement from {ack.vehicle!r}, which is not a vehicle of this run")
+        if cursor.departed:
+            return []
         if ack.stage not in (STAGE_TICK, STAGE_COLLABORATE):
             raise EmulationError(f"{ack.vehicle}: acknowledgement of unknown stage {ack.stage!r}")
         message = cursor.in_flight
@@ -138,7 +168,7 @@ class LockstepEmulation:
     def _ready_steps(self) -> list[tuple[str, Tick | Collaborate]]:
         steps: list[tuple[str, Tick | Collaborate]] = []
         for vehicle, cursor in self._cursors.items():
-            if cursor.in_flight is not None:
+            if cursor.in_flight is not None or cursor.departed:
                 continue
             message = self._next_message(vehicle, cursor)
             if message is not None:
@@ -163,7 +193,7 @@ class LockstepEmulation:
     def _inputs_complete(self, receiver: str, start_ns: int) -> bool:
         """Whether every broadcast leaving before `start_ns` was acknowledged by its sender."""
         for sender, cursor in self._cursors.items():
-            if sender == receiver:
+            if sender == receiver or cursor.departed:
                 continue
             next_send_ns = cursor.next_send_ns()
             if next_send_ns is not None and next_send_ns < start_ns:
@@ -178,13 +208,13 @@ class LockstepEmulation:
 
     def emulated_time_ns(self) -> int | None:
         """The earliest start among the cycles not yet collaborated (None when done)."""
-        cursors = [c for c in self._cursors.values() if c.collaborations_acked < c.n_cycles]
+        cursors = [c for c in self._cursors.values() if c.collaborations_acked < c.n_cycles and not c.departed]
         starts = [int(c.schedule.start_gps_ns[c.collaborations_acked]) for c in cursors]
         return min(starts) if starts else None
 
     def _describe(self) -> str:
         parts = [
-            f"{vehicle}: local halves {c.locals_acked}/{c.locals_sent} of {c.n_cycles}, "
+            f"{vehicle}{' (departed)' if c.departed else ''}: local halves {c.locals_acked}/{c.locals_sent} of {c.n_cycles}, "
             f"collaborations {c.collaborations_acked}/{c.collaborations_sent}"
             for vehicle, c in self._cursors.items()
         ]

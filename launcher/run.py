@@ -35,6 +35,7 @@ from launcher.fleet import (
     with_phases,
     with_resolved_phases,
 )
+from launcher.lifecycle import Departure, FailurePolicy, RunStatus
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
 from launcher.scoring import FinishedRun, IncompleteRun, merge_profile_runs, score_run
 from launcher.supervisor import Supervisor
@@ -63,6 +64,8 @@ from vehicle_agent.transport.messages import (
 from vehicle_agent.transport.session import free_tcp_port, router_config
 
 SHUTDOWN_GRACE_S = 20.0
+PROCESS_CHECK_S = 0.2  # how often a running loop looks for processes that died
+COLLECTOR_RESTARTS = 3  # a collector that dies during the run is started again this many times
 REALTIME_START_DELAY_S = 0.5
 
 
@@ -85,7 +88,20 @@ _LauncherEvent = AgentEvent | _Liveliness | _BadEvent
 
 
 class RunFailure(RuntimeError):
-    """The run could not complete; the message names the process and its log."""
+    """The run could not complete; the message names the process and its log. `metrics`: what
+    was scored of the records collected before it failed (None when nothing could be)."""
+
+    def __init__(self, message: str, metrics: dict[str, Any] | None = None) -> None:
+        super().__init__(message)
+        self.metrics = metrics
+
+
+class RunInterrupted(RuntimeError):
+    """Ctrl-C stopped the run; `metrics`: what was collected until then, scored (None if the fleet never got going)."""
+
+    def __init__(self, metrics: dict[str, Any] | None) -> None:
+        super().__init__("interrupted")
+        self.metrics = metrics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,6 +118,7 @@ class RunOptions:
     tick_timeout_s: float = 30.0
     evaluation: EvaluationConfig = dataclasses.field(default_factory=EvaluationConfig)
     show_progress: bool = True
+    on_failure: FailurePolicy = FailurePolicy.CONTINUE  # a vehicle that dies: run on without it, or stop the run
 
     def __post_init__(self) -> None:
         if self.startup_timeout_s <= 0 or self.tick_timeout_s <= 0:
@@ -131,6 +148,12 @@ class _Launcher:
         self.messages: queue.SimpleQueue[_LauncherEvent] = queue.SimpleQueue()
         self.ready: set[str] = set()
         self.last_sequences: dict[str, int] = {}  # latest acknowledged broadcast sequence per vehicle
+        self.departures: dict[str, Departure] = {}  # vehicles whose process died during the run
+        self.failure_messages: dict[str, str] = {}  # what an agent said when it failed (its Failed event)
+        self.abort: str | None = None  # --on-failure abort: why the run stops early
+        self.fleet_ready = False  # every process came up: from then on a vehicle's death is a departure
+        self.emulated_ns: int | None = None  # how far the run got in GPS time (the emulation's, or realtime's clock)
+        self._started = time.perf_counter()
         self._log_file: Any = None  # opened once the inputs are valid, so bad input leaves no run dir
 
     def _open_run_dir(self) -> None:
@@ -204,6 +227,9 @@ class _Launcher:
             mode=options.mode.value,
             router=endpoint,
             vehicles=vehicle_ids,
+            sim_s=scenario.n_frames * scenario.dt_s,
+            evaluation=dataclasses.asdict(options.evaluation),
+            on_failure=options.on_failure.value,
         )
 
         # every kernel the fleet will run, loaded here (or compiled, once per installation) before
@@ -221,6 +247,8 @@ class _Launcher:
         )
         supervisor = Supervisor(self.run_dir / "logs")
         router = zenoh.open(router_config(endpoint))
+        status = RunStatus.COMPLETE
+        startup_s = float("nan")
         try:
             subscribers = [
                 router.declare_subscriber(self.keys.ack_all, self._on_ack),
@@ -235,20 +263,35 @@ class _Launcher:
                 path = self.run_dir / "configs" / f"{config.vehicle_id}.json"
                 config.save(path)
                 supervisor.spawn(config.vehicle_id, "vehicle_agent", path)
+            self.log("processes_spawned", pids={name: process.pid for name, process in supervisor.processes.items()})
+            reason = "end_of_run"
             try:
-                self._wait_ready({*vehicle_ids, COLLECTOR_NAME}, supervisor)
+                try:
+                    self._wait_ready({*vehicle_ids, COLLECTOR_NAME}, supervisor)
+                except KeyboardInterrupt:
+                    self.log("interrupted", during="start-up")
+                    raise RunInterrupted(None) from None
                 startup_s = time.perf_counter() - started
+                self.fleet_ready = True
                 self.log("all_ready", startup_s=startup_s)
-                if options.mode is RunMode.LOCKSTEP:
-                    self._drive_lockstep(router, scenario, configs, supervisor)
-                else:
-                    self._drive_realtime(clock, scenario, vehicle_ids, supervisor)
+                try:
+                    if options.mode is RunMode.LOCKSTEP:
+                        self._drive_lockstep(router, scenario, configs, supervisor)
+                    else:
+                        self._drive_realtime(clock, scenario, vehicle_ids, supervisor)
+                except KeyboardInterrupt:
+                    status, reason = RunStatus.INTERRUPTED, "interrupted"
+                    self.log("interrupted", during="run", emulated_gps_ns=self.emulated_ns)
+                    self.console.print("interrupted: stopping the fleet and scoring what was collected", markup=False, highlight=False)
+                if self.abort is not None:
+                    status, reason = RunStatus.ABORTED, "vehicle_failed"
             finally:
-                # Stop is idempotent and reaches every process still listening.
-                # Announcing the last sequences lets receivers count every packet before they report.
-                clock.put(encode_message(Stop("end_of_run", self.last_sequences)))
+                # Stop is idempotent and reaches every process still listening. Announcing the last
+                # sequences lets receivers count every packet before they report; the departed
+                # vehicles are named so that the collector waits for no final record of theirs.
+                clock.put(encode_message(Stop(reason, self.last_sequences, sorted(self.departures))))
             codes = supervisor.wait_all(SHUTDOWN_GRACE_S)
-            failed = {name: code for name, code in codes.items() if code != 0}
+            failed = {name: code for name, code in codes.items() if code != 0 and name not in self.departures}
             if failed:
                 raise RunFailure(self._describe_exits(failed, supervisor, "did not exit cleanly"))
             for subscriber in subscribers:
@@ -258,7 +301,10 @@ class _Launcher:
             router.close()
             self.log("processes_reaped", exit_codes=final_codes)
         wall_s = time.perf_counter() - started
-        timing = {"wall_s": wall_s, "sim_s": scenario.n_frames * scenario.dt_s, "startup_s": startup_s}
+        first_ns, last_ns = int(scenario.timestamps_ns[0]), int(scenario.timestamps_ns[-1])
+        reached_ns = last_ns if status is RunStatus.COMPLETE or self.emulated_ns is None else min(self.emulated_ns, last_ns)
+        sim_s = scenario.n_frames * scenario.dt_s if status is RunStatus.COMPLETE else max(reached_ns - first_ns, 0) / NS_PER_S
+        timing = {"wall_s": wall_s, "sim_s": sim_s, "startup_s": startup_s}
         params = next(iter(channels.values())).params if len(channels) == 1 and "none" not in channels else None  # one model: check it
         run = FinishedRun(
             self.run_dir,
@@ -268,12 +314,18 @@ class _Launcher:
             options.seed,
             options.mode,
             timing,
+            status=status,
+            departures=dict(self.departures),
         )
         try:
             metrics = score_run(run, options.evaluation, params)
         except IncompleteRun as error:
             raise RunFailure(str(error)) from error
-        self.log("run_end", **timing)
+        self.log("run_end", status=status.value, **timing)
+        if status is RunStatus.INTERRUPTED:
+            raise RunInterrupted(metrics)
+        if self.abort is not None:
+            raise RunFailure(self.abort, metrics)
         return metrics
 
     def _wait_ready(self, names: set[str], supervisor: Supervisor) -> None:
@@ -300,16 +352,43 @@ class _Launcher:
                 self.ready.discard(message.name)
             return None
         if isinstance(message, Failed):
-            raise RunFailure(f"vehicle {message.vehicle!r} failed: {message.message}; see {self.run_dir / 'logs'}")
+            # its process exits next; _check_processes books the departure with this message
+            self.failure_messages[message.vehicle] = message.message
+            self.log("vehicle_failed", vehicle=message.vehicle, message=message.message)
+            return None
         if isinstance(message, _BadEvent):
             self.log("bad_ack", error=message.error)
             return None
         return message
 
-    def _check_processes(self, supervisor: Supervisor) -> None:
-        exited = supervisor.failures()
-        if exited:
+    def _check_processes(self, supervisor: Supervisor) -> list[str]:
+        """The vehicles whose process exited since the last check (booked as departures); an exit of
+        the collector, or any exit before the fleet was ready, fails the run."""
+        exited = {name: code for name, code in supervisor.failures().items() if name not in self.departures}
+        if not exited:
+            return []
+        if COLLECTOR_NAME in exited and self.fleet_ready and supervisor.processes[COLLECTOR_NAME].starts <= COLLECTOR_RESTARTS:
+            # the agents keep their records until the collector confirms them: a new one loses nothing
+            tail = supervisor.log_tail(COLLECTOR_NAME)
+            restarted = supervisor.restart(COLLECTOR_NAME)
+            self.log("collector_restarted", exit_code=exited.pop(COLLECTOR_NAME), pid=restarted.pid, start=restarted.starts)
+            self.console.print(f"the collector died ({tail.splitlines()[-1] if tail else 'no log'}); restarted it", markup=False)
+            if not exited:
+                return []
+        if COLLECTOR_NAME in exited or self.abort is not None or not self.fleet_ready:
             raise RunFailure(self._describe_exits(exited, supervisor, "exited during the run"))
+        for name, code in sorted(exited.items()):
+            message = self.failure_messages.get(name, f"exit code {code}")
+            departure = Departure(name, int(code), round(time.perf_counter() - self._started, 3), self.emulated_ns, message)
+            self.departures[name] = departure
+            self.log("vehicle_died", **departure.to_json())
+            tail = supervisor.log_tail(name).replace("\n", " | ")
+            self.console.print(f"{name} died ({message}); log {supervisor.processes[name].log_path}: {tail}", markup=False, highlight=False)
+        if self.options.on_failure is FailurePolicy.ABORT:
+            self.abort = f"{', '.join(sorted(exited))} died during the run (--on-failure abort): " + "; ".join(
+                f"{name}: {self.departures[name].reason}" for name in sorted(exited)
+            )
+        return sorted(exited)
 
     def _describe_exits(self, exits: Mapping[str, int | None], supervisor: Supervisor, what: str) -> str:
         parts = [
@@ -337,30 +416,33 @@ class _Launcher:
                 task = progress.add_task("time", total=(last_ns - first_ns) / NS_PER_S)
                 steps: list[tuple[str, Tick | Collaborate]] = list(emulation.first_steps())
                 deadline = time.monotonic() + self.options.tick_timeout_s
+                next_check = time.monotonic() + PROCESS_CHECK_S
+                self.emulated_ns = first_ns
                 while True:
                     for vehicle, step in steps:
                         publishers[vehicle].put(encode_message(step))
-                    if emulation.done:
+                    steps = []
+                    if emulation.done or self.abort is not None:
                         break
                     message = self._handle(self._next_message(0.2))
-                    if isinstance(message, Ack):
-                        try:
+                    try:
+                        if isinstance(message, Ack):
                             steps = emulation.acknowledge(message)
-                        except EmulationError as error:
-                            raise RunFailure(f"lockstep: {error}") from error
-                        self.last_sequences = emulation.last_sequences
-                        deadline = time.monotonic() + self.options.tick_timeout_s
-                        now_ns = emulation.emulated_time_ns()
-                        progress.update(task, completed=((now_ns if now_ns is not None else last_ns) - first_ns) / NS_PER_S)
-                        continue
-                    steps = []
-                    if message is None:
-                        self._check_processes(supervisor)
-                        if time.monotonic() > deadline:
-                            raise RunFailure(
-                                f"lockstep: no acknowledgement within {self.options.tick_timeout_s:.0f} s "
-                                f"({emulation.in_flight} steps outstanding)"
-                            )
+                            self.last_sequences = emulation.last_sequences
+                            deadline = time.monotonic() + self.options.tick_timeout_s
+                        if message is None or time.monotonic() > next_check:
+                            # a dead vehicle acknowledges nothing more: the emulation runs on without it
+                            for vehicle in self._check_processes(supervisor):
+                                steps += emulation.remove(vehicle)
+                            next_check = time.monotonic() + PROCESS_CHECK_S
+                    except EmulationError as error:
+                        raise RunFailure(f"lockstep: {error}") from error
+                    now_ns = emulation.emulated_time_ns()
+                    self.emulated_ns = now_ns if now_ns is not None else last_ns
+                    progress.update(task, completed=(self.emulated_ns - first_ns) / NS_PER_S)
+                    if message is None and not steps and time.monotonic() > deadline:
+                        waited_s = self.options.tick_timeout_s
+                        raise RunFailure(f"lockstep: no acknowledgement within {waited_s:.0f} s ({emulation.in_flight} steps outstanding)")
         finally:
             for publisher in publishers.values():
                 publisher.undeclare()
@@ -378,13 +460,14 @@ class _Launcher:
         pending = set(vehicle_ids)
         with self._progress("realtime", "{task.completed:.1f}/{task.total:.1f} s") as progress:
             task = progress.add_task("time", total=duration_s)
-            while pending:
+            while pending and self.abort is None:
                 message = self._handle(self._next_message(0.1))
+                self.emulated_ns = gps_start_ns + max(time.time_ns() - wall_start_ns, 0)
                 if isinstance(message, Finished):
                     pending.discard(message.vehicle)
                     self.last_sequences[message.vehicle] = message.last_seq
                     self.log("vehicle_finished", vehicle=message.vehicle, missed_frames=message.missed_frames)
-                self._check_processes(supervisor)
+                pending -= set(self._check_processes(supervisor))
                 if time.monotonic() > deadline:
                     raise RunFailure(
                         f"realtime run: {sorted(pending)} did not finish within {duration_s + self.options.tick_timeout_s:.0f} s"

@@ -19,6 +19,8 @@ import numpy as np
 from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, load_vehicle_outputs, tracking_entry
 from launcher.evaluation.plots import RUNTIME_BOXPLOT_FILE, plot_runtime_boxplot
 from launcher.evaluation.report import write_reports
+from launcher.lifecycle import VEHICLE_DIED, VEHICLE_FINISHED, VEHICLE_NO_FINAL_RECORD, Departure, RunStatus, read_launcher_log
+from netem.channel import make_channel
 from netem.params import ChannelParams
 from netem.plots import (
     DELAY_BY_SIZE_CLASS_FILE,
@@ -50,6 +52,20 @@ class IncompleteRun(RuntimeError):
     """The collected records cannot be scored (a vehicle's final record is missing or not its own)."""
 
 
+# The per-vehicle entries that only an agent's final record holds (None for a vehicle without one).
+FINAL_RECORD_ENTRIES = (
+    "packets",
+    "runtime_ms",
+    "collaboration",
+    "tracking",
+    "callback_errors",
+    "records_resent",
+    "rss_mb",
+    "deadlines",
+    "clock",
+)
+
+
 @dataclasses.dataclass(frozen=True)
 class FinishedRun:
     """What scoring needs of a run whose processes have all exited."""
@@ -61,14 +77,18 @@ class FinishedRun:
     seed: int
     mode: RunMode
     timing: dict[str, float]
+    status: RunStatus = RunStatus.COMPLETE
+    departures: dict[str, Departure] = dataclasses.field(default_factory=dict)  # vehicles that died during the run
+    require_final_records: bool = True  # False (rescoring): a vehicle without a final record is scored and marked, not refused
 
 
 def score_run(run: FinishedRun, evaluation: EvaluationConfig, channel_params: ChannelParams | None) -> dict[str, Any]:
     """Score `run`, write metrics.json, metrics.md and the plots into its directory, return the metrics.
     channel_params: the run's one channel model, checked against what its packets met (None: no check)."""
     metrics, runtime_samples, channel_samples = _score_vehicles(run, evaluation)
-    pooled = {
-        key: np.concatenate([s[key] for s in channel_samples.values()]).astype(dtype, copy=False) for key, dtype in CHANNEL_COLUMNS.items()
+    pooled = {  # the vehicles with a final record (the others have no channel samples)
+        key: np.concatenate([np.zeros(0, dtype)] + [s[key] for s in channel_samples.values()]).astype(dtype, copy=False)
+        for key, dtype in CHANNEL_COLUMNS.items()
     }
     metrics["channel"] = _channel_report(run.configs, pooled, channel_params)
     write_reports(metrics, run.run_dir)
@@ -86,11 +106,17 @@ def _score_vehicles(
     channel_samples: dict[str, dict[str, np.ndarray]] = {}
     for config in run.configs:
         outputs = load_vehicle_outputs(run.run_dir / "collected" / f"{config.vehicle_id}.rec")
+        departure = run.departures.get(config.vehicle_id)
         if outputs.done is None:
-            raise IncompleteRun(f"the collector has no final statistics of {config.vehicle_id}; see {run.run_dir / 'logs'}")
-        pid = outputs.done.pid
-        if pid != run.pids[config.vehicle_id] or pid == os.getpid():
-            raise IncompleteRun(f"{config.vehicle_id} reported pid {pid}, but the launcher started pid {run.pids[config.vehicle_id]}")
+            if departure is None and run.require_final_records:
+                raise IncompleteRun(f"the collector has no final statistics of {config.vehicle_id}; see {run.run_dir / 'logs'}")
+            status = VEHICLE_DIED if departure is not None else VEHICLE_NO_FINAL_RECORD
+            pid = run.pids.get(config.vehicle_id)
+        else:
+            status, pid = VEHICLE_FINISHED, outputs.done.pid
+            started = run.pids.get(config.vehicle_id)
+            if (started is not None and pid != started) or pid == os.getpid():
+                raise IncompleteRun(f"{config.vehicle_id} reported pid {pid}, but the launcher started pid {started}")
         scored: dict[str, Any] = {}
         for records in outputs.forecasts.values():
             scored |= evaluate_forecast_records(run.scenario, config.object_id, records, config.evaluation_range_m, evaluation)
@@ -98,24 +124,35 @@ def _score_vehicles(
         alias = NETEM_SETTING.get(config.link.channel_profile)
         if alias is not None and "fusion" in settings:
             settings[alias] = settings["fusion"]  # paper Table 6: the fused map under this channel
-        vehicles[config.vehicle_id] = {
+        entry: dict[str, Any] = {
             "pid": pid,
             "object_id": config.object_id,
+            "status": status,  # finished, died (scored on its records until its death) or no_final_record
+            "forecast_records": sum(len(records) for records in outputs.forecasts.values()),
             "settings": settings,
-            "packets": outputs.done.packets,
-            "runtime_ms": outputs.done.runtime_ms,
-            "collaboration": outputs.done.collaboration,
-            "tracking": tracking_entry(outputs.done),
-            "callback_errors": outputs.done.callback_errors,  # exceptions caught in the agent's Zenoh callbacks
-            "rss_mb": outputs.done.rss_mb,  # the agent's peak RSS (None from an agent that did not report it)
             "cycle": _cycle_entry(config),
-            "deadlines": outputs.done.deadlines,  # {frames, missed, lag_ms_p95}; None from an agent that did not report it
-            "clock": outputs.done.clock,  # the sync model and its error over the run
         }
-        channel_samples[config.vehicle_id] = {key: _done_array(outputs.done, key, dtype) for key, dtype in CHANNEL_COLUMNS.items()}
+        if departure is not None:
+            entry["departure"] = departure.to_json()
+        done = outputs.done
+        if done is None:
+            vehicles[config.vehicle_id] = entry | dict.fromkeys(FINAL_RECORD_ENTRIES)
+            continue
+        vehicles[config.vehicle_id] = entry | {
+            "packets": done.packets,
+            "runtime_ms": done.runtime_ms,
+            "collaboration": done.collaboration,
+            "tracking": tracking_entry(done),
+            "callback_errors": done.callback_errors,  # exceptions caught in the agent's Zenoh callbacks
+            "records_resent": done.records_resent,  # forecast records sent again for want of a receipt (a collector restart)
+            "rss_mb": done.rss_mb,  # the agent's peak RSS (None from an agent that did not report it)
+            "deadlines": done.deadlines,  # {frames, missed, lag_ms_p95}; None from an agent that did not report it
+            "clock": done.clock,  # the sync model and its error over the run
+        }
+        channel_samples[config.vehicle_id] = {key: _done_array(done, key, dtype) for key, dtype in CHANNEL_COLUMNS.items()}
         runtime_samples[config.vehicle_id] = {
-            "individual": _done_array(outputs.done, "individual_runtime_ms", np.float64),
-            "collaborative": _done_array(outputs.done, "collaborative_runtime_ms", np.float64),
+            "individual": _done_array(done, "individual_runtime_ms", np.float64),
+            "collaborative": _done_array(done, "collaborative_runtime_ms", np.float64),
         }
     metrics = {
         "scenario": run.scenario.name,
@@ -124,10 +161,31 @@ def _score_vehicles(
         "run_dir": str(run.run_dir),
         "evaluation": dataclasses.asdict(evaluation),
         "timing": run.timing,
+        "status": run.status.value,
+        "departures": {vehicle: departure.to_json() for vehicle, departure in sorted(run.departures.items())},
         "vehicles": vehicles,
-        "warnings": deadline_warnings(vehicles),
+        "warnings": lifecycle_warnings(run, vehicles) + deadline_warnings(vehicles),
     }
     return metrics, runtime_samples, channel_samples
+
+
+def lifecycle_warnings(run: FinishedRun, vehicles: dict[str, Any]) -> list[str]:
+    """How the run ended, when not as planned, and one line per vehicle that has no final record."""
+    warnings = []
+    if run.status is RunStatus.INTERRUPTED:
+        warnings.append(f"interrupted after {run.timing.get('sim_s', 0.0):.1f} s of the scenario: scored what was collected until then")
+    elif run.status is RunStatus.ABORTED:
+        warnings.append("aborted at the first vehicle that died (--on-failure abort): scored what was collected until then")
+    for vehicle_id, entry in vehicles.items():
+        if entry["status"] == VEHICLE_DIED:
+            departure = entry["departure"]
+            warnings.append(
+                f"{vehicle_id} died {departure['after_s']:.1f} s into the run ({departure['reason']}): scored on its "
+                f"{entry['forecast_records']} forecast records until then; it has no packet, runtime or tracking figures"
+            )
+        elif entry["status"] == VEHICLE_NO_FINAL_RECORD:
+            warnings.append(f"{vehicle_id} has no final record: scored on its {entry['forecast_records']} forecast records")
+    return warnings
 
 
 MISSED_FRAMES_WARNING = 0.01  # a vehicle that missed more than this fraction of its frames is named in the run summary
@@ -221,3 +279,39 @@ def _done_array(done: DoneRecord, name: str, dtype: Any) -> np.ndarray:
     """One per-event column of a final record (empty where the agent did not report it)."""
     values = getattr(done, name)
     return np.asarray(values if values is not None else np.zeros(0), dtype=dtype)
+
+
+def rescore_run_dir(run_dir: Path, iou_threshold: float | None = None) -> dict[str, Any]:
+    """Score the run in `run_dir` again from its collected records (`launch-scenario score`):
+    complete, interrupted or killed, as its launcher log tells. A vehicle without a final record
+    is scored on the forecast records it sent and marked; nothing else of the directory changes
+    but the reports and plots. ValueError names what makes the directory unscorable."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "scenario.npz").is_file() and any((sub / "logs" / "launcher.log").is_file() for sub in run_dir.iterdir()):
+        raise ValueError(f"{run_dir} holds a comparison of channel profiles: score each profile's run directory in it")
+    logged = read_launcher_log(run_dir)
+    scenario_path = run_dir / "scenario.npz"
+    if not scenario_path.is_file():
+        raise ValueError(f"{run_dir} has no scenario.npz: the run stopped before its scenario was written")
+    missing = [vehicle for vehicle in logged.vehicles if not (run_dir / "configs" / f"{vehicle}.json").is_file()]
+    if missing:
+        raise ValueError(f"{run_dir}/configs has no config of {missing}: the run stopped before its agents started")
+    configs = [AgentConfig.load(run_dir / "configs" / f"{vehicle}.json") for vehicle in logged.vehicles]
+    evaluation = EvaluationConfig(**logged.evaluation)
+    if iou_threshold is not None:
+        evaluation = dataclasses.replace(evaluation, iou_threshold=iou_threshold)
+    profiles = sorted({config.link.channel_profile for config in configs})
+    params = make_channel(profiles[0], logged.seed).params if len(profiles) == 1 and profiles[0] != "none" else None
+    run = FinishedRun(
+        run_dir,
+        Scenario.load(scenario_path),
+        configs,
+        logged.pids,
+        logged.seed,
+        RunMode(logged.mode),
+        logged.timing,
+        status=logged.status,
+        departures=logged.departures,
+        require_final_records=False,
+    )
+    return score_run(run, evaluation, params)

@@ -23,6 +23,9 @@ class ManagedProcess:
     popen: subprocess.Popen[bytes]
     log_path: Path
     log_file: IO[bytes]
+    module: str
+    config_path: Path
+    starts: int = 1  # 1 + the restarts
 
     @property
     def pid(self) -> int:
@@ -39,6 +42,23 @@ class Supervisor:
         """Start `python -m module --config config_path`; stdout and stderr go to logs/<name>.log."""
         if name in self.processes:
             raise ValueError(f"a process named {name!r} is already running")
+        process = self._start(name, module, config_path)
+        self.processes[name] = process
+        return process
+
+    def restart(self, name: str) -> ManagedProcess:
+        """Start `name` again with its module and config, once its previous process has exited
+        (ValueError while it still runs); its log continues in the same file."""
+        old = self.processes[name]
+        if old.popen.poll() is None:
+            raise ValueError(f"{name} is still running (pid {old.pid})")
+        old.log_file.close()
+        process = self._start(name, old.module, old.config_path)
+        process.starts = old.starts + 1
+        self.processes[name] = process
+        return process
+
+    def _start(self, name: str, module: str, config_path: Path) -> ManagedProcess:
         log_path = self.log_dir / f"{name}.log"
         log_file = open(log_path, "ab")  # noqa: SIM115 -- the child's stdout/stderr for its lifetime, closed when it is reaped
         env = dict(os.environ)
@@ -59,9 +79,7 @@ class Supervisor:
             env=env,
             start_new_session=True,  # a Ctrl-C in the launcher's terminal reaches only the launcher
         )
-        process = ManagedProcess(name, popen, log_path, log_file)
-        self.processes[name] = process
-        return process
+        return ManagedProcess(name, popen, log_path, log_file, module, Path(config_path))
 
     def failures(self) -> dict[str, int]:
         """Processes that already exited, with their exit codes (any exit before stop is a failure)."""

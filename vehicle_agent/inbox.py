@@ -23,6 +23,7 @@ import dataclasses
 import heapq
 import threading
 import time
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -199,9 +200,16 @@ class Inbox:
                     return missing
                 self._cond.wait(remaining)
 
-    def drain(self, now_ns: int, estimated_now_ns: int | None = None, cycle: int = NOT_USED) -> list[ForecastPacket]:
+    def drain(
+        self, now_ns: int, estimated_now_ns: int | None = None, cycle: int = NOT_USED, max_sequence: Mapping[str, int] | None = None
+    ) -> list[ForecastPacket]:
         """Fresh packets that arrived at or before `now_ns` (true GPS time: the channel model's
         clock), in arrival order; `cycle` (the receiver's) is logged as the one that used them.
+
+        max_sequence (lockstep: the announced sequences): a packet of a sender numbered above its
+        entry is held back. For a live sender that changes nothing (every packet usable at now_ns
+        was announced); for one that died, only what it announced counts, whatever happened to
+        reach this receiver before it died.
 
         A packet sent at now_ns itself (no latency, no delay) is left for the next cycle: a cycle
         reads its inbox when it starts, so what a cycle starting at the same instant sends is
@@ -215,7 +223,7 @@ class Inbox:
         with self._cond:
             while self._pending and self._pending[0].arrival_ns <= now_ns:
                 item = heapq.heappop(self._pending)
-                if item.send_ns >= now_ns:
+                if item.send_ns >= now_ns or (max_sequence is not None and item.sequence > max_sequence.get(item.sender, item.sequence)):
                     held.append(item)
                     continue
                 packet_gps_ns = item.packet.gps_send_time_ns - item.packet.clock_offset_ns

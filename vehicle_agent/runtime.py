@@ -48,13 +48,16 @@ from vehicle_agent.transport.messages import (
     Failed,
     Finished,
     ForecastRecord,
+    Receipt,
     Start,
     Stop,
     Tick,
     decode_control,
+    decode_message,
     encode_message,
     json_fields,
 )
+from vehicle_agent.transport.outbox import RecordOutbox
 from vehicle_agent.transport.session import client_config
 
 _SEND_TIME = struct.Struct("<q")  # true GPS send time, carried beside the packet for the channel model
@@ -180,6 +183,8 @@ class AgentRuntime:
         self.skipped_frames = 0
         self._alive_seen: set[str] = set()
         self._alive_cond = threading.Condition()
+        self.outbox = RecordOutbox()  # records until the collector confirms them
+        self._collector_seen = False
         self._realtime_offset_ns: int | None = None  # gps = wall + offset, in realtime
 
     # --- Zenoh callbacks (run on Zenoh threads: never raise) ----------------------------------
@@ -208,11 +213,22 @@ class AgentRuntime:
             self.stats.callback_errors += 1
             log("packet_callback_error", error=repr(error))
 
+    def _on_receipt(self, sample: zenoh.Sample) -> None:
+        try:
+            receipt = decode_message(sample.payload.to_bytes(), Receipt)
+            self.outbox.confirm(receipt.stored, receipt.done)
+        except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it): counted and logged
+            self.stats.callback_errors += 1
+            log("bad_receipt", error=repr(error))
+
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
             name = RunKeys.last_segment(sample.key_expr)
             with self._alive_cond:
                 if sample.kind == zenoh.SampleKind.PUT:
+                    if name == COLLECTOR_NAME and self._collector_seen:
+                        self.outbox.request_resend()  # a restarted collector: it has not got what was sent meanwhile
+                    self._collector_seen |= name == COLLECTOR_NAME
                     self._alive_seen.add(name)
                 else:
                     self._alive_seen.discard(name)
@@ -236,9 +252,8 @@ class AgentRuntime:
             self._out_pub = session.declare_publisher(
                 self.keys.out(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True
             )
-            self._receipt = threading.Event()
             subscribers = [
-                session.declare_subscriber(self.keys.receipt(cfg.vehicle_id), lambda sample: self._receipt.set()),
+                session.declare_subscriber(self.keys.receipt(cfg.vehicle_id), self._on_receipt),
                 session.declare_subscriber(self.keys.clock, self._on_clock),
                 session.declare_subscriber(self.keys.tick(cfg.vehicle_id), self._on_clock),
                 session.declare_subscriber(self.keys.pred_all, self._on_packet),
@@ -321,7 +336,8 @@ class AgentRuntime:
                 f"cycle {cycle}: packets announced by {sorted(missing)} never arrived within {self.config.peer_wait_timeout_s} s"
             )
         waited = time.perf_counter()
-        self._collaborate_step(self.cycle_start_ns[cycle], cycle)
+        self._collaborate_inputs(self.cycle_start_ns[cycle], cycle, expected)
+        self._collaborate_step(cycle)
         self.stats.peer_wait_s.append(waited - started)
         self.stats.tick_runtime_s[cycle] += time.perf_counter() - waited  # a cycle's time: both halves
 
@@ -361,7 +377,7 @@ class AgentRuntime:
             self.cycle_start_ns.append(started_ns)
             self._collaborate_inputs(started_ns, cycle)
             self._local_step(due_gps_ns, cycle, None)
-            self._collaborate_step(started_ns, cycle, drained=True)
+            self._collaborate_step(cycle)
             self.cycle_end_ns.append(self._realtime_gps_ns())
             self.stats.tick_runtime_s.append(time.perf_counter() - started)
             # The newest slot that is due now (or the next one): never queue up missed frames.
@@ -416,17 +432,17 @@ class AgentRuntime:
         if self.latest_forecasts is not None and self.broadcast_gate.due(output.local_time_ns):
             self._broadcast(self.latest_forecasts, send_gps_ns if send_gps_ns is not None else self._realtime_gps_ns())
 
-    def _collaborate_inputs(self, start_gps_ns: int, cycle: int) -> None:
-        """The packets usable at the cycle's start, judged fresh on this vehicle's own clock."""
+    def _collaborate_inputs(self, start_gps_ns: int, cycle: int, announced: dict[str, int] | None = None) -> None:
+        """The packets usable at the cycle's start, judged fresh on this vehicle's own clock
+        (lockstep: of each peer, only those it announced)."""
         clock = self.stack.clock
         estimated_ns = clock.gps_estimate_ns(clock.local_ns(start_gps_ns))
-        packets = self.inbox.drain(start_gps_ns, estimated_ns, cycle)
+        packets = self.inbox.drain(start_gps_ns, estimated_ns, cycle, max_sequence=announced)
         self.stats.shares_usable += len(packets)
         self.pending_packets.extend(packets)
 
-    def _collaborate_step(self, start_gps_ns: int, cycle: int, drained: bool = False) -> None:
-        if not drained:
-            self._collaborate_inputs(start_gps_ns, cycle)
+    def _collaborate_step(self, cycle: int) -> None:
+        """Fuse the cycle's local forecasts (kept with its tracks as they were) with the shares drained for it; publish."""
         output, tracks = self.cycle_outputs.pop(cycle)
         if output.forecasts is not None and self.collaboration is not None:
             fused = self._collaborate(output, tracks)
@@ -502,9 +518,18 @@ class AgentRuntime:
             mean_xy_m=forecasts.mean_xy_m.astype(np.float32),
             var_xy_m2=forecasts.var_xy_m2.astype(np.float32),
             **fusion_flags,
+            index=self.outbox.next_index,
         )
-        self._out_pub.put(encode_message(record))
+        payload = encode_message(record)
+        self.outbox.add(record.index, payload)
+        self._out_pub.put(payload)
         self.stats.forecast_records += 1
+        self._resend_unconfirmed()
+
+    def _resend_unconfirmed(self, force: bool = False) -> None:
+        """Send again the records the collector has not confirmed, when due (RecordOutbox)."""
+        for payload in self.outbox.due_for_resend(force):
+            self._out_pub.put(payload)
 
     def _send_done(self) -> None:
         stats = self.stats.to_json(self.inbox, self.cycle_start_ns)
@@ -520,6 +545,7 @@ class AgentRuntime:
             packets=stats["packets"],
             runtime_ms=stats["runtime_ms"],
             callback_errors=stats["callback_errors"],
+            records_resent=self.outbox.resent,
             deadlines=self._deadlines(),
             clock=self._clock_summary(),
             individual_runtime_ms=np.asarray(self.stats.individual_runtime_s) * 1e3,
@@ -531,10 +557,12 @@ class AgentRuntime:
         record = encode_message(done)
         deadline = time.monotonic() + DONE_TIMEOUT_S
         try:
-            # Closing a session may drop what is still batched: wait for the collector's receipt.
+            # Closing a session may drop what is still batched: wait for the collector's receipt,
+            # which it gives once every forecast record is stored too.
             while True:
+                self._resend_unconfirmed(force=True)
                 self._out_pub.put(record)
-                if self._receipt.wait(DONE_RESEND_S):
+                if self.outbox.wait_done(DONE_RESEND_S):
                     log("done", **summary)
                     return
                 if time.monotonic() > deadline:

@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from launcher.evaluation.evaluate import BREAKDOWN_SETTINGS, attach_tracking
+from launcher.lifecycle import VEHICLE_FINISHED
 
 METRICS_FILE = "metrics.json"
 MARKDOWN_FILE = "metrics.md"
@@ -71,19 +72,15 @@ def _fmt(value: Any) -> str:
 def table_rows(metrics: dict[str, Any]) -> list[list[str]]:
     rows = []
     for vehicle_id, vehicle in metrics["vehicles"].items():
-        packets = vehicle["packets"]
-        runtime = vehicle["runtime_ms"]
+        packets = vehicle.get("packets")
+        runtime = vehicle.get("runtime_ms")
+        status = vehicle.get("status", VEHICLE_FINISHED)
+        label = vehicle_id if status == VEHICLE_FINISHED else f"{vehicle_id} ({status.replace('_', ' ')})"
+        # a vehicle without a final record (it died) has forecasts but no packet or runtime figures
+        link = [f"{packets['sent']}/{packets['received']}", f"{packets['bytes_mean']:.0f}"] if packets else ["-", "-"]
+        timing = [f"{runtime['individual_p50']:.2f}/{runtime.get('collaborative_p50', 0.0):.2f}"] if runtime else ["-"]
         for setting, values in vehicle["settings"].items():
-            rows.append(
-                [vehicle_id]
-                + [_setting_label(setting)]
-                + [_fmt(values.get(key)) for key, _ in _COLUMNS[1:]]
-                + [
-                    f"{packets['sent']}/{packets['received']}",
-                    f"{packets['bytes_mean']:.0f}",
-                    f"{runtime['individual_p50']:.2f}/{runtime.get('collaborative_p50', 0.0):.2f}",
-                ]
-            )
+            rows.append([label, _setting_label(setting)] + [_fmt(values.get(key)) for key, _ in _COLUMNS[1:]] + link + timing)
     return rows
 
 
@@ -114,7 +111,7 @@ def timeline_lines(metrics: dict[str, Any]) -> list[str]:
             continue  # a run of an earlier version
         phase = cycle["phase_s"]
         phase_text = "aligned" if phase == "aligned" else f"phase {float(phase) * 1e3:.1f} ms"
-        packets = vehicle.get("packets", {})
+        packets = vehicle.get("packets") or {}
         line = (
             f"{vehicle_id}: {phase_text}, latency median {cycle['latency_median_ms']:g} ms (sigma {cycle['latency_sigma']:g}); "
             f"{deadlines['frames']} frames, {deadlines['missed']} missed, start lag p95 {deadlines['lag_ms_p95']:.1f} ms; "
@@ -130,7 +127,9 @@ def channel_lines(metrics: dict[str, Any]) -> list[str]:
     """One line per vehicle with its packet budget and channel figures, and the model check per size class."""
     lines = []
     for vehicle_id, vehicle in metrics["vehicles"].items():
-        packets = vehicle["packets"]
+        packets = vehicle.get("packets")
+        if not packets:
+            continue  # no final record
         rejected = {reason: n for reason, n in packets.get("rejected", {}).items() if n}
         targets = packets.get("targets_mean", 0.0)
         per_target = packets["bytes_mean"] / targets if targets else 0.0

@@ -5,14 +5,11 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from tests.integration.support import AttackedRun, launch, logged_pids, pid_alive, read_metrics, wait_for
+from tests.integration.support import AttackedRun, launch, logged_pids, pid_alive, read_metrics
 
 pytestmark = pytest.mark.integration
 
@@ -108,35 +105,6 @@ def test_realtime_run_keeps_to_the_wall_clock(attacked_realtime_run: AttackedRun
     for vehicle in metrics["vehicles"].values():
         assert vehicle["settings"]["individual"]["n_matched"] > 0
         assert vehicle["packets"]["received"] > 0
-
-
-def test_a_crashed_agent_fails_the_run_and_nothing_is_orphaned(tmp_path: Path) -> None:
-    launcher = subprocess.Popen(
-        [sys.executable, "-m", "launcher", "run", "--mode", "realtime", "--out", str(tmp_path), "--no-progress"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        stdin=subprocess.DEVNULL,
-    )
-    try:
-        launcher_log = tmp_path / "logs" / "launcher.log"
-        assert wait_for(lambda: launcher_log.exists() and "all_ready" in launcher_log.read_text(), 60.0)
-        collected = tmp_path / "collected" / "iv_0.rec"
-        assert wait_for(lambda: collected.stat().st_size > 0, 30.0), "no output reached the collector"
-        size_before_crash = collected.stat().st_size
-        pids = logged_pids(tmp_path)
-        os.kill(pids["iv_1"], signal.SIGKILL)
-        del pids["launcher"]  # checked through its exit below
-        _, stderr = launcher.communicate(timeout=60)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.communicate()
-    assert launcher.returncode != 0
-    assert "iv_1" in stderr
-    assert wait_for(lambda: not any(pid_alive(pid) for pid in pids.values()), 10.0), pids
-    # What the collector had received is still on disk, and why the run failed is recorded.
-    assert collected.stat().st_size >= size_before_crash
 
 
 def test_bad_fleet_file_is_rejected_before_anything_starts(tmp_path: Path) -> None:

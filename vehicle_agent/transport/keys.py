@@ -53,7 +53,7 @@ class RunKeys:
         return f"{self.root}/out/*"
 
     def receipt(self, vehicle_id: str) -> str:
-        """Collector -> agent: the final record of this vehicle is on disk."""
+        """Collector -> agent: which of this vehicle's records are on disk (messages.Receipt)."""
         return f"{self.root}/receipt/{vehicle_id}"
 
     def alive(self, name: str) -> str:

@@ -3,7 +3,8 @@
 Control (launcher -> agents and collector): on a vehicle's tick key `Tick` and `Collaborate`
 (lockstep, launcher/emulation.py), on the clock key `Start` (realtime) and `Stop`. Agent
 events (agent -> launcher, on its ack key): `Ack`, `Finished`, `Failed`. Records (agent ->
-collector, stored as they arrive and read back by the evaluation): `ForecastRecord`, `DoneRecord`.
+collector, stored as they arrive and read back by the evaluation): `ForecastRecord`, `DoneRecord`;
+the collector confirms what it stored with a `Receipt` (vehicle_agent/transport/outbox.py).
 
 Every message is a frozen dataclass whose class attribute KIND is its type tag. `encode_message`
 writes it as one self-describing record (`records.encode_record`): a JSON header of the tag and
@@ -72,11 +73,13 @@ class Start:
 
 @dataclasses.dataclass(frozen=True)
 class Stop:
-    """End of the run: wait for the announced packets, then send the final record and exit."""
+    """End of the run: wait for the announced packets, then send the final record and exit.
+    reason: "end_of_run", "interrupted" (Ctrl-C) or "vehicle_failed" (--on-failure abort)."""
 
     KIND: ClassVar[str] = "stop"
     reason: str
     expected: dict[str, int]  # per vehicle, the last broadcast sequence it acknowledged
+    departed: list[str] = dataclasses.field(default_factory=list)  # vehicles that died during the run: no final record comes
 
 
 STAGE_TICK = "tick"
@@ -143,6 +146,9 @@ class ForecastRecord:
     gate_open: np.ndarray | None = None  # (K,) bool
     local_mean_xy_m: np.ndarray | None = None  # (K, H, 2) float32
     local_var_xy_m2: np.ndarray | None = None  # (K, H, 2) float32
+    # the vehicle's running number of its forecast records (0, 1, ...): the collector stores each
+    # once and in order, and confirms them (Receipt); -1: an unnumbered record of an older agent
+    index: int = -1
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -162,6 +168,7 @@ class DoneRecord:
     packets: dict[str, Any] = dataclasses.field(default_factory=dict)  # runtime.AgentStats.to_json
     runtime_ms: dict[str, float] = dataclasses.field(default_factory=dict)
     callback_errors: int = 0  # exceptions caught in the agent's Zenoh callbacks
+    records_resent: int = 0  # forecast records sent again because no receipt came (e.g. the collector restarted)
     deadlines: dict[str, Any] | None = None  # {frames, missed, lag_ms_p95} (vehicle_agent/schedule.py)
     clock: dict[str, Any] | None = None  # the sync error of the vehicle's offset estimate: {error_ms_mean, error_ms_abs_max}
     individual_runtime_ms: np.ndarray | None = None  # per local prediction
@@ -179,11 +186,22 @@ class DoneRecord:
     channel_used_cycle: np.ndarray | None = None  # int32, the receiver's cycle that used it (-1: none)
 
 
+@dataclasses.dataclass(frozen=True)
+class Receipt:
+    """Collector -> agent, on the vehicle's receipt key: its forecast records 0 .. stored - 1 are on
+    disk (the agent may forget them), and `done`: so is its final record."""
+
+    KIND: ClassVar[str] = "receipt"
+    vehicle: str
+    stored: int
+    done: bool = False
+
+
 ControlMessage = Tick | Collaborate | Start | Stop
 AgentEvent = Ack | Finished | Failed
 Record = ForecastRecord | DoneRecord
-Message = ControlMessage | AgentEvent | Record
-MESSAGE_TYPES: tuple[type[Any], ...] = (Tick, Collaborate, Start, Stop, Ack, Finished, Failed, ForecastRecord, DoneRecord)
+Message = ControlMessage | AgentEvent | Record | Receipt
+MESSAGE_TYPES: tuple[type[Any], ...] = (Tick, Collaborate, Start, Stop, Ack, Finished, Failed, ForecastRecord, DoneRecord, Receipt)
 _BY_KIND: dict[str, type[Any]] = {cls.KIND: cls for cls in MESSAGE_TYPES}
 if len(_BY_KIND) != len(MESSAGE_TYPES):
     raise TypeError("message tags (KIND) must be unique")
@@ -217,6 +235,8 @@ def _json_kind(annotation: Any) -> type | tuple[type, ...] | None:
         return base
     if base in (dict, Mapping):
         return dict
+    if base is list:
+        return list
     return None
 
 

@@ -7,6 +7,7 @@ record is written length-prefixed so a crash loses at most the record being writ
 from __future__ import annotations
 
 import json
+import os
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -63,10 +64,15 @@ def decode_record(buffer: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray]]
 
 
 class RecordWriter:
-    """Append-only, length-prefixed record file, flushed after every record."""
+    """Append-only, length-prefixed record file, flushed after every record. Opening an existing
+    file (a restarted writer) first cuts off a record torn by a crash mid-write."""
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
+        if self.path.is_file():
+            complete = complete_length(self.path)
+            if complete < self.path.stat().st_size:
+                os.truncate(self.path, complete)
         self._file: BinaryIO = open(self.path, "ab")  # noqa: SIM115 -- open for the writer's lifetime (close())
 
     def append(self, record: bytes) -> None:
@@ -76,6 +82,18 @@ class RecordWriter:
 
     def close(self) -> None:
         self._file.close()
+
+
+def complete_length(path: Path) -> int:
+    """Bytes of `path` up to the end of its last complete record."""
+    data = Path(path).read_bytes()
+    offset = 0
+    while offset + _LENGTH.size <= len(data):
+        (length,) = _LENGTH.unpack_from(data, offset)
+        if offset + _LENGTH.size + length > len(data):
+            break
+        offset += _LENGTH.size + length
+    return offset
 
 
 def read_records(path: Path) -> Iterator[bytes]:

@@ -37,13 +37,20 @@ def _delay_ns(sender: str, receiver: str, cycle: int, scale: float) -> int:
     return int(scale * rng.lognormal(np.log(30.0), 0.5) * MS)
 
 
-def _simulate(schedules: dict[str, CycleSchedule], order_seed: int, delay_scale: float = 1.0) -> dict[str, list[list[tuple[str, int]]]]:
-    """Run the emulation with agents finishing in a random order; per vehicle and cycle, the packets it used."""
+def _simulate(
+    schedules: dict[str, CycleSchedule], order_seed: int, delay_scale: float = 1.0, death: tuple[str, int] | None = None
+) -> dict[str, list[list[tuple[str, int]]]]:
+    """Run the emulation with agents finishing in a random order; per vehicle and cycle, the packets it used.
+
+    death: (vehicle, n) -- that vehicle's process dies after its n-th acknowledgement, having
+    broadcast its next packet or not (as the order generator picks), and is removed."""
     order = np.random.default_rng(order_seed)
     emulation = LockstepEmulation(schedules)
     queues: dict[str, list[Tick | Collaborate]] = {v: [] for v in schedules}
     sent: dict[str, list[int]] = {v: [] for v in schedules}  # per sender: the cycles whose broadcast is out
     used: dict[str, list[list[tuple[str, int]]]] = {v: [] for v in schedules}
+    acks = dict.fromkeys(schedules, 0)
+    dead: set[str] = set()
     for vehicle, step in emulation.first_steps():
         queues[vehicle].append(step)
     while not emulation.done:
@@ -51,6 +58,15 @@ def _simulate(schedules: dict[str, CycleSchedule], order_seed: int, delay_scale:
         assert busy, "the emulation stalled with nothing in flight"
         vehicle = busy[int(order.integers(len(busy)))]
         step = queues[vehicle].pop(0)
+        if death is not None and vehicle == death[0] and acks[vehicle] == death[1]:
+            if isinstance(step, Tick) and order.integers(2):
+                sent[vehicle].append(step.cycle)  # its packet left, its acknowledgement never did
+            dead.add(vehicle)
+            queues[vehicle].clear()
+            for target, next_step in emulation.remove(vehicle):
+                assert target not in dead
+                queues[target].append(next_step)
+            continue
         if isinstance(step, Collaborate) or step.collaborate >= 0:  # a Tick first collaborates on an earlier cycle
             cycle = step.cycle if isinstance(step, Collaborate) else step.collaborate
             start_ns = int(schedules[vehicle].start_gps_ns[cycle])
@@ -64,8 +80,9 @@ def _simulate(schedules: dict[str, CycleSchedule], order_seed: int, delay_scale:
                     arrival_ns = int(schedules[sender].end_gps_ns[j]) + _delay_ns(sender, vehicle, j, delay_scale)
                     if arrival_ns <= start_ns and int(schedules[sender].end_gps_ns[j]) < start_ns:
                         usable.append((sender, j))
-                # nothing still unannounced may be usable: it must leave at or after the start
-                for j in range(step.expected[sender] + 1, schedules[sender].n_cycles):
+                # nothing still unannounced may be usable: it must leave at or after the start (a dead
+                # sender's unannounced packet is held back by the receiver: Inbox.drain's max_sequence)
+                for j in range(step.expected[sender] + 1, schedules[sender].n_cycles if sender not in dead else 0):
                     assert schedules[sender].end_gps_ns[j] >= start_ns
             assert len(used[vehicle]) == cycle
             used[vehicle].append(usable)
@@ -74,6 +91,7 @@ def _simulate(schedules: dict[str, CycleSchedule], order_seed: int, delay_scale:
             ack = Ack(vehicle, step.cycle, STAGE_TICK, len(sent[vehicle]) - 1)
         else:
             ack = Ack(vehicle, step.cycle, STAGE_COLLABORATE, len(sent[vehicle]) - 1)
+        acks[vehicle] += 1
         for target, next_step in emulation.acknowledge(ack):
             queues[target].append(next_step)
     return used
@@ -180,3 +198,35 @@ def test_an_acknowledgement_out_of_turn_is_an_error() -> None:
         emulation.acknowledge(Ack("iv_9", 0, STAGE_TICK, 0))
     with pytest.raises(EmulationError, match="unknown stage"):
         emulation.acknowledge(Ack("iv_0", 0, "fuse", 0))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_vehicle_that_dies_is_left_behind_and_the_rest_is_deterministic(seed: int) -> None:
+    """The survivors run to the end whatever the order; what they use of the dead vehicle is what it
+    announced, so it depends on where it died, not on the scheduling."""
+    rng = np.random.default_rng(seed)
+    schedules = _schedules(rng, n_vehicles=4, n_cycles=20)
+    victim = f"iv_{int(rng.integers(4))}"
+    death = (victim, int(rng.integers(1, 20)))  # of its 22 acknowledgements
+    reference = _simulate(schedules, order_seed=0, death=death)
+    for order_seed in (1, 2, 3):
+        assert _simulate(schedules, order_seed, death=death) == reference
+    for receiver, cycles in reference.items():
+        if receiver != victim:
+            assert len(cycles) == schedules[receiver].n_cycles  # every survivor collaborated on every cycle
+    assert len(reference[victim]) < schedules[victim].n_cycles
+
+
+def test_removing_vehicles_ends_their_part_and_late_acknowledgements_change_nothing() -> None:
+    schedules = _schedules(np.random.default_rng(4), n_vehicles=3, n_cycles=4)
+    emulation = LockstepEmulation(schedules)
+    first = dict(emulation.first_steps())
+    assert emulation.remove("iv_1") == [] and emulation.departed == ["iv_1"]
+    assert emulation.acknowledge(Ack("iv_1", first["iv_1"].cycle, STAGE_TICK, 0)) == []  # it died after sending this
+    assert emulation.remove("iv_1") == []  # twice is once
+    assert emulation.in_flight == 2
+    for vehicle in ("iv_0", "iv_2"):
+        emulation.remove(vehicle)
+    assert emulation.done and emulation.emulated_time_ns() is None
+    with pytest.raises(EmulationError, match="not a vehicle of this run"):
+        emulation.remove("iv_9")

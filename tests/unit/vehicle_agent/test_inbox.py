@@ -260,6 +260,18 @@ def test_a_packet_sent_at_a_cycles_start_waits_for_the_next_cycle() -> None:
     assert inbox.channel_log.used_cycle == [4, 5]  # which of the receiver's cycles used each packet
 
 
+def test_only_announced_packets_are_drained_when_sequences_are_capped() -> None:
+    """Lockstep hands the announced sequences to drain: a packet numbered above its sender's
+    entry (a dead sender's last, unannounced broadcast) is held back, not used or lost."""
+    inbox = _inbox()
+    for sequence in (0, 1, 2):
+        inbox.accept(_payload("iv_1", sequence, send_ns=10 + sequence), send_ns=10 + sequence, receiver_xy=RECEIVER_XY)
+    inbox.accept(_payload("iv_2", 0, send_ns=10), send_ns=10, receiver_xy=RECEIVER_XY)
+    capped = inbox.drain(100, max_sequence={"iv_1": 1})
+    assert [(p.sender_id, p.sequence) for p in capped] == [("iv_1", 0), ("iv_2", 0), ("iv_1", 1)]  # iv_2: no entry, no cap
+    assert [(p.sender_id, p.sequence) for p in inbox.drain(100)] == [("iv_1", 2)]  # held, not dropped
+
+
 def test_freshness_is_judged_on_the_receivers_own_clock() -> None:
     inbox = Inbox("iv_0", ("iv_1",), IdealChannel(), freshness=Freshness(max_age_ns=500_000_000, future_tolerance_ns=100_000_000))
     inbox.accept(_payload("iv_1", 0, send_ns=1_000_000_000), 1_000_000_000, RECEIVER_XY)
