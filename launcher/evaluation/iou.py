@@ -7,16 +7,16 @@ extent across it, and the heading measured counter-clockwise from the x axis.
 from __future__ import annotations
 
 import numpy as np
-import shapely
 
 from vehicle_agent.typing import NDArrayFloat
 
 BOX_DIM = 5
 
-# Corner order (front-left, rear-left, rear-right, front-right) runs counter-clockwise, so the
-# polygons are valid shells without reorientation.
+# Corner order (front-left, rear-left, rear-right, front-right) runs counter-clockwise, the
+# orientation in which the boundary integral below gives a positive area.
 _CORNER_SIGN_LENGTH = np.array([1.0, -1.0, -1.0, 1.0])
 _CORNER_SIGN_WIDTH = np.array([1.0, 1.0, -1.0, -1.0])
+_NEXT_CORNER = np.array([1, 2, 3, 0])  # edge i runs from corner i to corner _NEXT_CORNER[i]
 
 
 def _validate_boxes(boxes: NDArrayFloat, name: str) -> NDArrayFloat:
@@ -65,7 +65,7 @@ def rotated_bev_iou(boxes_a: NDArrayFloat, boxes_b: NDArrayFloat) -> NDArrayFloa
         return iou
 
     # Two boxes can only overlap if their circumscribed circles do; everything else stays 0
-    # without touching shapely, which keeps large, spread-out sets cheap.
+    # without any clipping, which keeps large, spread-out sets cheap.
     half_diag_a_m = 0.5 * np.hypot(boxes_a[:, 2], boxes_a[:, 3])
     half_diag_b_m = 0.5 * np.hypot(boxes_b[:, 2], boxes_b[:, 3])
     centre_delta_m = boxes_b[None, :, :2] - boxes_a[:, None, :2]  # (N, M, 2)
@@ -75,16 +75,75 @@ def rotated_bev_iou(boxes_a: NDArrayFloat, boxes_b: NDArrayFloat) -> NDArrayFloa
     if idx_a.size == 0:
         return iou
 
-    # Each pair is built around box a's centre: intersections are translation invariant, and
-    # small coordinates keep GEOS precise even for map frames with centres ~1e5-1e6 m.
-    corners_a_m = _corner_offsets_m(boxes_a)[idx_a]  # (K, 4, 2)
-    corners_b_m = _corner_offsets_m(boxes_b)[idx_b] + centre_delta_m[idx_a, idx_b][:, None, :]
-    overlap_m2 = shapely.area(shapely.intersection(shapely.polygons(corners_a_m), shapely.polygons(corners_b_m)))
+    # Each pair is measured in both boxes' frames, stacked: the frame box becomes the axis-aligned
+    # rectangle [-l/2, l/2] x [-w/2, w/2] and the other box is placed by the relative yaw and the
+    # centre offset. The offset is a difference of map coordinates (exact for nearby centres), so
+    # pairs stay precise even with centres ~1e5-1e6 m. A separating edge of either box then gives
+    # exactly 0, and the minimum of the two frames makes the matrix exactly symmetric in a and b.
+    pair_a, pair_b = boxes_a[idx_a], boxes_b[idx_b]  # (K, 5)
+    frame = np.concatenate([pair_a, pair_b])  # (2K, 5)
+    placed = np.concatenate([pair_b, pair_a])
+    delta_m = centre_delta_m[idx_a, idx_b]
+    delta_m = np.concatenate([delta_m, -delta_m])  # (2K, 2): the placed centre from the frame centre
+    cos_yaw, sin_yaw = np.cos(frame[:, 4]), np.sin(frame[:, 4])
+    local_x_m = cos_yaw * delta_m[:, 0] + sin_yaw * delta_m[:, 1]
+    local_y_m = cos_yaw * delta_m[:, 1] - sin_yaw * delta_m[:, 0]
+    placed[:, 4] -= frame[:, 4]
+    corners_m = _corner_offsets_m(placed) + np.stack([local_x_m, local_y_m], axis=-1)[:, None, :]  # (2K, 4, 2)
+    overlap_both_m2 = _overlap_area_m2(corners_m, 0.5 * frame[:, 2:4])
+    overlap_m2 = np.minimum(overlap_both_m2[: idx_a.size], overlap_both_m2[idx_a.size :])
 
     # Box areas are exact from the extents; only the overlap needs geometry.
-    area_a_m2 = boxes_a[idx_a, 2] * boxes_a[idx_a, 3]
-    area_b_m2 = boxes_b[idx_b, 2] * boxes_b[idx_b, 3]
+    area_a_m2 = pair_a[:, 2] * pair_a[:, 3]
+    area_b_m2 = pair_b[:, 2] * pair_b[:, 3]
     union_m2 = area_a_m2 + area_b_m2 - overlap_m2
-    # Overlay round-off can push identical boxes a hair past 1.
+    # Round-off can push identical boxes a hair past 1.
     iou[idx_a, idx_b] = np.clip(overlap_m2 / union_m2, 0.0, 1.0)
     return iou
+
+
+def _overlap_area_m2(corners_m: NDArrayFloat, half_extent_m: NDArrayFloat) -> NDArrayFloat:
+    """Area of each counter-clockwise quadrilateral (K, 4, 2) inside the rectangle |x| <= l/2,
+    |y| <= w/2, with half_extent_m = (l/2, w/2) per row; shape (K,).
+
+    A boundary integral instead of a clipped polygon: by Green's theorem the area is minus the
+    loop integral of c dx, with c = clip(y, -w/2, w/2) where |x| <= l/2 and 0 elsewhere (dc/dy is
+    the rectangle's indicator). Each edge contributes on its own: restricted to |x| <= l/2 and
+    split where y crosses -w/2 and w/2, c is linear between the nodes, so the trapezoid rule is
+    exact. There is no vertex list to keep, no special case for identical, nested or collinear
+    boxes, and only a guarded division for edges parallel to an axis.
+    """
+    step_m = corners_m[:, _NEXT_CORNER] - corners_m
+    x_m, y_m = corners_m[..., 0], corners_m[..., 1]  # (K, 4) edge starts
+    dx_m, dy_m = step_m[..., 0], step_m[..., 1]
+    half_length_m = half_extent_m[:, 0:1]  # (K, 1)
+    half_width_m = half_extent_m[:, 1:2]
+
+    # Edge parameter t in [0, 1]: the window where |x| <= l/2 (any finite window will do for a
+    # vertical edge, whose dx of 0 cancels its contribution).
+    safe_dx_m = np.where(dx_m == 0.0, 1.0, dx_m)
+    t_left = (-half_length_m - x_m) / safe_dx_m
+    t_right = (half_length_m - x_m) / safe_dx_m
+    t_in = np.minimum(np.maximum(np.minimum(t_left, t_right), 0.0), 1.0)
+    t_out = np.minimum(np.maximum(np.maximum(t_left, t_right), t_in), 1.0)
+    # Where y crosses -w/2 and w/2, kept inside the window (a horizontal edge has no crossing; c is
+    # constant along it and any nodes integrate it exactly).
+    safe_dy_m = np.where(dy_m == 0.0, 1.0, dy_m)
+    t_low = (-half_width_m - y_m) / safe_dy_m
+    t_high = (half_width_m - y_m) / safe_dy_m
+    t_first = np.minimum(np.maximum(np.minimum(t_low, t_high), t_in), t_out)
+    t_second = np.minimum(np.maximum(np.maximum(t_low, t_high), t_first), t_out)
+
+    nodes = np.stack([t_in, t_first, t_second, t_out], axis=-1)  # (K, 4, 4), non-decreasing
+    clamped_y_m = np.minimum(np.maximum(y_m[..., None] + nodes * dy_m[..., None], -half_width_m[..., None]), half_width_m[..., None])
+    twice_integral_m = ((nodes[..., 1:] - nodes[..., :-1]) * (clamped_y_m[..., 1:] + clamped_y_m[..., :-1])).sum(axis=-1)
+    area_m2 = -0.5 * (dx_m * twice_integral_m).sum(axis=-1)
+    # A polygon on or beyond one of the rectangle's edge lines (disjoint, or touching) is exactly
+    # 0 rather than a round-off residual of the cancelling edges.
+    separated = (
+        (x_m.min(axis=1) >= half_length_m[:, 0])
+        | (x_m.max(axis=1) <= -half_length_m[:, 0])
+        | (y_m.min(axis=1) >= half_width_m[:, 0])
+        | (y_m.max(axis=1) <= -half_width_m[:, 0])
+    )
+    return np.where(separated, 0.0, area_m2)
