@@ -60,6 +60,11 @@ def run(
         help="A vehicle that dies: continue (the run goes on without it; its records until then are scored, marked died) "
         "or abort (stop the fleet, score what was collected, exit 1).",
     ),
+    restart: int = typer.Option(
+        0,
+        "--restart",
+        help="Realtime: start a vehicle that died again, up to N times (a new process that rejoins the running fleet).",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Run one scenario with one OS process per intelligent vehicle, then print its results table.
@@ -82,6 +87,7 @@ def run(
                 evaluation=EvaluationConfig(iou_threshold=iou_threshold),
                 show_progress=progress,
                 on_failure=on_failure,
+                restarts=restart,
             )
             profiles = [name.strip() for name in netem.split(",")] if netem else []
             if any(not name for name in profiles):

@@ -14,6 +14,7 @@ final record comes) excepted; after a stop it waits a bounded time for the rest.
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import json
 import os
@@ -67,11 +68,15 @@ class Collector:
         self.keys = RunKeys(config.run_id)
         out_dir = Path(config.out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        self.records = {vehicle: 0 for vehicle in config.vehicles}  # forecast records stored (the next index expected)
+        self.records = {vehicle: 0 for vehicle in config.vehicles}  # forecast records stored, every life of the vehicle
+        # per (vehicle, incarnation): records stored of that process's life (the next index expected)
+        self.stored: collections.Counter[tuple[str, int]] = collections.Counter()
+        self.incarnation = {vehicle: 0 for vehicle in config.vehicles}  # the latest life heard of
         self.done: dict[str, DoneRecord] = {}
         self.recovered = self._read_back(out_dir)  # a restarted collector: what its files already hold
         self.writers = {vehicle: RecordWriter(out_dir / f"{vehicle}.rec") for vehicle in config.vehicles}
         self.duplicates = 0  # resent records already stored
+        self.stale_life_records = 0  # records of a vehicle's process that a restart replaced, arriving late
         self.out_of_order = 0  # records beyond the next index, left for the resend
         self._unconfirmed_since: dict[str, float] = {}  # vehicles with records stored but not yet confirmed
         self.departed: set[str] = set()  # named by the launcher's stop: no final record will come
@@ -93,13 +98,16 @@ class Collector:
                     self.done[vehicle] = record
                 else:
                     self.records[vehicle] += 1
+                    self.stored[vehicle, record.incarnation] += 1
+                self.incarnation[vehicle] = max(self.incarnation[vehicle], record.incarnation)
                 total += 1
         return total
 
     def _confirm(self, vehicle: str) -> None:
         self._unconfirmed_since.pop(vehicle, None)
         if self.session is not None:
-            receipt = Receipt(vehicle, self.records[vehicle], vehicle in self.done)
+            life = self.incarnation[vehicle]
+            receipt = Receipt(vehicle, self.stored[vehicle, life], vehicle in self.done, incarnation=life)
             self.session.put(self.keys.receipt(vehicle), encode_message(receipt), congestion_control=zenoh.CongestionControl.BLOCK)
 
     def confirm_due(self, now: float) -> None:
@@ -134,17 +142,23 @@ class Collector:
             self.bad_records += 1
             log("bad_record", vehicle=vehicle, error=str(error))
             return
+        life = record.incarnation
+        if life < self.incarnation[vehicle]:
+            self.stale_life_records += 1  # from a process of the vehicle that a restart replaced
+            return
+        self.incarnation[vehicle] = life
+        stored = self.stored[vehicle, life]
         if isinstance(record, DoneRecord):
-            if vehicle not in self.done and record.n_forecast_records <= self.records[vehicle]:
+            if vehicle not in self.done and record.n_forecast_records <= stored:
                 writer.append(payload)
                 self.done[vehicle] = record
-                if record.n_forecast_records != self.records[vehicle]:
-                    log("record_count_mismatch", vehicle=vehicle, announced=record.n_forecast_records, received=self.records[vehicle])
+                if record.n_forecast_records != stored:
+                    log("record_count_mismatch", vehicle=vehicle, announced=record.n_forecast_records, received=stored)
             # not stored while records it announces are missing: the receipt says which, the agent resends
             self._confirm(vehicle)
             return
-        if record.index >= 0 and record.index != self.records[vehicle]:
-            if record.index < self.records[vehicle]:
+        if record.index >= 0 and record.index != stored:
+            if record.index < stored:
                 self.duplicates += 1
                 self._unconfirmed_since.setdefault(vehicle, 0.0)  # confirm at once: the agent is resending
             else:
@@ -152,6 +166,7 @@ class Collector:
             return
         writer.append(payload)
         self.records[vehicle] += 1
+        self.stored[vehicle, life] += 1
         self._unconfirmed_since.setdefault(vehicle, time.monotonic())
 
     @property

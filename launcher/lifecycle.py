@@ -63,6 +63,7 @@ class LoggedRun:
     vehicles: list[str]
     pids: dict[str, int]  # of each process the launcher started (empty from a version that did not log them)
     departures: dict[str, Departure]
+    restarts: dict[str, int]  # vehicle -> how often it was started again (--restart)
     status: RunStatus
     timing: dict[str, float]
     evaluation: dict[str, Any]  # the EvaluationConfig fields the run was scored with ({} from an older run)
@@ -75,6 +76,7 @@ def read_launcher_log(run_dir: Path) -> LoggedRun:
         raise ValueError(f"{run_dir} is not a run directory: {path} does not exist")
     events: dict[str, dict[str, Any]] = {}
     departures: dict[str, Departure] = {}
+    restarts: dict[str, int] = {}
     for number, line in enumerate(path.read_text().splitlines(), start=1):
         try:
             event = json.loads(line)
@@ -86,6 +88,8 @@ def read_launcher_log(run_dir: Path) -> LoggedRun:
         if name == "vehicle_died":
             fields = {field.name: event[field.name] for field in dataclasses.fields(Departure)}
             departures[event["vehicle"]] = Departure(**fields)
+        elif name == "vehicle_restarted":
+            restarts[event["vehicle"]] = max(restarts.get(event["vehicle"], 0), int(event["incarnation"]))
         events.setdefault(name, event)
     start = events.get("run_start")
     if start is None:
@@ -112,6 +116,7 @@ def read_launcher_log(run_dir: Path) -> LoggedRun:
         vehicles=list(start["vehicles"]),
         pids={name: int(pid) for name, pid in spawned.get("pids", {}).items()},
         departures=departures,
+        restarts=restarts,
         status=status,
         timing=timing,
         evaluation=dict(start.get("evaluation", {})),

@@ -43,7 +43,7 @@ from netem.channel import make_channel
 from vehicle_agent import compiled
 from vehicle_agent.clock import LocalClock
 from vehicle_agent.collaboration.layer import warm_up_steps
-from vehicle_agent.config import AgentConfig, RunMode
+from vehicle_agent.config import MAX_INCARNATIONS, AgentConfig, RunMode
 from vehicle_agent.prediction.kalman_calibration import load_calibration
 from vehicle_agent.process import event_line
 from vehicle_agent.scenario.model import NS_PER_S, Scenario
@@ -119,10 +119,18 @@ class RunOptions:
     evaluation: EvaluationConfig = dataclasses.field(default_factory=EvaluationConfig)
     show_progress: bool = True
     on_failure: FailurePolicy = FailurePolicy.CONTINUE  # a vehicle that dies: run on without it, or stop the run
+    restarts: int = 0  # realtime: start a vehicle that died again, up to this many times
 
     def __post_init__(self) -> None:
         if self.startup_timeout_s <= 0 or self.tick_timeout_s <= 0:
             raise ValueError("startup_timeout_s and tick_timeout_s must be positive")
+        if not 0 <= self.restarts < MAX_INCARNATIONS:
+            raise ValueError(f"--restart must be in [0, {MAX_INCARNATIONS - 1}], got {self.restarts}")
+        if self.restarts and self.mode is not RunMode.REALTIME:
+            raise ValueError(
+                "--restart needs --mode realtime: in lockstep a vehicle that dies leaves the emulation, "
+                "and a new process cannot rejoin it yet"
+            )
 
 
 def default_run_dir(options: RunOptions) -> Path:
@@ -152,6 +160,12 @@ class _Launcher:
         self.failure_messages: dict[str, str] = {}  # what an agent said when it failed (its Failed event)
         self.abort: str | None = None  # --on-failure abort: why the run stops early
         self.fleet_ready = False  # every process came up: from then on a vehicle's death is a departure
+        self.restarted: dict[str, int] = {}  # vehicle -> restarts so far
+        self.rejoining: dict[str, float] = {}  # restarted vehicles not yet up (perf_counter of the restart)
+        self.start_message: Start | None = None  # realtime: what a restarted vehicle is told when it is up
+        self.configs: dict[str, AgentConfig] = {}
+        self.run_dir_configs = self.run_dir / "configs"
+        self._router: zenoh.Session | None = None
         self.emulated_ns: int | None = None  # how far the run got in GPS time (the emulation's, or realtime's clock)
         self._started = time.perf_counter()
         self._log_file: Any = None  # opened once the inputs are valid, so bad input leaves no run dir
@@ -246,7 +260,8 @@ class _Launcher:
             cache=os.environ.get("NUMBA_CACHE_DIR"),
         )
         supervisor = Supervisor(self.run_dir / "logs")
-        router = zenoh.open(router_config(endpoint))
+        router = self._router = zenoh.open(router_config(endpoint))
+        self.configs = {config.vehicle_id: config for config in configs}
         status = RunStatus.COMPLETE
         startup_s = float("nan")
         try:
@@ -316,6 +331,7 @@ class _Launcher:
             timing,
             status=status,
             departures=dict(self.departures),
+            restarts=dict(self.restarted),
         )
         try:
             metrics = score_run(run, options.evaluation, params)
@@ -378,17 +394,44 @@ class _Launcher:
         if COLLECTOR_NAME in exited or self.abort is not None or not self.fleet_ready:
             raise RunFailure(self._describe_exits(exited, supervisor, "exited during the run"))
         for name, code in sorted(exited.items()):
+            if self.restarted.get(name, 0) < self.options.restarts and self.options.on_failure is FailurePolicy.CONTINUE:
+                self._restart_vehicle(name, int(code), supervisor)
+                continue
             message = self.failure_messages.get(name, f"exit code {code}")
             departure = Departure(name, int(code), round(time.perf_counter() - self._started, 3), self.emulated_ns, message)
             self.departures[name] = departure
             self.log("vehicle_died", **departure.to_json())
             tail = supervisor.log_tail(name).replace("\n", " | ")
             self.console.print(f"{name} died ({message}); log {supervisor.processes[name].log_path}: {tail}", markup=False, highlight=False)
-        if self.options.on_failure is FailurePolicy.ABORT:
-            self.abort = f"{', '.join(sorted(exited))} died during the run (--on-failure abort): " + "; ".join(
-                f"{name}: {self.departures[name].reason}" for name in sorted(exited)
+        departed = sorted(name for name in exited if name in self.departures)
+        if departed and self.options.on_failure is FailurePolicy.ABORT:
+            self.abort = f"{', '.join(departed)} died during the run (--on-failure abort): " + "; ".join(
+                f"{name}: {self.departures[name].reason}" for name in departed
             )
-        return sorted(exited)
+        return departed
+
+    def _restart_vehicle(self, name: str, code: int, supervisor: Supervisor) -> None:
+        """Start a dead vehicle again (realtime): a new process of the next incarnation, told the
+        run's Start once it is up (_rejoin_ready); its peers take its fresh sequence space."""
+        incarnation = self.restarted.get(name, 0) + 1
+        self.restarted[name] = incarnation
+        config = dataclasses.replace(self.configs[name], incarnation=incarnation)
+        self.configs[name] = config
+        config.save(self.run_dir_configs / f"{name}.json")
+        self.ready.discard(name)
+        process = supervisor.restart(name)
+        self.rejoining[name] = time.perf_counter()
+        message = self.failure_messages.pop(name, f"exit code {code}")
+        self.log("vehicle_restarted", vehicle=name, exit_code=code, reason=message, incarnation=incarnation, pid=process.pid)
+        self.console.print(f"{name} died ({message}); restarted it (restart {incarnation} of {self.options.restarts})", markup=False)
+
+    def _rejoin_ready(self) -> None:
+        """Tell each restarted vehicle that is up again the run's Start, on its own tick key."""
+        for name in [n for n in self.rejoining if n in self.ready]:
+            restarted_at = self.rejoining.pop(name)
+            if self.start_message is not None and self._router is not None:
+                self._router.put(self.keys.tick(name), encode_message(self.start_message))
+            self.log("vehicle_rejoined", vehicle=name, seconds=round(time.perf_counter() - restarted_at, 3))
 
     def _describe_exits(self, exits: Mapping[str, int | None], supervisor: Supervisor, what: str) -> str:
         parts = [
@@ -454,7 +497,8 @@ class _Launcher:
         wall_start_ns = time.time_ns() + int(REALTIME_START_DELAY_S * NS_PER_S)
         gps_start_ns = int(scenario.timestamps_ns[0])
         gps_end_ns = int(scenario.timestamps_ns[-1])
-        clock.put(encode_message(Start(wall_start_ns, gps_start_ns, gps_end_ns)))
+        self.start_message = Start(wall_start_ns, gps_start_ns, gps_end_ns)
+        clock.put(encode_message(self.start_message))
         duration_s = (gps_end_ns - gps_start_ns) / NS_PER_S
         deadline = time.monotonic() + REALTIME_START_DELAY_S + duration_s + self.options.tick_timeout_s
         pending = set(vehicle_ids)
@@ -468,6 +512,7 @@ class _Launcher:
                     self.last_sequences[message.vehicle] = message.last_seq
                     self.log("vehicle_finished", vehicle=message.vehicle, missed_frames=message.missed_frames)
                 pending -= set(self._check_processes(supervisor))
+                self._rejoin_ready()
                 if time.monotonic() > deadline:
                     raise RunFailure(
                         f"realtime run: {sorted(pending)} did not finish within {duration_s + self.options.tick_timeout_s:.0f} s"

@@ -61,6 +61,7 @@ FINAL_RECORD_ENTRIES = (
     "callback_errors",
     "records_resent",
     "rss_mb",
+    "cpu_s",
     "deadlines",
     "clock",
 )
@@ -79,6 +80,7 @@ class FinishedRun:
     timing: dict[str, float]
     status: RunStatus = RunStatus.COMPLETE
     departures: dict[str, Departure] = dataclasses.field(default_factory=dict)  # vehicles that died during the run
+    restarts: dict[str, int] = dataclasses.field(default_factory=dict)  # vehicles started again after they died, how often
     require_final_records: bool = True  # False (rescoring): a vehicle without a final record is scored and marked, not refused
 
 
@@ -128,7 +130,8 @@ def _score_vehicles(
             "pid": pid,
             "object_id": config.object_id,
             "status": status,  # finished, died (scored on its records until its death) or no_final_record
-            "forecast_records": sum(len(records) for records in outputs.forecasts.values()),
+            "forecast_records": sum(len(records) for records in outputs.forecasts.values()),  # every life of it
+            "restarts": run.restarts.get(config.vehicle_id, 0),  # processes started after it died (--restart)
             "settings": settings,
             "cycle": _cycle_entry(config),
         }
@@ -146,6 +149,7 @@ def _score_vehicles(
             "callback_errors": done.callback_errors,  # exceptions caught in the agent's Zenoh callbacks
             "records_resent": done.records_resent,  # forecast records sent again for want of a receipt (a collector restart)
             "rss_mb": done.rss_mb,  # the agent's peak RSS (None from an agent that did not report it)
+            "cpu_s": done.cpu_s,  # the agent's CPU time, every thread (None from an agent that did not report it)
             "deadlines": done.deadlines,  # {frames, missed, lag_ms_p95}; None from an agent that did not report it
             "clock": done.clock,  # the sync model and its error over the run
         }
@@ -312,6 +316,7 @@ def rescore_run_dir(run_dir: Path, iou_threshold: float | None = None) -> dict[s
         logged.timing,
         status=logged.status,
         departures=logged.departures,
+        restarts=logged.restarts,
         require_final_records=False,
     )
     return score_run(run, evaluation, params)

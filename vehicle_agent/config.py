@@ -571,6 +571,10 @@ def moved_key_message(keys: Iterable[str]) -> str | None:
     return None
 
 
+SEQUENCE_INCARNATION_SHIFT = 24  # a restart's packets start at incarnation << 24 (16.7 M packets a life: 19 days at 10 Hz)
+MAX_INCARNATIONS = 256  # the wire's sequence number is 32 bits
+
+
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
     """Everything one `vehicle-agent` process needs; the launcher resolves it from the fleet file."""
@@ -593,8 +597,13 @@ class AgentConfig:
     cycle: CycleConfig = CycleConfig()
     # Lockstep: how long to wait for peers' packets announced by the tick before failing.
     peer_wait_timeout_s: float = 10.0
+    # 0: the vehicle's first process; k: its k-th restart (launch-scenario --restart), which
+    # numbers its packets from k << SEQUENCE_INCARNATION_SHIFT, so its peers' replay check takes them
+    incarnation: int = 0
 
     def __post_init__(self) -> None:
+        if not 0 <= self.incarnation < MAX_INCARNATIONS:
+            raise ValueError(f"incarnation must be in [0, {MAX_INCARNATIONS}), got {self.incarnation}")
         if not self.vehicle_id or "/" in self.vehicle_id or "*" in self.vehicle_id:
             raise ValueError(f"vehicle_id must be a non-empty name without '/' or '*', got {self.vehicle_id!r}")
         if self.vehicle_id in self.peers:

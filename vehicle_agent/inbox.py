@@ -5,9 +5,16 @@ agent's thread asks `wait_for` whether everything its peers announced has arrive
 and `drain` for the packets usable when a cycle starts: those that arrived by then.
 
 Checks, in order, each rejection counted under its reason (REJECTION_REASONS):
-  on accept   decode + signature (`undecodable`, `unknown_schema_version`, `unknown_sender`,
-              `bad_signature`, `out_of_range`, ...; see vehicle_agent.codec), then a sequence
-              number not above the sender's highest seen (`replayed`);
+  on accept   the cheap ones first: the header parses, the sender is a peer (`undecodable`,
+              `unknown_schema_version`, `unknown_sender`, ...), its sequence number is above the
+              highest seen (`replayed`) and the sender's token bucket has a token (`rate_limited`:
+              at most Admission.max_rate_hz packets per second of the receiver's time, bursts of
+              Admission.burst); only then the signature (`bad_signature`, the costly step), the
+              rest of the decode (`out_of_range`, ...; vehicle_agent.codec) and the sequence again
+              under the lock (another thread may have taken it meanwhile). A flood of garbage,
+              replays or strangers' packets thus costs a header parse each, and forged packets
+              under a peer's name at most its bucket's rate of verifications (they can starve that
+              peer's own packets: without a link-layer identity nothing tells them apart);
   on drain    freshness on the receiver's own clock (its estimate of GPS time) when the packet
               becomes usable: older than `max_age_ns` (`stale`), or dated later than
               `future_tolerance_ns` ahead (`future`). The packet's GPS time is its stamp less
@@ -23,19 +30,19 @@ import dataclasses
 import heapq
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
 from netem.channel import ChannelModel
+from vehicle_agent.codec.packet import ADMISSION_REASONS, ForecastPacket, PacketError, decode_packet
 from vehicle_agent.codec.packet import REASONS as DECODE_REASONS
-from vehicle_agent.codec.packet import ForecastPacket, PacketError, decode_packet
 from vehicle_agent.codec.signing import PacketVerifier
 
 # Every reason the receive path can count, so metrics.json lists them all (zeros included).
 REJECTION_REASONS = (
     *DECODE_REASONS,
-    "replayed",
+    *ADMISSION_REASONS,
     "stale",
     "future",
     "decoder_error",
@@ -52,6 +59,20 @@ class Freshness:
     def __post_init__(self) -> None:
         if self.max_age_ns <= 0 or self.future_tolerance_ns < 0:
             raise ValueError(f"max_age_ns must be positive and future_tolerance_ns >= 0, got {self.max_age_ns}, {self.future_tolerance_ns}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Admission:
+    """The per-sender rate limit checked before a signature is verified: a token bucket refilled
+    at max_rate_hz per second of the receiver's own time (emulated in lockstep, so a fast
+    emulation is no flood), holding at most `burst` tokens. A vehicle broadcasts at 10-20 Hz."""
+
+    max_rate_hz: float = 50.0
+    burst: float = 25.0
+
+    def __post_init__(self) -> None:
+        if not (self.max_rate_hz > 0 and self.burst >= 1):
+            raise ValueError(f"max_rate_hz must be positive and burst >= 1, got {self.max_rate_hz}, {self.burst}")
 
 
 @dataclasses.dataclass(order=True)
@@ -127,6 +148,7 @@ class Inbox:
         channel: ChannelModel,
         verifier: PacketVerifier | None = None,
         freshness: Freshness = Freshness(),
+        admission: Admission = Admission(),
     ) -> None:
         """verifier: the peers' public keys; None accepts unsigned packets (unit tests and tools
         only: the agent always passes one)."""
@@ -135,6 +157,8 @@ class Inbox:
         self.channel = channel
         self.verifier = verifier
         self.freshness = freshness
+        self.admission = admission
+        self._tokens: dict[str, tuple[float, int]] = {}  # per sender: (tokens, at receiver time ns)
         self._cond = threading.Condition()
         self._pending: list[_Pending] = []
         self._last_sequence: dict[str, int] = {peer: -1 for peer in peers}  # highest seen, delivered or lost
@@ -147,14 +171,25 @@ class Inbox:
         # the pose of each peer in its latest packet a cycle used (deterministic: never one still in flight)
         self.peer_xy: dict[str, tuple[float, float]] = {}
 
-    def accept(self, payload: bytes, send_ns: int, receiver_xy: tuple[float, float], received_ns: int | None = None) -> None:
+    def accept(
+        self,
+        payload: bytes,
+        send_ns: int,
+        receiver_xy: tuple[float, float] | Callable[[int], tuple[float, float]],
+        received_ns: int | None = None,
+        now_ns: int | None = None,
+    ) -> None:
         """Take one raw packet that left its sender at (true) time `send_ns`; never raises.
 
-        received_ns: in realtime, when it really arrived: it is usable from the later of that
-        and the channel model's arrival time (the real link's own delay is never hidden).
+        receiver_xy: where the receiver was then, or a function of send_ns that tells it (asked
+        only for a packet that passed every check). received_ns: in realtime, when it really
+        arrived: it is usable from the later of that and the channel model's arrival time (the
+        real link's own delay is never hidden). now_ns: the receiver's time, for the rate limit
+        (default: received_ns, else send_ns).
         """
+        admission_ns = now_ns if now_ns is not None else (received_ns if received_ns is not None else send_ns)
         try:
-            packet = decode_packet(payload, self.verifier)
+            packet = decode_packet(payload, self.verifier, lambda sender, sequence: self._admit(sender, sequence, admission_ns))
         except PacketError as error:
             with self._cond:
                 self.rejected[error.reason] += 1
@@ -175,6 +210,8 @@ class Inbox:
             self.received_bytes += len(payload)
             self.received_by_sender[packet.sender_id] += 1
             sender_xy = (float(packet.sender_pose[0]), float(packet.sender_pose[1]))
+            if callable(receiver_xy):
+                receiver_xy = receiver_xy(send_ns)
             distance_m = float(np.hypot(sender_xy[0] - receiver_xy[0], sender_xy[1] - receiver_xy[1]))
             delivery = self.channel.deliver(packet.sender_id, self.receiver_id, packet.sequence, len(payload), send_ns, distance_m)
             if delivery.arrival_ns is None:
@@ -185,6 +222,20 @@ class Inbox:
                 index = self.channel_log.append(packet.sender_id, packet.sequence, len(payload), send_ns, arrival_ns, None)
                 heapq.heappush(self._pending, _Pending(arrival_ns, packet.sender_id, packet.sequence, send_ns, index, packet))
             self._cond.notify_all()
+
+    def _admit(self, sender: str, sequence: int, now_ns: int) -> str | None:
+        """The cheap checks before the signature: a sequence above the highest seen, and a token."""
+        with self._cond:
+            if sender in self._last_sequence and sequence <= self._last_sequence[sender]:
+                return "replayed"
+            rate, burst = self.admission.max_rate_hz, self.admission.burst
+            tokens, at_ns = self._tokens.get(sender, (burst, now_ns))
+            tokens = min(burst, tokens + max(now_ns - at_ns, 0) * 1e-9 * rate)
+            if tokens < 1.0:
+                self._tokens[sender] = (tokens, max(at_ns, now_ns))
+                return "rate_limited"
+            self._tokens[sender] = (tokens - 1.0, max(at_ns, now_ns))
+            return None
 
     def wait_for(self, expected_sequence: dict[str, int], timeout_s: float) -> dict[str, int]:
         """Block until every peer's packets up to its announced sequence were seen.

@@ -28,7 +28,7 @@ from vehicle_agent.codec.packet import CLOCK_STD_UNKNOWN, ForecastPacket, encode
 from vehicle_agent.codec.priority import LeftOutTracker, priority_order
 from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, key_from_hex
 from vehicle_agent.collaboration.layer import CollaborationLayer, CollaborativeOutput
-from vehicle_agent.config import AgentConfig, RunMode
+from vehicle_agent.config import SEQUENCE_INCARNATION_SHIFT, AgentConfig, RunMode
 from vehicle_agent.inbox import Freshness, Inbox
 from vehicle_agent.perception.tracker import TrackBank
 from vehicle_agent.prediction.forecast import ForecastSet
@@ -135,6 +135,12 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def cpu_seconds() -> float:
+    """User + system CPU time of this process so far (all its threads, Zenoh's included)."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
 def _percentile(values_ms: np.ndarray, q: float) -> float:
     return float(np.percentile(values_ms, q)) if values_ms.size else 0.0
 
@@ -162,7 +168,7 @@ class AgentRuntime:
         self.broadcast_gate = RateGate(config.link.broadcast_rate_hz)
         self.control: queue.Queue[ControlMessage] = queue.Queue()
         self.stats = AgentStats()
-        self.sequence = 0
+        self.sequence = config.incarnation << SEQUENCE_INCARNATION_SHIFT  # a restart: a fresh sequence space
         self.latest_forecasts: ForecastSet | None = None
         # Aggregating mode: packets wait here between prediction cycles.
         own_std_ns = self.stack.clock.stated_std_ns
@@ -207,8 +213,10 @@ class AgentRuntime:
             received_ns = self._realtime_gps_ns() if self.config.mode is RunMode.REALTIME else None
             send_ns = _SEND_TIME.unpack(attachment.to_bytes())[0] if attachment is not None else (received_ns or self.gps_now_ns)
             # the range is judged between the sender's pose and where this vehicle truly was when
-            # the packet left (never its pose at whatever moment this thread runs)
-            self.inbox.accept(sample.payload.to_bytes(), send_ns, self._true_ego_xy(send_ns), received_ns=received_ns)
+            # the packet left (never its pose at whatever moment this thread runs); the rate limit
+            # runs on this vehicle's own time (emulated in lockstep)
+            now_ns = received_ns if received_ns is not None else self.gps_now_ns
+            self.inbox.accept(sample.payload.to_bytes(), send_ns, self._true_ego_xy, received_ns=received_ns, now_ns=now_ns)
         except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it): counted and logged
             self.stats.callback_errors += 1
             log("packet_callback_error", error=repr(error))
@@ -216,7 +224,8 @@ class AgentRuntime:
     def _on_receipt(self, sample: zenoh.Sample) -> None:
         try:
             receipt = decode_message(sample.payload.to_bytes(), Receipt)
-            self.outbox.confirm(receipt.stored, receipt.done)
+            if receipt.incarnation == self.config.incarnation:  # not one meant for this vehicle's earlier life
+                self.outbox.confirm(receipt.stored, receipt.done)
         except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it): counted and logged
             self.stats.callback_errors += 1
             log("bad_receipt", error=repr(error))
@@ -261,7 +270,8 @@ class AgentRuntime:
             ]
             alive_token = session.liveliness().declare_token(self.keys.alive(cfg.vehicle_id))
             log("alive", vehicle=cfg.vehicle_id, pid=os.getpid(), mode=cfg.mode.value, peers=list(cfg.peers))
-            self._wait_for_alive({*cfg.peers, COLLECTOR_NAME}, STARTUP_TIMEOUT_S)
+            # a restarted vehicle joins a running fleet: some of its peers may be gone for good
+            self._wait_for_alive({*cfg.peers, COLLECTOR_NAME} if cfg.incarnation == 0 else {COLLECTOR_NAME}, STARTUP_TIMEOUT_S)
             ready_token = session.liveliness().declare_token(self.keys.ready(cfg.vehicle_id))
             log("ready", vehicle=cfg.vehicle_id)
             try:
@@ -357,7 +367,10 @@ class AgentRuntime:
         captures = capture_times_ns(self.config, self.stack.clock, self.scenario.timestamps_ns)
         captures = captures[captures <= start.gps_end_ns]
         skipped = 0
-        k = 0
+        # a vehicle that joins a running fleet (a restart) begins at its first slot still ahead
+        k = int(np.searchsorted(captures, self._realtime_gps_ns(), side="left")) if self.config.incarnation else 0
+        if k:
+            log("joined", first_cycle_gps_ns=int(captures[k]) if k < captures.shape[0] else None, slots_before=k)
         while k < captures.shape[0]:
             due_gps_ns = int(captures[k])
             wait_s = (due_gps_ns - self._realtime_gps_ns()) / 1e9
@@ -519,6 +532,7 @@ class AgentRuntime:
             var_xy_m2=forecasts.var_xy_m2.astype(np.float32),
             **fusion_flags,
             index=self.outbox.next_index,
+            incarnation=self.config.incarnation,
         )
         payload = encode_message(record)
         self.outbox.add(record.index, payload)
@@ -537,11 +551,13 @@ class AgentRuntime:
             vehicle=self.config.vehicle_id,
             pid=os.getpid(),
             n_forecast_records=self.stats.forecast_records,
+            incarnation=self.config.incarnation,
             detections_seen=self.stack.detections_seen,
             ego_missing_frames=self.stack.ego_missing_frames,
             collaboration=self.collaboration_counters,
             tracking=self.stack.tracking_summary(),  # CLEAR MOT of the tracks vs the ground truth in range
             rss_mb=peak_rss_mb(),
+            cpu_s=cpu_seconds(),
             packets=stats["packets"],
             runtime_ms=stats["runtime_ms"],
             callback_errors=stats["callback_errors"],

@@ -1,7 +1,7 @@
 """Benchmark: the default scenario in lockstep, end to end with real processes.
 
-Prints, per seed, the speed-up over real time (sim_s / (wall_s - startup_s): the run, its
-shutdown and its scoring), the speed-up of the clock loop alone (sim_s / the time from every
+Prints, per seed, the speed-up over real time (sim_s / (wall_s - startup_s): the run and its
+shutdown; timing.wall_s stops before the scoring), the speed-up of the clock loop alone (sim_s / the time from every
 process ready to the last step done, from the launcher's log), and the start-up time.
 Usage: python tests/benchmarks/bench_lockstep.py [--seeds 0 1 2] [--scenario builtin:urban]
 (runs `python -m launcher` from the working directory: run it from another checkout to measure that one)

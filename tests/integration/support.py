@@ -14,6 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from vehicle_agent.codec.packet import decode_packet, encode_packet
@@ -107,19 +108,59 @@ def launcher_event(run_dir: Path, event: str) -> dict[str, Any] | None:
 
 @dataclasses.dataclass(frozen=True)
 class AttackedRun:
-    """A realtime run of the default scenario into which an intruder put `attacks` on `sender`'s key."""
+    """A realtime run of the default scenario into which an intruder put `attacks` on `sender`'s
+    key, then `flood` packets (FLOOD_RATE_HZ) on the key of a vehicle that does not exist
+    (so that every agent hears every one of them)."""
 
     result: subprocess.CompletedProcess[str]
     out: Path
     sender: str
     attacks: list[bytes]
+    flood: int
+    flood_seconds: float
+
+
+FLOOD_PACKETS = 100_000
+FLOOD_RATE_HZ = 10_000.0
+ROGUE_KEY = "rogue"
+
+
+def flood_payloads(genuine: list[bytes], n: int, seed: int) -> list[bytes]:
+    """`n` hostile buffers from the genuine packets `genuine`: a fifth each of random garbage (0 to
+    1,500 bytes), exact replays, copies with 1-8 random bytes changed, copies cut short or
+    lengthened, and copies with a run of bytes overwritten. None can pass a receiver's checks."""
+    rng = np.random.default_rng(seed)
+    payloads: list[bytes] = []
+    for k in range(n):
+        kind = k % 5
+        source = genuine[int(rng.integers(len(genuine)))]
+        if kind == 0:
+            payloads.append(rng.bytes(int(rng.integers(0, 1501))))
+        elif kind == 1:
+            payloads.append(source)
+        elif kind == 2:
+            mutated = bytearray(source)
+            for position in rng.integers(0, len(mutated), int(rng.integers(1, 9))):
+                mutated[int(position)] = int(rng.integers(256))
+            payloads.append(bytes(mutated))
+        elif kind == 3:
+            cut = int(rng.integers(0, 2 * len(source)))
+            payloads.append(source[:cut] if cut < len(source) else source + rng.bytes(cut - len(source)))
+        else:
+            mutated = bytearray(source)
+            start = int(rng.integers(len(mutated)))
+            run = rng.bytes(int(rng.integers(1, 65)))
+            mutated[start : start + len(run)] = run
+            payloads.append(bytes(mutated[: len(source)]))
+    return payloads
 
 
 def run_realtime_under_attack(out: Path) -> AttackedRun:
     """Start the default scenario in realtime; once a genuine packet is on the wire, an intruder
     session on the run's router sends, on that sender's key: an empty buffer, zeros, garbage, a
     copy with a flipped signature bit, a replay of the genuine packet and the packet re-encoded
-    under an unknown sender id."""
+    under an unknown sender id; then it floods FLOOD_PACKETS hostile buffers (flood_payloads)
+    at FLOOD_RATE_HZ."""
     command = [sys.executable, "-m", "launcher", "run", "--mode", "realtime", "--out", str(out), "--no-progress"]
     run = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
     try:
@@ -138,9 +179,20 @@ def run_realtime_under_attack(out: Path) -> AttackedRun:
             forged[-10] ^= 0x40  # inside the signature
             unknown = encode_packet(dataclasses.replace(decode_packet(genuine), sender_id="iv_9"))
             attacks = [b"", b"\x00" * 40, bytes(range(200)), bytes(forged), genuine, unknown]
+            samples = [genuine, *(captured.get(timeout=10.0)[1] for _ in range(20))]  # genuine packets, before any attack
+            subscriber.undeclare()
             for payload in attacks:
                 session.put(keys.pred(sender), payload)
-            subscriber.undeclare()
+            flood = flood_payloads(samples, FLOOD_PACKETS, seed=1)
+            publisher = session.declare_publisher(keys.pred(ROGUE_KEY), congestion_control=zenoh.CongestionControl.BLOCK)
+            flood_started = time.monotonic()
+            for k, payload in enumerate(flood):
+                lead_s = flood_started + k / FLOOD_RATE_HZ - time.monotonic()
+                if lead_s > 0.001:
+                    time.sleep(lead_s)
+                publisher.put(payload)
+            flood_seconds = time.monotonic() - flood_started
+            publisher.undeclare()
             # the session stays open until the run ends: closing it at once can drop puts still queued
             stdout, stderr = run.communicate(timeout=120.0)
         finally:
@@ -149,4 +201,5 @@ def run_realtime_under_attack(out: Path) -> AttackedRun:
         if run.poll() is None:
             run.kill()
             run.communicate()
-    return AttackedRun(subprocess.CompletedProcess(command, run.returncode, stdout, stderr), out, sender, attacks)
+    result = subprocess.CompletedProcess(command, run.returncode, stdout, stderr)
+    return AttackedRun(result, out, sender, attacks, len(flood), flood_seconds)

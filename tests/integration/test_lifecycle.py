@@ -155,3 +155,31 @@ def test_a_killed_collector_is_restarted_and_no_record_is_lost(tmp_path: Path, l
     assert _scored(metrics) == _scored(reference)
     # what was published while no collector listened came again from the agents' outboxes
     assert sum(vehicle["records_resent"] for vehicle in metrics["vehicles"].values()) > 0
+
+
+def test_a_killed_vehicle_is_restarted_and_its_peers_take_its_new_packets(tmp_path: Path) -> None:
+    """Realtime with --restart 1: SIGKILL of iv_1; a new process of it joins the running fleet at
+    its next slot, numbers its packets afresh (incarnation 1), and its peers accept them."""
+    out = tmp_path / "run"
+    run = _start(out, "--mode", "realtime", "--restart", "1")
+    try:
+        _wait_for_progress(out, "iv_1", 300_000)
+        killed_at = time.time()
+        os.kill(logged_pids(out)["iv_1"], signal.SIGKILL)
+    finally:
+        _stdout, stderr = _finish(run)
+    assert run.returncode == 0, stderr[-3000:]
+    restarted, rejoined = launcher_event(out, "vehicle_restarted"), launcher_event(out, "vehicle_rejoined")
+    assert restarted is not None and restarted["vehicle"] == "iv_1" and restarted["incarnation"] == 1
+    assert rejoined is not None
+    print(f"\niv_1 restarted {restarted['t_wall'] - killed_at:.2f} s after the kill, up again {rejoined['seconds']:.2f} s later")
+    metrics = read_metrics(out)
+    assert metrics["status"] == "complete" and not metrics["departures"]
+    again = metrics["vehicles"]["iv_1"]
+    assert again["status"] == "finished" and again["restarts"] == 1
+    second_life_sent = again["packets"]["sent"]  # the final record is the new process's
+    assert 0 < second_life_sent and again["forecast_records"] > 2 * again["deadlines"]["frames"]  # both lives' records
+    for name in ("iv_0", "iv_2", "iv_3"):
+        heard = metrics["vehicles"][name]["packets"]
+        # both lives of iv_1: the new one's packets passed the replay check
+        assert heard["received_by_sender"]["iv_1"] > second_life_sent and heard["rejected"]["replayed"] == 0, name

@@ -109,10 +109,17 @@ def test_attacks_on_a_live_run_are_rejected_counted_and_harmless(attacked_realti
     assert run.result.returncode == 0, run.result.stderr[-3000:]
     out, sender, attacks = run.out, run.sender, run.attacks
     vehicles = read_metrics(out)["vehicles"]
-    receivers = [name for name in vehicles if name != sender]
-    for name in receivers:
-        rejected = vehicles[name]["packets"]["rejected"]
-        assert rejected["undecodable"] >= 2, (name, rejected)  # empty and zero buffers at least
-        assert rejected["bad_signature"] >= 1 and rejected["replayed"] >= 1, (name, rejected)
-        assert sum(rejected.values()) == len(attacks), (name, rejected)
-        assert vehicles[name]["callback_errors"] == 0
+    print(f"\nflood of {run.flood} packets in {run.flood_seconds:.1f} s ({run.flood / run.flood_seconds:.0f}/s)")
+    for name, vehicle in vehicles.items():
+        rejected = vehicle["packets"]["rejected"]
+        # every one of the flood's packets reached every agent and was counted under a reason
+        targeted = len(attacks) if name != sender else 0
+        assert sum(rejected.values()) == targeted + run.flood, (name, rejected)
+        assert rejected["undecodable"] >= 2 and rejected["replayed"] >= 1, (name, rejected)
+        assert vehicle["callback_errors"] == 0, name
+        deadlines = vehicle["deadlines"]
+        counted = {reason: n for reason, n in rejected.items() if n}
+        print(f"{name}: CPU {vehicle['cpu_s']:.1f} s, missed {deadlines['missed']}/{deadlines['frames']} frames, rejected {counted}")
+        # the legitimate traffic still gets through: each vehicle fused its peers' shares
+        settings = vehicle["settings"]
+        assert vehicle["packets"]["received"] > 0 and settings["fusion"]["mr"] < settings["individual"]["mr"], name

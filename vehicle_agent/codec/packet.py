@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import struct
+from collections.abc import Callable
 
 import flatbuffers
 import numpy as np
@@ -63,6 +64,8 @@ REASONS = (  # why a received buffer is rejected while decoding (the inbox count
     "bad_signature",
     "out_of_range",
 )
+# What a receiver's admission check (decode_packet's `admit`) may answer, before any signature is verified.
+ADMISSION_REASONS = ("replayed", "rate_limited")
 MIN_POSITION_QUANTUM_M = 0.001  # keeps the velocity lead prediction (in quanta) small
 # schemas.v2v.Header in one struct call: the same bytes as the generated CreateHeader and
 # accessors (tests/unit/schemas checks both ways) at a fraction of their 13 calls each.
@@ -80,8 +83,8 @@ class PacketError(ValueError):
     """A received buffer that cannot be used; `reason` (one of REASONS) is a short counter key."""
 
     def __init__(self, reason: str, detail: str) -> None:
-        if reason not in REASONS:
-            raise ValueError(f"unknown rejection reason {reason!r} (one of {', '.join(REASONS)})")
+        if reason not in REASONS and reason not in ADMISSION_REASONS:
+            raise ValueError(f"unknown rejection reason {reason!r} (one of {', '.join(REASONS + ADMISSION_REASONS)})")
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
 
@@ -337,14 +340,20 @@ def create_header(builder: flatbuffers.Builder, *fields: object) -> int:
     return builder.Offset()
 
 
-def decode_packet(buffer: bytes, verifier: PacketVerifier | None = None) -> ForecastPacket:
+def decode_packet(
+    buffer: bytes, verifier: PacketVerifier | None = None, admit: Callable[[str, int], str | None] | None = None
+) -> ForecastPacket:
     """Parse, authenticate (when `verifier` is given) and validate one packet.
 
     With a verifier, only signed packets from its known senders pass. Any defect raises
     PacketError with a reason from REASONS; nothing else is ever raised.
+
+    admit(sender_id, sequence): the receiver's cheap checks (replay, rate limit), asked once the
+    header parsed and the sender is known, before the signature is verified (the costly step);
+    a reason of ADMISSION_REASONS it returns rejects the packet.
     """
     try:
-        return _decode(bytes(buffer), verifier)
+        return _decode(bytes(buffer), verifier, admit)
     except PacketError:
         raise
     except planes.PlaneError as error:
@@ -353,7 +362,7 @@ def decode_packet(buffer: bytes, verifier: PacketVerifier | None = None) -> Fore
         raise PacketError("undecodable", f"{type(error).__name__}: {error}") from error
 
 
-def _decode(buffer: bytes, verifier: PacketVerifier | None) -> ForecastPacket:
+def _decode(buffer: bytes, verifier: PacketVerifier | None, admit: Callable[[str, int], str | None] | None) -> ForecastPacket:
     if len(buffer) < _MIN_BODY_BYTES:
         raise PacketError("undecodable", f"{len(buffer)} bytes cannot hold a packet")
     root = Packet.GetRootAs(buffer, 0)
@@ -383,8 +392,12 @@ def _decode(buffer: bytes, verifier: PacketVerifier | None) -> ForecastPacket:
             raise PacketError("unknown_sender", f"no public key for sender {sender_id!r}")
         if scheme != SignatureScheme.Ed25519:
             raise PacketError("bad_signature", f"unsigned packet from {sender_id!r}; a signature is required")
-        if not verifier.verify(sender_id, body, signature):
-            raise PacketError("bad_signature", f"the signature does not match {sender_id!r}'s key")
+    if admit is not None:
+        refused = admit(sender_id, int(fields[5]))  # the header's sequence
+        if refused is not None:
+            raise PacketError(refused, f"packet {fields[5]} of {sender_id!r} not admitted")
+    if verifier is not None and not verifier.verify(sender_id, body, signature):
+        raise PacketError("bad_signature", f"the signature does not match {sender_id!r}'s key")
 
     (
         gps_send_time_ns,

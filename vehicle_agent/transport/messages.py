@@ -146,9 +146,11 @@ class ForecastRecord:
     gate_open: np.ndarray | None = None  # (K,) bool
     local_mean_xy_m: np.ndarray | None = None  # (K, H, 2) float32
     local_var_xy_m2: np.ndarray | None = None  # (K, H, 2) float32
-    # the vehicle's running number of its forecast records (0, 1, ...): the collector stores each
-    # once and in order, and confirms them (Receipt); -1: an unnumbered record of an older agent
+    # the vehicle's running number of its forecast records (0, 1, ...) in this process's life
+    # (incarnation: 0, or the restart's number): the collector stores each once and in order, and
+    # confirms them (Receipt); -1: an unnumbered record of an older agent
     index: int = -1
+    incarnation: int = 0
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -159,12 +161,14 @@ class DoneRecord:
     KIND: ClassVar[str] = "done"
     vehicle: str
     pid: int = -1
-    n_forecast_records: int = 0
+    n_forecast_records: int = 0  # of this incarnation (the process's life)
+    incarnation: int = 0
     detections_seen: int = 0
     ego_missing_frames: int = 0
     collaboration: dict[str, int] = dataclasses.field(default_factory=dict)  # the collaboration layer's counters
     tracking: dict[str, Any] | None = None  # CLEAR MOT of the tracks vs the ground truth in range
     rss_mb: float | None = None  # peak RSS
+    cpu_s: float | None = None  # CPU time of the process (user + system, every thread) until its final record
     packets: dict[str, Any] = dataclasses.field(default_factory=dict)  # runtime.AgentStats.to_json
     runtime_ms: dict[str, float] = dataclasses.field(default_factory=dict)
     callback_errors: int = 0  # exceptions caught in the agent's Zenoh callbacks
@@ -195,6 +199,7 @@ class Receipt:
     vehicle: str
     stored: int
     done: bool = False
+    incarnation: int = 0  # whose records: a restarted vehicle numbers its records afresh
 
 
 ControlMessage = Tick | Collaborate | Start | Stop

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from netem.channel import ChannelModel, Delivery, IdealChannel
 from vehicle_agent.codec.packet import ForecastPacket, encode_packet
-from vehicle_agent.inbox import REJECTION_REASONS, Freshness, Inbox
+from vehicle_agent.inbox import REJECTION_REASONS, Admission, Freshness, Inbox
 from vehicle_agent.prediction.forecast import ForecastSet
 
 RECEIVER_XY = (0.0, 0.0)
@@ -53,8 +53,12 @@ class _FixedDelay:
         return Delivery(arrival_ns=send_ns + self.delay_ns_by_sequence.get(sequence, 0))
 
 
+# These tests feed many packets at one instant; the rate limit has tests of its own.
+NO_RATE_LIMIT = Admission(max_rate_hz=1e12, burst=1e12)
+
+
 def _inbox(channel: ChannelModel | None = None) -> Inbox:
-    return Inbox("iv_0", ("iv_1", "iv_2"), channel or IdealChannel())
+    return Inbox("iv_0", ("iv_1", "iv_2"), channel or IdealChannel(), admission=NO_RATE_LIMIT)
 
 
 def test_valid_packet_counted_and_drained_once_sent() -> None:
@@ -362,7 +366,7 @@ def _signed_inbox(max_age_ns: int = 500_000_000, tolerance_ns: int = 100_000_000
 
     keys = {vehicle: derive_keypair(7, vehicle) for vehicle in ("iv_1", "iv_2", "intruder")}
     verifier = PacketVerifier({vehicle: keys[vehicle][1] for vehicle in ("iv_1", "iv_2")})
-    inbox = Inbox("iv_0", ("iv_1", "iv_2"), IdealChannel(), verifier, Freshness(max_age_ns, tolerance_ns))
+    inbox = Inbox("iv_0", ("iv_1", "iv_2"), IdealChannel(), verifier, Freshness(max_age_ns, tolerance_ns), NO_RATE_LIMIT)
     return inbox, {vehicle: private for vehicle, (private, _) in keys.items()}
 
 
@@ -397,9 +401,49 @@ def test_each_attack_is_rejected_under_its_reason() -> None:
         inbox.accept(payload, 1_000_000_000, RECEIVER_XY)
     counts = inbox.rejected_by_reason()
     # The flipped bit may land in the signature, the body or the sender id: some reason, never acceptance.
-    assert counts["replayed"] == 1 and counts["unknown_sender"] >= 1 and counts["bad_signature"] >= 2
+    # (a forged copy under a sequence already seen is refused as a replay, before its signature is checked)
+    assert counts["replayed"] >= 1 and counts["unknown_sender"] >= 1 and counts["bad_signature"] >= 2
     assert sum(counts.values()) == 1 + len(attacks)
     assert [p.sequence for p in inbox.drain(1_000_000_001)] == [5]  # only the genuine packet, once
+
+
+def test_replays_and_floods_are_refused_before_any_signature_is_verified() -> None:
+    """The cheap checks come first: a replay, and packets beyond the sender's token bucket, cost
+    no verification; the bucket refills with the receiver's time."""
+    inbox, keys = _signed_inbox()
+    inbox.admission = Admission(max_rate_hz=10.0, burst=3)
+    verify = mock.Mock(wraps=inbox.verifier.verify)
+    inbox.verifier.verify = verify  # type: ignore[method-assign]
+    genuine = _signed("iv_1", 0, keys["iv_1"])
+    inbox.accept(genuine, 1_000_000_000, RECEIVER_XY, now_ns=0)
+    for _ in range(50):
+        inbox.accept(genuine, 1_000_000_000, RECEIVER_XY, now_ns=0)  # replays
+    assert verify.call_count == 1 and inbox.rejected["replayed"] == 50
+    forged = [_signed("iv_1", sequence, keys["intruder"]) for sequence in range(1, 40)]  # fresh sequences, wrong key
+    for payload in forged:
+        inbox.accept(payload, 1_000_000_000, RECEIVER_XY, now_ns=0)
+    assert verify.call_count == 1 + 2 and inbox.rejected["bad_signature"] == 2  # the bucket's two tokens left
+    assert inbox.rejected["rate_limited"] == len(forged) - 2
+    inbox.accept(_signed("iv_1", 50, keys["iv_1"]), 1_000_000_000, RECEIVER_XY, now_ns=100_000_000)  # 0.1 s later: one token
+    assert [p.sequence for p in inbox.drain(1_000_000_001)] == [0, 50]
+    other = _signed("iv_2", 0, keys["iv_2"])  # another sender's bucket is its own
+    inbox.accept(other, 1_000_000_000, RECEIVER_XY, now_ns=100_000_000)
+    assert [p.sender_id for p in inbox.drain(1_000_000_001)] == ["iv_2"]
+
+
+def test_the_receivers_position_is_asked_only_for_packets_that_pass() -> None:
+    inbox = _inbox()
+    where = mock.Mock(return_value=RECEIVER_XY)
+    inbox.accept(b"junk", 5, where)
+    inbox.accept(_payload("iv_1", 0, send_ns=7), 7, where)
+    where.assert_called_once_with(7)
+
+
+def test_admission_must_have_a_positive_rate_and_room_for_a_packet() -> None:
+    with pytest.raises(ValueError, match="max_rate_hz"):
+        Admission(max_rate_hz=0.0)
+    with pytest.raises(ValueError, match="burst"):
+        Admission(burst=0.5)
 
 
 def test_signed_stale_and_future_packets_are_rejected_at_drain() -> None:
@@ -437,13 +481,14 @@ def test_inbox_accepts_exactly_the_fresh_authentic_new_packets(events: list[tupl
         if tampered:
             payload[-1] ^= 0x01  # the signature is the last 64 bytes
         inbox.accept(bytes(payload), NOW_NS - 50_000_000, RECEIVER_XY)
-        # The reference: who may send, then authenticity, then order, then freshness at drain.
+        # The reference: who may send, then order (cheap, before the signature), then
+        # authenticity, then freshness at drain.
         if sender == "intruder":
             expected["unknown_sender"] += 1
-        elif tampered:
-            expected["bad_signature"] += 1
         elif sequence <= highest[sender]:
             expected["replayed"] += 1
+        elif tampered:
+            expected["bad_signature"] += 1
         else:
             highest[sender] = sequence
             if -stamp_ms * 1_000_000 > 1_000_000_000:
