@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import queue
+import signal
 import subprocess
 import sys
 import time
@@ -17,6 +19,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from launcher.scenarios import resolve_scenario
 from vehicle_agent.codec.packet import decode_packet, encode_packet
 from vehicle_agent.transport.keys import RunKeys
 from vehicle_agent.transport.session import client_config
@@ -83,8 +86,52 @@ def launch_concurrently(
     runs that share the machine stay comparable; a run's serial phases (imports, scoring) overlap
     with another's."""
     jobs = list(zip(arg_lists, envs if envs is not None else [None] * len(arg_lists), strict=True))
+    return run_concurrently([functools.partial(launch, args, timeout_s, env) for args, env in jobs], workers)
+
+
+Launch = Callable[[], subprocess.CompletedProcess[str]]
+
+
+def run_concurrently(jobs: Sequence[Launch], workers: int = 2) -> list[subprocess.CompletedProcess[str]]:
+    """Each job (a launch), `workers` at a time; results in the same order."""
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(lambda job: launch(job[0], timeout_s=timeout_s, env=job[1]), jobs))
+        return list(pool.map(lambda job: job(), jobs))
+
+
+def launch_killing_collector(args: list[str], out: Path, after_bytes: int = 2_000_000) -> subprocess.CompletedProcess[str]:
+    """`launch` ARGS (which run into `out`), with the collector SIGKILLed once it holds
+    `after_bytes` of iv_0's records; the launcher is to restart it."""
+    command = [sys.executable, "-m", "launcher", *args]
+    run = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+    try:
+        records = out / "collected" / "iv_0.rec"
+        if wait_for(lambda: records.is_file() and records.stat().st_size >= after_bytes, timeout_s=180.0):
+            os.kill(logged_pids(out)["collector"], signal.SIGKILL)
+        stdout, stderr = run.communicate(timeout=360.0)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.communicate()
+    return subprocess.CompletedProcess(command, run.returncode, stdout, stderr)
+
+
+def builtin_excerpt(path: Path, seconds: float, seed: int = 0) -> Path:
+    """The first `seconds` of the default scenario (builtin:urban with `seed`) as a scenario file:
+    for the runs that test processes, which need the scene's traffic but not all 25 s of it."""
+    full = resolve_scenario("builtin:urban", seed)
+    n = int(round(seconds / full.dt_s)) + 1
+    frames = slice(0, n)
+    excerpt = dataclasses.replace(
+        full,
+        name=f"builtin:urban[:{seconds:g}s]",
+        timestamps_ns=full.timestamps_ns[frames],
+        position_m=full.position_m[frames],
+        yaw_rad=full.yaw_rad[frames],
+        velocity_mps=full.velocity_mps[frames],
+        valid=full.valid[frames],
+    )
+    excerpt.save(path)
+    return path
 
 
 def read_metrics(run_dir: Path) -> dict[str, Any]:

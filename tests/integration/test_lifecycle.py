@@ -13,15 +13,19 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.support import launch, launcher_event, logged_pids, pid_alive, read_metrics, wait_for
+from tests.integration.support import builtin_excerpt, launch, launcher_event, logged_pids, pid_alive, read_metrics, wait_for
 
 pytestmark = pytest.mark.integration
 
 SCORED_KEYS = ("settings", "status", "forecast_records", "object_id")
 
 
+EXCERPT_S = 12.0  # the lifecycle runs replay the default scenario's first 12 s
+
+
 def _start(out: Path, *extra: str) -> subprocess.Popen[str]:
-    command = [sys.executable, "-m", "launcher", "run", "--seed", "0", "--out", str(out), "--no-progress", *extra]
+    scene = builtin_excerpt(out.with_name(f"{out.name}_scene.npz"), EXCERPT_S)
+    command = [sys.executable, "-m", "launcher", "run", "--scenario", f"file:{scene}", "--out", str(out), "--no-progress", *extra]
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
 
 
@@ -58,7 +62,7 @@ def test_a_killed_vehicle_is_left_behind_and_every_vehicle_is_scored(tmp_path: P
     out = tmp_path / "run"
     run = _start(out)
     try:
-        _wait_for_progress(out, "iv_1", 2_000_000)
+        _wait_for_progress(out, "iv_1", 1_000_000)
         pids = logged_pids(out)
         killed_at = time.time()
         os.kill(pids["iv_1"], signal.SIGKILL)
@@ -77,8 +81,8 @@ def test_a_killed_vehicle_is_left_behind_and_every_vehicle_is_scored(tmp_path: P
     assert dead["forecast_records"] > 0 and dead["settings"]["individual"]["n_matched"] > 0  # scored until its death
     assert dead["packets"] is None and dead["runtime_ms"] is None
     for name in ("iv_0", "iv_2", "iv_3"):
-        survivor = vehicles[name]  # ran to the end of the 25 s scenario: some 250 cycles at 10 Hz
-        assert survivor["status"] == "finished" and survivor["deadlines"]["frames"] >= 245, name
+        survivor = vehicles[name]  # ran to the end of the scenario: a cycle per 0.1 s
+        assert survivor["status"] == "finished" and survivor["deadlines"]["frames"] >= 10 * EXCERPT_S - 2, name
         assert survivor["forecast_records"] > dead["forecast_records"], name
         assert survivor["settings"]["fusion"]["n_matched"] > 0 and survivor["packets"]["received_by_sender"]["iv_1"] > 0, name
     assert any("iv_1 died" in warning for warning in metrics["warnings"]) and "iv_1 (died)" in stdout
@@ -116,7 +120,7 @@ def test_ctrl_c_stops_the_fleet_gracefully_and_scores_what_was_collected(tmp_pat
     assert run.returncode == 130, stderr[-3000:]
     assert "interrupted" in stderr and "results in" in stdout
     metrics = read_metrics(out)
-    assert metrics["status"] == "interrupted" and 0.0 < metrics["timing"]["sim_s"] < 25.0
+    assert metrics["status"] == "interrupted" and 0.0 < metrics["timing"]["sim_s"] < EXCERPT_S
     for name, vehicle in metrics["vehicles"].items():
         # every agent heard the stop and sent its final record: nothing it computed is lost
         assert vehicle["status"] == "finished" and vehicle["forecast_records"] > 0 and vehicle["packets"]["sent"] > 0, name
@@ -131,28 +135,18 @@ def test_score_refuses_what_is_not_a_run(tmp_path: Path) -> None:
     assert result.returncode == 2 and "not a run directory" in result.stderr
 
 
-def test_a_killed_collector_is_restarted_and_no_record_is_lost(tmp_path: Path, lockstep_runs) -> None:
-    """SIGKILL of the collector mid-run: the launcher starts it again, it reads back its files, the
-    agents resend what it missed, and the metrics equal those of an undisturbed run of the seed."""
-    out = tmp_path / "run"
-    run = _start(out, "--mode", "lockstep", "--fusion", "gp")
-    try:
-        _wait_for_progress(out, "iv_0", 2_000_000)
-        killed_at = time.time()
-        os.kill(logged_pids(out)["collector"], signal.SIGKILL)
-        assert wait_for(lambda: launcher_event(out, "collector_restarted") is not None, 10.0), "the collector was not restarted"
-    finally:
-        _stdout, stderr = _finish(run)
-    assert run.returncode == 0, stderr[-3000:]
+def test_a_killed_collector_is_restarted_and_no_record_is_lost(lockstep_runs) -> None:
+    """Seed0_b of the lockstep runs had its collector SIGKILLed mid-run: the launcher started it
+    again, it read back its files, the agents resent what it missed, and the metrics equal those
+    of seed0_a, run undisturbed (test_launch_scenario checks every setting of both)."""
+    (result, out), (_, undisturbed) = lockstep_runs["seed0_b"], lockstep_runs["seed0_a"]
+    assert result.returncode == 0, result.stderr[-3000:]
     restarted = launcher_event(out, "collector_restarted")
-    assert restarted is not None
-    print(f"\ncollector restarted {restarted['t_wall'] - killed_at:.2f} s after the kill")
+    assert restarted is not None and restarted["exit_code"] == -signal.SIGKILL
     summary = json.loads((out / "collected" / "collector_summary.json").read_text())
     assert summary["complete"] and summary["recovered_at_start"] > 0
     metrics = read_metrics(out)
-    _, undisturbed = lockstep_runs["seed0_a"]
-    reference = read_metrics(undisturbed)
-    assert _scored(metrics) == _scored(reference)
+    assert _scored(metrics) == _scored(read_metrics(undisturbed))
     # what was published while no collector listened came again from the agents' outboxes
     assert sum(vehicle["records_resent"] for vehicle in metrics["vehicles"].values()) > 0
 

@@ -112,9 +112,12 @@ def test_attacks_on_a_live_run_are_rejected_counted_and_harmless(attacked_realti
     print(f"\nflood of {run.flood} packets in {run.flood_seconds:.1f} s ({run.flood / run.flood_seconds:.0f}/s)")
     for name, vehicle in vehicles.items():
         rejected = vehicle["packets"]["rejected"]
-        # every one of the flood's packets reached every agent and was counted under a reason
+        # Every one of the flood's packets reached every agent and was counted under a reason on
+        # arrival. Genuine packets can be refused on arrival only as rate_limited (forgeries under a
+        # peer's name take its tokens) and later as stale or future (the flood slows the machine).
         targeted = len(attacks) if name != sender else 0
-        assert sum(rejected.values()) == targeted + run.flood, (name, rejected)
+        on_arrival = sum(n for reason, n in rejected.items() if reason not in ("stale", "future"))
+        assert 0 <= on_arrival - (targeted + run.flood) <= rejected["rate_limited"], (name, rejected)
         assert rejected["undecodable"] >= 2 and rejected["replayed"] >= 1, (name, rejected)
         assert vehicle["callback_errors"] == 0, name
         deadlines = vehicle["deadlines"]

@@ -9,7 +9,6 @@ against `filterpy.kalman.KalmanFilter` step for step).
 from __future__ import annotations
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
 
 from vehicle_agent.typing import NDArrayFloat
 
@@ -29,25 +28,25 @@ def transition_matrices(dt_s: NDArrayFloat) -> NDArrayFloat:
     return f
 
 
-def _q_powers() -> NDArrayFloat:
-    """Power of dt in each entry of filterpy's order-2 white-noise Q (per axis [[4,3,2],[3,2,1],[2,1,0]])."""
-    per_axis = np.array([[4, 3, 2], [3, 2, 1], [2, 1, 0]], dtype=np.float64)
-    powers = np.zeros((STATE_DIM, STATE_DIM))
+def _per_axis(block: NDArrayFloat) -> NDArrayFloat:
+    """A (3, 3) per-axis block placed for both axes of the (x, y, vx, vy, ax, ay) state."""
+    full = np.zeros((STATE_DIM, STATE_DIM))
     for axis in range(2):
-        powers[axis::2, axis::2] = per_axis
-    return powers
+        full[axis::2, axis::2] = block
+    return full
 
 
-_Q_POWERS = _q_powers()
+# The discrete white-noise acceleration model, Q = var * c * dt^p entry by entry (per axis
+# c = [[1/4, 1/2, 1/2], [1/2, 1, 1], [1/2, 1, 1]], p = [[4, 3, 2], [3, 2, 1], [2, 1, 0]]): filterpy's
+# Q_discrete_white_noise(dim=3, block_size=2, order_by_dim=False), which the tests compare it with.
+# Written out so that an agent does not import filterpy, and scipy.stats with it, for one constant.
+_Q_COEFFICIENTS = _per_axis(np.array([[0.25, 0.5, 0.5], [0.5, 1.0, 1.0], [0.5, 1.0, 1.0]]))
+_Q_POWERS = _per_axis(np.array([[4, 3, 2], [3, 2, 1], [2, 1, 0]], dtype=np.float64))
 
 
 def process_noise(dt_s: NDArrayFloat, accel_noise_std_mps2: float) -> NDArrayFloat:
-    """(K, 6, 6) process noise for (K,) time steps.
-
-    filterpy builds one Q per dt; each entry is c * dt^p, so we take filterpy's Q at dt = 1 for
-    the coefficients and scale them by the per-entry powers, for every track's dt at once.
-    """
-    base = Q_discrete_white_noise(dim=3, dt=1.0, var=accel_noise_std_mps2**2, block_size=2, order_by_dim=False)
+    """(K, 6, 6) process noise for (K,) time steps: every track's dt at once."""
+    base = _Q_COEFFICIENTS * accel_noise_std_mps2**2
     dt = np.asarray(dt_s, dtype=np.float64)
     return base[None, :, :] * dt[:, None, None] ** _Q_POWERS[None, :, :]
 
