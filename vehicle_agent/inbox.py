@@ -168,6 +168,8 @@ class Inbox:
         self.lost_on_channel: collections.Counter[str] = collections.Counter()
         self.received_by_sender: collections.Counter[str] = collections.Counter()
         self.channel_log = ChannelLog()
+        self.closed = False  # after close(): the agent's final statistics are being read
+        self.after_close = 0  # packets that arrived after it (beyond the receiver's run)
         # the pose of each peer in its latest packet a cycle used (deterministic: never one still in flight)
         self.peer_xy: dict[str, tuple[float, float]] = {}
 
@@ -187,6 +189,10 @@ class Inbox:
         real link's own delay is never hidden). now_ns: the receiver's time, for the rate limit
         (default: received_ns, else send_ns).
         """
+        if self.closed:
+            with self._cond:
+                self.after_close += 1
+            return
         admission_ns = now_ns if now_ns is not None else (received_ns if received_ns is not None else send_ns)
         try:
             packet = decode_packet(payload, self.verifier, lambda sender, sequence: self._admit(sender, sequence, admission_ns))
@@ -199,6 +205,9 @@ class Inbox:
                 self.rejected["decoder_error"] += 1
             return
         with self._cond:
+            if self.closed:
+                self.after_close += 1
+                return
             if packet.sender_id not in self.peers:
                 self.rejected["unknown_sender"] += 1
                 return
@@ -222,6 +231,12 @@ class Inbox:
                 index = self.channel_log.append(packet.sender_id, packet.sequence, len(payload), send_ns, arrival_ns, None)
                 heapq.heappush(self._pending, _Pending(arrival_ns, packet.sender_id, packet.sequence, send_ns, index, packet))
             self._cond.notify_all()
+
+    def close(self) -> None:
+        """Take no more packets (counted in after_close): from here on the logs and counters are
+        fixed, so the final record can read them while Zenoh's threads still deliver."""
+        with self._cond:
+            self.closed = True
 
     def _admit(self, sender: str, sequence: int, now_ns: int) -> str | None:
         """The cheap checks before the signature: a sequence above the highest seen, and a token."""

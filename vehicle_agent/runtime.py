@@ -105,6 +105,7 @@ class AgentStats:
                 "bytes_max": int(max(self.sent_bytes, default=0)),
                 "targets_mean": float(np.mean(self.sent_targets)) if self.sent_targets else 0.0,
                 "received_by_sender": dict(inbox.received_by_sender),
+                "received_after_stop": inbox.after_close,  # arrived once the final record was being made: not used
                 "rejected": inbox.rejected_by_reason(),
                 "lost_on_channel": dict(inbox.lost_on_channel),
                 "dropped": int(inbox.lost_on_channel.get("dropped", 0)),
@@ -546,6 +547,7 @@ class AgentRuntime:
             self._out_pub.put(payload)
 
     def _send_done(self) -> None:
+        self.inbox.close()  # peers may still be sending: the statistics below must not move while read
         stats = self.stats.to_json(self.inbox, self.cycle_start_ns)
         done = DoneRecord(
             vehicle=self.config.vehicle_id,

@@ -500,3 +500,13 @@ def test_inbox_accepts_exactly_the_fresh_authentic_new_packets(events: list[tupl
     drained = inbox.drain(NOW_NS)
     assert sorted((p.sender_id, p.sequence) for p in drained) == sorted(accepted)
     assert {reason: n for reason, n in inbox.rejected_by_reason().items() if n} == dict(expected)
+
+
+def test_a_closed_inbox_counts_late_packets_and_changes_nothing_else() -> None:
+    inbox = _inbox()
+    inbox.accept(_payload("iv_1", 0, send_ns=5), 5, RECEIVER_XY)
+    inbox.close()
+    inbox.accept(_payload("iv_1", 1, send_ns=6), 6, RECEIVER_XY)
+    inbox.accept(b"junk", 6, RECEIVER_XY)
+    assert inbox.after_close == 2 and inbox.received == 1 and not inbox.rejected
+    assert len(inbox.channel_log.sender) == 1
