@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -69,10 +70,12 @@ def run(
 ) -> None:
     """Run one scenario with one OS process per intelligent vehicle, then print its results table.
 
-    Ctrl-C stops the fleet gracefully and scores what was collected (exit 130)."""
+    Ctrl-C (or SIGTERM) stops the fleet gracefully and scores what was collected (exit 130)."""
     from launcher.evaluation.evaluate import EvaluationConfig
     from launcher.run import RunFailure, RunInterrupted, RunOptions, run_netem_comparison, run_scenario
 
+    # an orchestrator's stop (SIGTERM) is a Ctrl-C: the fleet stops gracefully, nothing is lost
+    signal.signal(signal.SIGTERM, _interrupt)
     with input_errors_exit():
         try:
             options = RunOptions(
@@ -108,6 +111,10 @@ def run(
             error_console.print(f"[red]run failed:[/red] {error}")
             raise typer.Exit(1) from error
     _print_results(metrics)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _print_results(metrics: dict[str, Any]) -> None:

@@ -58,6 +58,7 @@ class LoggedRun:
     """What a run's launcher log says of it (`logs/launcher.log`, one JSON event per line)."""
 
     run_id: str
+    started_t_wall: float  # when the launcher started it (Unix seconds)
     seed: int
     mode: str
     vehicles: list[str]
@@ -111,6 +112,7 @@ def read_launcher_log(run_dir: Path) -> LoggedRun:
     spawned = events.get("processes_spawned") or {}
     return LoggedRun(
         run_id=str(start["run_id"]),
+        started_t_wall=float(start["t_wall"]),
         seed=int(start["seed"]),
         mode=str(start["mode"]),
         vehicles=list(start["vehicles"]),

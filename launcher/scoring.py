@@ -33,6 +33,7 @@ from netem.plots import (
 from netem.validation import compare_with_model
 from vehicle_agent.config import AgentConfig, RunMode
 from vehicle_agent.scenario.model import Scenario
+from vehicle_agent.transport.keys import COLLECTOR_NAME
 from vehicle_agent.transport.messages import DoneRecord
 
 SETTING_ORDER = ("individual", "fusion", "fusion_delay", "fusion_delay_drop", "fusion_L_ego", "fusion_L_fused", "fusion_S")
@@ -285,14 +286,33 @@ def _done_array(done: DoneRecord, name: str, dtype: Any) -> np.ndarray:
     return np.asarray(values if values is not None else np.zeros(0), dtype=dtype)
 
 
+def _rescore_comparison(base: Path, subs: list[Path], iou_threshold: float | None) -> dict[str, Any]:
+    """A comparison of channel profiles (`--netem a,b,c`): each profile's run scored again, in the
+    order they ran, and merged as the launcher merges them."""
+    ordered = sorted(subs, key=lambda sub: read_launcher_log(sub).started_t_wall)
+    runs: dict[str, dict[str, Any]] = {}
+    names: dict[str, str] = {}
+    for sub in ordered:
+        metrics = rescore_run_dir(sub, iou_threshold)
+        configs = [AgentConfig.load(path) for path in sorted((sub / "configs").glob("*.json")) if path.stem != COLLECTOR_NAME]
+        profiles = sorted({config.link.channel_profile for config in configs})
+        if len(profiles) != 1:
+            raise ValueError(f"{sub} is a run of several channel profiles {profiles}: not one profile of a comparison")
+        runs[profiles[0]] = metrics
+        names[profiles[0]] = make_channel(profiles[0], int(metrics["seed"])).name
+    return merge_profile_runs(runs, list(runs), base, names)
+
+
 def rescore_run_dir(run_dir: Path, iou_threshold: float | None = None) -> dict[str, Any]:
     """Score the run in `run_dir` again from its collected records (`launch-scenario score`):
     complete, interrupted or killed, as its launcher log tells. A vehicle without a final record
     is scored on the forecast records it sent and marked; nothing else of the directory changes
     but the reports and plots. ValueError names what makes the directory unscorable."""
     run_dir = Path(run_dir)
-    if not (run_dir / "scenario.npz").is_file() and any((sub / "logs" / "launcher.log").is_file() for sub in run_dir.iterdir()):
-        raise ValueError(f"{run_dir} holds a comparison of channel profiles: score each profile's run directory in it")
+    if not (run_dir / "logs").is_dir():
+        subs = sorted(sub for sub in run_dir.iterdir() if (sub / "logs" / "launcher.log").is_file())
+        if subs:
+            return _rescore_comparison(run_dir, subs, iou_threshold)
     logged = read_launcher_log(run_dir)
     scenario_path = run_dir / "scenario.npz"
     if not scenario_path.is_file():

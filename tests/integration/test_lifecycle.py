@@ -23,9 +23,17 @@ SCORED_KEYS = ("settings", "status", "forecast_records", "object_id")
 EXCERPT_S = 12.0  # the lifecycle runs replay the default scenario's first 12 s
 
 
+# The launcher as a terminal would start it: a background job of a non-interactive shell (as a CI
+# runner may start pytest) inherits SIGINT ignored, and then Ctrl-C would never reach it.
+_WITH_DEFAULT_SIGINT = "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); " + (
+    "sys.argv = ['launcher', *sys.argv[1:]]; runpy.run_module('launcher', run_name='__main__')"
+)
+
+
 def _start(out: Path, *extra: str) -> subprocess.Popen[str]:
     scene = builtin_excerpt(out.with_name(f"{out.name}_scene.npz"), EXCERPT_S)
-    command = [sys.executable, "-m", "launcher", "run", "--scenario", f"file:{scene}", "--out", str(out), "--no-progress", *extra]
+    launcher = [sys.executable, "-c", _WITH_DEFAULT_SIGINT]
+    command = [*launcher, "run", "--scenario", f"file:{scene}", "--out", str(out), "--no-progress", *extra]
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
 
 
@@ -108,13 +116,14 @@ def test_abort_stops_the_fleet_at_the_first_death_and_scores_what_was_collected(
     assert launcher_event(out, "run_failed") is not None
 
 
-def test_ctrl_c_stops_the_fleet_gracefully_and_scores_what_was_collected(tmp_path: Path) -> None:
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_stops_the_fleet_gracefully_and_scores_what_was_collected(tmp_path: Path, stop_signal: signal.Signals) -> None:
     out = tmp_path / "run"
     run = _start(out)
     try:
         _wait_for_progress(out, "iv_0", 1_000_000)
         pids = logged_pids(out)
-        run.send_signal(signal.SIGINT)
+        run.send_signal(stop_signal)
     finally:
         stdout, stderr = _finish(run)
     assert run.returncode == 130, stderr[-3000:]

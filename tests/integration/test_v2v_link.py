@@ -75,6 +75,18 @@ def test_paper_channel_delays_and_drops_match_the_model(table6_run) -> None:
         assert (out / "paper-delay-drop" / plot).stat().st_size > 0
 
 
+def test_a_comparison_is_scored_again_to_the_same_table(table6_run) -> None:
+    """`launch-scenario score` on a comparison's directory rescores each profile's run and merges them again."""
+    result, out = table6_run
+    assert result.returncode == 0, result.stderr[-3000:]
+    before = read_metrics(out)
+    rescored = launch(["score", str(out)])
+    assert rescored.returncode == 0, rescored.stderr[-3000:]
+    after = read_metrics(out)
+    assert after["runs"] == before["runs"]
+    assert {v: e["settings"] for v, e in after["vehicles"].items()} == {v: e["settings"] for v, e in before["vehicles"].items()}
+
+
 def test_same_seed_gives_identical_deliveries(table6_runs) -> None:
     (result, out), (again, again_out) = table6_runs["table6"], table6_runs["again"]
     assert result.returncode == 0, result.stderr[-3000:]
