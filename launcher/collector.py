@@ -76,7 +76,6 @@ class Collector:
         self.recovered = self._read_back(out_dir)  # a restarted collector: what its files already hold
         self.writers = {vehicle: RecordWriter(out_dir / f"{vehicle}.rec") for vehicle in config.vehicles}
         self.duplicates = 0  # resent records already stored
-        self.stale_life_records = 0  # records of a vehicle's process that a restart replaced, arriving late
         self.out_of_order = 0  # records beyond the next index, left for the resend
         self._unconfirmed_since: dict[str, float] = {}  # vehicles with records stored but not yet confirmed
         self.departed: set[str] = set()  # named by the launcher's stop: no final record will come
@@ -142,11 +141,9 @@ class Collector:
             self.bad_records += 1
             log("bad_record", vehicle=vehicle, error=str(error))
             return
+        # each life (process) of a vehicle numbers its records afresh; receipts go to the latest
         life = record.incarnation
-        if life < self.incarnation[vehicle]:
-            self.stale_life_records += 1  # from a process of the vehicle that a restart replaced
-            return
-        self.incarnation[vehicle] = life
+        self.incarnation[vehicle] = max(self.incarnation[vehicle], life)
         stored = self.stored[vehicle, life]
         if isinstance(record, DoneRecord):
             if vehicle not in self.done and record.n_forecast_records <= stored:
