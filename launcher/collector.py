@@ -68,7 +68,6 @@ class Collector:
         self.keys = RunKeys(config.run_id)
         out_dir = Path(config.out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        self.records = {vehicle: 0 for vehicle in config.vehicles}  # forecast records stored, every life of the vehicle
         # per (vehicle, incarnation): records stored of that process's life (the next index expected)
         self.stored: collections.Counter[tuple[str, int]] = collections.Counter()
         self.incarnation = {vehicle: 0 for vehicle in config.vehicles}  # the latest life heard of
@@ -96,7 +95,6 @@ class Collector:
                 if isinstance(record, DoneRecord):
                     self.done[vehicle] = record
                 else:
-                    self.records[vehicle] += 1
                     self.stored[vehicle, record.incarnation] += 1
                 self.incarnation[vehicle] = max(self.incarnation[vehicle], record.incarnation)
                 total += 1
@@ -162,9 +160,16 @@ class Collector:
                 self.out_of_order += 1
             return
         writer.append(payload)
-        self.records[vehicle] += 1
         self.stored[vehicle, life] += 1
         self._unconfirmed_since.setdefault(vehicle, time.monotonic())
+
+    @property
+    def records(self) -> dict[str, int]:
+        """Forecast records stored per vehicle, every life of it."""
+        totals = dict.fromkeys(self.config.vehicles, 0)
+        for (vehicle, _), count in self.stored.items():
+            totals[vehicle] += count
+        return totals
 
     @property
     def complete(self) -> bool:

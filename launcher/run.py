@@ -160,11 +160,9 @@ class _Launcher:
         self.failure_messages: dict[str, str] = {}  # what an agent said when it failed (its Failed event)
         self.abort: str | None = None  # --on-failure abort: why the run stops early
         self.fleet_ready = False  # every process came up: from then on a vehicle's death is a departure
-        self.restarted: dict[str, int] = {}  # vehicle -> restarts so far
         self.rejoining: dict[str, float] = {}  # restarted vehicles not yet up (perf_counter of the restart)
         self.start_message: Start | None = None  # realtime: what a restarted vehicle is told when it is up
         self.configs: dict[str, AgentConfig] = {}
-        self.run_dir_configs = self.run_dir / "configs"
         self._router: zenoh.Session | None = None
         self.emulated_ns: int | None = None  # how far the run got in GPS time (the emulation's, or realtime's clock)
         self._started = time.perf_counter()
@@ -331,7 +329,8 @@ class _Launcher:
             timing,
             status=status,
             departures=dict(self.departures),
-            restarts=dict(self.restarted),
+            # a vehicle's restarts: its processes after the first (the supervisor counts the starts)
+            restarts={name: p.starts - 1 for name, p in supervisor.processes.items() if name != COLLECTOR_NAME and p.starts > 1},
         )
         try:
             metrics = score_run(run, options.evaluation, params)
@@ -394,7 +393,7 @@ class _Launcher:
         if COLLECTOR_NAME in exited or self.abort is not None or not self.fleet_ready:
             raise RunFailure(self._describe_exits(exited, supervisor, "exited during the run"))
         for name, code in sorted(exited.items()):
-            if self.restarted.get(name, 0) < self.options.restarts and self.options.on_failure is FailurePolicy.CONTINUE:
+            if supervisor.processes[name].starts <= self.options.restarts and self.options.on_failure is FailurePolicy.CONTINUE:
                 self._restart_vehicle(name, int(code), supervisor)
                 continue
             message = self.failure_messages.get(name, f"exit code {code}")
@@ -413,11 +412,10 @@ class _Launcher:
     def _restart_vehicle(self, name: str, code: int, supervisor: Supervisor) -> None:
         """Start a dead vehicle again (realtime): a new process of the next incarnation, told the
         run's Start once it is up (_rejoin_ready); its peers take its fresh sequence space."""
-        incarnation = self.restarted.get(name, 0) + 1
-        self.restarted[name] = incarnation
+        incarnation = supervisor.processes[name].starts  # the n-th start is incarnation n - 1
         config = dataclasses.replace(self.configs[name], incarnation=incarnation)
         self.configs[name] = config
-        config.save(self.run_dir_configs / f"{name}.json")
+        config.save(self.run_dir / "configs" / f"{name}.json")
         self.ready.discard(name)
         process = supervisor.restart(name)
         self.rejoining[name] = time.perf_counter()
