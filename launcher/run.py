@@ -287,6 +287,8 @@ class _Launcher:
                 startup_s = time.perf_counter() - started
                 self.fleet_ready = True
                 self.log("all_ready", startup_s=startup_s)
+                if options.restarts:
+                    supervisor.start_standby("vehicle_agent")  # imported ahead of need: a restart rejoins faster
                 try:
                     if options.mode is RunMode.LOCKSTEP:
                         self._drive_lockstep(router, scenario, configs, supervisor)
@@ -417,10 +419,14 @@ class _Launcher:
         self.configs[name] = config
         config.save(self.run_dir / "configs" / f"{name}.json")
         self.ready.discard(name)
+        standbys_used = supervisor.standbys_used
         process = supervisor.restart(name)
         self.rejoining[name] = time.perf_counter()
+        from_standby = supervisor.standbys_used > standbys_used
+        supervisor.start_standby("vehicle_agent")  # for the next restart
         message = self.failure_messages.pop(name, f"exit code {code}")
-        self.log("vehicle_restarted", vehicle=name, exit_code=code, reason=message, incarnation=incarnation, pid=process.pid)
+        fields = {"exit_code": code, "reason": message, "incarnation": incarnation, "pid": process.pid, "standby": from_standby}
+        self.log("vehicle_restarted", vehicle=name, **fields)
         self.console.print(f"{name} died ({message}); restarted it (restart {incarnation} of {self.options.restarts})", markup=False)
 
     def _rejoin_ready(self) -> None:

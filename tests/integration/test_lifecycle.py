@@ -161,19 +161,22 @@ def test_a_killed_collector_is_restarted_and_no_record_is_lost(lockstep_runs) ->
 
 
 def test_a_killed_vehicle_is_restarted_and_its_peers_take_its_new_packets(tmp_path: Path) -> None:
-    """Realtime with --restart 1: SIGKILL of iv_1; a new process of it joins the running fleet at
-    its next slot, numbers its packets afresh (incarnation 1), and its peers accept them."""
+    """Realtime with --restart 1: SIGKILL of iv_1; the launcher's standby process (imported ahead
+    of need) becomes it and joins the running fleet at its next slot, numbers its packets afresh
+    (incarnation 1), and its peers accept them."""
     out = tmp_path / "run"
     run = _start(out, "--mode", "realtime", "--restart", "1")
     try:
         _wait_for_progress(out, "iv_1", 300_000)
+        standby_log = out / "logs" / "standby.log"
+        assert wait_for(lambda: standby_log.is_file() and "standby_ready" in standby_log.read_text(), timeout_s=60.0)
         killed_at = time.time()
         os.kill(logged_pids(out)["iv_1"], signal.SIGKILL)
     finally:
         _stdout, stderr = _finish(run)
     assert run.returncode == 0, stderr[-3000:]
     restarted, rejoined = launcher_event(out, "vehicle_restarted"), launcher_event(out, "vehicle_rejoined")
-    assert restarted is not None and restarted["vehicle"] == "iv_1" and restarted["incarnation"] == 1
+    assert restarted is not None and restarted["vehicle"] == "iv_1" and restarted["incarnation"] == 1 and restarted["standby"]
     assert rejoined is not None
     print(f"\niv_1 restarted {restarted['t_wall'] - killed_at:.2f} s after the kill, up again {rejoined['seconds']:.2f} s later")
     metrics = read_metrics(out)
