@@ -35,6 +35,15 @@ collaboration; the last sequence it acknowledged stays in every `expected`, and 
 of its packets only those (Inbox.drain's max_sequence), so what the survivors fuse depends on
 where it died, never on whether its last, unannounced broadcast happened to get out.
 
+Vehicles join and leave (launcher/lifetimes.py): a vehicle's timeline holds only the cycles of its
+lifetime. One that joins late (`joining`) is held: it gets no message, and no receiver's
+`expected` names it, until the emulated time (the earliest cycle start not yet collaborated among
+the vehicles in the run) reaches the start of its first cycle; then it is added (`pop_joined`
+names it once). Held, it gates only the collaborations that start after its first broadcast
+leaves, as any sender does, so no one waits for it before it joins. One that leaves early has no
+cycle after its leave: once its last collaboration is acknowledged it gates no one, and `leave`
+books the expected departure (the launcher stops its process; status `left`, not `died`).
+
 ```
 launcher                          iv_0                          iv_1
    |-- Tick(0) -------------------->|                              |
@@ -56,7 +65,7 @@ launcher                          iv_0                          iv_1
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 
 from vehicle_agent.schedule import CycleSchedule
 from vehicle_agent.transport.messages import STAGE_COLLABORATE, STAGE_TICK, Ack, Collaborate, Tick
@@ -76,6 +85,12 @@ class _Cursor:
     in_flight: Tick | Collaborate | None = None  # one message at a time per vehicle
     last_seq: int = -1
     departed: bool = False  # removed (its process died): gets nothing, gates nobody
+    joined: bool = True  # False until the emulated time reaches its first cycle (a late joiner)
+    left: bool = False  # its lifetime ended: every cycle acknowledged, its process stopped
+
+    @property
+    def complete(self) -> bool:
+        return self.collaborations_acked == self.n_cycles
 
     @property
     def n_cycles(self) -> int:
@@ -91,8 +106,45 @@ class _Cursor:
 class LockstepEmulation:
     """Which messages to send next, given the acknowledgements so far (no I/O: launcher/run.py sends)."""
 
-    def __init__(self, schedules: Mapping[str, CycleSchedule]) -> None:
-        self._cursors = {vehicle: _Cursor(schedule) for vehicle, schedule in sorted(schedules.items())}
+    def __init__(self, schedules: Mapping[str, CycleSchedule], joining: Collection[str] = ()) -> None:
+        """joining: the vehicles that join late, held until the emulation reaches their first cycle."""
+        unknown = sorted(set(joining) - set(schedules))
+        if unknown:
+            raise EmulationError(f"joining vehicles {unknown} have no timeline")
+        self._cursors = {vehicle: _Cursor(schedule, joined=vehicle not in joining) for vehicle, schedule in sorted(schedules.items())}
+        self._joined: list[str] = []  # added since the last pop_joined
+
+    def pop_joined(self) -> list[str]:
+        """The late joiners added to the run since the last call, in the order they were added."""
+        joined, self._joined = self._joined, []
+        return joined
+
+    def is_complete(self, vehicle: str) -> bool:
+        """Whether every cycle of the vehicle's timeline was collaborated and acknowledged."""
+        return self._cursor(vehicle).complete
+
+    def held(self, vehicle: str) -> bool:
+        """Whether the vehicle is a late joiner not yet added."""
+        return not self._cursor(vehicle).joined
+
+    @property
+    def left(self) -> list[str]:
+        """The vehicles whose lifetime ended (`leave`), in name order."""
+        return [vehicle for vehicle, cursor in self._cursors.items() if cursor.left]
+
+    def leave(self, vehicle: str) -> None:
+        """Book the expected end of a vehicle's lifetime, once all its cycles are acknowledged: it
+        gets nothing more (it had nothing left) and its announced sequences stay in `expected`."""
+        cursor = self._cursor(vehicle)
+        if not cursor.complete or cursor.departed:
+            raise EmulationError(f"{vehicle} cannot leave before its last cycle is acknowledged: {self._describe()}")
+        cursor.left = True
+
+    def _cursor(self, vehicle: str) -> _Cursor:
+        cursor = self._cursors.get(vehicle)
+        if cursor is None:
+            raise EmulationError(f"{vehicle!r} is not a vehicle of this run")
+        return cursor
 
     @property
     def last_sequences(self) -> dict[str, int]:
@@ -166,15 +218,28 @@ class LockstepEmulation:
         return steps
 
     def _ready_steps(self) -> list[tuple[str, Tick | Collaborate]]:
+        self._add_joiners()
         steps: list[tuple[str, Tick | Collaborate]] = []
         for vehicle, cursor in self._cursors.items():
-            if cursor.in_flight is not None or cursor.departed:
+            if cursor.in_flight is not None or cursor.departed or not cursor.joined:
                 continue
             message = self._next_message(vehicle, cursor)
             if message is not None:
                 cursor.in_flight = message
                 steps.append((vehicle, message))
         return steps
+
+    def _add_joiners(self) -> None:
+        """Add the held joiners whose first cycle the emulated time reached (all, once nothing else runs)."""
+        now_ns = self.emulated_time_ns()
+        for vehicle, cursor in self._cursors.items():
+            if not cursor.joined and not cursor.departed and (now_ns is None or now_ns >= int(cursor.schedule.start_gps_ns[0])):
+                cursor.joined = True
+                self._joined.append(vehicle)
+
+    def expected_sequences(self) -> dict[str, int]:
+        """What a receiver is told to wait for: the last acknowledged sequence of every vehicle in the run (never a held joiner)."""
+        return {vehicle: cursor.last_seq for vehicle, cursor in self._cursors.items() if cursor.joined}
 
     def _next_message(self, vehicle: str, cursor: _Cursor) -> Tick | Collaborate | None:
         """The vehicle's next message if it may go now: the local halves of cycles 0 and 1 alone,
@@ -187,8 +252,8 @@ class LockstepEmulation:
             return None
         cursor.collaborations_sent += 1
         if cursor.locals_sent < n:
-            return self._tick(cursor, k, self.last_sequences)
-        return Collaborate(k, self.last_sequences)
+            return self._tick(cursor, k, self.expected_sequences())
+        return Collaborate(k, self.expected_sequences())
 
     def _inputs_complete(self, receiver: str, start_ns: int) -> bool:
         """Whether every broadcast leaving before `start_ns` was acknowledged by its sender."""
@@ -207,14 +272,15 @@ class LockstepEmulation:
         return Tick(k, int(schedule.capture_gps_ns[k]), int(schedule.start_gps_ns[k]), int(schedule.end_gps_ns[k]), collaborate, expected)
 
     def emulated_time_ns(self) -> int | None:
-        """The earliest start among the cycles not yet collaborated (None when done)."""
-        cursors = [c for c in self._cursors.values() if c.collaborations_acked < c.n_cycles and not c.departed]
+        """The earliest start among the cycles not yet collaborated of the vehicles in the run (None when done)."""
+        cursors = [c for c in self._cursors.values() if c.collaborations_acked < c.n_cycles and not c.departed and c.joined]
         starts = [int(c.schedule.start_gps_ns[c.collaborations_acked]) for c in cursors]
         return min(starts) if starts else None
 
     def _describe(self) -> str:
         parts = [
-            f"{vehicle}{' (departed)' if c.departed else ''}: local halves {c.locals_acked}/{c.locals_sent} of {c.n_cycles}, "
+            f"{vehicle}{' (departed)' if c.departed else ''}{'' if c.joined else ' (not joined yet)'}: "
+            f"local halves {c.locals_acked}/{c.locals_sent} of {c.n_cycles}, "
             f"collaborations {c.collaborations_acked}/{c.collaborations_sent}"
             for vehicle, c in self._cursors.items()
         ]

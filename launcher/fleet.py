@@ -12,6 +12,8 @@ A fleet file is TOML:
     clock = { offset_s = 0.05, drift_ppm = 20.0, sync = { model = "ntp" } }
     cycle = { phase_s = 0.025, latency_median_ms = 30.0 }   # vehicle_agent/schedule.py
     link = { signing_key_hex = "<64 hex digits>" }   # this vehicle's Ed25519 private key
+    join_s = 4.0                  # its lifetime in scenario time (launcher/lifetimes.py); default:
+    leave_s = 8.0                 # while its scenario object exists
 
 Command-line overrides (--fusion, --netem, --phases) apply to the resolved configs
 (`with_fusion`, `with_channel`, `with_phases`), after the file's own settings are checked; then
@@ -35,6 +37,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from launcher.lifetimes import Lifetime, resolve_lifetime
 from netem.channel import profile_clock_overrides
 from vehicle_agent.codec.signing import derive_private_key, key_from_hex, key_to_hex, public_key_of
 from vehicle_agent.config import (
@@ -65,6 +68,8 @@ class VehicleEntry:
     object_id: int | None
     iv_index: int | None
     settings: Mapping[str, Any]
+    join_s: float | None = None  # None: when its scenario object appears
+    leave_s: float | None = None  # None: when its scenario object disappears (or the scenario ends)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +96,8 @@ class FleetSpec:
         if unknown:
             raise ValueError(f"{source}: unknown top-level keys {sorted(unknown)}; expected [defaults] and [[vehicle]]")
         defaults = dict(data.get("defaults", {}))
+        for key in sorted(LIFETIME_KEYS & set(defaults)):
+            raise ValueError(f"{source} [defaults]: {key} is a vehicle's own; give it in its [[vehicle]] table")
         _check_reserved(defaults, f"{source} [defaults]")
         _check_keys(defaults, AgentConfig, f"{source} [defaults]", RESERVED_FIELDS)
         entries = []
@@ -104,9 +111,10 @@ class FleetSpec:
             iv_index = int(settings.pop("iv_index")) if "iv_index" in settings else None
             if object_id is None and iv_index is None:
                 raise ValueError(f"{where}: name the IV it drives with iv_index (or object_id)")
+            join_s, leave_s = (_seconds(settings.pop(key, None), key, where) for key in ("join_s", "leave_s"))
             _check_reserved(settings, where)
             _check_keys(settings, AgentConfig, where, RESERVED_FIELDS)
-            entries.append(VehicleEntry(where, vehicle_id, object_id, iv_index, settings))
+            entries.append(VehicleEntry(where, vehicle_id, object_id, iv_index, settings, join_s, leave_s))
         ids = [entry.vehicle_id for entry in entries]
         if len(set(ids)) != len(ids):
             raise ValueError(f"{source}: vehicle ids must be unique, got {ids}")
@@ -119,6 +127,7 @@ class FleetVehicle:
     object_id: int
     settings: dict[str, Any]  # the vehicle's table over [defaults]
     source: str = "fleet file"  # where its settings were read, for error messages: "<file> [[vehicle]] #2 (with [defaults])"
+    lifetime: Lifetime = dataclasses.field(default_factory=Lifetime)  # when it joins and leaves the run (launcher/lifetimes.py)
 
 
 def fleet_vehicles(fleet: FleetSpec | None, scenario: Scenario) -> list[FleetVehicle]:
@@ -135,7 +144,8 @@ def fleet_vehicles(fleet: FleetSpec | None, scenario: Scenario) -> list[FleetVeh
         object_id = _object_id(entry, scenario)
         with_defaults = ", with [defaults]" if fleet.defaults and fleet.vehicles else ""
         origin = f"{entry.where} (vehicle {entry.vehicle_id!r}{with_defaults})"
-        vehicles.append(FleetVehicle(entry.vehicle_id, object_id, _merge(dict(fleet.defaults), dict(entry.settings)), origin))
+        lifetime = resolve_lifetime(scenario, object_id, entry.join_s, entry.leave_s, entry.where)
+        vehicles.append(FleetVehicle(entry.vehicle_id, object_id, _merge(dict(fleet.defaults), dict(entry.settings)), origin, lifetime))
     objects = [v.object_id for v in vehicles]
     if len(set(objects)) != len(objects):
         raise ValueError(f"{fleet.source}: two vehicles drive the same scenario object: {objects}")
@@ -248,6 +258,18 @@ def _object_id(entry: VehicleEntry, scenario: Scenario) -> int:
     if not 0 <= index < len(scenario.iv_ids):
         raise ValueError(f"{entry.where}: iv_index must be in 0..{len(scenario.iv_ids) - 1} for {scenario.name!r}")
     return int(scenario.iv_ids[index])
+
+
+LIFETIME_KEYS = frozenset({"join_s", "leave_s"})
+
+
+def _seconds(value: Any, key: str, where: str) -> float | None:
+    """A [[vehicle]] table's join_s / leave_s: a number of seconds (None when not given)."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{where}: {key} must be a number of seconds in scenario time, got {value!r}")
+    return float(value)
 
 
 def _check_reserved(settings: dict[str, Any], where: str) -> None:

@@ -5,7 +5,9 @@ A vehicle whose process exits before the run's stop has departed. Under `continu
 the launcher logs it (`vehicle_died`), takes it out of the lockstep emulation and runs on; the run
 ends with metrics for every vehicle, the departed one's scored on the records it sent up to its
 death and marked `died`. Under `abort` the launcher stops the fleet at the first departure, scores
-what was collected, and exits non-zero.
+what was collected, and exits non-zero. A vehicle stopped at the end of its lifetime
+(launcher/lifetimes.py) has not departed: the launcher logs `vehicle_joined` and `vehicle_left`, and
+marks it `left`.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ class RunStatus(str, enum.Enum):
 # metrics.json per-vehicle `status`
 VEHICLE_FINISHED = "finished"  # its final record arrived: every figure of it is there
 VEHICLE_DIED = "died"  # its process died during the run: scored on the records it sent until then
+VEHICLE_LEFT = "left"  # its lifetime ended before the run's (launcher/lifetimes.py): stopped, its final record sent
 VEHICLE_NO_FINAL_RECORD = "no_final_record"  # rescored run without a final record and no recorded death
 
 
@@ -68,6 +71,8 @@ class LoggedRun:
     status: RunStatus
     timing: dict[str, float]
     evaluation: dict[str, Any]  # the EvaluationConfig fields the run was scored with ({} from an older run)
+    lifetimes: dict[str, dict[str, float]] = dataclasses.field(default_factory=dict)  # vehicle -> {join_s, leave_s} ({} from an older run)
+    left: list[str] = dataclasses.field(default_factory=list)  # vehicles stopped at their leave (vehicle_left events)
 
 
 def read_launcher_log(run_dir: Path) -> LoggedRun:
@@ -78,6 +83,7 @@ def read_launcher_log(run_dir: Path) -> LoggedRun:
     events: dict[str, dict[str, Any]] = {}
     departures: dict[str, Departure] = {}
     restarts: dict[str, int] = {}
+    left: list[str] = []
     for number, line in enumerate(path.read_text().splitlines(), start=1):
         try:
             event = json.loads(line)
@@ -89,6 +95,8 @@ def read_launcher_log(run_dir: Path) -> LoggedRun:
         if name == "vehicle_died":
             fields = {field.name: event[field.name] for field in dataclasses.fields(Departure)}
             departures[event["vehicle"]] = Departure(**fields)
+        elif name == "vehicle_left":
+            left.append(str(event["vehicle"]))
         elif name == "vehicle_restarted":
             restarts[event["vehicle"]] = max(restarts.get(event["vehicle"], 0), int(event["incarnation"]))
         events.setdefault(name, event)
@@ -122,4 +130,6 @@ def read_launcher_log(run_dir: Path) -> LoggedRun:
         status=status,
         timing=timing,
         evaluation=dict(start.get("evaluation", {})),
+        lifetimes={name: dict(span) for name, span in start.get("lifetimes", {}).items()},
+        left=left,
     )

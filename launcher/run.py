@@ -36,6 +36,7 @@ from launcher.fleet import (
     with_resolved_phases,
 )
 from launcher.lifecycle import Departure, FailurePolicy, RunStatus
+from launcher.lifetimes import Lifetime, lifetime_schedule
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
 from launcher.scoring import FinishedRun, IncompleteRun, merge_profile_runs, score_run
 from launcher.supervisor import Supervisor
@@ -67,6 +68,7 @@ SHUTDOWN_GRACE_S = 20.0
 PROCESS_CHECK_S = 0.2  # how often a running loop looks for processes that died
 COLLECTOR_RESTARTS = 3  # a collector that dies during the run is started again this many times
 REALTIME_START_DELAY_S = 0.5
+VEHICLE_LEFT_REASON = "left"  # the Stop a vehicle gets at the end of its lifetime
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,6 +165,8 @@ class _Launcher:
         self.rejoining: dict[str, float] = {}  # restarted vehicles not yet up (perf_counter of the restart)
         self.start_message: Start | None = None  # realtime: what a restarted vehicle is told when it is up
         self.configs: dict[str, AgentConfig] = {}
+        self.lifetimes: dict[str, Lifetime] = {}  # when each vehicle joins and leaves (launcher/lifetimes.py)
+        self.left: dict[str, dict[str, Any]] = {}  # vehicles whose lifetime ended: their vehicle_left event
         self._router: zenoh.Session | None = None
         self.emulated_ns: int | None = None  # how far the run got in GPS time (the emulation's, or realtime's clock)
         self._started = time.perf_counter()
@@ -230,6 +234,9 @@ class _Launcher:
         self._open_run_dir()
         scenario.save(scenario_path)
         vehicle_ids = [c.vehicle_id for c in configs]
+        self.lifetimes = {vehicle.vehicle_id: vehicle.lifetime for vehicle in vehicles}
+        # realtime: a late joiner's process starts at its join (lockstep: at launch, held by the emulation)
+        late = {name for name, lifetime in self.lifetimes.items() if lifetime.joins_late} if options.mode is RunMode.REALTIME else set()
         self.log(
             "run_start",
             pid=os.getpid(),
@@ -242,6 +249,7 @@ class _Launcher:
             sim_s=scenario.n_frames * scenario.dt_s,
             evaluation=dataclasses.asdict(options.evaluation),
             on_failure=options.on_failure.value,
+            lifetimes={name: lifetime.to_json(scenario) for name, lifetime in self.lifetimes.items()},
         )
 
         # every kernel the fleet will run, loaded here (or compiled, once per installation) before
@@ -275,12 +283,13 @@ class _Launcher:
             for config in configs:
                 path = self.run_dir / "configs" / f"{config.vehicle_id}.json"
                 config.save(path)
-                supervisor.spawn(config.vehicle_id, "vehicle_agent", path)
+                if config.vehicle_id not in late:
+                    supervisor.spawn(config.vehicle_id, "vehicle_agent", path)
             self.log("processes_spawned", pids={name: process.pid for name, process in supervisor.processes.items()})
             reason = "end_of_run"
             try:
                 try:
-                    self._wait_ready({*vehicle_ids, COLLECTOR_NAME}, supervisor)
+                    self._wait_ready({*(set(vehicle_ids) - late), COLLECTOR_NAME}, supervisor)
                 except KeyboardInterrupt:
                     self.log("interrupted", during="start-up")
                     raise RunInterrupted(None) from None
@@ -331,6 +340,8 @@ class _Launcher:
             departures=dict(self.departures),
             # a vehicle's restarts: its processes after the first (the supervisor counts the starts)
             restarts={name: p.starts - 1 for name, p in supervisor.processes.items() if name != COLLECTOR_NAME and p.starts > 1},
+            lifetimes={name: lifetime.to_json(scenario) for name, lifetime in self.lifetimes.items()},
+            left=frozenset(self.left),
         )
         try:
             metrics = score_run(run, options.evaluation, params)
@@ -380,6 +391,7 @@ class _Launcher:
         """The vehicles whose process exited since the last check (booked as departures); an exit of
         the collector, or any exit before the fleet was ready, fails the run."""
         exited = {name: code for name, code in supervisor.failures().items() if name not in self.departures}
+        exited = {name: code for name, code in exited.items() if not (name in self.left and code == 0)}  # stopped at its leave
         if not exited:
             return []
         if COLLECTOR_NAME in exited and self.fleet_ready and supervisor.processes[COLLECTOR_NAME].starts <= COLLECTOR_RESTARTS:
@@ -423,6 +435,43 @@ class _Launcher:
         self.log("vehicle_restarted", vehicle=name, exit_code=code, reason=message, incarnation=incarnation, pid=process.pid)
         self.console.print(f"{name} died ({message}); restarted it (restart {incarnation} of {self.options.restarts})", markup=False)
 
+    def _lifetime(self, name: str) -> Lifetime:
+        return self.lifetimes.get(name, Lifetime())
+
+    def _lifetime_start(self, name: str, scenario: Scenario) -> Start:
+        """Realtime: the run's Start as one vehicle is told it, over its lifetime only (the same
+        wall-to-GPS mapping; a late joiner begins at its first slot still ahead)."""
+        start = self.start_message
+        if start is None:
+            raise RunFailure("a vehicle's start was asked for before the run started")
+        lifetime = self._lifetime(name)
+        gps_start_ns = lifetime.join_gps_ns(scenario)
+        leave_ns = lifetime.leave_gps_ns(scenario)
+        gps_end_ns = start.gps_end_ns if leave_ns is None else leave_ns - 1  # cycles captured before the leave
+        return Start(start.wall_start_ns + gps_start_ns - start.gps_start_ns, gps_start_ns, gps_end_ns)
+
+    def _book_joined(self, name: str, scenario: Scenario, **fields: Any) -> None:
+        lifetime = self._lifetime(name)
+        self.log(
+            "vehicle_joined",
+            vehicle=name,
+            join_s=lifetime.join_s,
+            emulated_gps_ns=self.emulated_ns,
+            after_s=round(time.perf_counter() - self._started, 3),
+            **fields,
+        )
+
+    def _book_left(self, name: str, scenario: Scenario) -> None:
+        lifetime = self._lifetime(name)
+        event = {
+            "vehicle": name,
+            "leave_s": lifetime.leave_s,
+            "emulated_gps_ns": self.emulated_ns,
+            "after_s": round(time.perf_counter() - self._started, 3),
+        }
+        self.left[name] = event
+        self.log("vehicle_left", **event)
+
     def _rejoin_ready(self) -> None:
         """Tell each restarted vehicle that is up again the run's Start, on its own tick key."""
         for name in [n for n in self.rejoining if n in self.ready]:
@@ -444,8 +493,13 @@ class _Launcher:
         self, router: zenoh.Session, scenario: Scenario, configs: list[AgentConfig], supervisor: Supervisor
     ) -> dict[str, CycleSchedule]:
         """Run the event-time emulation (launcher/emulation.py) to its end; returns the timelines."""
-        schedules = {c.vehicle_id: vehicle_schedule(c, scenario) for c in configs}
-        emulation = LockstepEmulation(schedules)
+        schedules = {
+            c.vehicle_id: lifetime_schedule(vehicle_schedule(c, scenario), self._lifetime(c.vehicle_id), scenario, c.vehicle_id)
+            for c in configs
+        }
+        joining = sorted(name for name in schedules if self._lifetime(name).joins_late)
+        leaving = {name for name in schedules if self._lifetime(name).leaves_early}
+        emulation = LockstepEmulation(schedules, joining)
         publishers = {
             vehicle: router.declare_publisher(self.keys.tick(vehicle), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
             for vehicle in schedules
@@ -460,6 +514,8 @@ class _Launcher:
                 next_check = time.monotonic() + PROCESS_CHECK_S
                 self.emulated_ns = first_ns
                 while True:
+                    for vehicle in emulation.pop_joined():
+                        self._book_joined(vehicle, scenario)
                     for vehicle, step in steps:
                         publishers[vehicle].put(encode_message(step))
                     steps = []
@@ -471,6 +527,11 @@ class _Launcher:
                             steps = emulation.acknowledge(message)
                             self.last_sequences = emulation.last_sequences
                             deadline = time.monotonic() + self.options.tick_timeout_s
+                            if message.vehicle in leaving and emulation.is_complete(message.vehicle):
+                                emulation.leave(message.vehicle)  # its lifetime is over: stop its process
+                                stop = Stop(VEHICLE_LEFT_REASON, emulation.last_sequences, sorted(self.departures))
+                                publishers[message.vehicle].put(encode_message(stop))
+                                self._book_left(message.vehicle, scenario)
                         if message is None or time.monotonic() > next_check:
                             # a dead vehicle acknowledges nothing more: the emulation runs on without it
                             for vehicle in self._check_processes(supervisor):
@@ -496,7 +557,16 @@ class _Launcher:
         gps_start_ns = int(scenario.timestamps_ns[0])
         gps_end_ns = int(scenario.timestamps_ns[-1])
         self.start_message = Start(wall_start_ns, gps_start_ns, gps_end_ns)
-        clock.put(encode_message(self.start_message))
+        lifetimes = {name: self._lifetime(name) for name in vehicle_ids}
+        if all(lifetime.whole_run for lifetime in lifetimes.values()):
+            clock.put(encode_message(self.start_message))
+        else:  # each vehicle told its own lifetime, on its own tick key
+            for name in vehicle_ids:
+                if name in supervisor.processes and self._router is not None:
+                    self._router.put(self.keys.tick(name), encode_message(self._lifetime_start(name, scenario)))
+        # late joiners: their process starts at their join, on the wall clock
+        joins_wall_ns = {name: wall_start_ns + lt.join_gps_ns(scenario) - gps_start_ns for name, lt in lifetimes.items() if lt.joins_late}
+        joining: dict[str, int] = {}  # started, not yet ready: their join's wall time
         duration_s = (gps_end_ns - gps_start_ns) / NS_PER_S
         deadline = time.monotonic() + REALTIME_START_DELAY_S + duration_s + self.options.tick_timeout_s
         pending = set(vehicle_ids)
@@ -505,10 +575,21 @@ class _Launcher:
             while pending and self.abort is None:
                 message = self._handle(self._next_message(0.1))
                 self.emulated_ns = gps_start_ns + max(time.time_ns() - wall_start_ns, 0)
+                for name in [n for n, join_wall_ns in sorted(joins_wall_ns.items()) if time.time_ns() >= join_wall_ns]:
+                    supervisor.spawn(name, "vehicle_agent", self.run_dir / "configs" / f"{name}.json")
+                    joining[name] = joins_wall_ns.pop(name)
+                for name in [n for n in sorted(joining) if n in self.ready]:
+                    if self._router is not None:
+                        self._router.put(self.keys.tick(name), encode_message(self._lifetime_start(name, scenario)))
+                    self._book_joined(name, scenario, ready_after_join_s=round((time.time_ns() - joining.pop(name)) / NS_PER_S, 3))
                 if isinstance(message, Finished):
                     pending.discard(message.vehicle)
                     self.last_sequences[message.vehicle] = message.last_seq
                     self.log("vehicle_finished", vehicle=message.vehicle, missed_frames=message.missed_frames)
+                    if self._lifetime(message.vehicle).leaves_early and self._router is not None:
+                        stop = Stop(VEHICLE_LEFT_REASON, dict(self.last_sequences), sorted(self.departures))
+                        self._router.put(self.keys.tick(message.vehicle), encode_message(stop))
+                        self._book_left(message.vehicle, scenario)
                 pending -= set(self._check_processes(supervisor))
                 self._rejoin_ready()
                 if time.monotonic() > deadline:

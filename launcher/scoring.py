@@ -19,7 +19,15 @@ import numpy as np
 from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, load_vehicle_outputs, tracking_entry
 from launcher.evaluation.plots import RUNTIME_BOXPLOT_FILE, plot_runtime_boxplot
 from launcher.evaluation.report import write_reports
-from launcher.lifecycle import VEHICLE_DIED, VEHICLE_FINISHED, VEHICLE_NO_FINAL_RECORD, Departure, RunStatus, read_launcher_log
+from launcher.lifecycle import (
+    VEHICLE_DIED,
+    VEHICLE_FINISHED,
+    VEHICLE_LEFT,
+    VEHICLE_NO_FINAL_RECORD,
+    Departure,
+    RunStatus,
+    read_launcher_log,
+)
 from netem.channel import make_channel
 from netem.params import ChannelParams
 from netem.plots import (
@@ -83,6 +91,8 @@ class FinishedRun:
     departures: dict[str, Departure] = dataclasses.field(default_factory=dict)  # vehicles that died during the run
     restarts: dict[str, int] = dataclasses.field(default_factory=dict)  # vehicles started again after they died, how often
     require_final_records: bool = True  # False (rescoring): a vehicle without a final record is scored and marked, not refused
+    lifetimes: dict[str, dict[str, float]] = dataclasses.field(default_factory=dict)  # vehicle -> {join_s, leave_s} (launcher/lifetimes.py)
+    left: frozenset[str] = frozenset()  # vehicles stopped at the end of their lifetime
 
 
 def score_run(run: FinishedRun, evaluation: EvaluationConfig, channel_params: ChannelParams | None) -> dict[str, Any]:
@@ -116,7 +126,7 @@ def _score_vehicles(
             status = VEHICLE_DIED if departure is not None else VEHICLE_NO_FINAL_RECORD
             pid = run.pids.get(config.vehicle_id)
         else:
-            status, pid = VEHICLE_FINISHED, outputs.done.pid
+            status, pid = VEHICLE_LEFT if config.vehicle_id in run.left else VEHICLE_FINISHED, outputs.done.pid
             started = run.pids.get(config.vehicle_id)
             if (started is not None and pid != started) or pid == os.getpid():
                 raise IncompleteRun(f"{config.vehicle_id} reported pid {pid}, but the launcher started pid {started}")
@@ -133,6 +143,8 @@ def _score_vehicles(
             "status": status,  # finished, died (scored on its records until its death) or no_final_record
             "forecast_records": sum(len(records) for records in outputs.forecasts.values()),  # every life of it
             "restarts": run.restarts.get(config.vehicle_id, 0),  # processes started after it died (--restart)
+            # its lifetime in scenario time: scored on the records of its cycles then
+            **{key: run.lifetimes[config.vehicle_id][key] for key in ("join_s", "leave_s") if config.vehicle_id in run.lifetimes},
             "settings": settings,
             "cycle": _cycle_entry(config),
         }
@@ -338,5 +350,7 @@ def rescore_run_dir(run_dir: Path, iou_threshold: float | None = None) -> dict[s
         departures=logged.departures,
         restarts=logged.restarts,
         require_final_records=False,
+        lifetimes=logged.lifetimes,
+        left=frozenset(logged.left),
     )
     return score_run(run, evaluation, params)

@@ -149,11 +149,14 @@ class Inbox:
         verifier: PacketVerifier | None = None,
         freshness: Freshness = Freshness(),
         admission: Admission = Admission(),
+        known_sender: Callable[[str], bool] | None = None,
     ) -> None:
         """verifier: the peers' public keys; None accepts unsigned packets (unit tests and tools
-        only: the agent always passes one)."""
+        only: the agent always passes one). known_sender: whether a peer's packets are taken now
+        (the agent's: it is, or was, alive); default: every peer."""
         self.receiver_id = receiver_id
         self.peers = set(peers)
+        self.known_sender = known_sender
         self.channel = channel
         self.verifier = verifier
         self.freshness = freshness
@@ -208,7 +211,7 @@ class Inbox:
             if self.closed:
                 self.after_close += 1
                 return
-            if packet.sender_id not in self.peers:
+            if packet.sender_id not in self.peers or (self.known_sender is not None and not self.known_sender(packet.sender_id)):
                 self.rejected["unknown_sender"] += 1
                 return
             if packet.sequence <= self._last_sequence[packet.sender_id]:

@@ -1,9 +1,15 @@
 """The agent process: the vehicle's stack wired to Zenoh, in lockstep or realtime mode.
 
-Lifecycle: declare subscribers -> liveliness `alive/<id>` -> wait until every peer and the
-collector are alive -> liveliness `ready/<id>` -> obey the launcher's clock (ticks in lockstep,
+Lifecycle: declare subscribers -> liveliness `alive/<id>` -> wait until the collector is alive
+-> liveliness `ready/<id>` -> obey the launcher's clock (ticks in lockstep,
 one start message in realtime) -> on stop, send the final statistics to the collector and
 close. Any failure is logged, reported on the ack key and ends the process non-zero.
+
+Peers come and go (launcher/lifetimes.py): an agent learns who is there from the `alive`
+liveliness tokens (with history), never from a list fixed at start. `_sender_known` is the one
+place that decides whether a packet's sender is taken: a vehicle of the run (its key is in the
+config) whose alive token this agent has seen, now or earlier. A peer that left sends nothing
+more; its S nodes expire as Algorithm 2 says (collaboration counter `s_nodes_expired`).
 """
 
 from __future__ import annotations
@@ -163,7 +169,9 @@ class AgentRuntime:
         self.signer = PacketSigner(key_from_hex(link.signing_key_hex))
         verifier = PacketVerifier({peer: key_from_hex(key) for peer, key in link.peer_public_keys.items() if peer in config.peers})
         freshness = Freshness(max_age_ns=int(link.max_packet_age_s * 1e9), future_tolerance_ns=int(link.future_tolerance_s * 1e9))
-        self.inbox = Inbox(config.vehicle_id, config.peers, make_channel(config.link.channel_profile, config.seed), verifier, freshness)
+        self._alive_ever: set[str] = set()  # every process whose alive token appeared (peers that left stay)
+        channel = make_channel(config.link.channel_profile, config.seed)
+        self.inbox = Inbox(config.vehicle_id, config.peers, channel, verifier, freshness, known_sender=self._sender_known)
         compiled.warm_up(["codec"])  # compiled codec loops ready before the first packet arrives
         self.left_out = LeftOutTracker()
         self.broadcast_gate = RateGate(config.link.broadcast_rate_hz)
@@ -240,12 +248,17 @@ class AgentRuntime:
                         self.outbox.request_resend()  # a restarted collector: it has not got what was sent meanwhile
                     self._collector_seen |= name == COLLECTOR_NAME
                     self._alive_seen.add(name)
+                    self._alive_ever.add(name)
                 else:
                     self._alive_seen.discard(name)
                 self._alive_cond.notify_all()
         except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it): counted and logged
             self.stats.callback_errors += 1
             log("alive_callback_error", error=repr(error))
+
+    def _sender_known(self, sender: str) -> bool:
+        """Whether packets of `sender` are taken: a vehicle of the run that is, or was, alive."""
+        return sender in self.config.peers and sender in self._alive_ever
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -271,8 +284,8 @@ class AgentRuntime:
             ]
             alive_token = session.liveliness().declare_token(self.keys.alive(cfg.vehicle_id))
             log("alive", vehicle=cfg.vehicle_id, pid=os.getpid(), mode=cfg.mode.value, peers=list(cfg.peers))
-            # a restarted vehicle joins a running fleet: some of its peers may be gone for good
-            self._wait_for_alive({*cfg.peers, COLLECTOR_NAME} if cfg.incarnation == 0 else {COLLECTOR_NAME}, STARTUP_TIMEOUT_S)
+            # peers are learnt from their alive tokens as they come and go: only the collector is awaited
+            self._wait_for_alive({COLLECTOR_NAME}, STARTUP_TIMEOUT_S)
             ready_token = session.liveliness().declare_token(self.keys.ready(cfg.vehicle_id))
             log("ready", vehicle=cfg.vehicle_id)
             try:
@@ -368,8 +381,10 @@ class AgentRuntime:
         captures = capture_times_ns(self.config, self.stack.clock, self.scenario.timestamps_ns)
         captures = captures[captures <= start.gps_end_ns]
         skipped = 0
-        # a vehicle that joins a running fleet (a restart) begins at its first slot still ahead
-        k = int(np.searchsorted(captures, self._realtime_gps_ns(), side="left")) if self.config.incarnation else 0
+        # a vehicle that joins a running fleet (a restart, or a late joiner: its Start begins after
+        # the scenario's) begins at its first slot still ahead
+        joins_running = self.config.incarnation or start.gps_start_ns > int(self.scenario.timestamps_ns[0])
+        k = int(np.searchsorted(captures, self._realtime_gps_ns(), side="left")) if joins_running else 0
         if k:
             log("joined", first_cycle_gps_ns=int(captures[k]) if k < captures.shape[0] else None, slots_before=k)
         while k < captures.shape[0]:

@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from launcher.evaluation.evaluate import BREAKDOWN_SETTINGS, attach_tracking
-from launcher.lifecycle import VEHICLE_FINISHED
+from launcher.lifecycle import VEHICLE_FINISHED, VEHICLE_LEFT
 
 METRICS_FILE = "metrics.json"
 MARKDOWN_FILE = "metrics.md"
@@ -76,6 +76,8 @@ def table_rows(metrics: dict[str, Any]) -> list[list[str]]:
         runtime = vehicle.get("runtime_ms")
         status = vehicle.get("status", VEHICLE_FINISHED)
         label = vehicle_id if status == VEHICLE_FINISHED else f"{vehicle_id} ({status.replace('_', ' ')})"
+        if vehicle.get("join_s", 0.0) > 0.0 or status == VEHICLE_LEFT:  # lived for part of the run: its lifetime
+            label += f" [{vehicle['join_s']:.1f}-{vehicle['leave_s']:.1f} s]"
         # a vehicle without a final record (it died) has forecasts but no packet or runtime figures
         link = [f"{packets['sent']}/{packets['received']}", f"{packets['bytes_mean']:.0f}"] if packets else ["-", "-"]
         timing = [f"{runtime['individual_p50']:.2f}/{runtime.get('collaborative_p50', 0.0):.2f}"] if runtime else ["-"]

@@ -138,6 +138,7 @@ class CollaborationLayer:
         )
         self.counters["fused_l"] += fuse_l.size
         self.counters["fused_s"] += fuse_s.size
+        self.counters["s_nodes_expired"] = self.map.s_nodes_expired
 
         gate_open = np.zeros(len(rows), dtype=bool)
         gate_open[fuse_l] = True

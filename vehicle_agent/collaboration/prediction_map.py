@@ -178,6 +178,7 @@ class PredictionMap:
         self.n_steps = 0
         self._next_uid = 0
         self.removals = 0  # updates that removed rows so far (uids are never reused)
+        self.s_nodes_expired = 0  # S nodes that went unmatched for longer than s_expiry_cycles (Algorithm 2)
         self._entries: list[PoolEntry] = []
 
     def _new_uids(self, count: int) -> NDArrayInt:
@@ -271,7 +272,9 @@ class PredictionMap:
         keep = np.ones(len(r), dtype=bool)
         keep[r.category == int(Category.L)] = False
         keep[node_row[matched]] = True
-        keep &= ~((r.category == int(Category.S)) & (r.unmatched_cycles > self.config.s_expiry_cycles))
+        expired = (r.category == int(Category.S)) & (r.unmatched_cycles > self.config.s_expiry_cycles)
+        self.s_nodes_expired += int(np.count_nonzero(expired))  # e.g. those of a peer that left
+        keep &= ~expired
         if not keep.all():
             self.rows = r.take(keep)
             self.removals += 1

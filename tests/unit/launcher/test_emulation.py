@@ -38,14 +38,21 @@ def _delay_ns(sender: str, receiver: str, cycle: int, scale: float) -> int:
 
 
 def _simulate(
-    schedules: dict[str, CycleSchedule], order_seed: int, delay_scale: float = 1.0, death: tuple[str, int] | None = None
+    schedules: dict[str, CycleSchedule],
+    order_seed: int,
+    delay_scale: float = 1.0,
+    death: tuple[str, int] | None = None,
+    joining: tuple[str, ...] = (),
+    leaving: tuple[str, ...] = (),
 ) -> dict[str, list[list[tuple[str, int]]]]:
     """Run the emulation with agents finishing in a random order; per vehicle and cycle, the packets it used.
 
     death: (vehicle, n) -- that vehicle's process dies after its n-th acknowledgement, having
-    broadcast its next packet or not (as the order generator picks), and is removed."""
+    broadcast its next packet or not (as the order generator picks), and is removed. joining: late
+    joiners (their timelines start late); leaving: vehicles that leave once their timeline is done."""
     order = np.random.default_rng(order_seed)
-    emulation = LockstepEmulation(schedules)
+    emulation = LockstepEmulation(schedules, joining)
+    started: set[str] = set()  # vehicles that got a message
     queues: dict[str, list[Tick | Collaborate]] = {v: [] for v in schedules}
     sent: dict[str, list[int]] = {v: [] for v in schedules}  # per sender: the cycles whose broadcast is out
     used: dict[str, list[list[tuple[str, int]]]] = {v: [] for v in schedules}
@@ -58,6 +65,13 @@ def _simulate(
         assert busy, "the emulation stalled with nothing in flight"
         vehicle = busy[int(order.integers(len(busy)))]
         step = queues[vehicle].pop(0)
+        if vehicle not in started:
+            started.add(vehicle)
+            if vehicle in joining:  # held until the emulated time reached its first cycle
+                first_start_ns = int(schedules[vehicle].start_gps_ns[0])
+                for other, cycles in used.items():
+                    if other != vehicle and other not in dead and len(cycles) < schedules[other].n_cycles and other not in joining:
+                        assert int(schedules[other].start_gps_ns[len(cycles)]) >= first_start_ns
         if death is not None and vehicle == death[0] and acks[vehicle] == death[1]:
             if isinstance(step, Tick) and order.integers(2):
                 sent[vehicle].append(step.cycle)  # its packet left, its acknowledgement never did
@@ -73,6 +87,9 @@ def _simulate(
             usable = []
             for sender, cycles in sorted(sent.items()):
                 if sender == vehicle:
+                    continue
+                if sender not in step.expected:  # a joiner not yet added: it has sent nothing
+                    assert sender in joining and sender not in started and not cycles
                     continue
                 # the receiver waits for what was announced: every acknowledged broadcast
                 assert len(cycles) - 1 >= step.expected[sender] >= -1
@@ -94,6 +111,9 @@ def _simulate(
         acks[vehicle] += 1
         for target, next_step in emulation.acknowledge(ack):
             queues[target].append(next_step)
+        if vehicle in leaving and emulation.is_complete(vehicle):
+            emulation.leave(vehicle)
+    assert emulation.left == sorted(leaving)
     return used
 
 
@@ -230,3 +250,66 @@ def test_removing_vehicles_ends_their_part_and_late_acknowledgements_change_noth
     assert emulation.done and emulation.emulated_time_ns() is None
     with pytest.raises(EmulationError, match="not a vehicle of this run"):
         emulation.remove("iv_9")
+
+
+def _lifetimes(rng: np.random.Generator, n_cycles: int) -> tuple[dict[str, CycleSchedule], tuple[str, ...], tuple[str, ...]]:
+    """Four vehicles over n_cycles: iv_1 joins a third of the way in, iv_2 leaves at two thirds."""
+    schedules = _schedules(rng, n_vehicles=4, n_cycles=n_cycles)
+    join, leave = n_cycles // 3, 2 * n_cycles // 3
+    joiner, leaver = schedules["iv_1"], schedules["iv_2"]
+    schedules["iv_1"] = CycleSchedule(joiner.capture_gps_ns[join:], joiner.start_gps_ns[join:], joiner.end_gps_ns[join:])
+    schedules["iv_2"] = CycleSchedule(leaver.capture_gps_ns[:leave], leaver.start_gps_ns[:leave], leaver.end_gps_ns[:leave])
+    return schedules, ("iv_1",), ("iv_2",)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_joins_and_leaves_keep_what_every_vehicle_uses_independent_of_the_order(seed: int) -> None:
+    schedules, joining, leaving = _lifetimes(np.random.default_rng(seed), n_cycles=30)
+    reference = _simulate(schedules, 0, joining=joining, leaving=leaving)
+    for order_seed in (1, 2, 3):
+        assert _simulate(schedules, order_seed, joining=joining, leaving=leaving) == reference
+    for vehicle, cycles in reference.items():
+        assert len(cycles) == schedules[vehicle].n_cycles  # every vehicle collaborated on every cycle of its lifetime
+    joined_ns = int(schedules["iv_1"].end_gps_ns[0])  # its first broadcast
+    left_ns = int(schedules["iv_2"].end_gps_ns[-1])  # its last broadcast
+    for receiver in ("iv_0", "iv_3"):
+        starts = schedules[receiver].start_gps_ns
+        uses = [(int(starts[k]), sender) for k, packets in enumerate(reference[receiver]) for sender, _ in packets]
+        assert all(start_ns > joined_ns for start_ns, sender in uses if sender == "iv_1")
+        assert any(sender == "iv_1" for _, sender in uses) and any(sender == "iv_2" for _, sender in uses)
+        # after it left, the leaver sent nothing new: the receivers only count up to its last broadcast
+        assert max(start for start, sender in uses if sender == "iv_2") > left_ns
+
+
+def test_a_joiner_is_held_out_of_every_expected_until_its_first_cycle() -> None:
+    schedules, joining, _ = _lifetimes(np.random.default_rng(5), n_cycles=12)
+    emulation = LockstepEmulation(schedules, joining)
+    first = emulation.first_steps()
+    assert "iv_1" not in [vehicle for vehicle, _ in first] and emulation.held("iv_1") and emulation.pop_joined() == []
+    # each message with whether the joiner was held when the emulation made it
+    messages = [(vehicle, step, True) for vehicle, step in first]
+    ticks = dict.fromkeys(schedules, 0)
+    while messages:
+        vehicle, step, held = messages.pop(0)
+        assert vehicle != "iv_1" or not held
+        if isinstance(step, Collaborate) or step.collaborate >= 0:
+            assert ("iv_1" in step.expected) == (not held)
+        stage = STAGE_TICK if isinstance(step, Tick) else STAGE_COLLABORATE
+        ticks[vehicle] += isinstance(step, Tick)
+        new = emulation.acknowledge(Ack(vehicle, step.cycle, stage, ticks[vehicle] - 1))
+        messages += [(target, next_step, emulation.held("iv_1")) for target, next_step in new]
+        if emulation.held("iv_1"):
+            now_ns = emulation.emulated_time_ns()
+            assert now_ns is not None and now_ns < int(schedules["iv_1"].start_gps_ns[0])
+    assert emulation.done and ticks["iv_1"] == schedules["iv_1"].n_cycles
+    assert emulation.pop_joined() == ["iv_1"] and emulation.pop_joined() == []  # named once
+
+
+def test_a_vehicle_leaves_only_once_its_timeline_is_done() -> None:
+    schedules, _, _ = _lifetimes(np.random.default_rng(6), n_cycles=9)
+    emulation = LockstepEmulation(schedules)
+    emulation.first_steps()
+    with pytest.raises(EmulationError, match="iv_2 cannot leave before its last cycle is acknowledged"):
+        emulation.leave("iv_2")
+    with pytest.raises(EmulationError, match="joining vehicles \\['iv_9'\\] have no timeline"):
+        LockstepEmulation(schedules, ["iv_9"])
