@@ -55,7 +55,7 @@ from vehicle_agent.scenario.model import Scenario
 from vehicle_agent.schedule import resolved_phase
 
 # Fields the launcher owns; a fleet file setting them would break the run's wiring.
-RESERVED_FIELDS = frozenset({"run_id", "vehicle_id", "object_id", "scenario_path", "router_endpoint", "peers", "mode", "seed"})
+RESERVED_FIELDS = frozenset({"run_id", "vehicle_id", "object_id", "scenario_path", "router_endpoint", "peers", "mode", "seed", "join_s"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,6 +227,7 @@ def resolve_agent_configs(
             "peers": [peer for peer in ids if peer != vehicle.vehicle_id],
             "mode": mode,
             "seed": seed,
+            "join_s": vehicle.lifetime.join_s,
         }
         config = from_mapping(AgentConfig, data, vehicle.source)
         # a profile file the fleet gives this vehicle sets its clock as --netem would

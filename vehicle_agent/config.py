@@ -600,6 +600,9 @@ class AgentConfig:
     # 0: the vehicle's first process; k: its k-th restart (launch-scenario --restart), which
     # numbers its packets from k << SEQUENCE_INCARNATION_SHIFT, so its peers' replay check takes them
     incarnation: int = 0
+    # when the vehicle joins the run, in scenario time (launcher/lifetimes.py; set by the launcher):
+    # it takes no packet sent more than link.max_packet_age_s before, which no cycle of it could use
+    join_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.incarnation < MAX_INCARNATIONS:

@@ -157,6 +157,7 @@ class Inbox:
         self.receiver_id = receiver_id
         self.peers = set(peers)
         self.known_sender = known_sender
+        self.heard_from_ns: int | None = None  # packets sent before this (true GPS ns) are not taken: `before_join`
         self.channel = channel
         self.verifier = verifier
         self.freshness = freshness
@@ -195,6 +196,12 @@ class Inbox:
         if self.closed:
             with self._cond:
                 self.after_close += 1
+            return
+        if self.heard_from_ns is not None and send_ns < self.heard_from_ns:
+            # sent long before the receiver joined: no cycle of it can use the packet, and a
+            # backlog taken at the receiver's time before its first cycle would exhaust the rate limit
+            with self._cond:
+                self.rejected["before_join"] += 1
             return
         admission_ns = now_ns if now_ns is not None else (received_ns if received_ns is not None else send_ns)
         try:

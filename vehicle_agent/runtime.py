@@ -172,6 +172,9 @@ class AgentRuntime:
         self._alive_ever: set[str] = set()  # every process whose alive token appeared (peers that left stay)
         channel = make_channel(config.link.channel_profile, config.seed)
         self.inbox = Inbox(config.vehicle_id, config.peers, channel, verifier, freshness, known_sender=self._sender_known)
+        if config.join_s > 0.0:  # a late joiner: its process runs before its first cycle
+            join_ns = int(self.scenario.timestamps_ns[0]) + int(round(config.join_s * 1e9))
+            self.inbox.heard_from_ns = join_ns - freshness.max_age_ns
         compiled.warm_up(["codec"])  # compiled codec loops ready before the first packet arrives
         self.left_out = LeftOutTracker()
         self.broadcast_gate = RateGate(config.link.broadcast_rate_hz)
