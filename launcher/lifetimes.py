@@ -1,8 +1,8 @@
 """When each vehicle of a run lives: its lifetime [join_s, leave_s) in scenario time.
 
 Scenario time is seconds after the scenario's first frame. By default a vehicle lives while its
-scenario object exists: from the object's first valid frame to just after its last one (on a
-recorded log a virtual IV's track may start late or end early); a [[vehicle]] table of a fleet
+scenario object exists: from the object's first valid frame to its last one, the span where its
+pose can be interpolated (on a recorded log a virtual IV's track may start late or end early); a [[vehicle]] table of a fleet
 file overrides either end with `join_s` / `leave_s`. A vehicle whose lifetime is the whole
 scenario runs as if lifetimes did not exist.
 
@@ -66,15 +66,15 @@ def scenario_end_s(scenario: Scenario) -> float:
 
 
 def object_lifetime(scenario: Scenario, object_id: int) -> Lifetime:
-    """The span during which the object exists: its first valid frame to the frame after its last
-    (None: valid in the last frame). ValueError when it never exists."""
+    """The span during which the object exists: its first valid frame to its last (leave_s None:
+    valid in the scenario's last frame). ValueError when it exists in fewer than two frames."""
     frames = np.flatnonzero(scenario.valid[:, scenario.index_of(object_id)])
-    if not frames.size:
-        raise ValueError(f"object {object_id} never exists in scenario {scenario.name!r}: it cannot be a vehicle")
+    if frames.size < 2:
+        raise ValueError(f"object {object_id} exists in {frames.size} frames of scenario {scenario.name!r}: too few to be a vehicle")
     t = scenario.timestamps_ns
     join_s = (int(t[frames[0]]) - int(t[0])) / NS_PER_S
     last = int(frames[-1])
-    leave_s = None if last == scenario.n_frames - 1 else (int(t[last + 1]) - int(t[0])) / NS_PER_S
+    leave_s = None if last == scenario.n_frames - 1 else (int(t[last]) - int(t[0])) / NS_PER_S
     return Lifetime(join_s, leave_s)
 
 

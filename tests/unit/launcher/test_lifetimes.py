@@ -3,6 +3,7 @@ join_s / leave_s, checked, and the cycles of a vehicle's timeline within them.""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ N_FRAMES = 101  # 10 s
 
 
 def _scenario() -> Scenario:
-    """Three IVs over 10 s: 10 exists throughout, 20 from 2 s on, 30 until 6 s (its last frame 5.9 s)."""
+    """Three IVs over 10 s: 10 exists throughout, 20 from 2 s on, 30 until 5.9 s (its last frame)."""
     object_ids = np.array([10, 20, 30], dtype=np.int64)
     n = object_ids.size
     valid = np.ones((N_FRAMES, n), dtype=bool)
@@ -49,7 +50,7 @@ def scenario() -> Scenario:
 def test_the_default_lifetime_is_while_the_object_exists(scenario: Scenario) -> None:
     assert object_lifetime(scenario, 10) == Lifetime(0.0, None) and Lifetime().whole_run
     assert object_lifetime(scenario, 20) == Lifetime(2.0, None)
-    assert object_lifetime(scenario, 30) == Lifetime(0.0, 6.0)  # leaves with the frame after its last
+    assert object_lifetime(scenario, 30) == Lifetime(0.0, 5.9)  # leaves at its last frame
 
 
 def test_fleet_entries_override_either_end(scenario: Scenario) -> None:
@@ -84,7 +85,7 @@ def test_leaving_at_the_last_frame_is_staying(scenario: Scenario) -> None:
         ({"leave_s": 12.0}, r"#1: leave_s must be in \(0, 10\] s"),
         ({"leave_s": 0.0}, r"leave_s must be in \(0, 10\] s"),
         ({"join_s": 5.0, "leave_s": 5.0}, r"#1: the vehicle must join before it leaves, got join_s 5 and leave_s 5"),
-        ({"object_id": 30, "join_s": 7.0}, r"must join before it leaves, got join_s 7 and leave_s 6"),  # its object left at 6 s
+        ({"object_id": 30, "join_s": 7.0}, r"must join before it leaves, got join_s 7 and leave_s 5.9"),  # its object left at 5.9 s
         ({"join_s": "soon"}, r"#1: join_s must be a number of seconds in scenario time, got 'soon'"),
         ({"leave_s": True}, r"leave_s must be a number of seconds"),
         ({"join_s": float("nan")}, r"join_s must be in"),
@@ -113,3 +114,11 @@ def test_a_timeline_keeps_the_cycles_captured_within_the_lifetime(scenario: Scen
     np.testing.assert_array_equal(kept.end_gps_ns, schedule.end_gps_ns[40:80])  # the same draws: nothing is redrawn
     with pytest.raises(ValueError, match="vehicle 'a' has no cycle within its lifetime"):
         lifetime_schedule(schedule, Lifetime(4.0, 4.02), scenario, "a")
+
+
+def test_an_object_of_one_frame_cannot_be_a_vehicle(scenario: Scenario) -> None:
+    valid = scenario.valid.copy()
+    valid[:, 0] = False
+    valid[5, 0] = True
+    with pytest.raises(ValueError, match="object 10 exists in 1 frames of scenario 'test:lifetimes': too few to be a vehicle"):
+        object_lifetime(dataclasses.replace(scenario, valid=valid), 10)

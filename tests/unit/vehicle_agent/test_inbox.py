@@ -510,3 +510,27 @@ def test_a_closed_inbox_counts_late_packets_and_changes_nothing_else() -> None:
     inbox.accept(b"junk", 6, RECEIVER_XY)
     assert inbox.after_close == 2 and inbox.received == 1 and not inbox.rejected
     assert len(inbox.channel_log.sender) == 1
+
+
+def test_a_peer_is_taken_only_once_it_is_known() -> None:
+    """The agent's hook (vehicle_agent/runtime.py: a vehicle of the run whose alive token appeared)
+    decides; a peer that became known stays taken."""
+    known: set[str] = set()
+    inbox = Inbox("iv_0", ("iv_1", "iv_2"), IdealChannel(), admission=NO_RATE_LIMIT, known_sender=known.__contains__)
+    inbox.accept(_payload("iv_1", 0), send_ns=1_000_000_000, receiver_xy=RECEIVER_XY)
+    assert inbox.rejected == {"unknown_sender": 1} and inbox.received == 0
+    known.add("iv_1")
+    inbox.accept(_payload("iv_1", 1), send_ns=1_000_000_000, receiver_xy=RECEIVER_XY)
+    inbox.accept(_payload("iv_9", 0), send_ns=1_000_000_000, receiver_xy=RECEIVER_XY)  # known is not enough: a vehicle of the run
+    known.add("iv_9")
+    inbox.accept(_payload("iv_9", 1), send_ns=1_000_000_000, receiver_xy=RECEIVER_XY)
+    assert inbox.received_by_sender == {"iv_1": 1} and inbox.rejected == {"unknown_sender": 3}
+
+
+def test_packets_sent_before_the_receiver_could_hear_them_are_not_taken() -> None:
+    inbox = _inbox()
+    inbox.heard_from_ns = 3_000_000_000
+    inbox.accept(_payload("iv_1", 0, send_ns=2_999_999_999), send_ns=2_999_999_999, receiver_xy=RECEIVER_XY)
+    inbox.accept(_payload("iv_1", 1, send_ns=3_000_000_000), send_ns=3_000_000_000, receiver_xy=RECEIVER_XY)
+    assert inbox.rejected == {"before_join": 1} and inbox.received_by_sender == {"iv_1": 1}
+    assert inbox.rejected_by_reason()["before_join"] == 1
