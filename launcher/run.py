@@ -581,7 +581,8 @@ class _Launcher:
                 for name in [n for n in sorted(joining) if n in self.ready]:
                     if self._router is not None:
                         self._router.put(self.keys.tick(name), encode_message(self._lifetime_start(name, scenario)))
-                    self._book_joined(name, scenario, ready_after_join_s=round((time.time_ns() - joining.pop(name)) / NS_PER_S, 3))
+                    ready_after_join_s = round((time.time_ns() - joining.pop(name)) / NS_PER_S, 3)  # its start-up, in the run
+                    self._book_joined(name, scenario, pid=supervisor.processes[name].pid, ready_after_join_s=ready_after_join_s)
                 if isinstance(message, Finished):
                     pending.discard(message.vehicle)
                     self.last_sequences[message.vehicle] = message.last_seq

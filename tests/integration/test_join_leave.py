@@ -95,6 +95,10 @@ def test_lockstep_join_and_leave_is_deterministic_and_fuses_the_joiner_after_its
         assert vehicles[receiver]["collaboration"]["s_nodes_expired"] > 0
     assert vehicles["joiner"]["packets"]["rejected"]["before_join"] > 0  # what was sent long before it joined
     assert vehicles["joiner"]["packets"]["rejected"]["rate_limited"] == 0
+    # `launch-scenario score` reads the lifetimes and the leave back from the launcher log
+    rescored = launch(["score", str(run)])
+    assert rescored.returncode == 0, rescored.stderr[-3000:]
+    assert _compared(read_metrics(run)) == _compared(first)
 
 
 def _object_lifetimes_scene(path: Path) -> tuple[Path, int, int]:
@@ -135,3 +139,46 @@ def _three_vehicles(tmp_path: Path) -> Path:
     fleet = tmp_path / "three.toml"
     fleet.write_text("".join(f'[[vehicle]]\nid = "iv_{k}"\niv_index = {k}\n\n' for k in range(3)))
     return fleet
+
+
+AV2_FORECASTING = (
+    Path(__file__).resolve().parents[2] / ".." / "shared" / "datasets" / "av2" / "forecasting_scenario_0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+).resolve()
+# of the recording's 12 longest-lived vehicles: the recording vehicle (the whole 11 s), track 21
+# (appears at 2.7 s) and track 5 (last seen at 8.0 s)
+AV2_FLEET = """
+[[vehicle]]
+id = "av"
+object_id = 0
+
+[[vehicle]]
+id = "late"
+object_id = 21
+
+[[vehicle]]
+id = "early"
+object_id = 5
+"""
+
+
+def test_virtual_ivs_of_a_recorded_log_live_while_their_tracks_exist(tmp_path: Path) -> None:
+    if not AV2_FORECASTING.exists():
+        pytest.skip(f"real dataset excerpt {AV2_FORECASTING} is not on this machine")
+    fleet = tmp_path / "fleet.toml"
+    fleet.write_text(AV2_FLEET)
+    run = tmp_path / "run"
+    scenario = f"av2-forecasting:{AV2_FORECASTING}?ivs=12"
+    result = launch(["run", "--scenario", scenario, "--fleet", str(fleet), "--no-progress", "--out", str(run)])
+    assert result.returncode == 0, result.stderr[-3000:]
+    vehicles = read_metrics(run)["vehicles"]
+    assert (vehicles["av"]["status"], vehicles["av"]["join_s"]) == ("finished", 0.0)
+    assert (vehicles["late"]["status"], vehicles["late"]["join_s"]) == ("finished", pytest.approx(2.7))
+    assert (vehicles["early"]["status"], vehicles["early"]["leave_s"]) == ("left", pytest.approx(8.0))
+    t0_ns = int(Scenario.load(run / "scenario.npz").timestamps_ns[0])
+    late = load_vehicle_outputs(run / "collected" / "late.rec").forecasts["individual"]
+    early = load_vehicle_outputs(run / "collected" / "early.rec").forecasts["individual"]
+    assert min(record.frame_gps_ns for record in late) >= t0_ns + 2.7 * NS_PER_S - 1
+    assert max(record.frame_gps_ns for record in early) < t0_ns + 8.0 * NS_PER_S
+    for name in vehicles:  # the lifetime is the track's: the vehicle's own pose exists at every cycle
+        done = load_vehicle_outputs(run / "collected" / f"{name}.rec").done
+        assert done is not None and done.ego_missing_frames == 0
