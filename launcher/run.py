@@ -167,6 +167,7 @@ class _Launcher:
         self.configs: dict[str, AgentConfig] = {}
         self.lifetimes: dict[str, Lifetime] = {}  # when each vehicle joins and leaves (launcher/lifetimes.py)
         self.left: dict[str, dict[str, Any]] = {}  # vehicles whose lifetime ended: their vehicle_left event
+        self._scenario: Scenario | None = None  # realtime: the scenario being run (a restarted vehicle's lifetime)
         self._router: zenoh.Session | None = None
         self.emulated_ns: int | None = None  # how far the run got in GPS time (the emulation's, or realtime's clock)
         self._started = time.perf_counter()
@@ -477,7 +478,8 @@ class _Launcher:
         for name in [n for n in self.rejoining if n in self.ready]:
             restarted_at = self.rejoining.pop(name)
             if self.start_message is not None and self._router is not None:
-                self._router.put(self.keys.tick(name), encode_message(self.start_message))
+                start = self.start_message if self._scenario is None else self._lifetime_start(name, self._scenario)  # its own lifetime
+                self._router.put(self.keys.tick(name), encode_message(start))
             self.log("vehicle_rejoined", vehicle=name, seconds=round(time.perf_counter() - restarted_at, 3))
 
     def _describe_exits(self, exits: Mapping[str, int | None], supervisor: Supervisor, what: str) -> str:
@@ -557,6 +559,7 @@ class _Launcher:
         gps_start_ns = int(scenario.timestamps_ns[0])
         gps_end_ns = int(scenario.timestamps_ns[-1])
         self.start_message = Start(wall_start_ns, gps_start_ns, gps_end_ns)
+        self._scenario = scenario
         lifetimes = {name: self._lifetime(name) for name in vehicle_ids}
         if all(lifetime.whole_run for lifetime in lifetimes.values()):
             clock.put(encode_message(self.start_message))
