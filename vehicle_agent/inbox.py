@@ -149,11 +149,15 @@ class Inbox:
         verifier: PacketVerifier | None = None,
         freshness: Freshness = Freshness(),
         admission: Admission = Admission(),
+        known_sender: Callable[[str], bool] | None = None,
     ) -> None:
         """verifier: the peers' public keys; None accepts unsigned packets (unit tests and tools
-        only: the agent always passes one)."""
+        only: the agent always passes one). known_sender: whether a peer's packets are taken now
+        (the agent's: it is, or was, alive); default: every peer."""
         self.receiver_id = receiver_id
         self.peers = set(peers)
+        self.known_sender = known_sender
+        self.heard_from_ns: int | None = None  # packets sent before this (true GPS ns) are not taken: `before_join`
         self.channel = channel
         self.verifier = verifier
         self.freshness = freshness
@@ -193,6 +197,12 @@ class Inbox:
             with self._cond:
                 self.after_close += 1
             return
+        if self.heard_from_ns is not None and send_ns < self.heard_from_ns:
+            # sent long before the receiver joined: no cycle of it can use the packet, and a
+            # backlog taken at the receiver's time before its first cycle would exhaust the rate limit
+            with self._cond:
+                self.rejected["before_join"] += 1
+            return
         admission_ns = now_ns if now_ns is not None else (received_ns if received_ns is not None else send_ns)
         try:
             packet = decode_packet(payload, self.verifier, lambda sender, sequence: self._admit(sender, sequence, admission_ns))
@@ -208,7 +218,7 @@ class Inbox:
             if self.closed:
                 self.after_close += 1
                 return
-            if packet.sender_id not in self.peers:
+            if packet.sender_id not in self.peers or (self.known_sender is not None and not self.known_sender(packet.sender_id)):
                 self.rejected["unknown_sender"] += 1
                 return
             if packet.sequence <= self._last_sequence[packet.sender_id]:
