@@ -297,8 +297,8 @@ class _Launcher:
                 startup_s = time.perf_counter() - started
                 self.fleet_ready = True
                 self.log("all_ready", startup_s=startup_s)
-                if options.restarts:
-                    supervisor.start_standby("vehicle_agent")  # imported ahead of need: a restart rejoins faster
+                if options.restarts or late:
+                    supervisor.start_standby("vehicle_agent")  # imported ahead of need: a restart or a join is up sooner
                 try:
                     if options.mode is RunMode.LOCKSTEP:
                         self._drive_lockstep(router, scenario, configs, supervisor)
@@ -585,8 +585,12 @@ class _Launcher:
                 message = self._handle(self._next_message(0.1))
                 self.emulated_ns = gps_start_ns + max(time.time_ns() - wall_start_ns, 0)
                 for name in [n for n, join_wall_ns in sorted(joins_wall_ns.items()) if time.time_ns() >= join_wall_ns]:
-                    supervisor.spawn(name, "vehicle_agent", self.run_dir / "configs" / f"{name}.json")
+                    standbys_used = supervisor.standbys_used
+                    process = supervisor.spawn(name, "vehicle_agent", self.run_dir / "configs" / f"{name}.json", use_standby=True)
                     joining[name] = joins_wall_ns.pop(name)
+                    self.log("vehicle_starting", vehicle=name, pid=process.pid, standby=supervisor.standbys_used > standbys_used)
+                    if joins_wall_ns or self.options.restarts:
+                        supervisor.start_standby("vehicle_agent")  # for the next joiner
                 for name in [n for n in sorted(joining) if n in self.ready]:
                     if self._router is not None:
                         self._router.put(self.keys.tick(name), encode_message(self._lifetime_start(name, scenario)))

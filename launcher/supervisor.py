@@ -7,7 +7,8 @@ Standby. A restart that starts a new interpreter waits for its imports (most of 
 1.5 s start-up). `start_standby(module)` starts one process of that module ahead of need, with
 `--standby`: it imports everything and loads the compiled kernels, then waits for one line on its
 stdin naming its config and log (`activation_line`). `restart` hands a waiting standby the dead
-process's config instead of starting a new interpreter, when one is ready.
+process's config instead of starting a new interpreter, when one is ready (and `spawn` does, for a
+realtime vehicle joining a running fleet, when asked).
 """
 
 from __future__ import annotations
@@ -58,13 +59,14 @@ class Supervisor:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.processes: dict[str, ManagedProcess] = {}
         self._standby: _Standby | None = None
-        self.standbys_used = 0  # restarts that took a waiting standby instead of a new interpreter
+        self.standbys_used = 0  # starts that took a waiting standby instead of a new interpreter
 
-    def spawn(self, name: str, module: str, config_path: Path) -> ManagedProcess:
-        """Start `python -m module --config config_path`; stdout and stderr go to logs/<name>.log."""
+    def spawn(self, name: str, module: str, config_path: Path, use_standby: bool = False) -> ManagedProcess:
+        """Start `python -m module --config config_path`; stdout and stderr go to logs/<name>.log.
+        use_standby: hand the config to a waiting standby of `module` if there is one."""
         if name in self.processes:
             raise ValueError(f"a process named {name!r} is already running")
-        process = self._start(name, module, config_path)
+        process = (self._activate_standby(name, module, config_path) if use_standby else None) or self._start(name, module, config_path)
         self.processes[name] = process
         return process
 

@@ -130,6 +130,9 @@ def test_realtime_vehicles_live_while_their_objects_exist(tmp_path: Path) -> Non
     ready, joined, left = (launcher_event(run, event) for event in ("all_ready", "vehicle_joined", "vehicle_left"))
     assert ready is not None and left is not None and left["vehicle"] == "iv_2"
     assert joined is not None and joined["vehicle"] == "iv_1" and joined["ready_after_join_s"] >= 0.0
+    starting = launcher_event(run, "vehicle_starting")
+    assert starting is not None and starting["vehicle"] == "iv_1" and starting["standby"]  # the launcher's standby became it
+    print(f"\niv_1 joined: ready {joined['ready_after_join_s']:.2f} s after its join")
     # its process started at its join: after the fleet's start (0.5 s after all_ready) plus join_s
     alive = next(json.loads(line) for line in (run / "logs" / "iv_1.log").read_text().splitlines() if '"alive"' in line)
     assert alive["t_wall"] >= ready["t_wall"] + REALTIME_JOIN_S
