@@ -67,6 +67,18 @@ def run(
         help="Realtime: start a vehicle that died again, up to N times (a new process that rejoins the running fleet).",
     ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    hosts: Path | None = typer.Option(
+        None,
+        "--hosts",
+        exists=True,
+        dir_okay=False,
+        help="Hosts file (TOML): [hosts.<name>] vehicles = [...] run on that host daemon (launch-scenario host); the rest here.",
+    ),
+    listen: str | None = typer.Option(
+        None,
+        "--listen",
+        help="Endpoint of this run's Zenoh router, e.g. tcp/10.0.0.1:7447: one the other hosts can reach (default: a free loopback port).",
+    ),
 ) -> None:
     """Run one scenario with one OS process per intelligent vehicle, then print its results table.
 
@@ -91,6 +103,8 @@ def run(
                 show_progress=progress,
                 on_failure=on_failure,
                 restarts=restart,
+                hosts_path=hosts,
+                listen=listen,
             )
             profiles = [name.strip() for name in netem.split(",")] if netem else []
             if any(not name for name in profiles):
@@ -124,6 +138,35 @@ def _print_results(metrics: dict[str, Any]) -> None:
     for warning in metrics.get("warnings", []):
         error_console.print(f"[yellow]warning:[/yellow] {warning}", highlight=False)
     console.print(f"results in {metrics['run_dir']}/metrics.json")
+
+
+@app.command()
+def host(
+    connect: str = typer.Option(..., "--connect", help="The coordinator's router, its `run --listen` endpoint (e.g. tcp/10.0.0.1:7447)."),
+    listen: str | None = typer.Option(
+        None, "--listen", help="This host's router endpoint, where its agents connect (default: a free loopback port)."
+    ),
+    name: str | None = typer.Option(None, "--name", help="This host's name in the hosts file (default: the machine's host name)."),
+    work_dir: Path = typer.Option(
+        Path("host-runs"), "--work-dir", help="Where each run's scenario, configs and logs go (<dir>/<run id>/)."
+    ),
+    once: bool = typer.Option(False, "--once", help="Serve one run, then exit (default: serve runs until Ctrl-C)."),
+) -> None:
+    """Run the vehicles that coordinators (`launch-scenario run --hosts`) assign to this machine.
+
+    Opens this host's Zenoh router, connected to the coordinator's, and serves runs one after
+    another until Ctrl-C or SIGTERM (which stop the vehicles still running)."""
+    import socket
+
+    from launcher.host import HostDaemon
+    from launcher.hosts import check_listen_endpoint
+    from vehicle_agent.transport.session import free_tcp_port
+
+    with input_errors_exit():
+        check_listen_endpoint(connect, "--connect")
+        endpoint = check_listen_endpoint(listen) if listen else f"tcp/127.0.0.1:{free_tcp_port()}"
+        daemon = HostDaemon(name or socket.gethostname().split(".")[0], connect, endpoint, work_dir, once)
+    raise typer.Exit(daemon.serve())
 
 
 @app.command()

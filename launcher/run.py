@@ -35,6 +35,7 @@ from launcher.fleet import (
     with_phases,
     with_resolved_phases,
 )
+from launcher.hosts import HostedSupervisor, HostFailure, HostsSpec, check_listen_endpoint
 from launcher.lifecycle import Departure, FailurePolicy, RunStatus
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
 from launcher.scoring import FinishedRun, IncompleteRun, merge_profile_runs, score_run
@@ -120,6 +121,8 @@ class RunOptions:
     show_progress: bool = True
     on_failure: FailurePolicy = FailurePolicy.CONTINUE  # a vehicle that dies: run on without it, or stop the run
     restarts: int = 0  # realtime: start a vehicle that died again, up to this many times
+    hosts_path: Path | None = None  # hosts file (launcher/hosts.py): which vehicles run on which host daemon
+    listen: str | None = None  # the run's router endpoint (hosts connect to it); None: a free loopback port
 
     def __post_init__(self) -> None:
         if self.startup_timeout_s <= 0 or self.tick_timeout_s <= 0:
@@ -191,7 +194,10 @@ class _Launcher:
 
     def run(self) -> dict[str, Any]:
         try:
-            return self._run()
+            try:
+                return self._run()
+            except HostFailure as error:  # a host did not join, or did not answer a start
+                raise RunFailure(str(error)) from error
         except RunFailure as error:
             self.log("run_failed", error=str(error))
             raise
@@ -203,10 +209,11 @@ class _Launcher:
         started = time.perf_counter()
         options = self.options
         fleet = FleetSpec.load(options.fleet_path) if options.fleet_path else None  # a bad fleet file fails before the data loads
+        hosts = HostsSpec.load(options.hosts_path) if options.hosts_path else None
         scenario = resolve_scenario(options.scenario, options.seed)
         scenario_path = self.run_dir / "scenario.npz"
         vehicles = fleet_vehicles(fleet, scenario)
-        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        endpoint = check_listen_endpoint(options.listen) if options.listen else f"tcp/127.0.0.1:{free_tcp_port()}"
         configs = resolve_agent_configs(
             vehicles,
             run_id=self.run_id,
@@ -227,6 +234,8 @@ class _Launcher:
         channels = {profile: make_channel(profile, options.seed) for profile in sorted({c.link.channel_profile for c in configs})}
         for setting in sorted({c.prediction.kalman_calibration for c in configs}):  # a bad calibration file fails here too
             load_calibration(setting)
+        if hosts is not None:
+            hosts.check([c.vehicle_id for c in configs])
         self._open_run_dir()
         scenario.save(scenario_path)
         vehicle_ids = [c.vehicle_id for c in configs]
@@ -257,12 +266,14 @@ class _Launcher:
             seconds=round(time.perf_counter() - warm_up_started, 3),
             cache=os.environ.get("NUMBA_CACHE_DIR"),
         )
-        supervisor = Supervisor(self.run_dir / "logs")
+        supervisor = Supervisor(self.run_dir / "logs") if hosts is None else HostedSupervisor(self.run_dir / "logs", hosts)
         router = self._router = zenoh.open(router_config(endpoint))
         self.configs = {config.vehicle_id: config for config in configs}
         status = RunStatus.COMPLETE
         startup_s = float("nan")
         try:
+            if isinstance(supervisor, HostedSupervisor):  # every host up and given its part before any process starts
+                supervisor.connect(router, self.run_id, scenario_path.read_bytes(), options.startup_timeout_s, self.log)
             subscribers = [
                 router.declare_subscriber(self.keys.ack_all, self._on_ack),
                 router.liveliness().declare_subscriber(self.keys.ready_all, self._on_ready, history=True),

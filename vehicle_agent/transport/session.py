@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import socket
+from collections.abc import Sequence
 
 import zenoh
 
@@ -25,11 +26,13 @@ def _base_config(mode: str) -> zenoh.Config:
     return config
 
 
-def router_config(endpoint: str) -> zenoh.Config:
-    """Router listening only on `endpoint` (e.g. "tcp/127.0.0.1:7447")."""
+def router_config(endpoint: str, connect: Sequence[str] = ()) -> zenoh.Config:
+    """Router listening only on `endpoint` (e.g. "tcp/127.0.0.1:7447") and connecting only to the
+    routers `connect` (another host's, e.g. "tcp/10.0.0.1:7447"); it keeps retrying those, so
+    either side may start first and a lost link comes back."""
     config = _base_config("router")
     config.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    config.insert_json5("connect/endpoints", "[]")
+    config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return config
 
 
