@@ -2,7 +2,8 @@
 
 It opens this host's Zenoh router (listening on `--listen`, connected to the coordinator's router
 at `--connect`, retried until it answers and again after a lost link), announces itself with the
-liveliness token v2v/hosts/<name>, and serves runs one after another until Ctrl-C (or, with
+liveliness token v2v/hosts/<name> (once it has loaded the compiled kernels: the first time on
+a machine, compiling them takes about a minute), and serves runs one after another until Ctrl-C (or, with
 `--once`, one run). For each run the coordinator sends the scenario's bytes and, per vehicle, its
 full agent config; the daemon writes them under `<work dir>/<run id>/`, points each config at the
 local copy of the scenario and at this router, starts the agent as its own process, and reports
@@ -48,7 +49,10 @@ from launcher.host_messages import (
     report_key,
 )
 from launcher.supervisor import Supervisor
+from netem.channel import make_channel
+from vehicle_agent import compiled
 from vehicle_agent.config import AgentConfig
+from vehicle_agent.prediction.kalman_calibration import load_calibration
 from vehicle_agent.process import event_line
 from vehicle_agent.transport.session import router_config
 
@@ -100,6 +104,11 @@ class HostDaemon:
         """Serve runs until Ctrl-C or SIGTERM (or, with `once`, until one run is released); 0 when it stopped cleanly."""
         signal.signal(signal.SIGTERM, _interrupt)
         self.work_dir.mkdir(parents=True, exist_ok=True)
+        # every kernel an agent may run, loaded (or compiled, once per installation) before the host
+        # announces itself: its agents then load them from the cache instead of compiling in their first ticks
+        warm_up_started = time.perf_counter()
+        compiled.warm_up()
+        self.log("kernels_ready", seconds=round(time.perf_counter() - warm_up_started, 3))
         session = self.session = zenoh.open(router_config(self.listen, [self.connect]))
         try:
             subscribers = [
@@ -178,6 +187,7 @@ class HostDaemon:
             config = AgentConfig.from_json(command.config)
             if config.vehicle_id != command.vehicle or config.run_id != run.run_id:
                 raise ValueError(f"the config of {command.vehicle!r} is for vehicle {config.vehicle_id!r} of run {config.run_id!r}")
+            check_local_files(config)
             local = dataclasses.replace(config, scenario_path=str((run.work_dir / "scenario.npz").resolve()), router_endpoint=self.listen)
             path = run.work_dir / "configs" / f"{command.vehicle}.json"
             local.save(path)
@@ -188,8 +198,8 @@ class HostDaemon:
                 process = run.supervisor.restart(command.vehicle)
             else:
                 raise ValueError(f"start {command.start} of {command.vehicle!r} where start {existing.starts + 1} was due")
-        except ValueError as error:
-            self._report(HostError(run.run_id, self.name, f"cannot start {command.vehicle}: {error}"))
+        except (ValueError, OSError) as error:
+            self._report(HostError(run.run_id, self.name, f"cannot start {command.vehicle} on host {self.name!r}: {error}"))
             return
         run.pids[key] = process.pid
         self.log("vehicle_spawned", run_id=run.run_id, vehicle=command.vehicle, start=command.start, pid=process.pid)
@@ -228,6 +238,17 @@ class HostDaemon:
         self.log("run_released", run_id=run.run_id, why=why, exit_codes=codes)
         self.run = None
         self.runs_served += 1
+
+
+def check_local_files(config: AgentConfig) -> None:
+    """The files an agent config names besides the scenario (the coordinator's paths, read on this
+    host: the same path must hold the same file here); FileNotFoundError or ValueError naming one
+    that does not."""
+    make_channel(config.link.channel_profile, config.seed)
+    load_calibration(config.prediction.kalman_calibration)
+    for setting, path in (("perception.replay.path", config.replay_path), ("prediction.checkpoint", config.prediction.checkpoint)):
+        if path is not None and not Path(path).is_file():
+            raise FileNotFoundError(f"{setting} {path} does not exist here (working directory {Path.cwd()})")
 
 
 def _log_tail_bytes(path: Path) -> bytes:
