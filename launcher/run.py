@@ -508,6 +508,7 @@ class _Launcher:
         gps_end_ns = int(scenario.timestamps_ns[-1])
         self.start_message = Start(wall_start_ns, gps_start_ns, gps_end_ns)
         clock.put(encode_message(self.start_message))
+        self.log("realtime_start", wall_start_ns=wall_start_ns, gps_start_ns=gps_start_ns, gps_end_ns=gps_end_ns)
         duration_s = (gps_end_ns - gps_start_ns) / NS_PER_S
         deadline = time.monotonic() + REALTIME_START_DELAY_S + duration_s + self.options.tick_timeout_s
         pending = set(vehicle_ids)

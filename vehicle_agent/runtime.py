@@ -30,6 +30,7 @@ from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, key_from_h
 from vehicle_agent.collaboration.layer import CollaborationLayer, CollaborativeOutput
 from vehicle_agent.config import SEQUENCE_INCARNATION_SHIFT, AgentConfig, RunMode
 from vehicle_agent.inbox import Freshness, Inbox
+from vehicle_agent.peer_watch import PeerWatch
 from vehicle_agent.perception.tracker import TrackBank
 from vehicle_agent.prediction.forecast import ForecastSet
 from vehicle_agent.process import log
@@ -84,6 +85,7 @@ class AgentStats:
     forecast_records: int = 0
     shares_usable: int = 0
     callback_errors: int = 0
+    stale_fused: int = 0  # packets older than link.max_packet_age_s that reached fusion (PeerWatch): never expected
 
     def to_json(self, inbox: Inbox, cycle_start_ns: list[int]) -> dict[str, Any]:
         """cycle_start_ns: when each of the vehicle's cycles started (GPS ns), for the packets' age at use."""
@@ -117,6 +119,7 @@ class AgentStats:
                 "left_out_targets": self.left_out_targets,
                 "budget_limited": self.budget_limited,
                 "usable": self.shares_usable,
+                "stale_fused": self.stale_fused,
             },
             "runtime_ms": {
                 "individual_p50": _percentile(individual, 50),
@@ -178,6 +181,7 @@ class AgentRuntime:
             CollaborationLayer(config.fusion, config.vehicle_id, own_std_s) if config.fusion.enabled and config.peers else None
         )
         self.pending_packets: list[ForecastPacket] = []
+        self.peer_watch = PeerWatch(freshness.max_age_ns)  # whose shares reach fusion, and none stale
         self.collaboration_counters: dict[str, int] = {}
         self.gps_now_ns = int(self.scenario.timestamps_ns[0])
         # the local halves not yet collaborated on: the stack's output and its tracks as they were then
@@ -468,7 +472,9 @@ class AgentRuntime:
         # The forecasts are stamped on the local clock; the vehicle knows GPS time only through its estimate.
         prediction_gps_ns = self.stack.clock.gps_estimate_ns(output.forecasts.prediction_time_ns)
         x, y, _ = self.stack.ego_pose_at(output.forecast_frame_gps_ns)
+        self.stats.stale_fused += self.peer_watch.fused(self.pending_packets, prediction_gps_ns)
         fused = self.collaboration.cycle(output.forecasts, tracks, self.pending_packets, prediction_gps_ns, np.array([x, y]))
+        self.peer_watch.after_cycle(self.collaboration.s_nodes_by_last_sender(), prediction_gps_ns)
         self.pending_packets = []
         self.collaboration_counters = fused.counters
         self.stats.collaborative_runtime_s.append(output.runtime_s + fused.runtime_s)

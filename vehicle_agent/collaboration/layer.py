@@ -64,6 +64,7 @@ class CollaborationLayer:
         self._removals_forgotten = 0
         self.counters: collections.Counter[str] = collections.Counter()
         self.recorder = CycleRecorder.from_environment(name)
+        self._s_last_sender: dict[int, str] = {}  # S node uid -> the sender of the latest share it pooled
 
     def cycle(
         self, local: ForecastSet, tracks: TrackBank, packets: list[ForecastPacket], prediction_time_gps_ns: int, ego_xy_m: NDArrayFloat
@@ -100,6 +101,7 @@ class CollaborationLayer:
             self.counters["s_nodes_created"] += created
             self.counters["shares_unused"] += shares.n_targets - matched - created
 
+        self._note_s_senders()
         rows = self.map.rows
         is_l = rows.category == int(Category.L)
         fuse_l = np.flatnonzero(is_l & rows.pooled & self._gate(tracks, rows.track_id))
@@ -147,6 +149,23 @@ class CollaborationLayer:
             self.fuser.forget(set(self.map.rows.uid.tolist()))
             self._removals_forgotten = self.map.removals
         return output
+
+    def _note_s_senders(self) -> None:
+        """Remember, per S node, whose share it pooled last (the latest packet's sender wins)."""
+        rows = self.map.rows
+        is_s = rows.category == int(Category.S)
+        for sender, node_rows in self.map.pooled_senders():
+            for uid in rows.uid[node_rows[is_s[node_rows]]].tolist():
+                self._s_last_sender[uid] = sender
+
+    def s_nodes_by_last_sender(self) -> collections.Counter[str]:
+        """The map's S nodes counted by the sender of the latest share each pooled: a peer's count
+        falls to 0 within s_expiry_cycles of its last share (Algorithm 1), unless another peer
+        shares the same targets."""
+        rows = self.map.rows
+        live = set(rows.uid[rows.category == int(Category.S)].tolist())
+        self._s_last_sender = {uid: sender for uid, sender in self._s_last_sender.items() if uid in live}
+        return collections.Counter(self._s_last_sender.values())
 
     def _gate(self, tracks: TrackBank, track_id: NDArrayInt) -> NDArrayBool:
         """KF gate of the tracks `track_id` (NO_TRACK: closed): streak >= lambda_min_streak or

@@ -383,6 +383,10 @@ class PredictionMap:
             shared_variance_floor=floor,
         )
 
+    def pooled_senders(self) -> list[tuple[str, NDArrayInt]]:
+        """Per packet pooled this cycle, in arrival order: its sender and the rows its shares went to."""
+        return [(entry.shares.sender_id, entry.node_rows) for entry in self._entries]
+
     def reset_pools(self) -> None:
         r = self.rows
         r.unmatched_cycles[(r.category == int(Category.S)) & ~r.pooled] += 1

@@ -276,3 +276,19 @@ def test_association_gates_l_nodes_by_their_own_forecasts_certainty(forecast_var
     assert bool(output.pooled[row]) is pooled_into_l
     assert output.counters["s_nodes_created"] == (0 if pooled_into_l else 1)
     assert output.forecasts.n_targets == (1 if pooled_into_l else 2)
+
+
+def test_s_nodes_are_counted_by_their_latest_sender_and_expire_without_shares() -> None:
+    layer = CollaborationLayer(FusionConfig(method="none"))  # map.s_expiry_cycles = 3
+    both, only_1 = (20.0, 6.0), (-20.0, 8.0)
+    packets = [_packet("iv_1", [(77, both, (0.0, 0.0)), (78, only_1, (0.0, 0.0))]), _packet("iv_2", [(5, both, (0.0, 0.0))])]
+    layer.cycle(_local(), _tracks(), packets, T_NS, EGO)
+    assert layer.s_nodes_by_last_sender() == {"iv_1": 1, "iv_2": 1}  # iv_2's share of the common target came last
+    counts = []
+    for k in range(1, 6):  # iv_1 falls silent; iv_2 keeps sharing the common target
+        t_ns = T_NS + round(k * STEP_S * NS)
+        share = dataclasses.replace(_packet("iv_2", [(5, both, (0.0, 0.0))], age_s=-k * STEP_S), sequence=1 + k)
+        layer.cycle(ForecastSet.empty(t_ns, STEP_S, N_STEPS), _tracks(), [share], t_ns, EGO)
+        counts.append(layer.s_nodes_by_last_sender().get("iv_1", 0))
+    assert counts == [1, 1, 1, 1, 0]  # unmatched in cycles 1-4, more than 3: gone at the start of cycle 5
+    assert layer.s_nodes_by_last_sender()["iv_2"] == 1
