@@ -3,7 +3,10 @@ host` daemons that run the vehicles assigned to them, each host with its own Zen
 
 The three-host tests put each host in its own Linux network namespace (tests/integration/netns.py:
 three namespaces on a bridge, 10.213.0.1-3, nothing but their own addresses and loopback); they
-skip, saying why, where `ip netns` cannot be used (no iproute2, not root).
+skip, saying why, where `ip netns` cannot be used (no iproute2, not root). A lockstep run there
+must give the same-seed one-host metrics; in a realtime run one host's link goes down for 5 s: its
+vehicles run on alone, their peers' S nodes of them expire, no stale share is fused, and all
+reconnects (the timeline goes to the run's partition_timeline.json and the test's output).
 """
 
 from __future__ import annotations
@@ -18,10 +21,13 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from tests.integration.netns import NetnsHosts, netns_unavailable
-from tests.integration.support import builtin_excerpt, launch, read_metrics
+from tests.integration.support import builtin_excerpt, launch, launcher_event, read_metrics, wait_for
+from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, decode_record_message
+from vehicle_agent.transport.records import read_records
 
 pytestmark = pytest.mark.integration
 
@@ -188,3 +194,118 @@ def test_a_hosts_file_naming_an_unknown_vehicle_is_refused(excerpt: Path, tmp_pa
     result = launch(["run", "--scenario", f"file:{excerpt}", "--hosts", str(hosts_file), "--out", str(tmp_path / "run"), "--no-progress"])
     assert result.returncode == 2, result.stderr[-3000:]
     assert "iv_7" in result.stderr and not (tmp_path / "run").exists()
+
+
+PARTITION_START_S = 5.0  # into the realtime run
+PARTITION_S = 5.0
+PARTITIONED_HOST = 1  # h1: iv_1 and iv_2
+PARTITIONED = ASSIGNMENT["h1"]
+PEERS = ["iv_0", "iv_3"]  # on the coordinator's host and on h2
+
+
+def final_records(out: Path) -> dict[str, DoneRecord]:
+    """Each vehicle's final record as the collector stored it."""
+    finals = {}
+    for path in sorted((out / "collected").glob("*.rec")):
+        for payload in read_records(path):
+            record = decode_record_message(payload)
+            if isinstance(record, DoneRecord):
+                finals[record.vehicle] = record
+    return finals
+
+
+def forecast_times_ns(out: Path, vehicle: str) -> np.ndarray:
+    """GPS times of the vehicle's individual forecast records (one per prediction cycle)."""
+    times = [
+        record.gps_ns
+        for payload in read_records(out / "collected" / f"{vehicle}.rec")
+        if isinstance(record := decode_record_message(payload), ForecastRecord) and record.setting == "individual"
+    ]
+    return np.sort(np.asarray(times, dtype=np.int64))
+
+
+@pytest.fixture(scope="module")
+def partitioned_run(netns_hosts: NetnsHosts, tmp_path_factory: pytest.TempPathFactory) -> tuple[HostsRun, dict[str, float]]:
+    """A realtime run of the first 20 s on three hosts; h1's link goes down PARTITION_START_S into
+    the run (read from the launcher's realtime_start) and up again PARTITION_S later. Returns the
+    run and the partition's GPS times (down_gps_s, up_gps_s, relative to the run's start)."""
+    base = tmp_path_factory.mktemp("partition")
+    scenario = builtin_excerpt(base / "urban20.npz", 20.0)
+    times: dict[str, float] = {}
+
+    def partition(out: Path) -> None:
+        assert wait_for(lambda: launcher_event(out, "realtime_start") is not None, timeout_s=RUN_TIMEOUT_S), "the run never started"
+        start = launcher_event(out, "realtime_start")
+        assert start is not None
+        wall_start_s = start["wall_start_ns"] / 1e9
+        time.sleep(max(wall_start_s + PARTITION_START_S - time.time(), 0.0))
+        times["down_gps_s"] = netns_hosts.set_link(PARTITIONED_HOST, up=False) - wall_start_s
+        time.sleep(PARTITION_S)
+        times["up_gps_s"] = netns_hosts.set_link(PARTITIONED_HOST, up=True) - wall_start_s
+
+    try:
+        hosted = run_on_three_hosts(netns_hosts, base, ["--scenario", f"file:{scenario}", "--mode", "realtime", "--no-progress"], partition)
+    finally:
+        netns_hosts.set_link(PARTITIONED_HOST, up=True)  # the module's other tests get a whole network
+    return hosted, times
+
+
+def test_a_partitioned_host_runs_alone_and_reconnects(partitioned_run: tuple[HostsRun, dict[str, float]]) -> None:
+    hosted, times = partitioned_run
+    assert hosted.coordinator.returncode == 0, hosted.coordinator.stderr[-3000:]
+    assert hosted.host_codes == {"h1": 0, "h2": 0}
+    assert times["up_gps_s"] - times["down_gps_s"] == pytest.approx(PARTITION_S, abs=0.5)
+    metrics = read_metrics(hosted.out)["vehicles"]
+    assert set(metrics) == {*PEERS, *PARTITIONED}
+    start_ns = launcher_event(hosted.out, "realtime_start")["gps_start_ns"]  # type: ignore[index]
+    down_ns, up_ns = start_ns + int(times["down_gps_s"] * 1e9), start_ns + int(times["up_gps_s"] * 1e9)
+    finals = final_records(hosted.out)
+    timeline: dict[str, Any] = {"down_s": times["down_gps_s"], "up_s": times["up_gps_s"]}
+    for vehicle, entry in metrics.items():
+        assert entry["status"] == "finished", vehicle  # every final record reached the collector
+        assert entry["packets"]["stale_fused"] == 0, vehicle  # no share older than the freshness limit was ever fused
+        assert entry["settings"]["individual"]["n_matched"] > 0, vehicle
+    for vehicle in PARTITIONED:
+        # it kept running alone: a prediction at every cycle through the partition ...
+        cycles = forecast_times_ns(hosted.out, vehicle)
+        inside = cycles[(cycles >= down_ns) & (cycles < up_ns)]
+        assert inside.size >= 0.8 * PARTITION_S * 10, (vehicle, inside.size)
+        # ... fusing what its neighbour on the same host shared, and nothing of the cut-off hosts
+        channel = finals[vehicle]
+        sender, arrival, used = channel.channel_sender, channel.channel_arrival_gps_ns, channel.channel_used_cycle
+        during = (arrival >= down_ns + 1_200_000_000) & (arrival < up_ns) & (used >= 0)  # the first second: already on the way
+        neighbour = next(v for v in PARTITIONED if v != vehicle)
+        assert np.count_nonzero(during & (sender == neighbour)) >= 0.8 * (PARTITION_S - 1.2) * 10, vehicle
+        assert not np.any(during & np.isin(sender, PEERS)), vehicle
+        # its records of the partition reached the collector afterwards: resent from its outbox
+        assert metrics[vehicle]["records_resent"] > 0, vehicle
+    for peer in PEERS:
+        events = log_events(hosted.out / "logs" / f"{peer}.log")
+        channel = finals[peer]
+        for vehicle in PARTITIONED:
+            silent = [e for e in events if e["event"] == "peer_silent" and e["peer"] == vehicle]
+            back = [e for e in events if e["event"] == "peer_back" and e["peer"] == vehicle]
+            assert len(silent) == 1 and len(back) == 1, (peer, vehicle, silent, back)
+            assert down_ns - 1_000_000_000 <= silent[0]["last_sent_gps_ns"] <= down_ns + 500_000_000
+            # its S nodes of the cut-off vehicle expired while the link was down
+            expired = [e for e in events if e["event"] == "peer_s_nodes_expired" and e["peer"] == vehicle]
+            gone_s = (
+                silent[0]["s_nodes_gone_after_s"] if silent[0]["s_nodes_gone_after_s"] is not None else expired[0]["after_last_share_s"]
+            )
+            assert silent[0]["last_sent_gps_ns"] + gone_s * 1e9 < up_ns, (peer, vehicle)
+            # and its packets are fused again after the link came back
+            from_vehicle = (channel.channel_sender == vehicle) & (channel.channel_used_cycle >= 0)
+            before = channel.channel_arrival_gps_ns[from_vehicle & (channel.channel_arrival_gps_ns < down_ns)]
+            after = channel.channel_arrival_gps_ns[from_vehicle & (channel.channel_arrival_gps_ns >= up_ns)]
+            assert before.size and after.size > 0.8 * 10 * ((finals[peer].channel_arrival_gps_ns.max() - up_ns) / 1e9 - 3.0)
+            timeline[f"{vehicle}->{peer}"] = {
+                "last_fresh_arrival_before_down_s": (before.max() - start_ns) / 1e9,
+                "first_fresh_arrival_after_up_s": (after.min() - start_ns) / 1e9,
+                "reconnection_delay_s": (after.min() - up_ns) / 1e9,
+                "s_nodes_gone_after_last_share_s": gone_s,
+                "fused_again_after_gap_s": back[0]["gap_s"],
+                "stale_rejected": int(metrics[peer]["packets"]["rejected"]["stale"]),
+            }
+            assert (after.min() - up_ns) / 1e9 < 10.0
+    (hosted.out / "partition_timeline.json").write_text(json.dumps(timeline, indent=2))
+    print(json.dumps(timeline, indent=2))
