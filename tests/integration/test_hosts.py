@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -28,6 +30,7 @@ from tests.integration.netns import NetnsHosts, netns_unavailable
 from tests.integration.support import builtin_excerpt, launch, launcher_event, read_metrics, wait_for
 from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, decode_record_message
 from vehicle_agent.transport.records import read_records
+from vehicle_agent.transport.session import free_tcp_port
 
 pytestmark = pytest.mark.integration
 
@@ -309,3 +312,56 @@ def test_a_partitioned_host_runs_alone_and_reconnects(partitioned_run: tuple[Hos
             assert (after.min() - up_ns) / 1e9 < 10.0
     (hosted.out / "partition_timeline.json").write_text(json.dumps(timeline, indent=2))
     print(json.dumps(timeline, indent=2))
+
+
+def test_a_vehicle_on_another_host_that_dies_is_restarted_there(excerpt: Path, tmp_path: Path) -> None:
+    """One host daemon beside the coordinator on loopback (no namespaces needed): its vehicle is
+    SIGKILLed during a realtime run with --restart 1; the coordinator learns of the death from the
+    host's report and has the host start it again."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    hosts_file = write_hosts_file(tmp_path / "hosts.toml", {"h1": ["iv_3"]})
+    out, host_log = tmp_path / "run", tmp_path / "h1.log"
+    daemon_command = [
+        sys.executable,
+        "-m",
+        "launcher",
+        "host",
+        "--connect",
+        endpoint,
+        "--name",
+        "h1",
+        "--work-dir",
+        str(tmp_path / "h1"),
+        "--once",
+    ]
+    run_command = [sys.executable, "-m", "launcher", "run", "--scenario", f"file:{excerpt}", "--mode", "realtime", "--restart", "1"]
+    with open(host_log, "wb") as log_file:
+        daemon = subprocess.Popen(daemon_command, stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        run = subprocess.Popen(
+            [*run_command, "--hosts", str(hosts_file), "--listen", endpoint, "--out", str(out), "--no-progress"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            stdin=subprocess.DEVNULL,
+        )
+        try:
+            assert wait_for(lambda: launcher_event(out, "realtime_start") is not None, timeout_s=RUN_TIMEOUT_S), "the run never started"
+            time.sleep(3.0)
+            [spawned] = [e for e in log_events(host_log) if e["event"] == "vehicle_spawned"]
+            os.kill(spawned["pid"], signal.SIGKILL)
+            _, stderr = run.communicate(timeout=RUN_TIMEOUT_S)
+            daemon_code = daemon.wait(timeout=30.0)
+        finally:
+            for process in (run, daemon):
+                if process.poll() is None:
+                    process.kill()
+                    process.wait()
+    assert run.returncode == 0, stderr[-3000:]
+    assert daemon_code == 0
+    restarted = launcher_event(out, "vehicle_restarted")
+    assert restarted is not None and restarted["vehicle"] == "iv_3" and restarted["exit_code"] == -signal.SIGKILL
+    starts = [(e["start"], e["pid"]) for e in log_events(host_log) if e["event"] == "vehicle_spawned"]
+    assert [start for start, _ in starts] == [1, 2] and restarted["pid"] == starts[1][1]
+    metrics = read_metrics(out)["vehicles"]
+    assert metrics["iv_3"]["restarts"] == 1 and metrics["iv_3"]["status"] == "finished"
+    assert "restarted it" in stderr
