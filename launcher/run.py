@@ -1,4 +1,5 @@
 """One run of a scenario: router, collector and one process per vehicle, clock, shutdown (scoring: launcher/scoring.py).
+With a hosts file some vehicles run on host daemons of other machines (launcher/hosts.py).
 
 Run directory layout:
     scenario.npz            the unified scenario every process replays
