@@ -19,7 +19,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("launcher",),
     ("vehicle_agent.__main__", "vehicle_agent.cli"),
     ("vehicle_agent.runtime",),
-    ("vehicle_agent.inbox",),
+    ("vehicle_agent.inbox", "vehicle_agent.peer_watch"),
     ("vehicle_agent.collaboration",),
     ("vehicle_agent.codec",),
     ("schemas",),
