@@ -66,6 +66,16 @@ def run(
         "--restart",
         help="Realtime: start a vehicle that died again, up to N times (a new process that rejoins the running fleet).",
     ),
+    authority_key: Path | None = typer.Option(
+        None,
+        "--authority-key",
+        dir_okay=False,
+        help="File with the run authority's Ed25519 key (the 32-byte seed as 64 hex digits), which certifies every vehicle's key "
+        "(default: a key derived from --seed, for reproducible test fleets).",
+    ),
+    revoke: list[str] = typer.Option(
+        [], "--revoke", help="Revoke every certificate of this vehicle (repeatable; adds to the fleet file's [revocation])."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Run one scenario with one OS process per intelligent vehicle, then print its results table.
@@ -91,6 +101,8 @@ def run(
                 show_progress=progress,
                 on_failure=on_failure,
                 restarts=restart,
+                authority_key_path=authority_key,
+                revoked_vehicles=tuple(revoke),
             )
             profiles = [name.strip() for name in netem.split(",")] if netem else []
             if any(not name for name in profiles):

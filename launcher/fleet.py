@@ -19,7 +19,13 @@ every "random" phase is drawn (`with_resolved_phases`), so each agent config sta
 
 Every vehicle signs its packets with its own Ed25519 key: the one its [[vehicle]] table (or
 [defaults], for a one-vehicle fleet) names in `link.signing_key_hex`, otherwise one derived from
-the run seed and the vehicle id. Each vehicle is given the public keys of all its peers.
+the run seed and the vehicle id. The launcher, the run's authority, certifies each vehicle's key
+(launcher/certificates.py); peers fetch each other's certificates at run time. A top-level
+table revokes certificates:
+
+    [revocation]
+    vehicles = ["iv_3"]                      # every certificate of these vehicles
+    certificates = ["<16 hex digits>"]       # single certificates, by digest
 
 Without a fleet file (or without [[vehicle]] tables) every IV of the scenario runs as
 `iv_<k>` with the defaults.
@@ -35,8 +41,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from launcher.certificates import FleetCertificates, Revocation, with_fleet_certificates
 from netem.channel import profile_clock_overrides
-from vehicle_agent.codec.signing import derive_private_key, key_from_hex, key_to_hex, public_key_of
+from vehicle_agent.codec.certificates import Authority
 from vehicle_agent.config import (
     PHASE_ALIGNED,
     PHASE_RANDOM,
@@ -78,6 +85,7 @@ class FleetSpec:
     source: str  # what errors call it: "fleet file <path>"
     defaults: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     vehicles: tuple[VehicleEntry, ...] = ()
+    revocation: Revocation = dataclasses.field(default_factory=Revocation)  # the file's [revocation] table
 
     @classmethod
     def load(cls, path: Path) -> FleetSpec:
@@ -87,9 +95,10 @@ class FleetSpec:
     def parse(cls, data: Mapping[str, Any] | None, source: str = "fleet file") -> FleetSpec:
         """The fleet in `data` (a parsed TOML document); ValueError naming the source, the table and the key."""
         data = data or {}
-        unknown = set(data) - {"defaults", "vehicle"}
+        unknown = set(data) - {"defaults", "vehicle", "revocation"}
         if unknown:
-            raise ValueError(f"{source}: unknown top-level keys {sorted(unknown)}; expected [defaults] and [[vehicle]]")
+            raise ValueError(f"{source}: unknown top-level keys {sorted(unknown)}; expected [defaults], [[vehicle]] and [revocation]")
+        revocation = Revocation.parse(data["revocation"], source) if "revocation" in data else Revocation()
         defaults = dict(data.get("defaults", {}))
         _check_reserved(defaults, f"{source} [defaults]")
         _check_keys(defaults, AgentConfig, f"{source} [defaults]", RESERVED_FIELDS)
@@ -110,7 +119,7 @@ class FleetSpec:
         ids = [entry.vehicle_id for entry in entries]
         if len(set(ids)) != len(ids):
             raise ValueError(f"{source}: vehicle ids must be unique, got {ids}")
-        return cls(source, defaults, tuple(entries))
+        return cls(source, defaults, tuple(entries), revocation)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,7 +212,10 @@ def resolve_agent_configs(
     router_endpoint: str,
     mode: str,
     seed: int,
+    certificates: FleetCertificates | None = None,
 ) -> list[AgentConfig]:
+    """certificates: the authority and window the vehicles' certificates get (None: the seed's
+    authority, valid at any time: for tools and tests)."""
     ids = tuple(v.vehicle_id for v in vehicles)
     configs = []
     for vehicle in vehicles:
@@ -221,21 +233,9 @@ def resolve_agent_configs(
         config = from_mapping(AgentConfig, data, vehicle.source)
         # a profile file the fleet gives this vehicle sets its clock as --netem would
         configs.append(with_profile_clock(config, profile_clock_overrides(config.link.channel_profile)))
-    return _with_fleet_keys(configs, seed)
-
-
-def _with_fleet_keys(configs: list[AgentConfig], seed: int) -> list[AgentConfig]:
-    """Give every vehicle a signing key (its own or a derived one) and all its peers' public keys."""
-    private = {c.vehicle_id: c.link.signing_key_hex or key_to_hex(derive_private_key(seed, c.vehicle_id)) for c in configs}
-    if len(set(private.values())) != len(private):
-        raise ValueError("fleet file: two vehicles share a signing key (link.signing_key_hex); every vehicle needs its own")
-    public = {vehicle: key_to_hex(public_key_of(key_from_hex(key))) for vehicle, key in private.items()}
-    keyed = []
-    for config in configs:
-        peers_public = {peer: public[peer] for peer in config.peers}
-        link = dataclasses.replace(config.link, signing_key_hex=private[config.vehicle_id], peer_public_keys=peers_public)
-        keyed.append(dataclasses.replace(config, link=link))
-    return keyed
+    if certificates is None:
+        certificates = FleetCertificates(Authority.from_seed(seed), -(2**63), 2**63 - 1)
+    return with_fleet_certificates(configs, seed, certificates)
 
 
 def _object_id(entry: VehicleEntry, scenario: Scenario) -> int:
@@ -255,8 +255,11 @@ def _check_reserved(settings: dict[str, Any], where: str) -> None:
     if reserved:
         raise ValueError(f"{where}: {sorted(reserved)} are set by the launcher, not the fleet file")
     link = settings.get("link")
-    if isinstance(link, dict) and "peer_public_keys" in link:
-        raise ValueError(f"{where}: link.peer_public_keys is set by the launcher from the vehicles' signing keys")
+    launcher_set = sorted({"certificate_hex", "authority_public_key_hex"} & set(link)) if isinstance(link, dict) else []
+    if launcher_set:
+        raise ValueError(
+            f"{where}: link.{launcher_set[0]} is set by the launcher, the run's authority (revoke certificates in [revocation])"
+        )
 
 
 def _check_keys(settings: dict[str, Any], cls: Any, where: str, reserved: frozenset[str] = frozenset(), prefix: str = "") -> None:

@@ -22,6 +22,7 @@ import zenoh
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+from launcher.certificates import FleetCertificates, Revocation, reissued_for_incarnation
 from launcher.collector import CollectorConfig
 from launcher.emulation import EmulationError, LockstepEmulation
 from launcher.evaluation.evaluate import EvaluationConfig
@@ -42,6 +43,7 @@ from launcher.supervisor import Supervisor
 from netem.channel import make_channel
 from vehicle_agent import compiled
 from vehicle_agent.clock import LocalClock
+from vehicle_agent.codec.certificates import Authority
 from vehicle_agent.collaboration.layer import warm_up_steps
 from vehicle_agent.config import MAX_INCARNATIONS, AgentConfig, RunMode
 from vehicle_agent.prediction.kalman_calibration import load_calibration
@@ -120,6 +122,8 @@ class RunOptions:
     show_progress: bool = True
     on_failure: FailurePolicy = FailurePolicy.CONTINUE  # a vehicle that dies: run on without it, or stop the run
     restarts: int = 0  # realtime: start a vehicle that died again, up to this many times
+    authority_key_path: Path | None = None  # the run authority's key file (None: derived from the seed)
+    revoked_vehicles: tuple[str, ...] = ()  # --revoke: every certificate of these vehicles is refused
 
     def __post_init__(self) -> None:
         if self.startup_timeout_s <= 0 or self.tick_timeout_s <= 0:
@@ -163,6 +167,7 @@ class _Launcher:
         self.rejoining: dict[str, float] = {}  # restarted vehicles not yet up (perf_counter of the restart)
         self.start_message: Start | None = None  # realtime: what a restarted vehicle is told when it is up
         self.configs: dict[str, AgentConfig] = {}
+        self.certificates: FleetCertificates | None = None  # the run's authority, once the inputs are read
         self._router: zenoh.Session | None = None
         self.emulated_ns: int | None = None  # how far the run got in GPS time (the emulation's, or realtime's clock)
         self._started = time.perf_counter()
@@ -206,6 +211,7 @@ class _Launcher:
         scenario = resolve_scenario(options.scenario, options.seed)
         scenario_path = self.run_dir / "scenario.npz"
         vehicles = fleet_vehicles(fleet, scenario)
+        self.certificates = self._fleet_certificates(fleet, scenario)
         endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         configs = resolve_agent_configs(
             vehicles,
@@ -214,6 +220,7 @@ class _Launcher:
             router_endpoint=endpoint,
             mode=options.mode.value,
             seed=options.seed,
+            certificates=self.certificates,
         )
         if options.fusion_method is not None:
             configs = with_fusion(configs, options.fusion_method)
@@ -414,6 +421,8 @@ class _Launcher:
         run's Start once it is up (_rejoin_ready); its peers take its fresh sequence space."""
         incarnation = supervisor.processes[name].starts  # the n-th start is incarnation n - 1
         config = dataclasses.replace(self.configs[name], incarnation=incarnation)
+        if self.certificates is not None:  # a new life: a new key, certified for its incarnation
+            config = reissued_for_incarnation(config, self.certificates.authority)
         self.configs[name] = config
         config.save(self.run_dir / "configs" / f"{name}.json")
         self.ready.discard(name)
@@ -422,6 +431,15 @@ class _Launcher:
         message = self.failure_messages.pop(name, f"exit code {code}")
         self.log("vehicle_restarted", vehicle=name, exit_code=code, reason=message, incarnation=incarnation, pid=process.pid)
         self.console.print(f"{name} died ({message}); restarted it (restart {incarnation} of {self.options.restarts})", markup=False)
+
+    def _fleet_certificates(self, fleet: FleetSpec | None, scenario: Scenario) -> FleetCertificates:
+        """The run's authority (the user's key file, or the seed's), valid over the scenario, and
+        the revocation list (the fleet file's and --revoke)."""
+        options = self.options
+        path = options.authority_key_path
+        authority = Authority.from_key_file(path) if path is not None else Authority.from_seed(options.seed)
+        revocation = (fleet.revocation if fleet is not None else Revocation()).with_vehicles(options.revoked_vehicles)
+        return FleetCertificates.for_scenario(scenario, authority, revocation)
 
     def _rejoin_ready(self) -> None:
         """Tell each restarted vehicle that is up again the run's Start, on its own tick key."""

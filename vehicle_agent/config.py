@@ -392,8 +392,11 @@ class LinkConfig:
 
     Keys are Ed25519, hex-encoded: `signing_key_hex` is the 32-byte private seed of this vehicle
     (from the fleet file, or derived by the launcher from the run seed and the vehicle id when
-    the fleet file names none) and `peer_public_keys` the 32-byte public keys of its peers (set by
-    the launcher from the fleet's keys). Packets from senders without a key are rejected.
+    the fleet file names none). The launcher, the run's authority, sets `certificate_hex` (this
+    vehicle's certificate of that key, vehicle_agent/codec/certificates.py) and
+    `authority_public_key_hex`; peers' certificates are fetched at run time and checked against
+    it. `revoked_vehicles` (every certificate of those vehicles) and `revoked_certificates`
+    (digests, 16 hex digits) are refused (the fleet file's [revocation], or --revoke).
     """
 
     broadcast_rate_hz: float = 10.0
@@ -401,7 +404,10 @@ class LinkConfig:
     max_packet_bytes: int = MAX_PACKET_BYTES  # every broadcast, signature included
     channel_profile: str = "none"  # netem profile applied to packets this vehicle receives (netem.channel.make_channel)
     signing_key_hex: str | None = None
-    peer_public_keys: dict[str, str] = dataclasses.field(default_factory=dict)
+    certificate_hex: str | None = None
+    authority_public_key_hex: str | None = None
+    revoked_vehicles: list[str] = dataclasses.field(default_factory=list)
+    revoked_certificates: list[str] = dataclasses.field(default_factory=list)
     max_packet_age_s: float = 1.0  # older than this (GPS time) when usable: rejected as stale
     future_tolerance_s: float = 0.2  # dated further ahead than this: rejected as future
 
@@ -417,10 +423,35 @@ class LinkConfig:
             raise ValueError("link.max_packet_age_s must be positive and link.future_tolerance_s >= 0")
         if self.signing_key_hex is not None:
             _check_key_hex(self.signing_key_hex, "link.signing_key_hex")
-        if not isinstance(self.peer_public_keys, dict):
-            raise ValueError(f"link.peer_public_keys must be a mapping of peer id to hex key, got {type(self.peer_public_keys).__name__}")
-        for peer, key in self.peer_public_keys.items():
-            _check_key_hex(key, f"link.peer_public_keys[{peer!r}]")
+        if self.authority_public_key_hex is not None:
+            _check_key_hex(self.authority_public_key_hex, "link.authority_public_key_hex")
+        if self.certificate_hex is not None:
+            _check_certificate_hex(self.certificate_hex)
+        _check_revocation(self.revoked_vehicles, self.revoked_certificates)
+
+
+def _check_certificate_hex(value: object) -> None:
+    from vehicle_agent.codec.certificates import CertificateError, certificate_from_hex
+
+    try:
+        certificate_from_hex(str(value)) if isinstance(value, str) else certificate_from_hex("")
+    except CertificateError as error:
+        raise ValueError(f"link.certificate_hex is not a certificate: {error}") from None
+
+
+def _check_revocation(vehicles: object, digests: object) -> None:
+    """Revocation lists: vehicle ids, and certificate digests of 16 hex digits."""
+    from vehicle_agent.codec.certificates import CertificateError, digest_from_hex
+
+    if not isinstance(vehicles, list) or not all(isinstance(v, str) and v for v in vehicles):
+        raise ValueError(f"link.revoked_vehicles must be a list of vehicle ids, got {vehicles!r}")
+    if not isinstance(digests, list):
+        raise ValueError(f"link.revoked_certificates must be a list of certificate digests (16 hex digits), got {digests!r}")
+    for digest in digests:
+        try:
+            digest_from_hex(digest)
+        except CertificateError as error:
+            raise ValueError(f"link.revoked_certificates: {error}") from None
 
 
 def _check_key_hex(value: object, name: str) -> None:

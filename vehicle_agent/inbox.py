@@ -11,7 +11,14 @@ Checks, in order, each rejection counted under its reason (REJECTION_REASONS):
               at most Admission.max_rate_hz packets per second of the receiver's time, bursts of
               Admission.burst); only then the signature (`bad_signature`, the costly step), the
               rest of the decode (`out_of_range`, ...; vehicle_agent.codec) and the sequence again
-              under the lock (another thread may have taken it meanwhile). A flood of garbage,
+              under the lock (another thread may have taken it meanwhile). With certificates
+              (vehicle_agent/codec/certificates.py) the certificate lookup comes between admission
+              and signature: a cached digest is a dict lookup; an unknown one holds the packet
+              (at most MAX_HELD_PER_SENDER a sender) while the sender's certificate is fetched
+              (`fetch_certificate`, asynchronous, at most Admission.fetch_rate_hz a sender), and a
+              held packet counts as not yet received (`wait_for`) until it is verified; the
+              fetch's outcome lets it through or counts it (`unknown_certificate`,
+              `revoked_certificate`, ...). A flood of garbage,
               replays or strangers' packets thus costs a header parse each, and forged packets
               under a peer's name at most its bucket's rate of verifications (they can starve that
               peer's own packets: without a link-layer identity nothing tells them apart);
@@ -33,15 +40,17 @@ import time
 from collections.abc import Callable, Mapping
 
 import numpy as np
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 from netem.channel import ChannelModel
-from vehicle_agent.codec.packet import ADMISSION_REASONS, ForecastPacket, PacketError, decode_packet
+from vehicle_agent.codec.certificates import CertificateStore
+from vehicle_agent.codec.packet import ADMISSION_REASONS, CertificateKey, CertificateUnknown, ForecastPacket, PacketError, decode_packet
 from vehicle_agent.codec.packet import REASONS as DECODE_REASONS
 from vehicle_agent.codec.signing import PacketVerifier
 
 # Every reason the receive path can count, so metrics.json lists them all (zeros included).
 REJECTION_REASONS = (
-    *DECODE_REASONS,
+    *DECODE_REASONS,  # the certificate reasons included
     *ADMISSION_REASONS,
     "stale",
     "future",
@@ -69,10 +78,29 @@ class Admission:
 
     max_rate_hz: float = 50.0
     burst: float = 25.0
+    # certificate fetches for unknown digests, per sender: a flood of random digests asks little
+    fetch_rate_hz: float = 0.5
+    fetch_burst: float = 2.0
 
     def __post_init__(self) -> None:
         if not (self.max_rate_hz > 0 and self.burst >= 1):
             raise ValueError(f"max_rate_hz must be positive and burst >= 1, got {self.max_rate_hz}, {self.burst}")
+        if not (self.fetch_rate_hz > 0 and self.fetch_burst >= 1):
+            raise ValueError(f"fetch_rate_hz must be positive and fetch_burst >= 1, got {self.fetch_rate_hz}, {self.fetch_burst}")
+
+
+MAX_HELD_PER_SENDER = 32  # packets held per sender while its certificate is fetched
+
+
+@dataclasses.dataclass(frozen=True)
+class _Held:
+    """A packet waiting for its sender's certificate, with what accept() was given."""
+
+    payload: bytes
+    send_ns: int
+    receiver_xy: tuple[float, float] | Callable[[int], tuple[float, float]]
+    received_ns: int | None
+    now_ns: int
 
 
 @dataclasses.dataclass(order=True)
@@ -149,9 +177,11 @@ class Inbox:
         verifier: PacketVerifier | None = None,
         freshness: Freshness = Freshness(),
         admission: Admission = Admission(),
+        certificates: CertificateStore | None = None,
     ) -> None:
         """verifier: the peers' public keys; None accepts unsigned packets (unit tests and tools
-        only: the agent always passes one)."""
+        only: the agent passes `certificates` instead). certificates: the receiver's certificate
+        store; the agent then sets `fetch_certificate` and reports fetches to certificate_fetched."""
         self.receiver_id = receiver_id
         self.peers = set(peers)
         self.channel = channel
@@ -172,6 +202,15 @@ class Inbox:
         self.after_close = 0  # packets that arrived after it (beyond the receiver's run)
         # the pose of each peer in its latest packet a cycle used (deterministic: never one still in flight)
         self.peer_xy: dict[str, tuple[float, float]] = {}
+        self.certificates = certificates
+        # asks for a sender's certificate; must not block (the agent's fetcher answers certificate_fetched)
+        self.fetch_certificate: Callable[[str], None] | None = None
+        self._held: dict[str, list[_Held]] = {}
+        self._fetching: set[str] = set()
+        self._fetch_tokens: dict[str, tuple[float, int]] = {}
+        self.certificate_counters: collections.Counter[str] = collections.Counter()  # fetches asked, answered, failed
+        # peers revoked as vehicles: none of their packets can pass, so wait_for does not wait on them
+        self._revoked_peers = frozenset() if certificates is None else self.peers & certificates.revoked_vehicles
 
     def accept(
         self,
@@ -187,15 +226,33 @@ class Inbox:
         only for a packet that passed every check). received_ns: in realtime, when it really
         arrived: it is usable from the later of that and the channel model's arrival time (the
         real link's own delay is never hidden). now_ns: the receiver's time, for the rate limit
-        (default: received_ns, else send_ns).
+        and the certificates' validity (default: received_ns, else send_ns).
         """
+        self._accept(payload, send_ns, receiver_xy, received_ns, now_ns, held=False)
+
+    def _accept(
+        self,
+        payload: bytes,
+        send_ns: int,
+        receiver_xy: tuple[float, float] | Callable[[int], tuple[float, float]],
+        received_ns: int | None,
+        now_ns: int | None,
+        held: bool,
+    ) -> None:
+        """accept(); `held`: a packet that was held for its certificate (admitted already, not held again)."""
         if self.closed:
             with self._cond:
                 self.after_close += 1
             return
         admission_ns = now_ns if now_ns is not None else (received_ns if received_ns is not None else send_ns)
         try:
-            packet = decode_packet(payload, self.verifier, lambda sender, sequence: self._admit(sender, sequence, admission_ns))
+            admit = None if held else lambda sender, sequence: self._admit(sender, sequence, admission_ns)
+            packet = decode_packet(payload, self.verifier, admit, self._certificate_key(admission_ns))
+        except CertificateUnknown as error:
+            if held or not self._hold(error.sender_id, _Held(payload, send_ns, receiver_xy, received_ns, admission_ns)):
+                with self._cond:
+                    self.rejected[error.reason] += 1
+            return
         except PacketError as error:
             with self._cond:
                 self.rejected[error.reason] += 1
@@ -234,13 +291,98 @@ class Inbox:
 
     def close(self) -> None:
         """Take no more packets (counted in after_close): from here on the logs and counters are
-        fixed, so the final record can read them while Zenoh's threads still deliver."""
+        fixed, so the final record can read them while Zenoh's threads still deliver. Packets
+        still held for a certificate are counted as unknown_certificate."""
         with self._cond:
             self.closed = True
+            still_held = sum(len(items) for items in self._held.values())
+            if still_held:
+                self.rejected["unknown_certificate"] += still_held
+            self._held.clear()
+
+    # --- certificates ---------------------------------------------------------------------------
+
+    def _certificate_key(self, now_ns: int) -> CertificateKey | None:
+        store = self.certificates
+        if store is None:
+            return None
+
+        def key_of(sender: str, digest: int) -> Ed25519PublicKey | str:
+            if sender not in self.peers:  # before any certificate work: strangers are never fetched
+                return "unknown_sender"
+            with self._cond:
+                return store.lookup(sender, digest, now_ns)
+
+        return key_of
+
+    def _hold(self, sender: str, item: _Held) -> bool:
+        """Keep a packet whose certificate is unknown while the sender's certificate is fetched;
+        False when it cannot be held (no fetcher, fetches over the sender's budget, hold full)."""
+        ask = False
+        with self._cond:
+            if self.closed or self.fetch_certificate is None:
+                return False
+            if sender not in self._fetching:
+                rate, burst = self.admission.fetch_rate_hz, self.admission.fetch_burst
+                tokens, at_ns = self._fetch_tokens.get(sender, (burst, item.now_ns))
+                tokens = min(burst, tokens + max(item.now_ns - at_ns, 0) * 1e-9 * rate)
+                if tokens < 1.0:
+                    self._fetch_tokens[sender] = (tokens, max(at_ns, item.now_ns))
+                    self.certificate_counters["fetch_rate_limited"] += 1
+                    return False
+                self._fetch_tokens[sender] = (tokens - 1.0, max(at_ns, item.now_ns))
+                self._fetching.add(sender)
+                self.certificate_counters["fetches"] += 1
+                ask = True
+            held = self._held.setdefault(sender, [])
+            if len(held) >= MAX_HELD_PER_SENDER:
+                self.certificate_counters["hold_full"] += 1
+                return False
+            held.append(item)
+            self.certificate_counters["held"] += 1
+        if ask:
+            self.fetch_certificate(sender)
+        return True
+
+    def certificate_fetched(self, sender: str, encoded: bytes | None, now_ns: int | None = None) -> None:
+        """The answer to fetch_certificate(sender): its certificate's bytes, or None (no answer in
+        time). A valid certificate is cached; then the sender's held packets go through the rest
+        of the checks (those naming another digest count as unknown_certificate). now_ns: in
+        realtime, the receiver's time now (a held packet is not usable before it was verified)."""
+        with self._cond:
+            if encoded is None:
+                self.certificate_counters["fetch_failed"] += 1
+            elif self.certificates is not None:
+                _, reason = self.certificates.add(sender, encoded)
+                self.certificate_counters["fetched" if reason is None else f"fetched_{reason}"] += 1
+            held = self._held.pop(sender, [])
+            self._fetching.discard(sender)
+        for item in held:
+            received_ns = item.received_ns if item.received_ns is None or now_ns is None else max(item.received_ns, now_ns)
+            self._accept(item.payload, item.send_ns, item.receiver_xy, received_ns, item.now_ns, held=True)
+        with self._cond:
+            self._cond.notify_all()
+
+    def certificate_summary(self) -> dict[str, int]:
+        """Counters for metrics.json: fetches asked, answered with a valid certificate (fetched) or
+        a refused one (fetched_<reason>), unanswered (fetch_failed) or not asked for the sender's
+        fetch budget (fetch_rate_limited); packets held for a fetch, or not held for a full hold;
+        certificates cached, and refused by reason."""
+        with self._cond:
+            counters = {
+                key: int(self.certificate_counters.get(key, 0))
+                for key in ("fetches", "fetched", "fetch_failed", "fetch_rate_limited", "held", "hold_full")
+            }
+            counters |= {key: int(n) for key, n in self.certificate_counters.items() if key not in counters}  # fetched_<reason>
+            if self.certificates is not None:
+                counters |= self.certificates.counters()
+        return counters
 
     def _admit(self, sender: str, sequence: int, now_ns: int) -> str | None:
         """The cheap checks before the signature: a sequence above the highest seen, and a token."""
         with self._cond:
+            if self.certificates is not None and sender not in self.peers:  # no per-sender state for strangers
+                return "unknown_sender"
             if sender in self._last_sequence and sequence <= self._last_sequence[sender]:
                 return "replayed"
             rate, burst = self.admission.max_rate_hz, self.admission.burst
@@ -260,7 +402,11 @@ class Inbox:
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while True:
-                missing = {peer: seq for peer, seq in expected_sequence.items() if peer in self.peers and self._last_sequence[peer] < seq}
+                missing = {
+                    peer: seq
+                    for peer, seq in expected_sequence.items()
+                    if peer in self.peers and peer not in self._revoked_peers and self._last_sequence[peer] < seq
+                }
                 remaining = deadline - time.monotonic()
                 if not missing or remaining <= 0:
                     return missing

@@ -24,9 +24,10 @@ import zenoh
 from netem.channel import make_channel
 from vehicle_agent import compiled
 from vehicle_agent.clock import RateGate
+from vehicle_agent.codec.certificates import Certificate, CertificateError, CertificateStore, certificate_from_hex, digest_from_hex
 from vehicle_agent.codec.packet import CLOCK_STD_UNKNOWN, ForecastPacket, encode_within_budget
 from vehicle_agent.codec.priority import LeftOutTracker, priority_order
-from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, key_from_hex
+from vehicle_agent.codec.signing import PacketSigner, key_from_hex
 from vehicle_agent.collaboration.layer import CollaborationLayer, CollaborativeOutput
 from vehicle_agent.config import SEQUENCE_INCARNATION_SHIFT, AgentConfig, RunMode
 from vehicle_agent.inbox import Freshness, Inbox
@@ -36,6 +37,7 @@ from vehicle_agent.process import log
 from vehicle_agent.scenario.model import Scenario
 from vehicle_agent.schedule import NO_NEXT_DUE_NS, capture_times_ns, deadline_summary
 from vehicle_agent.stack import StackOutput, VehicleStack
+from vehicle_agent.transport.certificate_exchange import CertificateFetcher, CertificateServer
 from vehicle_agent.transport.keys import COLLECTOR_NAME, RunKeys
 from vehicle_agent.transport.messages import (
     STAGE_COLLABORATE,
@@ -117,6 +119,7 @@ class AgentStats:
                 "left_out_targets": self.left_out_targets,
                 "budget_limited": self.budget_limited,
                 "usable": self.shares_usable,
+                "certificates": inbox.certificate_summary(),  # peers' certificates fetched, cached, refused
             },
             "runtime_ms": {
                 "individual_p50": _percentile(individual, 50),
@@ -129,6 +132,28 @@ class AgentStats:
             },
             "callback_errors": self.callback_errors,
         }
+
+
+def own_certificate(config: AgentConfig, signer: PacketSigner) -> tuple[Certificate, CertificateStore]:
+    """The vehicle's certificate (checked: its own, of its signing key) and its receiver-side
+    store (the authority's public key and the revocation list; an empty cache)."""
+    link = config.link
+    if link.certificate_hex is None or link.authority_public_key_hex is None:
+        raise AgentFailure(
+            f"vehicle {config.vehicle_id!r} has no certificate or authority key (link.certificate_hex, "
+            "link.authority_public_key_hex); the launcher issues them"
+        )
+    try:
+        certificate = certificate_from_hex(link.certificate_hex)
+    except CertificateError as error:
+        raise AgentFailure(f"vehicle {config.vehicle_id!r}: link.certificate_hex: {error}") from None
+    if certificate.vehicle_id != config.vehicle_id or certificate.public_key != signer.public_key_bytes:
+        raise AgentFailure(f"vehicle {config.vehicle_id!r}: its certificate is not of its own id and signing key")
+    authority = key_from_hex(link.authority_public_key_hex)
+    if CertificateStore(authority).add(config.vehicle_id, certificate.encode())[1] is not None:  # (revoked or not)
+        raise AgentFailure(f"vehicle {config.vehicle_id!r}: its certificate is not signed by the run's authority")
+    revoked = [digest_from_hex(digest) for digest in link.revoked_certificates]
+    return certificate, CertificateStore(authority, link.revoked_vehicles, revoked)
 
 
 def peak_rss_mb() -> float:
@@ -157,13 +182,11 @@ class AgentRuntime:
             raise AgentFailure(
                 f"vehicle {config.vehicle_id!r} has no signing key (link.signing_key_hex); the launcher sets one for every vehicle"
             )
-        unkeyed = sorted(set(config.peers) - set(link.peer_public_keys))
-        if unkeyed:
-            raise AgentFailure(f"vehicle {config.vehicle_id!r} has no public key for peers {unkeyed} (link.peer_public_keys)")
         self.signer = PacketSigner(key_from_hex(link.signing_key_hex))
-        verifier = PacketVerifier({peer: key_from_hex(key) for peer, key in link.peer_public_keys.items() if peer in config.peers})
+        self.certificate, store = own_certificate(config, self.signer)
         freshness = Freshness(max_age_ns=int(link.max_packet_age_s * 1e9), future_tolerance_ns=int(link.future_tolerance_s * 1e9))
-        self.inbox = Inbox(config.vehicle_id, config.peers, make_channel(config.link.channel_profile, config.seed), verifier, freshness)
+        channel = make_channel(config.link.channel_profile, config.seed)
+        self.inbox = Inbox(config.vehicle_id, config.peers, channel, None, freshness, certificates=store)  # peers' certificates: fetched
         compiled.warm_up(["codec"])  # compiled codec loops ready before the first packet arrives
         self.left_out = LeftOutTracker()
         self.broadcast_gate = RateGate(config.link.broadcast_rate_hz)
@@ -222,6 +245,11 @@ class AgentRuntime:
             self.stats.callback_errors += 1
             log("packet_callback_error", error=repr(error))
 
+    def _on_certificate(self, sender: str, encoded: bytes | None) -> None:
+        """A fetched certificate (on the fetcher's thread): cached if valid, the sender's held packets released."""
+        now_ns = self._realtime_gps_ns() if self.config.mode is RunMode.REALTIME else None
+        self.inbox.certificate_fetched(sender, encoded, now_ns)
+
     def _on_receipt(self, sample: zenoh.Sample) -> None:
         try:
             receipt = decode_message(sample.payload.to_bytes(), Receipt)
@@ -252,7 +280,12 @@ class AgentRuntime:
     def run(self) -> int:
         cfg = self.config
         session = zenoh.open(client_config(cfg.router_endpoint))
+        fetcher: CertificateFetcher | None = None
         try:
+            # own certificate served, peers' fetched on a worker thread, before any packet can arrive
+            certificate_server = CertificateServer(session, self.keys, cfg.vehicle_id, self.certificate.encode())
+            fetcher = CertificateFetcher(session, self.keys, self._on_certificate)
+            self.inbox.fetch_certificate = fetcher.request
             self._pred_pub = session.declare_publisher(
                 self.keys.pred(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True
             )
@@ -287,8 +320,11 @@ class AgentRuntime:
             alive_token.undeclare()
             for subscriber in subscribers:
                 subscriber.undeclare()
+            certificate_server.close()
             return 0
         finally:
+            if fetcher is not None:
+                fetcher.close()
             session.close()
 
     def _wait_for_alive(self, names: set[str], timeout_s: float) -> None:
@@ -488,6 +524,7 @@ class AgentRuntime:
             position_quantum_m=self.config.link.position_quantum_m,
             clock_offset_ns=clock.stated_offset_ns(stamp_ns),  # ... and the vehicle's estimate of its offset,
             clock_std_ns=CLOCK_STD_UNKNOWN if clock.stated_std_ns is None else clock.stated_std_ns,  # with its accuracy
+            certificate_digest=self.certificate.digest,
         )
         peers_xy = np.array(list(self.inbox.peer_xy.values()), dtype=np.float64).reshape(-1, 2)
         order = priority_order(forecasts, peers_xy, self.left_out.packets_since_sent(forecasts.target_id))

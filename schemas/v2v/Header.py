@@ -11,7 +11,7 @@ class Header(object):
 
     @classmethod
     def SizeOf(cls):
-        return 56
+        return 64
 
     # Header
     def Init(self, buf, pos):
@@ -24,30 +24,32 @@ class Header(object):
     # Header
     def ClockOffsetNs(self): return self._tab.Get(flatbuffers.number_types.Int64Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(16))
     # Header
-    def SenderXCm(self): return self._tab.Get(flatbuffers.number_types.Int32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(24))
+    def CertificateDigest(self): return self._tab.Get(flatbuffers.number_types.Uint64Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(24))
     # Header
-    def SenderYCm(self): return self._tab.Get(flatbuffers.number_types.Int32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(28))
+    def SenderXCm(self): return self._tab.Get(flatbuffers.number_types.Int32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(32))
     # Header
-    def Sequence(self): return self._tab.Get(flatbuffers.number_types.Uint32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(32))
+    def SenderYCm(self): return self._tab.Get(flatbuffers.number_types.Int32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(36))
     # Header
-    def StepS(self): return self._tab.Get(flatbuffers.number_types.Float32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(36))
+    def Sequence(self): return self._tab.Get(flatbuffers.number_types.Uint32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(40))
     # Header
-    def PositionQuantumM(self): return self._tab.Get(flatbuffers.number_types.Float32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(40))
+    def StepS(self): return self._tab.Get(flatbuffers.number_types.Float32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(44))
     # Header
-    def DictionaryId(self): return self._tab.Get(flatbuffers.number_types.Uint32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(44))
+    def PositionQuantumM(self): return self._tab.Get(flatbuffers.number_types.Float32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(48))
     # Header
-    def SenderYaw(self): return self._tab.Get(flatbuffers.number_types.Int16Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(48))
+    def DictionaryId(self): return self._tab.Get(flatbuffers.number_types.Uint32Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(52))
     # Header
-    def NTargets(self): return self._tab.Get(flatbuffers.number_types.Uint16Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(50))
+    def SenderYaw(self): return self._tab.Get(flatbuffers.number_types.Int16Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(56))
     # Header
-    def NSteps(self): return self._tab.Get(flatbuffers.number_types.Uint8Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(52))
+    def NTargets(self): return self._tab.Get(flatbuffers.number_types.Uint16Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(58))
     # Header
-    def Signature(self): return self._tab.Get(flatbuffers.number_types.Uint8Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(53))
+    def NSteps(self): return self._tab.Get(flatbuffers.number_types.Uint8Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(60))
     # Header
-    def ClockStd100us(self): return self._tab.Get(flatbuffers.number_types.Uint16Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(54))
+    def Signature(self): return self._tab.Get(flatbuffers.number_types.Uint8Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(61))
+    # Header
+    def ClockStd100us(self): return self._tab.Get(flatbuffers.number_types.Uint16Flags, self._tab.Pos + flatbuffers.number_types.UOffsetTFlags.py_type(62))
 
-def CreateHeader(builder, gpsSendTimeNs, predictionTimeNs, clockOffsetNs, senderXCm, senderYCm, sequence, stepS, positionQuantumM, dictionaryId, senderYaw, nTargets, nSteps, signature, clockStd100us):
-    builder.Prep(8, 56)
+def CreateHeader(builder, gpsSendTimeNs, predictionTimeNs, clockOffsetNs, certificateDigest, senderXCm, senderYCm, sequence, stepS, positionQuantumM, dictionaryId, senderYaw, nTargets, nSteps, signature, clockStd100us):
+    builder.Prep(8, 64)
     builder.PrependUint16(clockStd100us)
     builder.PrependUint8(signature)
     builder.PrependUint8(nSteps)
@@ -59,6 +61,7 @@ def CreateHeader(builder, gpsSendTimeNs, predictionTimeNs, clockOffsetNs, sender
     builder.PrependUint32(sequence)
     builder.PrependInt32(senderYCm)
     builder.PrependInt32(senderXCm)
+    builder.PrependUint64(certificateDigest)
     builder.PrependInt64(clockOffsetNs)
     builder.PrependInt64(predictionTimeNs)
     builder.PrependInt64(gpsSendTimeNs)

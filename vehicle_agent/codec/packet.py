@@ -1,8 +1,9 @@
-"""Encode and decode V2V forecast packets (schemas/v2v_packet.fbs, schema version 3).
+"""Encode and decode V2V forecast packets (schemas/v2v_packet.fbs, schema version 5).
 
 A packet is a FlatBuffers `Packet` (the body: header fields plus the targets as one zstd frame
 of quantized struct-of-arrays planes, see vehicle_agent/codec/planes.py), optionally followed by
-the Ed25519 signature of the body. Every packet fits `max_bytes` (default 1500, signature
+the Ed25519 signature of the body; a signed packet names its sender's certificate by digest
+(vehicle_agent/codec/certificates.py). Every packet fits `max_bytes` (default 1500, signature
 included): when the targets do not fit, a priority order (vehicle_agent/codec/priority.py)
 chooses which go out, and the rest are counted as left out; no buffer is ever truncated.
 
@@ -27,18 +28,21 @@ from collections.abc import Callable
 
 import flatbuffers
 import numpy as np
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 from schemas.v2v import Packet as fb_packet
 from schemas.v2v.Header import Header
 from schemas.v2v.Packet import Packet
 from schemas.v2v.SignatureScheme import SignatureScheme
 from vehicle_agent.codec import compression, planes
+from vehicle_agent.codec.certificates import CERTIFICATE_REASONS, NO_CERTIFICATE
 from vehicle_agent.codec.priority import priority_order as default_priority_order
 from vehicle_agent.codec.signing import SIGNATURE_BYTES, PacketSigner, PacketVerifier
 from vehicle_agent.config import MAX_PACKET_BYTES
 from vehicle_agent.prediction.forecast import ForecastSet
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 DEFAULT_MAX_BYTES = MAX_PACKET_BYTES
 DEFAULT_POSITION_QUANTUM_M = 0.08  # forecast positions within 0.04 m
 MAX_POSITION_QUANTUM_M = 0.1  # keeps the stated bound quantum / 2 <= 0.05 m
@@ -63,17 +67,19 @@ REASONS = (  # why a received buffer is rejected while decoding (the inbox count
     "unknown_sender",
     "bad_signature",
     "out_of_range",
+    *CERTIFICATE_REASONS,  # the sender's certificate (decode_packet's `certificate_key`)
 )
 # What a receiver's admission check (decode_packet's `admit`) may answer, before any signature is verified.
 ADMISSION_REASONS = ("replayed", "rate_limited")
 MIN_POSITION_QUANTUM_M = 0.001  # keeps the velocity lead prediction (in quanta) small
 # schemas.v2v.Header in one struct call: the same bytes as the generated CreateHeader and
 # accessors (tests/unit/schemas checks both ways) at a fraction of their 13 calls each.
-HEADER_STRUCT = struct.Struct("<qqqiiIffIhHBBH")
+HEADER_STRUCT = struct.Struct("<qqqQiiIffIhHBBH")
 if HEADER_STRUCT.size != Header.SizeOf():
     raise ImportError(
         f"HEADER_STRUCT packs {HEADER_STRUCT.size} bytes, the generated Header {Header.SizeOf()}: regenerate schemas/v2v or mend the struct"
     )
+_DIGEST_FIELD, _SEQUENCE_FIELD, _SCHEME_FIELD = 3, 6, 13  # HEADER_STRUCT's fields
 _MIN_BODY_BYTES = 12  # root offset, vtable, table offset: anything shorter is noise
 _PROPORTIONAL_STEPS = 3  # budget fitting: encodes guided by the size per target, then bisection
 _MAX_FIT_ENCODES = 8
@@ -87,6 +93,21 @@ class PacketError(ValueError):
             raise ValueError(f"unknown rejection reason {reason!r} (one of {', '.join(REASONS + ADMISSION_REASONS)})")
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
+
+
+class CertificateUnknown(PacketError):
+    """A packet whose certificate the receiver has not (yet) got: `sender_id` and `digest` say
+    which one to fetch; the packet may be decoded again once it is cached."""
+
+    def __init__(self, sender_id: str, digest: int, sequence: int) -> None:
+        super().__init__("unknown_certificate", f"certificate {digest:016x} of {sender_id!r} is not cached")
+        self.sender_id = sender_id
+        self.digest = digest
+        self.sequence = sequence
+
+
+# decode_packet's certificate_key(sender_id, digest): the sender's public key, or a rejection reason
+CertificateKey = Callable[[str, int], Ed25519PublicKey | str]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -104,6 +125,7 @@ class ForecastPacket:
     # CLOCK_STD_UNKNOWN: an unsynchronised sender that states no offset
     clock_std_ns: int = 0
     schema_version: int = SCHEMA_VERSION
+    certificate_digest: int = NO_CERTIFICATE  # the sender's certificate (0: none; unsigned packets)
     authenticated: bool = False  # decoded: the signature was checked by a PacketVerifier
 
 
@@ -295,6 +317,7 @@ def _serialize(
             packet.gps_send_time_ns,
             forecasts.prediction_time_ns,
             packet.clock_offset_ns,
+            packet.certificate_digest,
             x_cm,
             y_cm,
             packet.sequence,
@@ -341,9 +364,12 @@ def create_header(builder: flatbuffers.Builder, *fields: object) -> int:
 
 
 def decode_packet(
-    buffer: bytes, verifier: PacketVerifier | None = None, admit: Callable[[str, int], str | None] | None = None
+    buffer: bytes,
+    verifier: PacketVerifier | None = None,
+    admit: Callable[[str, int], str | None] | None = None,
+    certificate_key: CertificateKey | None = None,
 ) -> ForecastPacket:
-    """Parse, authenticate (when `verifier` is given) and validate one packet.
+    """Parse, authenticate (when `verifier` or `certificate_key` is given) and validate one packet.
 
     With a verifier, only signed packets from its known senders pass. Any defect raises
     PacketError with a reason from REASONS; nothing else is ever raised.
@@ -351,9 +377,13 @@ def decode_packet(
     admit(sender_id, sequence): the receiver's cheap checks (replay, rate limit), asked once the
     header parsed and the sender is known, before the signature is verified (the costly step);
     a reason of ADMISSION_REASONS it returns rejects the packet.
+
+    certificate_key(sender_id, digest): after admission, the public key of the certificate the
+    packet names (a cache lookup), or a reason of CERTIFICATE_REASONS; "unknown_certificate"
+    raises CertificateUnknown, which tells the receiver what to fetch. Only signed packets pass.
     """
     try:
-        return _decode(bytes(buffer), verifier, admit)
+        return _decode(bytes(buffer), verifier, admit, certificate_key)
     except PacketError:
         raise
     except planes.PlaneError as error:
@@ -362,7 +392,12 @@ def decode_packet(
         raise PacketError("undecodable", f"{type(error).__name__}: {error}") from error
 
 
-def _decode(buffer: bytes, verifier: PacketVerifier | None, admit: Callable[[str, int], str | None] | None) -> ForecastPacket:
+def _decode(
+    buffer: bytes,
+    verifier: PacketVerifier | None,
+    admit: Callable[[str, int], str | None] | None,
+    certificate_key: CertificateKey | None,
+) -> ForecastPacket:
     if len(buffer) < _MIN_BODY_BYTES:
         raise PacketError("undecodable", f"{len(buffer)} bytes cannot hold a packet")
     root = Packet.GetRootAs(buffer, 0)
@@ -370,7 +405,7 @@ def _decode(buffer: bytes, verifier: PacketVerifier | None, admit: Callable[[str
     if version != SCHEMA_VERSION:
         raise PacketError("unknown_schema_version", f"schema version {version}, expected {SCHEMA_VERSION}")
     fields = _header_fields(root)
-    scheme = fields[12]
+    scheme = fields[_SCHEME_FIELD]
     body, signature = buffer, b""
     if scheme == SignatureScheme.Ed25519:
         if len(buffer) < _MIN_BODY_BYTES + SIGNATURE_BYTES:
@@ -379,7 +414,7 @@ def _decode(buffer: bytes, verifier: PacketVerifier | None, admit: Callable[[str
         # Parse again from the body alone: no field may be read from outside the signed bytes.
         root = Packet.GetRootAs(body, 0)
         fields = _header_fields(root)
-        if root.SchemaVersion() != version or fields[12] != SignatureScheme.Ed25519:
+        if root.SchemaVersion() != version or fields[_SCHEME_FIELD] != SignatureScheme.Ed25519:
             raise PacketError("undecodable", "the header reads differently without the signature")
     elif scheme != SignatureScheme.None_:
         raise PacketError("undecodable", f"unknown signature scheme {scheme}")
@@ -393,16 +428,19 @@ def _decode(buffer: bytes, verifier: PacketVerifier | None, admit: Callable[[str
         if scheme != SignatureScheme.Ed25519:
             raise PacketError("bad_signature", f"unsigned packet from {sender_id!r}; a signature is required")
     if admit is not None:
-        refused = admit(sender_id, int(fields[5]))  # the header's sequence
+        refused = admit(sender_id, int(fields[_SEQUENCE_FIELD]))
         if refused is not None:
-            raise PacketError(refused, f"packet {fields[5]} of {sender_id!r} not admitted")
+            raise PacketError(refused, f"packet {fields[_SEQUENCE_FIELD]} of {sender_id!r} not admitted")
     if verifier is not None and not verifier.verify(sender_id, body, signature):
         raise PacketError("bad_signature", f"the signature does not match {sender_id!r}'s key")
+    if certificate_key is not None:
+        _check_certified(certificate_key, sender_id, int(fields[_DIGEST_FIELD]), int(fields[_SEQUENCE_FIELD]), scheme, body, signature)
 
     (
         gps_send_time_ns,
         prediction_time_ns,
         clock_offset_ns,
+        certificate_digest,
         x_cm,
         y_cm,
         sequence,
@@ -450,8 +488,26 @@ def _decode(buffer: bytes, verifier: PacketVerifier | None, admit: Callable[[str
         clock_offset_ns=clock_offset_ns,
         clock_std_ns=CLOCK_STD_UNKNOWN if clock_std_100us == _CLOCK_STD_UNKNOWN_CODE else clock_std_100us * _CLOCK_STD_UNIT_NS,
         schema_version=version,
-        authenticated=verifier is not None,
+        certificate_digest=certificate_digest,
+        authenticated=verifier is not None or certificate_key is not None,
     )
+
+
+def _check_certified(
+    certificate_key: CertificateKey, sender_id: str, digest: int, sequence: int, scheme: int, body: bytes, signature: bytes
+) -> None:
+    """The certificate the packet names (a cache lookup), then its signature under that key."""
+    if scheme != SignatureScheme.Ed25519:
+        raise PacketError("bad_signature", f"unsigned packet from {sender_id!r}; a signature is required")
+    key = certificate_key(sender_id, digest)
+    if key == "unknown_certificate":
+        raise CertificateUnknown(sender_id, digest, sequence)
+    if isinstance(key, str):
+        raise PacketError(key, f"certificate {digest:016x} of {sender_id!r}")
+    try:
+        key.verify(signature, body)
+    except InvalidSignature:
+        raise PacketError("bad_signature", f"the signature does not match {sender_id!r}'s certified key") from None
 
 
 def _header_fields(root: Packet) -> tuple:

@@ -56,6 +56,10 @@ class RunKeys:
         """Collector -> agent: which of this vehicle's records are on disk (messages.Receipt)."""
         return f"{self.root}/receipt/{vehicle_id}"
 
+    def cert(self, vehicle_id: str) -> str:
+        """Queryable of one agent: its certificate (vehicle_agent/codec/certificates.py), for peers that meet its digest."""
+        return f"{self.root}/cert/{vehicle_id}"
+
     def alive(self, name: str) -> str:
         """Liveliness token: the process is up and its subscribers are declared."""
         return f"{self.root}/alive/{name}"

@@ -234,16 +234,21 @@ def test_load_fleet_file_missing(tmp_path: Path) -> None:
         FleetSpec.load(tmp_path / "missing.toml")
 
 
-def test_every_vehicle_gets_its_own_key_and_its_peers_public_keys(scenario: Scenario) -> None:
+def test_every_vehicle_gets_its_own_key_and_a_certificate_of_it(scenario: Scenario) -> None:
+    from vehicle_agent.codec.certificates import Authority, CertificateStore, certificate_from_hex
     from vehicle_agent.codec.signing import public_key_of
 
     configs = _resolve(fleet_vehicles(None, scenario))
     private = {c.vehicle_id: c.link.signing_key_hex for c in configs}
     assert all(private.values()) and len(set(private.values())) == len(configs)
+    authority = Authority.from_seed(3)  # _resolve's seed
     for config in configs:
-        assert set(config.link.peer_public_keys) == set(config.peers)
-        for peer, public_hex in config.link.peer_public_keys.items():
-            assert public_hex == public_key_of(bytes.fromhex(private[peer])).hex()
+        assert config.link.authority_public_key_hex == authority.public_key_bytes.hex()
+        assert config.link.certificate_hex is not None and config.link.signing_key_hex is not None
+        certificate = certificate_from_hex(config.link.certificate_hex)
+        assert certificate.vehicle_id == config.vehicle_id and certificate.serial == 0
+        assert certificate.public_key == public_key_of(bytes.fromhex(config.link.signing_key_hex))
+        assert CertificateStore(authority.public_key_bytes).add(config.vehicle_id, certificate.encode()) == (certificate.digest, None)
     # Derived keys are a function of (seed, vehicle id): the same fleet resolves to the same keys.
     assert [c.link.signing_key_hex for c in _resolve(fleet_vehicles(None, scenario))] == list(private.values())
 
@@ -255,8 +260,8 @@ def test_fleet_file_key_is_used_and_a_shared_key_is_refused(scenario: Scenario) 
     assert a.link.signing_key_hex == key and b.link.signing_key_hex != key
     with pytest.raises(ValueError, match="share a signing key"):
         _resolve(fleet_vehicles(FleetSpec.parse({"defaults": {"link": {"signing_key_hex": key}}}), scenario))
-    with pytest.raises(ValueError, match="peer_public_keys is set by the launcher"):
-        fleet_vehicles(FleetSpec.parse({"vehicle": [{"id": "a", "iv_index": 0, "link": {"peer_public_keys": {}}}]}), scenario)
+    with pytest.raises(ValueError, match="certificate_hex is set by the launcher"):
+        fleet_vehicles(FleetSpec.parse({"vehicle": [{"id": "a", "iv_index": 0, "link": {"certificate_hex": "00"}}]}), scenario)
     with pytest.raises(ValueError, match="64 hex digits"):
         _resolve(fleet_vehicles(FleetSpec.parse({"vehicle": [{"id": "a", "iv_index": 0, "link": {"signing_key_hex": "abc"}}]}), scenario))
 

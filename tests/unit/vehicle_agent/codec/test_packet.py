@@ -64,6 +64,7 @@ def _patch_header(buffer: bytes, **fields: object) -> bytes:
         "gps_send_time_ns",
         "prediction_time_ns",
         "clock_offset_ns",
+        "certificate_digest",
         "sender_x_cm",
         "sender_y_cm",
         "sequence",
@@ -74,6 +75,7 @@ def _patch_header(buffer: bytes, **fields: object) -> bytes:
         "n_targets",
         "n_steps",
         "signature",
+        "clock_std_100us",
     ]
     position = Packet.GetRootAs(buffer, 0).Header()._tab.Pos
     values = list(HEADER_STRUCT.unpack_from(buffer, position))
@@ -261,7 +263,7 @@ def test_decoding_is_thread_safe() -> None:
 def test_packets_use_the_shipped_dictionary() -> None:
     payload = encode_packet(make_packet(random_forecasts(np.random.default_rng(2), 5, 20)))
     assert compression.shipped_dictionary() is not None
-    assert HEADER_STRUCT.unpack_from(payload, Packet.GetRootAs(payload, 0).Header()._tab.Pos)[8] == compression.shipped_dictionary_id() != 0
+    assert HEADER_STRUCT.unpack_from(payload, Packet.GetRootAs(payload, 0).Header()._tab.Pos)[9] == compression.shipped_dictionary_id() != 0
 
 
 # --- rejection, with a reason --------------------------------------------------------------
@@ -442,7 +444,7 @@ def test_signed_packet_round_trip_and_flags(signed_buffer: bytes) -> None:
 
 def test_flipped_body_byte_and_rewrapped_is_bad_signature(signed_buffer: bytes) -> None:
     body, signature = signed_buffer[:-64], signed_buffer[-64:]
-    sequence_field = Packet.GetRootAs(body, 0).Header()._tab.Pos + 32  # Header.sequence
+    sequence_field = Packet.GetRootAs(body, 0).Header()._tab.Pos + 40  # Header.sequence
     tampered = bytearray(body)
     tampered[sequence_field] ^= 0x01
     assert _reason(bytes(tampered) + signature, VERIFIER) == "bad_signature"

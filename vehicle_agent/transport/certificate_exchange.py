@@ -1,0 +1,84 @@
+"""Certificates over Zenoh: every agent answers queries for its own certificate on
+`v2v/<run>/cert/<vehicle>`; a receiver that meets an unknown digest asks the sender's key on a
+worker thread of its own (never on a Zenoh callback thread, which must not block on a query).
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Callable
+
+import zenoh
+
+from vehicle_agent.process import log
+from vehicle_agent.transport.keys import RunKeys
+
+FETCH_TIMEOUT_S = 2.0
+_STOP = ""  # no vehicle id is empty: the worker's end-of-work marker
+
+
+class CertificateServer:
+    """The queryable that answers with this vehicle's encoded certificate."""
+
+    def __init__(self, session: zenoh.Session, keys: RunKeys, vehicle_id: str, encoded: bytes) -> None:
+        self._encoded = encoded
+        self.served = 0
+        self.errors = 0
+        self._queryable = session.declare_queryable(keys.cert(vehicle_id), self._on_query)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(query.key_expr, self._encoded)
+            self.served += 1
+        except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it): counted and logged
+            self.errors += 1
+            log("certificate_query_error", error=repr(error))
+
+    def close(self) -> None:
+        self._queryable.undeclare()
+
+
+class CertificateFetcher:
+    """Fetches senders' certificates one at a time on its own thread: `request` only enqueues.
+
+    on_result(sender, encoded or None) is called on the worker thread with the first reply's
+    bytes, or None when no reply came within `timeout_s`.
+    """
+
+    def __init__(
+        self, session: zenoh.Session, keys: RunKeys, on_result: Callable[[str, bytes | None], None], timeout_s: float = FETCH_TIMEOUT_S
+    ) -> None:
+        self._session = session
+        self._keys = keys
+        self._on_result = on_result
+        self._timeout_s = timeout_s
+        self._requests: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self.errors = 0
+        self._thread = threading.Thread(target=self._work, name="certificate-fetcher", daemon=True)
+        self._thread.start()
+
+    def request(self, sender: str) -> None:
+        self._requests.put(sender)
+
+    def _work(self) -> None:
+        while (sender := self._requests.get()) != _STOP:
+            encoded: bytes | None = None
+            try:
+                for reply in self._session.get(self._keys.cert(sender), timeout=self._timeout_s):
+                    if reply.ok is not None:
+                        encoded = reply.ok.payload.to_bytes()
+                        break
+            except Exception as error:  # noqa: BLE001 -- a failed query is a failed fetch, not a dead worker
+                self.errors += 1
+                log("certificate_fetch_error", sender=sender, error=repr(error))
+            try:
+                self._on_result(sender, encoded)
+            except Exception as error:  # noqa: BLE001 -- the worker serves every later request too
+                self.errors += 1
+                log("certificate_result_error", sender=sender, error=repr(error))
+
+    def close(self, timeout_s: float = FETCH_TIMEOUT_S + 1.0) -> None:
+        """Stop after the fetch under way (before the session closes)."""
+        self._requests.put(_STOP)
+        self._thread.join(timeout_s)
