@@ -20,7 +20,10 @@ import numpy as np
 import zenoh
 
 from launcher.scenarios import resolve_scenario
-from vehicle_agent.codec.packet import decode_packet, encode_packet
+from schemas.v2v.Packet import Packet
+from vehicle_agent.codec.certificates import Authority, digest_to_hex
+from vehicle_agent.codec.packet import HEADER_STRUCT, decode_packet, encode_packet
+from vehicle_agent.codec.signing import SIGNATURE_BYTES, PacketSigner
 from vehicle_agent.transport.keys import RunKeys
 from vehicle_agent.transport.session import client_config
 
@@ -170,18 +173,63 @@ class AttackedRun:
 FLOOD_PACKETS = 100_000
 FLOOD_RATE_HZ = 10_000.0
 ROGUE_KEY = "rogue"
+ROGUE_PRIVATE_KEY = bytes(range(1, 33))  # the intruder's own Ed25519 key
 
 
-def flood_payloads(genuine: list[bytes], n: int, seed: int) -> list[bytes]:
-    """`n` hostile buffers from the genuine packets `genuine`: a fifth each of random garbage (0 to
+@dataclasses.dataclass(frozen=True)
+class CertifiedIntruder:
+    """What an intruder signs valid-looking packets with: its own key, under a digest no
+    certificate has (`unknown_digest`, varied per packet) or under a certificate the run's
+    authority once issued it and then revoked (`revoked_digest`)."""
+
+    private_key: bytes
+    revoked_digest: int
+
+
+def revoked_intruder(run_seed: int, vehicle_id: str) -> CertifiedIntruder:
+    """An intruder holding a certificate for `vehicle_id` from the test fleet's authority (seed
+    `run_seed`), which the run revokes (`fleet_revoking`)."""
+    signer = PacketSigner(ROGUE_PRIVATE_KEY)
+    certificate = Authority.from_seed(run_seed).issue(vehicle_id, signer.public_key_bytes, 0, 2**63 - 1, serial=200)
+    return CertifiedIntruder(ROGUE_PRIVATE_KEY, certificate.digest)
+
+
+def fleet_revoking(path: Path, digest: int) -> Path:
+    """A fleet file (the default fleet) whose [revocation] lists the certificate `digest`."""
+    path.write_text(f'[revocation]\ncertificates = ["{digest_to_hex(digest)}"]\n')
+    return path
+
+
+def resigned(genuine: bytes, signer: PacketSigner, digest: int, sequence_ahead: int) -> bytes:
+    """A genuine signed packet with its certificate digest replaced and its sequence
+    `sequence_ahead` further, signed again with `signer`: valid-looking, under a certificate that
+    is not its sender's."""
+    body = bytearray(genuine[:-SIGNATURE_BYTES])
+    position = Packet.GetRootAs(bytes(body), 0).Header()._tab.Pos
+    fields = list(HEADER_STRUCT.unpack_from(body, position))
+    fields[3], fields[6] = digest, fields[6] + sequence_ahead  # certificate_digest, sequence
+    HEADER_STRUCT.pack_into(body, position, *fields)
+    return bytes(body) + signer.sign(bytes(body))
+
+
+def flood_payloads(genuine: list[bytes], n: int, seed: int, intruder: CertifiedIntruder | None = None) -> list[bytes]:
+    """`n` hostile buffers from the genuine packets `genuine`: in equal shares random garbage (0 to
     1,500 bytes), exact replays, copies with 1-8 random bytes changed, copies cut short or
-    lengthened, and copies with a run of bytes overwritten. None can pass a receiver's checks."""
+    lengthened, and copies with a run of bytes overwritten; with an `intruder` also copies signed
+    with its key under a random (unknown) certificate digest, and under its revoked certificate
+    (sequence numbers ahead of the genuine ones, so the replay check lets them by). None can pass
+    a receiver's checks."""
     rng = np.random.default_rng(seed)
     payloads: list[bytes] = []
+    kinds = 5 if intruder is None else 7
+    signer = PacketSigner(intruder.private_key) if intruder is not None else None
     for k in range(n):
-        kind = k % 5
+        kind = k % kinds
         source = genuine[int(rng.integers(len(genuine)))]
-        if kind == 0:
+        if intruder is not None and signer is not None and kind >= 5:
+            digest = int(rng.integers(1, 2**63)) if kind == 5 else intruder.revoked_digest
+            payloads.append(resigned(source, signer, digest, 1_000_000 + k))
+        elif kind == 0:
             payloads.append(rng.bytes(int(rng.integers(0, 1501))))
         elif kind == 1:
             payloads.append(source)
@@ -206,9 +254,12 @@ def run_realtime_under_attack(out: Path) -> AttackedRun:
     """Start the default scenario in realtime; once a genuine packet is on the wire, an intruder
     session on the run's router sends, on that sender's key: an empty buffer, zeros, garbage, a
     copy with a flipped signature bit, a replay of the genuine packet and the packet re-encoded
-    under an unknown sender id; then it floods FLOOD_PACKETS hostile buffers (flood_payloads)
-    at FLOOD_RATE_HZ."""
-    command = [sys.executable, "-m", "launcher", "run", "--mode", "realtime", "--out", str(out), "--no-progress"]
+    under an unknown sender id; then it floods FLOOD_PACKETS hostile buffers (flood_payloads,
+    with the certified kinds: the run revokes the intruder's certificate) at FLOOD_RATE_HZ."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    intruder = revoked_intruder(0, "iv_0")  # the run's seed is 0; iv_0 is a peer of every other vehicle
+    fleet = fleet_revoking(out.with_name(f"{out.name}_fleet.toml"), intruder.revoked_digest)
+    command = [sys.executable, "-m", "launcher", "run", "--mode", "realtime", "--out", str(out), "--no-progress", "--fleet", str(fleet)]
     run = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
     try:
         assert wait_for(lambda: launcher_event(out, "all_ready") is not None, timeout_s=90.0), "the run never got ready"
@@ -230,7 +281,7 @@ def run_realtime_under_attack(out: Path) -> AttackedRun:
             subscriber.undeclare()
             for payload in attacks:
                 session.put(keys.pred(sender), payload)
-            flood = flood_payloads(samples, FLOOD_PACKETS, seed=1)
+            flood = flood_payloads(samples, FLOOD_PACKETS, seed=1, intruder=intruder)
             publisher = session.declare_publisher(keys.pred(ROGUE_KEY), congestion_control=zenoh.CongestionControl.BLOCK)
             flood_started = time.monotonic()
             for k, payload in enumerate(flood):

@@ -186,3 +186,7 @@ def test_a_killed_vehicle_is_restarted_and_its_peers_take_its_new_packets(tmp_pa
         heard = metrics["vehicles"][name]["packets"]
         # both lives of iv_1: the new one's packets passed the replay check
         assert heard["received_by_sender"]["iv_1"] > second_life_sent and heard["rejected"]["replayed"] == 0, name
+        # the new life has a new certificate: each peer fetched it, as it fetched the others' at the start
+        assert heard["certificates"]["fetched"] == heard["certificates"]["cached"] == 4, (name, heard["certificates"])
+    # the late joiner started with an empty cache and fetched every peer's certificate
+    assert again["packets"]["certificates"]["fetched"] == again["packets"]["certificates"]["cached"] == 3, again["packets"]["certificates"]

@@ -120,7 +120,8 @@ def test_attacks_on_a_live_run_are_rejected_counted_and_harmless(attacked_realti
     run = attacked_realtime_run
     assert run.result.returncode == 0, run.result.stderr[-3000:]
     out, sender, attacks = run.out, run.sender, run.attacks
-    vehicles = read_metrics(out)["vehicles"]
+    metrics = read_metrics(out)
+    vehicles, wall_s = metrics["vehicles"], metrics["timing"]["wall_s"]
     print(f"\nflood of {run.flood} packets in {run.flood_seconds:.1f} s ({run.flood / run.flood_seconds:.0f}/s)")
     for name, vehicle in vehicles.items():
         rejected = vehicle["packets"]["rejected"]
@@ -131,6 +132,12 @@ def test_attacks_on_a_live_run_are_rejected_counted_and_harmless(attacked_realti
         on_arrival = sum(n for reason, n in rejected.items() if reason not in ("stale", "future"))
         assert 0 <= on_arrival - (targeted + run.flood) <= rejected["rate_limited"], (name, rejected)
         assert rejected["undecodable"] >= 2 and rejected["replayed"] >= 1, (name, rejected)
+        # valid-looking packets under an unknown certificate and under the revoked one (those
+        # not refused by the rate limit first); the random digests cost few fetches
+        assert rejected["unknown_certificate"] >= 1 and rejected["revoked_certificate"] >= 1, (name, rejected)
+        certificates = vehicle["packets"]["certificates"]
+        budget = len(vehicles) - 1  # peers, each with a burst of 2 fetches and 0.5 more per second
+        assert certificates["fetches"] <= budget * (2 + 0.5 * wall_s), (name, certificates)
         assert vehicle["callback_errors"] == 0, name
         deadlines = vehicle["deadlines"]
         counted = {reason: n for reason, n in rejected.items() if n}
