@@ -1,6 +1,7 @@
 """Certificates over Zenoh: every agent answers queries for its own certificate on
 `v2v/<run>/cert/<vehicle>`; a receiver that meets an unknown digest asks the sender's key on a
-worker thread of its own (never on a Zenoh callback thread, which must not block on a query).
+worker thread of its own. Neither side blocks a Zenoh callback thread: queries are answered, and
+asked, on worker threads.
 """
 
 from __future__ import annotations
@@ -19,24 +20,38 @@ _STOP = ""  # no vehicle id is empty: the worker's end-of-work marker
 
 
 class CertificateServer:
-    """The queryable that answers with this vehicle's encoded certificate."""
+    """The queryable that answers with this vehicle's encoded certificate. Replies go out from a
+    thread of its own: a reply can block while the session's queue is full (the agent's records
+    to the collector are large), and a Zenoh callback thread that blocks stops the session
+    reading, which can stall the router and, through it, the peers."""
 
     def __init__(self, session: zenoh.Session, keys: RunKeys, vehicle_id: str, encoded: bytes) -> None:
         self._encoded = encoded
         self.served = 0
         self.errors = 0
+        self._queries: queue.SimpleQueue[zenoh.Query | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._work, name="certificate-server", daemon=True)
+        self._thread.start()
         self._queryable = session.declare_queryable(keys.cert(vehicle_id), self._on_query)
 
     def _on_query(self, query: zenoh.Query) -> None:
-        try:
-            query.reply(query.key_expr, self._encoded)
-            self.served += 1
-        except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it): counted and logged
-            self.errors += 1
-            log("certificate_query_error", error=repr(error))
+        self._queries.put(query)  # the query stays open until the worker replies and drops it
 
-    def close(self) -> None:
+    def _work(self) -> None:
+        while (query := self._queries.get()) is not None:
+            try:
+                query.reply(query.key_expr, self._encoded)
+                self.served += 1
+            except Exception as error:  # noqa: BLE001 -- a failed reply is the asker's timeout, not a dead server
+                self.errors += 1
+                log("certificate_reply_error", error=repr(error))
+            finally:
+                del query  # finalizes the query: the asker learns there is no more
+
+    def close(self, timeout_s: float = FETCH_TIMEOUT_S) -> None:
         self._queryable.undeclare()
+        self._queries.put(None)
+        self._thread.join(timeout_s)
 
 
 class CertificateFetcher:
