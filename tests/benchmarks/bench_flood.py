@@ -2,7 +2,8 @@
 
 Each flooded run gets the integration test's intruder (tests/integration/support.py): six
 targeted attacks, then 100,000 hostile buffers at 10,000 packets/s (garbage, replays, mutated,
-cut and overwritten copies of genuine packets). Prints per run and vehicle the fused ADE and
+cut and overwritten copies of genuine packets, and copies signed by the intruder under an unknown
+certificate digest or under its revoked certificate). Prints per run and vehicle the fused ADE and
 TSR_0.5, the agent's CPU seconds and its missed frames, then per vehicle the spread (min..max)
 of the undisturbed runs next to the flooded ones.
 Usage: python tests/benchmarks/bench_flood.py [--runs 2]
