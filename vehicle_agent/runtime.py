@@ -1,6 +1,7 @@
 """The agent process: the vehicle's stack wired to Zenoh, in lockstep or realtime mode.
 
-Lifecycle: declare subscribers -> liveliness `alive/<id>` -> wait until every peer and the
+Lifecycle: declare subscribers (and the queryable serving the vehicle's certificate; peers'
+certificates are fetched when their packets first name them) -> liveliness `alive/<id>` -> wait until every peer and the
 collector are alive -> liveliness `ready/<id>` -> obey the launcher's clock (ticks in lockstep,
 one start message in realtime) -> on stop, send the final statistics to the collector and
 close. Any failure is logged, reported on the ack key and ends the process non-zero.

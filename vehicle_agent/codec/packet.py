@@ -500,9 +500,9 @@ def _check_certified(
     if scheme != SignatureScheme.Ed25519:
         raise PacketError("bad_signature", f"unsigned packet from {sender_id!r}; a signature is required")
     key = certificate_key(sender_id, digest)
-    if key == "unknown_certificate":
-        raise CertificateUnknown(sender_id, digest, sequence)
     if isinstance(key, str):
+        if key == "unknown_certificate":
+            raise CertificateUnknown(sender_id, digest, sequence)
         raise PacketError(key, f"certificate {digest:016x} of {sender_id!r}")
     try:
         key.verify(signature, body)
