@@ -268,6 +268,8 @@ class Inbox:
             if packet.sender_id not in self.peers:
                 self.rejected["unknown_sender"] += 1
                 return
+            if not held and self._queued_behind_held(packet.sender_id, _Held(payload, send_ns, receiver_xy, received_ns, admission_ns)):
+                return
             if packet.sequence <= self._last_sequence[packet.sender_id]:
                 self.rejected["replayed"] += 1
                 return
@@ -355,19 +357,39 @@ class Inbox:
             elif self.certificates is not None:
                 _, reason = self.certificates.add(sender, encoded)
                 self.certificate_counters["fetched" if reason is None else f"fetched_{reason}"] += 1
-            held = self._held.pop(sender, [])
-            self._fetching.discard(sender)
-        for item in held:
-            received_ns = item.received_ns if item.received_ns is None or now_ns is None else max(item.received_ns, now_ns)
-            self._accept(item.payload, item.send_ns, item.receiver_xy, received_ns, item.now_ns, held=True)
-        with self._cond:
-            self._cond.notify_all()
+        # In the sender's order: what arrives from it meanwhile queues behind (_queued_behind_held),
+        # so a newer packet never overtakes a held one (its replay check would then refuse the
+        # held one, and lockstep's wait would end before the held one is in).
+        while True:
+            with self._cond:
+                held = self._held.pop(sender, [])
+                if not held:
+                    self._fetching.discard(sender)
+                    self._cond.notify_all()
+                    return
+            for item in held:
+                received_ns = item.received_ns if item.received_ns is None or now_ns is None else max(item.received_ns, now_ns)
+                self._accept(item.payload, item.send_ns, item.receiver_xy, received_ns, item.now_ns, held=True)
+
+    def _queued_behind_held(self, sender: str, item: _Held) -> bool:
+        """Under the lock: a verified packet of a sender whose certificate fetch is under way (or
+        whose held packets are being released) waits behind them; True when it was queued. With
+        the hold full it goes through at once (the held ones may then count as replayed)."""
+        if sender not in self._fetching:
+            return False
+        queue = self._held.setdefault(sender, [])
+        if len(queue) >= MAX_HELD_PER_SENDER:
+            return False
+        queue.append(item)
+        self.certificate_counters["held"] += 1
+        return True
 
     def certificate_summary(self) -> dict[str, int]:
         """Counters for metrics.json: fetches asked, answered with a valid certificate (fetched) or
         a refused one (fetched_<reason>), unanswered (fetch_failed) or not asked for the sender's
         fetch budget (fetch_rate_limited); packets held for a fetch, or not held for a full hold;
-        certificates cached, and refused by reason."""
+        certificates cached, and refused by reason. How many packets were held depends on how fast
+        the fetches were answered; what was finally received (and so any fused result) does not."""
         with self._cond:
             counters = {
                 key: int(self.certificate_counters.get(key, 0))
