@@ -15,7 +15,7 @@ import zenoh
 from vehicle_agent.process import log
 from vehicle_agent.transport.keys import RunKeys
 
-FETCH_TIMEOUT_S = 2.0
+FETCH_TIMEOUT_S = 5.0  # generous: a starved peer answers late; its held packets wait that long at most
 _STOP = ""  # no vehicle id is empty: the worker's end-of-work marker
 
 
