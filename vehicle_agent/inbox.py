@@ -101,6 +101,7 @@ class _Held:
     receiver_xy: tuple[float, float] | Callable[[int], tuple[float, float]]
     received_ns: int | None
     now_ns: int
+    sequence: int  # the header's: held at most once
 
 
 @dataclasses.dataclass(order=True)
@@ -207,6 +208,7 @@ class Inbox:
         self.fetch_certificate: Callable[[str], None] | None = None
         self._held: dict[str, list[_Held]] = {}
         self._fetching: set[str] = set()
+        self._held_sequences: dict[str, set[int]] = {}  # per sender, the sequences now held (each at most once)
         self._fetch_tokens: dict[str, tuple[float, int]] = {}
         self.certificate_counters: collections.Counter[str] = collections.Counter()  # fetches asked, answered, failed
         # peers revoked as vehicles: none of their packets can pass, so wait_for does not wait on them
@@ -249,9 +251,14 @@ class Inbox:
             admit = None if held else lambda sender, sequence: self._admit(sender, sequence, admission_ns)
             packet = decode_packet(payload, self.verifier, admit, self._certificate_key(admission_ns))
         except CertificateUnknown as error:
-            if held or not self._hold(error.sender_id, _Held(payload, send_ns, receiver_xy, received_ns, admission_ns)):
+            refused = (
+                "unknown_certificate"
+                if held
+                else self._hold(error, _Held(payload, send_ns, receiver_xy, received_ns, admission_ns, error.sequence))
+            )
+            if refused is not None:
                 with self._cond:
-                    self.rejected[error.reason] += 1
+                    self.rejected[refused] += 1
             return
         except PacketError as error:
             with self._cond:
@@ -268,12 +275,13 @@ class Inbox:
             if packet.sender_id not in self.peers:
                 self.rejected["unknown_sender"] += 1
                 return
-            if not held and self._queued_behind_held(packet.sender_id, _Held(payload, send_ns, receiver_xy, received_ns, admission_ns)):
-                return
-            if packet.sequence <= self._last_sequence[packet.sender_id]:
+            # a packet released from the hold may be older than one of its sender's that passed
+            # meanwhile: it was admitted (above the highest then) and is delivered once
+            released = held and packet.sequence in self._held_sequences.get(packet.sender_id, ())
+            if packet.sequence <= self._last_sequence[packet.sender_id] and not released:
                 self.rejected["replayed"] += 1
                 return
-            self._last_sequence[packet.sender_id] = packet.sequence
+            self._last_sequence[packet.sender_id] = max(packet.sequence, self._last_sequence[packet.sender_id])
             self.received += 1
             self.received_bytes += len(payload)
             self.received_by_sender[packet.sender_id] += 1
@@ -301,6 +309,7 @@ class Inbox:
             if still_held:
                 self.rejected["unknown_certificate"] += still_held
             self._held.clear()
+            self._held_sequences.clear()
 
     # --- certificates ---------------------------------------------------------------------------
 
@@ -317,13 +326,17 @@ class Inbox:
 
         return key_of
 
-    def _hold(self, sender: str, item: _Held) -> bool:
+    def _hold(self, unknown: CertificateUnknown, item: _Held) -> str | None:
         """Keep a packet whose certificate is unknown while the sender's certificate is fetched;
-        False when it cannot be held (no fetcher, fetches over the sender's budget, hold full)."""
-        ask = False
+        None when held, else the reason to count it under: unknown_certificate (no fetcher,
+        fetches over the sender's budget, hold full) or replayed (that sequence is held already)."""
+        sender, ask = unknown.sender_id, False
         with self._cond:
             if self.closed or self.fetch_certificate is None:
-                return False
+                return "unknown_certificate"
+            sequences = self._held_sequences.setdefault(sender, set())
+            if unknown.sequence in sequences:
+                return "replayed"
             if sender not in self._fetching:
                 rate, burst = self.admission.fetch_rate_hz, self.admission.fetch_burst
                 tokens, at_ns = self._fetch_tokens.get(sender, (burst, item.now_ns))
@@ -331,7 +344,7 @@ class Inbox:
                 if tokens < 1.0:
                     self._fetch_tokens[sender] = (tokens, max(at_ns, item.now_ns))
                     self.certificate_counters["fetch_rate_limited"] += 1
-                    return False
+                    return "unknown_certificate"
                 self._fetch_tokens[sender] = (tokens - 1.0, max(at_ns, item.now_ns))
                 self._fetching.add(sender)
                 self.certificate_counters["fetches"] += 1
@@ -339,12 +352,13 @@ class Inbox:
             held = self._held.setdefault(sender, [])
             if len(held) >= MAX_HELD_PER_SENDER:
                 self.certificate_counters["hold_full"] += 1
-                return False
+                return "unknown_certificate"
             held.append(item)
+            sequences.add(unknown.sequence)
             self.certificate_counters["held"] += 1
         if ask:
             self.fetch_certificate(sender)
-        return True
+        return None
 
     def certificate_fetched(self, sender: str, encoded: bytes | None, now_ns: int | None = None) -> None:
         """The answer to fetch_certificate(sender): its certificate's bytes, or None (no answer in
@@ -357,9 +371,7 @@ class Inbox:
             elif self.certificates is not None:
                 _, reason = self.certificates.add(sender, encoded)
                 self.certificate_counters["fetched" if reason is None else f"fetched_{reason}"] += 1
-        # In the sender's order: what arrives from it meanwhile queues behind (_queued_behind_held),
-        # so a newer packet never overtakes a held one (its replay check would then refuse the
-        # held one, and lockstep's wait would end before the held one is in).
+        # what is held for this sender meanwhile (the fetch is still its) goes through the same way
         while True:
             with self._cond:
                 held = self._held.pop(sender, [])
@@ -370,19 +382,8 @@ class Inbox:
             for item in held:
                 received_ns = item.received_ns if item.received_ns is None or now_ns is None else max(item.received_ns, now_ns)
                 self._accept(item.payload, item.send_ns, item.receiver_xy, received_ns, item.now_ns, held=True)
-
-    def _queued_behind_held(self, sender: str, item: _Held) -> bool:
-        """Under the lock: a verified packet of a sender whose certificate fetch is under way (or
-        whose held packets are being released) waits behind them; True when it was queued. With
-        the hold full it goes through at once (the held ones may then count as replayed)."""
-        if sender not in self._fetching:
-            return False
-        queue = self._held.setdefault(sender, [])
-        if len(queue) >= MAX_HELD_PER_SENDER:
-            return False
-        queue.append(item)
-        self.certificate_counters["held"] += 1
-        return True
+                with self._cond:
+                    self._held_sequences.get(sender, set()).discard(item.sequence)
 
     def certificate_summary(self) -> dict[str, int]:
         """Counters for metrics.json: fetches asked, answered with a valid certificate (fetched) or
@@ -427,7 +428,9 @@ class Inbox:
                 missing = {
                     peer: seq
                     for peer, seq in expected_sequence.items()
-                    if peer in self.peers and peer not in self._revoked_peers and self._last_sequence[peer] < seq
+                    if peer in self.peers
+                    and peer not in self._revoked_peers
+                    and (self._last_sequence[peer] < seq or any(held <= seq for held in self._held_sequences.get(peer, ())))
                 }
                 remaining = deadline - time.monotonic()
                 if not missing or remaining <= 0:

@@ -150,18 +150,21 @@ def test_strangers_cost_no_state_and_close_counts_what_is_still_held() -> None:
     assert inbox.received == 0 and inbox.rejected["unknown_certificate"] == 1
 
 
-def test_a_packet_verified_during_the_fetch_waits_behind_the_held_ones() -> None:
-    """The fetch's answer is cached, then a newer packet of the sender arrives (on another
-    thread) before the held one is released: it must not overtake it (its replay check would
-    refuse the held one, and lockstep would count one packet fewer)."""
+def test_a_held_packet_overtaken_by_a_newer_one_is_still_delivered_once() -> None:
+    """The fetch's answer is cached, then a newer packet of the sender passes (on another thread)
+    before the held one is released: the held one is still delivered (not refused as replayed),
+    lockstep waits for it meanwhile, and a copy of a held packet counts as replayed."""
     inbox, asked = _inbox()
     certificate = _certificate()
     _accept(inbox, _payload("iv_1", 1, certificate.digest))
+    _accept(inbox, _payload("iv_1", 1, certificate.digest))  # a copy of the held packet
+    assert inbox.rejected["replayed"] == 1
     assert inbox.certificates is not None and inbox.certificates.add("iv_1", certificate.encode())[1] is None  # cached ...
-    _accept(inbox, _payload("iv_1", 2, certificate.digest))  # ... and a newer packet passes its checks meanwhile
-    assert inbox.received == 0 and inbox.wait_for({"iv_1": 1}, timeout_s=0.0) == {"iv_1": 1}
+    _accept(inbox, _payload("iv_1", 2, certificate.digest))  # ... and a newer packet passes at once
+    assert inbox.received == 1 and inbox.wait_for({"iv_1": 2}, timeout_s=0.0) == {"iv_1": 2}  # sequence 1 is still held
     inbox.certificate_fetched("iv_1", certificate.encode())
-    assert inbox.received == 2 and sum(inbox.rejected.values()) == 0 and asked == ["iv_1"]
+    assert inbox.received == 2 and inbox.rejected["replayed"] == 1 and asked == ["iv_1"]
+    assert inbox.wait_for({"iv_1": 2}, timeout_s=0.0) == {}
     assert [p.sequence for p in inbox.drain(NOW_NS + 1)] == [1, 2]
-    _accept(inbox, _payload("iv_1", 3, certificate.digest))  # the release is over: straight through
-    assert inbox.received == 3
+    _accept(inbox, _payload("iv_1", 1, certificate.digest))  # delivered once: now a replay like any other
+    assert inbox.received == 2 and inbox.rejected["replayed"] == 2
