@@ -23,6 +23,7 @@ import zenoh
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+from launcher.certificates import FleetCertificates, Revocation, reissued_for_incarnation
 from launcher.collector import CollectorConfig
 from launcher.emulation import EmulationError, LockstepEmulation
 from launcher.evaluation.evaluate import EvaluationConfig
@@ -45,6 +46,7 @@ from launcher.supervisor import Supervisor
 from netem.channel import make_channel
 from vehicle_agent import compiled
 from vehicle_agent.clock import LocalClock
+from vehicle_agent.codec.certificates import Authority
 from vehicle_agent.collaboration.layer import warm_up_steps
 from vehicle_agent.config import MAX_INCARNATIONS, AgentConfig, RunMode
 from vehicle_agent.prediction.kalman_calibration import load_calibration
@@ -126,6 +128,8 @@ class RunOptions:
     restarts: int = 0  # realtime: start a vehicle that died again, up to this many times
     hosts_path: Path | None = None  # hosts file (launcher/hosts.py): which vehicles run on which host daemon
     listen: str | None = None  # the run's router endpoint (hosts connect to it); None: a free loopback port
+    authority_key_path: Path | None = None  # the run authority's key file (None: derived from the seed)
+    revoked_vehicles: tuple[str, ...] = ()  # --revoke: every certificate of these vehicles is refused
 
     def __post_init__(self) -> None:
         if self.startup_timeout_s <= 0 or self.tick_timeout_s <= 0:
@@ -172,6 +176,7 @@ class _Launcher:
         self.lifetimes: dict[str, Lifetime] = {}  # when each vehicle joins and leaves (launcher/lifetimes.py)
         self.left: dict[str, dict[str, Any]] = {}  # vehicles whose lifetime ended: their vehicle_left event
         self._scenario: Scenario | None = None  # realtime: the scenario being run (a restarted vehicle's lifetime)
+        self.certificates: FleetCertificates | None = None  # the run's authority, once the inputs are read
         self._router: zenoh.Session | None = None
         self.emulated_ns: int | None = None  # how far the run got in GPS time (the emulation's, or realtime's clock)
         self._started = time.perf_counter()
@@ -219,6 +224,7 @@ class _Launcher:
         scenario = resolve_scenario(options.scenario, options.seed)
         scenario_path = self.run_dir / "scenario.npz"
         vehicles = fleet_vehicles(fleet, scenario)
+        self.certificates = self._fleet_certificates(fleet, scenario)
         endpoint = check_listen_endpoint(options.listen) if options.listen else f"tcp/127.0.0.1:{free_tcp_port()}"
         configs = resolve_agent_configs(
             vehicles,
@@ -227,6 +233,7 @@ class _Launcher:
             router_endpoint=endpoint,
             mode=options.mode.value,
             seed=options.seed,
+            certificates=self.certificates,
         )
         if options.fusion_method is not None:
             configs = with_fusion(configs, options.fusion_method)
@@ -441,6 +448,8 @@ class _Launcher:
         run's Start once it is up (_rejoin_ready); its peers take its fresh sequence space."""
         incarnation = supervisor.processes[name].starts  # the n-th start is incarnation n - 1
         config = dataclasses.replace(self.configs[name], incarnation=incarnation)
+        if self.certificates is not None:  # a new life: a new key, certified for its incarnation
+            config = reissued_for_incarnation(config, self.certificates.authority)
         self.configs[name] = config
         config.save(self.run_dir / "configs" / f"{name}.json")
         self.ready.discard(name)
@@ -490,6 +499,15 @@ class _Launcher:
         }
         self.left[name] = event
         self.log("vehicle_left", **event)
+
+    def _fleet_certificates(self, fleet: FleetSpec | None, scenario: Scenario) -> FleetCertificates:
+        """The run's authority (the user's key file, or the seed's), valid over the scenario, and
+        the revocation list (the fleet file's and --revoke)."""
+        options = self.options
+        path = options.authority_key_path
+        authority = Authority.from_key_file(path) if path is not None else Authority.from_seed(options.seed)
+        revocation = (fleet.revocation if fleet is not None else Revocation()).with_vehicles(options.revoked_vehicles)
+        return FleetCertificates.for_scenario(scenario, authority, revocation)
 
     def _rejoin_ready(self) -> None:
         """Tell each restarted vehicle that is up again the run's Start, on its own tick key."""

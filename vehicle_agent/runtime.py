@@ -1,7 +1,8 @@
 """The agent process: the vehicle's stack wired to Zenoh, in lockstep or realtime mode.
 
-Lifecycle: declare subscribers -> liveliness `alive/<id>` -> wait until the collector is alive
--> liveliness `ready/<id>` -> obey the launcher's clock (ticks in lockstep,
+Lifecycle: declare subscribers (and the queryable serving the vehicle's certificate; peers'
+certificates are fetched when their packets first name them) -> liveliness `alive/<id>` -> wait
+until the collector is alive -> liveliness `ready/<id>` -> obey the launcher's clock (ticks in lockstep,
 one start message in realtime) -> on stop, send the final statistics to the collector and
 close. Any failure is logged, reported on the ack key and ends the process non-zero.
 
@@ -30,9 +31,10 @@ import zenoh
 from netem.channel import make_channel
 from vehicle_agent import compiled
 from vehicle_agent.clock import RateGate
+from vehicle_agent.codec.certificates import Certificate, CertificateError, CertificateStore, certificate_from_hex, digest_from_hex
 from vehicle_agent.codec.packet import CLOCK_STD_UNKNOWN, ForecastPacket, encode_within_budget
 from vehicle_agent.codec.priority import LeftOutTracker, priority_order
-from vehicle_agent.codec.signing import PacketSigner, PacketVerifier, key_from_hex
+from vehicle_agent.codec.signing import PacketSigner, key_from_hex
 from vehicle_agent.collaboration.layer import CollaborationLayer, CollaborativeOutput
 from vehicle_agent.config import SEQUENCE_INCARNATION_SHIFT, AgentConfig, RunMode
 from vehicle_agent.inbox import Freshness, Inbox
@@ -43,6 +45,7 @@ from vehicle_agent.process import log
 from vehicle_agent.scenario.model import Scenario
 from vehicle_agent.schedule import NO_NEXT_DUE_NS, capture_times_ns, deadline_summary
 from vehicle_agent.stack import StackOutput, VehicleStack
+from vehicle_agent.transport.certificate_exchange import CertificateFetcher, CertificateServer
 from vehicle_agent.transport.keys import COLLECTOR_NAME, RunKeys
 from vehicle_agent.transport.messages import (
     STAGE_COLLABORATE,
@@ -126,6 +129,7 @@ class AgentStats:
                 "budget_limited": self.budget_limited,
                 "usable": self.shares_usable,
                 "stale_fused": self.stale_fused,
+                "certificates": inbox.certificate_summary(),  # peers' certificates fetched, cached, refused
             },
             "runtime_ms": {
                 "individual_p50": _percentile(individual, 50),
@@ -138,6 +142,28 @@ class AgentStats:
             },
             "callback_errors": self.callback_errors,
         }
+
+
+def own_certificate(config: AgentConfig, signer: PacketSigner) -> tuple[Certificate, CertificateStore]:
+    """The vehicle's certificate (checked: its own, of its signing key) and its receiver-side
+    store (the authority's public key and the revocation list; an empty cache)."""
+    link = config.link
+    if link.certificate_hex is None or link.authority_public_key_hex is None:
+        raise AgentFailure(
+            f"vehicle {config.vehicle_id!r} has no certificate or authority key (link.certificate_hex, "
+            "link.authority_public_key_hex); the launcher issues them"
+        )
+    try:
+        certificate = certificate_from_hex(link.certificate_hex)
+    except CertificateError as error:
+        raise AgentFailure(f"vehicle {config.vehicle_id!r}: link.certificate_hex: {error}") from None
+    if certificate.vehicle_id != config.vehicle_id or certificate.public_key != signer.public_key_bytes:
+        raise AgentFailure(f"vehicle {config.vehicle_id!r}: its certificate is not of its own id and signing key")
+    authority = key_from_hex(link.authority_public_key_hex)
+    if CertificateStore(authority).add(config.vehicle_id, certificate.encode())[1] is not None:  # (revoked or not)
+        raise AgentFailure(f"vehicle {config.vehicle_id!r}: its certificate is not signed by the run's authority")
+    revoked = [digest_from_hex(digest) for digest in link.revoked_certificates]
+    return certificate, CertificateStore(authority, link.revoked_vehicles, revoked)
 
 
 def peak_rss_mb() -> float:
@@ -166,15 +192,13 @@ class AgentRuntime:
             raise AgentFailure(
                 f"vehicle {config.vehicle_id!r} has no signing key (link.signing_key_hex); the launcher sets one for every vehicle"
             )
-        unkeyed = sorted(set(config.peers) - set(link.peer_public_keys))
-        if unkeyed:
-            raise AgentFailure(f"vehicle {config.vehicle_id!r} has no public key for peers {unkeyed} (link.peer_public_keys)")
         self.signer = PacketSigner(key_from_hex(link.signing_key_hex))
-        verifier = PacketVerifier({peer: key_from_hex(key) for peer, key in link.peer_public_keys.items() if peer in config.peers})
+        self.certificate, store = own_certificate(config, self.signer)
         freshness = Freshness(max_age_ns=int(link.max_packet_age_s * 1e9), future_tolerance_ns=int(link.future_tolerance_s * 1e9))
         self._alive_ever: set[str] = set()  # every process whose alive token appeared (peers that left stay)
         channel = make_channel(config.link.channel_profile, config.seed)
-        self.inbox = Inbox(config.vehicle_id, config.peers, channel, verifier, freshness, known_sender=self._sender_known)
+        # peers' certificates: fetched when their packets first name them
+        self.inbox = Inbox(config.vehicle_id, config.peers, channel, None, freshness, known_sender=self._sender_known, certificates=store)
         if config.join_s > 0.0:  # a late joiner: its process runs before its first cycle
             join_ns = int(self.scenario.timestamps_ns[0]) + int(round(config.join_s * 1e9))
             self.inbox.heard_from_ns = join_ns - freshness.max_age_ns
@@ -237,6 +261,11 @@ class AgentRuntime:
             self.stats.callback_errors += 1
             log("packet_callback_error", error=repr(error))
 
+    def _on_certificate(self, sender: str, encoded: bytes | None) -> None:
+        """A fetched certificate (on the fetcher's thread): cached if valid, the sender's held packets released."""
+        now_ns = self._realtime_gps_ns() if self.config.mode is RunMode.REALTIME else None
+        self.inbox.certificate_fetched(sender, encoded, now_ns)
+
     def _on_receipt(self, sample: zenoh.Sample) -> None:
         try:
             receipt = decode_message(sample.payload.to_bytes(), Receipt)
@@ -272,7 +301,12 @@ class AgentRuntime:
     def run(self) -> int:
         cfg = self.config
         session = zenoh.open(client_config(cfg.router_endpoint))
+        fetcher: CertificateFetcher | None = None
         try:
+            # own certificate served, peers' fetched on a worker thread, before any packet can arrive
+            certificate_server = CertificateServer(session, self.keys, cfg.vehicle_id, self.certificate.encode())
+            fetcher = CertificateFetcher(session, self.keys, self._on_certificate)
+            self.inbox.fetch_certificate = fetcher.request
             self._pred_pub = session.declare_publisher(
                 self.keys.pred(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True
             )
@@ -307,8 +341,11 @@ class AgentRuntime:
             alive_token.undeclare()
             for subscriber in subscribers:
                 subscriber.undeclare()
+            certificate_server.close()
             return 0
         finally:
+            if fetcher is not None:
+                fetcher.close()
             session.close()
 
     def _wait_for_alive(self, names: set[str], timeout_s: float) -> None:
@@ -512,6 +549,7 @@ class AgentRuntime:
             position_quantum_m=self.config.link.position_quantum_m,
             clock_offset_ns=clock.stated_offset_ns(stamp_ns),  # ... and the vehicle's estimate of its offset,
             clock_std_ns=CLOCK_STD_UNKNOWN if clock.stated_std_ns is None else clock.stated_std_ns,  # with its accuracy
+            certificate_digest=self.certificate.digest,
         )
         peers_xy = np.array(list(self.inbox.peer_xy.values()), dtype=np.float64).reshape(-1, 2)
         order = priority_order(forecasts, peers_xy, self.left_out.packets_since_sent(forecasts.target_id))
