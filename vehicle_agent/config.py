@@ -431,27 +431,29 @@ class LinkConfig:
 
 
 def _check_certificate_hex(value: object) -> None:
-    from vehicle_agent.codec.certificates import CertificateError, certificate_from_hex
-
+    """Hex digits only here; the runtime parses and checks the certificate itself
+    (vehicle_agent/codec/certificates.py, a layer above this one)."""
     try:
-        certificate_from_hex(str(value)) if isinstance(value, str) else certificate_from_hex("")
-    except CertificateError as error:
-        raise ValueError(f"link.certificate_hex is not a certificate: {error}") from None
+        ok = isinstance(value, str) and len(bytes.fromhex(value)) > 0
+    except ValueError:
+        ok = False
+    if not ok:
+        raise ValueError(f"link.certificate_hex is not a certificate: expected hex digits, got {value!r}")
+
+
+DIGEST_HEX_DIGITS = 16  # a certificate digest: the first 8 bytes of its SHA-256 (vehicle_agent/codec/certificates.py)
 
 
 def _check_revocation(vehicles: object, digests: object) -> None:
     """Revocation lists: vehicle ids, and certificate digests of 16 hex digits."""
-    from vehicle_agent.codec.certificates import CertificateError, digest_from_hex
-
     if not isinstance(vehicles, list) or not all(isinstance(v, str) and v for v in vehicles):
         raise ValueError(f"link.revoked_vehicles must be a list of vehicle ids, got {vehicles!r}")
     if not isinstance(digests, list):
         raise ValueError(f"link.revoked_certificates must be a list of certificate digests (16 hex digits), got {digests!r}")
     for digest in digests:
-        try:
-            digest_from_hex(digest)
-        except CertificateError as error:
-            raise ValueError(f"link.revoked_certificates: {error}") from None
+        text = str(digest).strip().lower()
+        if len(text) != DIGEST_HEX_DIGITS or any(ch not in "0123456789abcdef" for ch in text):
+            raise ValueError(f"link.revoked_certificates: a certificate digest is {DIGEST_HEX_DIGITS} hex digits, got {digest!r}")
 
 
 def _check_key_hex(value: object, name: str) -> None:

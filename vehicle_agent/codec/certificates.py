@@ -36,6 +36,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
 
 from vehicle_agent.codec.signing import KEY_BYTES, SIGNATURE_BYTES, key_from_hex
+from vehicle_agent.config import DIGEST_HEX_DIGITS
 
 CERTIFICATE_VERSION = 1
 CERTIFICATE_DOMAIN = b"collab-late-fusion/v2v-certificate/v1"
@@ -45,7 +46,7 @@ MAX_VEHICLE_ID_BYTES = 255
 MAX_SERIAL = 2**32 - 1
 MIN_CERTIFICATE_BYTES = _FIXED.size + KEY_BYTES + 1 + 1 + SIGNATURE_BYTES
 MAX_CERTIFICATE_BYTES = MIN_CERTIFICATE_BYTES - 1 + MAX_VEHICLE_ID_BYTES
-DIGEST_BYTES = 8
+DIGEST_BYTES = DIGEST_HEX_DIGITS // 2  # 8: the config checks revocation lists by the same length
 NO_CERTIFICATE = 0  # the header's digest of a packet without a certificate (unsigned)
 CERTIFICATE_REASONS = ("unknown_certificate", "expired_certificate", "revoked_certificate", "bad_certificate")
 
