@@ -18,7 +18,9 @@ Checks, in order, each rejection counted under its reason (REJECTION_REASONS):
               (`fetch_certificate`, asynchronous, at most Admission.fetch_rate_hz a sender), and a
               held packet counts as not yet received (`wait_for`) until it is verified; the
               fetch's outcome lets it through or counts it (`unknown_certificate`,
-              `revoked_certificate`, ...). A flood of garbage,
+              `revoked_certificate`, ...). The sender, sequence and digest of a well-formed signed
+              packet are first read with a few struct calls (codec.packet.peek_admission): a
+              replayed or rate-limited one is counted without any decode. A flood of garbage,
               replays or strangers' packets thus costs a header parse each, and forged packets
               under a peer's name at most its bucket's rate of verifications (they can starve that
               peer's own packets: without a link-layer identity nothing tells them apart);
@@ -44,7 +46,15 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 from netem.channel import ChannelModel
 from vehicle_agent.codec.certificates import CertificateStore
-from vehicle_agent.codec.packet import ADMISSION_REASONS, CertificateKey, CertificateUnknown, ForecastPacket, PacketError, decode_packet
+from vehicle_agent.codec.packet import (
+    ADMISSION_REASONS,
+    CertificateKey,
+    CertificateUnknown,
+    ForecastPacket,
+    PacketError,
+    decode_packet,
+    peek_admission,
+)
 from vehicle_agent.codec.packet import REASONS as DECODE_REASONS
 from vehicle_agent.codec.signing import PacketVerifier
 
@@ -258,8 +268,20 @@ class Inbox:
                 self.rejected["before_join"] += 1
             return
         admission_ns = now_ns if now_ns is not None else (received_ns if received_ns is not None else send_ns)
+        admit: Callable[[str, int], str | None] | None = None
+        if not held:
+            # a replay or a flood is refused on a struct-read of the header (~1.5 us), before any
+            # decode (~20 us); what the peek cannot read, the full decode checks and names
+            peeked = peek_admission(payload)
+            if peeked is not None and self._admissible(peeked[0]):
+                refused = self._admit(peeked[0], peeked[1], admission_ns)
+                if refused is not None:
+                    with self._cond:
+                        self.rejected[refused] += 1
+                    return
+            else:
+                admit = lambda sender, sequence: self._admit(sender, sequence, admission_ns)
         try:
-            admit = None if held else lambda sender, sequence: self._admit(sender, sequence, admission_ns)
             packet = decode_packet(payload, self.verifier, admit, self._certificate_key(admission_ns))
         except CertificateUnknown as error:
             refused = (
@@ -411,6 +433,14 @@ class Inbox:
             if self.certificates is not None:
                 counters |= self.certificates.counters()
         return counters
+
+    def _admissible(self, sender: str) -> bool:
+        """Whether decode_packet would reach its admission check for a signed packet of `sender`
+        (so the peeked header may be admitted in its place): a peer, with certificates or a
+        verifier; anyone without either (tools)."""
+        if self.certificates is not None:
+            return sender in self.peers
+        return self.verifier is None or self.verifier.knows(sender)
 
     def _admit(self, sender: str, sequence: int, now_ns: int) -> str | None:
         """The cheap checks before the signature: a sequence above the highest seen, and a token."""

@@ -510,6 +510,61 @@ def _check_certified(
         raise PacketError("bad_signature", f"the signature does not match {sender_id!r}'s certified key") from None
 
 
+# peek_admission: the table's layout read with a few struct calls (the generated accessors cost
+# ~15 Python calls per field). Vtable slots of Packet's fields, in schema order:
+_SLOT_VERSION, _SLOT_HEADER, _SLOT_SENDER = 4, 6, 8
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_I32 = struct.Struct("<i")
+_THREE_SLOTS = struct.Struct("<HHH")
+
+
+def peek_admission(buffer: bytes) -> tuple[str, int, int] | None:
+    """(sender id, sequence, certificate digest) of a signed packet of this schema version whose
+    table, header and sender id all lie inside its body, read without the generated accessors:
+    what a receiver's cheap checks (replay, rate limit) need, at a fraction of a decode's cost.
+
+    None for anything else (unsigned, another version, a field outside the body, an odd vtable):
+    only the full decode (decode_packet) says why such a buffer is rejected. Where this answers,
+    decode_packet reads the same three values and passes its checks up to the admission (tests
+    check both on mutated packets), so a receiver may run its admission on them and then decode
+    with admit=None."""
+    limit = len(buffer) - SIGNATURE_BYTES  # every read must lie in the signed body
+    if limit < _MIN_BODY_BYTES:
+        return None
+    table = _U32.unpack_from(buffer, 0)[0]
+    if table + 4 > limit:
+        return None
+    vtable = table - _I32.unpack_from(buffer, table)[0]
+    if vtable < 0 or vtable + 10 > limit or _U16.unpack_from(buffer, vtable)[0] < 10:  # 10: room for the first three slots
+        return None
+    version_at, header_at, sender_at = _THREE_SLOTS.unpack_from(buffer, vtable + 4)
+    if not (version_at and header_at and sender_at):
+        return None
+    if table + version_at + 2 > limit or _U16.unpack_from(buffer, table + version_at)[0] != SCHEMA_VERSION:
+        return None
+    header = table + header_at
+    if header + HEADER_STRUCT.size > limit:
+        return None
+    fields = HEADER_STRUCT.unpack_from(buffer, header)
+    if fields[_SCHEME_FIELD] != SignatureScheme.Ed25519:
+        return None
+    sender_ref = table + sender_at
+    if sender_ref + 4 > limit:
+        return None
+    string = sender_ref + _U32.unpack_from(buffer, sender_ref)[0]
+    if string + 4 > limit:
+        return None
+    length = _U32.unpack_from(buffer, string)[0]
+    if not 0 < length <= MAX_SENDER_ID_BYTES or string + 4 + length > limit:
+        return None
+    try:
+        sender_id = buffer[string + 4 : string + 4 + length].decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    return sender_id, int(fields[_SEQUENCE_FIELD]), int(fields[_DIGEST_FIELD])
+
+
 def _header_fields(root: Packet) -> tuple:
     """The header's fields in schema order, as the generated Header accessors read them."""
     header = root.Header()

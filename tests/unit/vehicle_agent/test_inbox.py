@@ -431,6 +431,28 @@ def test_replays_and_floods_are_refused_before_any_signature_is_verified() -> No
     assert [p.sender_id for p in inbox.drain(1_000_000_001)] == ["iv_2"]
 
 
+
+def test_replays_and_rate_limited_packets_are_counted_without_a_decode() -> None:
+    """A well-formed signed header is read by a peek: what admission refuses never reaches the
+    decoder; a packet the peek cannot read (cut, garbage) still gets the decoder's reason."""
+    inbox, keys = _signed_inbox()
+    inbox.admission = Admission(max_rate_hz=10.0, burst=3)
+    genuine = _signed("iv_1", 0, keys["iv_1"])
+    inbox.accept(genuine, 1_000_000_000, RECEIVER_XY, now_ns=0)
+    with mock.patch("vehicle_agent.inbox.decode_packet", side_effect=AssertionError("decoded")) as decode:
+        for _ in range(20):
+            inbox.accept(genuine, 1_000_000_000, RECEIVER_XY, now_ns=0)
+        for sequence in range(1, 3):  # the bucket's two tokens left pass admission and are decoded (the mock refuses them)
+            inbox.accept(_signed("iv_1", sequence, keys["iv_1"]), 1_000_000_000, RECEIVER_XY, now_ns=0)
+        for sequence in range(3, 13):
+            inbox.accept(_signed("iv_1", sequence, keys["iv_1"]), 1_000_000_000, RECEIVER_XY, now_ns=0)
+    assert decode.call_count == 2 and inbox.rejected["decoder_error"] == 2
+    assert inbox.rejected["replayed"] == 20 and inbox.rejected["rate_limited"] == 10
+    inbox.accept(genuine[:50], 1_000_000_000, RECEIVER_XY, now_ns=0)
+    inbox.accept(_signed("iv_9", 0, keys["intruder"]), 1_000_000_000, RECEIVER_XY, now_ns=0)  # not a peer: the decoder says so
+    assert inbox.rejected["undecodable"] == 1 and inbox.rejected["unknown_sender"] == 1
+
+
 def test_the_receivers_position_is_asked_only_for_packets_that_pass() -> None:
     inbox = _inbox()
     where = mock.Mock(return_value=RECEIVER_XY)

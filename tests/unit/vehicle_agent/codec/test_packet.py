@@ -531,3 +531,64 @@ def test_the_stated_clock_accuracy_travels_in_0_1_ms(stated_ns: int, decoded_ns:
     decoded = decode_packet(encode_packet(packet))
     assert decoded.clock_std_ns == decoded_ns
     assert (decoded.clock_std_ns == CLOCK_STD_UNKNOWN) == (stated_ns < 0)
+
+
+def _admission_fields_of_the_full_decode(buffer: bytes) -> tuple[str, int] | None:
+    """(sender, sequence) that decode_packet hands its admission check, None if it rejects the
+    buffer before that check."""
+    seen: list[tuple[str, int]] = []
+
+    def admit(sender: str, sequence: int) -> str:
+        seen.append((sender, sequence))
+        return "replayed"  # stop there
+
+    with pytest.raises(PacketError):
+        decode_packet(buffer, None, admit)
+    return seen[0] if seen else None
+
+
+def _mutants(original: bytes, rng: np.random.Generator, n: int) -> list[bytes]:
+    out = []
+    for k in range(n):
+        buffer = bytearray(original)
+        if k % 3 == 0:  # bytes changed anywhere, the vtable and offsets included
+            for index in rng.integers(0, len(buffer), int(rng.integers(1, 4))):
+                buffer[int(index)] = int(rng.integers(256))
+        elif k % 3 == 1:  # a byte of the first 64 (root offset, vtable, table, header) changed
+            buffer[int(rng.integers(0, 64))] = int(rng.integers(256))
+        else:  # cut short or lengthened
+            cut = int(rng.integers(0, 2 * len(buffer)))
+            buffer = buffer[:cut] if cut < len(buffer) else buffer + bytearray(rng.bytes(cut - len(buffer)))
+        out.append(bytes(buffer))
+    return out
+
+
+def test_peek_admission_reads_what_the_full_decode_admits_on() -> None:
+    rng = np.random.default_rng(7)
+    genuine = [
+        encode_packet(
+            make_packet(
+                random_forecasts(np.random.default_rng(seed), n, 6), sequence=seed * 1000 + n, certificate_digest=0x0123456789ABCDEF + seed
+            ),
+            SIGNER,
+        )
+        for seed in range(4)
+        for n in (0, 1, 5)
+    ]
+    for buffer in genuine:  # a genuine signed packet always takes the cheap path
+        decoded = decode_packet(buffer, VERIFIER)
+        assert packet_module.peek_admission(buffer) == (decoded.sender_id, decoded.sequence, decoded.certificate_digest)
+    answered = 0
+    for original in genuine:
+        for buffer in _mutants(original, rng, 300):
+            peeked = packet_module.peek_admission(buffer)
+            if peeked is None:
+                continue  # the full decode decides
+            answered += 1
+            assert _admission_fields_of_the_full_decode(buffer) == peeked[:2], buffer.hex()
+            header = Packet.GetRootAs(buffer[:-64], 0).Header()  # the digest: in the header the full decode reads
+            assert header is not None
+            assert HEADER_STRUCT.unpack_from(header._tab.Bytes, header._tab.Pos)[packet_module._DIGEST_FIELD] == peeked[2]
+    assert answered > 1000  # most mutants keep a readable header: the comparison is not vacuous
+    for buffer in (b"", bytes(200), encode_packet(make_packet(random_forecasts(rng, 2, 3)))):  # nothing, zeros, unsigned
+        assert packet_module.peek_admission(buffer) is None
