@@ -274,7 +274,18 @@ class Inbox:
             # decode (~20 us); what the peek cannot read, the full decode checks and names
             peeked = peek_admission(payload)
             if peeked is not None and self._admissible(peeked[0]):
-                refused = self._admit(peeked[0], peeked[1], admission_ns)
+                sender, sequence, digest = peeked
+                refused = self._admit(sender, sequence, admission_ns)
+                if refused is None and self.certificates is not None:  # the lookup the decode would do next
+                    with self._cond:
+                        key = self.certificates.lookup(sender, digest, admission_ns)
+                    if key == "unknown_certificate":
+                        unknown = CertificateUnknown(sender, digest, sequence)
+                        refused = self._hold(unknown, _Held(payload, send_ns, receiver_xy, received_ns, admission_ns, sequence))
+                        if refused is None:
+                            return  # held until the fetch answers
+                    elif isinstance(key, str):
+                        refused = key
                 if refused is not None:
                     with self._cond:
                         self.rejected[refused] += 1

@@ -431,7 +431,6 @@ def test_replays_and_floods_are_refused_before_any_signature_is_verified() -> No
     assert [p.sender_id for p in inbox.drain(1_000_000_001)] == ["iv_2"]
 
 
-
 def test_replays_and_rate_limited_packets_are_counted_without_a_decode() -> None:
     """A well-formed signed header is read by a peek: what admission refuses never reaches the
     decoder; a packet the peek cannot read (cut, garbage) still gets the decoder's reason."""
