@@ -236,6 +236,7 @@ class Inbox:
         receiver_xy: tuple[float, float] | Callable[[int], tuple[float, float]],
         received_ns: int | None = None,
         now_ns: int | None = None,
+        key_sender: str | None = None,
     ) -> None:
         """Take one raw packet that left its sender at (true) time `send_ns`; never raises.
 
@@ -243,9 +244,11 @@ class Inbox:
         only for a packet that passed every check). received_ns: in realtime, when it really
         arrived: it is usable from the later of that and the channel model's arrival time (the
         real link's own delay is never hidden). now_ns: the receiver's time, for the rate limit
-        and the certificates' validity (default: received_ns, else send_ns).
+        and the certificates' validity (default: received_ns, else send_ns). key_sender: the
+        vehicle the packet's Zenoh key names (v2v/<run>/pred/<vehicle>); a header naming another
+        sender is refused as wrong_key before it touches that sender's rate limit.
         """
-        self._accept(payload, send_ns, receiver_xy, received_ns, now_ns, held=False)
+        self._accept(payload, send_ns, receiver_xy, received_ns, now_ns, held=False, key_sender=key_sender)
 
     def _accept(
         self,
@@ -255,6 +258,7 @@ class Inbox:
         received_ns: int | None,
         now_ns: int | None,
         held: bool,
+        key_sender: str | None = None,
     ) -> None:
         """accept(); `held`: a packet that was held for its certificate (admitted already, not held again)."""
         if self.closed:
@@ -274,24 +278,10 @@ class Inbox:
             # decode (~20 us); what the peek cannot read, the full decode checks and names
             peeked = peek_admission(payload)
             if peeked is not None and self._admissible(peeked[0]):
-                sender, sequence, digest = peeked
-                refused = self._admit(sender, sequence, admission_ns)
-                if refused is None and self.certificates is not None:  # the lookup the decode would do next
-                    with self._cond:
-                        key = self.certificates.lookup(sender, digest, admission_ns)
-                    if key == "unknown_certificate":
-                        unknown = CertificateUnknown(sender, digest, sequence)
-                        refused = self._hold(unknown, _Held(payload, send_ns, receiver_xy, received_ns, admission_ns, sequence))
-                        if refused is None:
-                            return  # held until the fetch answers
-                    elif isinstance(key, str):
-                        refused = key
-                if refused is not None:
-                    with self._cond:
-                        self.rejected[refused] += 1
+                if self._peeked_refusal(payload, peeked, send_ns, receiver_xy, received_ns, admission_ns, key_sender):
                     return
             else:
-                admit = lambda sender, sequence: self._admit(sender, sequence, admission_ns)
+                admit = lambda sender, sequence: self._admit(sender, sequence, admission_ns, key_sender)
         try:
             packet = decode_packet(payload, self.verifier, admit, self._certificate_key(admission_ns))
         except CertificateUnknown as error:
@@ -445,6 +435,48 @@ class Inbox:
                 counters |= self.certificates.counters()
         return counters
 
+    def _peeked_refusal(
+        self,
+        payload: bytes,
+        peeked: tuple[str, int, int],
+        send_ns: int,
+        receiver_xy: tuple[float, float] | Callable[[int], tuple[float, float]],
+        received_ns: int | None,
+        admission_ns: int,
+        key_sender: str | None,
+    ) -> bool:
+        """The checks before the decode, on a peeked header: True when the packet was refused
+        (counted) or held for its certificate. With certificates, a dict lookup of the digest
+        comes before the sender's rate limit, so packets under a revoked, foreign or expired
+        certificate, or an unknown one (held, within the fetch budget), take none of the
+        sender's tokens: only packets under its valid certificate do, up to the signature."""
+        sender, sequence, digest = peeked
+        refused: str | None = None
+        if key_sender is not None and sender != key_sender:
+            refused = "wrong_key"
+        elif self.certificates is not None:
+            with self._cond:
+                key = self.certificates.lookup(sender, digest, admission_ns)
+            if key == "unknown_certificate":
+                with self._cond:
+                    replayed = sequence <= self._last_sequence.get(sender, -1)
+                if replayed:
+                    refused = "replayed"
+                else:
+                    unknown = CertificateUnknown(sender, digest, sequence)
+                    refused = self._hold(unknown, _Held(payload, send_ns, receiver_xy, received_ns, admission_ns, sequence))
+                    if refused is None:
+                        return True  # held until the fetch answers
+            elif isinstance(key, str):
+                refused = key
+        if refused is None:
+            refused = self._admit(sender, sequence, admission_ns)
+        if refused is None:
+            return False
+        with self._cond:
+            self.rejected[refused] += 1
+        return True
+
     def _admissible(self, sender: str) -> bool:
         """Whether decode_packet would reach its admission check for a signed packet of `sender`
         (so the peeked header may be admitted in its place): a peer, with certificates or a
@@ -453,11 +485,14 @@ class Inbox:
             return sender in self.peers
         return self.verifier is None or self.verifier.knows(sender)
 
-    def _admit(self, sender: str, sequence: int, now_ns: int) -> str | None:
-        """The cheap checks before the signature: a sequence above the highest seen, and a token."""
+    def _admit(self, sender: str, sequence: int, now_ns: int, key_sender: str | None = None) -> str | None:
+        """The cheap checks before the signature: the sender its key names, a sequence above the
+        highest seen, and a token."""
         with self._cond:
             if self.certificates is not None and sender not in self.peers:  # no per-sender state for strangers
                 return "unknown_sender"
+            if key_sender is not None and sender != key_sender:
+                return "wrong_key"
             if sender in self._last_sequence and sequence <= self._last_sequence[sender]:
                 return "replayed"
             rate, burst = self.admission.max_rate_hz, self.admission.burst

@@ -256,7 +256,9 @@ class AgentRuntime:
             # the packet left (never its pose at whatever moment this thread runs); the rate limit
             # runs on this vehicle's own time (emulated in lockstep)
             now_ns = received_ns if received_ns is not None else self.gps_now_ns
-            self.inbox.accept(sample.payload.to_bytes(), send_ns, self._true_ego_xy, received_ns=received_ns, now_ns=now_ns)
+            self.inbox.accept(
+                sample.payload.to_bytes(), send_ns, self._true_ego_xy, received_ns=received_ns, now_ns=now_ns, key_sender=sender
+            )
         except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it): counted and logged
             self.stats.callback_errors += 1
             log("packet_callback_error", error=repr(error))

@@ -173,6 +173,7 @@ class AttackedRun:
 FLOOD_PACKETS = 100_000
 FLOOD_RATE_HZ = 10_000.0
 ROGUE_KEY = "rogue"
+ON_KEY_EVERY = 10  # one flood packet in ten goes on the genuine sender's own key
 ROGUE_PRIVATE_KEY = bytes(range(1, 33))  # the intruder's own Ed25519 key
 
 
@@ -255,7 +256,8 @@ def run_realtime_under_attack(out: Path) -> AttackedRun:
     session on the run's router sends, on that sender's key: an empty buffer, zeros, garbage, a
     copy with a flipped signature bit, a replay of the genuine packet and the packet re-encoded
     under an unknown sender id; then it floods FLOOD_PACKETS hostile buffers (flood_payloads,
-    with the certified kinds: the run revokes the intruder's certificate) at FLOOD_RATE_HZ."""
+    with the certified kinds: the run revokes the intruder's certificate) at FLOOD_RATE_HZ, one
+    in ON_KEY_EVERY on that sender's own key (which its own agent ignores), the rest on a rogue key."""
     out.parent.mkdir(parents=True, exist_ok=True)
     intruder = revoked_intruder(0, "iv_0")  # the run's seed is 0; iv_0 is a peer of every other vehicle
     fleet = fleet_revoking(out.with_name(f"{out.name}_fleet.toml"), intruder.revoked_digest)
@@ -282,15 +284,19 @@ def run_realtime_under_attack(out: Path) -> AttackedRun:
             for payload in attacks:
                 session.put(keys.pred(sender), payload)
             flood = flood_payloads(samples, FLOOD_PACKETS, seed=1, intruder=intruder)
-            publisher = session.declare_publisher(keys.pred(ROGUE_KEY), congestion_control=zenoh.CongestionControl.BLOCK)
+            # every ON_KEY_EVERY-th on the genuine sender's own key (through the whole receive path,
+            # taking that sender's tokens where a forgery passes replay); the rest on a rogue key
+            rogue = session.declare_publisher(keys.pred(ROGUE_KEY), congestion_control=zenoh.CongestionControl.BLOCK)
+            on_key = session.declare_publisher(keys.pred(sender), congestion_control=zenoh.CongestionControl.BLOCK)
             flood_started = time.monotonic()
             for k, payload in enumerate(flood):
                 lead_s = flood_started + k / FLOOD_RATE_HZ - time.monotonic()
                 if lead_s > 0.001:
                     time.sleep(lead_s)
-                publisher.put(payload)
+                (on_key if k % ON_KEY_EVERY == 0 else rogue).put(payload)
             flood_seconds = time.monotonic() - flood_started
-            publisher.undeclare()
+            rogue.undeclare()
+            on_key.undeclare()
             # the session stays open until the run ends: closing it at once can drop puts still queued
             stdout, stderr = run.communicate(timeout=120.0)
         finally:

@@ -70,7 +70,8 @@ REASONS = (  # why a received buffer is rejected while decoding (the inbox count
     *CERTIFICATE_REASONS,  # the sender's certificate (decode_packet's `certificate_key`)
 )
 # What a receiver's admission check (decode_packet's `admit`) may answer, before any signature is verified.
-ADMISSION_REASONS = ("replayed", "rate_limited")
+# wrong_key: the header names another sender than the Zenoh key the packet came on
+ADMISSION_REASONS = ("replayed", "rate_limited", "wrong_key")
 MIN_POSITION_QUANTUM_M = 0.001  # keeps the velocity lead prediction (in quanta) small
 # schemas.v2v.Header in one struct call: the same bytes as the generated CreateHeader and
 # accessors (tests/unit/schemas checks both ways) at a fraction of their 13 calls each.

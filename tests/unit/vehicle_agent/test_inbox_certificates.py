@@ -168,3 +168,20 @@ def test_a_held_packet_overtaken_by_a_newer_one_is_still_delivered_once() -> Non
     assert [p.sequence for p in inbox.drain(NOW_NS + 1)] == [1, 2]
     _accept(inbox, _payload("iv_1", 1, certificate.digest))  # delivered once: now a replay like any other
     assert inbox.received == 2 and inbox.rejected["replayed"] == 2
+
+
+def test_packets_under_a_revoked_or_unknown_certificate_or_on_another_key_take_none_of_the_senders_tokens() -> None:
+    """Only packets under the sender's valid certificate, on its own key, spend its rate limit: a
+    flood of the others leaves its genuine packets through."""
+    inbox, asked = _inbox(revoked_digests=(0xBAD,), admission=Admission(max_rate_hz=10.0, burst=3))
+    certificate = _certificate()
+    inbox.certificate_fetched("iv_1", certificate.encode())
+    for sequence in range(1, 41):
+        inbox.accept(_payload("iv_1", sequence, 0xBAD), NOW_NS, RECEIVER_XY, now_ns=NOW_NS, key_sender="iv_1")  # revoked
+        inbox.accept(_payload("iv_1", 100 + sequence, certificate.digest), NOW_NS, RECEIVER_XY, now_ns=NOW_NS, key_sender="rogue")
+    for sequence in range(200, 203):  # the bucket's three tokens are all still there
+        inbox.accept(_payload("iv_1", sequence, certificate.digest), NOW_NS, RECEIVER_XY, now_ns=NOW_NS, key_sender="iv_1")
+    assert inbox.rejected["revoked_certificate"] == 40 and inbox.rejected["wrong_key"] == 40
+    assert inbox.rejected["rate_limited"] == 0 and inbox.received_by_sender["iv_1"] == 3
+    inbox.accept(_payload("iv_1", 203, certificate.digest), NOW_NS, RECEIVER_XY, now_ns=NOW_NS, key_sender="iv_1")
+    assert inbox.rejected["rate_limited"] == 1 and not asked
