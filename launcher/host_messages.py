@@ -12,9 +12,10 @@
                                    EXIT_RESEND_S until an ExitSeen confirms it (a partition loses none)
     coordinator  -> host  Release  the run is over: the host kills what is left and answers Released
 
-Every message is a frozen dataclass with a KIND tag, encoded as one record
-(vehicle_agent/transport/records.py): the tag and JSON fields in the header, byte fields as one
-uint8 array each. `decode_host_message` names what is wrong with a payload that is not one.
+Every message is a frozen dataclass with a KIND tag, encoded like the run's other messages
+(vehicle_agent/transport/messages.py `MessageCodec`): the tag and JSON fields in one record's
+header, byte fields as one uint8 array each. `decode_host_message` names what is wrong with a
+payload that is not one.
 """
 
 from __future__ import annotations
@@ -23,9 +24,7 @@ import dataclasses
 import typing
 from typing import Any, ClassVar
 
-import numpy as np
-
-from vehicle_agent.transport.records import RecordError, decode_record, encode_record
+from vehicle_agent.transport.messages import MessageCodec
 
 HOSTS_ROOT = "v2v/hosts"
 EXIT_RESEND_S = 1.0  # a host repeats an unconfirmed exit report this often
@@ -151,57 +150,24 @@ Command = Assign | Spawn | Signal | ExitSeen | Release
 Report = Assigned | Spawned | Exited | HostError | Released
 HostMessage = Command | Report
 _TYPES: tuple[type[Any], ...] = (Assign, Spawn, Signal, ExitSeen, Release, Assigned, Spawned, Exited, HostError, Released)
-_BY_KIND = {cls.KIND: cls for cls in _TYPES}
-_JSON_KINDS: dict[Any, type | tuple[type, ...]] = {str: str, int: int, list[str]: list, dict[str, Any]: dict}
 
 
 class HostMessageError(ValueError):
     """A payload that is not a host message, or not one the receiver takes."""
 
 
-def encode_host_message(message: HostMessage) -> bytes:
-    header: dict[str, Any] = {"kind": message.KIND}
-    arrays: dict[str, np.ndarray] = {}
-    for field in dataclasses.fields(message):
-        value = getattr(message, field.name)
-        if isinstance(value, bytes):
-            arrays[field.name] = np.frombuffer(value, dtype=np.uint8)
-        else:
-            header[field.name] = value
-    return encode_record(header, arrays)
-
-
+# the run's own message encoding (vehicle_agent/transport/messages.py), over these types
+_CODEC = MessageCodec(_TYPES, HostMessageError, "host message", name_of=lambda cls: cls.KIND)
 M = typing.TypeVar("M")
+
+
+def encode_host_message(message: HostMessage) -> bytes:
+    return _CODEC.encode(message)
 
 
 def decode_host_message(payload: bytes, expected: tuple[type[M], ...]) -> M:
     """The message in `payload`, one of the `expected` types (HostMessageError otherwise)."""
-    try:
-        header, arrays = decode_record(payload)
-    except RecordError as error:
-        raise HostMessageError(f"not a host message: {error}") from error
-    kind = header.pop("kind", None)
-    cls = _BY_KIND.get(kind) if isinstance(kind, str) else None
-    if cls is None or not issubclass(cls, expected):
-        raise HostMessageError(f"message kind {kind!r} where {' or '.join(t.KIND for t in expected)} was expected")  # type: ignore[attr-defined]
-    hints = typing.get_type_hints(cls)
-    values: dict[str, Any] = {}
-    for field in dataclasses.fields(typing.cast(Any, cls)):
-        hint = hints[field.name]
-        if hint is bytes:
-            if field.name not in arrays:
-                raise HostMessageError(f"{kind} message lacks field {field.name!r}")
-            values[field.name] = arrays.pop(field.name).tobytes()
-            continue
-        if field.name not in header:
-            raise HostMessageError(f"{kind} message lacks field {field.name!r}")
-        value = header.pop(field.name)
-        if isinstance(value, bool) or not isinstance(value, _JSON_KINDS[hint]):
-            raise HostMessageError(f"{kind} field {field.name!r} is {value!r}, not of its type")
-        values[field.name] = value
-    if header or arrays:
-        raise HostMessageError(f"{kind} message has unknown field(s) {sorted({*header, *arrays})}")
-    return typing.cast(M, cls(**values))
+    return _CODEC.decode(payload, expected)
 
 
 COMMANDS: tuple[type[Any], ...] = (Assign, Spawn, Signal, ExitSeen, Release)

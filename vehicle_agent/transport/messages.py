@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar, TypeVar, Union
 
 import numpy as np
@@ -207,15 +207,13 @@ AgentEvent = Ack | Finished | Failed
 Record = ForecastRecord | DoneRecord
 Message = ControlMessage | AgentEvent | Record | Receipt
 MESSAGE_TYPES: tuple[type[Any], ...] = (Tick, Collaborate, Start, Stop, Ack, Finished, Failed, ForecastRecord, DoneRecord, Receipt)
-_BY_KIND: dict[str, type[Any]] = {cls.KIND: cls for cls in MESSAGE_TYPES}
-if len(_BY_KIND) != len(MESSAGE_TYPES):
-    raise TypeError("message tags (KIND) must be unique")
 
 
 @dataclasses.dataclass(frozen=True)
 class _FieldSpec:
     name: str
-    is_array: bool
+    is_array: bool  # carried as a raw array: a numpy field, or bytes (as uint8)
+    is_bytes: bool
     required: bool
     json_kind: type | tuple[type, ...] | None  # the JSON value's Python type(s); None: not checked
 
@@ -251,9 +249,10 @@ def _specs(cls: type) -> tuple[_FieldSpec, ...]:
     for field in dataclasses.fields(cls):
         annotation = hints[field.name]
         args = typing.get_args(annotation)
-        is_array = annotation is np.ndarray or np.ndarray in args
+        is_bytes = annotation is bytes
+        is_array = is_bytes or annotation is np.ndarray or np.ndarray in args
         required = field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING
-        specs.append(_FieldSpec(field.name, is_array, required, None if is_array else _json_kind(annotation)))
+        specs.append(_FieldSpec(field.name, is_array, is_bytes, required, None if is_array else _json_kind(annotation)))
     return tuple(specs)
 
 
@@ -266,64 +265,98 @@ def _is_kind(value: Any, kind: type | tuple[type, ...] | None) -> bool:
     return isinstance(value, kinds)
 
 
-_SPECS: dict[type, tuple[_FieldSpec, ...]] = {cls: _specs(cls) for cls in MESSAGE_TYPES}
+M = TypeVar("M")
 
 
-def _specs_of(message: Message) -> tuple[_FieldSpec, ...]:
-    specs = _SPECS.get(type(message))
-    if specs is None:
-        raise TypeError(f"{type(message).__name__} is not a message type ({', '.join(cls.__name__ for cls in MESSAGE_TYPES)})")
-    return specs
+class MessageCodec:
+    """The one encoding of a family of messages (see the module docstring): `types`, frozen
+    dataclasses with unique KIND tags; `error`, the exception a bad payload raises; `what`, how
+    its messages name the family; `name_of`, how they name a type (its class name by default)."""
+
+    def __init__(
+        self,
+        message_types: tuple[type[Any], ...],
+        error: type[ValueError] = MessageError,
+        what: str = "message",
+        name_of: Callable[[type[Any]], str] = lambda cls: cls.__name__,
+    ) -> None:
+        self.types = message_types
+        self.error, self.what, self.name_of = error, what, name_of
+        self._by_kind: dict[str, type[Any]] = {cls.KIND: cls for cls in message_types}
+        if len(self._by_kind) != len(message_types):
+            raise TypeError("message tags (KIND) must be unique")
+        self._specs: dict[type, tuple[_FieldSpec, ...]] = {cls: _specs(cls) for cls in message_types}
+
+    def _specs_of(self, message: Any) -> tuple[_FieldSpec, ...]:
+        specs = self._specs.get(type(message))
+        if specs is None:
+            raise TypeError(f"{type(message).__name__} is not a {self.what} type ({', '.join(cls.__name__ for cls in self.types)})")
+        return specs
+
+    def json_fields(self, message: Any) -> dict[str, Any]:
+        """The message's JSON fields (every field but the arrays), as its record's header carries them."""
+        return {spec.name: getattr(message, spec.name) for spec in self._specs_of(message) if not spec.is_array}
+
+    def encode(self, message: Any) -> bytes:
+        """One record: the tag and JSON fields in its header, the array fields as arrays (None: left out)."""
+        arrays: dict[str, np.ndarray] = {}
+        for spec in self._specs_of(message):
+            value = getattr(message, spec.name)
+            if spec.is_bytes:
+                arrays[spec.name] = np.frombuffer(value, dtype=np.uint8)
+            elif spec.is_array and value is not None:
+                arrays[spec.name] = np.asarray(value)
+        return encode_record({KIND_FIELD: message.KIND, **self.json_fields(message)}, arrays)
+
+    def decode(self, payload: bytes, expected: type[M] | tuple[type[M], ...] | None = None) -> M:
+        """The message in `payload`; `expected`: the type(s) the receiver accepts (self.error otherwise)."""
+        try:
+            header, arrays = decode_record(payload)
+        except RecordError as error:
+            raise self.error(f"not a {self.what}: {error}") from error
+        kind = header.get(KIND_FIELD)
+        cls = self._by_kind.get(kind) if isinstance(kind, str) else None
+        if cls is None:
+            raise self.error(f"unknown {self.what} kind {kind!r} (known: {', '.join(sorted(self._by_kind))})")
+        name = self.name_of(cls)
+        if expected is not None and not issubclass(cls, expected):
+            accepted = expected if isinstance(expected, tuple) else (expected,)
+            raise self.error(f"{name} {self.what} where {' or '.join(self.name_of(t) for t in accepted)} was expected")
+        specs = self._specs[cls]
+        names = {spec.name for spec in specs}
+        unknown = sorted((set(header) - {KIND_FIELD} | set(arrays)) - names)
+        if unknown:
+            raise self.error(f"{name} {self.what} has unknown field(s) {unknown}")
+        values: dict[str, Any] = {}
+        for spec in specs:
+            source = arrays if spec.is_array else header
+            if spec.name not in source:
+                if spec.required:
+                    raise self.error(f"{name} {self.what} lacks field {spec.name!r}")
+                continue
+            value = source[spec.name]
+            if not _is_kind(value, spec.json_kind):
+                raise self.error(f"{name} field {spec.name!r} is {value!r}, not of its type")
+            values[spec.name] = value.tobytes() if spec.is_bytes else value
+        return typing.cast(M, cls(**values))
+
+
+_CODEC = MessageCodec(MESSAGE_TYPES)
 
 
 def json_fields(message: Message) -> dict[str, Any]:
     """The message's JSON fields (every field but the arrays), as its record's header carries them."""
-    return {spec.name: getattr(message, spec.name) for spec in _specs_of(message) if not spec.is_array}
+    return _CODEC.json_fields(message)
 
 
 def encode_message(message: Message) -> bytes:
     """One record: the tag and JSON fields in its header, the array fields as arrays (None: left out)."""
-    arrays: dict[str, np.ndarray] = {}
-    for spec in _specs_of(message):
-        value = getattr(message, spec.name)
-        if spec.is_array and value is not None:
-            arrays[spec.name] = np.asarray(value)
-    return encode_record({KIND_FIELD: message.KIND, **json_fields(message)}, arrays)
-
-
-M = TypeVar("M")
+    return _CODEC.encode(message)
 
 
 def decode_message(payload: bytes, expected: type[M] | tuple[type[M], ...] | None = None) -> M:
     """The message in `payload`; `expected`: the type(s) the receiver accepts (MessageError otherwise)."""
-    try:
-        header, arrays = decode_record(payload)
-    except RecordError as error:
-        raise MessageError(f"not a message: {error}") from error
-    kind = header.get(KIND_FIELD)
-    cls = _BY_KIND.get(kind) if isinstance(kind, str) else None
-    if cls is None:
-        raise MessageError(f"unknown message kind {kind!r} (known: {', '.join(sorted(_BY_KIND))})")
-    if expected is not None and not issubclass(cls, expected):
-        accepted = expected if isinstance(expected, tuple) else (expected,)
-        raise MessageError(f"{cls.__name__} message where {' or '.join(t.__name__ for t in accepted)} was expected")
-    specs = _SPECS[cls]
-    names = {spec.name for spec in specs}
-    unknown = sorted((set(header) - {KIND_FIELD} | set(arrays)) - names)
-    if unknown:
-        raise MessageError(f"{cls.__name__} message has unknown field(s) {unknown}")
-    values: dict[str, Any] = {}
-    for spec in specs:
-        source = arrays if spec.is_array else header
-        if spec.name not in source:
-            if spec.required:
-                raise MessageError(f"{cls.__name__} message lacks field {spec.name!r}")
-            continue
-        value = source[spec.name]
-        if not _is_kind(value, spec.json_kind):
-            raise MessageError(f"{cls.__name__} field {spec.name!r} is {value!r}, not of its type")
-        values[spec.name] = value
-    return typing.cast(M, cls(**values))
+    return _CODEC.decode(payload, expected)
 
 
 def decode_control(payload: bytes) -> ControlMessage:

@@ -22,9 +22,10 @@ RECEIVER_XY = (0.0, 0.0)
 JOIN_TIMEOUT_S = 5.0
 
 
-def _payload(sender: str, sequence: int, send_ns: int = 1_000_000_000, pose: tuple[float, float, float] = (30.0, 40.0, 0.0)) -> bytes:
-    forecasts = ForecastSet(
-        prediction_time_ns=send_ns,
+def one_target_forecasts(prediction_time_ns: int) -> ForecastSet:
+    """One car's two-step forecast: what the inbox tests' packets carry."""
+    return ForecastSet(
+        prediction_time_ns=prediction_time_ns,
         step_s=0.1,
         target_id=np.array([3]),
         target_class=np.array([0]),
@@ -35,6 +36,10 @@ def _payload(sender: str, sequence: int, send_ns: int = 1_000_000_000, pose: tup
         mean_xy_m=np.array([[[10.2, 5.0], [10.4, 5.0]]]),
         var_xy_m2=np.array([[[0.1, 0.1], [0.2, 0.2]]]),
     )
+
+
+def _payload(sender: str, sequence: int, send_ns: int = 1_000_000_000, pose: tuple[float, float, float] = (30.0, 40.0, 0.0)) -> bytes:
+    forecasts = one_target_forecasts(send_ns)
     packet = ForecastPacket(sender_id=sender, sequence=sequence, gps_send_time_ns=send_ns, sender_pose=pose, forecasts=forecasts)
     return encode_packet(packet)
 

@@ -8,11 +8,11 @@ import dataclasses
 import numpy as np
 
 from netem.channel import IdealChannel
+from tests.unit.vehicle_agent.test_inbox import one_target_forecasts
 from vehicle_agent.codec.certificates import Authority, Certificate, CertificateStore
 from vehicle_agent.codec.packet import ForecastPacket, encode_packet
 from vehicle_agent.codec.signing import PacketSigner, derive_keypair
 from vehicle_agent.inbox import MAX_HELD_PER_SENDER, REJECTION_REASONS, Admission, Inbox
-from vehicle_agent.prediction.forecast import ForecastSet
 
 AUTHORITY = Authority.from_seed(11)
 RECEIVER_XY = (0.0, 0.0)
@@ -25,18 +25,7 @@ def _certificate(vehicle: str = "iv_1", serial: int = 0, valid_until_ns: int = 1
 
 
 def _payload(sender: str, sequence: int, digest: int, private: bytes | None = None) -> bytes:
-    forecasts = ForecastSet(
-        prediction_time_ns=NOW_NS,
-        step_s=0.1,
-        target_id=np.array([3]),
-        target_class=np.array([0]),
-        size_m=np.array([[4.5, 1.8, 1.5]]),
-        state_xy_m=np.array([[10.0, 5.0]]),
-        velocity_mps=np.array([[2.0, 0.0]]),
-        yaw_rad=np.array([0.0]),
-        mean_xy_m=np.array([[[10.2, 5.0], [10.4, 5.0]]]),
-        var_xy_m2=np.array([[[0.1, 0.1], [0.2, 0.2]]]),
-    )
+    forecasts = one_target_forecasts(NOW_NS)
     packet = ForecastPacket(sender, sequence, NOW_NS, (30.0, 40.0, 0.0), forecasts, certificate_digest=digest)
     return encode_packet(packet, PacketSigner(private if private is not None else KEYS[sender][0]))
 
