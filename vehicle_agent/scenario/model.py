@@ -10,6 +10,10 @@ time of the timeline (vehicles capture their sensor frames out of phase with the
 frames), `Scenario.positions_at` the positions at many times (the evaluation's futures). Both
 use the one interpolation of this module; at a frame's own timestamp they return that frame's
 values exactly.
+
+A cooperative dataset also records what each of its perceiving parties itself saw (OPV2V's
+per-CAV object lists, V2V4Real's per-CAV labels, V2X-Seq's per-side tracks): `PartyViews`,
+the optional `Scenario.views`, which the `dataset` detector replays instead of ray casting.
 """
 
 from __future__ import annotations
@@ -64,6 +68,72 @@ class SceneState:
     valid: NDArrayBool  # (N,)
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class PartyViews:
+    """What each perceiving party (an IV) of a cooperative dataset itself saw, per frame.
+
+    Attributes:
+        party_ids: (V,) object ids of the IVs these views belong to (unique, each in iv_ids).
+        seen: (T, V, N) whether party v perceived object n at frame t (only where the object is
+            valid; a party never lists itself).
+        position_m: (T, V, N, 3) or None: the box centre as the party itself placed it (its own
+            labels or tracks, in the scenario's global frame), where `seen`; None: the scenario's
+            reference boxes (the party saw exactly those).
+        yaw_rad: (T, V, N) or None, with position_m: the party's own heading of the box.
+        source: one line saying what `seen` is in the dataset, e.g. "OPV2V: the vehicles in the
+            CAV's yaml (hit by its LiDAR)"; metrics.json repeats it.
+    """
+
+    party_ids: NDArrayInt
+    seen: NDArrayBool
+    source: str
+    position_m: NDArrayFloat | None = None
+    yaw_rad: NDArrayFloat | None = None
+
+    def party_index(self, object_id: int) -> int:
+        hits = np.flatnonzero(self.party_ids == object_id)
+        if hits.size == 0:
+            raise KeyError(f"object {object_id} has no recorded view (parties: {self.party_ids.tolist()})")
+        return int(hits[0])
+
+    def validate(self, scenario: Scenario) -> None:
+        """Check shapes, dtypes and consistency with `scenario`; ValueError naming the field."""
+        name = scenario.name
+        t, n = scenario.valid.shape
+        v = self.party_ids.shape[0] if isinstance(self.party_ids, np.ndarray) and self.party_ids.ndim == 1 else -1
+        expected: dict[str, tuple[object, tuple[int, ...], type]] = {
+            "party_ids": (self.party_ids, (v,), np.int64),
+            "seen": (self.seen, (t, v, n), np.bool_),
+        }
+        if (self.position_m is None) != (self.yaw_rad is None):
+            raise ValueError(f"scenario {name!r}: views.position_m and views.yaw_rad come together (both or neither)")
+        if self.position_m is not None:
+            expected["position_m"] = (self.position_m, (t, v, n, 3), np.float64)
+            expected["yaw_rad"] = (self.yaw_rad, (t, v, n), np.float64)
+        for field, (array, shape, dtype) in expected.items():
+            if not isinstance(array, np.ndarray) or array.shape != shape:
+                got = getattr(array, "shape", type(array).__name__)
+                raise ValueError(f"scenario {name!r}: views.{field} has shape {got}, expected {shape}")
+            if array.dtype != dtype:
+                raise ValueError(f"scenario {name!r}: views.{field} has dtype {array.dtype}, expected {np.dtype(dtype)}")
+        if v < 1 or np.unique(self.party_ids).size != v:
+            raise ValueError(f"scenario {name!r}: views.party_ids must be one or more unique object ids")
+        strangers = set(self.party_ids.tolist()) - set(scenario.iv_ids)
+        if strangers:
+            raise ValueError(f"scenario {name!r}: views.party_ids {sorted(strangers)} are not IVs (iv_ids {list(scenario.iv_ids)})")
+        if np.any(self.seen & ~scenario.valid[:, None, :]):
+            raise ValueError(f"scenario {name!r}: views.seen marks objects in frames where they are not valid")
+        own = np.array([scenario.index_of(int(i)) for i in self.party_ids], dtype=np.int64)
+        if np.any(self.seen[:, np.arange(v), own]):
+            raise ValueError(f"scenario {name!r}: views.seen has a party seeing itself")
+        if self.position_m is not None and self.yaw_rad is not None:
+            for field, array in (("position_m", self.position_m), ("yaw_rad", self.yaw_rad)):
+                if not np.all(np.isfinite(array[self.seen])):
+                    raise ValueError(f"scenario {name!r}: views.{field} is not finite for some seen object")
+        if not isinstance(self.source, str) or not self.source.strip():
+            raise ValueError(f"scenario {name!r}: views.source must say what the views are")
+
+
 def _lerp(a: NDArrayFloat, b: NDArrayFloat, weight: float | NDArrayFloat) -> NDArrayFloat:
     """(1 - w) a + w b: the one linear interpolation of scenario quantities."""
     return (1.0 - weight) * a + weight * b
@@ -98,6 +168,7 @@ class Scenario:
         velocity_mps: (T, N, 2) ground-plane velocity vx, vy.
         valid: (T, N) whether the object exists in the frame.
         iv_ids: ids of the objects that are intelligent vehicles.
+        views: what each perceiving party itself saw (cooperative datasets), or None.
     """
 
     name: str
@@ -110,6 +181,7 @@ class Scenario:
     velocity_mps: NDArrayFloat
     valid: NDArrayBool
     iv_ids: tuple[int, ...]
+    views: PartyViews | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -244,15 +316,24 @@ class Scenario:
         missing = set(self.iv_ids) - set(self.object_ids.tolist())
         if missing:
             raise ValueError(f"scenario {self.name!r}: iv_ids {sorted(missing)} are not object ids")
+        if self.views is not None:
+            self.views.validate(self)
 
     # --- persistence -------------------------------------------------------------------------
 
     def save(self, path: Path) -> None:
         """Write the scenario as one compressed .npz file (metadata as a JSON string)."""
-        meta = json.dumps({"name": self.name, "iv_ids": list(self.iv_ids), "format": 1})
+        meta: dict[str, object] = {"name": self.name, "iv_ids": list(self.iv_ids), "format": 1}
+        views: dict[str, np.ndarray] = {}
+        if self.views is not None:
+            meta["views_source"] = self.views.source
+            views = {"views_party_ids": self.views.party_ids, "views_seen": self.views.seen}
+            if self.views.position_m is not None and self.views.yaw_rad is not None:
+                views |= {"views_position_m": self.views.position_m, "views_yaw_rad": self.views.yaw_rad}
         np.savez_compressed(
             path,
-            meta=np.array(meta),
+            **views,
+            meta=np.array(json.dumps(meta)),
             timestamps_ns=self.timestamps_ns,
             object_ids=self.object_ids,
             object_class=self.object_class,
@@ -274,4 +355,11 @@ class Scenario:
                 arrays = {key: data[key] for key in data.files if key != "meta"}
         except (OSError, ValueError, KeyError) as error:
             raise ValueError(f"scenario file {path} is not a valid scenario archive: {error}") from error
-        return cls(name=meta["name"], iv_ids=tuple(int(i) for i in meta["iv_ids"]), **arrays)
+        view_arrays = {key.removeprefix("views_"): arrays.pop(key) for key in list(arrays) if key.startswith("views_")}
+        views = None
+        if view_arrays or "views_source" in meta:
+            try:
+                views = PartyViews(source=str(meta.get("views_source", "")), **view_arrays)
+            except TypeError as error:
+                raise ValueError(f"scenario file {path} has incomplete party views: {error}") from error
+        return cls(name=meta["name"], iv_ids=tuple(int(i) for i in meta["iv_ids"]), views=views, **arrays)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vehicle_agent.scenario.model import ObjectClass, Scenario
+from vehicle_agent.scenario.model import ObjectClass, PartyViews, Scenario
 
 
 def _fields() -> dict:
@@ -183,3 +183,57 @@ def test_positions_at_many_times_agree_with_state_at() -> None:
         np.testing.assert_array_equal(positions[k], state.xy_m)
         np.testing.assert_array_equal(valid[k], state.valid)
     assert not valid[5:].any()  # outside the span
+
+
+def _views(seen: np.ndarray | None = None, with_boxes: bool = True) -> PartyViews:
+    t, n = 4, 3
+    if seen is None:
+        seen = np.zeros((t, 1, n), dtype=bool)
+        seen[:, 0, 1] = True
+        seen[2:, 0, 2] = True
+    position = np.where(seen[..., None], np.full((*seen.shape, 3), 1.5), np.nan) if with_boxes else None
+    yaw = np.where(seen, 0.25, np.nan) if with_boxes else None
+    return PartyViews(party_ids=np.array([7]), seen=seen, source="test: what IV 7 saw", position_m=position, yaw_rad=yaw)
+
+
+@pytest.mark.parametrize("with_boxes", [True, False], ids=["own-boxes", "reference-boxes"])
+def test_party_views_round_trip(tmp_path: Path, with_boxes: bool) -> None:
+    scenario = Scenario(**_fields(), views=_views(with_boxes=with_boxes))
+    scenario.save(tmp_path / "s.npz")
+    loaded = Scenario.load(tmp_path / "s.npz")
+    assert loaded.views is not None and scenario.views is not None
+    assert loaded.views.source == "test: what IV 7 saw" and loaded.views.party_index(7) == 0
+    np.testing.assert_array_equal(loaded.views.seen, scenario.views.seen)
+    np.testing.assert_array_equal(loaded.views.party_ids, [7])
+    if with_boxes:
+        np.testing.assert_array_equal(loaded.views.position_m, scenario.views.position_m)
+        np.testing.assert_array_equal(loaded.views.yaw_rad, scenario.views.yaw_rad)
+    else:
+        assert loaded.views.position_m is None and loaded.views.yaw_rad is None
+    assert Scenario.load(_saved(tmp_path / "plain.npz")).views is None
+
+
+def _saved(path: Path) -> Path:
+    Scenario(**_fields()).save(path)
+    return path
+
+
+def test_party_views_are_checked_against_the_scenario() -> None:
+    seen_self = np.zeros((4, 1, 3), dtype=bool)
+    seen_self[0, 0, 0] = True
+    with pytest.raises(ValueError, match="seeing itself"):
+        Scenario(**_fields(), views=_views(seen_self))
+    with pytest.raises(ValueError, match=r"views.seen has shape"):
+        Scenario(**_fields(), views=_views(np.zeros((4, 1, 2), dtype=bool)))
+    fields = _fields()
+    fields["valid"] = fields["valid"].copy()
+    fields["valid"][0, 1] = False
+    with pytest.raises(ValueError, match="not valid"):
+        Scenario(**fields, views=_views())
+    stranger = dataclasses.replace(_views(), party_ids=np.array([8]))
+    with pytest.raises(ValueError, match="not IVs"):
+        Scenario(**_fields(), views=stranger)
+    with pytest.raises(ValueError, match="not finite"):
+        Scenario(**_fields(), views=dataclasses.replace(_views(), yaw_rad=np.full((4, 1, 3), np.nan)))
+    with pytest.raises(ValueError, match="both or neither"):
+        Scenario(**_fields(), views=dataclasses.replace(_views(), yaw_rad=None))
