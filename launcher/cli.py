@@ -16,7 +16,7 @@ from launcher.cli_support import console, error_console, input_errors_exit, prog
 from launcher.fleet import FusionChoice, PhaseChoice
 from launcher.lifecycle import FailurePolicy
 from launcher.scenarios import DEFAULT_SCENARIO, SOURCES
-from vehicle_agent.config import RunMode
+from vehicle_agent.config import DetectorKind, RunMode
 from vehicle_agent.scenario.model import ObjectClass, Scenario
 
 app = typer.Typer(
@@ -51,6 +51,20 @@ def run(
         case_sensitive=False,
         help="Cycle phase of every vehicle: random (drawn from the seed; the default) or aligned (every vehicle at the scenario's "
         "frame times, cycles taking no time: the synchronous world of earlier versions, for comparison).",
+    ),
+    detector: DetectorKind | None = typer.Option(
+        None,
+        "--detector",
+        case_sensitive=False,
+        help="Detector of every vehicle (default: the fleet's, else gt_occ): gt (no occlusion), gt_occ (ray casting), noisy, "
+        "replay (a file per vehicle), dataset (what a cooperative dataset says each vehicle saw: opv2v:, v2v4real:, "
+        "deepaccident:, v2x-seq:).",
+    ),
+    protocol: str | None = typer.Option(
+        None,
+        "--protocol",
+        help="The paper's evaluation protocol: 12 (1 s of history, 2 s horizon) or 23 (2 s, 3 s); sets every vehicle's horizon "
+        "and scores only agents with that much past (default: the fleet's horizons, any past).",
     ),
     iou_threshold: float = typer.Option(0.5, "--iou-threshold", help="BEV IoU needed to match a forecast box to a ground-truth box."),
     startup_timeout_s: float = typer.Option(30.0, "--startup-timeout", help="Seconds every process gets to come up."),
@@ -117,6 +131,8 @@ def run(
                 listen=listen,
                 authority_key_path=authority_key,
                 revoked_vehicles=tuple(revoke),
+                detector=detector.value if detector is not None else None,
+                protocol=protocol,
             )
             profiles = [name.strip() for name in netem.split(",")] if netem else []
             if any(not name for name in profiles):

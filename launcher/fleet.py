@@ -15,9 +15,14 @@ A fleet file is TOML:
     join_s = 4.0                  # its lifetime in scenario time (launcher/lifetimes.py); default:
     leave_s = 8.0                 # while its scenario object exists
 
-Command-line overrides (--fusion, --netem, --phases) apply to the resolved configs
-(`with_fusion`, `with_channel`, `with_phases`), after the file's own settings are checked; then
-every "random" phase is drawn (`with_resolved_phases`), so each agent config states its phase.
+Under the file's settings lie the scenario's: a dataset recorded at another frame rate than the
+agents' default 10 Hz gets its own rate for perception, prediction steps and broadcasts
+(`scenario_rate_settings`), unless the file sets them.
+
+Command-line overrides (--fusion, --netem, --phases, --detector, --protocol) apply to the resolved
+configs (`with_fusion`, `with_channel`, `with_phases`, `with_detector`, launcher/protocols.py),
+after the file's own settings are checked; then every "random" phase is drawn
+(`with_resolved_phases`), so each agent config states its phase.
 
 Every vehicle signs its packets with its own Ed25519 key: the one its [[vehicle]] table (or
 [defaults], for a one-vehicle fleet) names in `link.signing_key_hex`, otherwise one derived from
@@ -53,7 +58,9 @@ from vehicle_agent.config import (
     AgentConfig,
     ClockConfig,
     CycleConfig,
+    DetectorKind,
     FusionMethod,
+    PerceptionConfig,
     from_mapping,
     moved_key_message,
     read_structured_file,
@@ -149,16 +156,38 @@ def fleet_vehicles(fleet: FleetSpec | None, scenario: Scenario) -> list[FleetVeh
         VehicleEntry(f"{fleet.source} [defaults]", f"iv_{k}", None, k, {}) for k in range(len(scenario.iv_ids))
     )
     vehicles: list[FleetVehicle] = []
+    base = scenario_rate_settings(scenario)
     for entry in entries:
         object_id = _object_id(entry, scenario)
         with_defaults = ", with [defaults]" if fleet.defaults and fleet.vehicles else ""
         origin = f"{entry.where} (vehicle {entry.vehicle_id!r}{with_defaults})"
         lifetime = resolve_lifetime(scenario, object_id, entry.join_s, entry.leave_s, entry.where)
-        vehicles.append(FleetVehicle(entry.vehicle_id, object_id, _merge(dict(fleet.defaults), dict(entry.settings)), origin, lifetime))
+        settings = _merge(base, _merge(dict(fleet.defaults), dict(entry.settings)))
+        vehicles.append(FleetVehicle(entry.vehicle_id, object_id, settings, origin, lifetime))
     objects = [v.object_id for v in vehicles]
     if len(set(objects)) != len(objects):
         raise ValueError(f"{fleet.source}: two vehicles drive the same scenario object: {objects}")
     return vehicles
+
+
+# The agents' own rates when nothing else says (vehicle_agent/config.py), and how far a dataset's
+# frame rate may be from them before the scenario's rate replaces them (a recording's timestamps
+# jitter around its nominal rate).
+AGENT_DEFAULT_RATE_HZ = PerceptionConfig().frame_rate_hz
+RATE_TOLERANCE = 0.01
+
+
+def scenario_rate_settings(scenario: Scenario) -> dict[str, Any]:
+    """The settings that make every vehicle perceive, forecast (one step per frame) and broadcast at
+    the scenario's own frame rate, or none when that is the agents' default rate."""
+    rate_hz = round(1.0 / scenario.dt_s, 3)
+    if abs(rate_hz - AGENT_DEFAULT_RATE_HZ) <= RATE_TOLERANCE * AGENT_DEFAULT_RATE_HZ:
+        return {}
+    return {
+        "perception": {"frame_rate_hz": rate_hz},
+        "prediction": {"rate_hz": rate_hz, "step_s": round(1.0 / rate_hz, 6)},
+        "link": {"broadcast_rate_hz": rate_hz},
+    }
 
 
 FUSION_OFF = "off"
@@ -181,6 +210,33 @@ def with_fusion(configs: list[AgentConfig], choice: str) -> list[AgentConfig]:
         return [dataclasses.replace(c, fusion=dataclasses.replace(c.fusion, enabled=False)) for c in configs]
     method = FusionMethod(choice)
     return [dataclasses.replace(c, fusion=dataclasses.replace(c.fusion, enabled=True, method=method)) for c in configs]
+
+
+def with_detector(configs: list[AgentConfig], detector: str) -> list[AgentConfig]:
+    """Every vehicle perceiving with `detector` (the --detector option: the command line wins over
+    the fleet file); each config is checked again (e.g. replay needs its file)."""
+    kind = DetectorKind(detector)
+    configured = []
+    for config in configs:
+        try:
+            perception = dataclasses.replace(config.perception, detector=kind)
+            configured.append(dataclasses.replace(config, perception=perception))
+        except ValueError as error:
+            raise ValueError(f"--detector {kind.value}: vehicle {config.vehicle_id!r}: {error}") from None
+    return configured
+
+
+def check_detectors(configs: list[AgentConfig], scenario: Scenario) -> None:
+    """ValueError, naming the vehicle, for a detector that `scenario` cannot serve (the dataset
+    detector on a scenario without recorded views, or for an IV the dataset has no view of)."""
+    from vehicle_agent.perception.dataset_views import DatasetViewDetector
+
+    for config in configs:
+        if config.perception.detector is DetectorKind.DATASET:
+            try:
+                DatasetViewDetector(scenario, config.object_id, config.perception.range_m)
+            except ValueError as error:
+                raise ValueError(f"vehicle {config.vehicle_id!r}: {error}") from None
 
 
 def with_channel(configs: list[AgentConfig], profile: str) -> list[AgentConfig]:

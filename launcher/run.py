@@ -30,9 +30,11 @@ from launcher.evaluation.evaluate import EvaluationConfig
 from launcher.fleet import (
     FUSION_OFF,
     FleetSpec,
+    check_detectors,
     fleet_vehicles,
     resolve_agent_configs,
     with_channel,
+    with_detector,
     with_fusion,
     with_phases,
     with_resolved_phases,
@@ -40,6 +42,7 @@ from launcher.fleet import (
 from launcher.hosts import HostedSupervisor, HostFailure, HostsSpec, check_listen_endpoint
 from launcher.lifecycle import Departure, FailurePolicy, RunStatus
 from launcher.lifetimes import Lifetime, lifetime_schedule
+from launcher.protocols import protocol_named, with_protocol
 from launcher.scenarios import DEFAULT_SCENARIO, resolve_scenario
 from launcher.scoring import FinishedRun, IncompleteRun, merge_profile_runs, score_run
 from launcher.supervisor import Supervisor
@@ -130,12 +133,19 @@ class RunOptions:
     listen: str | None = None  # the run's router endpoint (hosts connect to it); None: a free loopback port
     authority_key_path: Path | None = None  # the run authority's key file (None: derived from the seed)
     revoked_vehicles: tuple[str, ...] = ()  # --revoke: every certificate of these vehicles is refused
+    detector: str | None = None  # every vehicle's detector (config.DetectorKind); None: the fleet's
+    protocol: str | None = None  # the paper's evaluation protocol "12" or "23" (launcher/protocols.py); None: the fleet's horizons
 
     def __post_init__(self) -> None:
         if self.startup_timeout_s <= 0 or self.tick_timeout_s <= 0:
             raise ValueError("startup_timeout_s and tick_timeout_s must be positive")
         if not 0 <= self.restarts < MAX_INCARNATIONS:
             raise ValueError(f"--restart must be in [0, {MAX_INCARNATIONS - 1}], got {self.restarts}")
+        if self.protocol is not None:  # the protocol's history is the evaluation's (its horizon, the vehicles')
+            protocol = protocol_named(self.protocol)
+            evaluation = dataclasses.replace(self.evaluation, min_history_s=protocol.history_s, protocol=protocol.name)
+            object.__setattr__(self, "protocol", protocol.name)
+            object.__setattr__(self, "evaluation", evaluation)
         if self.restarts and self.mode is not RunMode.REALTIME:
             raise ValueError(
                 "--restart needs --mode realtime: in lockstep a vehicle that dies leaves the emulation, "
@@ -241,6 +251,11 @@ class _Launcher:
             configs = with_channel(configs, options.netem_profile)
         if options.phases is not None:
             configs = with_phases(configs, options.phases)
+        if options.detector is not None:
+            configs = with_detector(configs, options.detector)
+        if options.protocol is not None:
+            configs = with_protocol(configs, protocol_named(options.protocol))
+        check_detectors(configs, scenario)  # a detector the scenario cannot serve fails before any process starts
         configs = with_resolved_phases(configs)  # each config file then states the phase its vehicle runs at
         # Every channel model of the run (--netem or the fleet file's), built once: a bad profile
         # fails here, before any process starts.

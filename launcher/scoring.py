@@ -39,7 +39,7 @@ from netem.plots import (
     plot_packet_sizes,
 )
 from netem.validation import compare_with_model
-from vehicle_agent.config import AgentConfig, RunMode
+from vehicle_agent.config import AgentConfig, DetectorKind, RunMode
 from vehicle_agent.scenario.model import Scenario
 from vehicle_agent.transport.keys import COLLECTOR_NAME
 from vehicle_agent.transport.messages import DoneRecord
@@ -147,6 +147,7 @@ def _score_vehicles(
             **{key: run.lifetimes[config.vehicle_id][key] for key in ("join_s", "leave_s") if config.vehicle_id in run.lifetimes},
             "settings": settings,
             "cycle": _cycle_entry(config),
+            "perception": perception_entry(config, run.scenario),
         }
         if departure is not None:
             entry["departure"] = departure.to_json()
@@ -184,6 +185,20 @@ def _score_vehicles(
         "warnings": lifecycle_warnings(run, vehicles) + deadline_warnings(vehicles),
     }
     return metrics, runtime_samples, channel_samples
+
+
+def perception_entry(config: AgentConfig, scenario: Scenario) -> dict[str, Any]:
+    """What the vehicle perceived with: its detector, and where what it saw came from."""
+    detector = config.perception.detector
+    if detector is DetectorKind.DATASET and scenario.views is not None:
+        visibility = scenario.views.source
+    elif detector is DetectorKind.REPLAY:
+        visibility = "a detection file (perception.replay.path)"
+    elif detector is DetectorKind.GT:
+        visibility = "every box in range (no occlusion)"
+    else:
+        visibility = "ray casting on the scenario's boxes (occlusion score at most perception.occlusion_threshold)"
+    return {"detector": detector.value, "range_m": config.perception.range_m, "visibility": visibility}
 
 
 def lifecycle_warnings(run: FinishedRun, vehicles: dict[str, Any]) -> list[str]:

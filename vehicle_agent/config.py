@@ -20,11 +20,17 @@ class DetectorKind(str, enum.Enum):
     GT_OCC = "gt_occ"  # boxes whose occlusion score is at most occlusion_threshold (paper 4.1.1)
     REPLAY = "replay"  # detections read from a file (vehicle_agent/perception/replay_detections.py)
     NOISY = "noisy"  # gt_occ degraded by distance- and occlusion-dependent noise and misses
+    DATASET = "dataset"  # what a cooperative dataset says the vehicle saw (vehicle_agent/perception/dataset_views.py)
 
     @property
     def provides_ids(self) -> bool:
-        """Whether detections carry ground-truth object ids (only the ground-truth detectors do)."""
-        return self in (DetectorKind.GT, DetectorKind.GT_OCC)
+        """Whether detections carry ground-truth object ids (the ground-truth detectors and the dataset's views do)."""
+        return self in (DetectorKind.GT, DetectorKind.GT_OCC, DetectorKind.DATASET)
+
+    @property
+    def captures_at_frame_times(self) -> bool:
+        """Whether the detector perceives at the recorded frame times only (its data exists only there)."""
+        return self in (DetectorKind.REPLAY, DetectorKind.DATASET)
 
 
 class TrackerKind(str, enum.Enum):

@@ -4,11 +4,11 @@ The runtime (vehicle_agent/runtime.py) feeds it GPS ticks and moves its outputs 
 keeping it pure makes every stage testable without a network.
 
 Sensor frames are captured at the vehicle's own GPS times, out of phase with the scenario's
-frames: when a frame is due (on the local clock), every detector but `replay` captures it at
-the tick's GPS time itself and sees the world then (Scenario.state_at: objects interpolated
-between the scenario's frames). The replay detector has detections at the recorded frame times
-only (the scenario's timestamps): it perceives the last scenario frame at or before the tick,
-captured at that frame's timestamp, and each scenario frame once, when it is new.
+frames: when a frame is due (on the local clock), every detector but `replay` and `dataset`
+captures it at the tick's GPS time itself and sees the world then (Scenario.state_at: objects
+interpolated between the scenario's frames). Those two have detections at the recorded frame
+times only (the scenario's timestamps): they perceive the last scenario frame at or before the
+tick, captured at that frame's timestamp, and each scenario frame once, when it is new.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from typing import Any
 
 from vehicle_agent.clock import LocalClock, RateGate
 from vehicle_agent.config import AgentConfig, DetectorKind, PerceptionConfig, PredictionConfig, PredictorKind, TrackerConfig, TrackerKind
+from vehicle_agent.perception.dataset_views import DatasetViewDetector
 from vehicle_agent.perception.detections import Detections, SceneReplay, SensorFrame, detect_gt, detect_gt_occluded
 from vehicle_agent.perception.mot import MultiObjectTracker
 from vehicle_agent.perception.noisy import NoisyDetector
@@ -64,8 +65,8 @@ class VehicleStack:
         self.clock = LocalClock(config.clock, int(scenario.timestamps_ns[0]), config.seed, config.vehicle_id)
         self.frame_gate = RateGate(config.perception.frame_rate_hz)
         self.prediction_gate = RateGate(config.prediction.rate_hz)
-        # The replay detector perceives at the recorded frame times only (module docstring).
-        self.captures_at_frame_times = config.perception.detector is DetectorKind.REPLAY
+        # The replay and dataset detectors perceive at the recorded frame times only (module docstring).
+        self.captures_at_frame_times = config.perception.detector.captures_at_frame_times
         self.frames_perceived = 0  # the frame counter: SensorFrame.count of the next frame
         self.last_frame_index: int | None = None
         self.last_frame_gps_ns: int | None = None
@@ -101,7 +102,7 @@ class VehicleStack:
 
     def capture_time_ns(self, gps_time_ns: int) -> int:
         """The GPS time at which a frame due at `gps_time_ns` is captured: that time itself, or for
-        the replay detector the timestamp of the last scenario frame at or before it."""
+        the replay and dataset detectors the timestamp of the last scenario frame at or before it."""
         if self.captures_at_frame_times:
             return int(self.scenario.timestamps_ns[self.scenario.frame_at(gps_time_ns)])
         return int(gps_time_ns)
@@ -130,7 +131,7 @@ class VehicleStack:
         perceived: SensorFrame | None = None
         if self.frame_gate.due(local_ns):
             capture_ns = self.capture_time_ns(gps_time_ns)
-            if capture_ns != self.last_frame_gps_ns:  # for replay: a scenario frame not perceived yet
+            if capture_ns != self.last_frame_gps_ns:  # for replay and dataset: a scenario frame not perceived yet
                 # Outside the scenario's span there is no world, and no ego, to perceive.
                 if self.scenario.covers(capture_ns) and self.state_at(capture_ns).valid[self.ego_index]:
                     frame = self.sensor_frame(gps_time_ns)
@@ -196,6 +197,9 @@ def make_detector(
         # No ray casting here: the file already is what the detector saw, at the recorded frame
         # times only (the stack captures its frames at those: module docstring).
         return lambda frame: detector.detect(frame.frame_index, scenario.xy[frame.frame_index, ego])
+    if kind is DetectorKind.DATASET:
+        views = DatasetViewDetector(scenario, int(scenario.object_ids[replay.ego_index]), perception.range_m)
+        return lambda frame: views.detect(frame.frame_index)
     raise ValueError(f"unknown detector {kind!r}")
 
 

@@ -41,14 +41,22 @@ DEFAULT_IOU_THRESHOLD = 0.5
 
 @dataclasses.dataclass(frozen=True)
 class EvaluationConfig:
+    """How forecasts are scored. min_history_s: an agent is scored at an anchor time only if it
+    exists at every forecast step back over this much past (launcher/protocols.py; 0: any agent);
+    protocol: the name of the protocol that set it (metrics.json says which), or None."""
+
     iou_threshold: float = DEFAULT_IOU_THRESHOLD
     tsr_threshold_m: float = TSR_THRESHOLD_M
+    min_history_s: float = 0.0
+    protocol: str | None = None
 
     def __post_init__(self) -> None:
         if not 0.0 < self.iou_threshold <= 1.0:
             raise ValueError(f"iou_threshold must be in (0, 1], got {self.iou_threshold}")
         if self.tsr_threshold_m <= 0:
             raise ValueError(f"tsr_threshold_m must be positive, got {self.tsr_threshold_m}")
+        if not self.min_history_s >= 0.0:
+            raise ValueError(f"min_history_s must be zero or positive, got {self.min_history_s}")
 
 
 @dataclasses.dataclass
@@ -102,6 +110,11 @@ BREAKDOWN_SETTINGS = {
 }
 
 
+def _steps_back(anchor_ns: int, step_s: float, n_steps: int) -> NDArrayInt:
+    """The GPS times anchor - k * step_s, k = 1..n_steps."""
+    return anchor_ns - np.round(np.arange(1, n_steps + 1) * step_s * NS_PER_S).astype(np.int64)
+
+
 def _with_coverage(metrics: TimestampMetrics, counts: tuple[int, int, int]) -> TimestampMetrics:
     return dataclasses.replace(metrics, n_steps_scored=counts[0], n_in_1_sigma=counts[1], n_in_2_sigma=counts[2])
 
@@ -137,7 +150,12 @@ def score_record(
     offsets_ns = np.round(np.arange(1, n_steps + 1) * record.step_s * NS_PER_S).astype(np.int64)
     future_xy, future_valid = ground_truth_positions(scenario, anchor_ns + offsets_ns)
     in_range = np.linalg.norm(state.xy_m - state.xy_m[ego_index], axis=1) <= eval_range_m
-    gt = np.flatnonzero(state.valid & ~scenario.is_iv & in_range & future_valid.all(axis=1))
+    scored = state.valid & ~scenario.is_iv & in_range & future_valid.all(axis=1)
+    history_steps = int(np.ceil(config.min_history_s / record.step_s - 1e-9))
+    if history_steps > 0:  # the protocol's past: present at every step back (never before the timeline)
+        _, past_valid = scenario.positions_at(_steps_back(anchor_ns, record.step_s, history_steps))
+        scored &= past_valid.all(axis=0)
+    gt = np.flatnonzero(scored)
     gt_boxes = np.column_stack([state.xy_m[gt], scenario.size_m[gt, :2], state.yaw_rad[gt]])
     forecast_boxes = np.column_stack([record.state_xy_m, record.size_m[:, :2].astype(np.float64), record.yaw_rad.astype(np.float64)])
     match = greedy_match(rotated_bev_iou(gt_boxes, forecast_boxes), config.iou_threshold)

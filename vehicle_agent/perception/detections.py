@@ -24,7 +24,7 @@ UNKNOWN_ID = -1
 class Detections:
     """D boxes of one frame in the scenario's global frame.
 
-    object_id holds ground-truth ids for the gt and gt_occ detectors and UNKNOWN_ID otherwise;
+    object_id holds ground-truth ids for the gt, gt_occ and dataset detectors and UNKNOWN_ID otherwise;
     occlusion is NaN where the detector does not know it.
     """
 

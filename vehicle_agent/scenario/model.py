@@ -22,6 +22,7 @@ import dataclasses
 import enum
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -324,25 +325,22 @@ class Scenario:
     def save(self, path: Path) -> None:
         """Write the scenario as one compressed .npz file (metadata as a JSON string)."""
         meta: dict[str, object] = {"name": self.name, "iv_ids": list(self.iv_ids), "format": 1}
-        views: dict[str, np.ndarray] = {}
+        arrays: dict[str, Any] = {
+            "timestamps_ns": self.timestamps_ns,
+            "object_ids": self.object_ids,
+            "object_class": self.object_class,
+            "size_m": self.size_m,
+            "position_m": self.position_m,
+            "yaw_rad": self.yaw_rad,
+            "velocity_mps": self.velocity_mps,
+            "valid": self.valid,
+        }
         if self.views is not None:
             meta["views_source"] = self.views.source
-            views = {"views_party_ids": self.views.party_ids, "views_seen": self.views.seen}
+            arrays |= {"views_party_ids": self.views.party_ids, "views_seen": self.views.seen}
             if self.views.position_m is not None and self.views.yaw_rad is not None:
-                views |= {"views_position_m": self.views.position_m, "views_yaw_rad": self.views.yaw_rad}
-        np.savez_compressed(
-            path,
-            **views,
-            meta=np.array(json.dumps(meta)),
-            timestamps_ns=self.timestamps_ns,
-            object_ids=self.object_ids,
-            object_class=self.object_class,
-            size_m=self.size_m,
-            position_m=self.position_m,
-            yaw_rad=self.yaw_rad,
-            velocity_mps=self.velocity_mps,
-            valid=self.valid,
-        )
+                arrays |= {"views_position_m": self.views.position_m, "views_yaw_rad": self.views.yaw_rad}
+        np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
 
     @classmethod
     def load(cls, path: Path) -> Scenario:
