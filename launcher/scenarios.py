@@ -7,6 +7,7 @@ end in `?name=value&...` options:
     l5kit:<zarr dir>[?ivs=K&scene=S]     Lyft L5 zarr group (or a folder holding one .zarr group)
     ethucy:<file.txt>                    ETH/UCY pedestrian file (no IVs: convert and evaluate only)
     av2-forecasting:<parquet or dir>[?ivs=K]  Argoverse 2 motion-forecasting scenario (scenario_*.parquet)
+    v2x-seq:<dir>[?scene=S]              V2X-Seq-TFD cooperative scene (IVs: the ego vehicle and the infrastructure)
 
 `ivs` is K, the number of virtual IVs (the recording vehicle plus the K-1 longest-lived
 vehicles near it; default 4, fewer when the log has fewer; see vehicle_agent/scenario/virtual_ivs.py).
@@ -70,6 +71,12 @@ def _av2_forecasting(path: str, seed: int, options: dict[str, str], progress: Pr
     return load_av2_forecasting_scenario(Path(path), _selection(options), progress)
 
 
+def _v2x_seq(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
+    from vehicle_agent.scenario.v2x_seq import load_v2x_seq_scenario
+
+    return load_v2x_seq_scenario(Path(path), options.get("scene"), progress)
+
+
 def _ethucy(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
     from vehicle_agent.scenario.eth_ucy import load_eth_ucy
 
@@ -104,6 +111,13 @@ SOURCES: dict[str, ScenarioSource] = {
         f"class-typical sizes); IVs: the AV + K-1 vehicles near it (default K={DEFAULT_N_IVS})",
         _av2_forecasting,
         ("ivs",),
+    ),
+    "v2x-seq": ScenarioSource(
+        "v2x-seq",
+        "v2x-seq:<cooperative-vehicle-infrastructure dir>[?scene=S] - V2X-Seq-TFD cooperative scene (three csv files per scene; "
+        "scene required when there are several); IVs: the ego vehicle and the infrastructure, each replaying its own tracks",
+        _v2x_seq,
+        ("scene",),
     ),
 }
 
