@@ -7,6 +7,7 @@ end in `?name=value&...` options:
     l5kit:<zarr dir>[?ivs=K&scene=S]     Lyft L5 zarr group (or a folder holding one .zarr group)
     ethucy:<file.txt>                    ETH/UCY pedestrian file (no IVs: convert and evaluate only)
     av2-forecasting:<parquet or dir>[?ivs=K]  Argoverse 2 motion-forecasting scenario (scenario_*.parquet)
+    deepaccident:<root>?scenario=<type>/<name>  DeepAccident V2X scenario (its five agents are the IVs)
 
 `ivs` is K, the number of virtual IVs (the recording vehicle plus the K-1 longest-lived
 vehicles near it; default 4, fewer when the log has fewer; see vehicle_agent/scenario/virtual_ivs.py).
@@ -70,6 +71,15 @@ def _av2_forecasting(path: str, seed: int, options: dict[str, str], progress: Pr
     return load_av2_forecasting_scenario(Path(path), _selection(options), progress)
 
 
+def _deepaccident(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
+    from vehicle_agent.scenario.deepaccident import available_scenarios, load_deepaccident_scenario
+
+    if not options.get("scenario"):
+        listing = ", ".join(available_scenarios(Path(path))) or "none found"
+        raise ValueError(f"deepaccident: needs ?scenario=<scenario_type>/<scenario>; available under {path}: {listing}")
+    return load_deepaccident_scenario(Path(path), options["scenario"], progress)
+
+
 def _ethucy(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
     from vehicle_agent.scenario.eth_ucy import load_eth_ucy
 
@@ -104,6 +114,13 @@ SOURCES: dict[str, ScenarioSource] = {
         f"class-typical sizes); IVs: the AV + K-1 vehicles near it (default K={DEFAULT_N_IVS})",
         _av2_forecasting,
         ("ivs",),
+    ),
+    "deepaccident": ScenarioSource(
+        "deepaccident",
+        "deepaccident:<root>?scenario=<type>/<name> - DeepAccident V2X scenario (label .txt + calib .pkl); "
+        "IVs: its five agents (four CAVs and the infrastructure)",
+        _deepaccident,
+        ("scenario",),
     ),
 }
 
