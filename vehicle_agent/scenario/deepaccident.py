@@ -31,7 +31,9 @@ ids are not in the labels, so they are derived: agent a's actor id is the `vehic
 other agents' rows most often place within `SAME_ACTOR_M` of a's own box in the same frame
 (CARLA boxes are ground truth, so the agent's box as seen by others coincides with its own).
 Those rows are then the agent. An agent nobody else lists keeps its own object, id
-`AGENT_OBJECT_ID_BASE + its index in AGENTS`; other objects keep their actor id.
+`AGENT_OBJECT_ID_BASE + its index in AGENTS`; other objects keep their actor id. (The meta
+file `<scenario_type>/meta/<scenario>.txt` also lists the four vehicles' ids, but is optional
+and not read: the boxes give the same ids.)
 
 The five agents are the IVs (in AGENTS order). The infrastructure has no box of its own: it
 becomes a fixed IV (velocity 0, valid in every frame) at the pose of its first calib's
