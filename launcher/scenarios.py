@@ -8,6 +8,7 @@ end in `?name=value&...` options:
     ethucy:<file.txt>                    ETH/UCY pedestrian file (no IVs: convert and evaluate only)
     av2-forecasting:<parquet or dir>[?ivs=K]  Argoverse 2 motion-forecasting scenario (scenario_*.parquet)
     v2x-seq:<dir>[?scene=S]              V2X-Seq-TFD cooperative scene (IVs: the ego vehicle and the infrastructure)
+    deepaccident:<root>?scenario=<type>/<name>  DeepAccident V2X scenario (its five agents are the IVs)
 
 `ivs` is K, the number of virtual IVs (the recording vehicle plus the K-1 longest-lived
 vehicles near it; default 4, fewer when the log has fewer; see vehicle_agent/scenario/virtual_ivs.py).
@@ -77,6 +78,15 @@ def _v2x_seq(path: str, seed: int, options: dict[str, str], progress: ProgressFn
     return load_v2x_seq_scenario(Path(path), options.get("scene"), progress)
 
 
+def _deepaccident(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
+    from vehicle_agent.scenario.deepaccident import available_scenarios, load_deepaccident_scenario
+
+    if not options.get("scenario"):
+        listing = ", ".join(available_scenarios(Path(path))) or "none found"
+        raise ValueError(f"deepaccident: needs ?scenario=<scenario_type>/<scenario>; available under {path}: {listing}")
+    return load_deepaccident_scenario(Path(path), options["scenario"], progress)
+
+
 def _ethucy(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
     from vehicle_agent.scenario.eth_ucy import load_eth_ucy
 
@@ -118,6 +128,13 @@ SOURCES: dict[str, ScenarioSource] = {
         "scene required when there are several); IVs: the ego vehicle and the infrastructure, each replaying its own tracks",
         _v2x_seq,
         ("scene",),
+    ),
+    "deepaccident": ScenarioSource(
+        "deepaccident",
+        "deepaccident:<root>?scenario=<type>/<name> - DeepAccident V2X scenario (label .txt + calib .pkl); "
+        "IVs: its five agents (four CAVs and the infrastructure)",
+        _deepaccident,
+        ("scenario",),
     ),
 }
 
