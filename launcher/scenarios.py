@@ -7,6 +7,8 @@ end in `?name=value&...` options:
     l5kit:<zarr dir>[?ivs=K&scene=S]     Lyft L5 zarr group (or a folder holding one .zarr group)
     ethucy:<file.txt>                    ETH/UCY pedestrian file (no IVs: convert and evaluate only)
     av2-forecasting:<parquet or dir>[?ivs=K]  Argoverse 2 motion-forecasting scenario (scenario_*.parquet)
+    opv2v:<scenario dir>                 OPV2V / V2XSet scenario (<cav id>/NNNNNN.yaml; every CAV and roadside unit is an IV)
+    v2v4real:<scenario dir>              V2V4Real scenario (the two CAVs' folders; both CAVs are IVs)
 
 `ivs` is K, the number of virtual IVs (the recording vehicle plus the K-1 longest-lived
 vehicles near it; default 4, fewer when the log has fewer; see vehicle_agent/scenario/virtual_ivs.py).
@@ -70,6 +72,18 @@ def _av2_forecasting(path: str, seed: int, options: dict[str, str], progress: Pr
     return load_av2_forecasting_scenario(Path(path), _selection(options), progress)
 
 
+def _opv2v(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
+    from vehicle_agent.scenario.opv2v import load_opv2v_scenario
+
+    return load_opv2v_scenario(Path(path), progress)
+
+
+def _v2v4real(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
+    from vehicle_agent.scenario.opv2v import load_v2v4real_scenario
+
+    return load_v2v4real_scenario(Path(path), progress)
+
+
 def _ethucy(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
     from vehicle_agent.scenario.eth_ucy import load_eth_ucy
 
@@ -104,6 +118,17 @@ SOURCES: dict[str, ScenarioSource] = {
         f"class-typical sizes); IVs: the AV + K-1 vehicles near it (default K={DEFAULT_N_IVS})",
         _av2_forecasting,
         ("ivs",),
+    ),
+    "opv2v": ScenarioSource(
+        "opv2v",
+        "opv2v:<scenario dir> - OPV2V / V2XSet scenario (<cav id>/NNNNNN.yaml per agent); IVs: every CAV and roadside unit, "
+        "views: the vehicles in each agent's yaml",
+        _opv2v,
+    ),
+    "v2v4real": ScenarioSource(
+        "v2v4real",
+        "v2v4real:<scenario dir> - V2V4Real scenario (two CAV folders of NNNNNN.yaml); IVs: both CAVs, views: each CAV's own labels",
+        _v2v4real,
     ),
 }
 
