@@ -291,6 +291,8 @@ def _agents(scenario_dir: Path, numeric: bool) -> list[_Agent]:
                 raise RawDataError(f"{folder}: agent folder names must be integer CAV ids, got {folder.name!r}") from None
             cav_id = None
         files = [p for p in folder.glob("*.yaml") if "additional" not in p.name]
+        if not files:
+            raise RawDataError(f"{folder}: agent folder holds no frame files (NNNNNN.yaml)")
         try:
             stems = np.array([int(p.stem) for p in files], dtype=np.int64)
         except ValueError as error:

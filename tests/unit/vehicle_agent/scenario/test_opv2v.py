@@ -247,6 +247,10 @@ def test_opv2v_bad_files_and_folders(tmp_path: Path, opv2v: CooperativeFixture) 
     (tmp_path / "empty").mkdir()
     with pytest.raises(RawDataError, match="holds no agent folders"):
         load_opv2v_scenario(tmp_path / "empty")
+    (opv2v.path / "700").mkdir()
+    with pytest.raises(RawDataError, match="700: agent folder holds no frame files"):
+        load_opv2v_scenario(opv2v.path)
+    (opv2v.path / "700").rmdir()
     (opv2v.path / "641" / f"{OPV2V_FIRST_STEM:06d}.yaml").write_text("vehicles: [unclosed\n")
     with pytest.raises(RawDataError, match="000068.yaml is not a readable yaml file"):
         load_opv2v_scenario(opv2v.path)
