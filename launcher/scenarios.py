@@ -9,6 +9,8 @@ end in `?name=value&...` options:
     av2-forecasting:<parquet or dir>[?ivs=K]  Argoverse 2 motion-forecasting scenario (scenario_*.parquet)
     v2x-seq:<dir>[?scene=S]              V2X-Seq-TFD cooperative scene (IVs: the ego vehicle and the infrastructure)
     deepaccident:<root>?scenario=<type>/<name>  DeepAccident V2X scenario (its five agents are the IVs)
+    opv2v:<scenario dir>                 OPV2V / V2XSet scenario (<cav id>/NNNNNN.yaml; every CAV and roadside unit is an IV)
+    v2v4real:<scenario dir>              V2V4Real scenario (the two CAVs' folders; both CAVs are IVs)
 
 `ivs` is K, the number of virtual IVs (the recording vehicle plus the K-1 longest-lived
 vehicles near it; default 4, fewer when the log has fewer; see vehicle_agent/scenario/virtual_ivs.py).
@@ -87,6 +89,18 @@ def _deepaccident(path: str, seed: int, options: dict[str, str], progress: Progr
     return load_deepaccident_scenario(Path(path), options["scenario"], progress)
 
 
+def _opv2v(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
+    from vehicle_agent.scenario.opv2v import load_opv2v_scenario
+
+    return load_opv2v_scenario(Path(path), progress)
+
+
+def _v2v4real(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
+    from vehicle_agent.scenario.opv2v import load_v2v4real_scenario
+
+    return load_v2v4real_scenario(Path(path), progress)
+
+
 def _ethucy(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
     from vehicle_agent.scenario.eth_ucy import load_eth_ucy
 
@@ -135,6 +149,17 @@ SOURCES: dict[str, ScenarioSource] = {
         "IVs: its five agents (four CAVs and the infrastructure)",
         _deepaccident,
         ("scenario",),
+    ),
+    "opv2v": ScenarioSource(
+        "opv2v",
+        "opv2v:<scenario dir> - OPV2V / V2XSet scenario (<cav id>/NNNNNN.yaml per agent); IVs: every CAV and roadside unit, "
+        "views: the vehicles in each agent's yaml",
+        _opv2v,
+    ),
+    "v2v4real": ScenarioSource(
+        "v2v4real",
+        "v2v4real:<scenario dir> - V2V4Real scenario (two CAV folders of NNNNNN.yaml); IVs: both CAVs, views: each CAV's own labels",
+        _v2v4real,
     ),
 }
 
