@@ -92,6 +92,8 @@ class TimestampMetrics:
     n_steps_scored: int = 0
     n_in_1_sigma: int = 0
     n_in_2_sigma: int = 0
+    # (T,) mean displacement at each horizon step over the matched targets valid there (NaN: none)
+    error_by_step_m: NDArrayFloat = dataclasses.field(default_factory=lambda: np.zeros(0))
 
 
 def coverage_counts(
@@ -215,7 +217,10 @@ def timestamp_metrics(
         tsr = int(np.count_nonzero(final_error_m <= tsr_threshold_m)) / num_gt
     else:
         mr = tsr = math.nan
-    return TimestampMetrics(ade_m=ade_m, fde_m=fde_m, mr=mr, tsr=tsr, n_gt=num_gt, n_matched=num_matched)
+    valid_per_step = matched_valid.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        error_by_step_m = np.where(valid_per_step > 0, error_m.sum(axis=0) / valid_per_step, math.nan)
+    return TimestampMetrics(ade_m=ade_m, fde_m=fde_m, mr=mr, tsr=tsr, n_gt=num_gt, n_matched=num_matched, error_by_step_m=error_by_step_m)
 
 
 def _json_float(value: float) -> float | None:
@@ -239,8 +244,10 @@ class AggregateMetrics:
     n_timestamps: int
     in_1_sigma: float = math.nan  # share of the matched targets' forecast steps whose truth is inside 1 sigma
     in_2_sigma: float = math.nan
+    # (H,) ADE at each horizon step: per step, the mean over timestamps where it is defined, as ADE
+    ade_by_step_m: tuple[float, ...] = ()
 
-    def to_json(self) -> dict[str, float | int | None]:
+    def to_json(self) -> dict[str, float | int | None | list[float | None]]:
         """The reported numbers: floats rounded to 6 decimals, NaN as None (JSON null)."""
         return {
             "ade_m": _json_float(self.ade_m),
@@ -251,6 +258,7 @@ class AggregateMetrics:
             "n_matched": self.n_matched,
             "in_1_sigma": _json_float(self.in_1_sigma),
             "in_2_sigma": _json_float(self.in_2_sigma),
+            "ade_by_step_m": [_json_float(value) for value in self.ade_by_step_m],
         }
 
 
@@ -271,6 +279,11 @@ def aggregate(per_timestamp: Sequence[TimestampMetrics]) -> AggregateMetrics:
         return np.array([getattr(m, name) for m in per_timestamp], dtype=np.float64)
 
     scored = sum(m.n_steps_scored for m in per_timestamp)
+    # Records of one setting normally share a horizon; shorter ones count at their own steps only.
+    n_steps = max((m.error_by_step_m.size for m in per_timestamp), default=0)
+    by_step = np.full((len(per_timestamp), n_steps), np.nan)
+    for row, m in enumerate(per_timestamp):
+        by_step[row, : m.error_by_step_m.size] = m.error_by_step_m
     return AggregateMetrics(
         ade_m=_mean_where_defined(column("ade_m")),
         fde_m=_mean_where_defined(column("fde_m")),
@@ -282,4 +295,5 @@ def aggregate(per_timestamp: Sequence[TimestampMetrics]) -> AggregateMetrics:
         # pooled over every scored step (the forecasts' calibration, not a per-timestamp score)
         in_1_sigma=sum(m.n_in_1_sigma for m in per_timestamp) / scored if scored else math.nan,
         in_2_sigma=sum(m.n_in_2_sigma for m in per_timestamp) / scored if scored else math.nan,
+        ade_by_step_m=tuple(_mean_where_defined(by_step[:, k]) for k in range(n_steps)),
     )

@@ -129,6 +129,8 @@ def test_timestamp_metrics(match: list[int], tsr_threshold_m: float, expected: T
 
 def _assert_metrics_equal(got: TimestampMetrics, expected: TimestampMetrics) -> None:
     for field in dataclasses.fields(TimestampMetrics):
+        if field.name == "error_by_step_m":  # test_ade_by_step_...
+            continue
         got_value, expected_value = getattr(got, field.name), getattr(expected, field.name)
         if isinstance(expected_value, float) and math.isnan(expected_value):
             assert math.isnan(got_value), field.name
@@ -196,7 +198,9 @@ def test_validity_mask(valid: np.ndarray, expected: TimestampMetrics) -> None:
 def test_all_valid_mask_equals_no_mask() -> None:
     match = np.array([1, 0, -1])
     with_mask = timestamp_metrics(GT_XY, FORECAST_XY, match, gt_future_valid=np.ones((3, 2), dtype=bool))
-    assert with_mask == timestamp_metrics(GT_XY, FORECAST_XY, match)
+    without = timestamp_metrics(GT_XY, FORECAST_XY, match)
+    np.testing.assert_array_equal(with_mask.error_by_step_m, without.error_by_step_m)
+    assert dataclasses.replace(with_mask, error_by_step_m=None) == dataclasses.replace(without, error_by_step_m=None)
 
 
 @pytest.mark.parametrize(
@@ -288,6 +292,8 @@ T_HALF = TimestampMetrics(ade_m=3.0, fde_m=4.0, mr=0.5, tsr=0.5, n_gt=2, n_match
 def test_aggregate(per_timestamp: list[TimestampMetrics], expected: AggregateMetrics) -> None:
     got = aggregate(per_timestamp)
     for field in dataclasses.fields(AggregateMetrics):
+        if field.name == "ade_by_step_m":  # test_ade_by_step_...
+            continue
         got_value, expected_value = getattr(got, field.name), getattr(expected, field.name)
         if isinstance(expected_value, float) and math.isnan(expected_value):
             assert math.isnan(got_value), field.name
@@ -313,6 +319,7 @@ def test_to_json() -> None:
         "n_matched": 9,
         "in_1_sigma": None,
         "in_2_sigma": None,
+        "ade_by_step_m": [],
     }
 
 
@@ -338,3 +345,26 @@ def test_end_to_end_with_iou() -> None:
     iou = rotated_bev_iou(gt_boxes, forecast_boxes)
     np.testing.assert_array_equal(greedy_match(iou, 0.3), [1, 0])
     np.testing.assert_array_equal(greedy_match(iou, 0.5), [-1, 0])
+
+
+def test_ade_by_step_is_the_displacement_at_each_step_and_averages_to_the_ade() -> None:
+    rng = np.random.default_rng(5)
+    per_timestamp = []
+    for _ in range(4):
+        gt = rng.normal(size=(3, 5, 2))
+        forecast = gt + rng.normal(scale=0.5, size=gt.shape)
+        metrics = timestamp_metrics(gt, forecast, np.arange(3))
+        np.testing.assert_allclose(metrics.error_by_step_m, np.linalg.norm(forecast - gt, axis=-1).mean(axis=0))
+        assert metrics.error_by_step_m.mean() == pytest.approx(metrics.ade_m)
+        per_timestamp.append(metrics)
+    overall = aggregate(per_timestamp)
+    assert len(overall.ade_by_step_m) == 5 and np.mean(overall.ade_by_step_m) == pytest.approx(overall.ade_m)
+    assert len(overall.to_json()["ade_by_step_m"]) == 5  # type: ignore[arg-type]
+    # A step no matched target reaches is undefined there, and left out of that step's mean.
+    valid = np.ones((3, 5), dtype=bool)
+    valid[:, 4] = False
+    gaps = timestamp_metrics(np.zeros((3, 5, 2)), np.ones((3, 5, 2)), np.arange(3), gt_future_valid=valid)
+    assert np.isnan(gaps.error_by_step_m[4]) and gaps.error_by_step_m[:4] == pytest.approx(math.sqrt(2.0))
+    mixed = aggregate([gaps, per_timestamp[0]])
+    assert mixed.ade_by_step_m[4] == pytest.approx(per_timestamp[0].error_by_step_m[4])
+    assert aggregate([]).ade_by_step_m == ()
