@@ -4,7 +4,7 @@ A spec is `scheme:argument`, where the argument of the real-data schemes is a pa
 end in `?name=value&...` options:
 
     av2:<log dir>[?ivs=K]                Argoverse 2 sensor log directory
-    l5kit:<zarr dir>[?ivs=K&scene=S]     Lyft L5 zarr group (or a folder holding one .zarr group)
+    l5kit:<zarr dir>[?ivs=K&scene=S&agents=near|stretches|all]  Lyft L5 zarr group (or a folder holding one)
     ethucy:<file.txt>                    ETH/UCY pedestrian file (no IVs: convert and evaluate only)
     av2-forecasting:<parquet or dir>[?ivs=K]  Argoverse 2 motion-forecasting scenario (scenario_*.parquet)
 
@@ -59,9 +59,13 @@ def _av2(path: str, seed: int, options: dict[str, str], progress: ProgressFn) ->
 
 
 def _l5kit(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
-    from vehicle_agent.scenario.l5kit import load_l5kit_scene
+    from vehicle_agent.scenario.l5kit import AGENT_SELECTIONS, load_l5kit_scene
 
-    return load_l5kit_scene(Path(path), _int_option(options, "scene", 0, minimum=0), _selection(options), progress=progress)
+    agents = options.get("agents", "near")
+    if agents not in AGENT_SELECTIONS:
+        raise ValueError(f"scenario option agents must be one of {', '.join(AGENT_SELECTIONS)}, got {agents!r}")
+    scene = _int_option(options, "scene", 0, minimum=0)
+    return load_l5kit_scene(Path(path), scene, _selection(options), progress=progress, agent_selection=AGENT_SELECTIONS[agents])
 
 
 def _av2_forecasting(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
@@ -88,10 +92,11 @@ SOURCES: dict[str, ScenarioSource] = {
     ),
     "l5kit": ScenarioSource(
         "l5kit",
-        "l5kit:<zarr dir>[?ivs=K&scene=S] - Lyft L5 zarr scene (a .zarr group or a folder holding one); "
-        f"IVs: the host vehicle + K-1 vehicles near it (default K={DEFAULT_N_IVS}, scene 0)",
+        "l5kit:<zarr dir>[?ivs=K&scene=S&agents=A] - Lyft L5 zarr scene (a .zarr group or a folder holding one); "
+        f"IVs: the host vehicle + K-1 vehicles near it (default K={DEFAULT_N_IVS}, scene 0); agents: near (l5kit's 50 m "
+        "filter, the default), stretches (also cut at l5kit's box jumps) or all",
         _l5kit,
-        ("ivs", "scene"),
+        ("ivs", "scene", "agents"),
     ),
     "ethucy": ScenarioSource(
         "ethucy",

@@ -12,10 +12,23 @@ filter is 0.5) and the label maps onto `ObjectClass`; other rows are dropped. An
 is the majority over its kept rows. Agent ids are the track ids; the host becomes object 0
 (l5kit track ids start at 1), with the box of its platform and velocities from finite
 differences of its poses. Centroids are 2-D, so every box stands on a flat ground at z = 0.
+
+These tracks are no ground truth in the annotated sense: their box centres jitter by ~0.1-0.2 m
+per frame and jump (~0.5 m RMS along the box's length axis) whenever the perceived box length
+changes, more so far from the host. l5kit itself therefore picks prediction targets only among
+agent states that pass its `select_agents` filters (`AgentSelection`): by default (`agents=near`)
+rows 50 m or more from the host are dropped, as there; `agents=stretches` also cuts a track
+into separate objects (fresh ids after its first stretch) wherever l5kit's agents mask cuts
+it (a missing frame, a >= 30 degree heading change or a >= 1.1 footprint-area ratio between
+consecutive rows), at the cost of many short objects (coasting tracks of an ended stretch count
+as false positives); `agents=all` keeps every labelled row. The virtual IVs are chosen on the
+whole tracks first and stay whole: an IV is a sensor, never a scored target.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from pathlib import Path
 from typing import Any
 
@@ -32,8 +45,8 @@ from vehicle_agent.scenario.conversion import (
 )
 from vehicle_agent.scenario.model import ObjectClass, Scenario
 from vehicle_agent.scenario.tracks import RowIndex, appearance_rank, finite_difference_velocity, rotation_yaw
-from vehicle_agent.scenario.virtual_ivs import DEFAULT_SELECTION, IvSelection, with_virtual_ivs
-from vehicle_agent.typing import NDArrayInt
+from vehicle_agent.scenario.virtual_ivs import DEFAULT_SELECTION, IvSelection, choose_virtual_ivs
+from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 SCENE_FIELDS = ("frame_index_interval",)
 FRAME_FIELDS = ("timestamp", "agent_index_interval", "ego_translation", "ego_rotation")
@@ -71,6 +84,74 @@ IGNORED_LABELS = frozenset(
 )
 
 
+@dataclasses.dataclass(frozen=True)
+class AgentSelection:
+    """l5kit's own filters of agent states (its `select_agents` script, which writes the
+    `agents_mask` that its AgentDataset picks prediction targets from), with its default thresholds.
+
+    Always: a row `max_host_distance_m` or farther from the host is dropped (the host's perception
+    is no ground truth out there). With `split_stretches`, a track is also cut into separate
+    objects where l5kit's agents mask cuts it: a missing frame, a heading change of at least
+    `max_yaw_change_rad` or a footprint-area ratio (larger / smaller) of at least
+    `max_area_ratio` between consecutive rows, or a footprint under `min_area_m2`.
+    """
+
+    max_host_distance_m: float = 50.0
+    split_stretches: bool = False
+    max_yaw_change_rad: float = math.radians(30.0)
+    max_area_ratio: float = 1.1
+    min_area_m2: float = 0.01  # l5kit: "clearly errors"
+
+    def __post_init__(self) -> None:
+        for name in ("max_host_distance_m", "max_yaw_change_rad", "min_area_m2"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"AgentSelection.{name} must be positive, got {getattr(self, name)}")
+        if not self.max_area_ratio > 1.0:
+            raise ValueError(f"AgentSelection.max_area_ratio must exceed 1, got {self.max_area_ratio}")
+
+    def stretches(
+        self,
+        frame: NDArrayInt,
+        track_id: NDArrayInt,
+        centroid_m: NDArrayFloat,
+        host_xy_m: NDArrayFloat,
+        yaw_rad: NDArrayFloat,
+        extent_m: NDArrayFloat,
+    ) -> tuple[NDArrayBool, NDArrayInt]:
+        """(R,) rows kept and (R,) number of each row's stretch within its track (0, 1, ...; 0 where
+        dropped, and everywhere without `split_stretches`)."""
+        keep = np.linalg.norm(centroid_m - host_xy_m, axis=1) < self.max_host_distance_m
+        stretch = np.zeros(frame.size, dtype=np.int64)
+        kept = np.flatnonzero(keep)
+        if not self.split_stretches or kept.size == 0:
+            return keep, stretch
+        kept = kept[np.lexsort((frame[kept], track_id[kept]))]
+        area_m2 = extent_m[kept, 0].astype(np.float64) * extent_m[kept, 1]
+        smaller, larger = np.minimum(area_m2[1:], area_m2[:-1]), np.maximum(area_m2[1:], area_m2[:-1])
+        turn_rad = np.abs(np.angle(np.exp(1j * (yaw_rad[kept][1:].astype(np.float64) - yaw_rad[kept][:-1]))))
+        same_track = track_id[kept][1:] == track_id[kept][:-1]
+        continues = (
+            same_track
+            & (np.diff(frame[kept]) == 1)
+            & (turn_rad < self.max_yaw_change_rad)
+            & (smaller >= self.min_area_m2)
+            & (larger < self.max_area_ratio * smaller)
+        )
+        count = np.cumsum(np.concatenate([[True], ~continues]))  # stretches so far, over all tracks
+        track_first = np.maximum.accumulate(np.where(np.concatenate([[True], ~same_track]), count, 0))
+        stretch[kept] = count - track_first
+        return keep, stretch
+
+
+# Spec option `agents=`: l5kit's distance filter (the default), also its stretches, or every state.
+AGENT_SELECTIONS: dict[str, AgentSelection | None] = {
+    "near": AgentSelection(),
+    "stretches": AgentSelection(split_stretches=True),
+    "all": None,
+}
+DEFAULT_AGENT_SELECTION = AGENT_SELECTIONS["near"]
+
+
 def find_zarr_group(path: Path) -> Path:
     """The zarr group at `path`, or the single `*.zarr` group inside the directory `path`."""
     path = require_dir(Path(path), "Lyft L5 zarr directory")
@@ -90,6 +171,7 @@ def load_l5kit_scene(
     selection: IvSelection = DEFAULT_SELECTION,
     label_threshold: float = DEFAULT_LABEL_THRESHOLD,
     progress: ProgressFn = silent,
+    agent_selection: AgentSelection | None = DEFAULT_AGENT_SELECTION,
 ) -> Scenario:
     """Convert one scene of an l5kit zarr dataset into a `Scenario` named "l5kit:<zarr name>/<scene>".
 
@@ -99,6 +181,8 @@ def load_l5kit_scene(
         selection: how many IVs (the host vehicle plus nearby vehicles) to make.
         label_threshold: minimum label probability for a row to count as its argmax class.
         progress: called with each stage and the fraction done.
+        agent_selection: l5kit's filters of agent states (`AgentSelection`), or None to keep
+            every labelled row; the IVs' own tracks are exempt.
 
     Raises:
         FileNotFoundError: the directory or the group is missing.
@@ -150,53 +234,94 @@ def load_l5kit_scene(
 
     progress("classifying agents", 0.45)
     probabilities = agents["label_probabilities"]
-    best = probabilities.argmax(axis=1)
-    row_class = label_class[best]
+    row_class = label_class[probabilities.argmax(axis=1)]
     rows = np.flatnonzero((probabilities.max(axis=1) >= label_threshold) & (row_class >= 0))
     track_id = agents["track_id"][rows].astype(np.int64)
     tracks, track_of_row = np.unique(track_id, return_inverse=True)
-    order, rank = appearance_rank(frame_of_row[rows], track_of_row, tracks, timestamps_ns.size)
-    # Column 0 is the host vehicle; agents follow in order of appearance.
-    index = RowIndex(frame=frame_of_row[rows], obj=rank[track_of_row] + 1, n_frames=timestamps_ns.size, n_objects=tracks.size + 1)
-    duplicates = index.duplicates()
-    if duplicates.size:
-        row = int(rows[duplicates[0]])
-        raise RawDataError(
-            f"{where}: track_id {track_id[duplicates[0]]} appears twice in frame {first_frame + int(frame_of_row[row])} "
-            f"(agent row {intervals[0, 0] + row})"
-        )
+    host_id = RECORDING_VEHICLE_ID if RECORDING_VEHICLE_ID not in set(tracks.tolist()) else int(tracks.max()) + 1
+    name = f"l5kit:{group_path.name}/{scene_index}"
+    build = _TrackBuilder(name, frames, timestamps_ns, agents, frame_of_row, row_class, host_id, first_frame, int(intervals[0, 0]), where)
 
     progress("building tracks", 0.6)
-    valid = index.valid()
-    valid[:, 0] = True
-    extent_m = np.maximum(agents["extent"][rows].astype(np.float64), MIN_EXTENT_M)
-    size_m = index.median(extent_m)
-    size_m[0] = RECORDING_VEHICLE_SIZE_M
-    xy_m = index.scatter(agents["centroid"][rows])
-    xy_m[:, 0] = frames["ego_translation"][:, :2]
-    position_m = np.concatenate([xy_m, np.where(valid, 0.5 * size_m[None, :, 2], 0.0)[..., None]], axis=2)
-    yaw_rad = index.scatter(agents["yaw"][rows])
-    yaw_rad[:, 0] = rotation_yaw(frames["ego_rotation"].astype(np.float64))
-    velocity_mps = index.scatter(agents["velocity"][rows])
-    velocity_mps[:, 0] = finite_difference_velocity(xy_m[:, :1], valid[:, :1], timestamps_ns)[:, 0]
-    object_class = np.concatenate([[int(ObjectClass.CAR)], index.majority(row_class[rows], len(ObjectClass))[1:]])
-    host_id = RECORDING_VEHICLE_ID if RECORDING_VEHICLE_ID not in set(tracks.tolist()) else int(tracks.max()) + 1
-    object_ids = np.concatenate([[host_id], tracks[order]]).astype(np.int64)
+    whole = build(rows, track_of_row, tracks)
+    progress("choosing virtual IVs", 0.75)
+    iv_ids = choose_virtual_ivs(whole, host_id, selection)
+    if agent_selection is None:
+        return dataclasses.replace(whole, iv_ids=iv_ids)
 
-    progress("choosing virtual IVs", 0.85)
-    scenario = Scenario(
-        name=f"l5kit:{group_path.name}/{scene_index}",
-        timestamps_ns=timestamps_ns,
-        object_ids=object_ids,
-        object_class=object_class.astype(np.int64),
-        size_m=np.ascontiguousarray(size_m),
-        position_m=np.ascontiguousarray(position_m),
-        yaw_rad=yaw_rad,
-        velocity_mps=velocity_mps,
-        valid=valid,
-        iv_ids=(host_id,),
+    progress("selecting agent states", 0.85)
+    is_iv = np.isin(track_id, np.array(iv_ids, dtype=np.int64))
+    frame = frame_of_row[rows]
+    keep, stretch = agent_selection.stretches(
+        frame, track_id, agents["centroid"][rows], frames["ego_translation"][frame, :2], agents["yaw"][rows], agents["extent"][rows]
     )
-    return with_virtual_ivs(scenario, host_id, selection)
+    # An IV is a sensor, never a scored target: its recorded track stays whole.
+    keep |= is_iv
+    stretch = np.where(is_iv, 0, stretch)
+    rows, track_id, stretch = rows[keep], track_id[keep], stretch[keep]
+    pieces, piece_of_row = np.unique(np.column_stack([track_id, stretch]), axis=0, return_inverse=True)
+    piece_of_row = piece_of_row.reshape(-1)
+    # A track's first stretch keeps its id; later stretches get fresh ids above every track id and the host's.
+    later = pieces[:, 1] > 0
+    piece_ids = pieces[:, 0].copy()
+    piece_ids[later] = max(int(tracks.max(initial=0)), host_id) + 1 + np.arange(np.count_nonzero(later))
+    return dataclasses.replace(build(rows, piece_of_row, piece_ids), iv_ids=iv_ids)
+
+
+@dataclasses.dataclass(frozen=True)
+class _TrackBuilder:
+    """Builds the scenario of a set of agent rows grouped into objects (host first, then by appearance)."""
+
+    name: str
+    frames: Any
+    timestamps_ns: NDArrayInt
+    agents: Any
+    frame_of_row: NDArrayInt
+    row_class: NDArrayInt
+    host_id: int
+    first_frame: int
+    first_row: int
+    where: str
+
+    def __call__(self, rows: NDArrayInt, object_of_row: NDArrayInt, raw_ids: NDArrayInt) -> Scenario:
+        n_frames = self.timestamps_ns.size
+        frame = self.frame_of_row[rows]
+        order, rank = appearance_rank(frame, object_of_row, raw_ids, n_frames)
+        # Column 0 is the host vehicle; agents follow in order of appearance.
+        index = RowIndex(frame=frame, obj=rank[object_of_row] + 1, n_frames=n_frames, n_objects=raw_ids.size + 1)
+        duplicates = index.duplicates()
+        if duplicates.size:
+            row = int(rows[duplicates[0]])
+            raise RawDataError(
+                f"{self.where}: track_id {int(self.agents['track_id'][row])} appears twice in frame "
+                f"{self.first_frame + int(self.frame_of_row[row])} (agent row {self.first_row + row})"
+            )
+        agents = self.agents
+        valid = index.valid()
+        valid[:, 0] = True
+        extent_m = np.maximum(agents["extent"][rows].astype(np.float64), MIN_EXTENT_M)
+        size_m = index.median(extent_m)
+        size_m[0] = RECORDING_VEHICLE_SIZE_M
+        xy_m = index.scatter(agents["centroid"][rows])
+        xy_m[:, 0] = self.frames["ego_translation"][:, :2]
+        position_m = np.concatenate([xy_m, np.where(valid, 0.5 * size_m[None, :, 2], 0.0)[..., None]], axis=2)
+        yaw_rad = index.scatter(agents["yaw"][rows])
+        yaw_rad[:, 0] = rotation_yaw(self.frames["ego_rotation"].astype(np.float64))
+        velocity_mps = index.scatter(agents["velocity"][rows])
+        velocity_mps[:, 0] = finite_difference_velocity(xy_m[:, :1], valid[:, :1], self.timestamps_ns)[:, 0]
+        object_class = np.concatenate([[int(ObjectClass.CAR)], index.majority(self.row_class[rows], len(ObjectClass))[1:]])
+        return Scenario(
+            name=self.name,
+            timestamps_ns=self.timestamps_ns,
+            object_ids=np.concatenate([[self.host_id], raw_ids[order]]).astype(np.int64),
+            object_class=object_class.astype(np.int64),
+            size_m=np.ascontiguousarray(size_m),
+            position_m=np.ascontiguousarray(position_m),
+            yaw_rad=yaw_rad,
+            velocity_mps=velocity_mps,
+            valid=valid,
+            iv_ids=(self.host_id,),
+        )
 
 
 def _open_group(path: Path) -> Any:

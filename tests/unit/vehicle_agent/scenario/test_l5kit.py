@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from launcher.scenarios import resolve_scenario
 from tests.unit.vehicle_agent.scenario.raw_fixtures import (
     L5_EGO_VELOCITY_MPS,
     L5_EGO_YAW_RAD,
@@ -20,7 +21,13 @@ from tests.unit.vehicle_agent.scenario.raw_fixtures import (
     write_l5kit_zarr,
 )
 from vehicle_agent.scenario.conversion import RawDataError
-from vehicle_agent.scenario.l5kit import RECORDING_VEHICLE_ID, RECORDING_VEHICLE_SIZE_M, find_zarr_group, load_l5kit_scene
+from vehicle_agent.scenario.l5kit import (
+    RECORDING_VEHICLE_ID,
+    RECORDING_VEHICLE_SIZE_M,
+    AgentSelection,
+    find_zarr_group,
+    load_l5kit_scene,
+)
 from vehicle_agent.scenario.model import ObjectClass
 from vehicle_agent.scenario.virtual_ivs import IvSelection
 
@@ -81,6 +88,90 @@ def test_host_id_moves_aside_when_a_track_is_zero(tmp_path: Path) -> None:
     write_l5kit_zarr(tmp_path / "s.zarr", (scenes, frames, agents))
     scenario = load_l5kit_scene(tmp_path)
     assert scenario.iv_ids[0] == 6 and 0 in scenario.object_ids.tolist()
+
+
+def _rows_of(frames: np.ndarray, agents: np.ndarray, track_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """Agent rows of `track_id` and the frame of each."""
+    frame = np.repeat(np.arange(frames.shape[0]), np.diff(frames["agent_index_interval"], axis=1)[:, 0])
+    rows = np.flatnonzero(agents["track_id"] == track_id)
+    return rows, frame[rows]
+
+
+def _host_xy(frames: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    return np.asarray(frames["ego_translation"][frame, :2])
+
+
+def test_states_50_m_from_the_host_are_dropped_as_l5kit_does(tmp_path: Path) -> None:
+    scenes, frames, agents = l5_arrays(N_FRAMES)
+    walker, walker_frame = _rows_of(frames, agents, 2)
+    far = walker[walker_frame >= 6]
+    agents["centroid"][far] = _host_xy(frames, walker_frame[walker_frame >= 6]) + [50.0, 0.0]  # l5kit keeps < 50 m only
+    follower, follower_frame = _rows_of(frames, agents, 1)
+    agents["centroid"][follower[-1]] = _host_xy(frames, follower_frame[-1:])[0] + [0.0, 80.0]  # an IV, exempt
+    write_l5kit_zarr(tmp_path / "s.zarr", (scenes, frames, agents))
+    scenario = load_l5kit_scene(tmp_path)
+    assert scenario.iv_ids == (RECORDING_VEHICLE_ID, 1, 5)
+    assert scenario.valid[:, scenario.index_of(2)].tolist() == [f < 6 for f in range(N_FRAMES)]
+    np.testing.assert_allclose(scenario.xy[:6, scenario.index_of(2)], agents["centroid"][walker[:6]], atol=1e-9)
+    assert scenario.valid[:, scenario.index_of(1)].all()  # the IV's own track stays whole
+    np.testing.assert_allclose(scenario.xy[-1, scenario.index_of(1)], agents["centroid"][follower[-1]], atol=1e-9)
+    everything = load_l5kit_scene(tmp_path, agent_selection=None)
+    assert everything.valid[:, everything.index_of(2)].all() and everything.iv_ids == scenario.iv_ids
+
+
+def test_stretches_are_cut_where_the_l5kit_agents_mask_cuts_them(tmp_path: Path) -> None:
+    scenes, frames, agents = l5_arrays(N_FRAMES)
+    follower, follower_frame = _rows_of(frames, agents, 1)
+    agents["extent"][follower[follower_frame >= 4], 0] *= 1.12  # footprint ratio 1.12 >= 1.1 at frame 4: cut
+    walker, walker_frame = _rows_of(frames, agents, 2)
+    agents["label_probabilities"][walker[walker_frame == 3]] = np.eye(len(L5_LABELS))[1]  # UNKNOWN at 3: a hole
+    agents["yaw"][walker[walker_frame >= 7]] += math.radians(31.0)  # a 31 degree turn at frame 7: cut
+    bus, bus_frame = _rows_of(frames, agents, 5)
+    agents["extent"][bus[bus_frame >= 6], 0] *= 1.05  # ratio 1.05 < 1.1: one stretch
+    agents["yaw"][bus[bus_frame >= 8]] += math.radians(29.0)  # 29 degrees < 30: one stretch
+    write_l5kit_zarr(tmp_path / "s.zarr", (scenes, frames, agents))
+    stretches = AgentSelection(split_stretches=True)
+
+    alone = load_l5kit_scene(tmp_path, selection=IvSelection(n_ivs=1), agent_selection=stretches)
+    # First stretches keep their track ids; later ones get fresh ids above every track id, in track order.
+    assert sorted(alone.object_ids.tolist()) == [RECORDING_VEHICLE_ID, 1, 2, 5, 6, 7, 8]
+    expected = {1: range(4), 6: range(4, 10), 2: range(3), 7: range(4, 7), 8: range(7, 10), 5: range(3, 10)}
+    for object_id, frames_seen in expected.items():
+        column = alone.index_of(object_id)
+        assert alone.valid[:, column].tolist() == [f in frames_seen for f in range(N_FRAMES)], object_id
+    np.testing.assert_allclose(alone.size_m[alone.index_of(6), 0], 4.7 * 1.12, atol=1e-5)  # each stretch its own box
+    np.testing.assert_allclose(alone.xy[4:, alone.index_of(6)], agents["centroid"][follower[4:]], atol=1e-9)
+
+    with_ivs = load_l5kit_scene(tmp_path, agent_selection=stretches)
+    assert with_ivs.iv_ids == (RECORDING_VEHICLE_ID, 1, 5)  # chosen on the whole tracks
+    assert with_ivs.valid[:, with_ivs.index_of(1)].all()  # an IV's track is never cut
+    assert sorted(with_ivs.object_ids.tolist()) == [RECORDING_VEHICLE_ID, 1, 2, 5, 6, 7]  # the walker's stretches
+    default = load_l5kit_scene(tmp_path)
+    assert default.valid[:, default.index_of(2)].sum() == 9  # by default nothing is cut (only the UNKNOWN row is gone)
+
+
+def test_agents_option_picks_the_selection(zarr_dir: Path) -> None:
+    default = resolve_scenario(f"l5kit:{zarr_dir}", seed=0)
+    for option, selection in (("near", AgentSelection()), ("all", None), ("stretches", AgentSelection(split_stretches=True))):
+        chosen = resolve_scenario(f"l5kit:{zarr_dir}?agents={option}", seed=0)
+        direct = load_l5kit_scene(zarr_dir, agent_selection=selection)
+        assert chosen.object_ids.tolist() == direct.object_ids.tolist() and np.array_equal(chosen.valid, direct.valid)
+    assert default.object_ids.tolist() == load_l5kit_scene(zarr_dir).object_ids.tolist()
+    with pytest.raises(ValueError, match="agents must be one of near, stretches, all"):
+        resolve_scenario(f"l5kit:{zarr_dir}?agents=some", seed=0)
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"max_host_distance_m": 0.0}, "max_host_distance_m must be positive"),
+        ({"max_yaw_change_rad": -1.0}, "max_yaw_change_rad must be positive"),
+        ({"max_area_ratio": 1.0}, "max_area_ratio must exceed 1"),
+    ],
+)
+def test_bad_agent_selection_is_refused(settings: dict[str, float], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        AgentSelection(**settings)  # type: ignore[arg-type]
 
 
 # --- bad input -----------------------------------------------------------------------------------
@@ -171,7 +262,7 @@ def test_not_a_zarr_store_is_an_error(tmp_path: Path) -> None:
 
 
 def test_real_scene_converts() -> None:
-    scenario = load_l5kit_scene(real(REAL_L5KIT))
+    scenario = load_l5kit_scene(real(REAL_L5KIT), agent_selection=None)
     assert scenario.n_frames == 248 and 24.0 < scenario.duration_s < 25.5
     assert len(scenario.iv_ids) == 4 and scenario.iv_ids[0] == RECORDING_VEHICLE_ID
     counts = np.bincount(scenario.object_class, minlength=len(ObjectClass))
@@ -182,3 +273,17 @@ def test_real_scene_converts() -> None:
     follower = scenario.index_of(scenario.iv_ids[1])
     fd_speed = np.linalg.norm(np.diff(scenario.xy[:, follower], axis=0), axis=1).sum() / scenario.duration_s
     assert np.linalg.norm(scenario.velocity_mps[:, follower], axis=1).mean() == pytest.approx(fd_speed, rel=0.2)
+
+
+def test_real_scene_keeps_what_l5kit_keeps() -> None:
+    everything = load_l5kit_scene(real(REAL_L5KIT), agent_selection=None)
+    near = load_l5kit_scene(real(REAL_L5KIT))
+    stretches = load_l5kit_scene(real(REAL_L5KIT), agent_selection=AgentSelection(split_stretches=True))
+    assert near.iv_ids == everything.iv_ids == stretches.iv_ids  # chosen on the whole tracks
+    for scenario in (near, stretches):
+        distance_m = np.linalg.norm(scenario.xy - scenario.xy[:, :1], axis=-1)
+        assert distance_m[scenario.valid & ~scenario.is_iv[None]].max() < 50.0
+        for iv in scenario.iv_ids:  # the IVs' tracks are as recorded
+            assert np.array_equal(scenario.valid[:, scenario.index_of(iv)], everything.valid[:, everything.index_of(iv)])
+    # Over half the labelled objects are only ever seen 50 m or more away; l5kit's box-jump cuts make many short stretches.
+    assert everything.n_objects == 376 and near.n_objects == 167 and stretches.n_objects == 1039
