@@ -17,7 +17,9 @@ A fleet file is TOML:
 
 Under the file's settings lie the scenario's: a dataset recorded at another frame rate than the
 agents' default 10 Hz gets its own rate for perception, prediction steps and broadcasts
-(`scenario_rate_settings`), unless the file sets them.
+(`scenario_rate_settings`), unless the file sets them; on a scenario whose reference boxes are
+noisy themselves (Lyft L5's perception tracks) the trackers assume that noise too
+(`reference_noise_settings`).
 
 Command-line overrides (--fusion, --netem, --phases, --detector, --protocol) apply to the resolved
 configs (`with_fusion`, `with_channel`, `with_phases`, `with_detector`, launcher/protocols.py),
@@ -42,6 +44,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 import tomllib
 import typing
 from collections.abc import Mapping
@@ -53,6 +56,7 @@ from launcher.lifetimes import Lifetime, resolve_lifetime
 from netem.channel import profile_clock_overrides
 from vehicle_agent.codec.certificates import Authority
 from vehicle_agent.config import (
+    DEFAULT_MEASUREMENT_STD_M,
     PHASE_ALIGNED,
     PHASE_RANDOM,
     AgentConfig,
@@ -61,6 +65,7 @@ from vehicle_agent.config import (
     DetectorKind,
     FusionMethod,
     PerceptionConfig,
+    TrackerConfig,
     from_mapping,
     moved_key_message,
     read_structured_file,
@@ -163,6 +168,7 @@ def fleet_vehicles(fleet: FleetSpec | None, scenario: Scenario) -> list[FleetVeh
         origin = f"{entry.where} (vehicle {entry.vehicle_id!r}{with_defaults})"
         lifetime = resolve_lifetime(scenario, object_id, entry.join_s, entry.leave_s, entry.where)
         settings = _merge(base, _merge(dict(fleet.defaults), dict(entry.settings)))
+        settings = _merge(reference_noise_settings(scenario, settings), settings)
         vehicles.append(FleetVehicle(entry.vehicle_id, object_id, settings, origin, lifetime))
     objects = [v.object_id for v in vehicles]
     if len(set(objects)) != len(objects):
@@ -188,6 +194,19 @@ def scenario_rate_settings(scenario: Scenario) -> dict[str, Any]:
         "prediction": {"rate_hz": rate_hz, "step_s": round(1.0 / rate_hz, 6)},
         "link": {"broadcast_rate_hz": rate_hz},
     }
+
+
+def reference_noise_settings(scenario: Scenario, settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The tracker's measurement noise on a scenario whose reference boxes are themselves noisy
+    (`Scenario.reference_noise_m`, e.g. Lyft L5's perception tracks): the noise the tracker assumes
+    for its kind, combined with the reference's, unless `settings` (a vehicle's) set it."""
+    tracker = settings.get("tracker") or {}
+    if scenario.reference_noise_m <= 0.0 or not isinstance(tracker, Mapping) or "measurement_std_m" in tracker:
+        return {}
+    own_std_m = DEFAULT_MEASUREMENT_STD_M.get(str(tracker.get("kind", TrackerConfig().kind.value)))
+    if own_std_m is None:  # an unknown kind: the config's own check names it
+        return {}
+    return {"tracker": {"measurement_std_m": round(math.hypot(own_std_m, scenario.reference_noise_m), 4)}}
 
 
 FUSION_OFF = "off"

@@ -44,7 +44,7 @@ from vehicle_agent.scenario.conversion import (
     silent,
 )
 from vehicle_agent.scenario.model import ObjectClass, Scenario
-from vehicle_agent.scenario.tracks import RowIndex, appearance_rank, finite_difference_velocity, rotation_yaw
+from vehicle_agent.scenario.tracks import RowIndex, appearance_rank, finite_difference_velocity, rotation_yaw, white_noise_std_m
 from vehicle_agent.scenario.virtual_ivs import DEFAULT_SELECTION, IvSelection, choose_virtual_ivs
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
@@ -247,7 +247,7 @@ def load_l5kit_scene(
     progress("choosing virtual IVs", 0.75)
     iv_ids = choose_virtual_ivs(whole, host_id, selection)
     if agent_selection is None:
-        return dataclasses.replace(whole, iv_ids=iv_ids)
+        return _with_reference_noise(dataclasses.replace(whole, iv_ids=iv_ids), host_id)
 
     progress("selecting agent states", 0.85)
     is_iv = np.isin(track_id, np.array(iv_ids, dtype=np.int64))
@@ -265,7 +265,16 @@ def load_l5kit_scene(
     later = pieces[:, 1] > 0
     piece_ids = pieces[:, 0].copy()
     piece_ids[later] = max(int(tracks.max(initial=0)), host_id) + 1 + np.arange(np.count_nonzero(later))
-    return dataclasses.replace(build(rows, piece_of_row, piece_ids), iv_ids=iv_ids)
+    return _with_reference_noise(dataclasses.replace(build(rows, piece_of_row, piece_ids), iv_ids=iv_ids), host_id)
+
+
+def _with_reference_noise(scenario: Scenario, host_id: int) -> Scenario:
+    """The scenario stating how noisy its agents' centroids are: L5's agents are the host's own
+    perception tracks, whose centres jitter from frame to frame (the host's pose is its
+    localisation, smooth, and left out of the estimate)."""
+    tracked = scenario.object_ids != host_id
+    noise_m = white_noise_std_m(scenario.xy[:, tracked], scenario.valid[:, tracked], scenario.timestamps_ns)
+    return dataclasses.replace(scenario, reference_noise_m=round(noise_m, 4))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -170,6 +170,9 @@ class Scenario:
         valid: (T, N) whether the object exists in the frame.
         iv_ids: ids of the objects that are intelligent vehicles.
         views: what each perceiving party itself saw (cooperative datasets), or None.
+        reference_noise_m: per-axis standard deviation of the noise in the reference box centres
+            themselves (0: exact annotations; a dataset whose "ground truth" is a vehicle's own
+            perception tracks says how noisy they are, and the trackers take it into account).
     """
 
     name: str
@@ -183,6 +186,7 @@ class Scenario:
     valid: NDArrayBool
     iv_ids: tuple[int, ...]
     views: PartyViews | None = None
+    reference_noise_m: float = 0.0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -319,12 +323,14 @@ class Scenario:
             raise ValueError(f"scenario {self.name!r}: iv_ids {sorted(missing)} are not object ids")
         if self.views is not None:
             self.views.validate(self)
+        if not (isinstance(self.reference_noise_m, (int, float)) and np.isfinite(self.reference_noise_m) and self.reference_noise_m >= 0.0):
+            raise ValueError(f"scenario {self.name!r}: reference_noise_m must be a finite number >= 0, got {self.reference_noise_m!r}")
 
     # --- persistence -------------------------------------------------------------------------
 
     def save(self, path: Path) -> None:
         """Write the scenario as one compressed .npz file (metadata as a JSON string)."""
-        meta: dict[str, object] = {"name": self.name, "iv_ids": list(self.iv_ids), "format": 1}
+        meta: dict[str, object] = {"name": self.name, "iv_ids": list(self.iv_ids), "format": 1, "reference_noise_m": self.reference_noise_m}
         arrays: dict[str, Any] = {
             "timestamps_ns": self.timestamps_ns,
             "object_ids": self.object_ids,
@@ -360,4 +366,10 @@ class Scenario:
                 views = PartyViews(source=str(meta.get("views_source", "")), **view_arrays)
             except TypeError as error:
                 raise ValueError(f"scenario file {path} has incomplete party views: {error}") from error
-        return cls(name=meta["name"], iv_ids=tuple(int(i) for i in meta["iv_ids"]), views=views, **arrays)
+        return cls(
+            name=meta["name"],
+            iv_ids=tuple(int(i) for i in meta["iv_ids"]),
+            views=views,
+            reference_noise_m=float(meta.get("reference_noise_m", 0.0)),
+            **arrays,
+        )

@@ -140,3 +140,26 @@ def heading_from_velocity(velocity_mps: NDArrayFloat, valid: NDArrayBool, min_sp
     columns = np.broadcast_to(np.arange(raw.shape[1]), raw.shape)
     heading = np.where(has_source, raw[np.minimum(source, n_frames - 1), columns], 0.0)
     return np.where(valid, heading, 0.0)
+
+
+def white_noise_std_m(xy_m: NDArrayFloat, valid: NDArrayBool, timestamps_ns: NDArrayInt, max_spacing_ratio: float = 1.2) -> float:
+    """Per-axis standard deviation of white noise on (T, N, 2) positions.
+
+    On a smooth trajectory sampled at a steady rate, white position noise of std sigma makes the
+    second difference x[t+1] - 2 x[t] + x[t-1] a zero-mean variable of variance 6 sigma^2, whatever
+    the motion (a smooth motion adds only its acceleration times the step squared: 0.03 m at 3 m/s^2
+    and 10 Hz). The estimate is the root mean square of the second differences over 6, pooled over
+    both axes and every valid triple of frames whose two steps are within `max_spacing_ratio` of
+    each other: the variance a Kalman filter should assume. A mean, not a median: perception noise
+    is heavy-tailed, and the rare large jumps are what a filter that assumes exact boxes turns into
+    acceleration. 0.0 when no triple qualifies.
+    """
+    step_ns = np.diff(timestamps_ns).astype(np.float64)
+    if step_ns.size < 2:
+        return 0.0
+    even = np.maximum(step_ns[1:], step_ns[:-1]) <= max_spacing_ratio * np.minimum(step_ns[1:], step_ns[:-1])  # (T-2,)
+    triple = valid[2:] & valid[1:-1] & valid[:-2] & even[:, None]  # (T-2, N)
+    second = (xy_m[2:] - 2.0 * xy_m[1:-1] + xy_m[:-2])[triple]  # (K, 2)
+    if second.size == 0:
+        return 0.0
+    return float(np.sqrt(np.mean(second * second) / 6.0))
