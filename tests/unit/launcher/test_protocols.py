@@ -125,3 +125,15 @@ def test_the_detector_override_and_its_check_against_the_scenario() -> None:
         with_detector(_configs(with_views), "replay")
     ray_cast = dataclasses.replace(configs[0], perception=_configs(with_views)[0].perception)
     assert perception_entry(ray_cast, with_views)["detector"] == "gt_occ"
+
+
+def test_trackers_assume_the_noise_of_a_noisy_reference_unless_the_fleet_sets_it() -> None:
+    noisy = dataclasses.replace(_scenario(), reference_noise_m=0.12)
+    (gt_id,) = _configs(noisy)
+    assert gt_id.tracker.measurement_std_m == pytest.approx(np.hypot(0.05, 0.12), abs=1e-4)
+    (mot,) = _configs(noisy, {"defaults": {"tracker": {"kind": "mot"}}})
+    assert mot.tracker.measurement_std_m == pytest.approx(np.hypot(0.2, 0.12), abs=1e-4)
+    (own,) = _configs(noisy, {"defaults": {"tracker": {"measurement_std_m": 0.5}}})
+    assert own.tracker.measurement_std_m == 0.5
+    (exact,) = _configs(_scenario())
+    assert exact.tracker.measurement_std_m == 0.05

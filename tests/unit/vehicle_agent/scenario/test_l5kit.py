@@ -287,3 +287,5 @@ def test_real_scene_keeps_what_l5kit_keeps() -> None:
             assert np.array_equal(scenario.valid[:, scenario.index_of(iv)], everything.valid[:, everything.index_of(iv)])
     # Over half the labelled objects are only ever seen 50 m or more away; l5kit's box-jump cuts make many short stretches.
     assert everything.n_objects == 376 and near.n_objects == 167 and stretches.n_objects == 1039
+    # The perception tracks' centroids jitter by ~0.1 m per axis (annotated AV2 cuboids: ~0.002 m).
+    assert 0.07 < near.reference_noise_m < 0.15 and 0.07 < everything.reference_noise_m < 0.15

@@ -237,3 +237,12 @@ def test_party_views_are_checked_against_the_scenario() -> None:
         Scenario(**_fields(), views=dataclasses.replace(_views(), yaw_rad=np.full((4, 1, 3), np.nan)))
     with pytest.raises(ValueError, match="both or neither"):
         Scenario(**_fields(), views=dataclasses.replace(_views(), yaw_rad=None))
+
+
+def test_reference_noise_is_saved_and_checked(tmp_path: Path) -> None:
+    Scenario(**_fields(), reference_noise_m=0.12).save(tmp_path / "noisy.npz")
+    assert Scenario.load(tmp_path / "noisy.npz").reference_noise_m == 0.12
+    assert Scenario.load(_saved(tmp_path / "exact.npz")).reference_noise_m == 0.0
+    for bad in (-0.1, float("nan"), "0.1"):
+        with pytest.raises(ValueError, match="reference_noise_m"):
+            Scenario(**_fields(), reference_noise_m=bad)  # type: ignore[arg-type]

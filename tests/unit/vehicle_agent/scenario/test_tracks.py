@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from vehicle_agent.scenario.tracks import RowIndex, finite_difference_velocity, heading_from_velocity, object_order
+from vehicle_agent.scenario.tracks import RowIndex, finite_difference_velocity, heading_from_velocity, object_order, white_noise_std_m
 
 
 def test_row_index_scatters_reduces_and_finds_duplicates() -> None:
@@ -59,3 +59,28 @@ def test_heading_follows_motion_and_is_held_while_standing() -> None:
     heading = heading_from_velocity(velocity, valid, min_speed_mps=0.2)
     np.testing.assert_allclose(heading[:, 0], [0.5 * math.pi, 0.5 * math.pi, 0.5 * math.pi, math.pi, math.pi])
     np.testing.assert_allclose(heading[:, 1], 0.0)  # never moves
+
+
+@pytest.mark.parametrize("sigma_m", [0.0, 0.05, 0.3])
+def test_white_noise_std_is_recovered_on_smooth_motion(sigma_m: float) -> None:
+    rng = np.random.default_rng(3)
+    t, n = 200, 30
+    times_ns = np.arange(t, dtype=np.int64) * 100_000_000 + rng.integers(-300_000, 300_000, t)  # a recording's jitter
+    time_s = times_ns / 1e9
+    speed = rng.uniform(0.0, 15.0, n)
+    heading = rng.uniform(-np.pi, np.pi, n)
+    xy = np.stack([np.outer(time_s, speed * np.cos(heading)), np.outer(time_s, speed * np.sin(heading))], axis=-1)
+    xy += 0.5 * 1.0 * np.square(time_s)[:, None, None] * np.array([0.3, -0.2])  # a gentle common acceleration
+    noisy = xy + rng.normal(scale=sigma_m, size=xy.shape)
+    valid = rng.random((t, n)) > 0.1
+    estimate = white_noise_std_m(noisy, valid, times_ns)
+    assert estimate == pytest.approx(sigma_m, rel=0.05, abs=0.002)
+
+
+def test_white_noise_std_skips_uneven_steps_and_needs_three_frames() -> None:
+    xy = np.zeros((4, 1, 2))
+    xy[2, 0, 0] = 1.0  # a jump at a frame whose steps are uneven: not counted
+    times_ns = np.array([0, 100, 300, 400], dtype=np.int64)
+    valid = np.ones((4, 1), dtype=bool)
+    assert white_noise_std_m(xy, valid, times_ns) == 0.0
+    assert white_noise_std_m(xy[:2], valid[:2], times_ns[:2]) == 0.0
