@@ -91,6 +91,7 @@ def run(
         [], "--revoke", help="Revoke every certificate of this vehicle (repeatable; adds to the fleet file's [revocation])."
     ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    wide: bool = typer.Option(False, "--wide", help="Print every setting and column (node breakdown, packets, runtimes)."),
     hosts: Path | None = typer.Option(
         None,
         "--hosts",
@@ -143,26 +144,26 @@ def run(
                 metrics = run_scenario(dataclasses.replace(options, netem_profile=profiles[0] if profiles else None), error_console)
         except RunInterrupted as interrupted:
             if interrupted.metrics is not None:
-                _print_results(interrupted.metrics)
+                _print_results(interrupted.metrics, wide)
             when = "" if interrupted.metrics is not None else " before it started"
             error_console.print(f"[yellow]interrupted[/yellow]: the fleet was stopped{when}")
             raise typer.Exit(130) from interrupted
         except RunFailure as error:
             if error.metrics is not None:
-                _print_results(error.metrics)
+                _print_results(error.metrics, wide)
             error_console.print(f"[red]run failed:[/red] {error}")
             raise typer.Exit(1) from error
-    _print_results(metrics)
+    _print_results(metrics, wide)
 
 
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def _print_results(metrics: dict[str, Any]) -> None:
+def _print_results(metrics: dict[str, Any], wide: bool = False) -> None:
     from launcher.evaluation.report import print_table
 
-    print_table(metrics, console)
+    print_table(metrics, console, wide)
     for warning in metrics.get("warnings", []):
         error_console.print(f"[yellow]warning:[/yellow] {warning}", highlight=False)
     console.print(f"results in {metrics['run_dir']}/metrics.json")
@@ -201,6 +202,7 @@ def host(
 def score(
     run_dir: Path = typer.Argument(..., exists=True, file_okay=False, help="A run directory (complete, interrupted or killed)."),
     iou_threshold: float | None = typer.Option(None, "--iou-threshold", help="BEV IoU to match with (default: the run's own)."),
+    wide: bool = typer.Option(False, "--wide", help="Print every setting and column (node breakdown, packets, runtimes)."),
 ) -> None:
     """Score a run again from the records its collector stored: metrics.json, metrics.md and the plots are rewritten.
 
@@ -213,7 +215,7 @@ def score(
             metrics = rescore_run_dir(run_dir, iou_threshold)
         except IncompleteRun as error:
             raise ValueError(str(error)) from error
-    _print_results(metrics)
+    _print_results(metrics, wide)
 
 
 @app.command()

@@ -28,7 +28,7 @@ from launcher.lifecycle import (
     RunStatus,
     read_launcher_log,
 )
-from netem.channel import make_channel
+from netem.channel import NO_CHANNEL, make_channel
 from netem.params import ChannelParams
 from netem.plots import (
     DELAY_BY_SIZE_CLASS_FILE,
@@ -107,7 +107,8 @@ def score_run(run: FinishedRun, evaluation: EvaluationConfig, channel_params: Ch
     write_reports(metrics, run.run_dir)
     plot_runtime_boxplot(runtime_samples, run.run_dir / RUNTIME_BOXPLOT_FILE)
     budgets = {config.vehicle_id: config.link.max_packet_bytes for config in run.configs}
-    _plot_channel(run.run_dir, channel_samples, pooled, channel_params, budgets)
+    channel_ran = any(config.link.channel_profile != NO_CHANNEL for config in run.configs)
+    _plot_channel(run.run_dir, channel_samples, pooled, channel_params, budgets, channel_ran)
     return metrics
 
 
@@ -171,6 +172,7 @@ def _score_vehicles(
         runtime_samples[config.vehicle_id] = {
             "individual": _done_array(done, "individual_runtime_ms", np.float64),
             "collaborative": _done_array(done, "collaborative_runtime_ms", np.float64),
+            "collaborative_kernel_wait": _done_array(done, "collaborative_kernel_wait_ms", np.float64),
         }
     metrics = {
         "scenario": run.scenario.name,
@@ -268,8 +270,15 @@ def _plot_channel(
     pooled: dict[str, np.ndarray],
     params: ChannelParams | None,
     budgets: dict[str, int],
+    channel_ran: bool,
 ) -> None:
+    """The packet sizes against each budget, and the delay plots when a channel model ran (without
+    one every delay is 0: a stale plot of an earlier scoring is removed)."""
     plot_packet_sizes({vehicle: s["sent_bytes"] for vehicle, s in samples.items()}, run_dir / PACKET_SIZES_FILE, budgets)
+    if not channel_ran:
+        for name in (DELAY_VS_SIZE_FILE, DELAY_BY_SIZE_CLASS_FILE):
+            (run_dir / name).unlink(missing_ok=True)
+        return
     delivered = pooled["channel_delay_ms"] >= 0
     sizes, delays = pooled["channel_size_bytes"][delivered], pooled["channel_delay_ms"][delivered]
     plot_delay_vs_size(sizes, delays, run_dir / DELAY_VS_SIZE_FILE, params)  # params: the model's lines

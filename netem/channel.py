@@ -178,7 +178,8 @@ class NetemChannel:
 
 # --- profiles -----------------------------------------------------------------------------------
 
-PROFILES = ("none", "paper-delay", "paper-delay-drop")
+NO_CHANNEL = "none"  # the profile of an ideal link: no delay, loss or range
+PROFILES = (NO_CHANNEL, "paper-delay", "paper-delay-drop")
 
 
 def _profile_file(profile: str) -> Path | None:

@@ -89,6 +89,7 @@ class AgentStats:
     budget_limited: int = 0  # broadcasts whose targets did not all fit
     individual_runtime_s: list[float] = dataclasses.field(default_factory=list)
     collaborative_runtime_s: list[float] = dataclasses.field(default_factory=list)  # local stack + collaboration layer
+    collaborative_kernel_wait_s: list[float] = dataclasses.field(default_factory=list)  # of it: waiting for the kernels to load
     tick_runtime_s: list[float] = dataclasses.field(default_factory=list)  # whole tick, I/O included
     peer_wait_s: list[float] = dataclasses.field(default_factory=list)  # lockstep: waiting for announced packets
     forecast_records: int = 0
@@ -535,6 +536,7 @@ class AgentRuntime:
         self.pending_packets = []
         self.collaboration_counters = fused.counters
         self.stats.collaborative_runtime_s.append(output.runtime_s + fused.runtime_s)
+        self.stats.collaborative_kernel_wait_s.append(fused.kernel_wait_s)
         return fused
 
     def _broadcast(self, forecasts: ForecastSet, send_gps_ns: int) -> None:
@@ -632,6 +634,7 @@ class AgentRuntime:
             clock=self._clock_summary(),
             individual_runtime_ms=np.asarray(self.stats.individual_runtime_s) * 1e3,
             collaborative_runtime_ms=np.asarray(self.stats.collaborative_runtime_s) * 1e3,
+            collaborative_kernel_wait_ms=np.asarray(self.stats.collaborative_kernel_wait_s) * 1e3,
             sent_bytes=np.asarray(self.stats.sent_bytes, dtype=np.int32),  # per broadcast
             **self.inbox.channel_log.arrays(),  # per received packet: size, delay, loss
         )

@@ -1,4 +1,10 @@
-"""Run results as `metrics.json`, a markdown table and a rich console table."""
+"""Run results as `metrics.json`, a markdown report and a rich console table.
+
+The default table fits 80 columns: one row per vehicle with its individual and fused forecasts
+side by side (ADE, FDE, MR, TSR@0.5), a fleet-mean row and a one-line legend per setting. The
+wide table (`--wide`, and metrics.md) has one row per vehicle and setting with every column,
+the node breakdown, packets and cycle runtimes included.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +12,10 @@ import json
 from pathlib import Path
 from typing import Any
 
+from rich import box
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
 from launcher.evaluation.evaluate import BREAKDOWN_SETTINGS, attach_tracking
 from launcher.lifecycle import VEHICLE_FINISHED, VEHICLE_LEFT
@@ -69,20 +77,94 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+def _vehicle_label(vehicle_id: str, vehicle: dict[str, Any]) -> str:
+    status = vehicle.get("status", VEHICLE_FINISHED)
+    label = vehicle_id if status == VEHICLE_FINISHED else f"{vehicle_id} ({status.replace('_', ' ')})"
+    if vehicle.get("join_s", 0.0) > 0.0 or status == VEHICLE_LEFT:  # lived for part of the run: its lifetime
+        label += f" [{vehicle['join_s']:.1f}-{vehicle['leave_s']:.1f} s]"
+    return label
+
+
+# The default table: these metrics, each as individual | fused (the run's "fusion" setting).
+SUMMARY_METRICS = (("ade_m", "ADE[m]"), ("fde_m", "FDE[m]"), ("mr", "MR"), ("tsr_0_5", "TSR@0.5"))
+SUMMARY_SETTINGS = (("individual", "ind"), ("fusion", "fus"))
+SUMMARY_HEADERS = (
+    ["Vehicle"]
+    + [f"{title}\n{short}" if k == 0 else f"\n{short}" for _, title in SUMMARY_METRICS for k, (_, short) in enumerate(SUMMARY_SETTINGS)]
+    + ["GT"]
+)
+FLEET_MEAN_LABEL = "fleet mean"
+VEHICLE_COLUMN_MAX = 12  # characters; a longer label (a partial lifetime) folds onto a second line
+SUMMARY_LEGEND = {
+    "individual": "ind = individual: each vehicle's own forecasts (its detect-track-predict alone)",
+    "fusion": "fus = fusion: its fused map (local nodes fused where the KF gate opened, S nodes)",
+}
+SUMMARY_FOOTNOTES = (
+    "MR: share of the ground truth without a matched forecast",
+    "TSR@0.5: share with a final displacement within 0.5 m; GT: ground truth scored",
+)
+
+
+def _mean_defined(values: list[Any]) -> float | None:
+    defined = [float(v) for v in values if v is not None]
+    return sum(defined) / len(defined) if defined else None
+
+
+def summary_rows(metrics: dict[str, Any]) -> list[list[str]]:
+    """One row per vehicle, then the fleet mean (of the vehicles where a metric is defined; GT is
+    their sum): each metric individual then fused ("-" where the run has no such setting)."""
+    rows, columns = [], []
+    for vehicle_id, vehicle in metrics["vehicles"].items():
+        settings = vehicle["settings"]
+        values = [settings.get(setting, {}).get(key) for key, _ in SUMMARY_METRICS for setting, _ in SUMMARY_SETTINGS]
+        gt = settings.get("individual", {}).get("n_gt")
+        columns.append(values + [gt])
+        rows.append([_vehicle_label(vehicle_id, vehicle)] + [_short(v) for v in values] + [_count(gt)])
+    if len(rows) > 1:
+        means = [_mean_defined(list(column)) for column in zip(*(c[:-1] for c in columns), strict=True)]
+        total_gt = sum(c[-1] for c in columns if c[-1] is not None)
+        rows.append([FLEET_MEAN_LABEL] + [_short(v) for v in means] + [_count(total_gt)])
+    return rows
+
+
+def _short(value: float | None) -> str:
+    """A metric in 5 characters: 3 decimals below 10, fewer above (metrics.json has them all)."""
+    if value is None:
+        return "-"
+    digits = 3 if abs(value) < 10 else 2 if abs(value) < 100 else 1 if abs(value) < 1000 else 0
+    return f"{value:.{digits}f}"
+
+
+def _count(n: int | None) -> str:
+    """A count in at most 5 characters (thousands as k from 100 000 on: a large fleet's total)."""
+    if n is None:
+        return "-"
+    return str(n) if n < 100_000 else f"{n / 1000:.0f}k"
+
+
+def summary_legend_lines(metrics: dict[str, Any]) -> list[str]:
+    """One line per column group of the default table (and the channel the fused map met)."""
+    lines = list(SUMMARY_LEGEND.values())
+    profiles = [str(profile) for profile in (metrics.get("channel") or {}).get("profiles", [])]
+    if any(profile != "none" for profile in profiles):
+        lines.append(f"fus under the channel profile {', '.join(profiles)}")
+    return lines + list(SUMMARY_FOOTNOTES)
+
+
 def table_rows(metrics: dict[str, Any]) -> list[list[str]]:
+    """The wide table: one row per vehicle and setting, every column."""
     rows = []
     for vehicle_id, vehicle in metrics["vehicles"].items():
         packets = vehicle.get("packets")
         runtime = vehicle.get("runtime_ms")
-        status = vehicle.get("status", VEHICLE_FINISHED)
-        label = vehicle_id if status == VEHICLE_FINISHED else f"{vehicle_id} ({status.replace('_', ' ')})"
-        if vehicle.get("join_s", 0.0) > 0.0 or status == VEHICLE_LEFT:  # lived for part of the run: its lifetime
-            label += f" [{vehicle['join_s']:.1f}-{vehicle['leave_s']:.1f} s]"
+        label = _vehicle_label(vehicle_id, vehicle)
         # a vehicle without a final record (it died) has forecasts but no packet or runtime figures
         link = [f"{packets['sent']}/{packets['received']}", f"{packets['bytes_mean']:.0f}"] if packets else ["-", "-"]
         timing = [f"{runtime['individual_p50']:.2f}/{runtime.get('collaborative_p50', 0.0):.2f}"] if runtime else ["-"]
-        for setting, values in vehicle["settings"].items():
-            rows.append([label, _setting_label(setting)] + [_fmt(values.get(key)) for key, _ in _COLUMNS[1:]] + link + timing)
+        for k, (setting, values) in enumerate(vehicle["settings"].items()):
+            # the vehicle's packets and runtimes once, on its first row
+            per_vehicle = link + timing if k == 0 else [""] * (len(link) + len(timing))
+            rows.append([label, _setting_label(setting)] + [_fmt(values.get(key)) for key, _ in _COLUMNS[1:]] + per_vehicle)
     return rows
 
 
@@ -163,8 +245,18 @@ def channel_lines(metrics: dict[str, Any]) -> list[str]:
 def write_reports(metrics: dict[str, Any], run_dir: Path) -> None:
     attach_tracking(metrics, run_dir)
     (run_dir / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
+    summary_headers = [header.replace("\n", " ").strip() for header in SUMMARY_HEADERS]
     lines = [
         f"# {metrics['scenario']} - seed {metrics['seed']} - {metrics['mode']}",
+        "",
+        "| " + " | ".join(summary_headers) + " |",
+        "|" + "---|" * len(summary_headers),
+    ]
+    lines += ["| " + " | ".join(row) + " |" for row in summary_rows(metrics)]
+    lines += [""] + [f"- {line}" for line in summary_legend_lines(metrics)]
+    lines += [
+        "",
+        "## Every setting",
         "",
         "| " + " | ".join(HEADERS) + " |",
         "|" + "---|" * len(HEADERS),
@@ -187,21 +279,43 @@ def write_reports(metrics: dict[str, Any], run_dir: Path) -> None:
     (run_dir / MARKDOWN_FILE).write_text("\n".join(lines) + "\n")
 
 
-def print_table(metrics: dict[str, Any], console: Console) -> None:
-    table = Table(title=f"{metrics['scenario']}  seed {metrics['seed']}  {metrics['mode']}")
-    for header in HEADERS:
-        table.add_column(header, justify="left" if header in ("Vehicle", "Setting") else "right")
-    for row in table_rows(metrics):
-        table.add_row(*row)
+def print_table(metrics: dict[str, Any], console: Console, wide: bool = False) -> None:
+    """The run's results on the console: the 80-column summary, or with `wide` every setting and column."""
+    title = f"{metrics['scenario']}  seed {metrics['seed']}  {metrics['mode']}"
+    if wide:
+        table = Table(title=title)
+        for header in HEADERS:
+            table.add_column(Text(header), justify="left" if header in ("Vehicle", "Setting") else "right")
+        for row in table_rows(metrics):
+            table.add_row(*row)
+        legend = legend_lines(metrics)
+    else:
+        rows = summary_rows(metrics)
+        table = Table(title=title, box=box.SIMPLE_HEAD, padding=0, pad_edge=False)
+        for column, header in enumerate(SUMMARY_HEADERS):
+            # every cell's width stated, the gap to the left included: at 80 columns nothing is cut
+            # (a long vehicle label folds); an individual column starts a pair, a wider gap
+            widest = max([len(line) for line in header.split("\n")] + [len(row[column]) for row in rows])
+            if column == 0:
+                table.add_column(Text(header), justify="left", overflow="fold", width=min(widest, VEHICLE_COLUMN_MAX))
+            else:  # Text: "[m]" is no markup
+                gap = 2 if column % 2 == 1 else 1
+                table.add_column(Text(header), justify="right", no_wrap=True, width=widest + gap)
+        for k, row in enumerate(rows):
+            table.add_row(*row, end_section=len(rows) > 1 and k == len(rows) - 2)
+        legend = summary_legend_lines(metrics)
     console.print(table)
-    for line in legend_lines(metrics):
+    for line in legend:
         console.print(line, markup=False, highlight=False)
-    for line in tracking_lines(metrics):
-        console.print(f"tracking {line}")
-    for line in timeline_lines(metrics):
-        console.print(line, markup=False, highlight=False)
-    for line in channel_lines(metrics):
-        console.print(line, markup=False, highlight=False)
+    if wide:
+        for line in tracking_lines(metrics):
+            console.print(f"tracking {line}")
+        for line in timeline_lines(metrics):
+            console.print(line, markup=False, highlight=False)
+        for line in channel_lines(metrics):
+            console.print(line, markup=False, highlight=False)
+    else:
+        console.print("(every setting, packets and runtimes: launch-scenario score RUN_DIR --wide)", highlight=False)
     timing = metrics["timing"]
     speed = timing["sim_s"] / max(timing["wall_s"] - timing["startup_s"], 1e-9)
     console.print(

@@ -49,6 +49,7 @@ class CollaborativeOutput:
     local_var_xy_m2: NDArrayFloat  # (K, H, 2) its variance (ones for S nodes)
     runtime_s: float
     counters: dict[str, int]
+    kernel_wait_s: float = 0.0  # of runtime_s: waiting for the compiled kernels to load (the first cycle)
 
 
 class CollaborationLayer:
@@ -74,9 +75,11 @@ class CollaborationLayer:
         `local` must be the forecasts of `tracks` in the same row order (as the predictors make them).
         """
         started = time.perf_counter()
+        kernel_wait_s = 0.0
         if self._warm_up is not None:  # the first cycle waits for the kernels (loaded or compiled)
             self._warm_up.join()
             self._warm_up = None
+            kernel_wait_s = time.perf_counter() - started
         query_s = np.arange(1, local.n_steps + 1, dtype=np.float64) * local.step_s
         self._advance_shared_nodes(prediction_time_gps_ns, local.step_s)
         # A node's current-state variance gates association (Mahalanobis): the filter's raw P, but
@@ -149,7 +152,7 @@ class CollaborationLayer:
         if self.map.removals != self._removals_forgotten:  # cached keys are live until a node leaves
             self.fuser.forget(set(self.map.rows.uid.tolist()))
             self._removals_forgotten = self.map.removals
-        return output
+        return dataclasses.replace(output, kernel_wait_s=kernel_wait_s) if kernel_wait_s else output
 
     def _note_s_senders(self) -> None:
         """Remember, per S node, whose share it pooled last (the latest packet's sender wins)."""

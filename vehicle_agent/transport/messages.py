@@ -177,6 +177,7 @@ class DoneRecord:
     clock: dict[str, Any] | None = None  # the sync error of the vehicle's offset estimate: {error_ms_mean, error_ms_abs_max}
     individual_runtime_ms: np.ndarray | None = None  # per local prediction
     collaborative_runtime_ms: np.ndarray | None = None  # per collaboration cycle (stack included)
+    collaborative_kernel_wait_ms: np.ndarray | None = None  # of each: waiting for the compiled kernels to load (the first cycle's)
     sent_bytes: np.ndarray | None = None  # (int32) per broadcast
     # per received packet (inbox.ChannelLog)
     channel_size_bytes: np.ndarray | None = None  # int32
