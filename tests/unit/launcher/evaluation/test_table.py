@@ -101,3 +101,9 @@ def test_metrics_md_has_the_summary_and_every_setting(tmp_path: Path) -> None:
     markdown = (tmp_path / "metrics.md").read_text()
     assert "| Vehicle | ADE[m] ind | fus |" in markdown and f"| {FLEET_MEAN_LABEL} |" in markdown
     assert "## Every setting" in markdown and "fusion_S*" in markdown
+
+
+def test_every_legend_line_fits_80_columns() -> None:
+    from launcher.evaluation.report import summary_legend_lines
+
+    assert all(len(line) <= 80 for line in summary_legend_lines(_metrics()))
