@@ -97,7 +97,7 @@ FLEET_MEAN_LABEL = "fleet mean"
 VEHICLE_COLUMN_MAX = 12  # characters; a longer label (a partial lifetime) folds onto a second line
 SUMMARY_LEGEND = {
     "individual": "ind = individual: each vehicle's own forecasts (its detect-track-predict alone)",
-    "fusion": "fus = fusion: the fused map (local nodes, fused where the KF gate opens; S nodes)",
+    "fusion": "fus = fusion: the fused map (local nodes, KF-gated fusion of shares; S nodes)",
 }
 SUMMARY_FOOTNOTES = (
     "MR: share of the ground truth without a matched forecast",
