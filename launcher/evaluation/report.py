@@ -299,7 +299,7 @@ def print_table(metrics: dict[str, Any], console: Console, wide: bool = False) -
             if column == 0:
                 table.add_column(Text(header), justify="left", overflow="fold", width=min(widest, VEHICLE_COLUMN_MAX))
             else:  # Text: "[m]" is no markup
-                gap = 2 if column % 2 == 1 else 1
+                gap = 1 if column % 2 == 1 else 0  # beside the box's own one-space divider
                 table.add_column(Text(header), justify="right", no_wrap=True, width=widest + gap)
         for k, row in enumerate(rows):
             table.add_row(*row, end_section=len(rows) > 1 and k == len(rows) - 2)
