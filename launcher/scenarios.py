@@ -42,10 +42,14 @@ class ScenarioSource:
 
 def _builtin(name: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
     from vehicle_agent.scenario.urban import generate_urban
+    from vehicle_agent.scenario.urban.scene import MAX_IVS
 
     if name != "urban":
         raise ValueError(f"unknown built-in scenario {name!r}; available: builtin:urban")
-    return generate_urban(seed)
+    n_ivs = _int_option(options, "ivs", 4, minimum=1)
+    if n_ivs > MAX_IVS:
+        raise ValueError(f"builtin:urban has room for at most {MAX_IVS} IVs (two per approach), got ivs={n_ivs}")
+    return generate_urban(seed, n_ivs=n_ivs)
 
 
 def _file(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
@@ -112,7 +116,9 @@ def _ethucy(path: str, seed: int, options: dict[str, str], progress: ProgressFn)
 
 
 SOURCES: dict[str, ScenarioSource] = {
-    "builtin": ScenarioSource("builtin", "builtin:urban - seeded procedural signalised intersection (the default)", _builtin),
+    "builtin": ScenarioSource(
+        "builtin", "builtin:urban[?ivs=K] - seeded procedural signalised intersection with K IVs (the default; K = 4)", _builtin, ("ivs",)
+    ),
     "file": ScenarioSource("file", "file:<scene.npz> - a unified scenario written by a converter", _file),
     "av2": ScenarioSource(
         "av2",

@@ -181,3 +181,12 @@ def test_real_recordings_give_at_least_three_ivs_with_occluded_views(spec: str) 
         )
         assert summary.n_in_range > 0 and not math.isnan(summary.occluded_fraction)
         assert summary.occluded_fraction >= MIN_OCCLUDED_FRACTION
+
+
+def test_builtin_urban_takes_the_number_of_ivs() -> None:
+    assert resolve_scenario("builtin:urban?ivs=6", 0).iv_ids == tuple(range(6))
+    assert resolve_scenario("builtin:urban", 0).iv_ids == tuple(range(4))
+    with pytest.raises(ValueError, match="at most 8 IVs"):
+        resolve_scenario("builtin:urban?ivs=9", 0)
+    with pytest.raises(ValueError, match="at least 1"):
+        resolve_scenario("builtin:urban?ivs=0", 0)

@@ -25,6 +25,7 @@ _MAX_ATTEMPTS = 3
 DEFAULT_LAYOUT = UrbanLayout()
 DEFAULT_SIGNALS = SignalPlan()
 DEFAULT_TRAFFIC = TrafficConfig()
+MAX_IVS = 2 * _N_APPROACHES  # IVs are cars on their approach at the start, at most two per approach
 
 
 def generate_urban(
@@ -52,8 +53,8 @@ def generate_urban(
         raise ValueError(f"duration_s must be positive, got {duration_s}")
     if not frame_rate_hz > 0.0:
         raise ValueError(f"frame_rate_hz must be positive, got {frame_rate_hz}")
-    if not 1 <= n_ivs <= 2 * _N_APPROACHES:
-        raise ValueError(f"n_ivs must be between 1 and {2 * _N_APPROACHES}, got {n_ivs}")
+    if not 1 <= n_ivs <= MAX_IVS:
+        raise ValueError(f"n_ivs must be between 1 and {MAX_IVS}, got {n_ivs}")
     n_frames = math.floor(duration_s * frame_rate_hz + 1e-9) + 1
     if n_frames < 2:
         raise ValueError(f"duration_s * frame_rate_hz must give at least two frames, got {duration_s} s at {frame_rate_hz} Hz")
