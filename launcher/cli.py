@@ -217,6 +217,38 @@ def score(
 
 
 @app.command()
+def export(
+    run_dir: Path = typer.Argument(
+        ..., exists=True, file_okay=False, help="A run directory (its scenario, configs and collected records)."
+    ),
+    mcap: Path = typer.Option(..., "--mcap", dir_okay=False, help="MCAP file to write (.mcap), to open in Foxglove."),
+    vehicle: list[str] = typer.Option([], "--vehicle", help="Export this vehicle (repeatable; default: every vehicle with records)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing MCAP file."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Export a run as an MCAP file for Foxglove: per vehicle the ground-truth boxes in its range, its own and its fused
+    forecasts (with 2-sigma ellipses), the frame transforms, the packets it received, and the run's metrics."""
+    from launcher.evaluation.mcap_export import export_mcap
+
+    with input_errors_exit(), progress_bar_on_stderr("export", "{task.percentage:>3.0f}% {task.description}", progress) as bar:
+        task = bar.add_task("starting", total=1.0)
+        summary = export_mcap(
+            run_dir, mcap, vehicle, overwrite, progress=lambda stage, done: bar.update(task, description=stage, completed=done)
+        )
+    total = sum(summary.messages.values())
+    console.print(
+        f"wrote {summary.path}: {total} messages on {len(summary.messages)} topics, {summary.size_bytes / 1e6:.1f} MB "
+        f"in {summary.seconds:.1f} s ({', '.join(summary.vehicles)})",
+        markup=False,
+        highlight=False,
+    )
+    for topic, count in summary.messages.items():
+        console.print(f"  {topic}: {count}", markup=False, highlight=False)
+    for note in summary.notes:
+        error_console.print(f"[yellow]note:[/yellow] {note}", highlight=False)
+
+
+@app.command()
 def convert(
     spec: str = typer.Argument(..., help="Scenario spec to convert, e.g. av2:<log dir>, l5kit:<zarr dir> or ethucy:<file.txt>."),
     out: Path = typer.Argument(..., help="Unified scenario file to write (.npz); an existing file is never overwritten."),
