@@ -217,6 +217,33 @@ def score(
 
 
 @app.command()
+def view(
+    run_dir: Path = typer.Argument(..., exists=True, file_okay=False, help="A run directory."),
+    vehicle: str | None = typer.Option(None, "--vehicle", help="The IV whose world is drawn (default: the run's first vehicle)."),
+    out: Path | None = typer.Option(None, "--out", help="Animation to write, .mp4 or .gif (default: RUN_DIR/views/<vehicle>.mp4)."),
+    frames: str | None = typer.Option(None, "--frames", help="Frames A:B of the vehicle's prediction ticks (slice bounds, e.g. 0:50)."),
+    fps: float | None = typer.Option(None, "--fps", help="Frames per second (default: the vehicle's prediction rate: real time)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Animate one IV's bird's-eye world: road, true boxes, what it detected and what was occluded for
+    it, its own and its fused forecasts (2-sigma ellipses), and the agents it knows only from shares."""
+    from launcher.evaluation.scene_render import VIEWS_DIR, parse_frames, write_animation
+    from launcher.evaluation.scene_view import VehicleView
+
+    with input_errors_exit():
+        scene = VehicleView(run_dir, vehicle)
+        selected = parse_frames(frames, len(scene))
+        rate_hz = fps if fps is not None else scene.config.prediction.rate_hz
+        if not rate_hz > 0:
+            raise ValueError(f"--fps must be positive, got {rate_hz}")
+        path = out if out is not None else run_dir / VIEWS_DIR / f"{scene.vehicle_id}.mp4"
+        with progress_bar_on_stderr("view", "{task.completed}/{task.total} frames", progress) as bar:
+            task = bar.add_task("frames", total=len(selected))
+            write_animation(scene, path, selected, rate_hz, progress=lambda done: bar.update(task, completed=done))
+    console.print(f"{scene.vehicle_id}: {len(selected)} frames -> {path}")
+
+
+@app.command()
 def convert(
     spec: str = typer.Argument(..., help="Scenario spec to convert, e.g. av2:<log dir>, l5kit:<zarr dir> or ethucy:<file.txt>."),
     out: Path = typer.Argument(..., help="Unified scenario file to write (.npz); an existing file is never overwritten."),

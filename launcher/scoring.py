@@ -17,8 +17,11 @@ from typing import Any
 import numpy as np
 
 from launcher.evaluation.evaluate import EvaluationConfig, evaluate_forecast_records, load_vehicle_outputs, tracking_entry
+from launcher.evaluation.horizon_plot import ADE_BY_STEP_FILE, plot_ade_by_step
 from launcher.evaluation.plots import RUNTIME_BOXPLOT_FILE, plot_runtime_boxplot
 from launcher.evaluation.report import write_reports
+from launcher.evaluation.scene_render import VIEWS_DIR, write_key_frames
+from launcher.evaluation.scene_view import VehicleView
 from launcher.lifecycle import (
     VEHICLE_DIED,
     VEHICLE_FINISHED,
@@ -104,11 +107,29 @@ def score_run(run: FinishedRun, evaluation: EvaluationConfig, channel_params: Ch
         for key, dtype in CHANNEL_COLUMNS.items()
     }
     metrics["channel"] = _channel_report(run.configs, pooled, channel_params)
+    metrics["warnings"] += write_pictures(run, metrics)
     write_reports(metrics, run.run_dir)
     plot_runtime_boxplot(runtime_samples, run.run_dir / RUNTIME_BOXPLOT_FILE)
     budgets = {config.vehicle_id: config.link.max_packet_bytes for config in run.configs}
     _plot_channel(run.run_dir, channel_samples, pooled, channel_params, budgets)
     return metrics
+
+
+def write_pictures(run: FinishedRun, metrics: dict[str, Any]) -> list[str]:
+    """ade_by_step.png and the first vehicle's scene key frames (views/); a picture that cannot
+    be drawn is a warning of the run (returned), never a failed scoring."""
+    warnings = []
+    step_s = run.configs[0].prediction.step_s if run.configs else None
+    try:
+        plot_ade_by_step(metrics, run.run_dir / ADE_BY_STEP_FILE, step_s)
+    except Exception as error:  # noqa: BLE001 -- pictures never cost a run its scores
+        warnings.append(f"{ADE_BY_STEP_FILE} not written: {type(error).__name__}: {error}")
+    if run.configs:
+        try:
+            write_key_frames(VehicleView(run.run_dir, run.configs[0].vehicle_id, scenario=run.scenario), run.run_dir / VIEWS_DIR)
+        except Exception as error:  # noqa: BLE001 -- pictures never cost a run its scores
+            warnings.append(f"scene key frames ({VIEWS_DIR}/) not written: {type(error).__name__}: {error}")
+    return warnings
 
 
 def _score_vehicles(

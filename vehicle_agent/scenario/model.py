@@ -135,6 +135,49 @@ class PartyViews:
             raise ValueError(f"scenario {name!r}: views.source must say what the views are")
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class RoadLayout:
+    """A scenario's road map, for pictures only (nothing is simulated or scored on it): drivable
+    and walkable areas as polygons and lane markings as polylines, each a (P, 2) array of x, y
+    in the scenario's global frame (polygons implicitly closed)."""
+
+    road_polygons_m: tuple[NDArrayFloat, ...]
+    sidewalk_polygons_m: tuple[NDArrayFloat, ...] = ()
+    lane_lines_m: tuple[NDArrayFloat, ...] = ()
+
+    FIELDS = ("road_polygons_m", "sidewalk_polygons_m", "lane_lines_m")
+
+    def validate(self, scenario_name: str) -> None:
+        """Each shape a finite (P, 2) float64 array of at least two points; ValueError naming the field."""
+        for field in self.FIELDS:
+            for index, shape in enumerate(getattr(self, field)):
+                if not isinstance(shape, np.ndarray) or shape.ndim != 2 or shape.shape[1] != 2 or shape.shape[0] < 2:
+                    got = getattr(shape, "shape", type(shape).__name__)
+                    raise ValueError(f"scenario {scenario_name!r}: road.{field}[{index}] has shape {got}, expected (P >= 2, 2)")
+                if shape.dtype != np.float64 or not np.all(np.isfinite(shape)):
+                    raise ValueError(f"scenario {scenario_name!r}: road.{field}[{index}] must be finite float64")
+
+    def to_arrays(self) -> dict[str, NDArrayFloat | NDArrayInt]:
+        """The archive's arrays: per field the points of all its shapes stacked, and each shape's point count."""
+        arrays: dict[str, NDArrayFloat | NDArrayInt] = {}
+        for field in self.FIELDS:
+            shapes = getattr(self, field)
+            arrays[f"road_{field}"] = np.concatenate([np.zeros((0, 2))] + list(shapes)).astype(np.float64)
+            arrays[f"road_{field}_counts"] = np.array([shape.shape[0] for shape in shapes], dtype=np.int64)
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> RoadLayout:
+        """The inverse of to_arrays (KeyError or ValueError on an incomplete or inconsistent set)."""
+        fields: dict[str, tuple[NDArrayFloat, ...]] = {}
+        for field in cls.FIELDS:
+            points, counts = arrays[f"road_{field}"], arrays[f"road_{field}_counts"]
+            if counts.ndim != 1 or np.any(counts < 0) or int(counts.sum()) != points.shape[0]:
+                raise ValueError(f"road_{field}_counts does not add up to the {points.shape[0]} points of road_{field}")
+            fields[field] = tuple(np.split(points.astype(np.float64), np.cumsum(counts)[:-1]))
+        return cls(**fields)
+
+
 def _lerp(a: NDArrayFloat, b: NDArrayFloat, weight: float | NDArrayFloat) -> NDArrayFloat:
     """(1 - w) a + w b: the one linear interpolation of scenario quantities."""
     return (1.0 - weight) * a + weight * b
@@ -173,6 +216,7 @@ class Scenario:
         reference_noise_m: per-axis standard deviation of the noise in the reference box centres
             themselves (0: exact annotations; a dataset whose "ground truth" is a vehicle's own
             perception tracks says how noisy they are, and the trackers take it into account).
+        road: the road map where the source has one (the built-in urban scene), for pictures; or None.
     """
 
     name: str
@@ -187,6 +231,7 @@ class Scenario:
     iv_ids: tuple[int, ...]
     views: PartyViews | None = None
     reference_noise_m: float = 0.0
+    road: RoadLayout | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -325,6 +370,8 @@ class Scenario:
             self.views.validate(self)
         if not (isinstance(self.reference_noise_m, (int, float)) and np.isfinite(self.reference_noise_m) and self.reference_noise_m >= 0.0):
             raise ValueError(f"scenario {self.name!r}: reference_noise_m must be a finite number >= 0, got {self.reference_noise_m!r}")
+        if self.road is not None:
+            self.road.validate(self.name)
 
     # --- persistence -------------------------------------------------------------------------
 
@@ -346,6 +393,8 @@ class Scenario:
             arrays |= {"views_party_ids": self.views.party_ids, "views_seen": self.views.seen}
             if self.views.position_m is not None and self.views.yaw_rad is not None:
                 arrays |= {"views_position_m": self.views.position_m, "views_yaw_rad": self.views.yaw_rad}
+        if self.road is not None:
+            arrays |= self.road.to_arrays()
         np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
 
     @classmethod
@@ -360,6 +409,13 @@ class Scenario:
         except (OSError, ValueError, KeyError) as error:
             raise ValueError(f"scenario file {path} is not a valid scenario archive: {error}") from error
         view_arrays = {key.removeprefix("views_"): arrays.pop(key) for key in list(arrays) if key.startswith("views_")}
+        road_arrays = {key: arrays.pop(key) for key in list(arrays) if key.startswith("road_")}
+        road = None  # optional: archives written before road maps were stored have none
+        if road_arrays:
+            try:
+                road = RoadLayout.from_arrays(road_arrays)
+            except (KeyError, ValueError) as error:
+                raise ValueError(f"scenario file {path} has an incomplete road map: {error}") from error
         views = None
         if view_arrays or "views_source" in meta:
             try:
@@ -371,5 +427,6 @@ class Scenario:
             iv_ids=tuple(int(i) for i in meta["iv_ids"]),
             views=views,
             reference_noise_m=float(meta.get("reference_noise_m", 0.0)),
+            road=road,
             **arrays,
         )

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 
+from vehicle_agent.scenario.model import RoadLayout
 from vehicle_agent.typing import NDArrayFloat
 
 # Movements: the ways through the intersection.
@@ -119,3 +120,31 @@ def _transform(
 
 def _wrap(angle_rad: NDArrayFloat) -> NDArrayFloat:
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def road_layout(layout: UrbanLayout) -> RoadLayout:
+    """The intersection's road map for pictures: the two crossing roads (curb to curb), the
+    sidewalks behind the curbs, and per arm the median's edges, the lane's outer edge (the
+    parking strip behind it) and the stop line across the incoming lane."""
+    length, curb, walk = layout.road_length_m, layout.curb_m, layout.sidewalk_width_m
+    median, lane = 0.5 * layout.median_width_m, 0.5 * layout.median_width_m + layout.lane_width_m
+
+    def rectangle(x0: float, x1: float, y0: float, y1: float) -> NDArrayFloat:
+        return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
+
+    def rotated(points: NDArrayFloat, quarter_turns: int) -> NDArrayFloat:
+        c, s = round(math.cos(quarter_turns * 0.5 * math.pi)), round(math.sin(quarter_turns * 0.5 * math.pi))
+        return np.ascontiguousarray(points @ np.array([[c, s], [-s, c]], dtype=np.float64))
+
+    roads = (rectangle(-curb, curb, -length, length), rectangle(-length, length, -curb, curb))
+    # The north arm (x, y > curb), turned by quarter turns into the others; its incoming lane
+    # (southbound, right-hand traffic) lies at negative x.
+    north_walks = (rectangle(curb, curb + walk, curb, length), rectangle(-curb - walk, -curb, curb, length))
+    north_lines = tuple(np.array([[x, curb], [x, length]], dtype=np.float64) for x in (-lane, -median, median, lane))
+    stop_line = np.array([[-lane, layout.stop_line_m], [-median, layout.stop_line_m]], dtype=np.float64)
+    turns = range(_N_APPROACHES)
+    return RoadLayout(
+        road_polygons_m=roads,
+        sidewalk_polygons_m=tuple(rotated(walk_m, k) for k in turns for walk_m in north_walks),
+        lane_lines_m=tuple(rotated(line, k) for k in turns for line in (*north_lines, stop_line)),
+    )

@@ -9,7 +9,7 @@ import numpy as np
 
 from vehicle_agent.scenario.model import NS_PER_S, Scenario
 from vehicle_agent.scenario.urban.ivs import _TIER_NEVER_ENTERED, _select_ivs
-from vehicle_agent.scenario.urban.layout import _N_APPROACHES, UrbanLayout
+from vehicle_agent.scenario.urban.layout import _N_APPROACHES, UrbanLayout, road_layout
 from vehicle_agent.scenario.urban.parked import _Parked, _place_parked
 from vehicle_agent.scenario.urban.road_users import TrafficConfig
 from vehicle_agent.scenario.urban.signals import SignalPlan
@@ -77,7 +77,7 @@ def generate_urban(
         raise RuntimeError("the urban scene ran no simulation attempt")
     _, rng, track, iv_index = best
     parked = _place_parked(rng, layout, traffic)
-    return _assemble(track, iv_index, parked, frame_rate_hz, start_time_ns, traffic)
+    return _assemble(track, iv_index, parked, frame_rate_hz, start_time_ns, traffic, layout)
 
 
 def _finite_difference_velocity(xy: NDArrayFloat, valid: NDArrayBool, dt_s: float) -> NDArrayFloat:
@@ -99,7 +99,13 @@ def _finite_difference_velocity(xy: NDArrayFloat, valid: NDArrayBool, dt_s: floa
 
 
 def _assemble(
-    track: _Track, iv_index: NDArrayInt, parked: _Parked, frame_rate_hz: float, start_time_ns: int, traffic: TrafficConfig
+    track: _Track,
+    iv_index: NDArrayInt,
+    parked: _Parked,
+    frame_rate_hz: float,
+    start_time_ns: int,
+    traffic: TrafficConfig,
+    layout: UrbanLayout,
 ) -> Scenario:
     plan = track.plan
     n_frames = track.valid.shape[0]
@@ -131,4 +137,5 @@ def _assemble(
         velocity_mps=_finite_difference_velocity(xy, valid, 1.0 / frame_rate_hz),
         valid=np.ascontiguousarray(valid),
         iv_ids=tuple(range(iv_index.size)),
+        road=road_layout(layout),
     )
