@@ -222,7 +222,7 @@ def view(
     vehicle: str | None = typer.Option(None, "--vehicle", help="The IV whose world is drawn (default: the run's first vehicle)."),
     out: Path | None = typer.Option(None, "--out", help="Animation to write, .mp4 or .gif (default: RUN_DIR/views/<vehicle>.mp4)."),
     frames: str | None = typer.Option(None, "--frames", help="Frames A:B of the vehicle's prediction ticks (slice bounds, e.g. 0:50)."),
-    fps: float | None = typer.Option(None, "--fps", help="Frames per second (default: the vehicle's prediction rate: real time)."),
+    fps: int | None = typer.Option(None, "--fps", help="Frames per second (default: the vehicle's prediction rate: real time)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Animate one IV's bird's-eye world: road, true boxes, what it detected and what was occluded for
@@ -233,8 +233,8 @@ def view(
     with input_errors_exit():
         scene = VehicleView(run_dir, vehicle)
         selected = parse_frames(frames, len(scene))
-        rate_hz = fps if fps is not None else scene.config.prediction.rate_hz
-        if not rate_hz > 0:
+        rate_hz = fps if fps is not None else max(1, round(scene.config.prediction.rate_hz))
+        if rate_hz < 1:
             raise ValueError(f"--fps must be positive, got {rate_hz}")
         path = out if out is not None else run_dir / VIEWS_DIR / f"{scene.vehicle_id}.mp4"
         with progress_bar_on_stderr("view", "{task.completed}/{task.total} frames", progress) as bar:

@@ -24,7 +24,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
 
-from launcher.evaluation.scene_view import ViewFrame, VehicleView
+from launcher.evaluation.scene_view import VehicleView, ViewFrame
 from vehicle_agent.scenario.model import RoadLayout
 
 VIEWS_DIR = "views"  # key frames in the run directory
@@ -129,9 +129,8 @@ def draw_frame(ax: Axes, frame: ViewFrame) -> dict[str, list[Artist]]:
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     shared, occluded = len(frame.forecasts["shared_only"]), len(boxes["occluded"])
-    artists["title"] = [
-        ax.set_title(f"{frame.vehicle_id}  t = {frame.time_s:5.1f} s   occluded: {occluded}   known only from shares (S): {shared}", fontsize=9)
-    ]
+    title = f"{frame.vehicle_id}  t = {frame.time_s:5.1f} s   occluded: {occluded}   known only from shares (S): {shared}"
+    artists["title"] = [ax.set_title(title, fontsize=9)]
     return artists
 
 
@@ -152,9 +151,8 @@ def draw_legend(ax: Axes) -> Artist:
 def _clear(artists: dict[str, list[Artist]]) -> None:
     for drawn in artists.values():
         for artist in drawn:
-            if artist is not None and artist.axes is not None:  # the title is a Text owned by the axes
-                if artist is not artist.axes.title:
-                    artist.remove()
+            if artist.axes is not None and artist is not artist.axes.title:  # the title stays (set anew)
+                artist.remove()
 
 
 def key_frame_indices(view: VehicleView) -> dict[str, int]:
@@ -199,9 +197,7 @@ def parse_frames(spec: str | None, n_frames: int) -> range:
     return frames
 
 
-def write_animation(
-    view: VehicleView, path: Path, frames: Sequence[int], fps: float, progress: Callable[[int], None] | None = None
-) -> Path:
+def write_animation(view: VehicleView, path: Path, frames: Sequence[int], fps: int, progress: Callable[[int], None] | None = None) -> Path:
     """The frames `frames` of `view` as an MP4 (.mp4, H.264 through imageio-ffmpeg's ffmpeg) or a
     GIF (.gif, Pillow); `progress(done)` after each frame."""
     from matplotlib.animation import AbstractMovieWriter, FFMpegWriter, PillowWriter

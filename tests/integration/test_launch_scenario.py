@@ -94,6 +94,23 @@ def test_fusion_sees_more_and_never_worsens_local_forecasts(lockstep_runs, run: 
     assert (out / "runtime_boxplot.png").stat().st_size > 0
 
 
+def test_every_run_writes_scene_key_frames_and_view_animates_a_vehicle(lockstep_runs) -> None:
+    from PIL import Image
+
+    result, out = lockstep_runs["seed1"]
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = read_metrics(out)
+    first = next(iter(metrics["vehicles"]))
+    assert not [w for w in metrics["warnings"] if "not written" in w]
+    assert sorted(p.name for p in (out / "views").iterdir()) == [f"{first}_{which}.png" for which in ("middle", "most_shared", "start")]
+    assert (out / "ade_by_step.png").stat().st_size > 0
+    vehicle = list(metrics["vehicles"])[1]
+    viewed = launch(["view", str(out), "--vehicle", vehicle, "--frames", "0:4", "--out", str(out / "v.gif"), "--no-progress"])
+    assert viewed.returncode == 0, viewed.stderr[-3000:]
+    with Image.open(out / "v.gif") as image:
+        assert image.n_frames == 4
+
+
 def test_realtime_run_keeps_to_the_wall_clock(attacked_realtime_run: AttackedRun) -> None:
     """The realtime run (an intruder's six packets in it: see test_v2v_link) keeps its pace."""
     result = attacked_realtime_run.result

@@ -174,7 +174,7 @@ class RoadLayout:
             points, counts = arrays[f"road_{field}"], arrays[f"road_{field}_counts"]
             if counts.ndim != 1 or np.any(counts < 0) or int(counts.sum()) != points.shape[0]:
                 raise ValueError(f"road_{field}_counts does not add up to the {points.shape[0]} points of road_{field}")
-            fields[field] = tuple(np.split(points.astype(np.float64), np.cumsum(counts)[:-1]))
+            fields[field] = tuple(np.split(points.astype(np.float64), np.cumsum(counts)[:-1])) if counts.size else ()
         return cls(**fields)
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vehicle_agent.scenario.model import ObjectClass, PartyViews, Scenario
+from vehicle_agent.scenario.model import ObjectClass, PartyViews, RoadLayout, Scenario
 
 
 def _fields() -> dict:
@@ -237,3 +237,36 @@ def test_party_views_are_checked_against_the_scenario() -> None:
         Scenario(**_fields(), views=dataclasses.replace(_views(), yaw_rad=np.full((4, 1, 3), np.nan)))
     with pytest.raises(ValueError, match="both or neither"):
         Scenario(**_fields(), views=dataclasses.replace(_views(), yaw_rad=None))
+
+
+def test_road_layout_round_trips_and_is_optional(tmp_path: Path) -> None:
+    road = RoadLayout(
+        road_polygons_m=(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 5.0]]), np.array([[1.0, 1.0], [2.0, 2.0], [3.0, 1.0], [2.0, 0.0]])),
+        lane_lines_m=(np.array([[0.0, 2.5], [10.0, 2.5]]),),
+    )
+    Scenario(**_fields(), road=road).save(tmp_path / "road.npz")
+    loaded = Scenario.load(tmp_path / "road.npz").road
+    assert loaded is not None and len(loaded.road_polygons_m) == 2 and loaded.sidewalk_polygons_m == ()
+    for got, expected in zip(loaded.road_polygons_m + loaded.lane_lines_m, road.road_polygons_m + road.lane_lines_m, strict=True):
+        np.testing.assert_array_equal(got, expected)
+    Scenario(**_fields()).save(tmp_path / "plain.npz")  # no road map: none stored, none loaded (archives of before)
+    assert Scenario.load(tmp_path / "plain.npz").road is None
+    with np.load(tmp_path / "road.npz") as data:
+        arrays = {key: data[key] for key in data.files if key != "road_lane_lines_m_counts"}
+    np.savez(tmp_path / "torn.npz", **arrays)
+    with pytest.raises(ValueError, match="incomplete road map"):
+        Scenario.load(tmp_path / "torn.npz")
+    with pytest.raises(ValueError, match=r"road.lane_lines_m\[0\]"):
+        Scenario(**_fields(), road=RoadLayout(road_polygons_m=(), lane_lines_m=(np.zeros((1, 2)),)))
+
+
+def test_the_builtin_urban_scene_carries_its_road_map() -> None:
+    from vehicle_agent.scenario.urban.scene import generate_urban
+
+    scenario = generate_urban(0, duration_s=1.0)
+    assert scenario.road is not None and len(scenario.road.road_polygons_m) == 2
+    # Every vehicle stands on the crossing roads (pedestrians and cyclists are on the sidewalks).
+    curb_m = np.max(np.abs(scenario.road.road_polygons_m[0][:, 0]))
+    vehicles = np.isin(scenario.object_class, [c.value for c in (ObjectClass.CAR, ObjectClass.VAN, ObjectClass.TRUCK, ObjectClass.BUS)])
+    xy = scenario.xy[scenario.valid & vehicles[None, :]]
+    assert np.all((np.abs(xy[:, 0]) <= curb_m) | (np.abs(xy[:, 1]) <= curb_m))
