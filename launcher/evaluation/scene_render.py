@@ -91,7 +91,8 @@ def draw_frame(ax: Axes, frame: ViewFrame) -> dict[str, list[Artist]]:
     artists["range"] = [
         ax.add_patch(Circle(tuple(frame.ego_xy_m), frame.range_m, fill=False, linestyle=":", edgecolor=COLORS["ego"], zorder=1))
     ]
-    styles = {"forecast": ("-", 1.0, 6), "fused": ("-", 1.4, 7), "shared_only": ("--", 1.4, 7)}
+    # The own forecast wider and under the fused one: where fusion kept it, it shows as a rim.
+    styles = {"forecast": ("-", 2.6, 6), "fused": ("-", 1.2, 7), "shared_only": ("--", 1.4, 7)}
     for kind, (style, width, zorder) in styles.items():
         forecasts = frame.forecasts[kind]
         if not len(forecasts):
@@ -141,8 +142,8 @@ def draw_legend(ax: Axes) -> Artist:
         Patch(facecolor=COLORS["occluded"] + "33", edgecolor=COLORS["occluded"], hatch="////", label="occluded for it"),
         Patch(facecolor=COLORS["ego"], edgecolor="black", label="ego"),
         Patch(facecolor=COLORS["iv"] + "88", edgecolor=COLORS["iv"], label="other IVs"),
-        Line2D([], [], color=COLORS["forecast"], label="own forecast"),
-        Line2D([], [], color=COLORS["fused"], lw=1.4, label="fused (L) + 2σ"),
+        Line2D([], [], color=COLORS["forecast"], lw=2.6, label="own forecast"),
+        Line2D([], [], color=COLORS["fused"], lw=1.2, label="fused (L) + 2σ"),
         Line2D([], [], color=COLORS["shared_only"], lw=1.4, ls="--", marker="D", label="only from shares (S) + 2σ"),
     ]
     return ax.legend(handles=handles, loc="upper right", fontsize=6.5, framealpha=0.85)
