@@ -100,7 +100,13 @@ def _finite_difference_velocity(xy: NDArrayFloat, valid: NDArrayBool, dt_s: floa
 
 
 def _assemble(
-    track: _Track, iv_index: NDArrayInt, parked: _Parked, frame_rate_hz: float, start_time_ns: int, traffic: TrafficConfig
+    track: _Track,
+    iv_index: NDArrayInt,
+    parked: _Parked,
+    frame_rate_hz: float,
+    start_time_ns: int,
+    traffic: TrafficConfig,
+    name: str = SCENARIO_NAME,
 ) -> Scenario:
     plan = track.plan
     n_frames = track.valid.shape[0]
@@ -122,7 +128,7 @@ def _assemble(
     z = np.where(valid, 0.5 * size[None, :, 2], 0.0)  # flat ground: boxes stand on z = 0
     timestamps = start_time_ns + np.round(np.arange(n_frames) * (NS_PER_S / frame_rate_hz)).astype(np.int64)
     return Scenario(
-        name=SCENARIO_NAME,
+        name=name,
         timestamps_ns=np.asarray(timestamps, dtype=np.int64),
         object_ids=np.arange(order.size + n_parked, dtype=np.int64),
         object_class=np.concatenate([plan.object_class[order], parked.object_class]).astype(np.int64),

@@ -31,7 +31,7 @@ import numpy.typing as npt
 from vehicle_agent.scenario.model import ObjectClass
 from vehicle_agent.scenario.urban.layout import _LEFT, _N_APPROACHES, UrbanLayout, _wrap
 from vehicle_agent.scenario.urban.road_users import TrafficConfig
-from vehicle_agent.scenario.urban.routes import _AgentPlan, _plan_agents
+from vehicle_agent.scenario.urban.routes import _AgentPlan, _PathTable, _plan_agents
 from vehicle_agent.scenario.urban.signals import _GREEN, SignalPlan
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
@@ -64,6 +64,157 @@ def _idm_ratio(
 
 def _idm_accel(v: NDArrayFloat, v0: NDArrayFloat, ratio: NDArrayFloat, a_max: NDArrayFloat, hard_decel_mps2: float) -> NDArrayFloat:
     return np.clip(a_max * (1.0 - (v / v0) ** 4 - ratio**2), -hard_decel_mps2, a_max)
+
+
+def _corridor_gaps(
+    cx: NDArrayFloat,
+    cy: NDArrayFloat,
+    ch: NDArrayFloat,
+    vm: NDArrayFloat,
+    lm: NDArrayFloat,
+    wm: NDArrayFloat,
+    traffic: TrafficConfig,
+    pass_by: NDArrayBool,
+) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """(M, M) gap from each vehicle's front to the boxes ahead in a corridor along its heading
+    (cross traffic, lane shifts, a leader on another path), and those boxes' speed along it.
+
+    `pass_by` (M, M) marks pairs that pass each other by construction and never block.
+    """
+    # Box j's centre and half extents in i's frame.
+    cos_h, sin_h = np.cos(ch)[:, None], np.sin(ch)[:, None]
+    dx, dy = cx[None, :] - cx[:, None], cy[None, :] - cy[:, None]
+    lon, lat = dx * cos_h + dy * sin_h, -dx * sin_h + dy * cos_h  # (M, M)
+    dh = _wrap(ch[None, :] - ch[:, None])
+    c_dh, s_dh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+    lon_ext = 0.5 * (c_dh * lm[None, :] + s_dh * wm[None, :])
+    lat_ext = 0.5 * (s_dh * lm[None, :] + c_dh * wm[None, :])
+    half = 0.5 * wm[:, None] + traffic.corridor_margin_m + lat_ext
+    gap_corr = lon - lon_ext - 0.5 * lm[:, None]
+    hit = (lon > 0.0) & (np.abs(lat) < half) & (gap_corr < traffic.corridor_range_m)
+    hit &= np.abs(dh) < traffic.max_heading_diff_rad
+    hit &= ~pass_by
+    np.fill_diagonal(hit, False)
+    return np.where(hit, gap_corr, np.inf), np.maximum(vm[None, :] * np.cos(dh), 0.0)
+
+
+def _people_on_path_gaps(
+    paths: _PathTable,
+    traffic: TrafficConfig,
+    path: NDArrayInt,
+    sm: NDArrayFloat,
+    lm: NDArrayFloat,
+    wm: NDArrayFloat,
+    px: NDArrayFloat,
+    py: NDArrayFloat,
+    ph: NDArrayFloat,
+    pv: NDArrayFloat,
+) -> NDArrayFloat:
+    """(M,) distance from each vehicle's front to the first of the (Q,) people at px, py (heading
+    ph, speed pv) on, or about to step onto, the vehicle's own path ahead.
+
+    Checked against points on the vehicle's own path (a straight corridor would look across
+    the crosswalk while turning), for each person's position now and a moment later.
+    """
+    ahead_s = pv * traffic.side_lookahead_s
+    qx = np.concatenate([px, px + ahead_s * np.cos(ph)])
+    qy = np.concatenate([py, py + ahead_s * np.sin(ph)])
+    ahead_m = np.arange(1, traffic.side_check_points + 1) * traffic.side_check_spacing_m  # (K,)
+    probe_s = (sm + 0.5 * lm)[:, None] + ahead_m[None, :]
+    sx, sy, *_ = paths.lookup(np.repeat(path, ahead_m.size), probe_s.ravel())
+    d2 = (qx[None, :] - sx[:, None]) ** 2 + (qy[None, :] - sy[:, None]) ** 2  # (M * K, 2Q)
+    radius = np.repeat(0.5 * wm + traffic.side_clearance_m, ahead_m.size)
+    blocked = np.any(d2 < radius[:, None] ** 2, axis=1).reshape(sm.size, ahead_m.size)
+    return np.where(blocked.any(axis=1), ahead_m[np.argmax(blocked, axis=1)] - traffic.side_check_spacing_m, np.inf)
+
+
+def _crosswalk_busy(
+    paths: _PathTable,
+    plan: _AgentPlan,
+    traffic: TrafficConfig,
+    vehicles: NDArrayInt,
+    s: NDArrayFloat,
+    v: NDArrayFloat,
+    a_xy: NDArrayFloat,
+    b_xy: NDArrayFloat,
+) -> NDArrayBool:
+    """(C,) whether a vehicle box (a capsule of three discs) is within reach of each (C, 2)
+    crosswalk segment a-b now or during the next seconds, driving on at its speed."""
+    horizon_s = np.linspace(0.0, traffic.crossing_lookahead_s, 5)
+    path = np.repeat(plan.path[vehicles], horizon_s.size)
+    future_s = (s[vehicles][:, None] + v[vehicles][:, None] * horizon_s[None, :]).ravel()
+    cx, cy, h, _ = paths.lookup(path, future_s)
+    length = np.repeat(plan.size_m[vehicles, 0], horizon_s.size)
+    half_w = np.repeat(0.5 * plan.size_m[vehicles, 1], horizon_s.size)
+    reach = (0.5 * length - half_w)[:, None] * np.array([-1.0, 0.0, 1.0])[None, :]  # (P, 3) disc centres
+    px = (cx[:, None] + reach * np.cos(h)[:, None]).ravel()
+    py = (cy[:, None] + reach * np.sin(h)[:, None]).ravel()
+    radius = np.repeat(half_w + traffic.crossing_clearance_m, 3)
+    ab = b_xy - a_xy  # (C, 2)
+    rel_x, rel_y = px[None, :] - a_xy[:, :1], py[None, :] - a_xy[:, 1:]
+    u = np.clip((rel_x * ab[:, :1] + rel_y * ab[:, 1:]) / np.sum(ab**2, axis=1, keepdims=True), 0.0, 1.0)
+    dist = np.hypot(rel_x - u * ab[:, :1], rel_y - u * ab[:, 1:])  # (C, discs)
+    return np.any(dist < radius[None, :], axis=1)
+
+
+def _sidewalk_leader_gaps(
+    x: NDArrayFloat, y: NDArrayFloat, heading: NDArrayFloat, length: NDArrayFloat, width: NDArrayFloat
+) -> NDArrayFloat:
+    """(Q, Q) gap from each walker/cyclist to those ahead of it, going the same way, in its lane."""
+    dx, dy = x[None, :] - x[:, None], y[None, :] - y[:, None]
+    cos_h, sin_h = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    lon, lat = dx * cos_h + dy * sin_h, -dx * sin_h + dy * cos_h
+    same_way = np.cos(heading[None, :] - heading[:, None]) > 0.7
+    ahead = same_way & (lon > 0.0) & (np.abs(lat) < 0.5 * (width[:, None] + width[None, :]) + 0.1) & (lon < 15.0)
+    return np.where(ahead, lon - 0.5 * (length[:, None] + length[None, :]), np.inf)
+
+
+def _advance(v: NDArrayFloat, accel: NDArrayFloat, dt: float, gap_min: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """(ds, v_new) of a ballistic step; the cap on the step keeps boxes from interpenetrating."""
+    v_new = v + accel * dt
+    ds = np.where(v_new < 0.0, v**2 / (2.0 * np.maximum(-accel, 1e-9)), 0.5 * (v + v_new) * dt)
+    v_new = np.maximum(v_new, 0.0)
+    cap = np.maximum(gap_min - 0.25, 0.0)
+    v_new = np.where(ds > cap, np.minimum(v_new, cap / dt), v_new)
+    return np.minimum(ds, cap), v_new
+
+
+def _crossing_allowed(signals: SignalPlan, since_green_s: NDArrayFloat, cross_time_s: NDArrayFloat) -> NDArrayBool:
+    """Whether a person may step onto a crosswalk now, `since_green_s` after the parallel green began.
+
+    From the all-red before the parallel green (a leading interval gets people off the turning
+    vehicles' exit lanes sooner) until that green ends, and only if the crossing ends before
+    the cross traffic's green.
+    """
+    since_green_s = np.where(
+        since_green_s >= 2.0 * signals.half_cycle_s - signals.all_red_s, since_green_s - 2.0 * signals.half_cycle_s, since_green_s
+    )
+    return (since_green_s <= signals.green_s) & (since_green_s + cross_time_s <= signals.half_cycle_s - 0.5)
+
+
+def _sidewalk_accel(
+    plan: _AgentPlan,
+    idx: NDArrayInt,
+    v: NDArrayFloat,
+    v_limit: NDArrayFloat,
+    gap: NDArrayFloat,
+    x: NDArrayFloat,
+    y: NDArrayFloat,
+    heading: NDArrayFloat,
+    traffic: TrafficConfig,
+) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """IDM acceleration and hard gap, (Q,) each, of the people `idx` (at x, y, heading) that must
+    stop `gap` ahead (a curb they may not cross yet) and follow whoever walks ahead of them."""
+    vq, s0, a_max = v[idx], plan.min_gap_m[idx], plan.max_accel_mps2[idx]
+    sab, hw = np.sqrt(a_max * plan.comfort_decel_mps2[idx]), plan.time_headway_s[idx]
+    # Follow whoever is ahead in the same direction close enough beside one's line to collide.
+    gap_lead = _sidewalk_leader_gaps(x, y, heading, plan.size_m[idx, 0], plan.size_m[idx, 1])
+    ratio = np.maximum(
+        _idm_ratio(vq, 0.0, gap + s0, hw, s0, sab),
+        _idm_ratio(vq[:, None], vq[None, :], gap_lead, hw[:, None], s0[:, None], sab[:, None]).max(axis=1),
+    )
+    v0 = np.maximum(np.minimum(plan.desired_speed_mps[idx], v_limit), 0.3)
+    return _idm_accel(vq, v0, ratio, a_max, traffic.hard_decel_mps2), np.minimum(gap + 0.25, gap_lead.min(axis=1))
 
 
 class _UrbanSimulation:
@@ -151,14 +302,7 @@ class _UrbanSimulation:
             if (~road).any():
                 accel[~road], gap_min[~road] = self._control_sidewalk(act, road, x, y, heading, v_limit, s, v, clock)
 
-            # Ballistic update; the cap on the step keeps boxes from interpenetrating.
-            v_act = v[act]
-            v_new = v_act + accel * dt
-            ds = np.where(v_new < 0.0, v_act**2 / (2.0 * np.maximum(-accel, 1e-9)), 0.5 * (v_act + v_new) * dt)
-            v_new = np.maximum(v_new, 0.0)
-            cap = np.maximum(gap_min - 0.25, 0.0)
-            v_new = np.where(ds > cap, np.minimum(v_new, cap / dt), v_new)
-            ds = np.minimum(ds, cap)
+            ds, v_new = _advance(v[act], accel, dt, gap_min)
             s[act] += ds
             v[act] = v_new
 
@@ -258,24 +402,9 @@ class _UrbanSimulation:
         )
         np.fill_diagonal(gap_lane, np.inf)
 
-        # Corridor along the heading against the other vehicles' boxes (cross traffic, lane shifts):
-        # box j's centre and half extents in i's frame.
-        cos_h, sin_h = np.cos(ch)[:, None], np.sin(ch)[:, None]
-        dx, dy = cx[None, :] - cx[:, None], cy[None, :] - cy[:, None]
-        lon, lat = dx * cos_h + dy * sin_h, -dx * sin_h + dy * cos_h  # (M, M)
-        dh = _wrap(ch[None, :] - ch[:, None])
-        c_dh, s_dh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
-        lon_ext = 0.5 * (c_dh * lm[None, :] + s_dh * wm[None, :])
-        lat_ext = 0.5 * (s_dh * lm[None, :] + c_dh * wm[None, :])
-        half = 0.5 * wm[:, None] + traffic.corridor_margin_m + lat_ext
-        gap_corr = lon - lon_ext - 0.5 * lm[:, None]
-        hit = (lon > 0.0) & (np.abs(lat) < half) & (gap_corr < traffic.corridor_range_m)
-        hit &= np.abs(dh) < traffic.max_heading_diff_rad
         # Opposing left turns pass each other by construction of the arcs.
-        hit &= ~((movement == _LEFT)[:, None] & (movement == _LEFT)[None, :] & (k[None, :] == (k[:, None] + 2) % 4))
-        np.fill_diagonal(hit, False)
-        gap_corr = np.where(hit, gap_corr, np.inf)
-        v_corr = np.maximum(vm[None, :] * np.cos(dh), 0.0)
+        pass_by = (movement == _LEFT)[:, None] & (movement == _LEFT)[None, :] & (k[None, :] == (k[:, None] + 2) % 4)
+        gap_corr, v_corr = _corridor_gaps(cx, cy, ch, vm, lm, wm, traffic, pass_by)
 
         gap_side = self._sidewalk_user_gaps(act, road, x, y, heading, v, path, sm, lm, wm)
         # Virtual obstacles (stop line, wait point) sit s0 beyond the line, so vehicles stop at it.
@@ -311,56 +440,13 @@ class _UrbanSimulation:
         Checked against points on the vehicle's own path (a straight corridor would look across
         the crosswalk while turning), for each person's position now and a moment later.
         """
-        traffic, layout = self.traffic, self.layout
+        layout = self.layout
         px, py, ph = x[~road], y[~road], heading[~road]
         near_road = (np.abs(px) < layout.curb_m + 1.5) | (np.abs(py) < layout.curb_m + 1.5)
         if not near_road.any():
             return np.full(sm.size, np.inf)
-        px, py, ph = px[near_road], py[near_road], ph[near_road]
-        ahead_s = v[act[~road]][near_road] * traffic.side_lookahead_s
-        qx = np.concatenate([px, px + ahead_s * np.cos(ph)])
-        qy = np.concatenate([py, py + ahead_s * np.sin(ph)])
-        ahead_m = np.arange(1, traffic.side_check_points + 1) * traffic.side_check_spacing_m  # (K,)
-        probe_s = (sm + 0.5 * lm)[:, None] + ahead_m[None, :]
-        sx, sy, *_ = self.paths.lookup(np.repeat(path, ahead_m.size), probe_s.ravel())
-        d2 = (qx[None, :] - sx[:, None]) ** 2 + (qy[None, :] - sy[:, None]) ** 2  # (M * K, 2Q)
-        radius = np.repeat(0.5 * wm + traffic.side_clearance_m, ahead_m.size)
-        blocked = np.any(d2 < radius[:, None] ** 2, axis=1).reshape(sm.size, ahead_m.size)
-        return np.where(blocked.any(axis=1), ahead_m[np.argmax(blocked, axis=1)] - traffic.side_check_spacing_m, np.inf)
-
-    @staticmethod
-    def _sidewalk_leader_gaps(
-        x: NDArrayFloat, y: NDArrayFloat, heading: NDArrayFloat, length: NDArrayFloat, width: NDArrayFloat
-    ) -> NDArrayFloat:
-        """(Q, Q) gap from each walker/cyclist to those ahead of it, going the same way, in its lane."""
-        dx, dy = x[None, :] - x[:, None], y[None, :] - y[:, None]
-        cos_h, sin_h = np.cos(heading)[:, None], np.sin(heading)[:, None]
-        lon, lat = dx * cos_h + dy * sin_h, -dx * sin_h + dy * cos_h
-        same_way = np.cos(heading[None, :] - heading[:, None]) > 0.7
-        ahead = same_way & (lon > 0.0) & (np.abs(lat) < 0.5 * (width[:, None] + width[None, :]) + 0.1) & (lon < 15.0)
-        return np.where(ahead, lon - 0.5 * (length[:, None] + length[None, :]), np.inf)
-
-    def _crosswalk_busy(
-        self, vehicles: NDArrayInt, s: NDArrayFloat, v: NDArrayFloat, a_xy: NDArrayFloat, b_xy: NDArrayFloat
-    ) -> NDArrayBool:
-        """(C,) whether a vehicle box (a capsule of three discs) is within reach of each (C, 2)
-        crosswalk segment a-b now or during the next seconds, driving on at its speed."""
-        plan, traffic = self.plan, self.traffic
-        horizon_s = np.linspace(0.0, traffic.crossing_lookahead_s, 5)
-        path = np.repeat(plan.path[vehicles], horizon_s.size)
-        future_s = (s[vehicles][:, None] + v[vehicles][:, None] * horizon_s[None, :]).ravel()
-        cx, cy, h, _ = self.paths.lookup(path, future_s)
-        length = np.repeat(plan.size_m[vehicles, 0], horizon_s.size)
-        half_w = np.repeat(0.5 * plan.size_m[vehicles, 1], horizon_s.size)
-        reach = (0.5 * length - half_w)[:, None] * np.array([-1.0, 0.0, 1.0])[None, :]  # (P, 3) disc centres
-        px = (cx[:, None] + reach * np.cos(h)[:, None]).ravel()
-        py = (cy[:, None] + reach * np.sin(h)[:, None]).ravel()
-        radius = np.repeat(half_w + traffic.crossing_clearance_m, 3)
-        ab = b_xy - a_xy  # (C, 2)
-        rel_x, rel_y = px[None, :] - a_xy[:, :1], py[None, :] - a_xy[:, 1:]
-        u = np.clip((rel_x * ab[:, :1] + rel_y * ab[:, 1:]) / np.sum(ab**2, axis=1, keepdims=True), 0.0, 1.0)
-        dist = np.hypot(rel_x - u * ab[:, :1], rel_y - u * ab[:, 1:])  # (C, discs)
-        return np.any(dist < radius[None, :], axis=1)
+        pv = v[act[~road]][near_road]
+        return _people_on_path_gaps(self.paths, self.traffic, path, sm, lm, wm, px[near_road], py[near_road], ph[near_road], pv)
 
     def _control_sidewalk(
         self,
@@ -389,24 +475,13 @@ class _UrbanSimulation:
         # Cross from the all-red before the parallel green (a leading interval gets people off the
         # turning vehicles' exit lanes sooner) until that green ends, and only if the crossing
         # ends before the cross traffic's green.
-        since_green_s = clock[axis]
-        since_green_s = np.where(
-            since_green_s >= 2.0 * signals.half_cycle_s - signals.all_red_s, since_green_s - 2.0 * signals.half_cycle_s, since_green_s
-        )
-        allowed = (since_green_s <= signals.green_s) & (since_green_s + cross_time_s <= signals.half_cycle_s - 0.5)
+        allowed = _crossing_allowed(signals, clock[axis], cross_time_s)
         deciding = before_gate & allowed & (gate_s - front < 3.0)
         if deciding.any() and road.any():
             # ... and only if no vehicle is on the crosswalk or about to be.
-            occupied = self._crosswalk_busy(act[road], s, v, meta.cross_a_xy[path[deciding]], meta.cross_b_xy[path[deciding]])
+            occupied = _crosswalk_busy(
+                self.paths, plan, self.traffic, act[road], s, v, meta.cross_a_xy[path[deciding]], meta.cross_b_xy[path[deciding]]
+            )
             allowed[np.flatnonzero(deciding)[occupied]] = False
         gap = np.where(before_gate & ~allowed, gate_s - front, np.inf)
-        vq, s0, a_max = v[idx], plan.min_gap_m[idx], plan.max_accel_mps2[idx]
-        sab, hw = np.sqrt(a_max * plan.comfort_decel_mps2[idx]), plan.time_headway_s[idx]
-        # Follow whoever is ahead in the same direction close enough beside one's line to collide.
-        gap_lead = self._sidewalk_leader_gaps(x[~road], y[~road], heading[~road], plan.size_m[idx, 0], plan.size_m[idx, 1])
-        ratio = np.maximum(
-            _idm_ratio(vq, 0.0, gap + s0, hw, s0, sab),
-            _idm_ratio(vq[:, None], vq[None, :], gap_lead, hw[:, None], s0[:, None], sab[:, None]).max(axis=1),
-        )
-        v0 = np.maximum(np.minimum(plan.desired_speed_mps[idx], v_limit[~road]), 0.3)
-        return _idm_accel(vq, v0, ratio, a_max, self.traffic.hard_decel_mps2), np.minimum(gap + 0.25, gap_lead.min(axis=1))
+        return _sidewalk_accel(plan, idx, v, v_limit[~road], gap, x[~road], y[~road], heading[~road], self.traffic)
