@@ -1,5 +1,12 @@
 """Scenario specs the launcher understands, e.g. `builtin:urban`, `file:path/to/scene.npz` or `av2:<log dir>?ivs=3`.
 
+The built-in scenes are generated from the run seed:
+
+    builtin:urban[?ivs=K]                one signalised intersection, K (1 .. 8) IVs
+    builtin:grid[?ivs=K&agents=N&rows=R&cols=C]  R x C grid of them (default 3 x 3, at most 5 x 5), K IVs
+                                         (up to 8 per intersection) in groups, N other moving agents
+                                         (default 40 per intersection)
+
 A spec is `scheme:argument`, where the argument of the real-data schemes is a path that may
 end in `?name=value&...` options:
 
@@ -44,12 +51,39 @@ def _builtin(name: str, seed: int, options: dict[str, str], progress: ProgressFn
     from vehicle_agent.scenario.urban import generate_urban
     from vehicle_agent.scenario.urban.scene import MAX_IVS
 
+    if name == "grid":
+        return _builtin_grid(seed, options)
     if name != "urban":
-        raise ValueError(f"unknown built-in scenario {name!r}; available: builtin:urban")
+        raise ValueError(f"unknown built-in scenario {name!r}; available: builtin:urban, builtin:grid")
+    if unknown := set(options) - {"ivs"}:
+        raise ValueError(f"builtin:urban takes only the option ivs, got {', '.join(sorted(unknown))}")
     n_ivs = _int_option(options, "ivs", 4, minimum=1)
     if n_ivs > MAX_IVS:
         raise ValueError(f"builtin:urban has room for at most {MAX_IVS} IVs (two per approach), got ivs={n_ivs}")
     return generate_urban(seed, n_ivs=n_ivs)
+
+
+def _builtin_grid(seed: int, options: dict[str, str]) -> Scenario:
+    from vehicle_agent.scenario.grid import generate_grid
+    from vehicle_agent.scenario.grid.network import MAX_ROWS_COLS
+    from vehicle_agent.scenario.grid.scene import DEFAULT_AGENTS_PER_NODE, MAX_AGENTS_PER_NODE, MAX_IVS_PER_NODE
+
+    rows, cols = _int_option(options, "rows", 3, minimum=1), _int_option(options, "cols", 3, minimum=1)
+    for name, value in (("rows", rows), ("cols", cols)):
+        if value > MAX_ROWS_COLS:
+            raise ValueError(f"builtin:grid has at most {MAX_ROWS_COLS} intersections per side, got {name}={value}")
+    nodes = rows * cols
+    n_ivs = _int_option(options, "ivs", 4, minimum=1)
+    if n_ivs > MAX_IVS_PER_NODE * nodes:
+        raise ValueError(
+            f"builtin:grid with {rows}x{cols} intersections has room for at most {MAX_IVS_PER_NODE * nodes} IVs, got ivs={n_ivs}"
+        )
+    n_agents = _int_option(options, "agents", DEFAULT_AGENTS_PER_NODE * nodes, minimum=0)
+    if n_agents > MAX_AGENTS_PER_NODE * nodes:
+        raise ValueError(
+            f"builtin:grid with {rows}x{cols} intersections takes at most {MAX_AGENTS_PER_NODE * nodes} agents, got agents={n_agents}"
+        )
+    return generate_grid(seed, n_ivs=n_ivs, n_agents=n_agents, rows=rows, cols=cols)
 
 
 def _file(path: str, seed: int, options: dict[str, str], progress: ProgressFn) -> Scenario:
@@ -117,7 +151,11 @@ def _ethucy(path: str, seed: int, options: dict[str, str], progress: ProgressFn)
 
 SOURCES: dict[str, ScenarioSource] = {
     "builtin": ScenarioSource(
-        "builtin", "builtin:urban[?ivs=K] - seeded procedural signalised intersection with K IVs (the default; K = 4)", _builtin, ("ivs",)
+        "builtin",
+        "builtin:urban[?ivs=K] - seeded procedural signalised intersection with K IVs (the default; K = 4); "
+        "builtin:grid[?ivs=K&agents=N&rows=R&cols=C] - R x C grid of them (3 x 3) with K IVs and N other agents (40 per intersection)",
+        _builtin,
+        ("ivs", "agents", "rows", "cols"),
     ),
     "file": ScenarioSource("file", "file:<scene.npz> - a unified scenario written by a converter", _file),
     "av2": ScenarioSource(

@@ -81,21 +81,54 @@ def _corridor_gaps(
 
     `pass_by` (M, M) marks pairs that pass each other by construction and never block.
     """
-    # Box j's centre and half extents in i's frame.
-    cos_h, sin_h = np.cos(ch)[:, None], np.sin(ch)[:, None]
-    dx, dy = cx[None, :] - cx[:, None], cy[None, :] - cy[:, None]
-    lon, lat = dx * cos_h + dy * sin_h, -dx * sin_h + dy * cos_h  # (M, M)
-    dh = _wrap(ch[None, :] - ch[:, None])
-    c_dh, s_dh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
-    lon_ext = 0.5 * (c_dh * lm[None, :] + s_dh * wm[None, :])
-    lat_ext = 0.5 * (s_dh * lm[None, :] + c_dh * wm[None, :])
-    half = 0.5 * wm[:, None] + traffic.corridor_margin_m + lat_ext
-    gap_corr = lon - lon_ext - 0.5 * lm[:, None]
-    hit = (lon > 0.0) & (np.abs(lat) < half) & (gap_corr < traffic.corridor_range_m)
-    hit &= np.abs(dh) < traffic.max_heading_diff_rad
+    gap_corr, v_corr, hit = _corridor_pairs(
+        cx[:, None],
+        cy[:, None],
+        ch[:, None],
+        lm[:, None],
+        wm[:, None],
+        cx[None, :],
+        cy[None, :],
+        ch[None, :],
+        vm[None, :],
+        lm[None, :],
+        wm[None, :],
+        traffic,
+    )
     hit &= ~pass_by
     np.fill_diagonal(hit, False)
-    return np.where(hit, gap_corr, np.inf), np.maximum(vm[None, :] * np.cos(dh), 0.0)
+    return np.where(hit, gap_corr, np.inf), v_corr
+
+
+def _corridor_pairs(
+    xi: NDArrayFloat,
+    yi: NDArrayFloat,
+    hi: NDArrayFloat,
+    li: NDArrayFloat,
+    wi: NDArrayFloat,
+    xj: NDArrayFloat,
+    yj: NDArrayFloat,
+    hj: NDArrayFloat,
+    vj: NDArrayFloat,
+    lj: NDArrayFloat,
+    wj: NDArrayFloat,
+    traffic: TrafficConfig,
+) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayBool]:
+    """Elementwise over (broadcast) pairs of vehicles i, j: the gap from i's front to j's box
+    along i's heading, j's speed along it, and whether j is in i's corridor ahead."""
+    # Box j's centre and half extents in i's frame.
+    cos_h, sin_h = np.cos(hi), np.sin(hi)
+    dx, dy = xj - xi, yj - yi
+    lon, lat = dx * cos_h + dy * sin_h, -dx * sin_h + dy * cos_h
+    dh = _wrap(hj - hi)
+    c_dh, s_dh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+    lon_ext = 0.5 * (c_dh * lj + s_dh * wj)
+    lat_ext = 0.5 * (s_dh * lj + c_dh * wj)
+    half = 0.5 * wi + traffic.corridor_margin_m + lat_ext
+    gap_corr = lon - lon_ext - 0.5 * li
+    hit = (lon > 0.0) & (np.abs(lat) < half) & (gap_corr < traffic.corridor_range_m)
+    hit &= np.abs(dh) < traffic.max_heading_diff_rad
+    return gap_corr, np.maximum(vj * np.cos(dh), 0.0), hit
 
 
 def _people_on_path_gaps(
