@@ -176,7 +176,9 @@ def _sidewalk_line(
         x, y, heading = along, np.full(s.size, centre + lateral), 0.0 if forward else math.pi
     else:
         x, y, heading = np.full(s.size, centre - lateral), along, _QUARTER if forward else -_QUARTER
-    starts, ends, nodes, a_xy, b_xy = [], [], [], [], []
+    starts, ends, nodes = [], [], []
+    a_xy: list[tuple[float, float]] = []
+    b_xy: list[tuple[float, float]] = []
     crossings = grid.column_x_m if horizontal else grid.row_y_m
     order = range(crossings.size) if forward else range(crossings.size - 1, -1, -1)
     for i in order:

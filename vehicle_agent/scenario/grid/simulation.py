@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from vehicle_agent.scenario.grid.network import GridLayout, _entries, _sidewalk_line, _SidewalkLine, _vehicle_route, _VehicleRoute
 from vehicle_agent.scenario.model import ObjectClass
@@ -148,15 +150,14 @@ class _GridSimulation:
                 lines.append(line)
 
         int_fields, bool_fields = {"object_class", "path"}, {"on_sidewalk"}
-        self.plan = _AgentPlan(
-            **{
-                name: np.asarray(
-                    [row[name] for row in rows],
-                    dtype=np.int64 if name in int_fields else (np.bool_ if name in bool_fields else np.float64),
-                ).reshape((len(rows), 3) if name == "size_m" else (len(rows),))
-                for name in _AgentPlan.__dataclass_fields__
-            }
-        )
+        columns: dict[str, Any] = {
+            name: np.asarray(
+                [row[name] for row in rows],
+                dtype=np.int64 if name in int_fields else (np.bool_ if name in bool_fields else np.float64),
+            ).reshape((len(rows), 3) if name == "size_m" else (len(rows),))
+            for name in _AgentPlan.__dataclass_fields__
+        }
+        self.plan = _AgentPlan(**columns)
         self.n_vehicles = n_vehicles
         self.entry = np.asarray(entry_of, dtype=np.int64)
         self.paths = _PathTable.build(
@@ -231,7 +232,7 @@ class _GridSimulation:
         candidate = (plan.object_class == ObjectClass.CAR) & rec_valid.all(axis=0)
         return _Track(plan, rec_x, rec_y, rec_yaw, rec_s, rec_valid, candidate)
 
-    def _spawn_vehicles(self, t_s: float, queues: list[list[int]], status: NDArrayInt, s: NDArrayFloat, v: NDArrayFloat) -> None:
+    def _spawn_vehicles(self, t_s: float, queues: list[list[int]], status: npt.NDArray[np.int8], s: NDArrayFloat, v: NDArrayFloat) -> None:
         """Enter each road end's next vehicle once it is due and there is room on the first link."""
         plan = self.plan
         first_link_m = self.segment_start_s[:, 1]
