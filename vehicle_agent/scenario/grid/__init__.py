@@ -1,7 +1,7 @@
 """Seeded procedural grid scene: a rows x cols grid of signalised intersections (`builtin:grid`).
 
 The urban scene (vehicle_agent/scenario/urban/) scaled up, for runs with many IVs without
-recorded data: intersections 180 m apart, each with the urban intersection's cross-section,
+recorded data: intersections 150 m apart, each with the urban intersection's cross-section,
 box and two-phase fixed-time signal (its own phase offset); vehicles entering at the road ends
 drive through several intersections, going straight or turning right at each; pedestrians
 and cyclists walk and ride along whole roads and cross the side streets with the parallel

@@ -32,7 +32,7 @@ class GridLayout:
 
     rows: int = 3
     cols: int = 3
-    spacing_m: float = 180.0
+    spacing_m: float = 150.0
     lead_m: float = 100.0
     road: UrbanLayout = dataclasses.field(default_factory=UrbanLayout)  # cross-section and box geometry of every road
 

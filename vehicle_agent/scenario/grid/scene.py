@@ -19,6 +19,9 @@ from vehicle_agent.scenario.urban.traffic import _Track
 from vehicle_agent.typing import NDArrayInt
 
 SCENARIO_NAME = "builtin:grid"
+# The urban traffic, but vehicles anticipate people stepping onto their path further ahead:
+# on the grid's longer approaches turning vehicles come faster to the crosswalks.
+GRID_TRAFFIC = dataclasses.replace(DEFAULT_TRAFFIC, side_lookahead_s=1.5)
 _SEED_KEY = 0x47_52_49_44  # "GRID" in ASCII: this generator's stream differs from the urban one's
 _MAX_ATTEMPTS = 4
 MAX_IVS_PER_NODE = 8
@@ -68,7 +71,7 @@ def generate_grid(
     n_frames = math.floor(duration_s * frame_rate_hz + 1e-9) + 1
     if n_frames < 2:
         raise ValueError(f"duration_s * frame_rate_hz must give at least two frames, got {duration_s} s at {frame_rate_hz} Hz")
-    signals, traffic = DEFAULT_SIGNALS, DEFAULT_TRAFFIC
+    signals, traffic = DEFAULT_SIGNALS, GRID_TRAFFIC
 
     # Vehicles seen in the window: those on the map at t = 0 (about a crossing of the map at a
     # signalised 7 m/s) and those entering during it; the road ends admit one every

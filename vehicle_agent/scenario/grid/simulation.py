@@ -57,6 +57,20 @@ def _padded(rows: list[list[float]] | list[list[int]], fill: float) -> NDArrayFl
     )
 
 
+def _near_pairs(x: NDArrayFloat, y: NDArrayFloat, reach_m: float) -> tuple[NDArrayInt, NDArrayInt]:
+    """All index pairs i != j with |x_j - x_i| and |y_j - y_i| below `reach_m`, from windows of
+    the points sorted by x (far fewer candidates than all pairs on a large map)."""
+    order = np.argsort(x, kind="stable")
+    xs = x[order]
+    lo = np.searchsorted(xs, xs - reach_m, side="left")
+    counts = np.searchsorted(xs, xs + reach_m, side="right") - lo
+    a = np.repeat(np.arange(x.size), counts)
+    b = lo[a] + np.arange(a.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    i, j = order[a], order[b]
+    keep = (i != j) & (np.abs(y[j] - y[i]) < reach_m) & (np.abs(x[j] - x[i]) < reach_m)
+    return i[keep], j[keep]
+
+
 class _GridSimulation:
     """Plans the agents and their paths, then `run` returns the recorded window."""
 
@@ -143,9 +157,10 @@ class _GridSimulation:
                 row = add(cls, spawn_s, 0.0)
                 room_m = float(line.samples[0][-1]) - float(row["desired_speed_mps"]) * (duration_s - spawn_s) - 5.0  # type: ignore[arg-type]
                 initial = float(rng.uniform(0.0, max(room_m, 0.0)))
-                for a, b in zip(line.cross_start_s, line.cross_end_s, strict=True):  # never start on the road
-                    if a - 1.0 < initial < b:
-                        initial = max(a - 1.0, 0.0)
+                for a, b in zip(line.cross_start_s, line.cross_end_s, strict=True):
+                    # Never start on a crosswalk or past its gate, committed to a crossing the signal may not allow.
+                    if a - 3.0 < initial < b:
+                        initial = max(a - 3.0, 0.0)
                 row["initial_s_m"] = initial
                 lines.append(line)
 
@@ -177,6 +192,7 @@ class _GridSimulation:
         self.cross_end_s = _padded([ln.cross_end_s for ln in lines], -math.inf)  # padding: never ahead
         self.cross_node = _padded([ln.cross_node for ln in lines], 0).astype(np.int64)
         self.cross_axis = np.asarray([ln.cross_axis for ln in lines], dtype=np.int64)
+        self.line_horizontal = self.cross_axis == 1
         self.cross_a_xy = np.stack([_padded([[p[k] for p in ln.cross_a_xy] for ln in lines], 0.0) for k in (0, 1)], axis=2)
         self.cross_b_xy = np.stack([_padded([[p[k] for p in ln.cross_b_xy] for ln in lines], 0.0) for k in (0, 1)], axis=2)
 
@@ -298,8 +314,7 @@ class _GridSimulation:
         # Interactions only between vehicles close enough to matter (the grid has hundreds):
         # pairs i, j with j within the corridor's range, plus box lengths.
         reach_m = traffic.corridor_range_m + 15.0
-        i, j = np.nonzero((np.abs(cx[:, None] - cx[None, :]) < reach_m) & (np.abs(cy[:, None] - cy[None, :]) < reach_m))
-        i, j = i[i != j], j[i != j]
+        i, j = _near_pairs(cx, cy, reach_m)
         # Lane leaders: j's centre on i's current segment ahead of it, or on one of the next two
         # segments of i's route, measured along i's path.
         seg_start = self.segment_start_s[idx]
@@ -325,9 +340,14 @@ class _GridSimulation:
         # People on a crosswalk (off the sidewalks) on or about to step onto the path ahead of a
         # vehicle near them.
         px, py, ph = x[~road], y[~road], heading[~road]
-        near = np.zeros(px.size, dtype=np.bool_)
-        for centre, coord in ((self.grid.column_x_m, px), (self.grid.row_y_m, py)):
-            near |= np.min(np.abs(coord[:, None] - centre[None, :]), axis=1) < layout.curb_m + 1.0
+        # On a crosswalk or about to step onto one: near a side street, along one's walking axis.
+        horizontal = self.line_horizontal[act[~road] - self.n_vehicles]
+        to_side_street = np.where(
+            horizontal,
+            np.min(np.abs(px[:, None] - self.grid.column_x_m[None, :]), axis=1),
+            np.min(np.abs(py[:, None] - self.grid.row_y_m[None, :]), axis=1),
+        )
+        near = to_side_street < layout.curb_m + 2.5
         gap_side = np.full(idx.size, np.inf)
         if near.any():
             px, py, ph, pv = px[near], py[near], ph[near], v[act[~road]][near]
@@ -335,7 +355,7 @@ class _GridSimulation:
             close = np.any((np.abs(cx[:, None] - px[None, :]) < probe_m) & (np.abs(cy[:, None] - py[None, :]) < probe_m), axis=1)
             if close.any():
                 gap_side[close] = _people_on_path_gaps(
-                    self.paths, traffic, plan.path[idx[close]], sm[close], lm[close], wm[close], px, py, ph, pv
+                    self.paths, traffic, plan.path[idx[close]], sm[close], lm[close], wm[close], px, py, ph, pv, n_ahead=4
                 )
 
         ratio = np.maximum(ratio_pairs, _idm_ratio(vm, 0.0, np.minimum(gap_stop + s0, gap_side), hw, s0, sab))
@@ -370,8 +390,13 @@ class _GridSimulation:
         before_gate = crosses & (front < gate_s + 0.2)
         cross_time_s = np.where(crosses, self.cross_end_s[line, nxt] - np.where(crosses, start, 0.0), 0.0) / plan.desired_speed_mps[idx]
         node = self.cross_node[line, nxt]
-        allowed = _crossing_allowed(self.signals, clocks[node, self.cross_axis[line]], cross_time_s)
-        deciding = before_gate & allowed & (gate_s - front < 3.0)
+        # Whoever can no longer stop comfortably at the gate when the crossing time runs out goes on
+        # (as a vehicle at the yellow), and the crosswalk's traffic is judged in time to stop.
+        stop_m = v[idx] ** 2 / (2.0 * plan.comfort_decel_mps2[idx])
+        committed = before_gate & (gate_s - front < stop_m - 0.2)
+        allowed = _crossing_allowed(self.signals, clocks[node, self.cross_axis[line]], cross_time_s) | committed
+        decide_m = 3.0 + stop_m
+        deciding = before_gate & allowed & (gate_s - front < decide_m)
         if deciding.any() and road.any():
             # ... and only if no vehicle is on the crosswalk or about to be.
             which = rows[deciding]
@@ -384,6 +409,7 @@ class _GridSimulation:
                 v,
                 self.cross_a_xy[line[which], nxt[which]],
                 self.cross_b_xy[line[which], nxt[which]],
+                n_horizons=13,  # every 0.25 s: a fast vehicle's capsule never skips the crosswalk
             )
             allowed[which[occupied]] = False
         gap = np.where(before_gate & ~allowed, gate_s - front, np.inf)

@@ -142,6 +142,7 @@ def _people_on_path_gaps(
     py: NDArrayFloat,
     ph: NDArrayFloat,
     pv: NDArrayFloat,
+    n_ahead: int = 1,
 ) -> NDArrayFloat:
     """(M,) distance from each vehicle's front to the first of the (Q,) people at px, py (heading
     ph, speed pv) on, or about to step onto, the vehicle's own path ahead.
@@ -150,8 +151,9 @@ def _people_on_path_gaps(
     the crosswalk while turning), for each person's position now and a moment later.
     """
     ahead_s = pv * traffic.side_lookahead_s
-    qx = np.concatenate([px, px + ahead_s * np.cos(ph)])
-    qy = np.concatenate([py, py + ahead_s * np.sin(ph)])
+    # The person now and at `n_ahead` points up to the lookahead (several for fast crossers).
+    qx = np.concatenate([px] + [px + (k / n_ahead) * ahead_s * np.cos(ph) for k in range(1, n_ahead + 1)])
+    qy = np.concatenate([py] + [py + (k / n_ahead) * ahead_s * np.sin(ph) for k in range(1, n_ahead + 1)])
     ahead_m = np.arange(1, traffic.side_check_points + 1) * traffic.side_check_spacing_m  # (K,)
     probe_s = (sm + 0.5 * lm)[:, None] + ahead_m[None, :]
     sx, sy, *_ = paths.lookup(np.repeat(path, ahead_m.size), probe_s.ravel())
@@ -170,10 +172,12 @@ def _crosswalk_busy(
     v: NDArrayFloat,
     a_xy: NDArrayFloat,
     b_xy: NDArrayFloat,
+    n_horizons: int = 5,
 ) -> NDArrayBool:
     """(C,) whether a vehicle box (a capsule of three discs) is within reach of each (C, 2)
-    crosswalk segment a-b now or during the next seconds, driving on at its speed."""
-    horizon_s = np.linspace(0.0, traffic.crossing_lookahead_s, 5)
+    crosswalk segment a-b now or during the next seconds (at `n_horizons` instants), driving on
+    at its speed."""
+    horizon_s = np.linspace(0.0, traffic.crossing_lookahead_s, n_horizons)
     path = np.repeat(plan.path[vehicles], horizon_s.size)
     future_s = (s[vehicles][:, None] + v[vehicles][:, None] * horizon_s[None, :]).ravel()
     cx, cy, h, _ = paths.lookup(path, future_s)

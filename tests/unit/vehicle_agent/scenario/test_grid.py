@@ -13,6 +13,7 @@ from launcher.scenarios import resolve_scenario
 from vehicle_agent.perception.occlusion import box_corners_xy
 from vehicle_agent.perception.occlusion_summary import iv_occlusion
 from vehicle_agent.scenario.grid import SCENARIO_NAME, GridLayout, generate_grid
+from vehicle_agent.scenario.grid.simulation import _near_pairs
 from vehicle_agent.scenario.model import ObjectClass, Scenario
 
 ROAD_VEHICLES = [int(c) for c in (ObjectClass.CAR, ObjectClass.VAN, ObjectClass.TRUCK, ObjectClass.BUS)]
@@ -108,8 +109,12 @@ def test_speeds_and_accelerations_plausible() -> None:
     step = np.linalg.norm(np.diff(sc.xy, axis=0), axis=2) / sc.dt_s
     assert np.max(np.where(both, step, 0.0)) < 16.0  # no teleports (cars' desired speed is at most 13.5 m/s)
     three = sc.valid[2:] & sc.valid[1:-1] & sc.valid[:-2]
-    accel = np.linalg.norm(sc.xy[2:] - 2.0 * sc.xy[1:-1] + sc.xy[:-2], axis=2) / sc.dt_s**2
-    assert np.max(np.where(three, accel, 0.0)) < 15.0  # IDM brakes at 8 m/s^2; the no-overlap cap on a step adds some
+    accel = np.where(three, np.linalg.norm(sc.xy[2:] - 2.0 * sc.xy[1:-1] + sc.xy[:-2], axis=2) / sc.dt_s**2, 0.0)
+    # IDM brakes at 8 m/s^2 at most. Beyond that only the hard cap that keeps boxes apart, when
+    # someone steps onto a slow (turning) vehicle's path late: rare, and never at speed.
+    hard = np.argwhere(accel > 8.5)
+    assert len(hard) <= 5
+    assert np.all(step[hard[:, 0], hard[:, 1]] < 6.0)
     moving_road = both & (step > 0.5) & np.isin(sc.object_class, ROAD_VEHICLES)[None, :]
     assert np.percentile(step[moving_road], 50) > 3.0  # traffic moves
 
@@ -117,19 +122,24 @@ def test_speeds_and_accelerations_plausible() -> None:
 def test_agents_cross_between_intersections() -> None:
     sc = scenario(32, 3)
     grid = GridLayout()
+    vehicles = np.flatnonzero(np.isin(sc.object_class, ROAD_VEHICLES) & ~parked(sc, 3, 3))
+    first, last = np.argmax(sc.valid[:, vehicles], axis=0), sc.n_frames - 1 - np.argmax(sc.valid[::-1, vehicles], axis=0)
+
+    def nearest_node(frames: np.ndarray) -> np.ndarray:
+        xy = sc.xy[frames, vehicles]
+        return np.argmin(np.linalg.norm(xy[:, None] - grid.node_xy_m[None], axis=2), axis=1)
+
+    # Many vehicles drive from one intersection's neighbourhood into another's ...
+    assert np.count_nonzero(nearest_node(first) != nearest_node(last)) > 0.2 * vehicles.size
+    # ... some through two intersections inside the window ...
     box = grid.road.curb_m
-    near = np.zeros((sc.n_frames, sc.object_ids.size), dtype=np.int64) - 1
-    for n, (x, y) in enumerate(grid.node_xy_m):
-        inside = sc.valid & (np.abs(sc.xy[..., 0] - x) < box) & (np.abs(sc.xy[..., 1] - y) < box)
-        near[inside] = n
-    visited = [np.unique(near[:, a][near[:, a] >= 0]).size for a in range(sc.object_ids.size)]
-    assert sum(v >= 2 for v in visited) >= 3  # vehicles drive through two intersections in the window
-    # ... and turn there: some vehicles' heading changes by about 90 degrees.
-    turned = [
-        abs(np.unwrap(sc.yaw_rad[sc.valid[:, a], a])[[0, -1]] @ [-1, 1]) > 1.2
-        for a in range(sc.object_ids.size)
-        if sc.valid[:, a].sum() > 2
+    inside = [
+        sc.valid[:, vehicles] & (np.abs(sc.xy[:, vehicles, 0] - x) < box) & (np.abs(sc.xy[:, vehicles, 1] - y) < box)
+        for x, y in grid.node_xy_m
     ]
+    assert np.count_nonzero(np.sum([box_frames.any(axis=0) for box_frames in inside], axis=0) >= 2) >= 3
+    # ... and they turn there: some vehicles' heading changes by about 90 degrees.
+    turned = [abs(np.diff(np.unwrap(sc.yaw_rad[sc.valid[:, a], a])[[0, -1]])[0]) > 1.2 for a in vehicles]
     assert sum(turned) >= 10
 
 
@@ -167,3 +177,13 @@ def test_ivs_see_occluded_ground_truth() -> None:
 def test_bad_options_rejected(spec: str, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         resolve_scenario(spec, 0)
+
+
+def test_near_pairs_match_all_pairs() -> None:
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(0.0, 500.0, 300), rng.uniform(0.0, 500.0, 300)
+    x[:5] = x[5]  # ties in the sort
+    i, j = _near_pairs(x, y, 55.0)
+    full_i, full_j = np.nonzero((np.abs(x[:, None] - x[None, :]) < 55.0) & (np.abs(y[:, None] - y[None, :]) < 55.0))
+    off = full_i != full_j
+    assert sorted(zip(i.tolist(), j.tolist(), strict=True)) == sorted(zip(full_i[off].tolist(), full_j[off].tolist(), strict=True))
