@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -50,11 +51,12 @@ class GridDemand:
     n_cyclists: int
 
 
-def _padded(rows: list[list[float]] | list[list[int]], fill: float) -> NDArrayFloat:
-    width = max((len(r) for r in rows), default=0)
-    return np.asarray([list(r) + [fill] * (width - len(r)) for r in rows], dtype=np.float64).reshape(
-        len(rows), max(width, 1) if rows else 0
-    )
+def _padded(rows: Sequence[Sequence[float]], fill: float) -> NDArrayFloat:
+    """(len(rows), longest row) array of the rows, padded with `fill` (at least one column)."""
+    out = np.full((len(rows), max((len(r) for r in rows), default=1)), fill, dtype=np.float64)
+    for k, r in enumerate(rows):
+        out[k, : len(r)] = r
+    return out
 
 
 def _near_pairs(x: NDArrayFloat, y: NDArrayFloat, reach_m: float) -> tuple[NDArrayInt, NDArrayInt]:
@@ -107,14 +109,14 @@ class _GridSimulation:
 
     def _plan(self, rng: np.random.Generator, duration_s: float, demand: GridDemand) -> None:
         grid, traffic = self.grid, self.traffic
-        rows: list[dict[str, object]] = []
+        rows: list[dict[str, Any]] = []
         vehicle_routes: list[_VehicleRoute] = []
         lines: list[_SidewalkLine] = []
         entry_of: list[int] = []
 
-        def add(cls: ObjectClass, spawn_s: float, initial_s: float) -> dict[str, object]:
+        def add(cls: ObjectClass, spawn_s: float, initial_s: float) -> dict[str, Any]:
             spec = CLASS_SPECS[cls]
-            row: dict[str, object] = {
+            row: dict[str, Any] = {
                 "object_class": int(cls),
                 "size_m": np.asarray(spec.size_m) + rng.uniform(-1.0, 1.0, 3) * np.asarray(spec.size_jitter_m),
                 "desired_speed_mps": float(rng.uniform(*spec.desired_speed_mps)),
@@ -155,7 +157,7 @@ class _GridSimulation:
                     line_m, offset_m = layout.cycle_line_m, layout.cycle_keep_right_m
                 line = _sidewalk_line(grid, horizontal, road, side, forward, line_m, offset_m)
                 row = add(cls, spawn_s, 0.0)
-                room_m = float(line.samples[0][-1]) - float(row["desired_speed_mps"]) * (duration_s - spawn_s) - 5.0  # type: ignore[arg-type]
+                room_m = float(line.samples[0][-1]) - float(row["desired_speed_mps"]) * (duration_s - spawn_s) - 5.0
                 initial = float(rng.uniform(0.0, max(room_m, 0.0)))
                 for a, b in zip(line.cross_start_s, line.cross_end_s, strict=True):
                     # Never start on a crosswalk or past its gate, committed to a crossing the signal may not allow.
