@@ -106,8 +106,10 @@ def _assemble(
     frame_rate_hz: float,
     start_time_ns: int,
     traffic: TrafficConfig,
-    layout: UrbanLayout,
+    layout: UrbanLayout | None = None,
+    name: str = SCENARIO_NAME,
 ) -> Scenario:
+    """The scenario of a simulated track (layout: the road map the scenario carries, for pictures; None: none)."""
     plan = track.plan
     n_frames = track.valid.shape[0]
     is_iv = np.zeros(plan.path.size, dtype=np.bool_)
@@ -128,7 +130,7 @@ def _assemble(
     z = np.where(valid, 0.5 * size[None, :, 2], 0.0)  # flat ground: boxes stand on z = 0
     timestamps = start_time_ns + np.round(np.arange(n_frames) * (NS_PER_S / frame_rate_hz)).astype(np.int64)
     return Scenario(
-        name=SCENARIO_NAME,
+        name=name,
         timestamps_ns=np.asarray(timestamps, dtype=np.int64),
         object_ids=np.arange(order.size + n_parked, dtype=np.int64),
         object_class=np.concatenate([plan.object_class[order], parked.object_class]).astype(np.int64),
@@ -138,5 +140,5 @@ def _assemble(
         velocity_mps=_finite_difference_velocity(xy, valid, 1.0 / frame_rate_hz),
         valid=np.ascontiguousarray(valid),
         iv_ids=tuple(range(iv_index.size)),
-        road=road_layout(layout),
+        road=road_layout(layout) if layout is not None else None,
     )
