@@ -31,7 +31,7 @@ from launcher.evaluation.metrics import (
     greedy_match,
     timestamp_metrics,
 )
-from vehicle_agent.scenario.model import NS_PER_S, Scenario
+from vehicle_agent.scenario.model import NS_PER_S, ObjectClass, Scenario
 from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, MessageError, decode_record_message
 from vehicle_agent.transport.records import read_records
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
@@ -133,7 +133,8 @@ def score_record(
     the fused map) and the node breakdown of paper Table 3 (BREAKDOWN_SETTINGS), each over the
     ground truth matched to that breakdown's nodes: `fusion_L_ego` / `fusion_L_fused` (L nodes that
     received shares, before / after fusion, so both are scored on the same targets) and `fusion_S`.
-    With the records' variances, each also counts its calibration (`coverage_counts`).
+    With the records' variances, each also counts its calibration (`coverage_counts`). The record's
+    own setting also carries its metrics per object class of the ground truth (`_class_metrics`).
     """
     mean_xy = record.mean_xy_m.astype(np.float64)
     n_steps = mean_xy.shape[1]
@@ -165,6 +166,9 @@ def score_record(
     results = {setting: timestamp_metrics(gt_future, mean_xy, match, config.tsr_threshold_m)}
     if var_xy is not None:
         results[setting] = _with_coverage(results[setting], coverage_counts(gt_future, mean_xy, var_xy, match))
+    results[setting] = dataclasses.replace(
+        results[setting], by_class=_class_metrics(scenario.object_class[gt], gt_future, mean_xy, var_xy, match, config)
+    )
     if setting == "fusion":
         category, pooled, local_mean = record.category, record.pooled, record.local_mean_xy_m
         if category is None or pooled is None or local_mean is None:
@@ -185,6 +189,27 @@ def score_record(
                 metrics = _with_coverage(metrics, coverage_counts(gt_future[rows], means, variances, match[rows]))
             results[name] = metrics
     return results
+
+
+def _class_metrics(
+    gt_class: NDArrayInt,
+    gt_future: NDArrayFloat,
+    mean_xy: NDArrayFloat,
+    var_xy: NDArrayFloat | None,
+    match: NDArrayInt,
+    config: EvaluationConfig,
+) -> dict[str, TimestampMetrics]:
+    """The timestamp metrics over the ground truth of each object class present (by lower-case
+    class name): the matching stays the one over all classes, so a class's MR is the share of its
+    ground truth that no forecast matched and its TSR has that class's ground truth as denominator."""
+    out = {}
+    for value in np.unique(gt_class):
+        rows = np.flatnonzero(gt_class == value)
+        metrics = timestamp_metrics(gt_future[rows], mean_xy, match[rows], config.tsr_threshold_m)
+        if var_xy is not None:
+            metrics = _with_coverage(metrics, coverage_counts(gt_future[rows], mean_xy, var_xy, match[rows]))
+        out[ObjectClass(int(value)).name.lower()] = metrics
+    return out
 
 
 def evaluate_forecast_records(

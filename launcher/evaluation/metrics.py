@@ -15,9 +15,11 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
+from vehicle_agent.scenario.model import ObjectClass
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 UNMATCHED = -1
@@ -94,6 +96,8 @@ class TimestampMetrics:
     n_in_2_sigma: int = 0
     # (T,) mean displacement at each horizon step over the matched targets valid there (NaN: none)
     error_by_step_m: NDArrayFloat = dataclasses.field(default_factory=lambda: np.zeros(0))
+    # the same metrics over the ground truth of each object class present at t (by class name)
+    by_class: dict[str, TimestampMetrics] = dataclasses.field(default_factory=dict)
 
 
 def coverage_counts(
@@ -246,10 +250,13 @@ class AggregateMetrics:
     in_2_sigma: float = math.nan
     # (H,) ADE at each horizon step: per step, the mean over timestamps where it is defined, as ADE
     ade_by_step_m: tuple[float, ...] = ()
+    # the same aggregate per object class, over the timestamps where that class had ground truth
+    by_class: dict[str, AggregateMetrics] = dataclasses.field(default_factory=dict)
 
-    def to_json(self) -> dict[str, float | int | None | list[float | None]]:
-        """The reported numbers: floats rounded to 6 decimals, NaN as None (JSON null)."""
-        return {
+    def to_json(self) -> dict[str, Any]:
+        """The reported numbers: floats rounded to 6 decimals, NaN as None (JSON null); `by_class`
+        only when some class was scored."""
+        out: dict[str, Any] = {
             "ade_m": _json_float(self.ade_m),
             "fde_m": _json_float(self.fde_m),
             "mr": _json_float(self.mr),
@@ -260,6 +267,9 @@ class AggregateMetrics:
             "in_2_sigma": _json_float(self.in_2_sigma),
             "ade_by_step_m": [_json_float(value) for value in self.ade_by_step_m],
         }
+        if self.by_class:
+            out["by_class"] = {name: metrics.to_json() for name, metrics in self.by_class.items()}
+        return out
 
 
 def _mean_where_defined(values: NDArrayFloat) -> float:
@@ -272,7 +282,8 @@ def aggregate(per_timestamp: Sequence[TimestampMetrics]) -> AggregateMetrics:
 
     Each metric is the unweighted mean of its per-timestamp values over the timestamps where
     it is defined (not NaN), so a timestamp with many targets weighs as much as one with few.
-    A metric defined at no timestamp (or an empty sequence) is NaN.
+    A metric defined at no timestamp (or an empty sequence) is NaN. Each class of `by_class` is
+    aggregated the same way over the timestamps where that class had ground truth.
     """
 
     def column(name: str) -> NDArrayFloat:
@@ -296,4 +307,14 @@ def aggregate(per_timestamp: Sequence[TimestampMetrics]) -> AggregateMetrics:
         in_1_sigma=sum(m.n_in_1_sigma for m in per_timestamp) / scored if scored else math.nan,
         in_2_sigma=sum(m.n_in_2_sigma for m in per_timestamp) / scored if scored else math.nan,
         ade_by_step_m=tuple(_mean_where_defined(by_step[:, k]) for k in range(n_steps)),
+        by_class=_aggregate_by_class(per_timestamp),
     )
+
+
+def _aggregate_by_class(per_timestamp: Sequence[TimestampMetrics]) -> dict[str, AggregateMetrics]:
+    classes: dict[str, list[TimestampMetrics]] = {}
+    for m in per_timestamp:
+        for name, metrics in m.by_class.items():
+            classes.setdefault(name, []).append(metrics)
+    order = {cls.name.lower(): cls.value for cls in ObjectClass}
+    return {name: aggregate(classes[name]) for name in sorted(classes, key=lambda name: (order.get(name, len(order)), name))}

@@ -200,3 +200,36 @@ def test_record_anchored_outside_the_scenario_is_rejected_naming_it() -> None:
     state, mean = _perfect_at(0)
     with pytest.raises(ValueError, match=r"individual record of iv_0 at tick 39: its sensor frame's GPS time 3950000000 ns is outside"):
         score_record(_scenario(), 0, _record(39, state, mean, frame_gps_ns=3_950_000_000), 20.0, EvaluationConfig())
+
+
+def test_metrics_per_object_class_over_each_class_ground_truth() -> None:
+    """Target 1 (a car) is forecast perfectly; target 2, made a pedestrian and brought into range,
+    has no forecast: the car scores full success, the pedestrian a full miss, the total is half."""
+    base = _scenario()
+    position = base.position_m.copy()
+    position[:, 2, 1] = 5.0
+    scenario = dataclasses.replace(base, position_m=position, object_class=np.array([0, 0, 5]))
+    steps = np.arange(1, 11) * 0.1
+    records = []
+    for frame in range(5):
+        x0 = 10.0 + frame
+        mean = np.stack([x0 + 10.0 * steps, np.zeros(10)], axis=1)[None]
+        records.append(_record(frame, np.array([[x0, 0.0]]), mean))
+    per_record = score_record(scenario, 0, records[0], 20.0, EvaluationConfig())["individual"]
+    assert set(per_record.by_class) == {"car", "pedestrian"}
+    result = evaluate_forecast_records(scenario, 0, records, eval_range_m=20.0, config=EvaluationConfig())["individual"]
+    assert result.mr == pytest.approx(0.5) and result.tsr_0_5 == pytest.approx(0.5)
+    car, pedestrian = result.by_class["car"], result.by_class["pedestrian"]
+    assert (car.mr, car.tsr_0_5, car.ade_m, car.n_gt) == (0.0, 1.0, pytest.approx(0.0, abs=1e-5), 5)
+    assert (pedestrian.mr, pedestrian.tsr_0_5, pedestrian.n_gt, pedestrian.n_matched) == (1.0, 0.0, 5, 0)
+    assert np.isnan(pedestrian.ade_m)
+    as_json = result.to_json()
+    assert list(as_json["by_class"]) == ["car", "pedestrian"]  # ObjectClass order, only classes present
+    assert as_json["by_class"]["pedestrian"]["ade_m"] is None and "by_class" not in as_json["by_class"]["car"]
+
+
+def test_classes_absent_from_the_ground_truth_are_not_reported() -> None:
+    scenario = _scenario()  # all cars; target 2 out of range
+    mean = np.stack([10.0 + np.arange(1, 11), np.zeros(10)], axis=1)[None]
+    result = evaluate_forecast_records(scenario, 0, [_record(0, np.array([[10.0, 0.0]]), mean)], 20.0, EvaluationConfig())
+    assert list(result["individual"].by_class) == ["car"]
