@@ -155,6 +155,42 @@ def run(
     _print_results(metrics)
 
 
+@app.command()
+def experiment(
+    file: Path | None = typer.Argument(
+        None, exists=True, dir_okay=False, help="Experiment file (TOML): scenarios, seeds, settings, sweeps."
+    ),
+    preset: str | None = typer.Option(None, "--preset", help="Built-in experiment: paper (the paper's five settings)."),
+    scenario: list[str] = typer.Option([], "--scenario", help="Scenario spec (repeatable); replaces the file's scenarios."),
+    seeds: str | None = typer.Option(None, "--seeds", help="Seeds, e.g. 0-9 or 0,2,5; replaces the file's."),
+    jobs: int = typer.Option(1, "--jobs", help="Cells (runs) at a time; each run is one process per vehicle."),
+    interval: str = typer.Option("t", "--interval", help="95 % interval over seeds: t (Student's t) or bootstrap (percentile)."),
+    out: Path = typer.Option(..., "--out", help="Experiment directory; rerun the same command on it to resume."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar (cells done, time left)."),
+) -> None:
+    """Run a matrix of scenarios x seeds x settings (each cell a normal run in OUT/cells/) and aggregate
+    it: OUT/experiment.json, OUT/report.md and plots, means with 95 % intervals over seeds.
+
+    Ctrl-C (or SIGTERM) stops the running cells gracefully and keeps the finished ones (exit 130);
+    the same command then resumes, skipping the complete cells."""
+    from launcher.evaluation.experiment_report import main_table
+    from launcher.experiment import ExperimentInterrupted, load_experiment, run_experiment
+
+    signal.signal(signal.SIGTERM, _interrupt)
+    with input_errors_exit():
+        plan = load_experiment(file, preset, scenario, seeds)
+        try:
+            results = run_experiment(plan, out, jobs, interval, error_console, progress and error_console.is_terminal)
+        except ExperimentInterrupted as interrupted:
+            error_console.print(f"[yellow]interrupted[/yellow]: {interrupted}; rerun the same command to resume")
+            raise typer.Exit(130) from interrupted
+    for line in main_table(results):
+        console.print(line, markup=False, highlight=False)
+    if results["incomplete"]:
+        error_console.print(f"[yellow]warning:[/yellow] {len(results['incomplete'])} cell(s) did not complete and are left out")
+    console.print(f"results in {out}/experiment.json and {out}/report.md", markup=False, highlight=False)
+
+
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
