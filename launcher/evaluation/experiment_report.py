@@ -47,16 +47,16 @@ def sweep_plot_file(name: str) -> str:
     return f"sweep_{name}.png"
 
 
-def format_estimate(mean: float | None, ci: Sequence[float | None], interval: str) -> str:
+def format_estimate(mean: float | None, ci: Sequence[float | None], interval: str, digits: int = 3) -> str:
     """`0.354 ± 0.012` (t), `0.354 [0.341, 0.369]` (bootstrap), `0.354` without an interval, `-` without a mean."""
     if mean is None:
         return "-"
     lo, hi = ci
     if lo is None or hi is None:
-        return f"{mean:.3f}"
+        return f"{mean:.{digits}f}"
     if interval == "t":
-        return f"{mean:.3f} ± {(hi - lo) / 2:.3f}"
-    return f"{mean:.3f} [{lo:.3f}, {hi:.3f}]"
+        return f"{mean:.{digits}f} ± {(hi - lo) / 2:.{digits}f}"
+    return f"{mean:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
@@ -64,8 +64,8 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
     return lines + ["| " + " | ".join(row) + " |" for row in rows]
 
 
-def _row(entry: Mapping[str, Any], names: Sequence[str], interval: str) -> list[str]:
-    return [format_estimate(entry["mean"].get(m), entry["ci95"].get(m, [None, None]), interval) for m in names]
+def _row(entry: Mapping[str, Any], names: Sequence[str], interval: str, digits: int = 3) -> list[str]:
+    return [format_estimate(entry["mean"].get(m), entry["ci95"].get(m, [None, None]), interval, digits) for m in names]
 
 
 def main_table(results: Mapping[str, Any]) -> list[str]:
@@ -145,7 +145,7 @@ def render_report(results: Mapping[str, Any]) -> str:
         "",
         *_table(
             ["setting", *(HEADERS[m] for m in SYSTEM_METRICS)],
-            [[name, *_row(s["system"], SYSTEM_METRICS, interval)] for name, s in settings.items()],
+            [[name, *_row(s["system"], SYSTEM_METRICS, interval, digits=1)] for name, s in settings.items()],
         ),
         "",
     ]
