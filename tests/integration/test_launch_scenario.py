@@ -13,7 +13,7 @@ from tests.integration.support import AttackedRun, launch, logged_pids, pid_aliv
 
 pytestmark = pytest.mark.integration
 
-SETTING_KEYS = {"ade_m", "fde_m", "mr", "tsr_0_5", "n_gt", "n_matched", "in_1_sigma", "in_2_sigma"}
+SETTING_KEYS = {"ade_m", "fde_m", "mr", "tsr_0_5", "n_gt", "n_matched", "in_1_sigma", "in_2_sigma", "ade_by_step_m", "by_class"}
 PACKET_KEYS = {"sent", "received", "bytes_mean", "bytes_max", "targets_mean"}
 
 

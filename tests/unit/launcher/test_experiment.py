@@ -105,11 +105,11 @@ def test_a_file_adds_to_the_preset(tmp_path: Path) -> None:
         ('[experiment]\ncolour = "red"', r"exp.toml \[experiment\]: unknown key\(s\) 'colour'"),
         ('[settings.a]\nfusion = "magic"', r"exp.toml \[settings.a\]: fusion: must be one of gp, gp-exact, ivw, none, off"),
         ('[settings.a]\nnetem = "lossy"', r"\[settings.a\]: netem: must be one of none, paper-delay"),
-        ('[settings.a]\nnetem = { model = { delay_scale = -1 } }', r"\[settings.a\]: netem.*delay_scale"),
-        ('[settings.a]\nfleet = { defaults = { colour = 1 } }', r"\[settings.a\]: fleet.*colour"),
+        ("[settings.a]\nnetem = { model = { delay_scale = -1 } }", r"\[settings.a\]: netem.*delay_scale"),
+        ("[settings.a]\nfleet = { defaults = { colour = 1 } }", r"\[settings.a\]: fleet.*colour"),
         ('[settings.a]\nprotocol = "99"', r"\[settings.a\]: protocol: unknown evaluation protocol '99'"),
         ('[settings.a]\nfusion = "off"\nreport = "fusion"', r"\[settings.a\]: report: a run with fusion = \"off\""),
-        ('[settings.a]\nspeed = 3', r"\[settings.a\]: unknown key\(s\) 'speed'"),
+        ("[settings.a]\nspeed = 3", r"\[settings.a\]: unknown key\(s\) 'speed'"),
         ('[settings.a]\n[sweeps.s]\nsetting = "b"\nkey = "fusion"\nvalues = ["ivw"]', r"\[sweeps.s\]: setting: no setting 'b'"),
         ('[settings.a]\n[sweeps.s]\nsetting = "a"\nkey = "colour.x"\nvalues = [1]', r"\[sweeps.s\]: key: must be a dotted path"),
         ('[settings.a]\n[sweeps.s]\nsetting = "a"\nkey = "fusion"', r"\[sweeps.s\]: missing key\(s\) values"),
@@ -129,7 +129,7 @@ def test_the_cell_command_writes_its_inputs(tmp_path: Path) -> None:
     path = _write(
         tmp_path,
         '[experiment]\nscenarios = ["builtin:urban"]\n[settings.a]\nfusion = "ivw"\n'
-        'netem = { model = { delay_scale = 2.0, range_m = inf } }\nfleet = { defaults = { link = { max_packet_bytes = 800 } } }\n',
+        "netem = { model = { delay_scale = 2.0, range_m = inf } }\nfleet = { defaults = { link = { max_packet_bytes = 800 } } }\n",
     )
     (cell,) = plan_cells(load_experiment(path))
     args = cell_command(cell, tmp_path / "out")

@@ -43,6 +43,7 @@ def test_bootstrap_interval_is_reproducible_and_inside_the_range() -> None:
     first, second = mean_ci(values, "bootstrap"), mean_ci(values, "bootstrap")
     assert first == second
     mean, lo, hi, n = first
+    assert n == 5
     assert mean == pytest.approx(6.2) and 1.0 < lo < mean < hi < 16.0
 
 

@@ -1,0 +1,82 @@
+"""End to end: `launch-scenario experiment --preset paper` on a 3 s excerpt, two seeds, two cells at
+a time; interrupted (SIGINT) after its first cell finished, then resumed by the same command."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.integration.support import builtin_excerpt, launch, wait_for
+
+pytestmark = pytest.mark.integration
+
+PAPER_SETTINGS = ["no_occlusion", "individual", "fusion", "fusion_delay", "fusion_delay_drop"]
+
+
+def _finished_cells(out: Path) -> dict[str, tuple[int, bytes]]:
+    """The cells whose run completed and whose recipe was stored: metrics.json's mtime and content."""
+    finished = {}
+    for cell in sorted((out / "cells").glob("*")) if (out / "cells").is_dir() else []:
+        metrics = cell / "metrics.json"
+        if (cell / "cell.json").is_file() and metrics.is_file() and json.loads(metrics.read_text()).get("status") == "complete":
+            finished[cell.name] = (metrics.stat().st_mtime_ns, metrics.read_bytes())
+    return finished
+
+
+def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
+    scenario = builtin_excerpt(tmp_path / "urban3.npz", 3.0)
+    out = tmp_path / "experiment"
+    args = ["experiment", "--preset", "paper", "--seeds", "0-1", "--jobs", "2", "--scenario", f"file:{scenario}", "--out", str(out)]
+    args.append("--no-progress")
+    first = subprocess.Popen(
+        [sys.executable, "-m", "launcher", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True
+    )
+    try:
+        assert wait_for(lambda: bool(_finished_cells(out)) or first.poll() is not None, timeout_s=300.0)
+        first.send_signal(signal.SIGINT)
+        _, stderr = first.communicate(timeout=180)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert first.returncode == 130, stderr[-3000:]
+    assert "rerun the same command to resume" in stderr
+    finished = _finished_cells(out)
+    assert 1 <= len(finished) < 8
+    assert not (out / "experiment.json").exists()
+
+    second = launch(args, timeout_s=900.0)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert f"{len(finished)} of 8 cells already complete" in second.stderr
+    # the finished cells were kept as they were, not run again
+    assert {name: _finished_cells(out)[name] for name in finished} == finished
+    assert len(_finished_cells(out)) == 8
+    # a cell stopped mid-run was moved aside, not deleted, and run again
+    for moved in sorted((out / "unfinished").glob("*")):
+        assert moved.name.removesuffix("-1") in _finished_cells(out) and moved.name not in finished
+        if (moved / "metrics.json").is_file():
+            assert json.loads((moved / "metrics.json").read_text())["status"] != "complete"
+
+    results = json.loads((out / "experiment.json").read_text())
+    assert list(results["settings"]) == PAPER_SETTINGS and results["interval"] == "t" and results["incomplete"] == []
+    for name in PAPER_SETTINGS:
+        entry = results["settings"][name]
+        assert entry["n_seeds"] == 2
+        for metric in ("ade_m", "fde_m", "mr", "tsr_0_5"):
+            lo, hi = entry["ci95"][metric]
+            assert lo <= entry["mean"][metric] <= hi
+        assert entry["by_class"] and all(c["n_seeds"] >= 1 for c in entry["by_class"].values())
+    assert results["settings"]["no_occlusion"]["mean"]["mr"] < results["settings"]["individual"]["mean"]["mr"]
+    assert set(results["settings"]["fusion"]["by_node"]) == {"L_ego", "L_fused", "S"}
+    assert results["recovery_ratio"]["n_seeds"] + results["recovery_ratio"]["n_excluded"] == 2
+    report = (out / "report.md").read_text()
+    fusion = results["settings"]["fusion"]
+    half = (fusion["ci95"]["tsr_0_5"][1] - fusion["ci95"]["tsr_0_5"][0]) / 2
+    assert f"{fusion['mean']['tsr_0_5']:.3f} ± {half:.3f}" in report
+    for name in PAPER_SETTINGS:
+        assert f"| {name} |" in second.stdout
+    assert (out / "ade_by_step.png").stat().st_size > 0 and (out / "by_class.png").stat().st_size > 0
