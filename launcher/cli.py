@@ -177,6 +177,8 @@ def experiment(
     from launcher.experiment import ExperimentInterrupted, load_experiment, run_experiment
 
     signal.signal(signal.SIGTERM, _interrupt)
+    # a Ctrl-C stops the cells gracefully even where a parent shell left SIGINT ignored (a script's `&`)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     with input_errors_exit():
         plan = load_experiment(file, preset, scenario, seeds)
         try:

@@ -517,7 +517,7 @@ def run_cells(
 ) -> dict[str, int]:
     """Run `cells` (`jobs` at a time), each `launch-scenario run` in its own session with its output
     in out/logs/<cell>.log; returns each cell's exit status. On KeyboardInterrupt every running cell
-    gets SIGINT (a run's graceful stop) and is waited for (SIGKILL after `stop_timeout_s`), its
+    gets SIGTERM (a run's graceful stop, as Ctrl-C) and is waited for (SIGKILL after `stop_timeout_s`), its
     cell.json written, then ExperimentInterrupted is raised."""
     if jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {jobs}")
@@ -526,13 +526,14 @@ def run_cells(
     running: list[RunningCell] = []
     results: dict[str, int] = {}
 
-    def finish(item: RunningCell, rc: int) -> None:
+    def finish(item: RunningCell, rc: int, stopped: bool = False) -> None:
         item.log.close()
         run_dir = out / "cells" / item.cell.name
         if run_dir.is_dir():  # the recipe beside the run it made (also for an interrupted one: a rerun compares it)
             shutil.copyfile(out / "inputs" / item.cell.name / CELL_FILE, run_dir / CELL_FILE)
         results[item.cell.name] = rc
-        on_done(item.cell, rc)
+        if not stopped:  # a cell the interrupt stopped is neither done nor failed: a rerun runs it again
+            on_done(item.cell, rc)
 
     try:
         while pending or running:
@@ -549,7 +550,8 @@ def run_cells(
                 finish(item, int(item.process.returncode))
     except KeyboardInterrupt:
         for item in running:
-            item.process.send_signal(signal.SIGINT)
+            # SIGTERM, a run's graceful stop as Ctrl-C is: unlike SIGINT, no parent can have left it ignored
+            item.process.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + stop_timeout_s
         for item in running:
             try:
@@ -557,7 +559,7 @@ def run_cells(
             except subprocess.TimeoutExpired:
                 os.killpg(item.process.pid, signal.SIGKILL)
                 item.process.wait()
-            finish(item, int(item.process.returncode))
+            finish(item, int(item.process.returncode), stopped=True)
         raise ExperimentInterrupted(
             f"{len(running)} running cell(s) stopped, {len(cells) - len(pending) - len(running)} finished"
         ) from None
