@@ -188,6 +188,8 @@ def experiment(
             raise typer.Exit(130) from interrupted
     for line in main_table(results):
         console.print(line, markup=False, highlight=False)
+    for warning in results["warnings"]:
+        error_console.print(f"[yellow]warning:[/yellow] {warning}", highlight=False)
     if results["incomplete"]:
         error_console.print(f"[yellow]warning:[/yellow] {len(results['incomplete'])} cell(s) did not complete and are left out")
     console.print(f"results in {out}/experiment.json and {out}/report.md", markup=False, highlight=False)

@@ -578,12 +578,16 @@ def build_results(experiment: Experiment, cells: Sequence[Cell], out: Path, inte
         cell_metrics[cell.name] = metrics if status == COMPLETE else None
         cell_entries[cell.name] = {"scenario": cell.scenario, "seed": cell.seed, "settings": list(cell.settings), "status": status}
     by_setting: dict[str, dict[tuple[str, int], dict[str, Any]]] = {s.name: {} for s in experiment.settings}
+    reports = {s.name: s.report for s in experiment.settings}
+    warnings = []
     for cell in cells:
         metrics = cell_metrics[cell.name]
         for name in cell.settings:
-            if metrics is not None:
-                report = next(s.report for s in experiment.settings if s.name == name)
-                by_setting[name][(cell.scenario, cell.seed)] = sample_values(metrics, report)
+            if metrics is None:
+                continue
+            if not any(reports[name] in v.get("settings", {}) for v in metrics.get("vehicles", {}).values()):
+                warnings.append(f"{cell.name}: no vehicle has metric setting {reports[name]!r} (setting {name} reports it)")
+            by_setting[name][(cell.scenario, cell.seed)] = sample_values(metrics, reports[name])
     settings: dict[str, Any] = {}
     for setting in experiment.settings:
         samples = list(by_setting[setting.name].values())
@@ -624,6 +628,7 @@ def build_results(experiment: Experiment, cells: Sequence[Cell], out: Path, inte
     }
     results["cells"] = cell_entries
     results["incomplete"] = [name for name, entry in cell_entries.items() if entry["status"] != COMPLETE]
+    results["warnings"] = warnings
     return results
 
 
@@ -660,7 +665,8 @@ def run_experiment(
         console.print(f"{done} of {len(cells)} cells already complete in {out}: kept", highlight=False)
     columns = (TextColumn("cells"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn())
     failed: list[str] = []
-    with Progress(*columns, console=console, disable=not show_progress) as progress:
+    # the time left from every cell this session finished (rich's default looks back 30 s only: less than a cell)
+    with Progress(*columns, console=console, disable=not show_progress, speed_estimate_period=7 * 24 * 3600.0) as progress:
         task = progress.add_task("cells", total=len(cells), completed=done)
 
         def on_done(cell: Cell, rc: int) -> None:

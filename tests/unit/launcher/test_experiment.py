@@ -220,3 +220,30 @@ def test_build_results_recovery_ratio_and_incomplete_cells(tmp_path: Path) -> No
     assert results["recovery_ratio"]["per_seed"] == [0.0, 0.0, None]
     assert results["recovery_ratio"]["n_excluded"] == 1 and results["recovery_ratio"]["mean"] == 0.0
     assert results["settings"]["fusion"]["by_class"]["car"]["mean"]["tsr_0_5"] == pytest.approx(0.5)
+    assert results["warnings"] == []
+
+
+def test_a_sweep_gets_its_table_and_plot(tmp_path: Path) -> None:
+    data = {
+        "experiment": {"scenarios": ["builtin:urban"], "seeds": "0-1"},
+        "settings": {"ivw": {"fusion": "ivw", "netem": "paper-delay"}, "odd": {"fusion": "ivw", "report": "fusion_x"}},
+        "sweeps": {"delay_scale": {"setting": "ivw", "key": "netem.model.delay_scale", "values": [0.5, 2.0]}},
+    }
+    experiment = parse_experiment(data, "test")
+    cells = plan_cells(experiment)
+    for cell in cells:
+        netem = cell.recipe.get("netem")
+        scale = netem["model"].get("delay_scale") if isinstance(netem, dict) else None
+        tsr = 0.7 - 0.1 * scale if scale is not None else 0.6
+        _fake_cell(tmp_path, cell, tsr=tsr + 0.01 * cell.seed)
+    results = build_results(experiment, cells, tmp_path)
+    from launcher.evaluation.experiment_report import render_report, sweep_plot_file, write_experiment_report
+
+    assert results["sweeps"]["delay_scale"]["settings"] == ["delay_scale=0.5", "delay_scale=2"]
+    assert results["settings"]["delay_scale=2"]["mean"]["tsr_0_5"] == pytest.approx(0.555)  # two vehicles, two seeds
+    assert results["warnings"] == [f"{cells[1].name}: no vehicle has metric setting 'fusion_x' (setting odd reports it)"] + [
+        f"{cells[5].name}: no vehicle has metric setting 'fusion_x' (setting odd reports it)"
+    ]
+    write_experiment_report(results, tmp_path)
+    assert "| 0.5 | 0.295 ± 0.064 |" in render_report(results)  # ADE per seed 0.30, 0.29
+    assert (tmp_path / sweep_plot_file("delay_scale")).stat().st_size > 10_000
