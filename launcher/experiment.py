@@ -487,13 +487,17 @@ def cell_state(cell: Cell, out: Path) -> str:
 
 
 def move_aside(run_dir: Path, out: Path) -> Path:
-    """Move an unfinished cell's directory to out/unfinished/<cell>-<k> (kept for inspection, never deleted)."""
+    """Move an unfinished cell's directory to out/unfinished/<cell>-<k> and its log beside it (kept for
+    inspection, never deleted)."""
     target_dir = out / "unfinished"
     target_dir.mkdir(parents=True, exist_ok=True)
     k = 1
     while (target := target_dir / f"{run_dir.name}-{k}").exists():
         k += 1
     shutil.move(str(run_dir), str(target))
+    log = out / "logs" / f"{run_dir.name}.log"
+    if log.is_file():  # the experiment's log of that attempt goes with it
+        shutil.move(str(log), str(target_dir / f"{target.name}.log"))
     return target
 
 

@@ -183,6 +183,8 @@ def test_a_rerun_keeps_complete_cells_and_moves_unfinished_ones_aside(tmp_path: 
     complete = [_fake_cell(tmp_path, cell, tsr=0.4 + 0.05 * k) for k, cell in enumerate(cells[:6])]
     before = {path: (path / "metrics.json").stat().st_mtime_ns for path in complete}
     _fake_cell(tmp_path, cells[6], status="interrupted")
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / f"{cells[6].name}.log").write_text("stopped\n")
     ran: list[str] = []
 
     def fake_run_cells(todo: list[Cell], out: Path, jobs: int, on_done: Any) -> dict[str, int]:
@@ -198,6 +200,7 @@ def test_a_rerun_keeps_complete_cells_and_moves_unfinished_ones_aside(tmp_path: 
     assert {path: (path / "metrics.json").stat().st_mtime_ns for path in complete} == before
     aside = tmp_path / "unfinished" / f"{cells[6].name}-1"
     assert json.loads((aside / "metrics.json").read_text())["status"] == "interrupted"
+    assert (tmp_path / "unfinished" / f"{cells[6].name}-1.log").read_text() == "stopped\n"
     assert set(results["settings"]) == {"no_occlusion", "individual", "fusion", "fusion_delay", "fusion_delay_drop"}
     assert all(entry["n_seeds"] == 2 for entry in results["settings"].values()) and results["incomplete"] == []
     stored = json.loads((tmp_path / "experiment.json").read_text())
