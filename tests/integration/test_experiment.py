@@ -56,7 +56,7 @@ def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
     assert {name: _finished_cells(out)[name] for name in finished} == finished
     assert len(_finished_cells(out)) == 8
     # a cell stopped mid-run was moved aside, not deleted, and run again
-    for moved in sorted((out / "unfinished").glob("*")):
+    for moved in sorted(path for path in (out / "unfinished").glob("*") if path.is_dir()):
         assert moved.name.removesuffix("-1") in _finished_cells(out) and moved.name not in finished
         if (moved / "metrics.json").is_file():
             assert json.loads((moved / "metrics.json").read_text())["status"] != "complete"
