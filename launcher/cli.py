@@ -166,6 +166,9 @@ def experiment(
     jobs: int = typer.Option(1, "--jobs", help="Cells (runs) at a time; each run is one process per vehicle."),
     interval: str = typer.Option("t", "--interval", help="95 % interval over seeds: t (Student's t) or bootstrap (percentile)."),
     out: Path = typer.Option(..., "--out", help="Experiment directory; rerun the same command on it to resume."),
+    startup_timeout_s: float = typer.Option(
+        120.0, "--startup-timeout", help="Seconds every process of a cell gets to come up (cells share the machine)."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar (cells done, time left)."),
 ) -> None:
     """Run a matrix of scenarios x seeds x settings (each cell a normal run in OUT/cells/) and aggregate
@@ -182,7 +185,8 @@ def experiment(
     with input_errors_exit():
         plan = load_experiment(file, preset, scenario, seeds)
         try:
-            results = run_experiment(plan, out, jobs, interval, error_console, progress and error_console.is_terminal)
+            show = progress and error_console.is_terminal
+            results = run_experiment(plan, out, jobs, interval, error_console, show, startup_timeout_s)
         except ExperimentInterrupted as interrupted:
             error_console.print(f"[yellow]interrupted[/yellow]: {interrupted}; rerun the same command to resume")
             raise typer.Exit(130) from interrupted
@@ -191,7 +195,10 @@ def experiment(
     for warning in results["warnings"]:
         error_console.print(f"[yellow]warning:[/yellow] {warning}", highlight=False)
     if results["incomplete"]:
-        error_console.print(f"[yellow]warning:[/yellow] {len(results['incomplete'])} cell(s) did not complete and are left out")
+        error_console.print(
+            f"[yellow]warning:[/yellow] {len(results['incomplete'])} cell(s) did not complete and are left out; "
+            "rerun the same command to run them again"
+        )
     console.print(f"results in {out}/experiment.json and {out}/report.md", markup=False, highlight=False)
 
 

@@ -78,6 +78,8 @@ CELL_FILE = "cell.json"
 EXPERIMENT_FILE = "experiment.json"
 REPORT_FILE = "report.md"
 COMPLETE = "complete"
+# runs share the machine with --jobs - 1 others, so their processes come up slower than a lone run's
+DEFAULT_STARTUP_TIMEOUT_S = 120.0
 # the keys of a setting table (and, but for `report`, of the [experiment] table's run defaults)
 RUN_KEYS = ("mode", "fusion", "netem", "detector", "phases", "protocol", "fleet", "scenario_options")
 SETTING_KEYS = (*RUN_KEYS, "report")
@@ -432,14 +434,16 @@ def to_toml(table: Mapping[str, Any]) -> str:
     return "".join(f"{json.dumps(str(key))} = {_toml_value(value)}\n" for key, value in table.items())
 
 
-def cell_command(cell: Cell, out: Path) -> list[str]:
+def cell_command(cell: Cell, out: Path, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S) -> list[str]:
     """The `launch-scenario run` command of `cell` (run directory out/cells/<cell>), writing its
-    fleet file and channel profile under out/inputs/<cell>/."""
+    fleet file and channel profile under out/inputs/<cell>/. startup_timeout_s: --startup-timeout,
+    not part of the recipe (it changes no result)."""
     inputs = out / "inputs" / cell.name
     inputs.mkdir(parents=True, exist_ok=True)
     recipe = cell.recipe
     args = [sys.executable, "-m", "launcher", "run", "--scenario", cell.scenario, "--seed", str(cell.seed)]
     args += ["--mode", recipe.get("mode", RunMode.LOCKSTEP.value), "--out", str(out / "cells" / cell.name), "--no-progress"]
+    args += ["--startup-timeout", f"{startup_timeout_s:g}"]
     for key in ("fusion", "detector", "phases", "protocol"):
         if key in recipe:
             args += [f"--{key}", str(recipe[key])]
@@ -518,6 +522,7 @@ def run_cells(
     jobs: int,
     on_done: Callable[[Cell, int], None] = lambda cell, rc: None,
     stop_timeout_s: float = 120.0,
+    startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
 ) -> dict[str, int]:
     """Run `cells` (`jobs` at a time), each `launch-scenario run` in its own session with its output
     in out/logs/<cell>.log; returns each cell's exit status. On KeyboardInterrupt every running cell
@@ -543,7 +548,7 @@ def run_cells(
         while pending or running:
             while pending and len(running) < jobs:
                 cell = pending.pop(0)
-                args = cell_command(cell, out)
+                args = cell_command(cell, out, startup_timeout_s)
                 log = (out / "logs" / f"{cell.name}.log").open("wb")
                 # its own session: a terminal's Ctrl-C reaches the experiment only, which stops the cells itself
                 process = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
@@ -643,6 +648,7 @@ def run_experiment(
     interval: str = "t",
     console: Any = None,
     show_progress: bool = True,
+    startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
 ) -> dict[str, Any]:
     """Run the experiment's cells not yet complete in `out` and aggregate all of them: experiment.json,
     report.md and the plots. ExperimentInterrupted on Ctrl-C (finished cells kept; rerun to resume)."""
@@ -680,7 +686,7 @@ def run_experiment(
                 console.print(f"[yellow]cell {cell.name}[/yellow]: exit {rc}, status {status}; see {out / 'logs' / (cell.name + '.log')}")
             progress.advance(task)
 
-        run_cells(todo, out, jobs, on_done)
+        run_cells(todo, out, jobs, on_done, startup_timeout_s=startup_timeout_s)
     results = build_results(experiment, cells, out, interval)
     (out / EXPERIMENT_FILE).write_text(json.dumps(results, indent=2))
     write_experiment_report(results, out)

@@ -28,6 +28,10 @@ def _finished_cells(out: Path) -> dict[str, tuple[int, bytes]]:
     return finished
 
 
+def _started_cells(out: Path) -> list[str]:
+    return [cell.name for cell in (out / "cells").glob("*") if not (cell / "metrics.json").exists()] if (out / "cells").is_dir() else []
+
+
 def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
     scenario = builtin_excerpt(tmp_path / "urban3.npz", 3.0)
     out = tmp_path / "experiment"
@@ -37,7 +41,8 @@ def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
         [sys.executable, "-m", "launcher", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True
     )
     try:
-        assert wait_for(lambda: bool(_finished_cells(out)) or first.poll() is not None, timeout_s=300.0)
+        # interrupt once a cell finished and a later one has started (its run directory exists, no metrics yet)
+        assert wait_for(lambda: (bool(_finished_cells(out)) and bool(_started_cells(out))) or first.poll() is not None, timeout_s=300.0)
         first.send_signal(signal.SIGINT)
         _, stderr = first.communicate(timeout=180)
     finally:
@@ -46,7 +51,8 @@ def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
     assert first.returncode == 130, stderr[-3000:]
     assert "rerun the same command to resume" in stderr
     finished = _finished_cells(out)
-    assert 1 <= len(finished) < 8
+    stopped = _started_cells(out)
+    assert 1 <= len(finished) < 8 and stopped
     assert not (out / "experiment.json").exists()
 
     second = launch(args, timeout_s=900.0)
@@ -56,7 +62,9 @@ def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
     assert {name: _finished_cells(out)[name] for name in finished} == finished
     assert len(_finished_cells(out)) == 8
     # a cell stopped mid-run was moved aside, not deleted, and run again
-    for moved in sorted(path for path in (out / "unfinished").glob("*") if path.is_dir()):
+    moved_aside = sorted(path for path in (out / "unfinished").glob("*") if path.is_dir())
+    assert [path.name for path in moved_aside] == sorted(f"{name}-1" for name in stopped)
+    for moved in moved_aside:
         assert moved.name.removesuffix("-1") in _finished_cells(out) and moved.name not in finished
         if (moved / "metrics.json").is_file():
             assert json.loads((moved / "metrics.json").read_text())["status"] != "complete"

@@ -134,6 +134,7 @@ def test_the_cell_command_writes_its_inputs(tmp_path: Path) -> None:
     (cell,) = plan_cells(load_experiment(path))
     args = cell_command(cell, tmp_path / "out")
     inputs = tmp_path / "out" / "inputs" / cell.name
+    assert args[args.index("--startup-timeout") + 1] == "120"
     assert args[args.index("--fusion") + 1] == "ivw" and args[args.index("--out") + 1] == str(tmp_path / "out" / "cells" / cell.name)
     assert tomllib.loads((inputs / "profile.toml").read_text())["model"] == {"delay_scale": 2.0, "range_m": float("inf")}
     assert tomllib.loads((inputs / "fleet.toml").read_text()) == {"defaults": {"link": {"max_packet_bytes": 800}}}
@@ -187,7 +188,7 @@ def test_a_rerun_keeps_complete_cells_and_moves_unfinished_ones_aside(tmp_path: 
     (tmp_path / "logs" / f"{cells[6].name}.log").write_text("stopped\n")
     ran: list[str] = []
 
-    def fake_run_cells(todo: list[Cell], out: Path, jobs: int, on_done: Any) -> dict[str, int]:
+    def fake_run_cells(todo: list[Cell], out: Path, jobs: int, on_done: Any, startup_timeout_s: float) -> dict[str, int]:
         for cell in todo:
             ran.append(cell.name)
             _fake_cell(out, cell, tsr=0.6)
