@@ -68,6 +68,9 @@ def run(
     ),
     iou_threshold: float = typer.Option(0.5, "--iou-threshold", help="BEV IoU needed to match a forecast box to a ground-truth box."),
     startup_timeout_s: float = typer.Option(30.0, "--startup-timeout", help="Seconds every process gets to come up."),
+    tick_timeout_s: float = typer.Option(
+        30.0, "--tick-timeout", help="Lockstep: seconds to wait for every vehicle's acknowledgement of a step (more on a loaded machine)."
+    ),
     on_failure: FailurePolicy = typer.Option(
         FailurePolicy.CONTINUE,
         "--on-failure",
@@ -124,6 +127,7 @@ def run(
                 fusion_method=fusion.value if fusion is not None else None,
                 phases=phases.value if phases is not None else None,
                 startup_timeout_s=startup_timeout_s,
+                tick_timeout_s=tick_timeout_s,
                 evaluation=EvaluationConfig(iou_threshold=iou_threshold),
                 show_progress=progress,
                 on_failure=on_failure,

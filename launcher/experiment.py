@@ -436,14 +436,15 @@ def to_toml(table: Mapping[str, Any]) -> str:
 
 def cell_command(cell: Cell, out: Path, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S) -> list[str]:
     """The `launch-scenario run` command of `cell` (run directory out/cells/<cell>), writing its
-    fleet file and channel profile under out/inputs/<cell>/. startup_timeout_s: --startup-timeout,
-    not part of the recipe (it changes no result)."""
+    fleet file and channel profile under out/inputs/<cell>/. startup_timeout_s: --startup-timeout
+    and --tick-timeout, not part of the recipe (they change no result)."""
     inputs = out / "inputs" / cell.name
     inputs.mkdir(parents=True, exist_ok=True)
     recipe = cell.recipe
     args = [sys.executable, "-m", "launcher", "run", "--scenario", cell.scenario, "--seed", str(cell.seed)]
     args += ["--mode", recipe.get("mode", RunMode.LOCKSTEP.value), "--out", str(out / "cells" / cell.name), "--no-progress"]
-    args += ["--startup-timeout", f"{startup_timeout_s:g}"]
+    # cells share the machine: a step's acknowledgements may take as long as a start-up
+    args += ["--startup-timeout", f"{startup_timeout_s:g}", "--tick-timeout", f"{startup_timeout_s:g}"]
     for key in ("fusion", "detector", "phases", "protocol"):
         if key in recipe:
             args += [f"--{key}", str(recipe[key])]
