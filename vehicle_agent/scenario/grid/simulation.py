@@ -31,6 +31,7 @@ from vehicle_agent.scenario.urban.traffic import (
     _corridor_pairs,
     _crossing_allowed,
     _crosswalk_busy,
+    _enter_queue_head,
     _idm_accel,
     _idm_ratio,
     _people_on_path_gaps,
@@ -258,20 +259,8 @@ class _GridSimulation:
         for e, queue in enumerate(queues):
             if not queue or plan.spawn_time_s[queue[0]] > t_s + 1e-9:
                 continue
-            j = queue[0]
             on_link = active[(self.entry[active] == e) & (s[active] < first_link_m[active])]
-            gap_m, lead_v = math.inf, math.inf
-            if on_link.size:
-                last = on_link[np.argmin(s[on_link])]
-                gap_m = s[last] - 0.5 * plan.size_m[last, 0] - 0.5 * plan.size_m[j, 0]
-                lead_v = v[last]
-            if gap_m < self.traffic.min_spawn_gap_m:
-                continue
-            safe_v = max(0.0, (gap_m - plan.min_gap_m[j]) / plan.time_headway_s[j])
-            v[j] = min(plan.desired_speed_mps[j], safe_v, lead_v + 1.0)
-            s[j] = 0.0
-            status[j] = 1
-            queue.pop(0)
+            _enter_queue_head(queue, on_link, plan, self.traffic, s, v, status)
 
     def _control_vehicles(
         self,

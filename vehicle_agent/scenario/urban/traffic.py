@@ -206,6 +206,33 @@ def _sidewalk_leader_gaps(
     return np.where(ahead, lon - 0.5 * (length[:, None] + length[None, :]), np.inf)
 
 
+def _enter_queue_head(
+    queue: list[int],
+    on_road: NDArrayInt,
+    plan: _AgentPlan,
+    traffic: TrafficConfig,
+    s: NDArrayFloat,
+    v: NDArrayFloat,
+    status: npt.NDArray[np.int8],
+) -> None:
+    """Enter the due vehicle at the head of `queue` at its road's start (s = 0) if the last of the
+    vehicles `on_road` (active, on the same entry) leaves room, at a speed that keeps a safe
+    headway behind it; else it waits."""
+    j = queue[0]
+    gap_m, lead_v = math.inf, math.inf
+    if on_road.size:
+        last = on_road[np.argmin(s[on_road])]
+        gap_m = s[last] - 0.5 * plan.size_m[last, 0] - 0.5 * plan.size_m[j, 0]
+        lead_v = v[last]
+    if gap_m < traffic.min_spawn_gap_m:
+        return
+    safe_v = max(0.0, (gap_m - plan.min_gap_m[j]) / plan.time_headway_s[j])
+    v[j] = min(plan.desired_speed_mps[j], safe_v, lead_v + 1.0)
+    s[j] = 0.0
+    status[j] = 1
+    queue.pop(0)
+
+
 def _advance(v: NDArrayFloat, accel: NDArrayFloat, dt: float, gap_min: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
     """(ds, v_new) of a ballistic step; the cap on the step keeps boxes from interpenetrating."""
     v_new = v + accel * dt
@@ -356,20 +383,7 @@ class _UrbanSimulation:
         for k, queue in enumerate(queues):
             if not queue or plan.spawn_time_s[queue[0]] > t_s + 1e-9:
                 continue
-            j = queue[0]
-            on_road = active[self.meta.approach[plan.path[active]] == k]
-            gap_m, lead_v = math.inf, math.inf
-            if on_road.size:
-                last = on_road[np.argmin(s[on_road])]
-                gap_m = s[last] - 0.5 * plan.size_m[last, 0] - 0.5 * plan.size_m[j, 0]
-                lead_v = v[last]
-            if gap_m < self.traffic.min_spawn_gap_m:
-                continue
-            safe_v = max(0.0, (gap_m - plan.min_gap_m[j]) / plan.time_headway_s[j])
-            v[j] = min(plan.desired_speed_mps[j], safe_v, lead_v + 1.0)
-            s[j] = 0.0
-            status[j] = 1
-            queue.pop(0)
+            _enter_queue_head(queue, active[self.meta.approach[plan.path[active]] == k], plan, self.traffic, s, v, status)
 
     def _control_vehicles(
         self,
