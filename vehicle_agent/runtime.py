@@ -168,7 +168,18 @@ def own_certificate(config: AgentConfig, signer: PacketSigner) -> tuple[Certific
 
 
 def peak_rss_mb() -> float:
-    """This process's peak resident set size so far, in MB (Linux reports ru_maxrss in KiB)."""
+    """This process's own peak resident set size so far, in MB.
+
+    Linux's VmHWM, not ru_maxrss: ru_maxrss keeps the high-water mark of the process before its
+    exec, so an agent the launcher forked reported the launcher's footprint (every agent of a run
+    the same ~280 MB, whatever it imported). ru_maxrss (KiB on Linux) where /proc is not there."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except (OSError, ValueError, IndexError):
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 

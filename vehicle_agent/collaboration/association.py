@@ -13,8 +13,8 @@ import math
 
 import numpy as np
 from numba import njit
-from scipy.optimize import linear_sum_assignment
 
+from vehicle_agent.assignment import linear_sum_assignment
 from vehicle_agent.compiled import kernel_array
 from vehicle_agent.config import AssociationGate
 from vehicle_agent.typing import NDArrayFloat, NDArrayInt

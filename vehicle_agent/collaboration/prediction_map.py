@@ -22,8 +22,8 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 from numba import njit
-from scipy.optimize import linear_sum_assignment
 
+from vehicle_agent.assignment import linear_sum_assignment
 from vehicle_agent.collaboration.alignment import AlignedShares
 from vehicle_agent.collaboration.association import associate
 from vehicle_agent.collaboration.fusion import PooledSamples

@@ -27,8 +27,8 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from vehicle_agent.assignment import linear_sum_assignment
 from vehicle_agent.config import TrackerConfig
 from vehicle_agent.perception.detections import Detections
 from vehicle_agent.perception.tracker import TrackBank, coast_tracks, correct_tracks, new_tracks, predict_tracks, record_history

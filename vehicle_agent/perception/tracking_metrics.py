@@ -25,8 +25,8 @@ import dataclasses
 from typing import Any
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from vehicle_agent.assignment import linear_sum_assignment
 from vehicle_agent.scenario.model import Scenario, SceneState
 from vehicle_agent.typing import NDArrayFloat, NDArrayInt
 
