@@ -113,7 +113,11 @@ def warm_up(steps: Iterable[str] = ALL_STEPS) -> None:
             raise ValueError(f"unknown warm-up step {step!r}; known: {sorted(STEP_MODULES)}")
     if not wanted:
         return
-    with compile_lock():
+    from vehicle_agent import scipy_parts
+
+    # numba's CPU target set-up (on the first kernel loaded) imports scipy.linalg.cython_blas: this
+    # one extension, not scipy.linalg's __init__ with it (~26 MB less per agent)
+    with scipy_parts.cython_blas_alone(), compile_lock():
         for step in wanted:
             if step not in _STEPS:
                 importlib.import_module(STEP_MODULES[step])

@@ -3,7 +3,9 @@
 Two parts, per configuration (Kalman agent with fusion on, Kalman agent with fusion off, LSTM
 agent):
 1. import RSS: a fresh interpreter imports the agent's modules group by group, in the order the
-   agent does, and prints the peak RSS (VmHWM) after each group and what it added;
+   agent does, then loads the compiled kernels the configuration uses (from numba's cache: run
+   once before, so that nothing compiles), and prints the peak RSS (VmHWM) after each group and
+   what it added;
 2. run RSS: a short lockstep run of the built-in scene (its first `--seconds`) with real processes,
    and each agent's peak RSS as its metrics.json reports it (`rss_mb`).
 Usage: python tests/benchmarks/bench_agent_memory.py [--seconds 3] [--skip-run]
@@ -37,12 +39,16 @@ import importlib, json, sys
 def hwm_mb():
     with open("/proc/self/status") as f:
         return next(int(l.split()[1]) for l in f if l.startswith("VmHWM:")) / 1024.0
-groups = json.loads(sys.argv[1])
+groups, steps = json.loads(sys.argv[1]), json.loads(sys.argv[3])
 rows = [["interpreter", hwm_mb()]]
 for name, modules in groups.items():
     for module in modules:
         importlib.import_module(module)
     rows.append([name, hwm_mb()])
+from vehicle_agent import compiled
+for step in steps:
+    compiled.warm_up([step])
+    rows.append([f"kernels: {step}", hwm_mb()])
 heavy = [m for m in json.loads(sys.argv[2]) if m in sys.modules]
 print(json.dumps({"rows": rows, "heavy": heavy}))
 """
@@ -54,9 +60,9 @@ CONFIGS = {
 }
 
 
-def import_rss(learned: bool) -> dict[str, object]:
+def import_rss(learned: bool, steps: list[str]) -> dict[str, object]:
     groups = GROUPS | (LEARNED_GROUP if learned else {})
-    cmd = [sys.executable, "-P", "-c", _PROBE, json.dumps(groups), json.dumps(HEAVY)]
+    cmd = [sys.executable, "-P", "-c", _PROBE, json.dumps(groups), json.dumps(HEAVY), json.dumps(steps)]
     return json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)  # type: ignore[no-any-return]
 
 
@@ -82,9 +88,10 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=3.0, help="length of the built-in excerpt each run plays")
     parser.add_argument("--skip-run", action="store_true", help="only the import part")
     args = parser.parse_args()
-    for learned in (False, True):
-        probe = import_rss(learned)
-        print(f"\nimport RSS ({'learned predictor' if learned else 'Kalman predictor'}), MB:")
+    for label, (fusion, predictor) in CONFIGS.items():
+        steps = ["codec"] + (["collaboration", "gp-fusion"] if fusion != "off" else [])
+        probe = import_rss(predictor is not None, steps)
+        print(f"\nimport RSS ({label}), MB:")
         previous = 0.0
         for name, mb in probe["rows"]:  # type: ignore[attr-defined]
             print(f"  {name:32s} {mb:7.1f}  (+{mb - previous:5.1f})")

@@ -30,7 +30,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("vehicle_agent.scenario",),
     ("netem",),
     ("vehicle_agent",),  # the package face (vehicle_agent/__init__.py): sets numba's cache from `compiled`
-    ("vehicle_agent.transport", "vehicle_agent.process", "vehicle_agent.compiled"),
+    ("vehicle_agent.transport", "vehicle_agent.process", "vehicle_agent.compiled", "vehicle_agent.scipy_parts"),
     ("vehicle_agent.config",),
     ("vehicle_agent.typing",),
 )

@@ -14,9 +14,9 @@ import math
 import numpy as np
 from numba import njit
 
-from vehicle_agent.assignment import linear_sum_assignment
 from vehicle_agent.compiled import kernel_array
 from vehicle_agent.config import AssociationGate
+from vehicle_agent.scipy_parts import linear_sum_assignment
 from vehicle_agent.typing import NDArrayFloat, NDArrayInt
 
 _FORBIDDEN = 1e9

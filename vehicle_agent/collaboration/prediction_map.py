@@ -23,13 +23,13 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-from vehicle_agent.assignment import linear_sum_assignment
 from vehicle_agent.collaboration.alignment import AlignedShares
 from vehicle_agent.collaboration.association import associate
 from vehicle_agent.collaboration.fusion import PooledSamples
 from vehicle_agent.compiled import kernel_array
 from vehicle_agent.config import MapConfig
 from vehicle_agent.prediction.forecast import ForecastSet
+from vehicle_agent.scipy_parts import linear_sum_assignment
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 NO_TRACK = -1  # track_id of S nodes that no local track has claimed

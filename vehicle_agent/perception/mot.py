@@ -28,11 +28,11 @@ import dataclasses
 
 import numpy as np
 
-from vehicle_agent.assignment import linear_sum_assignment
 from vehicle_agent.config import TrackerConfig
 from vehicle_agent.perception.detections import Detections
 from vehicle_agent.perception.tracker import TrackBank, coast_tracks, correct_tracks, new_tracks, predict_tracks, record_history
 from vehicle_agent.scenario.model import NS_PER_S, ObjectClass
+from vehicle_agent.scipy_parts import linear_sum_assignment
 from vehicle_agent.typing import NDArrayBool, NDArrayFloat, NDArrayInt
 
 VRU_CLASSES = np.array([ObjectClass.CYCLIST, ObjectClass.PEDESTRIAN], dtype=np.int64)

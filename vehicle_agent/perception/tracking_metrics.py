@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from vehicle_agent.assignment import linear_sum_assignment
 from vehicle_agent.scenario.model import Scenario, SceneState
+from vehicle_agent.scipy_parts import linear_sum_assignment
 from vehicle_agent.typing import NDArrayFloat, NDArrayInt
 
 MATCH_THRESHOLD_M = 2.0
