@@ -25,9 +25,9 @@ import dataclasses
 from typing import Any
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from vehicle_agent.scenario.model import Scenario, SceneState
+from vehicle_agent.scipy_parts import linear_sum_assignment
 from vehicle_agent.typing import NDArrayFloat, NDArrayInt
 
 MATCH_THRESHOLD_M = 2.0
