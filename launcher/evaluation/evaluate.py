@@ -29,6 +29,7 @@ from launcher.evaluation.metrics import (
     aggregate,
     coverage_counts,
     greedy_match,
+    grouped_timestamp_metrics,
     timestamp_metrics,
 )
 from vehicle_agent.scenario.model import NS_PER_S, ObjectClass, Scenario
@@ -202,14 +203,8 @@ def _class_metrics(
     """The timestamp metrics over the ground truth of each object class present (by lower-case
     class name): the matching stays the one over all classes, so a class's MR is the share of its
     ground truth that no forecast matched and its TSR has that class's ground truth as denominator."""
-    out = {}
-    for value in np.unique(gt_class):
-        rows = np.flatnonzero(gt_class == value)
-        metrics = timestamp_metrics(gt_future[rows], mean_xy, match[rows], config.tsr_threshold_m)
-        if var_xy is not None:
-            metrics = _with_coverage(metrics, coverage_counts(gt_future[rows], mean_xy, var_xy, match[rows]))
-        out[ObjectClass(int(value)).name.lower()] = metrics
-    return out
+    by_class = grouped_timestamp_metrics(gt_future, mean_xy, match, gt_class, config.tsr_threshold_m, var_xy)
+    return {ObjectClass(value).name.lower(): metrics for value, metrics in by_class.items()}
 
 
 def evaluate_forecast_records(

@@ -227,6 +227,61 @@ def timestamp_metrics(
     return TimestampMetrics(ade_m=ade_m, fde_m=fde_m, mr=mr, tsr=tsr, n_gt=num_gt, n_matched=num_matched, error_by_step_m=error_by_step_m)
 
 
+def grouped_timestamp_metrics(
+    gt_future_xy: NDArrayFloat,
+    forecast_future_xy: NDArrayFloat,
+    match: NDArrayInt,
+    group: NDArrayInt,
+    tsr_threshold_m: float = TSR_THRESHOLD_M,
+    forecast_var_xy: NDArrayFloat | None = None,
+) -> dict[int, TimestampMetrics]:
+    """`timestamp_metrics` (with `coverage_counts` where variances are given) over the ground truth
+    of each group value present, in one vectorized pass: the same numbers as calling them on each
+    group's rows (the matching stays the one over all groups), for ground truth valid at every
+    step (the evaluation scores only such targets). group: (G,) int labels, e.g. object classes."""
+    gt_xy = np.asarray(gt_future_xy, dtype=np.float64)
+    forecast_xy = np.asarray(forecast_future_xy, dtype=np.float64)
+    num_gt, horizon = gt_xy.shape[:2]
+    match = _validate_match(match, num_gt, forecast_xy.shape[0])
+    labels, group_of_row = np.unique(np.asarray(group), return_inverse=True)
+    group_of_row = group_of_row.reshape(-1)
+    n_groups = labels.size
+    is_matched = match != UNMATCHED
+    rows = np.flatnonzero(is_matched)
+    diff = forecast_xy[match[rows]] - gt_xy[rows]  # (K, T, 2)
+    error_m = np.linalg.norm(diff, axis=-1)  # (K, T)
+    in_group = group_of_row[rows]
+    n_gt = np.bincount(group_of_row, minlength=n_groups)
+    n_matched = np.bincount(in_group, minlength=n_groups)
+    step_sums = np.zeros((n_groups, horizon))
+    np.add.at(step_sums, in_group, error_m)
+    final_sum = np.bincount(in_group, weights=error_m[:, -1], minlength=n_groups) if rows.size else np.zeros(n_groups)
+    successes = np.bincount(in_group[error_m[:, -1] <= tsr_threshold_m], minlength=n_groups) if rows.size else np.zeros(n_groups)
+    in_1 = in_2 = np.zeros(n_groups, dtype=np.int64)
+    if forecast_var_xy is not None and rows.size:
+        var = np.maximum(np.asarray(forecast_var_xy, dtype=np.float64)[match[rows]], 1e-12)
+        m2 = np.sum(diff * diff / var, axis=-1)  # (K, T)
+        in_1 = np.bincount(in_group, weights=np.count_nonzero(m2 <= 1.0, axis=1), minlength=n_groups).astype(np.int64)
+        in_2 = np.bincount(in_group, weights=np.count_nonzero(m2 <= 4.0, axis=1), minlength=n_groups).astype(np.int64)
+    out = {}
+    for g, label in enumerate(labels.tolist()):
+        k = int(n_matched[g])
+        scored = k * horizon if forecast_var_xy is not None else 0
+        out[int(label)] = TimestampMetrics(
+            ade_m=float(step_sums[g].sum() / (k * horizon)) if k else math.nan,
+            fde_m=float(final_sum[g] / k) if k else math.nan,
+            mr=(int(n_gt[g]) - k) / int(n_gt[g]),
+            tsr=int(successes[g]) / int(n_gt[g]),
+            n_gt=int(n_gt[g]),
+            n_matched=k,
+            n_steps_scored=scored,
+            n_in_1_sigma=int(in_1[g]),
+            n_in_2_sigma=int(in_2[g]),
+            error_by_step_m=step_sums[g] / k if k else np.full(horizon, math.nan),
+        )
+    return out
+
+
 def _json_float(value: float) -> float | None:
     return None if math.isnan(value) else round(value, _JSON_DECIMALS)
 

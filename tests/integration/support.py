@@ -118,10 +118,11 @@ def launch_killing_collector(args: list[str], out: Path, after_bytes: int = 2_00
     return subprocess.CompletedProcess(command, run.returncode, stdout, stderr)
 
 
-def builtin_excerpt(path: Path, seconds: float, seed: int = 0) -> Path:
-    """The first `seconds` of the default scenario (builtin:urban with `seed`) as a scenario file:
-    for the runs that test processes, which need the scene's traffic but not all 25 s of it."""
-    full = resolve_scenario("builtin:urban", seed)
+def builtin_excerpt(path: Path, seconds: float, seed: int = 0, n_ivs: int = 4) -> Path:
+    """The first `seconds` of the default scenario (builtin:urban with `seed` and `n_ivs` IVs) as a
+    scenario file: for the runs that test processes, which need the scene's traffic but not all
+    25 s of it (nor always four vehicles)."""
+    full = resolve_scenario(f"builtin:urban?ivs={n_ivs}", seed)
     n = int(round(seconds / full.dt_s)) + 1
     frames = slice(0, n)
     excerpt = dataclasses.replace(

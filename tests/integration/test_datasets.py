@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from launcher.scenarios import convert_scenario
 from tests.integration.support import launch, launch_concurrently, read_metrics
 from tests.unit.vehicle_agent.scenario.raw_deepaccident import write_deepaccident_fixture
 from tests.unit.vehicle_agent.scenario.raw_opv2v import write_opv2v_fixture, write_v2v4real_fixture
@@ -39,7 +40,7 @@ class DatasetRun:
     out: Path
     result: subprocess.CompletedProcess[str]
     converted: Path
-    convert_result: subprocess.CompletedProcess[str]
+    convert_result: Scenario
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +53,8 @@ def dataset_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, DatasetR
     outs = {name: root / f"run_{name}" for name in specs}
     results = launch_concurrently([[*command, "--scenario", spec, "--out", str(outs[name])] for name, spec in specs.items()])
     converted = {name: root / f"{name}.npz" for name in specs}
-    converts = {name: launch(["convert", spec, str(converted[name])]) for name, spec in specs.items()}
+    # `convert` as the command line does it, in this process (its CLI is tested with the real excerpts)
+    converts = {name: convert_scenario(spec, converted[name]) for name, spec in specs.items()}
     return {
         name: DatasetRun(specs[name], outs[name], result, converted[name], converts[name])
         for name, result in zip(specs, results, strict=True)
@@ -83,7 +85,7 @@ def test_each_dataset_runs_as_a_fleet_that_fuses_what_its_parties_saw(dataset_ru
 @pytest.mark.parametrize("name", list(WRITERS))
 def test_convert_writes_the_scenario_the_run_replayed(dataset_runs: dict[str, DatasetRun], name: str) -> None:
     run = dataset_runs[name]
-    assert run.convert_result.returncode == 0, run.convert_result.stderr[-3000:]
+    assert run.convert_result.name.startswith(f"{name}:")  # the scenario names its dataset
     converted, replayed = Scenario.load(run.converted), Scenario.load(run.out / "scenario.npz")
     assert converted.name == replayed.name and converted.iv_ids == replayed.iv_ids
     for field in ("timestamps_ns", "object_ids", "object_class", "size_m", "position_m", "yaw_rad", "velocity_mps", "valid"):
@@ -95,7 +97,7 @@ def test_convert_writes_the_scenario_the_run_replayed(dataset_runs: dict[str, Da
 
 def test_a_converted_dataset_replays_identically(dataset_runs: dict[str, DatasetRun], tmp_path: Path) -> None:
     run = dataset_runs[REPLAYED]
-    assert run.result.returncode == 0 and run.convert_result.returncode == 0
+    assert run.result.returncode == 0
     fleet = tmp_path / "fleet.toml"
     fleet.write_text(FLEET)
     out = tmp_path / "replay"

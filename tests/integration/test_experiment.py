@@ -1,5 +1,5 @@
-"""End to end: `launch-scenario experiment --preset paper` on a 3 s excerpt, two seeds, two cells at
-a time; interrupted (SIGINT) after its first cell finished, then resumed by the same command."""
+"""End to end: `launch-scenario experiment --preset paper` on a 3 s excerpt with two IVs, two seeds,
+two cells at a time; interrupted (SIGINT) after its first cell finished, then resumed by the same command."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def _started_cells(out: Path) -> list[str]:
 
 
 def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
-    scenario = builtin_excerpt(tmp_path / "urban3.npz", 3.0)
+    scenario = builtin_excerpt(tmp_path / "urban3.npz", 3.0, n_ivs=2)  # two vehicles: cells start faster
     out = tmp_path / "experiment"
     args = ["experiment", "--preset", "paper", "--seeds", "0-1", "--jobs", "2", "--scenario", f"file:{scenario}", "--out", str(out)]
     args.append("--no-progress")

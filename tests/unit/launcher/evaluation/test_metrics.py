@@ -368,3 +368,33 @@ def test_ade_by_step_is_the_displacement_at_each_step_and_averages_to_the_ade() 
     mixed = aggregate([gaps, per_timestamp[0]])
     assert mixed.ade_by_step_m[4] == pytest.approx(per_timestamp[0].error_by_step_m[4])
     assert aggregate([]).ade_by_step_m == ()
+
+
+@pytest.mark.parametrize("with_variances", [True, False])
+def test_grouped_metrics_equal_the_metrics_of_each_groups_rows(with_variances: bool) -> None:
+    from launcher.evaluation.metrics import coverage_counts, grouped_timestamp_metrics
+
+    rng = np.random.default_rng(11)
+    for trial in range(20):
+        n_gt, n_forecast, horizon = int(rng.integers(0, 12)), int(rng.integers(0, 12)), int(rng.integers(1, 6))
+        gt = rng.normal(scale=3.0, size=(n_gt, horizon, 2))
+        forecast = rng.normal(scale=3.0, size=(n_forecast, horizon, 2))
+        variances = rng.uniform(0.1, 4.0, size=(n_forecast, horizon, 2)) if with_variances else None
+        match = np.full(n_gt, -1)
+        k = min(n_gt, n_forecast, int(rng.integers(0, 12)))
+        match[rng.choice(n_gt, k, replace=False)] = rng.choice(n_forecast, k, replace=False)
+        group = rng.integers(0, 3, n_gt)
+        grouped = grouped_timestamp_metrics(gt, forecast, match, group, 0.5 + trial % 3, variances)
+        assert sorted(grouped) == sorted(set(group.tolist()))
+        for value, got in grouped.items():
+            rows = np.flatnonzero(group == value)
+            expected = timestamp_metrics(gt[rows], forecast, match[rows], 0.5 + trial % 3)
+            if variances is not None:
+                scored, in_1, in_2 = coverage_counts(gt[rows], forecast, variances, match[rows])
+                expected = dataclasses.replace(expected, n_steps_scored=scored, n_in_1_sigma=in_1, n_in_2_sigma=in_2)
+            for field in dataclasses.fields(TimestampMetrics):
+                a, b = getattr(got, field.name), getattr(expected, field.name)
+                if field.name == "by_class":  # no nested breakdown in either
+                    assert a == b == {}
+                    continue
+                np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=field.name)
