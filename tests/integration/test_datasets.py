@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from launcher.scenarios import convert_scenario
-from tests.integration.support import launch, launch_concurrently, read_metrics
+from tests.integration.support import launch_concurrently, read_metrics
 from tests.unit.vehicle_agent.scenario.raw_deepaccident import write_deepaccident_fixture
 from tests.unit.vehicle_agent.scenario.raw_opv2v import write_opv2v_fixture, write_v2v4real_fixture
 from tests.unit.vehicle_agent.scenario.raw_v2x_seq import write_v2x_seq_fixture
@@ -31,6 +31,7 @@ WRITERS: dict[str, Callable[[Path], Any]] = {
 }
 REPLAYED = "opv2v"  # the dataset whose converted file is run again
 # The fixtures are 2-3 s long: a 1 s horizon leaves anchors whose future is known.
+COMMAND = ["run", "--mode", "lockstep", "--no-progress", "--detector", "dataset", "--fusion", "gp"]
 FLEET = '[defaults]\nprediction = { horizon_s = 1.0 }\ntracker = { kind = "gt_id" }\n'
 
 
@@ -45,20 +46,22 @@ class DatasetRun:
 
 @pytest.fixture(scope="module")
 def dataset_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, DatasetRun]:
+    """Each dataset's fleet run, and one more of REPLAYED's converted file (`REPLAYED + "-file"`)."""
     root = tmp_path_factory.mktemp("datasets")
     fleet = root / "fleet.toml"
     fleet.write_text(FLEET)
     specs = {name: writer(root / name).spec for name, writer in WRITERS.items()}
-    command = ["run", "--mode", "lockstep", "--no-progress", "--detector", "dataset", "--fleet", str(fleet), "--fusion", "gp"]
-    outs = {name: root / f"run_{name}" for name in specs}
-    results = launch_concurrently([[*command, "--scenario", spec, "--out", str(outs[name])] for name, spec in specs.items()])
     converted = {name: root / f"{name}.npz" for name in specs}
     # `convert` as the command line does it, in this process (its CLI is tested with the real excerpts)
     converts = {name: convert_scenario(spec, converted[name]) for name, spec in specs.items()}
-    return {
-        name: DatasetRun(specs[name], outs[name], result, converted[name], converts[name])
-        for name, result in zip(specs, results, strict=True)
-    }
+    replayed = f"{REPLAYED}-file"
+    specs_run = {**specs, replayed: f"file:{converted[REPLAYED]}"}
+    outs = {name: root / f"run_{name}" for name in specs_run}
+    commands = [[*COMMAND, "--fleet", str(fleet), "--scenario", spec, "--out", str(outs[name])] for name, spec in specs_run.items()]
+    results = dict(zip(specs_run, launch_concurrently(commands), strict=True))
+    runs = {name: DatasetRun(specs[name], outs[name], results[name], converted[name], converts[name]) for name in specs}
+    runs[replayed] = DatasetRun(specs_run[replayed], outs[replayed], results[replayed], converted[REPLAYED], converts[REPLAYED])
+    return runs
 
 
 @pytest.mark.parametrize("name", list(WRITERS))
@@ -95,15 +98,9 @@ def test_convert_writes_the_scenario_the_run_replayed(dataset_runs: dict[str, Da
         np.testing.assert_array_equal(getattr(converted.views, field), getattr(replayed.views, field), err_msg=f"views.{field}")
 
 
-def test_a_converted_dataset_replays_identically(dataset_runs: dict[str, DatasetRun], tmp_path: Path) -> None:
-    run = dataset_runs[REPLAYED]
-    assert run.result.returncode == 0
-    fleet = tmp_path / "fleet.toml"
-    fleet.write_text(FLEET)
-    out = tmp_path / "replay"
-    command = ["run", "--mode", "lockstep", "--no-progress", "--detector", "dataset", "--fleet", str(fleet), "--fusion", "gp"]
-    result = launch([*command, "--scenario", f"file:{run.converted}", "--out", str(out)])
-    assert result.returncode == 0, result.stderr[-3000:]
-    original, replayed = read_metrics(run.out), read_metrics(out)
+def test_a_converted_dataset_replays_identically(dataset_runs: dict[str, DatasetRun]) -> None:
+    run, replay = dataset_runs[REPLAYED], dataset_runs[f"{REPLAYED}-file"]
+    assert run.result.returncode == 0 and replay.result.returncode == 0, replay.result.stderr[-3000:]
+    original, replayed = read_metrics(run.out), read_metrics(replay.out)
     for vehicle_id, vehicle in original["vehicles"].items():
         assert replayed["vehicles"][vehicle_id]["settings"] == vehicle["settings"], vehicle_id

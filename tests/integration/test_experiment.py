@@ -1,5 +1,7 @@
-"""End to end: `launch-scenario experiment --preset paper` on a 3 s excerpt with two IVs, two seeds,
-two cells at a time; interrupted (SIGINT) after its first cell finished, then resumed by the same command."""
+"""End to end: `launch-scenario experiment` on a 3 s excerpt with two IVs, two seeds, two cells at a
+time, over the paper's first three settings as a TOML file (the preset's five settings cost four
+runs a seed; its planning is unit-tested, and its ten-seed run is measured in the README);
+interrupted (SIGINT) after its first cell finished, then resumed by the same command."""
 
 from __future__ import annotations
 
@@ -15,7 +17,20 @@ from tests.integration.support import builtin_excerpt, launch, wait_for
 
 pytestmark = pytest.mark.integration
 
-PAPER_SETTINGS = ["no_occlusion", "individual", "fusion", "fusion_delay", "fusion_delay_drop"]
+from launcher.experiment import PAPER
+
+SETTINGS = ["no_occlusion", "individual", "fusion"]  # two runs a seed: individual and fusion share one
+N_CELLS = 4
+
+
+def _experiment_file(path: Path) -> Path:
+    """The paper preset's first three settings, with their recipes as the preset has them."""
+    lines = ["[experiment]", 'seeds = "0-1"']
+    for name in SETTINGS:
+        lines.append(f"[settings.{name}]")
+        lines += [f'{key} = "{value}"' for key, value in PAPER["settings"][name].items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 def _finished_cells(out: Path) -> dict[str, tuple[int, bytes]]:
@@ -35,7 +50,8 @@ def _started_cells(out: Path) -> list[str]:
 def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
     scenario = builtin_excerpt(tmp_path / "urban3.npz", 3.0, n_ivs=2)  # two vehicles: cells start faster
     out = tmp_path / "experiment"
-    args = ["experiment", "--preset", "paper", "--seeds", "0-1", "--jobs", "2", "--scenario", f"file:{scenario}", "--out", str(out)]
+    experiment = _experiment_file(tmp_path / "paper3.toml")
+    args = ["experiment", str(experiment), "--jobs", "2", "--scenario", f"file:{scenario}", "--out", str(out)]
     args.append("--no-progress")
     first = subprocess.Popen(
         [sys.executable, "-m", "launcher", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True
@@ -52,15 +68,15 @@ def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
     assert "rerun the same command to resume" in stderr
     finished = _finished_cells(out)
     stopped = _started_cells(out)
-    assert 1 <= len(finished) < 8 and stopped
+    assert 1 <= len(finished) < N_CELLS and stopped
     assert not (out / "experiment.json").exists()
 
     second = launch(args, timeout_s=900.0)
     assert second.returncode == 0, second.stderr[-3000:]
-    assert f"{len(finished)} of 8 cells already complete" in second.stderr
+    assert f"{len(finished)} of {N_CELLS} cells already complete" in second.stderr
     # the finished cells were kept as they were, not run again
     assert {name: _finished_cells(out)[name] for name in finished} == finished
-    assert len(_finished_cells(out)) == 8
+    assert len(_finished_cells(out)) == N_CELLS
     # a cell stopped mid-run was moved aside, not deleted, and run again
     moved_aside = sorted(path for path in (out / "unfinished").glob("*") if path.is_dir())
     assert [path.name for path in moved_aside] == sorted(f"{name}-1" for name in stopped)
@@ -70,8 +86,8 @@ def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
             assert json.loads((moved / "metrics.json").read_text())["status"] != "complete"
 
     results = json.loads((out / "experiment.json").read_text())
-    assert list(results["settings"]) == PAPER_SETTINGS and results["interval"] == "t" and results["incomplete"] == []
-    for name in PAPER_SETTINGS:
+    assert list(results["settings"]) == SETTINGS and results["interval"] == "t" and results["incomplete"] == []
+    for name in SETTINGS:
         entry = results["settings"][name]
         assert entry["n_seeds"] == 2
         for metric in ("ade_m", "fde_m", "mr", "tsr_0_5"):
@@ -85,6 +101,6 @@ def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
     fusion = results["settings"]["fusion"]
     half = (fusion["ci95"]["tsr_0_5"][1] - fusion["ci95"]["tsr_0_5"][0]) / 2
     assert f"{fusion['mean']['tsr_0_5']:.3f} ± {half:.3f}" in report
-    for name in PAPER_SETTINGS:
+    for name in SETTINGS:
         assert f"| {name} |" in second.stdout
     assert (out / "ade_by_step.png").stat().st_size > 0 and (out / "by_class.png").stat().st_size > 0
