@@ -24,7 +24,7 @@ from vehicle_agent.scenario.grid.network import GridLayout, _entries, _sidewalk_
 from vehicle_agent.scenario.model import ObjectClass
 from vehicle_agent.scenario.urban.layout import _wrap
 from vehicle_agent.scenario.urban.road_users import CLASS_SPECS, TrafficConfig, _pick
-from vehicle_agent.scenario.urban.routes import _AgentPlan, _PathTable
+from vehicle_agent.scenario.urban.routes import _agent_row, _AgentPlan, _PathTable
 from vehicle_agent.scenario.urban.signals import _GREEN, SignalPlan
 from vehicle_agent.scenario.urban.traffic import (
     _advance,
@@ -116,20 +116,7 @@ class _GridSimulation:
         entry_of: list[int] = []
 
         def add(cls: ObjectClass, spawn_s: float, initial_s: float) -> dict[str, Any]:
-            spec = CLASS_SPECS[cls]
-            row: dict[str, Any] = {
-                "object_class": int(cls),
-                "size_m": np.asarray(spec.size_m) + rng.uniform(-1.0, 1.0, 3) * np.asarray(spec.size_jitter_m),
-                "desired_speed_mps": float(rng.uniform(*spec.desired_speed_mps)),
-                "max_accel_mps2": spec.max_accel_mps2,
-                "comfort_decel_mps2": spec.comfort_decel_mps2,
-                "time_headway_s": spec.time_headway_s,
-                "min_gap_m": spec.min_gap_m,
-                "path": len(rows),
-                "spawn_time_s": spawn_s,
-                "initial_s_m": initial_s,
-                "on_sidewalk": cls in (ObjectClass.PEDESTRIAN, ObjectClass.CYCLIST),
-            }
+            row = _agent_row(rng, cls, len(rows), spawn_s, initial_s)
             rows.append(row)
             return row
 

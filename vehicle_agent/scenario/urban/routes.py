@@ -259,6 +259,25 @@ class _AgentPlan:
     on_sidewalk: NDArrayBool  # pedestrians and cyclists (the others are road vehicles)
 
 
+def _agent_row(rng: np.random.Generator, cls: ObjectClass, path: int, spawn_s: float, initial_s_m: float = 0.0) -> dict[str, Any]:
+    """One road user of class `cls` on `path`: its box and desired speed drawn (in this order) from
+    the class's spec, its driving parameters the spec's."""
+    spec = CLASS_SPECS[cls]
+    return {
+        "object_class": int(cls),
+        "size_m": np.asarray(spec.size_m) + rng.uniform(-1.0, 1.0, 3) * np.asarray(spec.size_jitter_m),
+        "desired_speed_mps": float(rng.uniform(*spec.desired_speed_mps)),
+        "max_accel_mps2": spec.max_accel_mps2,
+        "comfort_decel_mps2": spec.comfort_decel_mps2,
+        "time_headway_s": spec.time_headway_s,
+        "min_gap_m": spec.min_gap_m,
+        "path": path,
+        "spawn_time_s": spawn_s,
+        "initial_s_m": initial_s_m,
+        "on_sidewalk": cls in (ObjectClass.PEDESTRIAN, ObjectClass.CYCLIST),
+    }
+
+
 def _plan_agents(
     rng: np.random.Generator, duration_s: float, exit_length_m: float, layout: UrbanLayout, traffic: TrafficConfig
 ) -> tuple[_AgentPlan, _PathTable, _RouteMeta]:
@@ -267,22 +286,7 @@ def _plan_agents(
     rows: list[dict[str, Any]] = []
 
     def add(cls: ObjectClass, path: int, spawn_s: float) -> None:
-        spec = CLASS_SPECS[cls]
-        rows.append(
-            {
-                "object_class": int(cls),
-                "size_m": np.asarray(spec.size_m) + rng.uniform(-1.0, 1.0, 3) * np.asarray(spec.size_jitter_m),
-                "desired_speed_mps": float(rng.uniform(*spec.desired_speed_mps)),
-                "max_accel_mps2": spec.max_accel_mps2,
-                "comfort_decel_mps2": spec.comfort_decel_mps2,
-                "time_headway_s": spec.time_headway_s,
-                "min_gap_m": spec.min_gap_m,
-                "path": path,
-                "spawn_time_s": spawn_s,
-                "initial_s_m": 0.0,
-                "on_sidewalk": cls in (ObjectClass.PEDESTRIAN, ObjectClass.CYCLIST),
-            }
-        )
+        rows.append(_agent_row(rng, cls, path, spawn_s))
 
     def movement_for(cls: ObjectClass) -> int:
         allowed = CLASS_SPECS[cls].movements
