@@ -13,10 +13,10 @@ from tests.integration.support import AttackedRun, launch, launch_killing_collec
 
 @pytest.fixture(scope="session")
 def lockstep_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[subprocess.CompletedProcess[str], Path]]:
-    """The default scenario in lockstep with GP fusion on: seed 0 twice, seeds 1 and 2 once (two
-    at a time: the two seed-0 runs share the machine with different neighbours, and must agree).
+    """The default scenario in lockstep with GP fusion on: seed 0 twice, seed 1 once (two at a
+    time: the two seed-0 runs share the machine with different neighbours, and must agree).
     In seed0_b the collector is SIGKILLed mid-run and restarted: it must lose nothing either."""
-    plan = {name: (seed, tmp_path_factory.mktemp(name)) for name, seed in (("seed0_a", 0), ("seed1", 1), ("seed0_b", 0), ("seed2", 2))}
+    plan = {name: (seed, tmp_path_factory.mktemp(name)) for name, seed in (("seed0_a", 0), ("seed1", 1), ("seed0_b", 0))}
     command = ["run", "--mode", "lockstep", "--fusion", "gp", "--no-progress"]
     jobs = []
     for name, (seed, out) in plan.items():

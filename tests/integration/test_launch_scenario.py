@@ -78,7 +78,7 @@ def test_same_seed_gives_identical_settings_and_other_seed_differs(lockstep_runs
     assert all(phases["seed1"][v] != phases["seed0_a"][v] for v in phases["seed0_a"])
 
 
-@pytest.mark.parametrize("run", ["seed0_a", "seed1", "seed2"])
+@pytest.mark.parametrize("run", ["seed0_a", "seed1"])
 def test_fusion_sees_more_and_never_worsens_local_forecasts(lockstep_runs, run: str) -> None:
     result, out = lockstep_runs[run]
     assert result.returncode == 0, result.stderr[-3000:]

@@ -116,7 +116,9 @@ def test_abort_stops_the_fleet_at_the_first_death_and_scores_what_was_collected(
     assert launcher_event(out, "run_failed") is not None
 
 
-@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+# SIGTERM takes the same path (launch-scenario run turns it into a Ctrl-C): the experiment test
+# stops its running cells with it and checks that they end interrupted, scored and kept.
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT], ids=["ctrl-c"])
 def test_ctrl_c_stops_the_fleet_gracefully_and_scores_what_was_collected(tmp_path: Path, stop_signal: signal.Signals) -> None:
     out = tmp_path / "run"
     run = _start(out)
