@@ -12,6 +12,7 @@ import cProfile
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 import typer
@@ -39,9 +40,13 @@ def main(
     except (ValueError, FileNotFoundError) as error:
         typer.echo(f"vehicle-agent: {error}", err=True)
         raise typer.Exit(2) from error
-    # VEHICLE_AGENT_PROFILE=DIR: each agent writes a cProfile of its run to DIR/<vehicle>.prof
+    # VEHICLE_AGENT_PROFILE=DIR: each agent writes a cProfile of its run to DIR/<vehicle>.prof, timed
+    # by the wall clock or, with VEHICLE_AGENT_PROFILE_CLOCK=cpu, by the main thread's CPU time (what
+    # a fleet sharing the cores pays, without the waits)
     profile_dir = os.environ.get("VEHICLE_AGENT_PROFILE")
-    profiler = cProfile.Profile() if profile_dir else None
+    profiler = None
+    if profile_dir:
+        profiler = cProfile.Profile(time.thread_time) if os.environ.get("VEHICLE_AGENT_PROFILE_CLOCK") == "cpu" else cProfile.Profile()
     try:
         if profiler is not None:
             profiler.enable()
