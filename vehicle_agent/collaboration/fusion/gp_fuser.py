@@ -5,13 +5,16 @@ times (any number of senders, rates, horizons, offsets). They differ only in whe
 
 - "gp-exact": every node and coordinate at every cycle (the paper: "re-estimated at each fusion
   step").
-- "gp": a node searches when it is new (first cycle under its key in its category) and on every
-  refit_period_cycles-th cycle of the fuser; on the cycles between, it keeps the hyperparameters
+- "gp": a node searches when it is new (first cycle under its key in its category) and on its
+  refit cycles: every refit_period_cycles-th cycle of the fuser, shifted by a phase that a stable
+  digest of the node's key gives (so the nodes' searches, the costly part, spread evenly over the
+  cycles instead of all landing on one: a frame's cost stays near its mean, which is what keeps a
+  realtime vehicle within its frame period). On the cycles between, it keeps the hyperparameters
   (length, signal variance and, for Category L, the kernel) of its last search and only the
   posterior is computed on the new pool (a documented approximation: the hyperparameters are
   those of a pool up to refit_period_cycles - 1 cycles old; the README gives its measured effect
   on fused ADE). A search of "gp" is the same computation as "gp-exact" on the same pool, so the
-  two agree exactly on every refit cycle.
+  two agree exactly for each node on its refit cycles.
 
 Fused outputs. Category S: the de-normalized posterior mean and variance. Category L: ego +
 ego std * posterior mean of the correction (which is in units of the ego's std), and ego_var *
@@ -28,6 +31,7 @@ of working samples (N,) (after dropping and merging).
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Collection, Hashable
 from typing import NamedTuple
 
@@ -208,21 +212,23 @@ class GPFuser(FuserBase):
     def fuse_checked(self, tq: NDArrayFloat, local: LocalNodes, shared: SharedNodes) -> FusedCycle:
         """`fuse_cycle` on inputs the caller has checked (the collaboration layer's)."""
         self._cycles += 1
-        refit_cycle = self._cycles % self.refit_period_cycles == 0
         h = tq.size
         if local.ego_state_xy_m is None:
             nodes, values = tq, local.ego_mean_xy_m
         else:
             nodes = np.concatenate([[0.0], tq])
             values = np.concatenate([local.ego_state_xy_m[:, None, :], local.ego_mean_xy_m], axis=1)
-        l_mean, l_var = self._category("local", local.keys, tq, local.pooled, True, nodes, values, local.ego_var_xy_m2, refit_cycle)
+        l_mean, l_var = self._category("local", local.keys, tq, local.pooled, True, nodes, values, local.ego_var_xy_m2)
         no_ego = np.zeros((0, h, 2))
-        s_mean, s_var = self._category("shared", shared.keys, tq, shared.pooled, False, tq, no_ego, no_ego, refit_cycle)
+        s_mean, s_var = self._category("shared", shared.keys, tq, shared.pooled, False, tq, no_ego, no_ego)
         return FusedCycle(l_mean, l_var, s_mean, s_var)
 
-    def _category(
-        self, category, keys, tq, pooled, is_local, ego_nodes, ego_values, ego_var, refit_cycle
-    ) -> tuple[NDArrayFloat, NDArrayFloat]:
+    def refit_phase(self, key: Hashable) -> int:
+        """The cycle offset of node `key`'s refits: it searches on the fuser's cycles c with
+        (c + phase) % refit_period_cycles == 0 (a digest of its repr, the same in every process)."""
+        return zlib.crc32(repr(key).encode()) % self.refit_period_cycles
+
+    def _category(self, category, keys, tq, pooled, is_local, ego_nodes, ego_values, ego_var) -> tuple[NDArrayFloat, NDArrayFloat]:
         n, h = pooled.n_nodes, tq.size
         if n == 0:
             self.last[category] = _NO_CATEGORY
@@ -230,10 +236,10 @@ class GPFuser(FuserBase):
         cache = self._cache[category]
         search = np.ones(n, dtype=bool)
         theta_in = np.zeros((n, 2, 3))
-        if not refit_cycle:
+        if self.refit_period_cycles > 1:
             for i, key in enumerate(keys):
                 hit = cache.get(key)
-                if hit is not None:
+                if hit is not None and (self._cycles + self.refit_phase(key)) % self.refit_period_cycles != 0:
                     search[i] = False
                     theta_in[i] = hit
         inputs = CategoryInputs(

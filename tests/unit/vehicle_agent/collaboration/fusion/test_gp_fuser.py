@@ -204,36 +204,53 @@ def _drifting_pools(n_cycles: int, seed: int = 0) -> list[PooledSamples]:
 
 
 def test_gp_equals_gp_exact_on_every_refit_cycle_and_holds_between() -> None:
+    """Each node searches on its own refit cycles (its key's phase) and equals gp-exact there."""
     pools = _drifting_pools(2 * GP_REFIT_PERIOD_CYCLES + 1)
     gp, exact = make_fuser("gp"), make_fuser("gp-exact")
+    assert isinstance(gp, GPFuser)
     keys = [10, 11, 12]
+    phases = [gp.refit_phase(k) for k in keys]
+    held = np.zeros((len(keys), 2, 3))
     for cycle, pool in enumerate(pools, start=1):
         m_gp, v_gp = gp.fuse_shared(keys, Q, pool)
         m_ex, v_ex = exact.fuse_shared(keys, Q, pool)
         searched = gp.last["shared"].searched
-        if cycle == 1 or cycle % GP_REFIT_PERIOD_CYCLES == 0:
-            assert searched.all()
-            np.testing.assert_array_equal(m_gp, m_ex)
-            np.testing.assert_array_equal(v_gp, v_ex)
-            np.testing.assert_array_equal(gp.last["shared"].theta, exact.last["shared"].theta)
-            held = gp.last["shared"].theta.copy()
-        else:
-            assert not searched.any()
-            np.testing.assert_array_equal(gp.last["shared"].theta, held)  # the cached hyperparameters, on the new pool
-            assert np.abs(m_gp - m_ex).max() < 0.05
+        for i, phase in enumerate(phases):
+            if cycle == 1 or (cycle + phase) % GP_REFIT_PERIOD_CYCLES == 0:
+                assert searched[i]
+                np.testing.assert_array_equal(m_gp[i], m_ex[i])
+                np.testing.assert_array_equal(v_gp[i], v_ex[i])
+                np.testing.assert_array_equal(gp.last["shared"].theta[i], exact.last["shared"].theta[i])
+                held[i] = gp.last["shared"].theta[i]
+            else:
+                assert not searched[i]
+                np.testing.assert_array_equal(gp.last["shared"].theta[i], held[i])  # the cached hyperparameters, on the new pool
+                assert np.abs(m_gp[i] - m_ex[i]).max() < 0.05
         assert exact.last["shared"].searched.all()
+
+
+def test_refits_spread_over_the_cycles_and_their_phases_are_stable() -> None:
+    fuser = GPFuser()
+    keys = list(range(1000, 1400))
+    phases = np.array([fuser.refit_phase(k) for k in keys])
+    assert phases.tolist() == [GPFuser().refit_phase(k) for k in keys]  # a digest, not hash(): the same in every process
+    counts = np.bincount(phases, minlength=GP_REFIT_PERIOD_CYCLES)
+    assert counts.size == GP_REFIT_PERIOD_CYCLES
+    assert counts.min() > 0.6 * len(keys) / GP_REFIT_PERIOD_CYCLES  # no cycle takes every search
 
 
 def test_gp_searches_a_new_node_at_once_and_forgets_the_dead() -> None:
     pools = _drifting_pools(3)
     fuser = make_fuser("gp")
     assert isinstance(fuser, GPFuser)
-    fuser.fuse_shared([1, 2, 3], Q, pools[0])
-    fuser.fuse_shared([1, 2, 4], Q, pools[1])  # node 4 is new
+    keys = [3, 5, 6, 7]  # none of them on its refit phase at cycles 2 and 3
+    assert all((c + fuser.refit_phase(k)) % GP_REFIT_PERIOD_CYCLES for k in keys for c in (2, 3))
+    fuser.fuse_shared([3, 5, 6], Q, pools[0])
+    fuser.fuse_shared([3, 5, 7], Q, pools[1])  # node 7 is new
     assert fuser.last["shared"].searched.tolist() == [False, False, True]
-    fuser.forget({1, 4})
-    assert fuser.cached_node_keys() == frozenset({1, 4})
-    fuser.fuse_shared([1, 2, 4], Q, pools[2])
+    fuser.forget({3, 7})
+    assert fuser.cached_node_keys() == frozenset({3, 7})
+    fuser.fuse_shared([3, 5, 7], Q, pools[2])
     assert fuser.last["shared"].searched.tolist() == [False, True, False]
     assert fuser.cycles == 3
 
