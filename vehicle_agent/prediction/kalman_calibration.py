@@ -57,6 +57,10 @@ class KalmanCalibration:
     scales: dict[str, NDArrayFloat]  # group -> (A, K) > 0
     meta: dict[str, Any] = dataclasses.field(default_factory=dict)
     hits: NDArrayInt = dataclasses.field(default_factory=lambda: np.ones(1, dtype=np.int64))
+    # set by __post_init__: the per-frame constants of `scale`
+    _group_of_class: NDArrayInt = dataclasses.field(init=False, repr=False)
+    _all_row: int = dataclasses.field(init=False, repr=False)
+    _tables: dict[bytes, NDArrayFloat] = dataclasses.field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         times = np.asarray(self.times_s, dtype=np.float64)
@@ -80,6 +84,17 @@ class KalmanCalibration:
         object.__setattr__(self, "times_s", times)
         object.__setattr__(self, "hits", hits.astype(np.int64))
         object.__setattr__(self, "scales", scales)
+        # per frame constants of `scale`: each class's row in the group tables (classes without a
+        # group of their own, or whose group has no scales, take ALL_CLASSES's), and the tables
+        # interpolated on each horizon grid asked for (`_tables_at`)
+        groups = list(scales)
+        group_of_class = np.full(max(int(c) for members in CLASS_GROUPS.values() for c in members) + 1, groups.index(ALL_CLASSES))
+        for group, members in CLASS_GROUPS.items():
+            if group in scales:
+                group_of_class[[int(c) for c in members]] = groups.index(group)
+        object.__setattr__(self, "_group_of_class", group_of_class.astype(np.int64))
+        object.__setattr__(self, "_all_row", groups.index(ALL_CLASSES))
+        object.__setattr__(self, "_tables", {})
 
     def scale(self, target_class: NDArrayInt, hits: NDArrayInt, times_s: NDArrayFloat) -> NDArrayFloat:
         """(N, H) variance factors for targets of classes (N,) whose tracks have hits (N,)
@@ -88,17 +103,27 @@ class KalmanCalibration:
         cls = np.asarray(target_class)
         # the last fitted age at or below each track's age (ages below 1 count as 1)
         age_row = np.clip(np.searchsorted(self.hits, np.asarray(hits), side="right") - 1, 0, self.hits.size - 1)
-        group_of = np.full(cls.shape, ALL_CLASSES, dtype=object)
-        for group, members in CLASS_GROUPS.items():
-            if group in self.scales:
-                group_of[np.isin(cls, [int(c) for c in members])] = group
-        out = np.empty((cls.size, times.size))
-        for group, table in self.scales.items():
-            rows = group_of == group
-            if rows.any():
-                per_age = np.stack([np.interp(times, self.times_s, row) for row in table])  # (A, H)
-                out[rows] = per_age[age_row[rows]]
-        return out
+        # one gather from the (G, A, H) tables: a predictor asks on the same horizon grid every frame
+        return self._tables_at(times)[self._group_rows(cls), age_row]
+
+    def _tables_at(self, times: NDArrayFloat) -> NDArrayFloat:
+        """(G, A, H) every group's scales interpolated at `times` (groups in `self.scales` order),
+        computed once per horizon grid."""
+        key = times.tobytes()
+        tables = self._tables.get(key)
+        if tables is None:
+            tables = np.stack([np.stack([np.interp(times, self.times_s, row) for row in table]) for table in self.scales.values()])
+            tables.setflags(write=False)
+            if len(self._tables) >= 8:  # a handful of grids at most in practice: never grow without bound
+                self._tables.clear()
+            self._tables[key] = tables
+        return tables
+
+    def _group_rows(self, cls: np.ndarray) -> NDArrayInt:
+        """(N,) row in `_tables_at`'s groups of each class (ALL_CLASSES's for any class without a group)."""
+        lookup = self._group_of_class
+        known = (cls >= 0) & (cls < lookup.size)
+        return np.where(known, lookup[np.where(known, cls, 0)], self._all_row)
 
     def to_json(self) -> dict[str, Any]:
         return {

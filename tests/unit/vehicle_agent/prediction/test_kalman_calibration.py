@@ -131,3 +131,19 @@ def test_predictor_scales_its_rollout_variance() -> None:
     np.testing.assert_allclose(scaled.mean_xy_m, raw.mean_xy_m)
     np.testing.assert_allclose(scaled.var_xy_m2[0, :, 0] / raw.var_xy_m2[0, :, 0], [0.25, 0.5, 0.5])
     assert math.isfinite(float(scaled.var_xy_m2.sum()))
+
+
+def test_scale_is_each_targets_group_and_age_row_interpolated_on_every_grid() -> None:
+    # the tables are cached per horizon grid: a second grid, and the first again, give their own values
+    rng = np.random.default_rng(3)
+    times, hits = np.array([0.5, 1.0, 2.0]), np.array([1, 3])
+    scales = {g: rng.uniform(0.1, 2.0, (2, 3)) for g in (ALL_CLASSES, "vehicle", "pedestrian")}
+    calibration = KalmanCalibration(times, scales, {}, hits)
+    cls = np.array([int(ObjectClass.CAR), int(ObjectClass.PEDESTRIAN), int(ObjectClass.CYCLIST), 99, -1, int(ObjectClass.BUS)])
+    ages = np.array([1, 2, 3, 7, 0, 3])
+    group = ["vehicle", "pedestrian", ALL_CLASSES, ALL_CLASSES, ALL_CLASSES, "vehicle"]
+    row = [0, 0, 1, 1, 0, 1]
+    for grid in (np.array([0.25, 0.5, 1.5, 3.0]), np.array([1.0, 2.0]), np.array([0.25, 0.5, 1.5, 3.0])):
+        expected = np.stack([np.interp(grid, times, scales[g][r]) for g, r in zip(group, row)])
+        np.testing.assert_array_equal(calibration.scale(cls, ages, grid), expected)
+    assert calibration.scale(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), times).shape == (0, 3)
