@@ -86,13 +86,13 @@ class ClearMotAccumulator:
         kept_gt, kept_track = kept_gt[still], kept_track[still]
 
         # 2. Hungarian on the rest, pairs beyond the threshold excluded.
-        free_gt = np.setdiff1d(np.arange(n_gt), kept_gt)
-        free_track = np.setdiff1d(np.arange(n_tracks), kept_track)
-        new_gt, new_track = _hungarian_within(distance_m[np.ix_(free_gt, free_track)], within[np.ix_(free_gt, free_track)])
+        free_gt, free_track = _rows_not_in(n_gt, kept_gt), _rows_not_in(n_tracks, kept_track)
+        free_distance_m = distance_m[free_gt][:, free_track]
+        new_gt, new_track = _hungarian_within(free_distance_m, free_distance_m <= self.match_threshold_m)
         new_gt, new_track = free_gt[new_gt], free_track[new_track]
 
         # 3. ID switches: a new correspondence of an object last matched to another track.
-        last_rows = _index_in(self._last_gt, gt_id[new_gt])
+        last_rows = _index_in_sorted(self._last_gt, gt_id[new_gt])
         last_track = self._last_track[np.maximum(last_rows, 0)] if self._last_track.size else np.full(last_rows.shape, -1)
         switched = (last_rows >= 0) & (last_track != track_id[new_track])
         n_switches = int(np.count_nonzero(switched))
@@ -148,7 +148,9 @@ class ClearMotAccumulator:
     def _remember(self, gt_id: NDArrayInt, track_id: NDArrayInt) -> None:
         if gt_id.size == 0:
             return
-        keep = ~np.isin(self._last_gt, gt_id)
+        keep = np.ones(self._last_gt.size, dtype=bool)  # _last_gt is sorted: one searchsorted pass
+        rows = _index_in_sorted(self._last_gt, gt_id)
+        keep[rows[rows >= 0]] = False
         self._last_gt, self._last_track = _sorted_pairs(
             np.concatenate([self._last_gt[keep], gt_id]), np.concatenate([self._last_track[keep], track_id])
         )
@@ -191,6 +193,21 @@ def _index_in(haystack: NDArrayInt, needles: NDArrayInt) -> NDArrayInt:
     slot = np.minimum(np.searchsorted(haystack[order], needles), haystack.size - 1)
     found = haystack[order[slot]] == needles
     return np.where(found, order[slot], -1).astype(np.int64)
+
+
+def _index_in_sorted(haystack: NDArrayInt, needles: NDArrayInt) -> NDArrayInt:
+    """`_index_in` for a sorted `haystack` (the accumulator's own id arrays)."""
+    if haystack.size == 0 or needles.size == 0:
+        return np.full(needles.shape[0], -1, dtype=np.int64)
+    slot = np.minimum(np.searchsorted(haystack, needles), haystack.size - 1)
+    return np.where(haystack[slot] == needles, slot, -1).astype(np.int64)
+
+
+def _rows_not_in(n: int, rows: NDArrayInt) -> NDArrayInt:
+    """The sorted rows 0..n-1 not in `rows` (np.setdiff1d(np.arange(n), rows), without its sorts)."""
+    free = np.ones(n, dtype=bool)
+    free[rows] = False
+    return np.flatnonzero(free)
 
 
 def _hungarian_within(distance_m: NDArrayFloat, within: np.ndarray) -> tuple[NDArrayInt, NDArrayInt]:

@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from vehicle_agent.perception import tracking_metrics
 from vehicle_agent.perception.tracking_metrics import ClearMotAccumulator, TrackingEvaluator
 from vehicle_agent.scenario.model import Scenario
 
@@ -143,3 +144,14 @@ def test_evaluator_scores_the_targets_and_tracks_in_range() -> None:
     counts = evaluator.update(scene.state_at(100_000_000), np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
     assert (counts.gt, counts.false_negatives) == (1, 1)
     assert evaluator.summary()["mota"] == pytest.approx(1 - 2 / 2)
+
+
+def test_row_helpers_equal_the_numpy_set_operations() -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        haystack = np.unique(rng.integers(0, 40, int(rng.integers(0, 15))))
+        needles = rng.integers(0, 40, int(rng.integers(0, 15)))
+        np.testing.assert_array_equal(tracking_metrics._index_in_sorted(haystack, needles), tracking_metrics._index_in(haystack, needles))
+        n = int(rng.integers(0, 20))
+        rows = rng.permutation(n)[: int(rng.integers(0, n + 1))]
+        np.testing.assert_array_equal(tracking_metrics._rows_not_in(n, rows), np.setdiff1d(np.arange(n), rows))
