@@ -511,7 +511,7 @@ class AgentRuntime:
         output = self.stack.step(capture_gps_ns)
         tracks = self.stack.tracks
         # a copy: the next local half may run before this cycle's collaboration and moves the tracks
-        self.cycle_outputs[cycle] = (output, tracks.select(np.arange(len(tracks))))
+        self.cycle_outputs[cycle] = (output, tracks.copy())
         if output.forecasts is not None:
             self.latest_forecasts = output.forecasts
             self.stats.individual_runtime_s.append(output.runtime_s)

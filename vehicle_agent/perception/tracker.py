@@ -64,11 +64,15 @@ class TrackBank:
         return int(self.track_id.shape[0])
 
     def select(self, keep: np.ndarray) -> TrackBank:
-        return TrackBank(**{field.name: getattr(self, field.name)[keep] for field in dataclasses.fields(self)})
+        return TrackBank(*(getattr(self, name)[keep] for name in _TRACK_BANK_FIELDS))
+
+    def copy(self) -> TrackBank:
+        """A bank of copies of every array (what select(all rows) gives, without the indexing)."""
+        return TrackBank(*(getattr(self, name).copy() for name in _TRACK_BANK_FIELDS))
 
     @staticmethod
     def concat(a: TrackBank, b: TrackBank) -> TrackBank:
-        return TrackBank(**{f.name: np.concatenate([getattr(a, f.name), getattr(b, f.name)]) for f in dataclasses.fields(a)})
+        return TrackBank(*(np.concatenate([getattr(a, name), getattr(b, name)]) for name in _TRACK_BANK_FIELDS))
 
     @property
     def cov_trace(self) -> NDArrayFloat:
@@ -85,6 +89,9 @@ class TrackBank:
         count = np.maximum(np.sum(~np.isnan(ordered), axis=1), 1)
         rows = np.arange(len(self))
         return 0.5 * (ordered[rows, (count - 1) // 2] + ordered[rows, count // 2])
+
+
+_TRACK_BANK_FIELDS = tuple(field.name for field in dataclasses.fields(TrackBank))  # in order: the positional arguments
 
 
 class Tracker(Protocol):
@@ -221,8 +228,15 @@ def record_history(tracks: TrackBank) -> None:
     """Append the current covariance trace and position to every track's history."""
     if not len(tracks):
         return
-    tracks.cov_trace_history = np.roll(tracks.cov_trace_history, -1, axis=1)
-    tracks.cov_trace_history[:, -1] = tracks.cov_trace
-    tracks.history_xy_m = np.roll(tracks.history_xy_m, -1, axis=1)
-    tracks.history_xy_m[:, -1] = tracks.state[:, :2]
+    tracks.cov_trace_history = _shifted_in(tracks.cov_trace_history, tracks.cov_trace)
+    tracks.history_xy_m = _shifted_in(tracks.history_xy_m, tracks.state[:, :2])
     tracks.history_valid = np.minimum(tracks.history_valid + 1, HISTORY_FRAMES)
+
+
+def _shifted_in(history: np.ndarray, newest: np.ndarray) -> np.ndarray:
+    """A new (K, M, ...) history: every row moved one place toward the oldest (the oldest dropped)
+    and `newest` (K, ...) last (np.roll by -1 along axis 1, then the last slot set, in one copy)."""
+    out = np.empty_like(history)
+    out[:, :-1] = history[:, 1:]
+    out[:, -1] = newest
+    return out

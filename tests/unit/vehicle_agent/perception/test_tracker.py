@@ -237,3 +237,30 @@ def test_history_of_young_track_is_right_aligned() -> None:
     assert tracks.history_valid[0] == 2
     np.testing.assert_allclose(tracks.history_xy_m[0, -2:], [[3.0, 4.0], [3.0, 4.0]], atol=1e-9)
     np.testing.assert_array_equal(tracks.history_xy_m[0, :-2], 0.0)
+
+
+def test_record_history_shifts_like_np_roll_and_copy_is_a_full_select() -> None:
+    from vehicle_agent.perception.tracker import record_history
+
+    rng = np.random.default_rng(2)
+    bank = TrackBank.empty(4)
+    bank = TrackBank.concat(bank, bank)  # still empty: nothing to record
+    record_history(bank)
+    k = 5
+    bank = TrackBank(
+        track_id=np.arange(k), object_class=np.zeros(k, dtype=np.int64), state=rng.normal(size=(k, 6)),
+        covariance=rng.normal(size=(k, 6, 6)), last_update_ns=np.zeros(k, dtype=np.int64), size_m=np.ones((k, 3)),
+        yaw_rad=np.zeros(k), hits=np.ones(k, dtype=np.int64), age_frames=np.zeros(k, dtype=np.int64),
+        streak=np.zeros(k, dtype=np.int64), cov_trace_history=rng.normal(size=(k, 4)),
+        history_xy_m=rng.normal(size=(k, HISTORY_FRAMES, 2)), history_valid=np.zeros(k, dtype=np.int64),
+    )  # fmt: skip
+    trace, xy = np.roll(bank.cov_trace_history, -1, axis=1), np.roll(bank.history_xy_m, -1, axis=1)
+    trace[:, -1], xy[:, -1] = bank.cov_trace, bank.state[:, :2]
+    copied = bank.copy()
+    record_history(bank)
+    np.testing.assert_array_equal(bank.cov_trace_history, trace)
+    np.testing.assert_array_equal(bank.history_xy_m, xy)
+    full = bank.select(np.arange(k))
+    assert not np.array_equal(copied.history_xy_m, bank.history_xy_m)  # the copy did not move with the bank
+    for name in ("state", "covariance", "cov_trace_history", "history_xy_m", "track_id"):
+        np.testing.assert_array_equal(getattr(bank.copy(), name), getattr(full, name))
