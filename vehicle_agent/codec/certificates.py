@@ -25,6 +25,7 @@ revocation list), `bad_certificate` (wrongly signed, malformed, or another vehic
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import struct
 from collections import Counter
@@ -73,8 +74,8 @@ class Certificate:
     def encode(self) -> bytes:
         return self.to_be_signed() + self.signature
 
-    @property
-    def digest(self) -> int:
+    @functools.cached_property
+    def digest(self) -> int:  # cached: every packet carries it (frozen, so it never changes)
         return certificate_digest(self.encode())
 
     def valid_at(self, gps_ns: int) -> bool:

@@ -27,9 +27,10 @@ def encode_record(header: dict[str, Any], arrays: dict[str, np.ndarray] | None =
     specs = []
     payloads = []
     for name, array in arrays.items():
-        contiguous = np.require(array, requirements="C")  # unlike ascontiguousarray, keeps 0-d shapes
+        # unlike ascontiguousarray, np.require keeps 0-d shapes; most arrays already are C-contiguous
+        contiguous = array if isinstance(array, np.ndarray) and array.flags.c_contiguous else np.require(array, requirements="C")
         specs.append([name, contiguous.dtype.str, list(contiguous.shape)])
-        payloads.append(contiguous.tobytes())
+        payloads.append(contiguous.data)  # the buffer itself: join copies it once, tobytes would twice
     head = json.dumps({"header": header, "arrays": specs}, separators=(",", ":")).encode()
     return b"".join([_LENGTH.pack(len(head)), head, *payloads])
 

@@ -149,3 +149,12 @@ def _with_specs(specs: object, payload: bytes = b"") -> bytes:
 def test_corrupt_array_specs_raise_record_error(specs: object) -> None:
     with pytest.raises(RecordError):
         decode_record(_with_specs(specs, b"\x00" * 8))
+
+
+def test_record_bytes_are_the_header_then_each_arrays_c_order_bytes() -> None:
+    arrays = {"t": np.arange(6.0).reshape(2, 3).T, "s": np.array(2.5), "b": np.array([True, False]), "e": np.zeros((0, 2), np.int8)}
+    record = encode_record({"k": 1}, arrays)
+    (head_len,) = struct.unpack_from("<I", record)
+    head = json.loads(record[4 : 4 + head_len])
+    assert head["arrays"] == [["t", "<f8", [3, 2]], ["s", "<f8", []], ["b", "|b1", [2]], ["e", "|i1", [0, 2]]]
+    assert record[4 + head_len :] == b"".join(np.ascontiguousarray(a).tobytes() for a in arrays.values())
