@@ -12,7 +12,6 @@ import math
 from typing import Any
 
 import numpy as np
-from scipy import optimize, stats
 
 from netem.params import ChannelParams
 
@@ -58,6 +57,8 @@ def model_delay_quantile_ms(sizes_bytes: np.ndarray, q: float, params: ChannelPa
         raise ValueError("packet sizes must be finite and non-negative")
     if not params.delay_enabled or params.delay_scale == 0.0:
         return 0.0
+    from scipy import optimize, stats  # here, not at import: scipy.stats costs ~1.5 s, and most runs have no channel to check
+
     unique, counts = np.unique(sizes, return_counts=True)
     weights = counts / counts.sum()
     # s * (k*b + X) = s*k*b + s*X, and s*X is log-normal with ln(s*X) ~ N(mu + ln s, sigma^2).
@@ -87,6 +88,8 @@ def drop_interval(n: int, p: float, confidence: float = 0.99) -> tuple[float, fl
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     if n == 0:
         return 0.0, 1.0
+    from scipy import stats
+
     lo, hi = stats.binom.interval(confidence, n, p)
     return float(lo) / n, float(hi) / n
 
