@@ -148,11 +148,14 @@ def _warm_up_quietly(steps: tuple[str, ...]) -> None:
 
 @contextlib.contextmanager
 def compile_lock() -> Iterator[None]:
-    """An exclusive lock shared by every process of this machine (a no-op where none can be had)."""
+    """An exclusive lock shared by every process of this machine that uses the same kernel cache
+    (a no-op where none can be had): another installation, or other sources, compile beside it."""
     try:
         import fcntl
 
-        handle = open(os.path.join(tempfile.gettempdir(), "collab-late-fusion-numba.lock"), "a")  # noqa: SIM115 (closed below)
+        cache = os.environ.get("NUMBA_CACHE_DIR", "")
+        name = f"collab-late-fusion-numba-{hashlib.sha256(cache.encode()).hexdigest()[:12]}.lock"
+        handle = open(os.path.join(tempfile.gettempdir(), name), "a")  # noqa: SIM115 (closed below)
     except (ImportError, OSError):
         yield
         return
