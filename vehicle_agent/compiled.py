@@ -4,8 +4,18 @@ all of them, and the lock that keeps a fleet of processes from compiling them at
 Cache. numba caches a function's machine code keyed by that function's own source file, so an
 edit of a kernel it calls in another module would leave stale code. The cache directory is
 therefore keyed by a digest of every kernel module's source (and of the modules they import from
-this package, whose constants numba freezes into the code), the numba version and the Python
-version: any change compiles anew (once, about a minute of one core), nothing stale is ever loaded.
+this package, whose constants numba freezes into the code), the numba, numpy and scipy versions and
+the Python version: any change compiles anew (once, about a minute of one core), nothing stale is
+ever loaded. Inside it a kernel's cache lies at its path in the package (`numba_locator`), not at
+a hash of its absolute path as numba's own locators put it, so a cache compiled from one copy of
+the sources is valid for every copy with the same content.
+
+Shipped cache. A wheel build compiles every step and ships the cache in the wheel, under
+`_kernel_cache/<digest>` (build_backend/kernel_cache_build.py); `install_shipped_cache` copies it
+into the user cache directory the first time the package is imported, before anything imports
+numba, so the first run loads the kernels instead of compiling them. numba still checks every
+entry (the CPU is part of its index key): on another machine, or against other numpy / scipy
+versions (another digest), the kernels are compiled once as without a shipped cache.
 
 Warm-up. Each kernel module registers a step (`warm_up_step`) that calls its kernels with the
 argument types of a real run; `warm_up(steps)` loads them (from the cache in well under a second,
@@ -14,7 +24,7 @@ the other and the later ones load what the first cached. The launcher warms up e
 it starts the fleet; an agent warms up in the background from the moment it is built.
 
 This module must not import numba at module level: `vehicle_agent/__init__.py` imports it to set
-NUMBA_CACHE_DIR before anything imports numba.
+NUMBA_CACHE_DIR and NUMBA_CACHE_LOCATOR_CLASSES before anything imports numba.
 """
 
 from __future__ import annotations
@@ -24,6 +34,7 @@ import hashlib
 import importlib
 import os
 import re
+import shutil
 import sys
 import tempfile
 import threading
@@ -42,6 +53,15 @@ STEP_MODULES = {
     "gp-fusion": "vehicle_agent.collaboration.fusion.gp_fuser",
 }
 ALL_STEPS = tuple(STEP_MODULES)
+# the compiled kernels a wheel ships, one directory per source digest (see build_backend/)
+SHIPPED_CACHE = PACKAGE_ROOT / "_kernel_cache"
+# numba tries these in order: ours for the package's files, then numba's defaults for any other
+CACHE_LOCATORS = ",".join(
+    ["vehicle_agent.numba_locator.PackageCacheLocator", "UserProvidedCacheLocator", "InTreeCacheLocator", "UserWideCacheLocator"]
+    + ["IPythonCacheLocator", "ZipCacheLocator"]
+)
+# numba's compiled code depends on these packages' versions beside its own
+_VERSIONED = ("numba", "numpy", "scipy")
 
 _STEPS: dict[str, Callable[[], None]] = {}
 _DONE: set[str] = set()
@@ -73,12 +93,14 @@ def kernel_sources() -> list[Path]:
 
 
 def source_digest() -> str:
-    """Digest of the kernel sources, the numba version and the Python version (16 hex digits)."""
+    """Digest of the kernel sources, the numba, numpy and scipy versions and the Python version
+    (16 hex digits)."""
     digest = hashlib.sha256()
-    try:
-        digest.update(metadata.version("numba").encode())
-    except metadata.PackageNotFoundError:
-        digest.update(b"no-numba")
+    for package in _VERSIONED:
+        try:
+            digest.update(f"{package}=={metadata.version(package)};".encode())
+        except metadata.PackageNotFoundError:
+            digest.update(f"no-{package};".encode())
     digest.update(sys.version.encode())
     for path in kernel_sources():
         digest.update(str(path.relative_to(PACKAGE_ROOT)).encode())
@@ -86,11 +108,33 @@ def source_digest() -> str:
     return digest.hexdigest()[:16]
 
 
-def cache_dir() -> str:
+def cache_dir(digest: str | None = None) -> str:
     """Where this installation's compiled kernels are cached (a user cache directory: numba's
-    default, next to the sources, would leave files inside site-packages that outlive an uninstall)."""
+    default, next to the sources, would leave files inside site-packages that outlive an uninstall);
+    digest: `source_digest()`, when the caller has it already."""
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return str(Path(base) / "collab-late-fusion" / "numba" / source_digest())
+    return str(Path(base) / "collab-late-fusion" / "numba" / (digest or source_digest()))
+
+
+def install_shipped_cache(target: Path, digest: str, shipped_root: Path = SHIPPED_CACHE) -> bool:
+    """Copy the shipped cache of `digest` to `target` (this installation's cache directory) when
+    target does not exist yet; True when this call installed it. Atomic: the files are copied to a
+    temporary directory beside target and renamed into place, so a process that loses the race
+    (its rename fails) uses the winner's copy, and no process ever sees half a cache."""
+    shipped = shipped_root / digest
+    if target.exists() or not shipped.is_dir():
+        return False  # a cache there already (complete or being compiled), or none shipped for these sources
+    staging: Path | None = None
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{target.name}-", dir=target.parent))
+        shutil.copytree(shipped, staging, dirs_exist_ok=True)
+        os.rename(staging, target)
+    except OSError:  # lost the race, or an unwritable cache directory: the kernels compile on first use
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+        return False
+    return True
 
 
 def warm_up_step(name: str) -> Callable[[Callable[[], None]], Callable[[], None]]:
