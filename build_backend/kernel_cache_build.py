@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from setuptools import build_meta as _setuptools
-from setuptools.build_meta import *  # noqa: F403 - every hook not overridden below is setuptools' own
+from setuptools.build_meta import *  # every hook not overridden below is setuptools' own
 from setuptools.command.build_py import build_py as _build_py
 
 # what `compiled.warm_up()` imports beside the standard library (checked in a fresh interpreter),
@@ -34,6 +34,7 @@ from setuptools.command.build_py import build_py as _build_py
 KERNEL_REQUIREMENTS = ("numba", "numpy", "scipy", "pyyaml", "cryptography", "flatbuffers", "zstandard")
 COMPILE_TIMEOUT_S = 1800.0  # per step; a 2-core machine compiles the slowest step in about 2 min
 _PROBE = "from vehicle_agent import compiled; print(compiled.source_digest()); print(*compiled.ALL_STEPS)"
+_WARM_UP = "from vehicle_agent import compiled; compiled.warm_up({steps})"
 
 
 def _requirement_name(spec: str) -> str:
@@ -60,9 +61,7 @@ def _python(code: str, build_lib: Path, numba_cache: Path, tmp: Path) -> subproc
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(build_lib), os.environ.get("PYTHONPATH", "")) if p)
     tmp.mkdir(parents=True, exist_ok=True)
     # cwd: the temporary directory, so that `-c` puts no source checkout ahead of the build tree
-    return subprocess.Popen(
-        [sys.executable, "-c", code], env=env, cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
+    return subprocess.Popen([sys.executable, "-c", code], env=env, cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
 def _finish(process: subprocess.Popen[str], what: str) -> str:
@@ -108,10 +107,7 @@ def build_kernel_cache(build_lib: Path) -> Path:
         steps = steps_line.split()
         print(f"compiling the numba kernels ({', '.join(steps)}) in parallel, for the wheel's kernel cache ...", flush=True)
         started = time.monotonic()
-        running = {
-            step: _python(f"from vehicle_agent import compiled; compiled.warm_up([{step!r}])", build_lib, root / step / "cache", root / step / "tmp")
-            for step in steps
-        }
+        running = {step: _python(_WARM_UP.format(steps=[step]), build_lib, root / step / "cache", root / step / "tmp") for step in steps}
         for step, process in running.items():
             _finish(process, f"compiling kernel step {step!r}")
             print(f"  {step}: done at {time.monotonic() - started:.0f} s", flush=True)
@@ -119,7 +115,8 @@ def build_kernel_cache(build_lib: Path) -> Path:
         merge_caches([root / step / "cache" for step in steps if (root / step / "cache").is_dir()], merged)
         # one process loads every step from the merged cache: a check that it is complete (anything
         # missing compiles into it here, not on the user's first run)
-        _finish(_python("from vehicle_agent import compiled; compiled.warm_up()", build_lib, merged, root / "check"), "loading the merged kernel cache")
+        check = _python(_WARM_UP.format(steps=steps), build_lib, merged, root / "check")
+        _finish(check, "loading the merged kernel cache")
         shipped = build_lib / "vehicle_agent" / "_kernel_cache" / digest.strip()
         shutil.copytree(merged, shipped)
         size_mb = sum(p.stat().st_size for p in shipped.rglob("*") if p.is_file()) / 1e6
@@ -127,7 +124,7 @@ def build_kernel_cache(build_lib: Path) -> Path:
         return shipped
 
 
-class build_py(_build_py):  # noqa: N801 - setuptools' command name
+class build_py(_build_py):  # named as setuptools' command
     """setuptools' build_py, then (for a wheel, not an editable install) the kernel cache."""
 
     def run(self) -> None:
