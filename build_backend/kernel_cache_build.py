@@ -101,6 +101,7 @@ def merge_caches(step_caches: list[Path], merged: Path) -> None:
 def build_kernel_cache(build_lib: Path) -> Path:
     """Compile every warm-up step against the package in build_lib and put the cache in its
     `vehicle_agent/_kernel_cache/<digest>`; returns that directory. Raises on any failure."""
+    build_lib = build_lib.resolve()
     with tempfile.TemporaryDirectory(prefix="kernel-cache-") as scratch:
         root = Path(scratch)
         digest, steps_line = _finish(_python(_PROBE, build_lib, root / "probe-cache", root / "probe"), "kernel digest").split("\n")[:2]
@@ -134,7 +135,7 @@ class build_py(_build_py):  # named as setuptools' command
         if self.editable_mode:
             return
         try:
-            build_kernel_cache(Path(self.build_lib))
+            build_kernel_cache(Path(self.build_lib).resolve())  # absolute: the compiles run elsewhere
         except (OSError, RuntimeError, ValueError, subprocess.SubprocessError) as error:
             shutil.rmtree(shipped_root, ignore_errors=True)
             print(
