@@ -55,9 +55,9 @@ def get_requires_for_build_wheel(config_settings: dict[str, Any] | None = None) 
 
 def _python(code: str, build_lib: Path, numba_cache: Path, tmp: Path) -> subprocess.Popen[str]:
     """`python -c code` against the build tree. Its own NUMBA_CACHE_DIR keeps the user cache out of
-    it (and skips the shipped-cache copy), its own TMPDIR gives it its own compile lock, so that the
-    steps compile in parallel; the build environment's PYTHONPATH (pip's isolation) stays behind ours."""
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(numba_cache), TMPDIR=str(tmp))
+    it (and skips the shipped-cache copy) and gives it its own compile lock, so that the steps
+    compile in parallel; the build environment's PYTHONPATH (pip's isolation) stays behind ours."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(numba_cache))
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(build_lib), os.environ.get("PYTHONPATH", "")) if p)
     tmp.mkdir(parents=True, exist_ok=True)
     # cwd: the temporary directory, so that `-c` puts no source checkout ahead of the build tree

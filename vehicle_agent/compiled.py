@@ -19,8 +19,8 @@ versions (another digest), the kernels are compiled once as without a shipped ca
 
 Warm-up. Each kernel module registers a step (`warm_up_step`) that calls its kernels with the
 argument types of a real run; `warm_up(steps)` loads them (from the cache in well under a second,
-or by compiling) under an exclusive file lock, so processes started together compile one after
-the other and the later ones load what the first cached. The launcher warms up every step before
+or by compiling) under an exclusive file lock (one per cache directory), so processes started
+together compile one after the other and the later ones load what the first cached. The launcher warms up every step before
 it starts the fleet; an agent warms up in the background from the moment it is built.
 
 This module must not import numba at module level: `vehicle_agent/__init__.py` imports it to set
@@ -192,11 +192,14 @@ def _warm_up_quietly(steps: tuple[str, ...]) -> None:
 
 @contextlib.contextmanager
 def compile_lock() -> Iterator[None]:
-    """An exclusive lock shared by every process of this machine (a no-op where none can be had)."""
+    """An exclusive lock shared by every process of this machine that uses the same kernel cache
+    (a no-op where none can be had). Keyed by the cache directory: a process that only loads its
+    kernels never waits for another installation (other sources, another user) compiling its own."""
+    cache = hashlib.sha1(os.environ.get("NUMBA_CACHE_DIR", "").encode()).hexdigest()[:16]
     try:
         import fcntl
 
-        handle = open(os.path.join(tempfile.gettempdir(), "collab-late-fusion-numba.lock"), "a")  # noqa: SIM115 (closed below)
+        handle = open(os.path.join(tempfile.gettempdir(), f"collab-late-fusion-numba-{cache}.lock"), "a")  # noqa: SIM115 (closed below)
     except (ImportError, OSError):
         yield
         return

@@ -1,12 +1,14 @@
 """The compiled kernels' cache is path-independent and a shipped one is copied in once (issue 17):
 the numba locator maps two copies of the sources to one cache path and leaves other files to
-numba; `install_shipped_cache` copies the wheel's cache of this digest only, once, atomically."""
+numba; `install_shipped_cache` copies the wheel's cache of this digest only, once, atomically; the
+compile lock serializes the processes of one cache only."""
 
 from __future__ import annotations
 
 import importlib.util
 import os
 import shutil
+import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -177,3 +179,24 @@ def test_merging_step_caches_keeps_each_function_from_one_step(tmp_path: Path, b
         "vehicle_agent/m.shared-3.py311.1.nbc": b"A",
         "vehicle_agent/sub/n.own-9.py311.nbi": b"B",
     }
+
+
+_TAKE_LOCK = "from vehicle_agent import compiled\nwith compiled.compile_lock():\n    print('locked')"
+
+
+def test_the_compile_lock_is_one_per_cache_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache-a"))
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    with compiled.compile_lock():
+        # another cache (another installation) is not held up by this one's lock ...
+        other_env = {**env, "NUMBA_CACHE_DIR": str(tmp_path / "cache-b")}
+        other = subprocess.run([sys.executable, "-c", _TAKE_LOCK], env=other_env, check=True, capture_output=True, text=True, timeout=60)
+        assert other.stdout.strip() == "locked"
+        # ... a process of the same cache waits until it is released
+        same = subprocess.Popen([sys.executable, "-c", _TAKE_LOCK], env=env, stdout=subprocess.PIPE, text=True)
+        try:
+            same.wait(timeout=3.0)
+        except subprocess.TimeoutExpired:
+            pass
+        assert same.returncode is None
+    assert same.communicate(timeout=60)[0].strip() == "locked"
