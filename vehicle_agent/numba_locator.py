@@ -43,13 +43,18 @@ def package_subpath(py_file: str) -> str | None:
     return os.path.relpath(directory, os.path.dirname(top))
 
 
-class PackageCacheLocator(_SourceFileBackedLocatorMixin, _CacheLocator):  # type: ignore[misc]
+def _cache_root() -> str:
+    """NUMBA_CACHE_DIR as numba read it ("" when unset)."""
+    return str(config.CACHE_DIR)  # type: ignore[attr-defined]  # numba sets its config attributes at run time
+
+
+class PackageCacheLocator(_SourceFileBackedLocatorMixin, _CacheLocator):
     """numba cache locator: `<NUMBA_CACHE_DIR>/<package_subpath(file)>` for the package's files."""
 
     def __init__(self, py_func: Any, py_file: str, subpath: str) -> None:
         self._py_file = py_file
         self._lineno = py_func.__code__.co_firstlineno
-        self._cache_path = os.path.join(config.CACHE_DIR, subpath)
+        self._cache_path = os.path.join(_cache_root(), subpath)
 
     def get_cache_path(self) -> str:
         return self._cache_path
@@ -57,7 +62,7 @@ class PackageCacheLocator(_SourceFileBackedLocatorMixin, _CacheLocator):  # type
     @classmethod
     def from_function(cls, py_func: Any, py_file: str) -> PackageCacheLocator | None:
         subpath = package_subpath(py_file) if os.path.exists(py_file) else None
-        if not config.CACHE_DIR or subpath is None:
+        if not _cache_root() or subpath is None:
             return None
         locator = cls(py_func, py_file, subpath)
         try:
