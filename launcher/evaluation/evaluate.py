@@ -16,22 +16,15 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from launcher.evaluation.iou import rotated_bev_iou
-from launcher.evaluation.metrics import (
-    TSR_THRESHOLD_M,
-    AggregateMetrics,
-    TimestampMetrics,
-    aggregate,
-    coverage_counts,
-    greedy_match,
-    grouped_timestamp_metrics,
-    timestamp_metrics,
-)
+from launcher.evaluation.iou import paired_bev_iou, validate_boxes
+from launcher.evaluation.metrics import TSR_THRESHOLD_M, UNMATCHED, AggregateMetrics, TimestampMetrics, aggregate
 from vehicle_agent.scenario.model import NS_PER_S, ObjectClass, Scenario
 from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, MessageError, decode_record_message
 from vehicle_agent.transport.records import read_records
@@ -111,15 +104,6 @@ BREAKDOWN_SETTINGS = {
 }
 
 
-def _steps_back(anchor_ns: int, step_s: float, n_steps: int) -> NDArrayInt:
-    """The GPS times anchor - k * step_s, k = 1..n_steps."""
-    return anchor_ns - np.round(np.arange(1, n_steps + 1) * step_s * NS_PER_S).astype(np.int64)
-
-
-def _with_coverage(metrics: TimestampMetrics, counts: tuple[int, int, int]) -> TimestampMetrics:
-    return dataclasses.replace(metrics, n_steps_scored=counts[0], n_in_1_sigma=counts[1], n_in_2_sigma=counts[2])
-
-
 def score_record(
     scenario: Scenario,
     ego_index: int,
@@ -135,76 +119,307 @@ def score_record(
     ground truth matched to that breakdown's nodes: `fusion_L_ego` / `fusion_L_fused` (L nodes that
     received shares, before / after fusion, so both are scored on the same targets) and `fusion_S`.
     With the records' variances, each also counts its calibration (`coverage_counts`). The record's
-    own setting also carries its metrics per object class of the ground truth (`_class_metrics`).
+    own setting also carries its metrics per object class of the ground truth (`by_class`).
     """
-    mean_xy = record.mean_xy_m.astype(np.float64)
-    n_steps = mean_xy.shape[1]
+    return score_records(scenario, ego_index, [record], eval_range_m, config)[0]
+
+
+def score_records(
+    scenario: Scenario,
+    ego_index: int,
+    records: Sequence[ForecastRecord],
+    eval_range_m: float,
+    config: EvaluationConfig,
+) -> list[dict[str, TimestampMetrics]]:
+    """`score_record` of each record, in order, computed in batches: the records of one kind (setting,
+    horizon, step, which variances they carry) are scored together, BATCH_RECORDS at a time, with
+    the ground truth of all their (time, object) pairs gathered in one call and their boxes matched
+    in one IoU call. The numbers are bit for bit those of scoring each record alone: every sum runs
+    over the same values in the same order as `timestamp_metrics` / `grouped_timestamp_metrics`."""
+    results: list[dict[str, TimestampMetrics] | None] = [None] * len(records)
+    kinds: dict[tuple[Any, ...], list[int]] = collections.defaultdict(list)
+    for index, record in enumerate(records):
+        kinds[_batch_kind(record)].append(index)
+    is_iv = scenario.is_iv
+    for indices in kinds.values():
+        for first in range(0, len(indices), BATCH_RECORDS):
+            chunk = indices[first : first + BATCH_RECORDS]
+            scored = _score_batch(scenario, is_iv, ego_index, [records[i] for i in chunk], eval_range_m, config)
+            for index, metrics in zip(chunk, scored, strict=True):
+                results[index] = metrics
+    return [metrics for metrics in results if metrics is not None]
+
+
+# Records scored in one batch: bounds the (records, horizon, objects) ground-truth arrays.
+BATCH_RECORDS = 256
+
+
+def _batch_kind(record: ForecastRecord) -> tuple[Any, ...]:
+    """What records must share to be scored together."""
+    return (
+        record.setting,
+        record.mean_xy_m.shape[1],
+        record.step_s,
+        record.var_xy_m2 is None,
+        record.local_var_xy_m2 is None,
+    )
+
+
+def _segments(owner: NDArrayInt, n_records: int) -> NDArrayInt:
+    """(R + 1,) bounds of each record's rows in `owner`, rows sorted by record."""
+    return np.searchsorted(owner, np.arange(n_records + 1))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Rows:
+    """Matched (ground truth, forecast) rows of a batch, sorted by record: their errors at each
+    horizon step and, with variances, their squared Mahalanobis distances."""
+
+    record: NDArrayInt  # (K,) the record of each row
+    error_m: NDArrayFloat  # (K, H)
+    m2: NDArrayFloat | None  # (K, H)
+
+
+def _matched_rows(record: NDArrayInt, gt_future: NDArrayFloat, forecast: NDArrayFloat, variance: NDArrayFloat | None, name: str) -> _Rows:
+    """The rows' errors as timestamp_metrics and coverage_counts compute them (gt_future: (K, H, 2)
+    truth, forecast: (K, H, 2) matched forecast, variance: its (K, H, 2) variances or None)."""
+    if not np.all(np.isfinite(forecast)):
+        raise ValueError(f"{name} has non-finite values at steps used by matched targets.")
+    diff = forecast - gt_future
+    m2 = None
+    if variance is not None:
+        m2 = np.sum(diff * diff / np.maximum(variance, 1e-12), axis=-1)
+    return _Rows(record=record, error_m=np.linalg.norm(diff, axis=-1), m2=m2)
+
+
+def _timestamp_metrics(
+    rows: _Rows, n_gt: NDArrayInt, tsr_threshold_m: float, horizon: int, by_class: list[dict[str, TimestampMetrics]] | None = None
+) -> list[TimestampMetrics]:
+    """timestamp_metrics (with coverage_counts where the rows have variances) of each record of a
+    batch, from its matched rows and its (R,) ground-truth count, every step valid."""
+    n_records = n_gt.size
+    bounds = _segments(rows.record, n_records).tolist()
+    final_m = np.ascontiguousarray(rows.error_m[:, -1])
+    successes = np.bincount(rows.record[final_m <= tsr_threshold_m], minlength=n_records).tolist()
+    if rows.m2 is not None:
+        in_1 = np.bincount(rows.record, weights=np.count_nonzero(rows.m2 <= 1.0, axis=1), minlength=n_records).astype(np.int64).tolist()
+        in_2 = np.bincount(rows.record, weights=np.count_nonzero(rows.m2 <= 4.0, axis=1), minlength=n_records).astype(np.int64).tolist()
+    no_steps = np.full(horizon, math.nan)
+    out = []
+    for r, num_gt in enumerate(n_gt.tolist()):
+        lo, hi = bounds[r], bounds[r + 1]
+        k = hi - lo
+        if k:
+            error_m = rows.error_m[lo:hi]
+            ade_m, fde_m, by_step_m = float(error_m.sum() / (k * horizon)), float(final_m[lo:hi].mean()), error_m.sum(axis=0) / k
+        else:
+            ade_m, fde_m, by_step_m = math.nan, math.nan, no_steps.copy()
+        scored = (k * horizon, in_1[r], in_2[r]) if rows.m2 is not None and k else (0, 0, 0)
+        out.append(
+            TimestampMetrics(
+                ade_m=ade_m,
+                fde_m=fde_m,
+                mr=(num_gt - k) / num_gt if num_gt else math.nan,
+                tsr=successes[r] / num_gt if num_gt else math.nan,
+                n_gt=num_gt,
+                n_matched=k,
+                n_steps_scored=scored[0],
+                n_in_1_sigma=scored[1],
+                n_in_2_sigma=scored[2],
+                error_by_step_m=by_step_m,
+                by_class=by_class[r] if by_class is not None else {},
+            )
+        )
+    return out
+
+
+def _class_metrics(
+    n_records: int, gt_record: NDArrayInt, gt_class: NDArrayInt, matched: NDArrayBool, rows: _Rows, tsr_threshold_m: float, horizon: int
+) -> list[dict[str, TimestampMetrics]]:
+    """grouped_timestamp_metrics over the object classes of each record's ground truth (by lower-case
+    class name): the matching stays the one over all classes, so a class's MR is the share of its
+    ground truth that no forecast matched and its TSR has that class's ground truth as denominator.
+    Groups are (record, class) pairs; each group's sums run over its rows in order, as per record."""
+    labels, group_of_gt = np.unique(gt_record * len(_CLASS_NAMES) + gt_class, return_inverse=True)
+    group_of_gt = group_of_gt.reshape(-1)
+    n_groups = labels.size
+    in_group = group_of_gt[matched]
+    n_gt = np.bincount(group_of_gt, minlength=n_groups).tolist()
+    n_matched = np.bincount(in_group, minlength=n_groups).tolist()
+    step_sums = np.zeros((n_groups, horizon))
+    np.add.at(step_sums, in_group, rows.error_m)
+    final_m = rows.error_m[:, -1]
+    final_sum = np.bincount(in_group, weights=final_m, minlength=n_groups).tolist()
+    successes = np.bincount(in_group[final_m <= tsr_threshold_m], minlength=n_groups).tolist()
+    in_1 = in_2 = [0] * n_groups
+    if rows.m2 is not None:
+        in_1 = np.bincount(in_group, weights=np.count_nonzero(rows.m2 <= 1.0, axis=1), minlength=n_groups).astype(np.int64).tolist()
+        in_2 = np.bincount(in_group, weights=np.count_nonzero(rows.m2 <= 4.0, axis=1), minlength=n_groups).astype(np.int64).tolist()
+    out: list[dict[str, TimestampMetrics]] = [{} for _ in range(n_records)]
+    for g, label in enumerate(labels.tolist()):
+        k = n_matched[g]
+        out[label // len(_CLASS_NAMES)][_CLASS_NAMES[label % len(_CLASS_NAMES)]] = TimestampMetrics(
+            ade_m=float(step_sums[g].sum() / (k * horizon)) if k else math.nan,
+            fde_m=float(final_sum[g] / k) if k else math.nan,
+            mr=(n_gt[g] - k) / n_gt[g],
+            tsr=successes[g] / n_gt[g],
+            n_gt=n_gt[g],
+            n_matched=k,
+            n_steps_scored=k * horizon if rows.m2 is not None else 0,
+            n_in_1_sigma=in_1[g],
+            n_in_2_sigma=in_2[g],
+            error_by_step_m=step_sums[g] / k if k else np.full(horizon, math.nan),
+        )
+    return out
+
+
+_CLASS_NAMES = tuple(cls.name.lower() for cls in sorted(ObjectClass))  # by class value
+
+
+def _greedy_match_pairs(
+    pair_record: NDArrayInt, pair_gt: NDArrayInt, pair_forecast: NDArrayInt, iou: NDArrayFloat, threshold: float, n_gt: int
+) -> NDArrayInt:
+    """greedy_match of every record of a batch at once: (n_gt,) the (batch-wide) forecast row matched
+    to each ground-truth row, or UNMATCHED. The candidate pairs come in row-major order per record;
+    each record's eligible pairs are visited best IoU first, ties in that order, as greedy_match does."""
+    eligible = np.flatnonzero(iou >= threshold)  # NaN never
+    order = eligible[np.lexsort((eligible, -iou[eligible], pair_record[eligible]))]
+    match = [UNMATCHED] * n_gt
+    taken = set()
+    for g, p in zip(pair_gt[order].tolist(), pair_forecast[order].tolist(), strict=True):
+        if match[g] == UNMATCHED and p not in taken:
+            match[g] = p
+            taken.add(p)
+    return np.array(match, dtype=np.int64)
+
+
+def _score_batch(
+    scenario: Scenario,
+    is_iv: NDArrayBool,
+    ego_index: int,
+    records: list[ForecastRecord],
+    eval_range_m: float,
+    config: EvaluationConfig,
+) -> list[dict[str, TimestampMetrics]]:
+    """score_record of records of one kind (`_batch_kind`), batched."""
+    n_records = len(records)
+    step_s, horizon = records[0].step_s, records[0].mean_xy_m.shape[1]
     # The forecast's physical anchor is the capture time of the sensor frame it was made from,
     # whatever its clock said.
-    anchor_ns = anchor_time_ns(scenario, record)
-    if not scenario.covers(anchor_ns):
-        t = scenario.timestamps_ns
+    anchors_ns = np.array([anchor_time_ns(scenario, record) for record in records], dtype=np.int64)
+    t = scenario.timestamps_ns
+    outside = np.flatnonzero((anchors_ns < t[0]) | (anchors_ns > t[-1]))
+    if outside.size:
+        record, anchor_ns = records[int(outside[0])], int(anchors_ns[outside[0]])
         raise ValueError(
             f"{record.setting} record of {record.vehicle} at tick {record.tick}: its sensor frame's GPS time {anchor_ns} ns "
             f"is outside scenario {scenario.name!r}'s span [{int(t[0])}, {int(t[-1])}] ns"
         )
-    state = scenario.state_at(anchor_ns)
-    offsets_ns = np.round(np.arange(1, n_steps + 1) * record.step_s * NS_PER_S).astype(np.int64)
-    future_xy, future_valid = ground_truth_positions(scenario, anchor_ns + offsets_ns)
-    in_range = np.linalg.norm(state.xy_m - state.xy_m[ego_index], axis=1) <= eval_range_m
-    scored = state.valid & ~scenario.is_iv & in_range & future_valid.all(axis=1)
-    history_steps = int(np.ceil(config.min_history_s / record.step_s - 1e-9))
+    xy_m, yaw_rad, valid = scenario.poses_at(anchors_ns)  # (R, N, 2), (R, N), (R, N)
+    offsets_ns = np.round(np.arange(1, horizon + 1) * step_s * NS_PER_S).astype(np.int64)
+    future_xy, future_valid = scenario.positions_at((anchors_ns[:, None] + offsets_ns).reshape(-1))
+    future_xy = future_xy.reshape(n_records, horizon, -1, 2)
+    in_range = np.linalg.norm(xy_m - xy_m[:, ego_index : ego_index + 1], axis=-1) <= eval_range_m
+    scored = valid & ~is_iv & in_range & future_valid.reshape(n_records, horizon, -1).all(axis=1)
+    history_steps = int(np.ceil(config.min_history_s / step_s - 1e-9))
     if history_steps > 0:  # the protocol's past: present at every step back (never before the timeline)
-        _, past_valid = scenario.positions_at(_steps_back(anchor_ns, record.step_s, history_steps))
-        scored &= past_valid.all(axis=0)
-    gt = np.flatnonzero(scored)
-    gt_boxes = np.column_stack([state.xy_m[gt], scenario.size_m[gt, :2], state.yaw_rad[gt]])
-    forecast_boxes = np.column_stack([record.state_xy_m, record.size_m[:, :2].astype(np.float64), record.yaw_rad.astype(np.float64)])
-    match = greedy_match(rotated_bev_iou(gt_boxes, forecast_boxes), config.iou_threshold)
-    gt_future = future_xy[gt]
-    setting = record.setting
-    var_xy = record.var_xy_m2.astype(np.float64) if record.var_xy_m2 is not None else None
-    results = {setting: timestamp_metrics(gt_future, mean_xy, match, config.tsr_threshold_m)}
-    if var_xy is not None:
-        results[setting] = _with_coverage(results[setting], coverage_counts(gt_future, mean_xy, var_xy, match))
-    results[setting] = dataclasses.replace(
-        results[setting], by_class=_class_metrics(scenario.object_class[gt], gt_future, mean_xy, var_xy, match, config)
+        back_ns = np.round(np.arange(1, history_steps + 1) * step_s * NS_PER_S).astype(np.int64)
+        _, past_valid = scenario.positions_at((anchors_ns[:, None] - back_ns).reshape(-1))
+        scored &= past_valid.reshape(n_records, history_steps, -1).all(axis=1)
+    gt_record, gt_object = np.nonzero(scored)  # record-major, objects in order: each record's flatnonzero
+    gt_future = future_xy[gt_record, :, gt_object]  # (G, H, 2)
+    gt_boxes = np.column_stack([xy_m[gt_record, gt_object], scenario.size_m[gt_object, :2], yaw_rad[gt_record, gt_object]])
+
+    n_forecasts = np.array([record.mean_xy_m.shape[0] for record in records], dtype=np.int64)
+    forecast_start = np.concatenate([[0], np.cumsum(n_forecasts)])
+    forecast_boxes = validate_boxes(
+        np.column_stack(
+            [
+                np.concatenate([record.state_xy_m for record in records]),
+                np.concatenate([record.size_m[:, :2] for record in records]).astype(np.float64),
+                np.concatenate([record.yaw_rad for record in records]).astype(np.float64),
+            ]
+        ),
+        "boxes_b",
     )
+    mean_xy = np.concatenate([record.mean_xy_m for record in records]).astype(np.float64)
+    var_xy = None if records[0].var_xy_m2 is None else np.concatenate([record.var_xy_m2 for record in records]).astype(np.float64)
+
+    # Every (ground truth, forecast) pair of each record, row-major as rotated_bev_iou's matrix.
+    n_gt = np.bincount(gt_record, minlength=n_records)
+    gt_start = np.concatenate([[0], np.cumsum(n_gt)])
+    n_pairs = n_gt * n_forecasts
+    pair_record = np.repeat(np.arange(n_records), n_pairs)
+    local = np.arange(pair_record.size) - np.repeat(np.cumsum(n_pairs) - n_pairs, n_pairs)
+    width = n_forecasts[pair_record]  # > 0 wherever a record has pairs
+    pair_gt = gt_start[pair_record] + local // width
+    pair_forecast = forecast_start[pair_record] + local % width
+    iou = paired_bev_iou(gt_boxes[pair_gt], forecast_boxes[pair_forecast])
+    match = _greedy_match_pairs(pair_record, pair_gt, pair_forecast, iou, config.iou_threshold, int(gt_record.size))
+
+    matched = match != UNMATCHED
+    gt_rows = np.flatnonzero(matched)
+    rows = _matched_rows(
+        gt_record[gt_rows],
+        gt_future[gt_rows],
+        mean_xy[match[gt_rows]],
+        None if var_xy is None else var_xy[match[gt_rows]],
+        "forecast_future_xy",
+    )
+    setting = records[0].setting
+    by_class = _class_metrics(n_records, gt_record, scenario.object_class[gt_object], matched, rows, config.tsr_threshold_m, horizon)
+    own = _timestamp_metrics(rows, n_gt, config.tsr_threshold_m, horizon, by_class)
+    results = [{setting: metrics} for metrics in own]
     if setting == "fusion":
-        category, pooled, local_mean = record.category, record.pooled, record.local_mean_xy_m
-        if category is None or pooled is None or local_mean is None:
-            raise MessageError(
-                f"fusion record of {record.vehicle} at tick {record.tick} lacks its node flags (category, pooled, local_mean_xy_m)"
-            )
-        local_l = (category == _CATEGORY_L) & pooled.astype(bool)
-        local_var = record.local_var_xy_m2.astype(np.float64) if record.local_var_xy_m2 is not None else None
-        subsets = {
-            "fusion_L_ego": (local_l, local_mean.astype(np.float64), local_var),
-            "fusion_L_fused": (local_l, mean_xy, var_xy),
-            "fusion_S": (category == _CATEGORY_S, mean_xy, var_xy),
-        }
-        for name, (node_mask, means, variances) in subsets.items():
-            rows = np.flatnonzero((match >= 0) & node_mask[np.maximum(match, 0)])
-            metrics = timestamp_metrics(gt_future[rows], means, match[rows], config.tsr_threshold_m)
-            if variances is not None:
-                metrics = _with_coverage(metrics, coverage_counts(gt_future[rows], means, variances, match[rows]))
-            results[name] = metrics
+        for name, values in _breakdown(records, var_xy, mean_xy, match[gt_rows], rows, gt_future[gt_rows], config, horizon).items():
+            for result, metrics in zip(results, values, strict=True):
+                result[name] = metrics
     return results
 
 
-def _class_metrics(
-    gt_class: NDArrayInt,
-    gt_future: NDArrayFloat,
-    mean_xy: NDArrayFloat,
+def _breakdown(
+    records: list[ForecastRecord],
     var_xy: NDArrayFloat | None,
-    match: NDArrayInt,
+    mean_xy: NDArrayFloat,
+    forecast_of_row: NDArrayInt,
+    rows: _Rows,
+    gt_future: NDArrayFloat,
     config: EvaluationConfig,
-) -> dict[str, TimestampMetrics]:
-    """The timestamp metrics over the ground truth of each object class present (by lower-case
-    class name): the matching stays the one over all classes, so a class's MR is the share of its
-    ground truth that no forecast matched and its TSR has that class's ground truth as denominator."""
-    by_class = grouped_timestamp_metrics(gt_future, mean_xy, match, gt_class, config.tsr_threshold_m, var_xy)
-    return {ObjectClass(value).name.lower(): metrics for value, metrics in by_class.items()}
+    horizon: int,
+) -> dict[str, list[TimestampMetrics]]:
+    """The node breakdown (BREAKDOWN_SETTINGS) of fusion records, each over the matched rows whose
+    forecast is one of its nodes: (K,) forecast_of_row and gt_future (K, H, 2) of the batch's matched rows."""
+    for record in records:
+        if record.category is None or record.pooled is None or record.local_mean_xy_m is None:
+            raise MessageError(
+                f"fusion record of {record.vehicle} at tick {record.tick} lacks its node flags (category, pooled, local_mean_xy_m)"
+            )
+    category = np.concatenate([record.category for record in records])
+    pooled = np.concatenate([record.pooled for record in records]).astype(bool)
+    local_mean = np.concatenate([record.local_mean_xy_m for record in records]).astype(np.float64)
+    local_var = (
+        None if records[0].local_var_xy_m2 is None else np.concatenate([record.local_var_xy_m2 for record in records]).astype(np.float64)
+    )
+    local_l = (category == _CATEGORY_L) & pooled
+    # The L nodes' own forecasts, and (None) the fused ones the record's setting was scored on.
+    subsets = {
+        "fusion_L_ego": (local_l, (local_mean, local_var)),
+        "fusion_L_fused": (local_l, None),
+        "fusion_S": (category == _CATEGORY_S, None),
+    }
+    out = {}
+    for name, (node_mask, local) in subsets.items():
+        keep = np.flatnonzero(node_mask[forecast_of_row])
+        if local is None:
+            subset = _Rows(rows.record[keep], rows.error_m[keep], None if rows.m2 is None else rows.m2[keep])
+        else:
+            means, variances = local
+            forecast = forecast_of_row[keep]
+            variance = None if variances is None else variances[forecast]
+            subset = _matched_rows(rows.record[keep], gt_future[keep], means[forecast], variance, "local_mean_xy_m")
+        n_gt = np.bincount(subset.record, minlength=len(records))
+        out[name] = _timestamp_metrics(subset, n_gt, config.tsr_threshold_m, horizon)
+    return out
 
 
 def evaluate_forecast_records(
@@ -218,8 +433,8 @@ def evaluate_forecast_records(
     and TSR are NaN: see BREAKDOWN_SETTINGS)."""
     ego = scenario.index_of(ego_object_id)
     per_setting: dict[str, list[TimestampMetrics]] = collections.defaultdict(list)
-    for record in records:
-        for setting, metrics in score_record(scenario, ego, record, eval_range_m, config).items():
+    for scored in score_records(scenario, ego, records, eval_range_m, config):
+        for setting, metrics in scored.items():
             per_setting[setting].append(metrics)
     out = {setting: aggregate(values) for setting, values in per_setting.items()}
     for setting in BREAKDOWN_SETTINGS:

@@ -19,7 +19,7 @@ _CORNER_SIGN_WIDTH = np.array([1.0, 1.0, -1.0, -1.0])
 _NEXT_CORNER = np.array([1, 2, 3, 0])  # edge i runs from corner i to corner _NEXT_CORNER[i]
 
 
-def _validate_boxes(boxes: NDArrayFloat, name: str) -> NDArrayFloat:
+def validate_boxes(boxes: NDArrayFloat, name: str) -> NDArrayFloat:
     """Return `boxes` as a float64 (N, 5) array, raising ValueError if it is not one."""
     array = np.asarray(boxes, dtype=np.float64)
     if array.ndim != 2 or array.shape[1] != BOX_DIM:
@@ -58,8 +58,8 @@ def rotated_bev_iou(boxes_a: NDArrayFloat, boxes_b: NDArrayFloat) -> NDArrayFloa
     Raises:
         ValueError: an input is not (K, 5), is non-finite, or has a non-positive length/width.
     """
-    boxes_a = _validate_boxes(boxes_a, "boxes_a")
-    boxes_b = _validate_boxes(boxes_b, "boxes_b")
+    boxes_a = validate_boxes(boxes_a, "boxes_a")
+    boxes_b = validate_boxes(boxes_b, "boxes_b")
     iou = np.zeros((boxes_a.shape[0], boxes_b.shape[0]), dtype=np.float64)
     if iou.size == 0:
         return iou
@@ -74,16 +74,47 @@ def rotated_bev_iou(boxes_a: NDArrayFloat, boxes_b: NDArrayFloat) -> NDArrayFloa
     idx_a, idx_b = np.nonzero(centre_dist_sq_m2 <= reach_m * reach_m)
     if idx_a.size == 0:
         return iou
+    iou[idx_a, idx_b] = _pair_iou(boxes_a[idx_a], boxes_b[idx_b], centre_delta_m[idx_a, idx_b])
+    return iou
 
+
+def paired_bev_iou(boxes_a: NDArrayFloat, boxes_b: NDArrayFloat) -> NDArrayFloat:
+    """IoU of each box in `boxes_a` with the box in the same row of `boxes_b`, in the ground plane:
+    the (K,) diagonal of `rotated_bev_iou`, bit for bit the values it gives those pairs, without
+    the K x K matrix (the evaluation scores many records' candidate pairs in one call).
+
+    Raises:
+        ValueError: an input is not (K, 5), is non-finite, or has a non-positive length/width,
+            or the two have a different number of rows.
+    """
+    boxes_a = validate_boxes(boxes_a, "boxes_a")
+    boxes_b = validate_boxes(boxes_b, "boxes_b")
+    if boxes_a.shape != boxes_b.shape:
+        raise ValueError(f"boxes_a and boxes_b must pair row by row; got shapes {boxes_a.shape} and {boxes_b.shape}.")
+    iou = np.zeros(boxes_a.shape[0], dtype=np.float64)
+    # The same circle test as rotated_bev_iou, written the same way so that it keeps the same pairs.
+    half_diag_a_m = 0.5 * np.hypot(boxes_a[:, 2], boxes_a[:, 3])
+    half_diag_b_m = 0.5 * np.hypot(boxes_b[:, 2], boxes_b[:, 3])
+    centre_delta_m = boxes_b[:, :2] - boxes_a[:, :2]  # (K, 2)
+    centre_dist_sq_m2 = np.einsum("nk,nk->n", centre_delta_m, centre_delta_m)
+    reach_m = half_diag_a_m + half_diag_b_m
+    near = np.flatnonzero(centre_dist_sq_m2 <= reach_m * reach_m)
+    if near.size:
+        iou[near] = _pair_iou(boxes_a[near], boxes_b[near], centre_delta_m[near])
+    return iou
+
+
+def _pair_iou(pair_a: NDArrayFloat, pair_b: NDArrayFloat, delta_m: NDArrayFloat) -> NDArrayFloat:
+    """(K,) IoU of the boxes of each row of pair_a and pair_b (K, 5), whose centres are delta_m
+    (K, 2) apart (b's centre minus a's)."""
     # Each pair is measured in both boxes' frames, stacked: the frame box becomes the axis-aligned
     # rectangle [-l/2, l/2] x [-w/2, w/2] and the other box is placed by the relative yaw and the
     # centre offset. The offset is a difference of map coordinates (exact for nearby centres), so
     # pairs stay precise even with centres ~1e5-1e6 m. A separating edge of either box then gives
     # exactly 0, and the minimum of the two frames makes the matrix exactly symmetric in a and b.
-    pair_a, pair_b = boxes_a[idx_a], boxes_b[idx_b]  # (K, 5)
+    n_pairs = pair_a.shape[0]
     frame = np.concatenate([pair_a, pair_b])  # (2K, 5)
     placed = np.concatenate([pair_b, pair_a])
-    delta_m = centre_delta_m[idx_a, idx_b]
     delta_m = np.concatenate([delta_m, -delta_m])  # (2K, 2): the placed centre from the frame centre
     cos_yaw, sin_yaw = np.cos(frame[:, 4]), np.sin(frame[:, 4])
     local_x_m = cos_yaw * delta_m[:, 0] + sin_yaw * delta_m[:, 1]
@@ -91,15 +122,14 @@ def rotated_bev_iou(boxes_a: NDArrayFloat, boxes_b: NDArrayFloat) -> NDArrayFloa
     placed[:, 4] -= frame[:, 4]
     corners_m = _corner_offsets_m(placed) + np.stack([local_x_m, local_y_m], axis=-1)[:, None, :]  # (2K, 4, 2)
     overlap_both_m2 = _overlap_area_m2(corners_m, 0.5 * frame[:, 2:4])
-    overlap_m2 = np.minimum(overlap_both_m2[: idx_a.size], overlap_both_m2[idx_a.size :])
+    overlap_m2 = np.minimum(overlap_both_m2[:n_pairs], overlap_both_m2[n_pairs:])
 
     # Box areas are exact from the extents; only the overlap needs geometry.
     area_a_m2 = pair_a[:, 2] * pair_a[:, 3]
     area_b_m2 = pair_b[:, 2] * pair_b[:, 3]
     union_m2 = area_a_m2 + area_b_m2 - overlap_m2
     # Round-off can push identical boxes a hair past 1.
-    iou[idx_a, idx_b] = np.clip(overlap_m2 / union_m2, 0.0, 1.0)
-    return iou
+    return np.clip(overlap_m2 / union_m2, 0.0, 1.0)
 
 
 def _overlap_area_m2(corners_m: NDArrayFloat, half_extent_m: NDArrayFloat) -> NDArrayFloat:

@@ -309,6 +309,15 @@ class Scenario:
             valid=_read_only(self.valid[f] & self.valid[f + 1]),
         )
 
+    def _bracket(self, times: NDArrayInt) -> tuple[NDArrayInt, NDArrayInt, NDArrayBool, NDArrayBool, NDArrayFloat]:
+        """The frames left / right of each time (the last pair at or beyond the timeline's end),
+        whether the time is left's or right's own timestamp, and the weight of right."""
+        t = self.timestamps_ns
+        left = np.clip(np.searchsorted(t, times, side="right") - 1, 0, self.n_frames - 2)
+        right = left + 1
+        weight = (times - t[left]) / (t[right] - t[left])
+        return left, right, times == t[left], times == t[right], weight
+
     def positions_at(self, times_ns: NDArrayInt) -> tuple[NDArrayFloat, NDArrayBool]:
         """(H, N, 2) positions of every object at (H,) GPS times and the (H, N) mask of the valid
         ones, by the interpolation of `state_at` (vectorised). Unlike `state_at`, times outside
@@ -316,12 +325,9 @@ class Scenario:
         from the first or last two frames, and meaningless)."""
         times = np.asarray(times_ns, dtype=np.int64)
         t = self.timestamps_ns
-        left = np.clip(np.searchsorted(t, times, side="right") - 1, 0, self.n_frames - 2)
-        right = left + 1
-        at_left, at_right = times == t[left], times == t[right]
-        weight = ((times - t[left]) / (t[right] - t[left]))[:, None, None]
+        left, right, at_left, at_right, weight = self._bracket(times)
         xy = self.xy
-        positions = _lerp(xy[left], xy[right], weight)
+        positions = _lerp(xy[left], xy[right], weight[:, None, None])
         # At a frame's timestamp, that frame's values (see state_at: 0 * NaN is NaN).
         positions[at_left] = xy[left[at_left]]
         positions[at_right] = xy[right[at_right]]
@@ -329,6 +335,25 @@ class Scenario:
         valid = np.where(at_left[:, None], self.valid[left], np.where(at_right[:, None], self.valid[right], both))
         inside = (times >= t[0]) & (times <= t[-1])
         return positions, valid & inside[:, None]
+
+    def poses_at(self, times_ns: NDArrayInt) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayBool]:
+        """`state_at` at (R,) GPS times at once: (R, N, 2) positions, (R, N) headings and the (R, N)
+        validity, bit for bit those of `state_at` at each time. Raises ValueError for a time
+        outside the timeline (naming the first)."""
+        times = np.asarray(times_ns, dtype=np.int64)
+        t = self.timestamps_ns
+        outside = np.flatnonzero((times < t[0]) | (times > t[-1]))
+        if outside.size:
+            raise ValueError(
+                f"GPS time {int(times[outside[0]])} ns is outside scenario {self.name!r}'s span [{int(t[0])}, {int(t[-1])}] ns"
+            )
+        positions, valid = self.positions_at(times)
+        left, right, at_left, at_right, weight = self._bracket(times)
+        yaw0 = self.yaw_rad[left]
+        turn = _wrap_angle(self.yaw_rad[right] - yaw0)  # the shorter arc
+        between = _wrap_angle(yaw0 + weight[:, None] * turn)
+        yaw = np.where(at_left[:, None], yaw0, np.where(at_right[:, None], self.yaw_rad[right], between))
+        return positions, yaw, valid
 
     def validate(self) -> None:
         """Check shapes, dtypes and cross-field consistency; raise ValueError naming the field."""
