@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from launcher.evaluation.iou import paired_bev_iou, validate_boxes
+from launcher.evaluation.iou import paired_bev_iou
 from launcher.evaluation.metrics import TSR_THRESHOLD_M, UNMATCHED, AggregateMetrics, TimestampMetrics, aggregate
 from vehicle_agent.scenario.model import NS_PER_S, ObjectClass, Scenario
 from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, MessageError, decode_record_message
@@ -332,15 +332,12 @@ def _score_batch(
 
     n_forecasts = np.array([record.mean_xy_m.shape[0] for record in records], dtype=np.int64)
     forecast_start = np.concatenate([[0], np.cumsum(n_forecasts)])
-    forecast_boxes = validate_boxes(
-        np.column_stack(
-            [
-                np.concatenate([record.state_xy_m for record in records]),
-                np.concatenate([record.size_m[:, :2] for record in records]).astype(np.float64),
-                np.concatenate([record.yaw_rad for record in records]).astype(np.float64),
-            ]
-        ),
-        "boxes_b",
+    forecast_boxes = np.column_stack(
+        [
+            np.concatenate([record.state_xy_m for record in records]),
+            np.concatenate([record.size_m[:, :2] for record in records]).astype(np.float64),
+            np.concatenate([record.yaw_rad for record in records]).astype(np.float64),
+        ]
     )
     mean_xy = np.concatenate([record.mean_xy_m for record in records]).astype(np.float64)
     var_xy = None if records[0].var_xy_m2 is None else np.concatenate([record.var_xy_m2 for record in records]).astype(np.float64)
@@ -354,7 +351,7 @@ def _score_batch(
     width = n_forecasts[pair_record]  # > 0 wherever a record has pairs
     pair_gt = gt_start[pair_record] + local // width
     pair_forecast = forecast_start[pair_record] + local % width
-    iou = paired_bev_iou(gt_boxes[pair_gt], forecast_boxes[pair_forecast])
+    iou = paired_bev_iou(gt_boxes, forecast_boxes, pair_gt, pair_forecast)
     match = _greedy_match_pairs(pair_record, pair_gt, pair_forecast, iou, config.iou_threshold, int(gt_record.size))
 
     matched = match != UNMATCHED

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vehicle_agent.typing import NDArrayFloat
+from vehicle_agent.typing import NDArrayFloat, NDArrayInt
 
 BOX_DIM = 5
 
@@ -78,29 +78,40 @@ def rotated_bev_iou(boxes_a: NDArrayFloat, boxes_b: NDArrayFloat) -> NDArrayFloa
     return iou
 
 
-def paired_bev_iou(boxes_a: NDArrayFloat, boxes_b: NDArrayFloat) -> NDArrayFloat:
-    """IoU of each box in `boxes_a` with the box in the same row of `boxes_b`, in the ground plane:
-    the (K,) diagonal of `rotated_bev_iou`, bit for bit the values it gives those pairs, without
-    the K x K matrix (the evaluation scores many records' candidate pairs in one call).
+def paired_bev_iou(boxes_a: NDArrayFloat, boxes_b: NDArrayFloat, index_a: NDArrayInt, index_b: NDArrayInt) -> NDArrayFloat:
+    """IoU of the pairs (boxes_a[index_a[k]], boxes_b[index_b[k]]), in the ground plane: bit for
+    bit the entries rotated_bev_iou gives them, without the matrix of every pair (the evaluation
+    scores many records' candidate pairs in one call, each record's boxes paired among themselves).
+
+    Args:
+        boxes_a: (N, 5) rows [x_m, y_m, length_m, width_m, yaw_rad]; boxes_b: (M, 5) likewise.
+        index_a, index_b: (K,) int row indices into them.
+
+    Returns:
+        (K,) float64 IoU in [0, 1].
 
     Raises:
-        ValueError: an input is not (K, 5), is non-finite, or has a non-positive length/width,
-            or the two have a different number of rows.
+        ValueError: a box input is not (N, 5), is non-finite, or has a non-positive length/width;
+            the indices are not two (K,) integer arrays of rows of their boxes.
     """
     boxes_a = validate_boxes(boxes_a, "boxes_a")
     boxes_b = validate_boxes(boxes_b, "boxes_b")
-    if boxes_a.shape != boxes_b.shape:
-        raise ValueError(f"boxes_a and boxes_b must pair row by row; got shapes {boxes_a.shape} and {boxes_b.shape}.")
-    iou = np.zeros(boxes_a.shape[0], dtype=np.float64)
+    for name, index, n_rows in (("index_a", index_a, boxes_a.shape[0]), ("index_b", index_b, boxes_b.shape[0])):
+        index = np.asarray(index)
+        if index.ndim != 1 or index.shape != np.shape(index_a) or not np.issubdtype(index.dtype, np.integer):
+            raise ValueError(f"{name} must be a (K,) integer array as long as index_a; got shape {index.shape}, dtype {index.dtype}.")
+        if index.size and (index.min() < 0 or index.max() >= n_rows):
+            raise ValueError(f"{name} must index the {n_rows} rows of its boxes; got values in [{index.min()}, {index.max()}].")
     # The same circle test as rotated_bev_iou, written the same way so that it keeps the same pairs.
     half_diag_a_m = 0.5 * np.hypot(boxes_a[:, 2], boxes_a[:, 3])
     half_diag_b_m = 0.5 * np.hypot(boxes_b[:, 2], boxes_b[:, 3])
-    centre_delta_m = boxes_b[:, :2] - boxes_a[:, :2]  # (K, 2)
+    centre_delta_m = boxes_b[index_b, :2] - boxes_a[index_a, :2]  # (K, 2)
     centre_dist_sq_m2 = np.einsum("nk,nk->n", centre_delta_m, centre_delta_m)
-    reach_m = half_diag_a_m + half_diag_b_m
+    reach_m = half_diag_a_m[index_a] + half_diag_b_m[index_b]
     near = np.flatnonzero(centre_dist_sq_m2 <= reach_m * reach_m)
+    iou = np.zeros(centre_dist_sq_m2.shape[0], dtype=np.float64)
     if near.size:
-        iou[near] = _pair_iou(boxes_a[near], boxes_b[near], centre_delta_m[near])
+        iou[near] = _pair_iou(boxes_a[index_a[near]], boxes_b[index_b[near]], centre_delta_m[near])
     return iou
 
 

@@ -7,6 +7,7 @@ record is written length-prefixed so a crash loses at most the record being writ
 from __future__ import annotations
 
 import json
+import math
 import os
 import struct
 from collections.abc import Iterator
@@ -55,7 +56,7 @@ def decode_record(buffer: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray]]
     arrays: dict[str, np.ndarray] = {}
     offset = start
     for name, dtype, shape in specs:
-        count = int(np.prod(shape, dtype=np.int64))
+        count = math.prod(shape)  # not np.prod: a Python call per array, and no int64 overflow
         end = offset + count * dtype.itemsize
         if end > len(buffer):
             raise RecordError(f"array {name!r} overruns the record")

@@ -205,12 +205,15 @@ def test_poses_at_equals_state_at_at_every_time() -> None:
         scenario.poses_at(np.array([0, -1]))
 
 
-def test_paired_iou_is_the_diagonal_of_the_matrix() -> None:
+def test_paired_iou_is_the_matrix_entry_of_each_pair() -> None:
     rng = np.random.default_rng(5)
     boxes_a = np.column_stack([rng.uniform(-3, 3, (40, 2)), rng.uniform(0.5, 5, (40, 2)), rng.uniform(-np.pi, np.pi, 40)])
     boxes_b = np.column_stack([rng.uniform(-3, 3, (40, 2)), rng.uniform(0.5, 5, (40, 2)), rng.uniform(-np.pi, np.pi, 40)])
-    paired = paired_bev_iou(boxes_a, boxes_b)
-    assert np.count_nonzero(paired) > 10
-    assert paired.tobytes() == np.diagonal(rotated_bev_iou(boxes_a, boxes_b)).tobytes()
-    with pytest.raises(ValueError, match="pair row by row"):
-        paired_bev_iou(boxes_a, boxes_b[:3])
+    index_a, index_b = np.repeat(np.arange(40), 40), np.tile(np.arange(40), 40)
+    paired = paired_bev_iou(boxes_a, boxes_b, index_a, index_b)
+    assert np.count_nonzero(paired) > 100
+    assert paired.tobytes() == rotated_bev_iou(boxes_a, boxes_b).reshape(-1).tobytes()
+    with pytest.raises(ValueError, match="index_b must be a"):
+        paired_bev_iou(boxes_a, boxes_b, index_a, index_b[:3])
+    with pytest.raises(ValueError, match="index_a must index the 40 rows"):
+        paired_bev_iou(boxes_a, boxes_b, index_a + 1, index_b)
