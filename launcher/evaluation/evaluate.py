@@ -10,6 +10,11 @@ within the horizon are left out so that every metric covers the full horizon); i
 at the interpolated positions and headings at a. Ground-truth and forecast boxes are matched by
 greedy rotated-BEV IoU, then ADE/FDE/MR/TSR follow paper section 4.5 per timestamp and are
 averaged over timestamps.
+
+A run's records are scored in batches (`score_records`: the ground truth of all their (time, object)
+pairs gathered at once, every record's candidate box pairs in one IoU call, one greedy pass), with
+the numbers of scoring each record alone bit for bit: each sum runs over the same values in the
+same order as the per-timestamp functions of metrics.py, which stay the reference.
 """
 
 from __future__ import annotations
@@ -104,6 +109,11 @@ BREAKDOWN_SETTINGS = {
 }
 
 
+# Records scored in one batch: bounds the (records, horizon, objects) ground-truth arrays
+# (256 x 20 x 83 objects of the default scenario: 7 MB a gather).
+BATCH_RECORDS = 256
+
+
 def score_record(
     scenario: Scenario,
     ego_index: int,
@@ -150,10 +160,6 @@ def score_records(
     return [metrics for metrics in results if metrics is not None]
 
 
-# Records scored in one batch: bounds the (records, horizon, objects) ground-truth arrays.
-BATCH_RECORDS = 256
-
-
 def _batch_kind(record: ForecastRecord) -> tuple[Any, ...]:
     """What records must share to be scored together."""
     return (
@@ -179,6 +185,9 @@ class _Rows:
     error_m: NDArrayFloat  # (K, H)
     m2: NDArrayFloat | None  # (K, H)
 
+    def select(self, keep: NDArrayInt) -> _Rows:
+        return _Rows(self.record[keep], self.error_m[keep], None if self.m2 is None else self.m2[keep])
+
 
 def _matched_rows(record: NDArrayInt, gt_future: NDArrayFloat, forecast: NDArrayFloat, variance: NDArrayFloat | None, name: str) -> _Rows:
     """The rows' errors as timestamp_metrics and coverage_counts compute them (gt_future: (K, H, 2)
@@ -201,6 +210,7 @@ def _timestamp_metrics(
     bounds = _segments(rows.record, n_records).tolist()
     final_m = np.ascontiguousarray(rows.error_m[:, -1])
     successes = np.bincount(rows.record[final_m <= tsr_threshold_m], minlength=n_records).tolist()
+    in_1 = in_2 = [0] * n_records
     if rows.m2 is not None:
         in_1 = np.bincount(rows.record, weights=np.count_nonzero(rows.m2 <= 1.0, axis=1), minlength=n_records).astype(np.int64).tolist()
         in_2 = np.bincount(rows.record, weights=np.count_nonzero(rows.m2 <= 4.0, axis=1), minlength=n_records).astype(np.int64).tolist()
@@ -368,24 +378,17 @@ def _score_batch(
     own = _timestamp_metrics(rows, n_gt, config.tsr_threshold_m, horizon, by_class)
     results = [{setting: metrics} for metrics in own]
     if setting == "fusion":
-        for name, values in _breakdown(records, var_xy, mean_xy, match[gt_rows], rows, gt_future[gt_rows], config, horizon).items():
+        for name, values in _breakdown(records, match[gt_rows], rows, gt_future[gt_rows], config, horizon).items():
             for result, metrics in zip(results, values, strict=True):
                 result[name] = metrics
     return results
 
 
 def _breakdown(
-    records: list[ForecastRecord],
-    var_xy: NDArrayFloat | None,
-    mean_xy: NDArrayFloat,
-    forecast_of_row: NDArrayInt,
-    rows: _Rows,
-    gt_future: NDArrayFloat,
-    config: EvaluationConfig,
-    horizon: int,
+    records: list[ForecastRecord], forecast_of_row: NDArrayInt, rows: _Rows, gt_future: NDArrayFloat, config: EvaluationConfig, horizon: int
 ) -> dict[str, list[TimestampMetrics]]:
-    """The node breakdown (BREAKDOWN_SETTINGS) of fusion records, each over the matched rows whose
-    forecast is one of its nodes: (K,) forecast_of_row and gt_future (K, H, 2) of the batch's matched rows."""
+    """The node breakdown (BREAKDOWN_SETTINGS) of fusion records, each over the batch's matched rows
+    (`rows`, their (K,) forecast rows and (K, H, 2) truth) whose forecast is one of its nodes."""
     for record in records:
         if record.category is None or record.pooled is None or record.local_mean_xy_m is None:
             raise MessageError(
@@ -393,30 +396,23 @@ def _breakdown(
             )
     category = np.concatenate([record.category for record in records])
     pooled = np.concatenate([record.pooled for record in records]).astype(bool)
-    local_mean = np.concatenate([record.local_mean_xy_m for record in records]).astype(np.float64)
-    local_var = (
-        None if records[0].local_var_xy_m2 is None else np.concatenate([record.local_var_xy_m2 for record in records]).astype(np.float64)
-    )
-    local_l = (category == _CATEGORY_L) & pooled
-    # The L nodes' own forecasts, and (None) the fused ones the record's setting was scored on.
+    local_l = np.flatnonzero(((category == _CATEGORY_L) & pooled)[forecast_of_row])
+    local_s = np.flatnonzero((category == _CATEGORY_S)[forecast_of_row])
+    # The L nodes' own (local) forecasts: errors of their own; the fused ones are the rows' errors.
+    local_forecast = forecast_of_row[local_l]
+    local_mean = np.concatenate([record.local_mean_xy_m for record in records]).astype(np.float64)[local_forecast]
+    local_var = None
+    if records[0].local_var_xy_m2 is not None:
+        local_var = np.concatenate([record.local_var_xy_m2 for record in records]).astype(np.float64)[local_forecast]
     subsets = {
-        "fusion_L_ego": (local_l, (local_mean, local_var)),
-        "fusion_L_fused": (local_l, None),
-        "fusion_S": (category == _CATEGORY_S, None),
+        "fusion_L_ego": _matched_rows(rows.record[local_l], gt_future[local_l], local_mean, local_var, "local_mean_xy_m"),
+        "fusion_L_fused": rows.select(local_l),
+        "fusion_S": rows.select(local_s),
     }
-    out = {}
-    for name, (node_mask, local) in subsets.items():
-        keep = np.flatnonzero(node_mask[forecast_of_row])
-        if local is None:
-            subset = _Rows(rows.record[keep], rows.error_m[keep], None if rows.m2 is None else rows.m2[keep])
-        else:
-            means, variances = local
-            forecast = forecast_of_row[keep]
-            variance = None if variances is None else variances[forecast]
-            subset = _matched_rows(rows.record[keep], gt_future[keep], means[forecast], variance, "local_mean_xy_m")
-        n_gt = np.bincount(subset.record, minlength=len(records))
-        out[name] = _timestamp_metrics(subset, n_gt, config.tsr_threshold_m, horizon)
-    return out
+    return {
+        name: _timestamp_metrics(subset, np.bincount(subset.record, minlength=len(records)), config.tsr_threshold_m, horizon)
+        for name, subset in subsets.items()
+    }
 
 
 def evaluate_forecast_records(
