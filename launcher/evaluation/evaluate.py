@@ -109,9 +109,10 @@ BREAKDOWN_SETTINGS = {
 }
 
 
-# Records scored in one batch: bounds the (records, horizon, objects) ground-truth arrays
-# (256 x 20 x 83 objects of the default scenario: 7 MB a gather).
-BATCH_RECORDS = 256
+# How much a batch of records may gather: its (time, object) ground-truth samples plus its candidate
+# (object, forecast) box pairs, summed over its records (the default scenario's 83 objects and
+# 20-step horizon: some 600 records a batch, about 20 MB of arrays at its peak).
+BATCH_ELEMENTS = 2_000_000
 
 
 def score_record(
@@ -142,7 +143,7 @@ def score_records(
     config: EvaluationConfig,
 ) -> list[dict[str, TimestampMetrics]]:
     """`score_record` of each record, in order, computed in batches: the records of one kind (setting,
-    horizon, step, which variances they carry) are scored together, BATCH_RECORDS at a time, with
+    horizon, step, which variances they carry) are scored together (BATCH_ELEMENTS bounds a batch), with
     the ground truth of all their (time, object) pairs gathered in one call and their boxes matched
     in one IoU call. The numbers are bit for bit those of scoring each record alone: every sum runs
     over the same values in the same order as `timestamp_metrics` / `grouped_timestamp_metrics`."""
@@ -152,8 +153,7 @@ def score_records(
         kinds[_batch_kind(record)].append(index)
     is_iv = scenario.is_iv
     for indices in kinds.values():
-        for first in range(0, len(indices), BATCH_RECORDS):
-            chunk = indices[first : first + BATCH_RECORDS]
+        for chunk in _batches(scenario, [records[i] for i in indices], indices):
             scored = _score_batch(scenario, is_iv, ego_index, [records[i] for i in chunk], eval_range_m, config)
             for index, metrics in zip(chunk, scored, strict=True):
                 results[index] = metrics
@@ -169,6 +169,23 @@ def _batch_kind(record: ForecastRecord) -> tuple[Any, ...]:
         record.var_xy_m2 is None,
         record.local_var_xy_m2 is None,
     )
+
+
+def _batches(scenario: Scenario, records: list[ForecastRecord], indices: list[int]) -> list[list[int]]:
+    """`indices` (of `records`, in order) cut into runs of at most BATCH_ELEMENTS gathered elements
+    (at least one record each): a record gathers horizon x objects samples and up to objects x
+    forecasts pairs."""
+    batches: list[list[int]] = [[]]
+    elements = 0
+    for index, record in zip(indices, records, strict=True):
+        n_forecasts, horizon = record.mean_xy_m.shape[:2]
+        size = scenario.n_objects * (horizon + n_forecasts)
+        if batches[-1] and elements + size > BATCH_ELEMENTS:
+            batches.append([])
+            elements = 0
+        batches[-1].append(index)
+        elements += size
+    return [batch for batch in batches if batch]
 
 
 def _segments(owner: NDArrayInt, n_records: int) -> NDArrayInt:

@@ -6,10 +6,12 @@ kind mixed in one list (settings, horizons, steps, with and without variances)."
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
 
+from launcher.evaluation import evaluate
 from launcher.evaluation.evaluate import EvaluationConfig, anchor_time_ns, score_records
 from launcher.evaluation.iou import paired_bev_iou, rotated_bev_iou
 from launcher.evaluation.metrics import TimestampMetrics, coverage_counts, greedy_match, grouped_timestamp_metrics, timestamp_metrics
@@ -182,13 +184,22 @@ def test_batched_scoring_equals_each_record_scored_alone(seed: int, config: Eval
     assert matched > 60  # the records do match: the comparison covers errors, not only misses
 
 
-def test_batches_split_where_a_setting_has_more_records_than_one_batch(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_records_split_into_several_batches_score_the_same(monkeypatch: pytest.MonkeyPatch) -> None:
     rng = np.random.default_rng(3)
     scenario = _scenario(rng)
     records = [_record(rng, scenario, "fusion", 8, 0.1, True) for _ in range(25)]
     whole = score_records(scenario, 2, records, 30.0, EvaluationConfig())
-    monkeypatch.setattr("launcher.evaluation.evaluate.BATCH_RECORDS", 4)
+    monkeypatch.setattr(evaluate, "BATCH_ELEMENTS", 4 * 14 * (8 + 3))  # some 4 records a batch
+    batch_sizes: list[int] = []
+    score_batch = evaluate._score_batch
+
+    def counted(*args: Any) -> list[dict[str, TimestampMetrics]]:
+        batch_sizes.append(len(args[3]))
+        return score_batch(*args)
+
+    monkeypatch.setattr(evaluate, "_score_batch", counted)
     split = score_records(scenario, 2, records, 30.0, EvaluationConfig())
+    assert sum(batch_sizes) == 25 and len(batch_sizes) >= 6 and max(batch_sizes) <= 5
     assert [{n: _bits(m) for n, m in s.items()} for s in split] == [{n: _bits(m) for n, m in s.items()} for s in whole]
 
 
