@@ -69,11 +69,18 @@ def main() -> int:
             spec = f"builtin:grid?ivs={size}"
             metrics = _run(["--scenario", spec, "--seed", str(args.seed), "--mode", "realtime", "--fusion", args.fusion], Path(out) / "run")
         row = _fleet_row(metrics)
-        print(
-            f"{row['vehicles']:>4} {row['missed_pct']:>6.2f}% {row['tick_p50_ms']:>7.1f}ms {row['tick_p95_ms']:>7.1f}ms "
-            f"{row['cpu_per_s']:>8.2f}c {row['rss_mean_mb']:>7.0f}MB {row['rss_max_mb']:>6.0f}MB {row['pace']:>4.2f}x {row['startup_s']:>7.1f}s",
-            flush=True,
-        )
+        cells = [
+            f"{row['vehicles']:>4}",
+            f"{row['missed_pct']:>6.2f}%",
+            f"{row['tick_p50_ms']:>7.1f}ms",
+            f"{row['tick_p95_ms']:>7.1f}ms",
+            f"{row['cpu_per_s']:>8.2f}c",
+            f"{row['rss_mean_mb']:>7.0f}MB",
+            f"{row['rss_max_mb']:>6.0f}MB",
+            f"{row['pace']:>4.2f}x",
+            f"{row['startup_s']:>7.1f}s",
+        ]
+        print(" ".join(cells), flush=True)
     speedups = []
     for seed in args.lockstep_seeds:
         with tempfile.TemporaryDirectory() as out:
