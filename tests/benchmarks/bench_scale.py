@@ -61,9 +61,9 @@ def main() -> int:
     parser.add_argument("--fusion", default="gp")
     parser.add_argument("--lockstep-seeds", type=int, nargs="*", default=[0])
     args = parser.parse_args()
-    print(
-        f"{'IVs':>4} {'missed':>7} {'tick p50':>9} {'tick p95':>9} {'CPU/agent':>9} {'RSS mean':>9} {'RSS max':>8} {'pace':>5} {'start-up':>8}"
-    )
+    heads = ["IVs", "missed", "tick p50", "tick p95", "CPU/agent", "RSS mean", "RSS max", "pace", "start-up"]
+    widths = [4, 7, 9, 9, 9, 9, 8, 5, 8]
+    print(" ".join(f"{head:>{width}}" for head, width in zip(heads, widths, strict=True)))
     for size in args.sizes:
         with tempfile.TemporaryDirectory() as out:
             spec = f"builtin:grid?ivs={size}"
