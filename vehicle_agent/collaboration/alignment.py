@@ -74,35 +74,33 @@ def align_packet(packet: ForecastPacket, receiver_time_gps_ns: int, time_var_s2:
     while not offset_s + (first + 1) * step_s >= -1e-9:
         first += 1
 
-    def relative(k: int) -> float:
-        return offset_s + k * step_s
-
-    var_xy = forecasts.var_xy_m2
-    state_var = forecasts.var_xy_m2[:, 0]
+    state_xy, mean_xy, var_xy = forecasts.state_xy_m, forecasts.mean_xy_m, forecasts.var_xy_m2
     if time_var_s2 > 0.0:
-        path = np.concatenate([forecasts.state_xy_m[:, None, :], forecasts.mean_xy_m], axis=1)  # (K, H + 1, 2)
-        velocity = np.diff(path, axis=1) / step_s  # (K, H, 2): into each sample
-        var_xy = var_xy + velocity * velocity * time_var_s2
-        state_var = state_var + velocity[:, 0] * velocity[:, 0] * time_var_s2
-
-    def at(index: int) -> tuple[NDArrayFloat, NDArrayFloat]:
-        """(position, variance) (K, 2) of trajectory point `index` (0 = the sender's state)."""
-        if index == 0:
-            return forecasts.state_xy_m, state_var
-        return forecasts.mean_xy_m[:, index - 1], var_xy[:, index - 1]
-
-    if relative(0) >= 0.0:
-        state, state_var = at(0)
+        # v^2 * time_var_s2 into each sample, v the finite difference of [state, samples] over
+        # step_s, built in one (K, H, 2) array (the same operations as np.diff of the path)
+        growth = np.empty_like(mean_xy)
+        np.subtract(mean_xy[:, :1], state_xy[:, None, :], out=growth[:, :1])
+        np.subtract(mean_xy[:, 1:], mean_xy[:, :-1], out=growth[:, 1:])
+        growth /= step_s
+        growth *= growth
+        growth *= time_var_s2
+        var_xy = var_xy + growth
+    # the state's variance is its first sample's (the first step's velocity)
+    if offset_s >= 0.0:
+        state, state_var = state_xy, var_xy[:, 0]
     else:
         # t_i lies after the state: interpolate between the bracketing samples (same tolerance
         # as for keeping samples, so a sample a hair before t_i is used as it is).
         right = 1 + first
-        if relative(right) <= 0.0:
-            state, state_var = at(right)
+        right_s = offset_s + right * step_s
+        if right_s <= 0.0:
+            state, state_var = mean_xy[:, right - 1], var_xy[:, right - 1]
         else:
-            weight = -relative(right - 1) / (relative(right) - relative(right - 1))
-            (p0, v0), (p1, v1) = at(right - 1), at(right)
-            state, state_var = (1.0 - weight) * p0 + weight * p1, (1.0 - weight) * v0 + weight * v1
+            left_s = offset_s + (right - 1) * step_s
+            weight = -left_s / (right_s - left_s)
+            p0, v0 = (state_xy, var_xy[:, 0]) if right == 1 else (mean_xy[:, right - 2], var_xy[:, right - 2])
+            state = (1.0 - weight) * p0 + weight * mean_xy[:, right - 1]
+            state_var = (1.0 - weight) * v0 + weight * var_xy[:, right - 1]
     return AlignedShares(
         sender_id=packet.sender_id,
         sequence=packet.sequence,
@@ -113,6 +111,6 @@ def align_packet(packet: ForecastPacket, receiver_time_gps_ns: int, time_var_s2:
         state_xy_m=state,
         state_var_xy_m2=state_var,
         times_s=np.maximum(np.arange(1 + first, n_steps + 1) * step_s + offset_s, 0.0),
-        mean_xy_m=forecasts.mean_xy_m[:, first:],
+        mean_xy_m=mean_xy[:, first:],
         var_xy_m2=var_xy[:, first:],
     )
