@@ -246,13 +246,12 @@ class PredictionMap:
         if local.n_steps != self.n_steps:
             self._set_horizon(local.n_steps)
         r = self.rows
-        is_l = r.category == int(Category.L)
         # Match by track id: row of the L node of each local target, -1 when none.
         node_row = _match_by_track(r.category, r.track_id, kernel_array(local.target_id, np.int64), int(Category.L))
 
         # Unmatched predictions promote the nearest S node within the match threshold.
         unmatched = np.flatnonzero(node_row < 0)
-        s_rows = np.flatnonzero(~is_l)
+        s_rows = np.flatnonzero(r.category != int(Category.L)) if unmatched.size else unmatched
         if unmatched.size and s_rows.size:
             distance = np.linalg.norm(local.state_xy_m[unmatched][:, None, :] - r.state_xy_m[s_rows][None], axis=2)
             allowed = (distance <= self.config.match_threshold_m) & (local.target_class[unmatched][:, None] == r.object_class[s_rows][None])
@@ -265,16 +264,16 @@ class PredictionMap:
                 r.unmatched_cycles[promoted_rows] = 0
                 unmatched = np.flatnonzero(node_row < 0)
 
-        matched = np.flatnonzero(node_row >= 0)
-        self._write_local(node_row[matched], local, matched, track_state_var_xy_m2)
+        # every prediction matched (the usual cycle): all of node_row, without selecting it
+        matched = np.flatnonzero(node_row >= 0) if unmatched.size else np.arange(node_row.size)
+        matched_rows = node_row[matched] if unmatched.size else node_row
+        self._write_local(matched_rows, local, matched, track_state_var_xy_m2)
 
         # L nodes whose track is gone, and S nodes unmatched for too long, leave the map.
-        keep = np.ones(len(r), dtype=bool)
-        keep[r.category == int(Category.L)] = False
-        keep[node_row[matched]] = True
-        expired = (r.category == int(Category.S)) & (r.unmatched_cycles > self.config.s_expiry_cycles)
-        self.s_nodes_expired += int(np.count_nonzero(expired))  # e.g. those of a peer that left
-        keep &= ~expired
+        is_s = r.category == int(Category.S)
+        keep = is_s & (r.unmatched_cycles <= self.config.s_expiry_cycles)  # S nodes not expired ...
+        self.s_nodes_expired += int(np.count_nonzero(is_s)) - int(np.count_nonzero(keep))  # e.g. those of a peer that left
+        keep[matched_rows] = True  # ... and the L nodes of this prediction (all L by now: promoted ones too)
         if not keep.all():
             self.rows = r.take(keep)
             self.removals += 1
@@ -327,12 +326,15 @@ class PredictionMap:
             shares.target_class,
             self.config.gate,
         )
-        r.unmatched_cycles[result.node_rows] = 0
-        r.pooled[result.node_rows] = True
-        share_rows, node_rows = [result.share_rows], [result.node_rows]
+        share_rows, node_rows = result.share_rows, result.node_rows
+        if node_rows.size:
+            r.unmatched_cycles[node_rows] = 0
+            r.pooled[node_rows] = True
         unmatched = result.unmatched_shares
-        gap = shares.state_xy_m[unmatched] - ego_xy_m
-        relevant = unmatched[gap[:, 0] ** 2 + gap[:, 1] ** 2 <= self.config.relevance_radius_m**2]
+        relevant = unmatched
+        if unmatched.size:
+            gap = shares.state_xy_m[unmatched] - ego_xy_m
+            relevant = unmatched[gap[:, 0] ** 2 + gap[:, 1] ** 2 <= self.config.relevance_radius_m**2]
         if relevant.size:
             new = NodeTable.blank(relevant.size, self.n_steps)
             new.uid[:] = self._new_uids(relevant.size)
@@ -342,11 +344,11 @@ class PredictionMap:
             new.state_xy_m[:] = shares.state_xy_m[relevant]
             new.state_var_xy_m2[:] = shares.state_var_xy_m2[relevant]
             new.pooled[:] = True
-            node_rows.append(np.arange(len(r), len(r) + relevant.size))
+            share_rows = np.concatenate([share_rows, relevant])
+            node_rows = np.concatenate([node_rows, np.arange(len(r), len(r) + relevant.size)])
             self.rows = r.extend(new)
-            share_rows.append(relevant)
-        if result.share_rows.size or relevant.size:
-            self._entries.append(PoolEntry(shares, np.concatenate(share_rows), np.concatenate(node_rows)))
+        if share_rows.size:
+            self._entries.append(PoolEntry(shares, share_rows, node_rows))
         return int(result.share_rows.size), int(relevant.size)
 
     def gather_pools(self, rows: NDArrayInt) -> GatheredPools:
@@ -392,7 +394,7 @@ class PredictionMap:
 
     def reset_pools(self) -> None:
         r = self.rows
-        r.unmatched_cycles[(r.category == int(Category.S)) & ~r.pooled] += 1
+        r.unmatched_cycles += (r.category == int(Category.S)) & ~r.pooled  # +1 where unpooled S, no fancy index
         r.pooled[:] = False
         self._entries = []
 
