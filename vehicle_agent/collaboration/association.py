@@ -60,7 +60,7 @@ def associate(
         rows, cols = share_idx[rows[ok]], node_idx[cols[ok]]
     matched_share = np.zeros(k, dtype=bool)
     matched_share[rows] = True
-    return Association(rows, cols, np.flatnonzero(~matched_share))
+    return Association(rows, cols, (~matched_share).nonzero()[0])
 
 
 @njit(cache=True, nogil=True)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
+import operator
 import time
 from typing import NamedTuple
 
@@ -86,7 +87,8 @@ class CollaborationLayer:
         # never looser than the track's own (calibrated) one-step forecast, which the filtered
         # state is at least as certain as. Raw P overstates the error several times over
         # (prediction/kalman_calibration.py), which let a neighbour's share 1.7 m away through.
-        track_var = np.stack([tracks.covariance[:, 0, 0], tracks.covariance[:, 1, 1]], axis=1) if len(tracks) else np.zeros((0, 2))
+        track_var = np.empty((len(tracks), 2))
+        track_var[:, 0], track_var[:, 1] = tracks.covariance[:, 0, 0], tracks.covariance[:, 1, 1]
         if local.n_steps:
             track_var = np.minimum(track_var, local.var_xy_m2[:, 0])
         self.map.update_by_predictor(local, track_var)
@@ -107,8 +109,9 @@ class CollaborationLayer:
         self._note_s_senders()
         rows = self.map.rows
         is_l = rows.category == int(Category.L)
-        fuse_l = np.flatnonzero(is_l & rows.pooled & self._gate(tracks, rows.track_id))
-        fuse_s = np.flatnonzero(~is_l & rows.pooled)
+        # 1-D masks: ndarray.nonzero, the indices np.flatnonzero gives without its two Python calls
+        fuse_l = (is_l & rows.pooled & self._gate(tracks, rows.track_id)).nonzero()[0]
+        fuse_s = (~is_l & rows.pooled).nonzero()[0]
         inputs = self.map.gather_fusion_inputs(fuse_l, fuse_s)
         pools_s = inputs.shared
         # L nodes: their ego forecast as a function of time from the track's current state at t = 0,
@@ -125,8 +128,9 @@ class CollaborationLayer:
         # forecast, whose variance never claims more certainty than all shares together (a GP
         # fitted to near-constant shares can report ~0: the inverse-variance sum of their smallest
         # variances is the floor), and their pooled current state. One compiled pass.
+        table = _table_arrays(rows)  # the same arrays for _commit and _output: both work on them in place
         _commit(
-            _table_arrays(rows),
+            table,
             CycleResult(
                 fuse_l,
                 kernel_array(fused.local_mean_xy_m),
@@ -147,7 +151,7 @@ class CollaborationLayer:
 
         gate_open = np.zeros(len(rows), dtype=bool)
         gate_open[fuse_l] = True
-        output = self._output(rows, gate_open, local, started)
+        output = self._output(rows, table, gate_open, local, started)
         self.map.reset_pools()
         if self.map.removals != self._removals_forgotten:  # cached keys are live until a node leaves
             self.fuser.forget(set(self.map.rows.uid.tolist()))
@@ -201,7 +205,7 @@ class CollaborationLayer:
                 r.category, r.has_fused, r.fused_time_ns, r.state_xy_m, r.fused_mean_xy_m, int(now_gps_ns), float(step_s), int(Category.S)
             )
 
-    def _output(self, rows: NodeTable, gate_open: NDArrayBool, local: ForecastSet, started: float) -> CollaborativeOutput:
+    def _output(self, rows: NodeTable, table: TableArrays, gate_open: NDArrayBool, local: ForecastSet, started: float) -> CollaborativeOutput:
         if not rows.has_fused.any():
             h = local.n_steps
             return CollaborativeOutput(
@@ -216,7 +220,7 @@ class CollaborationLayer:
             )
         # the rows with a fused forecast, gathered in one compiled pass (a dozen fancy indexings)
         target_id, target_class, size, state, velocity, yaw, mean, var, category, pooled, gate, local_mean, local_var = _live_rows(
-            _table_arrays(rows), gate_open, float(local.step_s), int(Category.L)
+            table, gate_open, float(local.step_s), int(Category.L)
         )
         forecasts = ForecastSet(
             prediction_time_ns=local.prediction_time_ns,
@@ -294,8 +298,11 @@ class TableArrays(NamedTuple):
     pooled: NDArrayBool
 
 
+_TABLE_FIELDS = operator.attrgetter(*TableArrays._fields)  # all of them in one C call
+
+
 def _table_arrays(rows: NodeTable) -> TableArrays:
-    return TableArrays(*(getattr(rows, name) for name in TableArrays._fields))
+    return TableArrays(*_TABLE_FIELDS(rows))
 
 
 class CycleResult(NamedTuple):

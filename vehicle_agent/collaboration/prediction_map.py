@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import operator
 from typing import NamedTuple
 
 import numpy as np
@@ -126,10 +127,13 @@ class NodeTable:
         return int(self.uid.shape[0])
 
     def take(self, rows: NDArrayInt | NDArrayBool) -> NodeTable:
-        return NodeTable(**{f.name: getattr(self, f.name)[rows] for f in dataclasses.fields(self)})
+        return NodeTable(*(array[rows] for array in _NODE_FIELDS(self)))
 
     def extend(self, other: NodeTable) -> NodeTable:
-        return NodeTable(**{f.name: np.concatenate([getattr(self, f.name), getattr(other, f.name)]) for f in dataclasses.fields(self)})
+        return NodeTable(*(np.concatenate([mine, theirs]) for mine, theirs in zip(_NODE_FIELDS(self), _NODE_FIELDS(other))))
+
+
+_NODE_FIELDS = operator.attrgetter(*(f.name for f in dataclasses.fields(NodeTable)))  # every array, in field order
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -250,8 +254,8 @@ class PredictionMap:
         node_row = _match_by_track(r.category, r.track_id, kernel_array(local.target_id, np.int64), int(Category.L))
 
         # Unmatched predictions promote the nearest S node within the match threshold.
-        unmatched = np.flatnonzero(node_row < 0)
-        s_rows = np.flatnonzero(r.category != int(Category.L)) if unmatched.size else unmatched
+        unmatched = (node_row < 0).nonzero()[0]  # ndarray.nonzero of 1-D masks: np.flatnonzero without its Python calls
+        s_rows = (r.category != int(Category.L)).nonzero()[0] if unmatched.size else unmatched
         if unmatched.size and s_rows.size:
             distance = np.linalg.norm(local.state_xy_m[unmatched][:, None, :] - r.state_xy_m[s_rows][None], axis=2)
             allowed = (distance <= self.config.match_threshold_m) & (local.target_class[unmatched][:, None] == r.object_class[s_rows][None])
@@ -262,10 +266,10 @@ class PredictionMap:
                 node_row[unmatched[p_rows[ok]]] = promoted_rows
                 r.category[promoted_rows] = int(Category.L)
                 r.unmatched_cycles[promoted_rows] = 0
-                unmatched = np.flatnonzero(node_row < 0)
+                unmatched = (node_row < 0).nonzero()[0]
 
         # every prediction matched (the usual cycle): all of node_row, without selecting it
-        matched = np.flatnonzero(node_row >= 0) if unmatched.size else np.arange(node_row.size)
+        matched = (node_row >= 0).nonzero()[0] if unmatched.size else np.arange(node_row.size)
         matched_rows = node_row[matched] if unmatched.size else node_row
         self._write_local(matched_rows, local, matched, track_state_var_xy_m2)
 
