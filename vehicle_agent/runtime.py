@@ -567,9 +567,10 @@ class AgentRuntime:
             certificate_digest=self.certificate.digest,
         )
         peers_xy = np.array(list(self.inbox.peer_xy.values()), dtype=np.float64).reshape(-1, 2)
-        order = priority_order(forecasts, peers_xy, self.left_out.packets_since_sent(forecasts.target_id))
+        waited = self.left_out.packets_since_sent(forecasts.target_id)
+        order = priority_order(forecasts, peers_xy, waited)
         encoded = encode_within_budget(packet, self.signer, self.config.link.max_packet_bytes, order)
-        self.left_out.record(forecasts.target_id, encoded.included)
+        self.left_out.record(forecasts.target_id, encoded.included, waited)
         self._pred_pub.put(encoded.payload, attachment=_SEND_TIME.pack(send_gps_ns))
         self.stats.sent += 1
         self.sequence += 1

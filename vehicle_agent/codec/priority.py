@@ -40,10 +40,14 @@ def priority_order(
     n = forecasts.n_targets
     state = forecasts.state_xy_m
     peers = np.asarray(peer_xy_m, dtype=np.float64).reshape(-1, 2)
+    # Euclidean norms written out (np.linalg.norm over a 2-vector axis: sqrt(x * x + y * y), the
+    # same operations, without its Python-level dispatch)
     if peers.shape[0]:
-        distance_m = np.min(np.linalg.norm(state[:, None, :] - peers[None, :, :], axis=2), axis=1)
+        gap = state[:, None, :] - peers[None, :, :]
+        distance_m = np.min(np.sqrt(gap[..., 0] * gap[..., 0] + gap[..., 1] * gap[..., 1]), axis=1)
     elif sender_xy_m is not None:
-        distance_m = np.linalg.norm(state - np.asarray(sender_xy_m, dtype=np.float64).reshape(1, 2), axis=1)
+        gap = state - np.asarray(sender_xy_m, dtype=np.float64).reshape(1, 2)
+        distance_m = np.sqrt(gap[:, 0] * gap[:, 0] + gap[:, 1] * gap[:, 1])
     else:
         distance_m = np.zeros(n)
     if packets_since_sent is not None:
@@ -73,10 +77,11 @@ class LeftOutTracker:
         slot = np.minimum(np.searchsorted(self._ids, ids), self._ids.size - 1)
         return np.where(self._ids[slot] == ids, self._waited[slot], 0)
 
-    def record(self, target_id: np.ndarray, included: np.ndarray) -> None:
-        """Note one packet built from `target_id` of which the indices `included` went out."""
+    def record(self, target_id: np.ndarray, included: np.ndarray, waited_before: np.ndarray | None = None) -> None:
+        """Note one packet built from `target_id` of which the indices `included` went out;
+        `waited_before`: what `packets_since_sent(target_id)` answered for this packet, if asked."""
         ids = np.asarray(target_id, dtype=np.int64)
-        waited = self.packets_since_sent(ids) + 1
+        waited = (self.packets_since_sent(ids) if waited_before is None else np.asarray(waited_before, dtype=np.int64)) + 1
         waited[np.asarray(included, dtype=np.int64)] = 0
         order = np.argsort(ids, kind="stable")
         self._ids, self._waited = ids[order], waited[order]

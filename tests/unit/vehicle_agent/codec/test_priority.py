@@ -74,3 +74,28 @@ def test_no_target_starves_under_a_tight_budget() -> None:
     # drains 5 a packet, so no wait exceeds 20 + 30 / 5 packets.
     assert longest_wait <= 26
     assert all(packet >= 199 - 26 for packet in last_sent.values())
+
+
+def test_distances_are_the_euclidean_norms() -> None:
+    rng = np.random.default_rng(3)
+    forecasts, peers = _at([tuple(p) for p in rng.normal(0.0, 40.0, (25, 2))]), rng.normal(0.0, 40.0, (3, 2))
+    state = forecasts.state_xy_m
+    nearest_m = np.min(np.linalg.norm(state[:, None, :] - peers[None], axis=2), axis=1)
+    np.testing.assert_array_equal(priority_order(forecasts, peers), np.argsort(nearest_m, kind="stable"))
+    to_sender_m = np.linalg.norm(state - peers[:1], axis=1)
+    np.testing.assert_array_equal(priority_order(forecasts, np.zeros((0, 2)), sender_xy_m=peers[0]), np.argsort(to_sender_m, kind="stable"))
+
+
+def test_record_with_the_counts_already_asked_for_is_the_same() -> None:
+    asked, fresh = LeftOutTracker(), LeftOutTracker()
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        ids = rng.choice(40, size=int(rng.integers(1, 15)), replace=False)
+        included = rng.choice(ids.size, size=int(rng.integers(0, ids.size + 1)), replace=False)
+        waited = asked.packets_since_sent(ids)
+        np.testing.assert_array_equal(waited, fresh.packets_since_sent(ids))
+        before = waited.copy()
+        asked.record(ids, included, waited)
+        fresh.record(ids, included)
+        np.testing.assert_array_equal(waited, before)  # the caller's counts are not changed in place
+    np.testing.assert_array_equal(asked.packets_since_sent(np.arange(40)), fresh.packets_since_sent(np.arange(40)))
