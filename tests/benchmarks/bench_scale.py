@@ -62,7 +62,8 @@ def main() -> int:
     parser.add_argument("--lockstep-seeds", type=int, nargs="*", default=[0])
     args = parser.parse_args()
     print(
-        f"{'IVs':>4} {'missed':>7} {'tick p50':>9} {'tick p95':>9} {'CPU/agent':>9} {'RSS mean':>9} {'RSS max':>8} {'pace':>5} {'start-up':>8}"
+        f"{'IVs':>4} {'missed':>7} {'tick p50':>9} {'tick p95':>9} {'CPU/agent':>9} "
+        f"{'RSS mean':>9} {'RSS max':>8} {'pace':>5} {'start-up':>8}"
     )
     for size in args.sizes:
         with tempfile.TemporaryDirectory() as out:
@@ -71,7 +72,8 @@ def main() -> int:
         row = _fleet_row(metrics)
         print(
             f"{row['vehicles']:>4} {row['missed_pct']:>6.2f}% {row['tick_p50_ms']:>7.1f}ms {row['tick_p95_ms']:>7.1f}ms "
-            f"{row['cpu_per_s']:>8.2f}c {row['rss_mean_mb']:>7.0f}MB {row['rss_max_mb']:>6.0f}MB {row['pace']:>4.2f}x {row['startup_s']:>7.1f}s",
+            f"{row['cpu_per_s']:>8.2f}c {row['rss_mean_mb']:>7.0f}MB {row['rss_max_mb']:>6.0f}MB "
+            f"{row['pace']:>4.2f}x {row['startup_s']:>7.1f}s",
             flush=True,
         )
     speedups = []

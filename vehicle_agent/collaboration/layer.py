@@ -205,7 +205,9 @@ class CollaborationLayer:
                 r.category, r.has_fused, r.fused_time_ns, r.state_xy_m, r.fused_mean_xy_m, int(now_gps_ns), float(step_s), int(Category.S)
             )
 
-    def _output(self, rows: NodeTable, table: TableArrays, gate_open: NDArrayBool, local: ForecastSet, started: float) -> CollaborativeOutput:
+    def _output(
+        self, rows: NodeTable, table: TableArrays, gate_open: NDArrayBool, local: ForecastSet, started: float
+    ) -> CollaborativeOutput:
         if not rows.has_fused.any():
             h = local.n_steps
             return CollaborativeOutput(

@@ -12,7 +12,24 @@ from schemas.v2v import Packet as fb_packet
 from schemas.v2v.Packet import Packet
 from vehicle_agent.codec.packet import SCHEMA_VERSION, create_header, packet_table
 
-HEADER = (-(2**62) + 3, 2**61 + 5, -123456789, 2**64 - 7, -(2**31), 2**31 - 1, 2**32 - 1, 0.1, 0.08, 832117511, -32768, 65535, 255, 1, 65534)
+# every field of the Header struct, at extreme values
+HEADER = (
+    -(2**62) + 3,
+    2**61 + 5,
+    -123456789,
+    2**64 - 7,
+    -(2**31),
+    2**31 - 1,
+    2**32 - 1,
+    0.1,
+    0.08,
+    832117511,
+    -32768,
+    65535,
+    255,
+    1,
+    65534,
+)
 
 
 def built(header: tuple[object, ...], sender: bytes, frame: bytes | None, schema_version: int) -> bytes:
@@ -33,7 +50,7 @@ def built(header: tuple[object, ...], sender: bytes, frame: bytes | None, schema
 @pytest.mark.parametrize("schema_version", [0, 1, SCHEMA_VERSION, 0xFFFF])
 def test_same_bytes_as_the_builder_for_every_padding(schema_version: int) -> None:
     # every residue of the frame and sender lengths modulo the 8-byte alignment, and none
-    for n_frame, n_sender in itertools.product([None, *range(0, 26)], range(0, 19)):
+    for n_frame, n_sender in itertools.product([None, *range(26)], range(19)):
         frame = None if n_frame is None else bytes((7 * i + 1) % 256 for i in range(n_frame))
         sender = bytes(range(97, 97 + n_sender))
         assert packet_table(HEADER, sender, frame, schema_version) == built(HEADER, sender, frame, schema_version), (n_frame, n_sender)
