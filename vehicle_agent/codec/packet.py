@@ -330,7 +330,8 @@ def packet_table(header: tuple[object, ...], sender: bytes, frame: bytes | None,
     header struct first, the widest-aligned field, so the builder pads the least; sender id;
     targets_zstd; schema_version; End; Finish, after the frame vector and the sender string), laid
     out in one buffer with a handful of struct writes instead of the builder's some 40 Python
-    calls. tests/unit/vehicle_agent/codec checks it against the builder over many lengths.
+    calls. tests/unit/vehicle_agent/codec/test_packet_table.py checks it against the builder over
+    every padding; a field added to the schema must be added here (and to that test's builder).
 
     Offsets below count bytes from the buffer's end, as the builder does (it writes back to front).
     """
