@@ -31,6 +31,7 @@ import numpy as np
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
+from schemas.v2v import Packet as fb_packet
 from schemas.v2v.Header import Header
 from schemas.v2v.Packet import Packet
 from schemas.v2v.SignatureScheme import SignatureScheme
@@ -303,78 +304,40 @@ def _serialize(
     signed: bool,
 ) -> bytes:
     frame, dictionary_id = compression.compress(raw_planes) if n else (b"", 0)
+    builder = flatbuffers.Builder(len(frame) + 160)
+    frame_vector = builder.CreateNumpyVector(np.frombuffer(frame, dtype=np.uint8)) if n else None
+    sender_offset = builder.CreateString(sender)
     forecasts = packet.forecasts
     x_cm, y_cm, yaw_code = pose_codes
-    header = (
-        packet.gps_send_time_ns,
-        forecasts.prediction_time_ns,
-        packet.clock_offset_ns,
-        packet.certificate_digest,
-        x_cm,
-        y_cm,
-        packet.sequence,
-        step_s,
-        quantum_m,
-        dictionary_id,
-        yaw_code,
-        n,
-        forecasts.n_steps,
-        SignatureScheme.Ed25519 if signed else SignatureScheme.None_,
-        clock_std_code(packet.clock_std_ns),
+    fb_packet.Start(builder)
+    # The struct first: it is the widest-aligned field, so the builder pads the least.
+    fb_packet.AddHeader(
+        builder,
+        create_header(
+            builder,
+            packet.gps_send_time_ns,
+            forecasts.prediction_time_ns,
+            packet.clock_offset_ns,
+            packet.certificate_digest,
+            x_cm,
+            y_cm,
+            packet.sequence,
+            step_s,
+            quantum_m,
+            dictionary_id,
+            yaw_code,
+            n,
+            forecasts.n_steps,
+            SignatureScheme.Ed25519 if signed else SignatureScheme.None_,
+            clock_std_code(packet.clock_std_ns),
+        ),
     )
-    return packet_table(header, sender, frame if n else None, packet.schema_version)
-
-
-def packet_table(header: tuple[object, ...], sender: bytes, frame: bytes | None, schema_version: int) -> bytes:
-    """The finished FlatBuffers `Packet`, byte for byte what the generated code builds (Start; the
-    header struct first, the widest-aligned field, so the builder pads the least; sender id;
-    targets_zstd; schema_version; End; Finish, after the frame vector and the sender string), laid
-    out in one buffer with a handful of struct writes instead of the builder's some 40 Python
-    calls. tests/unit/vehicle_agent/codec/test_packet_table.py checks it against the builder over
-    every padding; a field added to the schema must be added here (and to that test's builder).
-
-    Offsets below count bytes from the buffer's end, as the builder does (it writes back to front).
-    """
-    n_frame = -1 if frame is None else len(frame)
-    n_sender = len(sender)
-    # the frame vector (u32 length, bytes, padded so that its length is 4-aligned) ...
-    frame_end = 0 if frame is None else ((-n_frame) & 3) + n_frame + 4
-    # ... the sender string (u32 length, bytes, a terminating zero, padded to 4) ...
-    sender_end = frame_end + ((-(frame_end + n_sender + 1)) & 3) + n_sender + 5
-    # ... the table: its inline header struct (8-aligned), the two offsets, the schema version
-    header_end = sender_end + ((-sender_end) & 7) + HEADER_STRUCT.size
-    sender_slot = header_end + 4
-    frame_slot = sender_slot + (0 if frame is None else 4)
-    version_slot = frame_slot + (2 if schema_version != 0 else 0)
-    table = version_slot + ((-version_slot) & 3) + 4  # the table's start: its vtable offset
-    # vtable: its size, the table's size, the fields' offsets from the table start (0: absent;
-    # absent trailing fields are left out)
-    fields = [table - version_slot if schema_version != 0 else 0, table - header_end, table - sender_slot]
-    if frame is not None:
-        fields.append(table - frame_slot)
-    vtable = table + 4 + 2 * len(fields)
-    total = vtable + ((-(vtable + 4)) & 7) + 4  # the root offset, the buffer 8-aligned
-    out = bytearray(total)
-    try:
-        HEADER_STRUCT.pack_into(out, total - header_end, *header)
-    except struct.error as error:
-        raise ValueError(f"a header field does not fit its type: {error}") from error
-    if not 0 <= schema_version <= 0xFFFF:
-        raise ValueError(f"schema_version {schema_version} does not fit uint16")
-    struct.pack_into("<I", out, 0, total - table)
-    struct.pack_into(f"<{2 + len(fields)}H", out, total - vtable, 4 + 2 * len(fields), table - sender_end, *fields)
-    struct.pack_into("<i", out, total - table, vtable - table)
-    if schema_version != 0:
-        struct.pack_into("<H", out, total - version_slot, schema_version)
-    if frame is not None:
-        struct.pack_into("<I", out, total - frame_slot, frame_slot - frame_end)
-    struct.pack_into("<I", out, total - sender_slot, sender_slot - sender_end)
-    struct.pack_into("<I", out, total - sender_end, n_sender)
-    out[total - sender_end + 4 : total - sender_end + 4 + n_sender] = sender
-    if frame is not None:
-        struct.pack_into("<I", out, total - frame_end, n_frame)
-        out[total - frame_end + 4 : total - frame_end + 4 + n_frame] = frame
-    return bytes(out)
+    fb_packet.AddSenderId(builder, sender_offset)
+    if frame_vector is not None:
+        fb_packet.AddTargetsZstd(builder, frame_vector)
+    fb_packet.AddSchemaVersion(builder, packet.schema_version)
+    builder.Finish(fb_packet.End(builder))
+    return bytes(builder.Output())
 
 
 CLOCK_STD_UNKNOWN = -1  # ForecastPacket.clock_std_ns of a sender that does not know its clock offset
