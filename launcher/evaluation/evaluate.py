@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from launcher.evaluation.iou import paired_bev_iou
-from launcher.evaluation.metrics import TSR_THRESHOLD_M, UNMATCHED, AggregateMetrics, TimestampMetrics, aggregate
+from launcher.evaluation.metrics import TSR_THRESHOLD_M, UNMATCHED, AggregateMetrics, TimestampMetrics, aggregate, grouped_timestamp_metrics
 from vehicle_agent.scenario.model import NS_PER_S, ObjectClass, Scenario
 from vehicle_agent.transport.messages import DoneRecord, ForecastRecord, MessageError, decode_record_message
 from vehicle_agent.transport.records import read_records
@@ -146,7 +146,8 @@ def score_records(
     horizon, step, which variances they carry) are scored together (BATCH_ELEMENTS bounds a batch), with
     the ground truth of all their (time, object) pairs gathered in one call and their boxes matched
     in one IoU call. The numbers are bit for bit those of scoring each record alone: every sum runs
-    over the same values in the same order as `timestamp_metrics` / `grouped_timestamp_metrics`."""
+    over the same values in the same order as `timestamp_metrics`; the per-class metrics are
+    `grouped_timestamp_metrics` itself."""
     results: list[dict[str, TimestampMetrics] | None] = [None] * len(records)
     kinds: dict[tuple[Any, ...], list[int]] = collections.defaultdict(list)
     for index, record in enumerate(records):
@@ -261,42 +262,24 @@ def _timestamp_metrics(
 
 
 def _class_metrics(
-    n_records: int, gt_record: NDArrayInt, gt_class: NDArrayInt, matched: NDArrayBool, rows: _Rows, tsr_threshold_m: float, horizon: int
+    n_records: int,
+    gt_record: NDArrayInt,
+    gt_class: NDArrayInt,
+    gt_future: NDArrayFloat,
+    mean_xy: NDArrayFloat,
+    var_xy: NDArrayFloat | None,
+    match: NDArrayInt,
+    tsr_threshold_m: float,
 ) -> list[dict[str, TimestampMetrics]]:
-    """grouped_timestamp_metrics over the object classes of each record's ground truth (by lower-case
-    class name): the matching stays the one over all classes, so a class's MR is the share of its
-    ground truth that no forecast matched and its TSR has that class's ground truth as denominator.
-    Groups are (record, class) pairs; each group's sums run over its rows in order, as per record."""
-    labels, group_of_gt = np.unique(gt_record * len(_CLASS_NAMES) + gt_class, return_inverse=True)
-    group_of_gt = group_of_gt.reshape(-1)
-    n_groups = labels.size
-    in_group = group_of_gt[matched]
-    n_gt = np.bincount(group_of_gt, minlength=n_groups).tolist()
-    n_matched = np.bincount(in_group, minlength=n_groups).tolist()
-    step_sums = np.zeros((n_groups, horizon))
-    np.add.at(step_sums, in_group, rows.error_m)
-    final_m = rows.error_m[:, -1]
-    final_sum = np.bincount(in_group, weights=final_m, minlength=n_groups).tolist()
-    successes = np.bincount(in_group[final_m <= tsr_threshold_m], minlength=n_groups).tolist()
-    in_1 = in_2 = [0] * n_groups
-    if rows.m2 is not None:
-        in_1 = np.bincount(in_group, weights=np.count_nonzero(rows.m2 <= 1.0, axis=1), minlength=n_groups).astype(np.int64).tolist()
-        in_2 = np.bincount(in_group, weights=np.count_nonzero(rows.m2 <= 4.0, axis=1), minlength=n_groups).astype(np.int64).tolist()
+    """Each record's metrics per object class of its ground truth (by lower-case class name):
+    grouped_timestamp_metrics over (record, class) groups of the batch, whose matching stays the
+    one over all classes (a class's MR is the share of its ground truth no forecast matched, its TSR
+    has that class's ground truth as denominator)."""
+    n_classes = len(_CLASS_NAMES)
+    grouped = grouped_timestamp_metrics(gt_future, mean_xy, match, gt_record * n_classes + gt_class, tsr_threshold_m, var_xy)
     out: list[dict[str, TimestampMetrics]] = [{} for _ in range(n_records)]
-    for g, label in enumerate(labels.tolist()):
-        k = n_matched[g]
-        out[label // len(_CLASS_NAMES)][_CLASS_NAMES[label % len(_CLASS_NAMES)]] = TimestampMetrics(
-            ade_m=float(step_sums[g].sum() / (k * horizon)) if k else math.nan,
-            fde_m=float(final_sum[g] / k) if k else math.nan,
-            mr=(n_gt[g] - k) / n_gt[g],
-            tsr=successes[g] / n_gt[g],
-            n_gt=n_gt[g],
-            n_matched=k,
-            n_steps_scored=k * horizon if rows.m2 is not None else 0,
-            n_in_1_sigma=in_1[g],
-            n_in_2_sigma=in_2[g],
-            error_by_step_m=step_sums[g] / k if k else np.full(horizon, math.nan),
-        )
+    for label, metrics in grouped.items():
+        out[label // n_classes][_CLASS_NAMES[label % n_classes]] = metrics
     return out
 
 
@@ -391,7 +374,8 @@ def _score_batch(
         "forecast_future_xy",
     )
     setting = records[0].setting
-    by_class = _class_metrics(n_records, gt_record, scenario.object_class[gt_object], matched, rows, config.tsr_threshold_m, horizon)
+    gt_class = scenario.object_class[gt_object].astype(np.int64)
+    by_class = _class_metrics(n_records, gt_record, gt_class, gt_future, mean_xy, var_xy, match, config.tsr_threshold_m)
     own = _timestamp_metrics(rows, n_gt, config.tsr_threshold_m, horizon, by_class)
     results = [{setting: metrics} for metrics in own]
     if setting == "fusion":

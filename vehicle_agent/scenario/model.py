@@ -197,6 +197,10 @@ def _read_only(array: np.ndarray) -> np.ndarray:
     return view
 
 
+# the frames left and right of each of R times, whether the time is left's / right's own timestamp, right's weight
+_Bracket = tuple[NDArrayInt, NDArrayInt, NDArrayBool, NDArrayBool, NDArrayFloat]
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Scenario:
     """A replayable scene.
@@ -309,7 +313,7 @@ class Scenario:
             valid=_read_only(self.valid[f] & self.valid[f + 1]),
         )
 
-    def _bracket(self, times: NDArrayInt) -> tuple[NDArrayInt, NDArrayInt, NDArrayBool, NDArrayBool, NDArrayFloat]:
+    def _bracket(self, times: NDArrayInt) -> _Bracket:
         """The frames left / right of each time (the last pair at or beyond the timeline's end),
         whether the time is left's or right's own timestamp, and the weight of right."""
         t = self.timestamps_ns
@@ -324,8 +328,12 @@ class Scenario:
         the timeline do not raise: every object is invalid there (its position is extrapolated
         from the first or last two frames, and meaningless)."""
         times = np.asarray(times_ns, dtype=np.int64)
+        return self._positions(times, self._bracket(times))
+
+    def _positions(self, times: NDArrayInt, bracket: _Bracket) -> tuple[NDArrayFloat, NDArrayBool]:
+        """`positions_at` of `times` with their `_bracket` computed already."""
         t = self.timestamps_ns
-        left, right, at_left, at_right, weight = self._bracket(times)
+        left, right, at_left, at_right, weight = bracket
         xy = self.xy
         positions = _lerp(xy[left], xy[right], weight[:, None, None])
         # At a frame's timestamp, that frame's values (see state_at: 0 * NaN is NaN).
@@ -347,8 +355,9 @@ class Scenario:
             raise ValueError(
                 f"GPS time {int(times[outside[0]])} ns is outside scenario {self.name!r}'s span [{int(t[0])}, {int(t[-1])}] ns"
             )
-        positions, valid = self.positions_at(times)
-        left, right, at_left, at_right, weight = self._bracket(times)
+        bracket = self._bracket(times)
+        positions, valid = self._positions(times, bracket)
+        left, right, at_left, at_right, weight = bracket
         yaw0 = self.yaw_rad[left]
         turn = _wrap_angle(self.yaw_rad[right] - yaw0)  # the shorter arc
         between = _wrap_angle(yaw0 + weight[:, None] * turn)
