@@ -9,6 +9,7 @@ the node breakdown, packets and cycle runtimes included.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -244,7 +245,11 @@ def channel_lines(metrics: dict[str, Any]) -> list[str]:
 
 def write_reports(metrics: dict[str, Any], run_dir: Path) -> None:
     attach_tracking(metrics, run_dir)
-    (run_dir / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
+    # whole or not at all: a reader (an experiment resuming, a rescore) never sees half a file, and a
+    # rescore interrupted while writing keeps the previous one
+    partial = run_dir / f".{METRICS_FILE}.{os.getpid()}.partial"
+    partial.write_text(json.dumps(metrics, indent=2) + "\n")
+    os.replace(partial, run_dir / METRICS_FILE)
     summary_headers = [header.replace("\n", " ").strip() for header in SUMMARY_HEADERS]
     lines = [
         f"# {metrics['scenario']} - seed {metrics['seed']} - {metrics['mode']}",

@@ -44,7 +44,16 @@ def _finished_cells(out: Path) -> dict[str, tuple[int, bytes]]:
 
 
 def _started_cells(out: Path) -> list[str]:
-    return [cell.name for cell in (out / "cells").glob("*") if not (cell / "metrics.json").exists()] if (out / "cells").is_dir() else []
+    """The cells with a run directory whose run is not complete: still running, or stopped (before
+    its scoring, without metrics.json, or after it, with status "interrupted")."""
+    if not (out / "cells").is_dir():
+        return []
+    started = []
+    for cell in (out / "cells").glob("*"):
+        metrics = cell / "metrics.json"
+        if not metrics.is_file() or json.loads(metrics.read_text()).get("status") != "complete":
+            started.append(cell.name)
+    return started
 
 
 def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
