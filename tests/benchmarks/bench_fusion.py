@@ -6,6 +6,7 @@ nodes, and fuse_cycle on both at once (the same N pools as N Category L and N Ca
 as one collaboration cycle). Prints, per fuser kind, ms per fusion step for the first call (cold
 cache) and the steady state (repeated calls with slightly perturbed inputs, warm cache), the fused
 ADE against the ground truth, and the largest fused-mean difference between "gp" and "gp-exact".
+"steady ms" is the call's wall time; "CPU ms" the process's CPU time per steady call.
 
 By default shares are on the receiver's tick grid (lockstep peers: senders' prediction times are
 whole ticks earlier, so their samples coincide in time); --jitter-ms spreads every share's times
@@ -109,11 +110,13 @@ def _timed_calls(fuser: Fuser, call, work: dict, pools: list[PooledSamples]) -> 
     cold_out = call(fuser, work["pool"])
     cold_ms = (time.perf_counter() - start) * 1e3
     steady_ms, steady_out = [], []
+    cpu_start = time.process_time()
     for pool in pools:
         start = time.perf_counter()
         steady_out.append(call(fuser, pool))
         steady_ms.append((time.perf_counter() - start) * 1e3)
-    return {"cold_ms": cold_ms, "steady_ms": steady_ms, "cold": cold_out, "steady": steady_out}
+    cpu_ms = (time.process_time() - cpu_start) * 1e3 / max(len(pools), 1)
+    return {"cold_ms": cold_ms, "steady_ms": steady_ms, "cpu_ms": cpu_ms, "cold": cold_out, "steady": steady_out}
 
 
 def run_cycle_kind(kind: str, work: dict, pools: list[PooledSamples]) -> dict[str, object]:
@@ -135,7 +138,8 @@ def report_cycle(work: dict, pools: list[PooledSamples], exact_repeats: int) -> 
     """fuse_cycle of "gp" and "gp-exact": ms per cycle (cold, steady), ADE per category, gp vs gp-exact."""
     print()
     print(
-        f"{'fuse_cycle':<10} {'kind':<10} {'cold ms':>9} {'steady ms (median)':>19} {'steady ms (mean)':>17} {'ADE L m':>8} {'ADE S m':>8}"
+        f"{'fuse_cycle':<10} {'kind':<10} {'cold ms':>9} {'steady ms (median)':>19} {'steady ms (mean)':>17} {'CPU ms (mean)':>14} "
+        f"{'ADE L m':>8} {'ADE S m':>8}"
     )
     results = {}
     for kind in ("gp", "gp-exact"):
@@ -144,6 +148,7 @@ def report_cycle(work: dict, pools: list[PooledSamples], exact_repeats: int) -> 
         steady = res["steady_ms"]
         print(
             f"{'L + S':<10} {kind:<10} {res['cold_ms']:9.2f} {statistics.median(steady):19.3f} {statistics.fmean(steady):17.3f} "
+            f"{res['cpu_ms']:14.3f} "
             f"{ade_m(res['cold'][0], work['truth']):8.4f} {ade_m(res['cold'][2], work['truth']):8.4f}"
         )
     gp, exact = results["gp"], results["gp-exact"]
@@ -177,13 +182,16 @@ def main() -> None:
         f"{int(pool.mask.sum())} samples (M = {pool.times_s.shape[1]}), "
         f"{len(np.unique(np.round(pool.times_s[pool.mask], 9)))} distinct sample times, jitter {args.jitter_ms:g} ms"
     )
-    header = f"{'category':<8} {'kind':<10} {'cold ms':>9} {'steady ms (median)':>19} {'steady ms (mean)':>17} {'ADE m':>8}"
+    header = (
+        f"{'category':<8} {'kind':<10} {'cold ms':>9} {'steady ms (median)':>19} {'steady ms (mean)':>17} {'CPU ms (mean)':>14} "
+        f"{'ADE m':>8}"
+    )
 
     def row(category: str, label: str, res: dict[str, object]) -> str:
         steady = res["steady_ms"]
         return (
             f"{category:<8} {label:<10} {res['cold_ms']:9.2f} {statistics.median(steady):19.3f} "
-            f"{statistics.fmean(steady):17.3f} {ade_m(res['cold'][0], work['truth']):8.4f}"
+            f"{statistics.fmean(steady):17.3f} {res['cpu_ms']:14.3f} {ade_m(res['cold'][0], work['truth']):8.4f}"
         )
 
     for category in ("local", "shared"):
