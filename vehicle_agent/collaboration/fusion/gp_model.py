@@ -52,10 +52,10 @@ from vehicle_agent.collaboration.fusion.gp_linalg import JIT_OPTIONS
 # kernel length scale l. Its lower bound is a prior on how fast a forecast correction can vary:
 # a vehicle cannot move its position correction back and forth within 0.3 s (1.7 Hz, above a
 # car's lateral and longitudinal bandwidth, and 1.5-3 sample spacings of 5-10 Hz forecasts).
-# Shorter optima only arise when the LML weaves a GP between the interleaved samples of
-# senders that disagree by more than their stated variances (0.2 % of the entries of a
-# realtime run of the default scenario); the bound also keeps the unit kernel of a 2 s window
-# at low numerical rank, which makes a search ~6x cheaper than with a 0.05 s bound.
+# Shorter optima are rare (10 of 9068 entries of a realtime run of the default scenario sat at
+# the bound: some senders that disagree by more than their stated variances, some pools of one
+# or two agreeing senders that bend within a few samples). The bound also keeps the unit kernel
+# of a 2 s window at low numerical rank, which makes a search ~6x cheaper than a 0.05 s bound.
 LENGTH_BOUNDS_S = (0.3, 20.0)
 SF2_BOUNDS = (1e-6, 1e4)  # Category S: kernel signal variance, in normalized units
 NOISE_FLOOR = 1e-8  # smallest observation variance used by the GP, in the working units
