@@ -9,7 +9,7 @@ prints, over the fleet's vehicles:
 - pace: simulated seconds / (wall seconds - start-up), 1.0 for a run that keeps up.
 Then the lockstep speed-up of the default scenario (4 vehicles, fusion on), as bench_lockstep.py.
 
-Usage: python tests/benchmarks/bench_scale.py [--sizes 4 8 16 32] [--seed 0] [--lockstep-seeds 0]
+Usage: python tests/benchmarks/bench_scale.py [--sizes 4 8 16 32] [--seed 0] [--phases aligned|random] [--lockstep-seeds 0]
 (runs `python -m launcher` from the working directory: run it from another checkout to measure that
 one; figures move with the machine's load, so compare sizes within one run)
 """
@@ -59,6 +59,12 @@ def main() -> int:
     parser.add_argument("--sizes", type=int, nargs="+", default=[4, 8, 16, 32])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--fusion", default="gp")
+    parser.add_argument(
+        "--phases",
+        choices=["aligned", "random"],
+        default="random",
+        help="the realtime fleet's frame phases (launch-scenario run --phases; random is its default)",
+    )
     parser.add_argument("--lockstep-seeds", type=int, nargs="*", default=[0])
     args = parser.parse_args()
     heads = ["IVs", "missed", "tick p50", "tick p95", "CPU/agent", "RSS mean", "RSS max", "pace", "start-up"]
@@ -67,7 +73,8 @@ def main() -> int:
     for size in args.sizes:
         with tempfile.TemporaryDirectory() as out:
             spec = f"builtin:grid?ivs={size}"
-            metrics = _run(["--scenario", spec, "--seed", str(args.seed), "--mode", "realtime", "--fusion", args.fusion], Path(out) / "run")
+            command = ["--scenario", spec, "--seed", str(args.seed), "--mode", "realtime", "--fusion", args.fusion, "--phases", args.phases]
+            metrics = _run(command, Path(out) / "run")
         row = _fleet_row(metrics)
         cells = [
             f"{row['vehicles']:>4}",
