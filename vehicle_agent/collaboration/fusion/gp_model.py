@@ -50,8 +50,8 @@ from numba import njit
 from vehicle_agent.collaboration.fusion.gp_linalg import JIT_OPTIONS
 
 # kernel length scale l. Its lower bound is a prior on how fast a forecast correction can vary:
-# a vehicle cannot move its position correction back and forth within 0.3 s (1.7 Hz, above a
-# car's lateral and longitudinal bandwidth, and 1.5-3 sample spacings of 5-10 Hz forecasts).
+# a correction that swings back and forth within 0.3 s (1.7 Hz) is faster than a car moves, and
+# spans only 1.5-3 sample spacings of 5-10 Hz forecasts.
 # Shorter optima are rare (10 of 9068 entries of a realtime run of the default scenario sat at
 # the bound: some senders that disagree by more than their stated variances, some pools of one
 # or two agreeing senders that bend within a few samples). The bound also keeps the unit kernel

@@ -23,8 +23,8 @@ local search from starts), so a mode is missed only if it lies entirely between 
 and below both of its grid neighbours. Narrow modes occur at short lengths, where a GP weaves
 between the interleaved samples of senders that disagree by more than their stated variances (one
 such mode, 0.3 in log l wide at 7 nats, hid between grid lengths 1.72 apart): there the grid is
-1.15 apart (since the length bound is 0.3 s, gp_model.LENGTH_BOUNDS_S, that is 0.3-0.4 s; most such
-modes lay below it). Category L, whose sf2 is fixed (the profile is the LML itself, one evaluation per
+1.15 apart (with the 0.3 s length bound of gp_model.LENGTH_BOUNDS_S, that is 0.3-0.4 s).
+Category L, whose sf2 is fixed (the profile is the LML itself, one evaluation per
 length), has modes 0.36-0.44 apart in log l above 0.4 s too (a biased sender's residuals in units
 of the ego's std, which sf2 cannot absorb: 0.03-0.12 nats between them, found by the property
 tests where a 1.75 or 1.3 grid put both in one cell or the higher one between two lower grid
