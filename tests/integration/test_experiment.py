@@ -57,7 +57,9 @@ def _started_cells(out: Path) -> list[str]:
 
 
 def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
-    scenario = builtin_excerpt(tmp_path / "urban3.npz", 3.0, n_ivs=2)  # two vehicles: cells start faster
+    # two vehicles: cells start faster; 6 s, so that a cell the interrupt finds running is still in
+    # its run or its scoring when the signal lands (3 s cells could finish in between)
+    scenario = builtin_excerpt(tmp_path / "urban3.npz", 6.0, n_ivs=2)
     out = tmp_path / "experiment"
     experiment = _experiment_file(tmp_path / "paper3.toml")
     args = ["experiment", str(experiment), "--jobs", "2", "--scenario", f"file:{scenario}", "--out", str(out)]
