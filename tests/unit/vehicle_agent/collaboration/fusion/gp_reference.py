@@ -31,6 +31,17 @@ from vehicle_agent.collaboration.fusion.gp_model import (
 QUERY_S = np.arange(1, 21) * 0.1  # the receiver's 2 s horizon at 10 Hz
 LOG_BOUNDS = np.log(np.array([LENGTH_BOUNDS_S, SF2_BOUNDS]))  # [[log l lo, hi], [log sf2 lo, hi]]
 LOCAL_LOG_BOUNDS = np.log(np.array([LENGTH_BOUNDS_S, LOCAL_SF2_BOUNDS]))  # Category L (sf2 in units of the ego's variance)
+
+
+def lml_tolerance(lml: float, nats: float) -> float:
+    """`nats`, or 1e-6 of the LML where it is larger: two Cholesky factorizations of one ill-
+    conditioned matrix differ by up to a few 1e-7 of it. Pools of disagreeing senders reach LMLs
+    of -8e4 with their optimum at the bounds' corner (the shortest length, the largest signal
+    variance: sf2 / noise ~1e9); there numpy's dense LML of one 8-sender pool moves by 3e-7 of
+    itself when the samples are reordered, and scikit-learn's and ours differ by 1.7e-7."""
+    return max(nats, 1e-6 * abs(lml))
+
+
 LOCAL_KERNELS = (False, True) if LOCAL_TREND else (False,)  # Category L: the kernels that compete (trend or not)
 
 

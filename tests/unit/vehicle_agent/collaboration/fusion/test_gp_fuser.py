@@ -57,9 +57,9 @@ def test_shared_fusion_is_the_global_optimum_and_its_exact_posterior(seed: int, 
         # of the 8-sender bias pool, sf2 / noise ~1e9) double precision fixes the LML only to ~1e-6
         # relative; numpy's own dense LML there moves by 6e-3 of 18202 nats with the sample order.
         reference_lml = ref.lml(t, y[c], v[c], log_l, log_sf2)
-        assert last.lml[0, c] == pytest.approx(reference_lml, abs=max(1e-5, 1e-6 * abs(reference_lml)))
+        assert last.lml[0, c] == pytest.approx(reference_lml, abs=ref.lml_tolerance(reference_lml, 1e-5))
         best = ref.exhaustive_search(t, y[c], v[c], n_grid=60)
-        assert last.lml[0, c] >= best[2] - max(1e-3, 1e-6 * abs(best[2])), (c, last.theta[0, c], best)
+        assert last.lml[0, c] >= best[2] - ref.lml_tolerance(best[2], 1e-3), (c, last.theta[0, c], best)
         post_mean, post_var, _ = ref.posterior(t, y[c], v[c], Q, log_l, log_sf2)
         np.testing.assert_allclose(mean[:, c], post_mean * std[c] + mu[c], rtol=0, atol=1e-6 * max(1.0, std[c]))
         # the posterior variance is the prior less a term near it: exact to ~1e-9 of the prior

@@ -23,15 +23,6 @@ Q = ref.QUERY_S
 SK_RESTARTS = 6
 
 
-def _tolerance(lml: float, nats: float) -> float:
-    """`nats`, or 1e-6 of the LML where it is larger: two Cholesky factorizations of one ill-
-    conditioned matrix differ by up to a few 1e-7 of it. Pools of disagreeing senders reach LMLs
-    of -8e4 with their optimum at the bounds' corner (the shortest length, the largest signal
-    variance: sf2 / noise ~1e9); there numpy's dense LML of one 8-sender pool moves by 3e-7 of
-    itself when the samples are reordered, and scikit-learn's and ours differ by 1.7e-7."""
-    return max(nats, 1e-6 * abs(lml))
-
-
 def _pool_case(seed: int, senders: int, kind: str, jitter: bool) -> ref.RandomPool:
     rng = np.random.default_rng(seed)
     # many senders at high rates and long horizons make scikit-learn's restarts slow: cap the samples
@@ -94,16 +85,16 @@ def _check_entry(last, c: int, category: str, working, scale, mean, var, seed: i
         ref.sklearn_fit(mt, my, mv, trend=tr, restarts=SK_RESTARTS, seed=seed, sf2_bounds=sf2_bounds).log_marginal_likelihood_value_
         for tr in kernels
     )
-    assert last.lml[0, c] >= sk_best + const - _tolerance(sk_best, 1e-3), (last.theta[0, c], last.lml[0, c], sk_best + const)
+    assert last.lml[0, c] >= sk_best + const - ref.lml_tolerance(sk_best, 1e-3), (last.theta[0, c], last.lml[0, c], sk_best + const)
     # at the fusers' hyperparameters: the same LML and posterior
     gp = ref.sklearn_fit(mt, my, mv, trend=trend, fixed=(log_l, log_sf2))
-    assert gp.log_marginal_likelihood_value_ + const == pytest.approx(last.lml[0, c], abs=_tolerance(last.lml[0, c], 1e-4))
+    assert gp.log_marginal_likelihood_value_ + const == pytest.approx(last.lml[0, c], abs=ref.lml_tolerance(last.lml[0, c], 1e-4))
     sk_mean, sk_std = gp.predict(Q[:, None], return_std=True)
     if category == "S":
         # to 1e-6 relative; an optimum at the largest signal variance (sf2 / noise ~1e9: pools of
         # 'wild' senders, whose GP weaves between them at the shortest length) is ill-conditioned,
         # and there the two differ by up to ~1e-5 (0.2 mm of 15 m at an extrapolated last step)
-        at_sf2_bound = log_sf2 >= math.log(ref.SF2_BOUNDS[1]) - 1e-6
+        at_sf2_bound = log_sf2 >= ref.LOG_BOUNDS[1][1] - 1e-6
         rtol = 1e-4 if at_sf2_bound else 1e-6
         np.testing.assert_allclose(mean[:, c], sk_mean * std[c] + mu[c], rtol=rtol, atol=1e-6 * max(std[c], 1.0))
         # the posterior variance is a difference of two terms near the prior (scikit-learn's form):
