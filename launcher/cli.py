@@ -93,6 +93,12 @@ def run(
     revoke: list[str] = typer.Option(
         [], "--revoke", help="Revoke every certificate of this vehicle (repeatable; adds to the fleet file's [revocation])."
     ),
+    sender_rate_cap: bool = typer.Option(
+        True,
+        "--sender-rate-cap/--no-sender-rate-cap",
+        help="Realtime on one host: the router passes each Zenoh session at most 10x the fleet's highest broadcast rate on the "
+        "forecast keys, so one sender's flood never reaches the receivers (off: every packet meets the receivers' own checks).",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
     wide: bool = typer.Option(False, "--wide", help="Print every setting and column (node breakdown, packets, runtimes)."),
     hosts: Path | None = typer.Option(
@@ -138,6 +144,7 @@ def run(
                 revoked_vehicles=tuple(revoke),
                 detector=detector.value if detector is not None else None,
                 protocol=protocol,
+                sender_rate_cap=sender_rate_cap,
             )
             profiles = [name.strip() for name in netem.split(",")] if netem else []
             if any(not name for name in profiles):

@@ -15,7 +15,7 @@ import dataclasses
 import os
 import queue
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +69,7 @@ from vehicle_agent.transport.messages import (
     decode_event,
     encode_message,
 )
-from vehicle_agent.transport.session import free_tcp_port, router_config
+from vehicle_agent.transport.session import SENDER_RATE_CAP_FACTOR, SenderRateCap, free_tcp_port, router_config
 
 SHUTDOWN_GRACE_S = 20.0
 PROCESS_CHECK_S = 0.2  # how often a running loop looks for processes that died
@@ -135,6 +135,8 @@ class RunOptions:
     revoked_vehicles: tuple[str, ...] = ()  # --revoke: every certificate of these vehicles is refused
     detector: str | None = None  # every vehicle's detector (config.DetectorKind); None: the fleet's
     protocol: str | None = None  # the paper's evaluation protocol "12" or "23" (launcher/protocols.py); None: the fleet's horizons
+    # realtime, one host: the router caps what each session puts on the forecast keys (transport/session.py)
+    sender_rate_cap: bool = True
 
     def __post_init__(self) -> None:
         if self.startup_timeout_s <= 0 or self.tick_timeout_s <= 0:
@@ -151,6 +153,17 @@ class RunOptions:
                 "--restart needs --mode realtime: in lockstep a vehicle that dies leaves the emulation, "
                 "and a new process cannot rejoin it yet"
             )
+
+
+def sender_rate_cap(options: RunOptions, configs: Sequence[AgentConfig], keys: RunKeys, with_hosts: bool) -> SenderRateCap | None:
+    """The router's per-session cap on the forecast keys (SENDER_RATE_CAP_FACTOR x the fleet's
+    highest broadcast rate): realtime on one host only. In lockstep the wall-clock rate of a
+    vehicle's packets is the machine's speed, not its broadcast rate; with hosts, a host's router
+    is one session carrying all its vehicles' packets."""
+    if not options.sender_rate_cap or options.mode is not RunMode.REALTIME or with_hosts or not configs:
+        return None
+    highest_hz = max(config.link.broadcast_rate_hz for config in configs)
+    return SenderRateCap(f"{keys.root}/pred/**", SENDER_RATE_CAP_FACTOR * highest_hz)
 
 
 def default_run_dir(options: RunOptions) -> Path:
@@ -226,6 +239,12 @@ class _Launcher:
             if self._log_file is not None:
                 self._log_file.close()
 
+    def _sender_cap(self, configs: Sequence[AgentConfig], hosts: HostsSpec | None) -> SenderRateCap | None:
+        cap = sender_rate_cap(self.options, configs, self.keys, with_hosts=hosts is not None)
+        if cap is not None:
+            self.log("sender_rate_cap", key_expr=cap.key_expr, rate_hz=cap.rate_hz)
+        return cap
+
     def _run(self) -> dict[str, Any]:
         started = time.perf_counter()
         options = self.options
@@ -299,7 +318,7 @@ class _Launcher:
             cache=os.environ.get("NUMBA_CACHE_DIR"),
         )
         supervisor = Supervisor(self.run_dir / "logs") if hosts is None else HostedSupervisor(self.run_dir / "logs", hosts)
-        router = self._router = zenoh.open(router_config(endpoint))
+        router = self._router = zenoh.open(router_config(endpoint, sender_cap=self._sender_cap(configs, hosts)))
         self.configs = {config.vehicle_id: config for config in configs}
         status = RunStatus.COMPLETE
         startup_s = float("nan")

@@ -201,3 +201,25 @@ class RateGate:
         while self.next_due_ns <= local_ns + slack_ns:
             self.next_due_ns += self.period_ns
         return True
+
+
+@dataclasses.dataclass
+class SendSpacing:
+    """Keeps a vehicle's sends at least `spacing_ns` apart on the monotonic clock (the run's router
+    drops a session's packets that come faster than its cap, transport/session.py): `wait_ns`
+    says how long a send due at `now_ns` must wait, `sent` notes when one left."""
+
+    spacing_ns: int
+    last_sent_ns: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.spacing_ns < 0:
+            raise ValueError(f"send spacing must not be negative, got {self.spacing_ns} ns")
+
+    def wait_ns(self, now_ns: int) -> int:
+        if self.last_sent_ns is None:
+            return 0
+        return max(0, self.last_sent_ns + self.spacing_ns - now_ns)
+
+    def sent(self, now_ns: int) -> None:
+        self.last_sent_ns = now_ns

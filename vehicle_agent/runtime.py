@@ -30,7 +30,7 @@ import zenoh
 
 from netem.channel import make_channel
 from vehicle_agent import compiled
-from vehicle_agent.clock import RateGate
+from vehicle_agent.clock import RateGate, SendSpacing
 from vehicle_agent.codec.certificates import Certificate, CertificateError, CertificateStore, certificate_from_hex, digest_from_hex
 from vehicle_agent.codec.packet import CLOCK_STD_UNKNOWN, ForecastPacket, encode_within_budget
 from vehicle_agent.codec.priority import LeftOutTracker, priority_order
@@ -68,7 +68,7 @@ from vehicle_agent.transport.messages import (
     json_fields,
 )
 from vehicle_agent.transport.outbox import RecordOutbox
-from vehicle_agent.transport.session import client_config
+from vehicle_agent.transport.session import SEND_SPACING_FACTOR, client_config
 
 _SEND_TIME = struct.Struct("<q")  # true GPS send time, carried beside the packet for the channel model
 STARTUP_TIMEOUT_S = 30.0
@@ -87,6 +87,7 @@ class AgentStats:
     sent_targets: list[int] = dataclasses.field(default_factory=list)  # targets that went out, per broadcast
     left_out_targets: int = 0  # targets the packet budget kept out of a broadcast (summed)
     budget_limited: int = 0  # broadcasts whose targets did not all fit
+    spaced_sends: int = 0  # realtime: sends held back to keep the spacing the router's sender cap needs
     individual_runtime_s: list[float] = dataclasses.field(default_factory=list)
     collaborative_runtime_s: list[float] = dataclasses.field(default_factory=list)  # local stack + collaboration layer
     collaborative_kernel_wait_s: list[float] = dataclasses.field(default_factory=list)  # of it: waiting for the kernels to load
@@ -128,6 +129,7 @@ class AgentStats:
                 "age_at_use_ms_p95": _percentile(age_ms, 95),
                 "left_out_targets": self.left_out_targets,
                 "budget_limited": self.budget_limited,
+                "spaced_sends": self.spaced_sends,
                 "usable": self.shares_usable,
                 "stale_fused": self.stale_fused,
                 "certificates": inbox.certificate_summary(),  # peers' certificates fetched, cached, refused
@@ -217,6 +219,7 @@ class AgentRuntime:
         compiled.warm_up(["codec"])  # compiled codec loops ready before the first packet arrives
         self.left_out = LeftOutTracker()
         self.broadcast_gate = RateGate(config.link.broadcast_rate_hz)
+        self.send_spacing = SendSpacing(int(1e9 / (SEND_SPACING_FACTOR * config.link.broadcast_rate_hz)))
         self.control: queue.Queue[ControlMessage] = queue.Queue()
         self.stats = AgentStats()
         self.sequence = config.incarnation << SEQUENCE_INCARNATION_SHIFT  # a restart: a fresh sequence space
@@ -334,8 +337,11 @@ class AgentRuntime:
                 session.declare_subscriber(self.keys.receipt(cfg.vehicle_id), self._on_receipt),
                 session.declare_subscriber(self.keys.clock, self._on_clock),
                 session.declare_subscriber(self.keys.tick(cfg.vehicle_id), self._on_clock),
-                session.declare_subscriber(self.keys.pred_all, self._on_packet),
                 session.liveliness().declare_subscriber(self.keys.alive_all, self._on_alive, history=True),
+                # one subscription per vehicle of the run, never the `pred/*` wildcard: the router then
+                # drops packets on any other key (a stranger's) before they reach this process, at no
+                # cost here; what comes on a member's key meets the inbox's checks
+                *(session.declare_subscriber(self.keys.pred(peer), self._on_packet) for peer in cfg.peers),
             ]
             alive_token = session.liveliness().declare_token(self.keys.alive(cfg.vehicle_id))
             log("alive", vehicle=cfg.vehicle_id, pid=os.getpid(), mode=cfg.mode.value, peers=list(cfg.peers))
@@ -571,6 +577,14 @@ class AgentRuntime:
         order = priority_order(forecasts, peers_xy, waited)
         encoded = encode_within_budget(packet, self.signer, self.config.link.max_packet_bytes, order)
         self.left_out.record(forecasts.target_id, encoded.included, waited)
+        if self.config.mode is RunMode.REALTIME:
+            # never two sends closer than the spacing: the run's router drops what comes faster
+            # (transport/session.py); only a vehicle catching up after a late frame ever waits
+            wait_ns = self.send_spacing.wait_ns(time.monotonic_ns())
+            if wait_ns > 0:
+                time.sleep(wait_ns / 1e9)
+                self.stats.spaced_sends += 1
+            self.send_spacing.sent(time.monotonic_ns())
         self._pred_pub.put(encoded.payload, attachment=_SEND_TIME.pack(send_gps_ns))
         self.stats.sent += 1
         self.sequence += 1

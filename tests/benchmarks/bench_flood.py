@@ -1,12 +1,14 @@
 """Benchmark: the default scenario in realtime, undisturbed and under a flood of hostile packets.
 
 Each flooded run gets the integration test's intruder (tests/integration/support.py): six
-targeted attacks, then 100,000 hostile buffers at 10,000 packets/s (garbage, replays, mutated,
-cut and overwritten copies of genuine packets, and copies signed by the intruder under an unknown
-certificate digest or under its revoked certificate). Prints per run and vehicle the fused ADE and
-TSR_0.5, the agent's CPU seconds and its missed frames, then per vehicle the spread (min..max)
-of the undisturbed runs next to the flooded ones.
-Usage: python tests/benchmarks/bench_flood.py [--runs 2]
+targeted attacks, then 100,000 hostile buffers at 10,000 packets/s on a genuine vehicle's own key
+(garbage, replays, mutated, cut and overwritten copies of genuine packets, and copies signed by
+the intruder under an unknown certificate digest or under its revoked certificate), then 1,000 on
+a rogue key. Prints per run and vehicle the fused ADE and TSR_0.5, the agent's CPU seconds, its
+missed frames and the hostile packets that reached it, then per vehicle the spread (min..max) of
+the undisturbed runs next to the flooded ones, and how many genuine packets went missing on the
+way (sent by a peer, never received: the router's sender cap must drop none).
+Usage: python tests/benchmarks/bench_flood.py [--runs 2] [--no-sender-rate-cap]
 """
 
 from __future__ import annotations
@@ -22,25 +24,35 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # run from anywher
 from tests.integration.support import read_metrics, run_realtime_under_attack
 
 
-def _figures(out: Path) -> dict[str, tuple[float, float, float, int]]:
+def _figures(out: Path) -> dict[str, tuple[float, float, float, int, int, int]]:
+    """Per vehicle: fused ADE, TSR_0.5, CPU s, missed frames, hostile packets refused on arrival,
+    genuine packets of its peers it never received."""
     vehicles = read_metrics(out)["vehicles"]
-    return {
-        name: (v["settings"]["fusion"]["ade_m"], v["settings"]["fusion"]["tsr_0_5"], v["cpu_s"], v["deadlines"]["missed"])
-        for name, v in vehicles.items()
-    }
+    sent = {name: v["packets"]["sent"] for name, v in vehicles.items()}
+    figures = {}
+    for name, v in vehicles.items():
+        packets = v["packets"]
+        hostile = sum(n for reason, n in packets["rejected"].items() if reason not in ("stale", "future", "rate_limited"))
+        missing = sum(sent[peer] - packets["received_by_sender"].get(peer, 0) for peer in sent if peer != name)
+        fusion = v["settings"]["fusion"]
+        figures[name] = (fusion["ade_m"], fusion["tsr_0_5"], v["cpu_s"], v["deadlines"]["missed"], hostile, missing)
+    return figures
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--runs", type=int, default=2, help="runs of each kind")
+    parser.add_argument(
+        "--sender-rate-cap", action=argparse.BooleanOptionalAction, default=True, help="the router's per-session cap in the flooded runs"
+    )
     args = parser.parse_args()
-    results: dict[str, list[dict[str, tuple[float, float, float, int]]]] = {"undisturbed": [], "flooded": []}
+    results: dict[str, list[dict[str, tuple[float, float, float, int, int, int]]]] = {"undisturbed": [], "flooded": []}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(args.runs):
             for kind, runs in results.items():
                 out = Path(tmp) / f"{kind}{k}"
                 if kind == "flooded":
-                    attacked = run_realtime_under_attack(out)
+                    attacked = run_realtime_under_attack(out, sender_rate_cap=args.sender_rate_cap)
                     code = attacked.result.returncode
                 else:
                     command = [sys.executable, "-m", "launcher", "run", "--mode", "realtime", "--out", str(out), "--no-progress"]
@@ -50,8 +62,11 @@ def main() -> int:
                     return 1
                 figures = _figures(out)
                 runs.append(figures)
-                for name, (ade, tsr, cpu, missed) in sorted(figures.items()):
-                    print(f"{kind:>11} {k} {name}: fused ADE {ade:.4f} m, TSR {tsr:.4f}, CPU {cpu:.1f} s, missed {missed} frames")
+                for name, (ade, tsr, cpu, missed, hostile, missing) in sorted(figures.items()):
+                    print(
+                        f"{kind:>11} {k} {name}: fused ADE {ade:.4f} m, TSR {tsr:.4f}, CPU {cpu:.1f} s, missed {missed} frames, "
+                        f"hostile packets received {hostile}, peers' packets not received or refused {missing}"
+                    )
     print("per vehicle, min..max over the runs: undisturbed | flooded")
     for name in sorted(results["undisturbed"][0]):
         parts = []

@@ -160,8 +160,9 @@ def launcher_event(run_dir: Path, event: str) -> dict[str, Any] | None:
 @dataclasses.dataclass(frozen=True)
 class AttackedRun:
     """A realtime run of the default scenario into which an intruder put `attacks` on `sender`'s
-    key, then `flood` packets (FLOOD_RATE_HZ) on the key of a vehicle that does not exist
-    (so that every agent hears every one of them)."""
+    key, then `flood` packets (FLOOD_RATE_HZ) on that key too (every other agent hears each of
+    them), then `rogue` packets on the key of a vehicle that does not exist (which no agent
+    subscribes to: the router drops them)."""
 
     result: subprocess.CompletedProcess[str]
     out: Path
@@ -169,12 +170,13 @@ class AttackedRun:
     attacks: list[bytes]
     flood: int
     flood_seconds: float
+    rogue: int
 
 
 FLOOD_PACKETS = 100_000
 FLOOD_RATE_HZ = 10_000.0
 ROGUE_KEY = "rogue"
-ON_KEY_EVERY = 10  # one flood packet in ten goes on the genuine sender's own key
+ROGUE_PACKETS = 1_000  # after the flood, on ROGUE_KEY
 ROGUE_PRIVATE_KEY = bytes(range(1, 33))  # the intruder's own Ed25519 key
 
 
@@ -252,17 +254,20 @@ def flood_payloads(genuine: list[bytes], n: int, seed: int, intruder: CertifiedI
     return payloads
 
 
-def run_realtime_under_attack(out: Path) -> AttackedRun:
+def run_realtime_under_attack(out: Path, sender_rate_cap: bool = False) -> AttackedRun:
     """Start the default scenario in realtime; once a genuine packet is on the wire, an intruder
     session on the run's router sends, on that sender's key: an empty buffer, zeros, garbage, a
     copy with a flipped signature bit, a replay of the genuine packet and the packet re-encoded
     under an unknown sender id; then it floods FLOOD_PACKETS hostile buffers (flood_payloads,
-    with the certified kinds: the run revokes the intruder's certificate) at FLOOD_RATE_HZ, one
-    in ON_KEY_EVERY on that sender's own key (which its own agent ignores), the rest on a rogue key."""
+    with the certified kinds: the run revokes the intruder's certificate) at FLOOD_RATE_HZ on
+    that sender's key (its own agent does not subscribe to it), then ROGUE_PACKETS on a rogue key.
+    `sender_rate_cap`: the router's cap on each session (launch-scenario run --sender-rate-cap);
+    off, every flood packet reaches the receivers' own checks."""
     out.parent.mkdir(parents=True, exist_ok=True)
     intruder = revoked_intruder(0, "iv_0")  # the run's seed is 0; iv_0 is a peer of every other vehicle
     fleet = fleet_revoking(out.with_name(f"{out.name}_fleet.toml"), intruder.revoked_digest)
     command = [sys.executable, "-m", "launcher", "run", "--mode", "realtime", "--out", str(out), "--no-progress", "--fleet", str(fleet)]
+    command.append("--sender-rate-cap" if sender_rate_cap else "--no-sender-rate-cap")
     run = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
     try:
         assert wait_for(lambda: launcher_event(out, "all_ready") is not None, timeout_s=90.0), "the run never got ready"
@@ -285,19 +290,21 @@ def run_realtime_under_attack(out: Path) -> AttackedRun:
             for payload in attacks:
                 session.put(keys.pred(sender), payload)
             flood = flood_payloads(samples, FLOOD_PACKETS, seed=1, intruder=intruder)
-            # every ON_KEY_EVERY-th on the genuine sender's own key (through the whole receive path,
-            # taking that sender's tokens where a forgery passes replay); the rest on a rogue key
-            rogue = session.declare_publisher(keys.pred(ROGUE_KEY), congestion_control=zenoh.CongestionControl.BLOCK)
+            # on the genuine sender's own key: through the whole receive path of every other agent
+            # (taking that sender's tokens where a forgery passes replay)
             on_key = session.declare_publisher(keys.pred(sender), congestion_control=zenoh.CongestionControl.BLOCK)
             flood_started = time.monotonic()
             for k, payload in enumerate(flood):
                 lead_s = flood_started + k / FLOOD_RATE_HZ - time.monotonic()
                 if lead_s > 0.001:
                     time.sleep(lead_s)
-                (on_key if k % ON_KEY_EVERY == 0 else rogue).put(payload)
+                on_key.put(payload)
             flood_seconds = time.monotonic() - flood_started
-            rogue.undeclare()
             on_key.undeclare()
+            rogue = session.declare_publisher(keys.pred(ROGUE_KEY), congestion_control=zenoh.CongestionControl.BLOCK)
+            for payload in flood[:ROGUE_PACKETS]:
+                rogue.put(payload)
+            rogue.undeclare()
             # the session stays open until the run ends: closing it at once can drop puts still queued
             stdout, stderr = run.communicate(timeout=120.0)
         finally:
@@ -307,4 +314,4 @@ def run_realtime_under_attack(out: Path) -> AttackedRun:
             run.kill()
             run.communicate()
     result = subprocess.CompletedProcess(command, run.returncode, stdout, stderr)
-    return AttackedRun(result, out, sender, attacks, len(flood), flood_seconds)
+    return AttackedRun(result, out, sender, attacks, len(flood), flood_seconds, ROGUE_PACKETS)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.support import builtin_excerpt, launch, wait_for
+from tests.integration.support import builtin_excerpt, launch, launcher_event, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -43,6 +43,17 @@ def _finished_cells(out: Path) -> dict[str, tuple[int, bytes]]:
     return finished
 
 
+def _cells_in_clock_loop(out: Path) -> list[str]:
+    """The cells whose fleet is ready and whose lockstep is not done (their launcher log says so)."""
+    if not (out / "cells").is_dir():
+        return []
+    return [
+        cell.name
+        for cell in (out / "cells").glob("*")
+        if launcher_event(cell, "all_ready") is not None and launcher_event(cell, "lockstep_done") is None
+    ]
+
+
 def _started_cells(out: Path) -> list[str]:
     """The cells with a run directory whose run is not complete: still running, or stopped (before
     its scoring, without metrics.json, or after it, with status "interrupted")."""
@@ -57,8 +68,8 @@ def _started_cells(out: Path) -> list[str]:
 
 
 def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
-    # two vehicles: cells start faster; 6 s, so that a cell the interrupt finds running is still in
-    # its run or its scoring when the signal lands (3 s cells could finish in between)
+    # two vehicles: cells start faster; 6 s, so that the clock loop the interrupt is aimed at lasts
+    # well beyond the signal's way to it
     scenario = builtin_excerpt(tmp_path / "urban3.npz", 6.0, n_ivs=2)
     out = tmp_path / "experiment"
     experiment = _experiment_file(tmp_path / "paper3.toml")
@@ -68,8 +79,11 @@ def test_paper_experiment_is_interrupted_and_resumed(tmp_path: Path) -> None:
         [sys.executable, "-m", "launcher", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True
     )
     try:
-        # interrupt once a cell finished and a later one has started (its run directory exists, no metrics yet)
-        assert wait_for(lambda: (bool(_finished_cells(out)) and bool(_started_cells(out))) or first.poll() is not None, timeout_s=300.0)
+        # interrupt once a cell finished and a later one is in its clock loop (its fleet ready, its
+        # lockstep not done): the interrupt then lands in that run, never in its scoring, which a
+        # run completes (a cell merely started, or scoring, could still finish as complete)
+        in_loop = lambda: (bool(_finished_cells(out)) and bool(_cells_in_clock_loop(out))) or first.poll() is not None
+        assert wait_for(in_loop, timeout_s=300.0)
         first.send_signal(signal.SIGINT)
         _, stderr = first.communicate(timeout=180)
     finally:

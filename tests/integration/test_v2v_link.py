@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.support import ON_KEY_EVERY, AttackedRun, launch, launch_concurrently, read_metrics
+from tests.integration.support import AttackedRun, launch, launch_concurrently, read_metrics
 
 pytestmark = pytest.mark.integration
 
@@ -125,22 +125,21 @@ def test_attacks_on_a_live_run_are_rejected_counted_and_harmless(attacked_realti
     print(f"\nflood of {run.flood} packets in {run.flood_seconds:.1f} s ({run.flood / run.flood_seconds:.0f}/s)")
     for name, vehicle in vehicles.items():
         rejected = vehicle["packets"]["rejected"]
-        # Every one of the flood's packets reached every agent and was counted under a reason on
-        # arrival. Genuine packets can be refused on arrival only as rate_limited (forgeries under a
-        # peer's name take its tokens) and later as stale or future (the flood slows the machine).
-        # (a vehicle's own key is not its input: the sender's agent got neither the targeted
-        # attacks nor the flood's share on its key)
-        targeted = len(attacks) if name != sender else 0
-        flooded = run.flood if name != sender else run.flood - len(range(0, run.flood, ON_KEY_EVERY))
+        # Every one of the flood's packets on the sender's key reached every other agent and was
+        # counted under a reason on arrival; none of the rogue key's reached any (no agent
+        # subscribes to a key outside the run: the router drops them). Genuine packets can be
+        # refused on arrival only as rate_limited (forgeries under a peer's name take its tokens)
+        # and later as stale or future (the flood slows the machine). A vehicle's own key is not
+        # its input: the sender's agent got none of it.
+        expected = len(attacks) + run.flood if name != sender else 0
         on_arrival = sum(n for reason, n in rejected.items() if reason not in ("stale", "future"))
-        assert 0 <= on_arrival - (targeted + flooded) <= rejected["rate_limited"], (name, rejected)
-        assert rejected["undecodable"] >= 2 and (rejected["replayed"] >= 1 or name == sender), (name, rejected)
-        # the rogue key's copies of peers' packets are refused on their key before any token (of
-        # the receiver's own: as a stranger's)
-        assert rejected["wrong_key"] > 0 and rejected["wrong_key"] + rejected["unknown_sender"] >= 0.5 * flooded, (name, rejected)
-        # valid-looking packets under an unknown certificate and under the revoked one (those
-        # not refused by the rate limit first); the random digests cost few fetches
-        if name != sender:  # (they claim the sender's name, on its key)
+        assert 0 <= on_arrival - expected <= rejected["rate_limited"], (name, rejected)
+        if name != sender:
+            assert rejected["undecodable"] >= 2 and rejected["replayed"] >= 1, (name, rejected)
+            # copies of other peers' packets on the sender's key are refused on their key before any token
+            assert rejected["wrong_key"] > 0, (name, rejected)
+            # valid-looking packets under an unknown certificate and under the revoked one (those
+            # not refused by the rate limit first); the random digests cost few fetches
             assert rejected["unknown_certificate"] >= 1 and rejected["revoked_certificate"] >= 1, (name, rejected)
         certificates = vehicle["packets"]["certificates"]
         budget = len(vehicles) - 1  # peers, each with a burst of 2 fetches and 0.5 more per second

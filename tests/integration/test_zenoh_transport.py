@@ -4,6 +4,7 @@ connected to it, multicast scouting off, bounded waits, every session closed."""
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -16,7 +17,7 @@ from vehicle_agent.codec.packet import ForecastPacket, encode_packet
 from vehicle_agent.inbox import Inbox
 from vehicle_agent.prediction.forecast import ForecastSet
 from vehicle_agent.transport.keys import RunKeys
-from vehicle_agent.transport.session import client_config, free_tcp_port, router_config
+from vehicle_agent.transport.session import SenderRateCap, client_config, free_tcp_port, router_config
 
 pytestmark = pytest.mark.integration
 
@@ -93,3 +94,53 @@ def test_garbage_on_the_wire_is_counted_not_fatal(clients: list[zenoh.Session]) 
     assert inbox.wait_for({"iv_a": 0}, timeout_s=10.0) == {}
     assert inbox.rejected["undecodable"] >= 1 and inbox.received == 1
     subscriber.undeclare()
+
+
+def test_the_routers_sender_cap_cuts_one_sessions_flood_and_passes_another_sessions_packets() -> None:
+    """A realtime run's router (SenderRateCap): a session flooding a member's forecast key and a
+    rogue key at ~5,000 puts/s gets at most the cap through, counted per session, while the
+    genuine sender's 10 Hz packets on the same key all arrive."""
+    keys = RunKeys("capped")
+    cap = SenderRateCap(f"{keys.root}/pred/**", 50.0)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = zenoh.open(router_config(endpoint, sender_cap=cap))
+    sessions = [zenoh.open(client_config(endpoint)) for _ in range(3)]
+    try:
+        receiver, genuine, intruder = sessions
+        got = {b"genuine": 0, b"flood": 0}
+        lock = threading.Lock()
+
+        def count(sample: zenoh.Sample) -> None:
+            with lock:
+                got[sample.payload.to_bytes()] += 1
+
+        subscriber = receiver.declare_subscriber(f"{keys.root}/pred/**", count)
+        genuine_publisher = genuine.declare_publisher(keys.pred("iv_a"))
+        flood_publishers = [intruder.declare_publisher(keys.pred(key)) for key in ("iv_a", "rogue")]
+        assert wait_for(lambda: genuine_publisher.matching_status.matching, timeout_s=5.0)
+        sent_genuine, flooded = 0, 0
+        started = time.monotonic()
+        next_genuine_s = started
+        while time.monotonic() - started < 2.0:
+            if time.monotonic() >= next_genuine_s:
+                genuine_publisher.put(b"genuine")
+                sent_genuine += 1
+                next_genuine_s += 0.1
+            flood_publishers[flooded % 2].put(b"flood")
+            flooded += 1
+            if flooded % 50 == 0:
+                time.sleep(0.01)
+        elapsed_s = time.monotonic() - started
+        assert wait_for(lambda: got[b"genuine"] == sent_genuine, timeout_s=5.0), (got, sent_genuine)
+        assert flooded > 10 * cap.rate_hz * elapsed_s  # the flood was far above the cap ...
+        assert got[b"flood"] <= cap.rate_hz * elapsed_s + 5, (got, flooded, elapsed_s)  # ... and the cap held it
+        subscriber.undeclare()
+    finally:
+        for session in sessions:
+            session.close()
+        router.close()
+
+
+def test_a_sender_cap_must_be_positive() -> None:
+    with pytest.raises(ValueError, match="sender rate cap"):
+        SenderRateCap("v2v/run/pred/**", 0.0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import socket
 from collections.abc import Sequence
@@ -26,13 +27,43 @@ def _base_config(mode: str) -> zenoh.Config:
     return config
 
 
-def router_config(endpoint: str, connect: Sequence[str] = ()) -> zenoh.Config:
+# A realtime run's router passes each session at most SENDER_RATE_CAP_FACTOR x the fleet's highest
+# broadcast rate on the forecast keys: one sender's flood (on any forecast key, its own or a
+# member's) is cut in the router, in Rust, before any receiver's process spends a callback on it.
+# Agents space their own sends by 1 / (SEND_SPACING_FACTOR x their broadcast rate), far above the
+# router's minimum interval, so a genuine packet is not dropped there even when the router reads
+# two of a session's packets closer together than they left (a descheduled router thread).
+SENDER_RATE_CAP_FACTOR = 10.0
+SEND_SPACING_FACTOR = 4.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SenderRateCap:
+    """At most `rate_hz` puts per session on `key_expr`, counted at the router's ingress per
+    connected session (Zenoh downsampling keeps one clock per rule and session); the rest dropped."""
+
+    key_expr: str
+    rate_hz: float
+
+    def __post_init__(self) -> None:
+        if not self.rate_hz > 0:
+            raise ValueError(f"sender rate cap must be positive, got {self.rate_hz} Hz")
+
+    def to_json(self) -> list[dict[str, object]]:
+        return [{"messages": ["put"], "flows": ["ingress"], "rules": [{"key_expr": self.key_expr, "freq": self.rate_hz}]}]
+
+
+def router_config(endpoint: str, connect: Sequence[str] = (), sender_cap: SenderRateCap | None = None) -> zenoh.Config:
     """Router listening only on `endpoint` (e.g. "tcp/127.0.0.1:7447") and connecting only to the
     routers `connect` (another host's, e.g. "tcp/10.0.0.1:7447"); it keeps retrying those, so
-    either side may start first and a lost link comes back."""
+    either side may start first and a lost link comes back. `sender_cap`: what each connected
+    session may put on the forecast keys (never on a router that links hosts: the link between
+    two routers is one session carrying many vehicles' packets)."""
     config = _base_config("router")
     config.insert_json5("listen/endpoints", json.dumps([endpoint]))
     config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if sender_cap is not None:
+        config.insert_json5("downsampling", json.dumps(sender_cap.to_json()))
     return config
 
 

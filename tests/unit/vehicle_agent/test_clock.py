@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from vehicle_agent.clock import SYNC_DRAW_BLOCK, SYNC_STREAM_KEY, LocalClock, RateGate
+from vehicle_agent.clock import SYNC_DRAW_BLOCK, SYNC_STREAM_KEY, LocalClock, RateGate, SendSpacing
 from vehicle_agent.config import SYNC_MODEL_DEFAULTS, AgentConfig, ClockConfig, ClockSyncConfig, SyncModel
 
 EPOCH_NS = 1_600_000_000_000_000_000
@@ -313,3 +313,16 @@ def test_rate_gate_takes_frames_stamped_up_to_the_slack_before_their_slot() -> N
     assert [gate.due(t) for t in stamps] == [True] * len(stamps)
     assert not gate.due(stamps[-1] + 50_000_000)  # half a period later: not due
     assert not RateGate(10.0, next_due_ns=100_000_000).due(100_000_000 - 5_100_000)  # beyond the 5 ms slack
+
+
+def test_send_spacing_holds_a_send_until_the_spacing_since_the_last_passed() -> None:
+    spacing = SendSpacing(25_000_000)
+    assert spacing.wait_ns(10**12) == 0  # the first send never waits
+    spacing.sent(10**12)
+    assert spacing.wait_ns(10**12 + 5_000_000) == 20_000_000  # a catch-up send 5 ms later waits 20 ms
+    assert spacing.wait_ns(10**12 + 25_000_000) == 0
+    assert spacing.wait_ns(10**12 + 100_000_000) == 0  # the usual 10 Hz send
+    spacing.sent(10**12 + 100_000_000)
+    assert spacing.wait_ns(10**12 + 110_000_000) == 15_000_000
+    with pytest.raises(ValueError, match="spacing"):
+        SendSpacing(-1)
