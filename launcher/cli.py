@@ -94,10 +94,11 @@ def run(
         [], "--revoke", help="Revoke every certificate of this vehicle (repeatable; adds to the fleet file's [revocation])."
     ),
     sender_rate_cap: bool = typer.Option(
-        True,
+        False,
         "--sender-rate-cap/--no-sender-rate-cap",
         help="Realtime on one host: the router passes each Zenoh session at most 10x the fleet's highest broadcast rate on the "
-        "forecast keys, so one sender's flood never reaches the receivers (off: every packet meets the receivers' own checks).",
+        "forecast keys, so one sender's flood never reaches the receivers. Off by default: on a machine too loaded to keep up, "
+        "the router reads a vehicle's packets in bursts and the cap then drops genuine ones (packets.sequence_gaps counts them).",
     ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
     wide: bool = typer.Option(False, "--wide", help="Print every setting and column (node breakdown, packets, runtimes)."),

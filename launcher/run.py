@@ -136,7 +136,7 @@ class RunOptions:
     detector: str | None = None  # every vehicle's detector (config.DetectorKind); None: the fleet's
     protocol: str | None = None  # the paper's evaluation protocol "12" or "23" (launcher/protocols.py); None: the fleet's horizons
     # realtime, one host: the router caps what each session puts on the forecast keys (transport/session.py)
-    sender_rate_cap: bool = True
+    sender_rate_cap: bool = False
 
     def __post_init__(self) -> None:
         if self.startup_timeout_s <= 0 or self.tick_timeout_s <= 0:

@@ -205,7 +205,7 @@ def _score_vehicles(
         "status": run.status.value,
         "departures": {vehicle: departure.to_json() for vehicle, departure in sorted(run.departures.items())},
         "vehicles": vehicles,
-        "warnings": lifecycle_warnings(run, vehicles) + deadline_warnings(vehicles),
+        "warnings": lifecycle_warnings(run, vehicles) + deadline_warnings(vehicles) + sequence_gap_warnings(vehicles),
     }
     return metrics, runtime_samples, channel_samples
 
@@ -256,6 +256,25 @@ def deadline_warnings(vehicles: dict[str, Any]) -> list[str]:
             warnings.append(
                 f"{vehicle_id} missed {missed} of {frames} frame deadlines ({missed / frames:.1%}; cycle start lag p95 "
                 f"{deadlines.get('lag_ms_p95', 0.0):.1f} ms): its cycles overran the next frame"
+            )
+    return warnings
+
+
+SEQUENCE_GAPS_WARNING = 0.01  # a vehicle that never got more than this fraction of its peers' packets is named
+
+
+def sequence_gap_warnings(vehicles: dict[str, Any]) -> list[str]:
+    """One line per vehicle that never got more than SEQUENCE_GAPS_WARNING of its peers' packets
+    (the numbers skipped in their sequences: lost before its receive checks)."""
+    warnings = []
+    for vehicle_id, entry in vehicles.items():
+        packets = entry.get("packets") or {}
+        gaps, received = int(packets.get("sequence_gaps", 0)), int(packets.get("received", 0))
+        if gaps and gaps / (gaps + received) > SEQUENCE_GAPS_WARNING:
+            warnings.append(
+                f"{vehicle_id} never got {gaps} of its peers' packets ({gaps / (gaps + received):.1%}, gaps in their sequence "
+                "numbers): lost on the way (a partition, a host's link, the router's --sender-rate-cap on a loaded machine) "
+                "or refused before the replay check"
             )
     return warnings
 

@@ -57,6 +57,7 @@ from vehicle_agent.codec.packet import (
 )
 from vehicle_agent.codec.packet import REASONS as DECODE_REASONS
 from vehicle_agent.codec.signing import PacketVerifier
+from vehicle_agent.config import SEQUENCE_INCARNATION_SHIFT
 
 # Every reason the receive path can count, so metrics.json lists them all (zeros included).
 REJECTION_REASONS = (
@@ -210,6 +211,7 @@ class Inbox:
         self._last_sequence: dict[str, int] = {peer: -1 for peer in peers}  # highest seen, delivered or lost
         self.received = 0
         self.received_bytes = 0
+        self.sequence_gaps = 0  # peers' sequence numbers skipped (see accept)
         self.rejected: collections.Counter[str] = collections.Counter()
         self.lost_on_channel: collections.Counter[str] = collections.Counter()
         self.received_by_sender: collections.Counter[str] = collections.Counter()
@@ -315,7 +317,13 @@ class Inbox:
             if packet.sequence <= self._last_sequence[packet.sender_id] and not released:
                 self.rejected["replayed"] += 1
                 return
-            self._last_sequence[packet.sender_id] = max(packet.sequence, self._last_sequence[packet.sender_id])
+            last = self._last_sequence[packet.sender_id]
+            if last >= 0 and packet.sequence >> SEQUENCE_INCARNATION_SHIFT == last >> SEQUENCE_INCARNATION_SHIFT:
+                # numbers skipped within one life: packets that never got this far (lost on the way,
+                # cut by the router's sender cap, refused before the replay check); one released
+                # from the hold below the highest was one of them
+                self.sequence_gaps += packet.sequence - last - 1 if packet.sequence > last else -int(packet.sequence < last)
+            self._last_sequence[packet.sender_id] = max(packet.sequence, last)
             self.received += 1
             self.received_bytes += len(payload)
             self.received_by_sender[packet.sender_id] += 1

@@ -118,6 +118,7 @@ class AgentStats:
                 "bytes_max": int(max(self.sent_bytes, default=0)),
                 "targets_mean": float(np.mean(self.sent_targets)) if self.sent_targets else 0.0,
                 "received_by_sender": dict(inbox.received_by_sender),
+                "sequence_gaps": inbox.sequence_gaps,  # peers' packets that never reached the replay check
                 "received_after_stop": inbox.after_close,  # arrived once the final record was being made: not used
                 "rejected": inbox.rejected_by_reason(),
                 "lost_on_channel": dict(inbox.lost_on_channel),
@@ -578,8 +579,8 @@ class AgentRuntime:
         encoded = encode_within_budget(packet, self.signer, self.config.link.max_packet_bytes, order)
         self.left_out.record(forecasts.target_id, encoded.included, waited)
         if self.config.mode is RunMode.REALTIME:
-            # never two sends closer than the spacing: the run's router drops what comes faster
-            # (transport/session.py); only a vehicle catching up after a late frame ever waits
+            # never two sends closer than the spacing: a router with the sender cap drops what
+            # comes faster (transport/session.py); only a vehicle catching up after a late frame waits
             wait_ns = self.send_spacing.wait_ns(time.monotonic_ns())
             if wait_ns > 0:
                 time.sleep(wait_ns / 1e9)

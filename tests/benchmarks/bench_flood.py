@@ -7,8 +7,8 @@ the intruder under an unknown certificate digest or under its revoked certificat
 a rogue key. Prints per run and vehicle the fused ADE and TSR_0.5, the agent's CPU seconds, its
 missed frames and the hostile packets that reached it, then per vehicle the spread (min..max) of
 the undisturbed runs next to the flooded ones, and how many genuine packets went missing on the
-way (sent by a peer, never received: the router's sender cap must drop none).
-Usage: python tests/benchmarks/bench_flood.py [--runs 2] [--no-sender-rate-cap]
+way (sent by a peer, never received or refused: with --sender-rate-cap, the router must cut none of them).
+Usage: python tests/benchmarks/bench_flood.py [--runs 2] [--sender-rate-cap]
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--runs", type=int, default=2, help="runs of each kind")
     parser.add_argument(
-        "--sender-rate-cap", action=argparse.BooleanOptionalAction, default=True, help="the router's per-session cap in the flooded runs"
+        "--sender-rate-cap", action=argparse.BooleanOptionalAction, default=False, help="the router's per-session cap in the flooded runs"
     )
     args = parser.parse_args()
     results: dict[str, list[dict[str, tuple[float, float, float, int, int, int]]]] = {"undisturbed": [], "flooded": []}

@@ -27,12 +27,14 @@ def _base_config(mode: str) -> zenoh.Config:
     return config
 
 
-# A realtime run's router passes each session at most SENDER_RATE_CAP_FACTOR x the fleet's highest
-# broadcast rate on the forecast keys: one sender's flood (on any forecast key, its own or a
-# member's) is cut in the router, in Rust, before any receiver's process spends a callback on it.
-# Agents space their own sends by 1 / (SEND_SPACING_FACTOR x their broadcast rate), far above the
-# router's minimum interval, so a genuine packet is not dropped there even when the router reads
-# two of a session's packets closer together than they left (a descheduled router thread).
+# With `launch-scenario run --sender-rate-cap` (realtime, one host), the run's router passes each
+# session at most SENDER_RATE_CAP_FACTOR x the fleet's highest broadcast rate on the forecast keys:
+# one sender's flood (on any forecast key, its own or a member's) is cut in the router, in Rust,
+# before any receiver's process spends a callback on it. Agents space their own sends by
+# 1 / (SEND_SPACING_FACTOR x their broadcast rate), far above the cap's minimum interval. Zenoh's
+# cap is a minimum interval between a session's packets, not a token bucket: a router too
+# loaded to read each packet as it comes reads queued ones back to back and cuts genuine ones,
+# which is why the cap is not on by default.
 SENDER_RATE_CAP_FACTOR = 10.0
 SEND_SPACING_FACTOR = 4.0
 

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from netem.channel import ChannelModel, Delivery, IdealChannel
 from vehicle_agent.codec.packet import ForecastPacket, encode_packet
+from vehicle_agent.config import SEQUENCE_INCARNATION_SHIFT
 from vehicle_agent.inbox import REJECTION_REASONS, Admission, Freshness, Inbox
 from vehicle_agent.prediction.forecast import ForecastSet
 
@@ -127,6 +128,19 @@ def test_sequences_are_tracked_per_sender() -> None:
     inbox.accept(_payload("iv_1", 5), send_ns=0, receiver_xy=RECEIVER_XY)
     inbox.accept(_payload("iv_2", 5), send_ns=0, receiver_xy=RECEIVER_XY)
     assert not inbox.rejected and inbox.received == 2
+
+
+def test_sequence_gaps_count_a_peers_packets_that_never_arrived_within_one_life() -> None:
+    """Numbers skipped between a peer's packets are counted; the first packet heard, a restart's
+    fresh sequence space and another peer's numbers are not gaps."""
+    inbox = _inbox()
+    for sender, sequence in [("iv_1", 5), ("iv_1", 6), ("iv_1", 9), ("iv_2", 0), ("iv_2", 1), ("iv_1", 10)]:
+        inbox.accept(_payload(sender, sequence), send_ns=1_000_000_000, receiver_xy=RECEIVER_XY)
+    assert inbox.sequence_gaps == 2  # iv_1's 7 and 8
+    restarted = 1 << SEQUENCE_INCARNATION_SHIFT  # iv_1's next life numbers from here
+    for sequence in (restarted, restarted + 1, restarted + 3):
+        inbox.accept(_payload("iv_1", sequence), send_ns=1_000_000_000, receiver_xy=RECEIVER_XY)
+    assert inbox.sequence_gaps == 3 and inbox.received == 9
 
 
 @pytest.mark.parametrize(

@@ -124,3 +124,14 @@ def test_timelines_and_deadline_warnings_reach_the_reports(tmp_path: Path) -> No
     write_reports(metrics, tmp_path)
     markdown = (tmp_path / "metrics.md").read_text()
     assert "Timelines (phase, compute latency, deadlines, clock):" in markdown and "**Warning:** iv_1 missed 3 of 250" in markdown
+
+
+def test_a_vehicle_that_never_got_its_peers_packets_is_named() -> None:
+    from launcher.scoring import sequence_gap_warnings
+
+    vehicles = _metrics("iv_0", "iv_1", "iv_2")["vehicles"]
+    vehicles["iv_0"]["packets"] = {"received": 990, "sequence_gaps": 10}  # 1 %: no warning
+    vehicles["iv_1"]["packets"] = {"received": 900, "sequence_gaps": 100}
+    # iv_2: a run of an earlier version, without the count: no warning
+    (warning,) = sequence_gap_warnings(vehicles)
+    assert warning.startswith("iv_1 never got 100 of its peers' packets (10.0%, gaps in their sequence numbers)")
