@@ -205,9 +205,9 @@ class RateGate:
 
 @dataclasses.dataclass
 class SendSpacing:
-    """Keeps a vehicle's sends at least `spacing_ns` apart on the monotonic clock (the run's router
-    drops a session's packets that come faster than its cap, transport/session.py): `wait_ns`
-    says how long a send due at `now_ns` must wait, `sent` notes when one left."""
+    """Keeps a vehicle's sends at least `spacing_ns` apart on the monotonic clock (a router with the
+    sender cap drops a session's packets that come faster, transport/session.py): `wait_ns` says
+    how long a send due at `now_ns` must wait, `sent` notes when one left."""
 
     spacing_ns: int
     last_sent_ns: int | None = None

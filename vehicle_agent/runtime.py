@@ -87,7 +87,7 @@ class AgentStats:
     sent_targets: list[int] = dataclasses.field(default_factory=list)  # targets that went out, per broadcast
     left_out_targets: int = 0  # targets the packet budget kept out of a broadcast (summed)
     budget_limited: int = 0  # broadcasts whose targets did not all fit
-    spaced_sends: int = 0  # realtime: sends held back to keep the spacing the router's sender cap needs
+    spaced_sends: int = 0  # realtime: sends held back to keep the spacing a router's sender cap needs
     individual_runtime_s: list[float] = dataclasses.field(default_factory=list)
     collaborative_runtime_s: list[float] = dataclasses.field(default_factory=list)  # local stack + collaboration layer
     collaborative_kernel_wait_s: list[float] = dataclasses.field(default_factory=list)  # of it: waiting for the kernels to load
