@@ -42,7 +42,6 @@ import time
 from collections.abc import Callable, Mapping
 
 import numpy as np
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 from netem.channel import ChannelModel
 from vehicle_agent.codec.certificates import CertificateStore
@@ -56,7 +55,7 @@ from vehicle_agent.codec.packet import (
     peek_admission,
 )
 from vehicle_agent.codec.packet import REASONS as DECODE_REASONS
-from vehicle_agent.codec.signing import PacketVerifier
+from vehicle_agent.codec.signing import PacketKey, PacketVerifier
 from vehicle_agent.config import SEQUENCE_INCARNATION_SHIFT
 
 # Every reason the receive path can count, so metrics.json lists them all (zeros included).
@@ -360,7 +359,7 @@ class Inbox:
         if store is None:
             return None
 
-        def key_of(sender: str, digest: int) -> Ed25519PublicKey | str:
+        def key_of(sender: str, digest: int) -> PacketKey | str:
             if sender not in self.peers:  # before any certificate work: strangers are never fetched
                 return "unknown_sender"
             with self._cond:

@@ -24,7 +24,7 @@ from pathlib import Path
 # the agent's imports in its own order; the learned predictor's only for the LSTM configuration
 GROUPS: dict[str, list[str]] = {
     "numpy": ["numpy"],
-    "zenoh + cryptography + typer": ["zenoh", "cryptography.hazmat.primitives.asymmetric.ed25519", "typer"],
+    "zenoh + cryptography + pynacl + typer": ["zenoh", "cryptography.hazmat.primitives.asymmetric.ed25519", "nacl.signing", "typer"],
     "config + clock + netem": ["vehicle_agent.config", "vehicle_agent.clock", "netem.channel"],
     "codec (numba)": ["vehicle_agent.codec.packet"],
     "collaboration layer": ["vehicle_agent.collaboration.layer"],

@@ -36,7 +36,7 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
 
-from vehicle_agent.codec.signing import KEY_BYTES, SIGNATURE_BYTES, key_from_hex
+from vehicle_agent.codec.signing import KEY_BYTES, SIGNATURE_BYTES, PacketKey, key_from_hex
 from vehicle_agent.config import DIGEST_HEX_DIGITS
 
 CERTIFICATE_VERSION = 1
@@ -187,7 +187,7 @@ class Authority:
 @dataclasses.dataclass(frozen=True)
 class _Cached:
     vehicle_id: str
-    key: Ed25519PublicKey
+    key: PacketKey
     valid_from_ns: int
     valid_until_ns: int
 
@@ -210,7 +210,7 @@ class CertificateStore:
         self.added = 0  # certificates verified and cached
         self.refused: Counter[str] = Counter()  # certificates offered to add() and refused, by reason
 
-    def lookup(self, sender_id: str, digest: int, now_ns: int) -> Ed25519PublicKey | str:
+    def lookup(self, sender_id: str, digest: int, now_ns: int) -> PacketKey | str:
         """The key of `sender_id`'s certificate `digest` at receiver GPS time `now_ns`, or why not
         (a reason of CERTIFICATE_REASONS). Dict lookups only: no signature is verified here."""
         if sender_id in self.revoked_vehicles or digest in self.revoked_digests:
@@ -248,7 +248,7 @@ class CertificateStore:
             self.refused[reason] += 1
             return digest, reason
         certificate = decode_certificate(encoded)
-        key = Ed25519PublicKey.from_public_bytes(certificate.public_key)
+        key = PacketKey(certificate.public_key)
         self._cache[digest] = _Cached(certificate.vehicle_id, key, certificate.valid_from_ns, certificate.valid_until_ns)
         self.added += 1
         return digest, None

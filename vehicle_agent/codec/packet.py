@@ -28,8 +28,6 @@ from collections.abc import Callable
 
 import flatbuffers
 import numpy as np
-from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 from schemas.v2v import Packet as fb_packet
 from schemas.v2v.Header import Header
@@ -38,7 +36,7 @@ from schemas.v2v.SignatureScheme import SignatureScheme
 from vehicle_agent.codec import compression, planes
 from vehicle_agent.codec.certificates import CERTIFICATE_REASONS, NO_CERTIFICATE
 from vehicle_agent.codec.priority import priority_order as default_priority_order
-from vehicle_agent.codec.signing import SIGNATURE_BYTES, PacketSigner, PacketVerifier
+from vehicle_agent.codec.signing import SIGNATURE_BYTES, PacketKey, PacketSigner, PacketVerifier
 from vehicle_agent.config import MAX_PACKET_BYTES
 from vehicle_agent.prediction.forecast import ForecastSet
 
@@ -108,7 +106,7 @@ class CertificateUnknown(PacketError):
 
 
 # decode_packet's certificate_key(sender_id, digest): the sender's public key, or a rejection reason
-CertificateKey = Callable[[str, int], Ed25519PublicKey | str]
+CertificateKey = Callable[[str, int], PacketKey | str]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -505,10 +503,8 @@ def _check_certified(
         if key == "unknown_certificate":
             raise CertificateUnknown(sender_id, digest, sequence)
         raise PacketError(key, f"certificate {digest:016x} of {sender_id!r}")
-    try:
-        key.verify(signature, body)
-    except InvalidSignature:
-        raise PacketError("bad_signature", f"the signature does not match {sender_id!r}'s certified key") from None
+    if not key.verifies(signature, body):
+        raise PacketError("bad_signature", f"the signature does not match {sender_id!r}'s certified key")
 
 
 # peek_admission: the table's layout read with a few struct calls (the generated accessors cost

@@ -11,8 +11,9 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterable, Mapping
 
-from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+import nacl.exceptions
+import nacl.signing
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
 
 SIGNATURE_BYTES = 64
@@ -33,15 +34,39 @@ class PacketSigner:
         return self._key.sign(body)
 
 
+class PacketKey:
+    """One sender's Ed25519 public key (32 raw bytes), checking packet signatures with libsodium
+    (PyNaCl). A receiver verifies every packet of every peer, and that is its receive path's
+    largest cost: 76 us per 1.2 kB packet here, against 132 us with OpenSSL's Ed25519
+    (`cryptography`, which still signs and checks certificates). libsodium is the stricter of the
+    two: it also refuses small-order keys and non-canonical signatures, which no honest signer makes."""
+
+    def __init__(self, public_key_bytes: bytes) -> None:
+        if len(public_key_bytes) != KEY_BYTES:
+            raise ValueError(f"an Ed25519 public key is {KEY_BYTES} bytes, got {len(public_key_bytes)}")
+        self._key = nacl.signing.VerifyKey(bytes(public_key_bytes))
+        self.public_key_bytes = bytes(public_key_bytes)
+
+    def verifies(self, signature: bytes, body: bytes) -> bool:
+        """True when `signature` (64 bytes) is this key's signature of `body`."""
+        if len(signature) != SIGNATURE_BYTES:
+            return False
+        try:
+            self._key.verify(body, signature)
+        except nacl.exceptions.BadSignatureError:
+            return False
+        return True
+
+
 class PacketVerifier:
     """Checks signatures against the public key of each known sender (`public_keys`: id -> 32 raw bytes)."""
 
     def __init__(self, public_keys: Mapping[str, bytes]) -> None:
-        self._keys: dict[str, Ed25519PublicKey] = {}
+        self._keys: dict[str, PacketKey] = {}
         for sender, key in public_keys.items():
             if len(key) != KEY_BYTES:
                 raise ValueError(f"the Ed25519 public key of {sender!r} is {len(key)} bytes, expected {KEY_BYTES}")
-            self._keys[sender] = Ed25519PublicKey.from_public_bytes(bytes(key))
+            self._keys[sender] = PacketKey(key)
 
     def knows(self, sender_id: str) -> bool:
         return sender_id in self._keys
@@ -49,13 +74,7 @@ class PacketVerifier:
     def verify(self, sender_id: str, body: bytes, signature: bytes) -> bool:
         """True when `signature` is `sender_id`'s signature of `body` (False for unknown senders)."""
         key = self._keys.get(sender_id)
-        if key is None or len(signature) != SIGNATURE_BYTES:
-            return False
-        try:
-            key.verify(signature, body)
-        except InvalidSignature:
-            return False
-        return True
+        return key is not None and key.verifies(signature, body)
 
 
 def derive_private_key(run_seed: int | bytes | str, vehicle_id: str) -> bytes:

@@ -93,7 +93,8 @@ def test_store_caches_a_verified_certificate_and_answers_its_key() -> None:
     assert store.add("iv_1", certificate.encode()) == (certificate.digest, None)
     key = store.lookup("iv_1", certificate.digest, 5_000)
     assert not isinstance(key, str)
-    key.verify(PacketSigner(PRIVATE).sign(b"body"), b"body")  # the certified key
+    assert key.verifies(PacketSigner(PRIVATE).sign(b"body"), b"body")  # the certified key
+    assert not key.verifies(PacketSigner(PRIVATE).sign(b"body"), b"other")
     assert store.added == 1 and store.add("iv_1", certificate.encode()) == (certificate.digest, None) and store.added == 1
 
 

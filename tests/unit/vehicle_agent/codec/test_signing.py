@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import pytest
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from vehicle_agent.codec.signing import (
     SIGNATURE_BYTES,
+    PacketKey,
     PacketSigner,
     PacketVerifier,
     derive_keypair,
@@ -53,3 +58,40 @@ def test_hex_round_trip_and_bad_keys() -> None:
         PacketSigner(b"short")
     with pytest.raises(ValueError):
         PacketVerifier({"iv_0": b"short"})
+
+
+def _openssl_verifies(public_key: bytes, signature: bytes, body: bytes) -> bool:
+    try:
+        Ed25519PublicKey.from_public_bytes(public_key).verify(signature, body)
+    except InvalidSignature:
+        return False
+    return True
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    seed=st.integers(0, 2**16),
+    body=st.binary(min_size=0, max_size=1500),
+    flip=st.one_of(st.none(), st.tuples(st.sampled_from(["signature", "body"]), st.integers(0, 2**16), st.integers(1, 255))),
+    cut=st.integers(0, 3),
+)
+def test_packet_keys_verify_exactly_as_openssls_ed25519(seed: int, body: bytes, flip: tuple[str, int, int] | None, cut: int) -> None:
+    """libsodium (PacketKey) against OpenSSL (cryptography) on genuine signatures, signatures and
+    bodies with a byte changed, and signatures cut short: the same verdict every time."""
+    private, public = derive_keypair(seed, "iv_1")
+    signature = PacketSigner(private).sign(body)
+    if flip is not None:
+        part, position, xor = flip
+        target = bytearray(signature if part == "signature" else body)
+        if target:
+            target[position % len(target)] ^= xor
+        signature, body = (bytes(target), body) if part == "signature" else (signature, bytes(target))
+    signature = signature[: SIGNATURE_BYTES - cut]
+    expected = len(signature) == SIGNATURE_BYTES and _openssl_verifies(public, signature, body)
+    assert PacketKey(public).verifies(signature, body) is expected
+    assert PacketVerifier({"iv_1": public}).verify("iv_1", body, signature) is expected
+
+
+def test_a_packet_key_is_32_bytes() -> None:
+    with pytest.raises(ValueError, match="32 bytes"):
+        PacketKey(b"\x01" * 31)
