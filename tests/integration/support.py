@@ -160,8 +160,8 @@ def launcher_event(run_dir: Path, event: str) -> dict[str, Any] | None:
 @dataclasses.dataclass(frozen=True)
 class AttackedRun:
     """A realtime run of the default scenario into which an intruder put `attacks` on `sender`'s
-    key, then `flood` packets (FLOOD_RATE_HZ) on that key too (every other agent hears each of
-    them), then `rogue` packets on the key of a vehicle that does not exist (which no agent
+    key, then `flood` packets (FLOOD_RATE_HZ) on that key too (without the router's sender cap,
+    every other agent hears each of them), then `rogue` packets on the key of a vehicle that does not exist (which no agent
     subscribes to: the router drops them)."""
 
     result: subprocess.CompletedProcess[str]

@@ -133,7 +133,7 @@ def test_attacks_on_a_live_run_are_rejected_counted_and_harmless(attacked_realti
         # its input: the sender's agent got none of it.
         expected = len(attacks) + run.flood if name != sender else 0
         on_arrival = sum(n for reason, n in rejected.items() if reason not in ("stale", "future"))
-        assert 0 <= on_arrival - expected <= rejected["rate_limited"], (name, rejected)
+        assert 0 <= on_arrival - expected <= rejected["rate_limited"] < run.rogue, (name, rejected)
         if name != sender:
             assert rejected["undecodable"] >= 2 and rejected["replayed"] >= 1, (name, rejected)
             # copies of other peers' packets on the sender's key are refused on their key before any token
