@@ -74,6 +74,7 @@ FINAL_RECORD_ENTRIES = (
     "records_resent",
     "rss_mb",
     "cpu_s",
+    "cpu_run_s",
     "deadlines",
     "clock",
 )
@@ -186,6 +187,7 @@ def _score_vehicles(
             "records_resent": done.records_resent,  # forecast records sent again for want of a receipt (a collector restart)
             "rss_mb": done.rss_mb,  # the agent's peak RSS (None from an agent that did not report it)
             "cpu_s": done.cpu_s,  # the agent's CPU time, every thread (None from an agent that did not report it)
+            "cpu_run_s": done.cpu_run_s,  # of it: from the run clock's start on (its start-up left out)
             "deadlines": done.deadlines,  # {frames, missed, lag_ms_p95}; None from an agent that did not report it
             "clock": done.clock,  # the sync model and its error over the run
         }

@@ -248,6 +248,7 @@ class AgentRuntime:
         self.outbox = RecordOutbox()  # records until the collector confirms them
         self._collector_seen = False
         self._realtime_offset_ns: int | None = None  # gps = wall + offset, in realtime
+        self._cpu_at_clock_start_s: float | None = None  # process CPU time when the run's clock started
 
     # --- Zenoh callbacks (run on Zenoh threads: never raise) ----------------------------------
 
@@ -381,6 +382,8 @@ class AgentRuntime:
     def _control_loop(self) -> None:
         while True:
             message = self.control.get()
+            if self._cpu_at_clock_start_s is None:  # the run's clock starts: what the process spends from here is the run's
+                self._cpu_at_clock_start_s = cpu_seconds()
             if isinstance(message, Tick):
                 self._on_tick(message)
             elif isinstance(message, Collaborate):
@@ -653,6 +656,7 @@ class AgentRuntime:
             tracking=self.stack.tracking_summary(),  # CLEAR MOT of the tracks vs the ground truth in range
             rss_mb=peak_rss_mb(),
             cpu_s=cpu_seconds(),
+            cpu_run_s=None if self._cpu_at_clock_start_s is None else cpu_seconds() - self._cpu_at_clock_start_s,
             packets=stats["packets"],
             runtime_ms=stats["runtime_ms"],
             callback_errors=stats["callback_errors"],

@@ -4,7 +4,8 @@ For each fleet size it runs the built-in grid scene in realtime (fusion on, Kalm
 prints, over the fleet's vehicles:
 - missed: the share of frames whose cycle ended after the next frame was due (`deadlines`);
 - tick p50 / p95: the median over vehicles of each vehicle's tick p50, and the worst tick p95 (ms);
-- CPU: the mean agent's CPU seconds per second of the run (1.0 = one core kept busy);
+- CPU: the mean agent's CPU seconds per second of the run, from its clock's start on (1.0 = one
+  core kept busy; start-up, ~40 % of a 16-vehicle run's wall time, is left out of both);
 - RSS: the mean and the largest agent peak RSS (MB);
 - pace: simulated seconds / (wall seconds - start-up), 1.0 for a run that keeps up.
 Then the lockstep speed-up of the default scenario (4 vehicles, fusion on), as bench_lockstep.py.
@@ -46,7 +47,8 @@ def _fleet_row(metrics: dict[str, Any]) -> dict[str, float]:
         "missed_pct": 100.0 * missed / max(frames, 1),
         "tick_p50_ms": statistics.median(v["runtime_ms"]["tick_p50"] for v in vehicles),
         "tick_p95_ms": max(v["runtime_ms"]["tick_p95"] for v in vehicles),
-        "cpu_per_s": statistics.mean(v["cpu_s"] for v in vehicles) / max(timing["wall_s"], 1e-9),
+        # CPU from the run clock's start on over the run's own seconds (start-up left out of both)
+        "cpu_per_s": statistics.mean(v["cpu_run_s"] for v in vehicles) / max(run_s, 1e-9),
         "rss_mean_mb": statistics.mean(v["rss_mb"] for v in vehicles),
         "rss_max_mb": max(v["rss_mb"] for v in vehicles),
         "pace": timing["sim_s"] / max(run_s, 1e-9),

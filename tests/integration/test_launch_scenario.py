@@ -122,6 +122,7 @@ def test_realtime_run_keeps_to_the_wall_clock(attacked_realtime_run: AttackedRun
     for vehicle in metrics["vehicles"].values():
         assert vehicle["settings"]["individual"]["n_matched"] > 0
         assert vehicle["packets"]["received"] > 0
+        assert 0 < vehicle["cpu_run_s"] < vehicle["cpu_s"]  # the run's part of the process's CPU, start-up left out
 
 
 def test_bad_fleet_file_is_rejected_before_anything_starts(tmp_path: Path) -> None:

@@ -169,6 +169,7 @@ class DoneRecord:
     tracking: dict[str, Any] | None = None  # CLEAR MOT of the tracks vs the ground truth in range
     rss_mb: float | None = None  # peak RSS
     cpu_s: float | None = None  # CPU time of the process (user + system, every thread) until its final record
+    cpu_run_s: float | None = None  # of it: from the run clock's first message (tick or start) on, start-up left out
     packets: dict[str, Any] = dataclasses.field(default_factory=dict)  # runtime.AgentStats.to_json
     runtime_ms: dict[str, float] = dataclasses.field(default_factory=dict)
     callback_errors: int = 0  # exceptions caught in the agent's Zenoh callbacks
