@@ -31,7 +31,7 @@ from setuptools.command.build_py import build_py as _build_py
 
 # what `compiled.warm_up()` imports beside the standard library (checked in a fresh interpreter),
 # installed with the specs of [project] dependencies
-KERNEL_REQUIREMENTS = ("numba", "numpy", "scipy", "pyyaml", "cryptography", "flatbuffers", "zstandard")
+KERNEL_REQUIREMENTS = ("numba", "numpy", "scipy", "pyyaml", "cryptography", "pynacl", "flatbuffers", "zstandard")
 COMPILE_TIMEOUT_S = 1800.0  # per step; a 2-core machine compiles the slowest step in about 2 min
 _PROBE = "from vehicle_agent import compiled; print(compiled.source_digest()); print(*compiled.ALL_STEPS)"
 _WARM_UP = "from vehicle_agent import compiled; compiled.warm_up({steps})"

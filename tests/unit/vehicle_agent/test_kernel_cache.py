@@ -6,10 +6,12 @@ compile lock serializes the processes of one cache only."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import shutil
 import subprocess
 import sys
+import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType, SimpleNamespace
@@ -200,3 +202,27 @@ def test_the_compile_lock_is_one_per_cache_directory(tmp_path: Path, monkeypatch
             pass
         assert same.returncode is None
     assert same.communicate(timeout=60)[0].strip() == "locked"
+
+
+_STEP_IMPORTS = """
+import importlib, json, sys
+from importlib import metadata
+from vehicle_agent import compiled
+for module in compiled.STEP_MODULES.values():
+    importlib.import_module(module)
+top = {name.split(".")[0] for name in sys.modules}
+distributions = metadata.packages_distributions()
+print(json.dumps(sorted({dist for name in top for dist in distributions.get(name, [])})))
+"""
+
+
+def test_the_build_backend_installs_every_distribution_the_kernel_steps_import(backend: ModuleType) -> None:
+    """What importing the warm-up steps pulls in, of the project's dependencies, must be in the
+    wheel build's environment (KERNEL_REQUIREMENTS): else the install-time compile fails and the
+    wheel ships no kernels."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    result = subprocess.run([sys.executable, "-c", _STEP_IMPORTS], env=env, check=True, capture_output=True, text=True, timeout=120)
+    imported = {backend._requirement_name(name) for name in json.loads(result.stdout)}
+    dependencies = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))["project"]["dependencies"]
+    declared = {backend._requirement_name(spec) for spec in dependencies}
+    assert imported & declared <= set(backend.KERNEL_REQUIREMENTS), sorted(imported & declared)
