@@ -321,7 +321,10 @@ class Inbox:
                 # numbers skipped within one life: packets that never got this far (lost on the way,
                 # cut by the router's sender cap, refused before the replay check); one released
                 # from the hold below the highest was one of them
-                self.sequence_gaps += packet.sequence - last - 1 if packet.sequence > last else -int(packet.sequence < last)
+                if packet.sequence > last:
+                    self.sequence_gaps += packet.sequence - last - 1
+                elif packet.sequence < last:
+                    self.sequence_gaps -= 1
             self._last_sequence[packet.sender_id] = max(packet.sequence, last)
             self.received += 1
             self.received_bytes += len(payload)

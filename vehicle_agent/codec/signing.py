@@ -45,7 +45,6 @@ class PacketKey:
         if len(public_key_bytes) != KEY_BYTES:
             raise ValueError(f"an Ed25519 public key is {KEY_BYTES} bytes, got {len(public_key_bytes)}")
         self._key = nacl.signing.VerifyKey(bytes(public_key_bytes))
-        self.public_key_bytes = bytes(public_key_bytes)
 
     def verifies(self, signature: bytes, body: bytes) -> bool:
         """True when `signature` (64 bytes) is this key's signature of `body`."""
