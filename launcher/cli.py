@@ -67,7 +67,9 @@ def run(
         "and scores only agents with that much past (default: the fleet's horizons, any past).",
     ),
     iou_threshold: float = typer.Option(0.5, "--iou-threshold", help="BEV IoU needed to match a forecast box to a ground-truth box."),
-    startup_timeout_s: float = typer.Option(30.0, "--startup-timeout", help="Seconds every process gets to come up."),
+    startup_timeout_s: float = typer.Option(
+        30.0, "--startup-timeout", help="Seconds every process gets to come up (counted from the last one that did)."
+    ),
     tick_timeout_s: float = typer.Option(
         30.0, "--tick-timeout", help="Lockstep: seconds to wait for every vehicle's acknowledgement of a step (more on a loaded machine)."
     ),

@@ -108,6 +108,7 @@ class HostDaemon:
         # announces itself: its agents then load them from the cache instead of compiling in their first ticks
         warm_up_started = time.perf_counter()
         compiled.warm_up()
+        compiled.mark_loaded_for_children()  # its agents load them side by side (a shared lock)
         self.log("kernels_ready", seconds=round(time.perf_counter() - warm_up_started, 3))
         session = self.session = zenoh.open(router_config(self.listen, [self.connect]))
         try:

@@ -311,6 +311,7 @@ class _Launcher:
         warm_up_started = time.perf_counter()
         with self.console.status("loading the compiled kernels (the first run after an installation compiles them: about a minute)"):
             compiled.warm_up(sorted(steps))
+        compiled.mark_loaded_for_children()  # the agents load them side by side (a shared lock)
         self.log(
             "kernels_ready",
             steps=sorted(steps),
@@ -411,12 +412,22 @@ class _Launcher:
         return metrics
 
     def _wait_ready(self, names: set[str], supervisor: Supervisor) -> None:
-        deadline = time.monotonic() + self.options.startup_timeout_s
+        """Until every process of `names` is ready. A large fleet on few cores comes up one process
+        after another for longer than startup_timeout_s: the timeout counts from the last process
+        that came up, so only a fleet in which none has come up for that long fails."""
+        timeout_s = self.options.startup_timeout_s
+        deadline = time.monotonic() + timeout_s
+        up = len(names & self.ready)
         while not names <= self.ready:
             self._check_processes(supervisor)
+            if len(names & self.ready) > up:
+                up = len(names & self.ready)
+                deadline = time.monotonic() + timeout_s
             if time.monotonic() > deadline:
                 missing = sorted(names - self.ready)
-                raise RunFailure(f"{missing} did not come up within {self.options.startup_timeout_s:.0f} s; see {self.run_dir / 'logs'}")
+                raise RunFailure(
+                    f"{missing} did not come up within {timeout_s:g} s (of the last process that did); see {self.run_dir / 'logs'}"
+                )
             self._handle(self._next_message(0.1))
 
     def _next_message(self, timeout_s: float) -> _LauncherEvent | None:

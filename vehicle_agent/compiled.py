@@ -20,8 +20,12 @@ versions (another digest), the kernels are compiled once as without a shipped ca
 Warm-up. Each kernel module registers a step (`warm_up_step`) that calls its kernels with the
 argument types of a real run; `warm_up(steps)` loads them (from the cache in well under a second,
 or by compiling) under an exclusive file lock (one per cache directory), so processes started
-together compile one after the other and the later ones load what the first cached. The launcher warms up every step before
-it starts the fleet; an agent warms up in the background from the moment it is built.
+together compile one after the other and the later ones load what the first cached. The launcher
+warms up every step before it starts the fleet and marks them loaded in its children's environment
+(`mark_loaded_for_children`): its agents, knowing the kernels are on disk, load them under a shared
+lock, side by side. An agent warms up in the background from the moment it is built, and declares
+itself ready only once its kernels are loaded (a realtime fleet's clock never starts on a vehicle
+whose first cycle would wait for them).
 
 This module must not import numba at module level: `vehicle_agent/__init__.py` imports it to set
 NUMBA_CACHE_DIR and NUMBA_CACHE_LOCATOR_CLASSES before anything imports numba.
@@ -32,6 +36,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import importlib
+import json
 import os
 import re
 import shutil
@@ -62,6 +67,9 @@ CACHE_LOCATORS = ",".join(
 )
 # numba's compiled code depends on these packages' versions beside its own
 _VERSIONED = ("numba", "numpy", "scipy")
+
+# {"cache": NUMBA_CACHE_DIR, "steps": [...]}: the steps the parent process loaded from that cache
+LOADED_ENV = "COLLAB_KERNELS_LOADED"
 
 _STEPS: dict[str, Callable[[], None]] = {}
 _DONE: set[str] = set()
@@ -149,8 +157,27 @@ def warm_up_step(name: str) -> Callable[[Callable[[], None]], Callable[[], None]
     return register
 
 
+def mark_loaded_for_children() -> None:
+    """Tell the processes this one starts from now on that the steps it loaded are in its cache
+    (LOADED_ENV in the environment they inherit): they load them under a shared lock."""
+    cache = os.environ.get("NUMBA_CACHE_DIR", "")
+    if cache and _DONE:
+        os.environ[LOADED_ENV] = json.dumps({"cache": cache, "steps": sorted(_DONE)})
+
+
+def _loaded_by_parent(steps: Iterable[str]) -> bool:
+    """Whether the process that started this one loaded every step of `steps` from this very cache."""
+    try:
+        marked = json.loads(os.environ.get(LOADED_ENV, "{}"))
+        return bool(marked) and marked["cache"] == os.environ.get("NUMBA_CACHE_DIR") and set(steps) <= set(marked["steps"])
+    except (ValueError, KeyError, TypeError):
+        return False  # a malformed mark: take the exclusive lock, as without one
+
+
 def warm_up(steps: Iterable[str] = ALL_STEPS) -> None:
-    """Load (or compile, once per installation) the kernels of the given steps, under the lock."""
+    """Load (or compile, once per installation) the kernels of the given steps, under the lock:
+    shared where the parent process loaded them from this cache (they are on disk: a fleet's agents
+    load side by side), exclusive otherwise (one process compiles, the others then load)."""
     wanted = [s for s in steps if s not in _DONE]
     for step in wanted:
         if step not in STEP_MODULES:
@@ -161,7 +188,7 @@ def warm_up(steps: Iterable[str] = ALL_STEPS) -> None:
 
     # numba's CPU target set-up (on the first kernel loaded) imports scipy.linalg.cython_blas: this
     # one extension, not scipy.linalg's __init__ with it (~26 MB less per agent)
-    with scipy_parts.cython_blas_alone(), compile_lock():
+    with scipy_parts.cython_blas_alone(), compile_lock(shared=_loaded_by_parent(wanted)):
         for step in wanted:
             if step not in _STEPS:
                 importlib.import_module(STEP_MODULES[step])
@@ -191,10 +218,11 @@ def _warm_up_quietly(steps: tuple[str, ...]) -> None:
 
 
 @contextlib.contextmanager
-def compile_lock() -> Iterator[None]:
-    """An exclusive lock shared by every process of this machine that uses the same kernel cache
-    (a no-op where none can be had). Keyed by the cache directory: a process that only loads its
-    kernels never waits for another installation (other sources, another user) compiling its own."""
+def compile_lock(shared: bool = False) -> Iterator[None]:
+    """A lock held by every process of this machine that uses the same kernel cache (a no-op where
+    none can be had): exclusive to compile, shared to load what is known to be cached. Keyed by the
+    cache directory: a process never waits for another installation (other sources, another
+    user) compiling its own."""
     cache = hashlib.sha1(os.environ.get("NUMBA_CACHE_DIR", "").encode()).hexdigest()[:16]
     try:
         import fcntl
@@ -204,7 +232,7 @@ def compile_lock() -> Iterator[None]:
         yield
         return
     with handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
+        fcntl.flock(handle, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
         try:
             yield
         finally:

@@ -24,6 +24,10 @@ Checks, in order, each rejection counted under its reason (REJECTION_REASONS):
               replays or strangers' packets thus costs a header parse each, and forged packets
               under a peer's name at most its bucket's rate of verifications (they can starve that
               peer's own packets: without a link-layer identity nothing tells them apart);
+  on arrival  (realtime) a peer's packet on its own key whose peeked header is already older
+              than `max_age_ns` on the receiver's clock is counted `stale` before the rest of the
+              checks below: a receiver that fell behind (a saturated machine) sheds its backlog at
+              a header parse a packet, and so does a replay of an old packet;
   on drain    freshness on the receiver's own clock (its estimate of GPS time) when the packet
               becomes usable: older than `max_age_ns` (`stale`), or dated later than
               `future_tolerance_ns` ahead (`future`). The packet's GPS time is its stamp less
@@ -51,6 +55,7 @@ from vehicle_agent.codec.packet import (
     CertificateUnknown,
     ForecastPacket,
     PacketError,
+    PeekedHeader,
     decode_packet,
     peek_admission,
 )
@@ -100,6 +105,7 @@ class Admission:
 
 
 MAX_HELD_PER_SENDER = 32  # packets held per sender while its certificate is fetched
+MAX_SHED_TRACKED = 1024  # per sender, the sequences shed as stale remembered for the gap count
 
 
 @dataclasses.dataclass(frozen=True)
@@ -208,9 +214,11 @@ class Inbox:
         self._cond = threading.Condition()
         self._pending: list[_Pending] = []
         self._last_sequence: dict[str, int] = {peer: -1 for peer in peers}  # highest seen, delivered or lost
+        self._shed_sequence: dict[str, int] = {}  # highest shed as stale on arrival, unverified (_shed_stale)
+        self._shed_above: dict[str, set[int]] = {}  # shed sequences above the sender's highest passed: not gaps
         self.received = 0
         self.received_bytes = 0
-        self.sequence_gaps = 0  # peers' sequence numbers skipped (see accept)
+        self.sequence_gaps = 0  # peers' sequence numbers skipped (see accept): packets that never arrived
         self.rejected: collections.Counter[str] = collections.Counter()
         self.lost_on_channel: collections.Counter[str] = collections.Counter()
         self.received_by_sender: collections.Counter[str] = collections.Counter()
@@ -238,6 +246,7 @@ class Inbox:
         received_ns: int | None = None,
         now_ns: int | None = None,
         key_sender: str | None = None,
+        estimated_now_ns: int | None = None,
     ) -> None:
         """Take one raw packet that left its sender at (true) time `send_ns`; never raises.
 
@@ -248,8 +257,15 @@ class Inbox:
         and the certificates' validity (default: received_ns, else send_ns). key_sender: the
         vehicle the packet's Zenoh key names (v2v/<run>/pred/<vehicle>); a header naming another
         sender is refused as wrong_key before it touches that sender's rate limit.
+        estimated_now_ns: in realtime, the receiver's estimate of GPS time as the packet arrives.
+        A packet its header dates more than max_age_ns before it is stale for every later cycle
+        (drain's rule; the estimate only moves on): it is counted as `stale` on its peeked header,
+        before any verification, so that a receiver that fell behind catches up at ~2 us a
+        packet instead of verifying and decoding a backlog no cycle can use.
         """
-        self._accept(payload, send_ns, receiver_xy, received_ns, now_ns, held=False, key_sender=key_sender)
+        self._accept(
+            payload, send_ns, receiver_xy, received_ns, now_ns, held=False, key_sender=key_sender, estimated_now_ns=estimated_now_ns
+        )
 
     def _accept(
         self,
@@ -260,6 +276,7 @@ class Inbox:
         now_ns: int | None,
         held: bool,
         key_sender: str | None = None,
+        estimated_now_ns: int | None = None,
     ) -> None:
         """accept(); `held`: a packet that was held for its certificate (admitted already, not held again)."""
         if self.closed:
@@ -278,8 +295,8 @@ class Inbox:
             # a replay or a flood is refused on a struct-read of the header (~1.5 us), before any
             # decode (~20 us); what the peek cannot read, the full decode checks and names
             peeked = peek_admission(payload)
-            if peeked is not None and self._admissible(peeked[0]):
-                if self._peeked_refusal(payload, peeked, send_ns, receiver_xy, received_ns, admission_ns, key_sender):
+            if peeked is not None and self._admissible(peeked.sender_id):
+                if self._peeked_refusal(payload, peeked, send_ns, receiver_xy, received_ns, admission_ns, key_sender, estimated_now_ns):
                     return
             else:
                 admit = lambda sender, sequence: self._admit(sender, sequence, admission_ns, key_sender)
@@ -317,12 +334,15 @@ class Inbox:
                 self.rejected["replayed"] += 1
                 return
             last = self._last_sequence[packet.sender_id]
+            shed = self._shed_above.pop(packet.sender_id, set())  # arrived and shed as stale: no gaps
+            if later := {q for q in shed if q > packet.sequence}:
+                self._shed_above[packet.sender_id] = later
             if last >= 0 and packet.sequence >> SEQUENCE_INCARNATION_SHIFT == last >> SEQUENCE_INCARNATION_SHIFT:
                 # numbers skipped within one life: packets that never got this far (lost on the way,
                 # cut by the router's sender cap, refused before the replay check); one released
                 # from the hold below the highest was one of them
                 if packet.sequence > last:
-                    self.sequence_gaps += packet.sequence - last - 1
+                    self.sequence_gaps += packet.sequence - last - 1 - sum(1 for q in shed if last < q < packet.sequence)
                 elif packet.sequence < last:
                     self.sequence_gaps -= 1
             self._last_sequence[packet.sender_id] = max(packet.sequence, last)
@@ -448,22 +468,27 @@ class Inbox:
     def _peeked_refusal(
         self,
         payload: bytes,
-        peeked: tuple[str, int, int],
+        peeked: PeekedHeader,
         send_ns: int,
         receiver_xy: tuple[float, float] | Callable[[int], tuple[float, float]],
         received_ns: int | None,
         admission_ns: int,
         key_sender: str | None,
+        estimated_now_ns: int | None,
     ) -> bool:
         """The checks before the decode, on a peeked header: True when the packet was refused
-        (counted) or held for its certificate. With certificates, a dict lookup of the digest
+        (counted) or held for its certificate. The key it came on first, then (realtime) whether
+        it is stale on arrival (accept's estimated_now_ns). With certificates, a dict lookup of the digest
         comes before the sender's rate limit, so packets under a revoked, foreign or expired
         certificate, or an unknown one (held, within the fetch budget), take none of the
         sender's tokens: only packets under its valid certificate do, up to the signature."""
-        sender, sequence, digest = peeked
+        sender, sequence, digest = peeked.sender_id, peeked.sequence, peeked.certificate_digest
         refused: str | None = None
         if key_sender is not None and sender != key_sender:
             refused = "wrong_key"
+        elif estimated_now_ns is not None and estimated_now_ns - peeked.gps_ns > self.freshness.max_age_ns:
+            self._shed_stale(sender, sequence)
+            return True
         elif self.certificates is not None:
             with self._cond:
                 key = self.certificates.lookup(sender, digest, admission_ns)
@@ -486,6 +511,20 @@ class Inbox:
         with self._cond:
             self.rejected[refused] += 1
         return True
+
+    def _shed_stale(self, sender: str, sequence: int) -> None:
+        """A packet stale on arrival, refused on its unverified header (accept's estimated_now_ns).
+        Its sequence is kept apart from the replay check's (an unverified number must never refuse
+        a genuine packet): only wait_for reads it, so that a stop does not wait for packets that
+        arrived and were shed. A forged one can at most end that wait early."""
+        with self._cond:
+            self.rejected["stale"] += 1
+            if sender in self.peers:
+                self._shed_sequence[sender] = max(sequence, self._shed_sequence.get(sender, -1))
+                above = self._shed_above.setdefault(sender, set())
+                if sequence > self._last_sequence[sender] and len(above) < MAX_SHED_TRACKED:
+                    above.add(sequence)
+                self._cond.notify_all()
 
     def _admissible(self, sender: str) -> bool:
         """Whether decode_packet would reach its admission check for a signed packet of `sender`
@@ -527,7 +566,10 @@ class Inbox:
                     for peer, seq in expected_sequence.items()
                     if peer in self.peers
                     and peer not in self._revoked_peers
-                    and (self._last_sequence[peer] < seq or any(held <= seq for held in self._held_sequences.get(peer, ())))
+                    and (
+                        max(self._last_sequence[peer], self._shed_sequence.get(peer, -1)) < seq
+                        or any(held <= seq for held in self._held_sequences.get(peer, ()))
+                    )
                 }
                 remaining = deadline - time.monotonic()
                 if not missing or remaining <= 0:

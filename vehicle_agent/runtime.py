@@ -2,7 +2,7 @@
 
 Lifecycle: declare subscribers (and the queryable serving the vehicle's certificate; peers'
 certificates are fetched when their packets first name them) -> liveliness `alive/<id>` -> wait
-until the collector is alive -> liveliness `ready/<id>` -> obey the launcher's clock (ticks in lockstep,
+until the collector is alive and the compiled kernels are loaded -> liveliness `ready/<id>` -> obey the launcher's clock (ticks in lockstep,
 one start message in realtime) -> on stop, send the final statistics to the collector and
 close. Any failure is logged, reported on the ack key and ends the process non-zero.
 
@@ -273,8 +273,17 @@ class AgentRuntime:
             # the packet left (never its pose at whatever moment this thread runs); the rate limit
             # runs on this vehicle's own time (emulated in lockstep)
             now_ns = received_ns if received_ns is not None else self.gps_now_ns
+            # realtime: what is already stale on this vehicle's own clock is shed unverified
+            clock = self.stack.clock
+            estimated_ns = clock.gps_estimate_ns(clock.local_ns(received_ns)) if received_ns is not None else None
             self.inbox.accept(
-                sample.payload.to_bytes(), send_ns, self._true_ego_xy, received_ns=received_ns, now_ns=now_ns, key_sender=sender
+                sample.payload.to_bytes(),
+                send_ns,
+                self._true_ego_xy,
+                received_ns=received_ns,
+                now_ns=now_ns,
+                key_sender=sender,
+                estimated_now_ns=estimated_ns,
             )
         except Exception as error:  # noqa: BLE001 -- a Zenoh callback must not raise (Zenoh swallows it): counted and logged
             self.stats.callback_errors += 1
@@ -349,6 +358,10 @@ class AgentRuntime:
             log("alive", vehicle=cfg.vehicle_id, pid=os.getpid(), mode=cfg.mode.value, peers=list(cfg.peers))
             # peers are learnt from their alive tokens as they come and go: only the collector is awaited
             self._wait_for_alive({COLLECTOR_NAME}, STARTUP_TIMEOUT_S)
+            # ready means able to run a cycle: never a first cycle that waits for its kernels
+            # (in a large realtime fleet, seconds of missed frames after the clock started)
+            if self.collaboration is not None:
+                log("kernels_loaded", waited_s=round(self.collaboration.wait_for_kernels(), 3))
             ready_token = session.liveliness().declare_token(self.keys.ready(cfg.vehicle_id))
             log("ready", vehicle=cfg.vehicle_id)
             try:

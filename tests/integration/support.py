@@ -204,25 +204,28 @@ def fleet_revoking(path: Path, digest: int) -> Path:
     return path
 
 
-def resigned(genuine: bytes, signer: PacketSigner, digest: int, sequence_ahead: int) -> bytes:
-    """A genuine signed packet with its certificate digest replaced and its sequence
-    `sequence_ahead` further, signed again with `signer`: valid-looking, under a certificate that
-    is not its sender's."""
+def resigned(genuine: bytes, signer: PacketSigner, digest: int, sequence_ahead: int, stamp_ahead_ns: int = 0) -> bytes:
+    """A genuine signed packet with its certificate digest replaced, its sequence `sequence_ahead`
+    further and its stamp `stamp_ahead_ns` later, signed again with `signer`: valid-looking (fresh,
+    with the stamp moved to when it is sent), under a certificate that is not its sender's."""
     body = bytearray(genuine[:-SIGNATURE_BYTES])
     position = Packet.GetRootAs(bytes(body), 0).Header()._tab.Pos
     fields = list(HEADER_STRUCT.unpack_from(body, position))
     fields[3], fields[6] = digest, fields[6] + sequence_ahead  # certificate_digest, sequence
+    fields[0] += stamp_ahead_ns  # gps_send_time_ns
     HEADER_STRUCT.pack_into(body, position, *fields)
     return bytes(body) + signer.sign(bytes(body))
 
 
-def flood_payloads(genuine: list[bytes], n: int, seed: int, intruder: CertifiedIntruder | None = None) -> list[bytes]:
+def flood_payloads(
+    genuine: list[bytes], n: int, seed: int, intruder: CertifiedIntruder | None = None, stamp_ahead_ns: int = 0
+) -> list[bytes]:
     """`n` hostile buffers from the genuine packets `genuine`: in equal shares random garbage (0 to
     1,500 bytes), exact replays, copies with 1-8 random bytes changed, copies cut short or
     lengthened, and copies with a run of bytes overwritten; with an `intruder` also copies signed
     with its key under a random (unknown) certificate digest, and under its revoked certificate
-    (sequence numbers ahead of the genuine ones, so the replay check lets them by). None can pass
-    a receiver's checks."""
+    (sequence numbers ahead of the genuine ones, so the replay check lets them by, and stamps
+    `stamp_ahead_ns` after their source's). None can pass a receiver's checks."""
     rng = np.random.default_rng(seed)
     payloads: list[bytes] = []
     kinds = 5 if intruder is None else 7
@@ -232,7 +235,7 @@ def flood_payloads(genuine: list[bytes], n: int, seed: int, intruder: CertifiedI
         source = genuine[int(rng.integers(len(genuine)))]
         if intruder is not None and signer is not None and kind >= 5:
             digest = int(rng.integers(1, 2**63)) if kind == 5 else intruder.revoked_digest
-            payloads.append(resigned(source, signer, digest, 1_000_000 + k))
+            payloads.append(resigned(source, signer, digest, 1_000_000 + k, stamp_ahead_ns))
         elif kind == 0:
             payloads.append(rng.bytes(int(rng.integers(0, 1501))))
         elif kind == 1:
@@ -285,11 +288,14 @@ def run_realtime_under_attack(out: Path, sender_rate_cap: bool = False) -> Attac
             forged[-10] ^= 0x40  # inside the signature
             unknown = encode_packet(dataclasses.replace(decode_packet(genuine), sender_id="iv_9"))
             attacks = [b"", b"\x00" * 40, bytes(range(200)), bytes(forged), genuine, unknown]
-            samples = [genuine, *(captured.get(timeout=10.0)[1] for _ in range(20))]  # genuine packets, before any attack
-            subscriber.undeclare()
-            for payload in attacks:
+            for payload in attacks:  # at once: the replay is still fresh (a stale one is refused as stale)
                 session.put(keys.pred(sender), payload)
-            flood = flood_payloads(samples, FLOOD_PACKETS, seed=1, intruder=intruder)
+            samples = [genuine, *(captured.get(timeout=10.0)[1] for _ in range(20))]  # genuine packets
+            subscriber.undeclare()
+            # the certified forgeries are stamped an hour ahead, never stale on arrival: their
+            # certificates refuse them (the other kinds keep their sources' stamps: copies of old
+            # packets, most of them refused as stale once they are a second old)
+            flood = flood_payloads(samples, FLOOD_PACKETS, seed=1, intruder=intruder, stamp_ahead_ns=3600 * 10**9)
             # on the genuine sender's own key: through the whole receive path of every other agent
             # (taking that sender's tokens where a forgery passes replay)
             on_key = session.declare_publisher(keys.pred(sender), congestion_control=zenoh.CongestionControl.BLOCK)

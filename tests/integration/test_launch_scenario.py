@@ -123,6 +123,9 @@ def test_realtime_run_keeps_to_the_wall_clock(attacked_realtime_run: AttackedRun
         assert vehicle["settings"]["individual"]["n_matched"] > 0
         assert vehicle["packets"]["received"] > 0
         assert 0 < vehicle["cpu_run_s"] < vehicle["cpu_s"]  # the run's part of the process's CPU, start-up left out
+    for name in metrics["vehicles"]:  # ready only once able to run a cycle: its compiled kernels loaded first
+        events = [json.loads(line)["event"] for line in (attacked_realtime_run.out / "logs" / f"{name}.log").read_text().splitlines()]
+        assert events.index("kernels_loaded") < events.index("ready"), events
 
 
 def test_bad_fleet_file_is_rejected_before_anything_starts(tmp_path: Path) -> None:

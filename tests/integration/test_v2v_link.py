@@ -126,14 +126,15 @@ def test_attacks_on_a_live_run_are_rejected_counted_and_harmless(attacked_realti
     for name, vehicle in vehicles.items():
         rejected = vehicle["packets"]["rejected"]
         # Every one of the flood's packets on the sender's key reached every other agent and was
-        # counted under a reason on arrival; none of the rogue key's reached any (no agent
-        # subscribes to a key outside the run: the router drops them). Genuine packets can be
-        # refused on arrival only as rate_limited (forgeries under a peer's name take its tokens)
-        # and later as stale or future (the flood slows the machine). A vehicle's own key is not
-        # its input: the sender's agent got none of it.
+        # counted under a reason; none of the rogue key's reached any (no agent subscribes to a
+        # key outside the run: the router drops them). Genuine packets can be refused only as
+        # rate_limited (forgeries under a peer's name take its tokens), stale or future (the
+        # flood slows the machine): at most those of the peers' packets it did not take. A
+        # vehicle's own key is not its input: the sender's agent got none of it.
         expected = len(attacks) + run.flood if name != sender else 0
-        on_arrival = sum(n for reason, n in rejected.items() if reason not in ("stale", "future"))
-        assert 0 <= on_arrival - expected <= rejected["rate_limited"] < run.rogue, (name, rejected)
+        genuine_not_taken = sum(v["packets"]["sent"] for n, v in vehicles.items() if n != name) - vehicle["packets"]["received"]
+        assert 0 <= sum(rejected.values()) - expected <= genuine_not_taken, (name, rejected)
+        assert rejected["rate_limited"] < run.rogue, (name, rejected)
         if name != sender:
             assert rejected["undecodable"] >= 2 and rejected["replayed"] >= 1, (name, rejected)
             # copies of other peers' packets on the sender's key are refused on their key before any token

@@ -25,6 +25,7 @@ import dataclasses
 import math
 import struct
 from collections.abc import Callable
+from typing import NamedTuple
 
 import flatbuffers
 import numpy as np
@@ -78,7 +79,7 @@ if HEADER_STRUCT.size != Header.SizeOf():
     raise ImportError(
         f"HEADER_STRUCT packs {HEADER_STRUCT.size} bytes, the generated Header {Header.SizeOf()}: regenerate schemas/v2v or mend the struct"
     )
-_DIGEST_FIELD, _SEQUENCE_FIELD, _SCHEME_FIELD = 3, 6, 13  # HEADER_STRUCT's fields
+_STAMP_FIELD, _OFFSET_FIELD, _DIGEST_FIELD, _SEQUENCE_FIELD, _SCHEME_FIELD = 0, 2, 3, 6, 13  # HEADER_STRUCT's fields
 _MIN_BODY_BYTES = 12  # root offset, vtable, table offset: anything shorter is noise
 _PROPORTIONAL_STEPS = 3  # budget fitting: encodes guided by the size per target, then bisection
 _MAX_FIT_ENCODES = 8
@@ -516,10 +517,20 @@ _I32 = struct.Struct("<i")
 _THREE_SLOTS = struct.Struct("<HHH")
 
 
-def peek_admission(buffer: bytes) -> tuple[str, int, int] | None:
-    """(sender id, sequence, certificate digest) of a signed packet of this schema version whose
-    table, header and sender id all lie inside its body, read without the generated accessors:
-    what a receiver's cheap checks (replay, rate limit) need, at a fraction of a decode's cost.
+class PeekedHeader(NamedTuple):
+    """What peek_admission reads of a packet before any decode or verification (unverified)."""
+
+    sender_id: str
+    sequence: int
+    certificate_digest: int
+    gps_ns: int  # its GPS time as its sender states it: the stamp less the stated clock offset
+
+
+def peek_admission(buffer: bytes) -> PeekedHeader | None:
+    """The sender id, sequence, certificate digest and stated GPS time of a signed packet of this
+    schema version whose table, header and sender id all lie inside its body, read without the
+    generated accessors: what a receiver's cheap checks (replay, rate limit, a realtime receiver's
+    staleness) need, at a fraction of a decode's cost.
 
     None for anything else (unsigned, another version, a field outside the body, an odd vtable):
     only the full decode (decode_packet) says why such a buffer is rejected. Where this answers,
@@ -559,7 +570,8 @@ def peek_admission(buffer: bytes) -> tuple[str, int, int] | None:
         sender_id = buffer[string + 4 : string + 4 + length].decode("utf-8")
     except UnicodeDecodeError:
         return None
-    return sender_id, int(fields[_SEQUENCE_FIELD]), int(fields[_DIGEST_FIELD])
+    gps_ns = int(fields[_STAMP_FIELD]) - int(fields[_OFFSET_FIELD])
+    return PeekedHeader(sender_id, int(fields[_SEQUENCE_FIELD]), int(fields[_DIGEST_FIELD]), gps_ns)
 
 
 def _header_fields(root: Packet) -> tuple:

@@ -6,7 +6,8 @@ align + associate + Algorithm 2 -> fuse (KF gate + residual GP for L, GP for S, 
 works on the map's node table as a whole (numpy over nodes, or one compiled numba kernel where a
 cycle's handful of small arrays made numpy's per-call overhead the cost), none loops over nodes
 in Python. The kernels are cached on disk and loaded in the background from the moment the layer
-is built (`vehicle_agent.compiled.start_warm_up`); the first cycle waits for them.
+is built (`vehicle_agent.compiled.start_warm_up`); the agent waits for them before it declares
+itself ready (`wait_for_kernels`), else the first cycle does.
 """
 
 from __future__ import annotations
@@ -68,6 +69,16 @@ class CollaborationLayer:
         self.recorder = CycleRecorder.from_environment(name)
         self._s_last_sender: dict[int, str] = {}  # S node uid -> the sender of the latest share it pooled
 
+    def wait_for_kernels(self) -> float:
+        """Block until the compiled kernels are loaded (or compiled); the seconds waited. The agent
+        calls this before it declares itself ready; a layer used without it waits in its first cycle."""
+        if self._warm_up is None:
+            return 0.0
+        started = time.perf_counter()
+        self._warm_up.join()
+        self._warm_up = None
+        return time.perf_counter() - started
+
     def cycle(
         self, local: ForecastSet, tracks: TrackBank, packets: list[ForecastPacket], prediction_time_gps_ns: int, ego_xy_m: NDArrayFloat
     ) -> CollaborativeOutput:
@@ -76,11 +87,7 @@ class CollaborationLayer:
         `local` must be the forecasts of `tracks` in the same row order (as the predictors make them).
         """
         started = time.perf_counter()
-        kernel_wait_s = 0.0
-        if self._warm_up is not None:  # the first cycle waits for the kernels (loaded or compiled)
-            self._warm_up.join()
-            self._warm_up = None
-            kernel_wait_s = time.perf_counter() - started
+        kernel_wait_s = self.wait_for_kernels()  # 0 unless this is the first cycle and they are still loading
         query_s = np.arange(1, local.n_steps + 1, dtype=np.float64) * local.step_s
         self._advance_shared_nodes(prediction_time_gps_ns, local.step_s)
         # A node's current-state variance gates association (Mahalanobis): the filter's raw P, but

@@ -494,6 +494,35 @@ def test_signed_stale_and_future_packets_are_rejected_at_drain() -> None:
     assert inbox.rejected == {"stale": 1, "future": 1}
 
 
+def test_a_realtime_receiver_sheds_what_is_stale_on_arrival_unverified_and_unheld_by_the_stop() -> None:
+    """A receiver that fell behind: a packet already older than max_age on its clock when it
+    arrives is counted stale on its header alone (no verification, no decode, no token, no
+    replay state), and the stop's wait does not wait for it."""
+    inbox, keys = _signed_inbox(max_age_ns=300_000_000, tolerance_ns=100_000_000)
+    verify = mock.Mock(wraps=inbox.verifier.verify)
+    inbox.verifier.verify = verify  # type: ignore[method-assign]
+    stale = _signed("iv_1", 4, keys["iv_1"], send_ns=1_000_000_000)
+    forged_stale = _signed("iv_2", 9, keys["intruder"], send_ns=1_000_000_000)
+    with mock.patch("vehicle_agent.inbox.decode_packet", side_effect=AssertionError("decoded")):
+        inbox.accept(stale, 1_000_000_000, RECEIVER_XY, received_ns=1_400_000_000, estimated_now_ns=1_300_000_001)
+        inbox.accept(forged_stale, 1_000_000_000, RECEIVER_XY, received_ns=1_400_000_000, estimated_now_ns=1_300_000_001)
+    assert verify.call_count == 0 and inbox.rejected == {"stale": 2} and inbox.received == 0
+    assert inbox.wait_for({"iv_1": 4}, timeout_s=0.0) == {}  # arrived and shed: nothing to wait for
+    # exactly at max_age it is not stale (drain's rule), and an unverified shed sequence refuses nothing:
+    # the same sender's genuine, older-numbered packet still passes
+    fresh = _signed("iv_1", 2, keys["iv_1"], send_ns=1_000_000_000)
+    inbox.accept(fresh, 1_000_000_000, RECEIVER_XY, received_ns=1_300_000_000, estimated_now_ns=1_300_000_000)
+    assert inbox.received == 1 and verify.call_count == 1
+    assert [p.sequence for p in inbox.drain(1_300_000_000, estimated_now_ns=1_300_000_000)] == [2]
+    # a shed packet arrived: it is not counted among the packets that never did (sequence gaps)
+    inbox.accept(_signed("iv_1", 6, keys["iv_1"], send_ns=1_500_000_000), 1_500_000_000, RECEIVER_XY, estimated_now_ns=1_500_000_000)
+    assert inbox.sequence_gaps == 3 - 1  # 3, 4, 5 skipped after 2; 4 was shed
+    # without a receiver's estimate (lockstep) freshness is judged at drain only, as before
+    late = _signed("iv_1", 7, keys["iv_1"], send_ns=1_000_000_000)
+    inbox.accept(late, 1_000_000_000, RECEIVER_XY, received_ns=1_400_000_000)
+    assert inbox.received == 3 and inbox.rejected == {"stale": 2}
+
+
 # --- property: the receive path accepts exactly the fresh, authentic, new packets -------------
 
 NOW_NS = 10_000_000_000

@@ -204,6 +204,44 @@ def test_the_compile_lock_is_one_per_cache_directory(tmp_path: Path, monkeypatch
     assert same.communicate(timeout=60)[0].strip() == "locked"
 
 
+_TAKE_SHARED = "from vehicle_agent import compiled\nwith compiled.compile_lock(shared=True):\n    print('locked')"
+
+
+def test_loads_of_what_the_parent_loaded_share_the_lock_and_a_compile_waits_for_them(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    with compiled.compile_lock(shared=True):  # one process loading
+        # another load goes ahead at once ...
+        loader = subprocess.run([sys.executable, "-c", _TAKE_SHARED], env=env, check=True, capture_output=True, text=True, timeout=60)
+        assert loader.stdout.strip() == "locked"
+        # ... a compile (the exclusive lock) waits until the loads are done
+        compiler = subprocess.Popen([sys.executable, "-c", _TAKE_LOCK], env=env, stdout=subprocess.PIPE, text=True)
+        try:
+            compiler.wait(timeout=3.0)
+        except subprocess.TimeoutExpired:
+            pass
+        assert compiler.returncode is None
+    assert compiler.communicate(timeout=60)[0].strip() == "locked"
+
+
+def test_a_process_loads_under_the_shared_lock_only_what_its_parent_loaded_from_the_same_cache(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv(compiled.LOADED_ENV, raising=False)
+    assert not compiled._loaded_by_parent(["codec"])  # no mark: the exclusive lock
+    monkeypatch.setattr(compiled, "_DONE", {"codec", "collaboration"})
+    compiled.mark_loaded_for_children()
+    assert compiled._loaded_by_parent(["codec"]) and compiled._loaded_by_parent(["codec", "collaboration"])
+    assert not compiled._loaded_by_parent(["gp-fusion"])  # a step the parent did not load
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "other"))  # another installation's cache
+    assert not compiled._loaded_by_parent(["codec"])
+    monkeypatch.setenv(compiled.LOADED_ENV, "not json")
+    assert not compiled._loaded_by_parent(["codec"])
+
+
 _STEP_IMPORTS = """
 import importlib, json, sys
 from importlib import metadata

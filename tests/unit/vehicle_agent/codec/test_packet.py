@@ -568,7 +568,10 @@ def test_peek_admission_reads_what_the_full_decode_admits_on() -> None:
     genuine = [
         encode_packet(
             make_packet(
-                random_forecasts(np.random.default_rng(seed), n, 6), sequence=seed * 1000 + n, certificate_digest=0x0123456789ABCDEF + seed
+                random_forecasts(np.random.default_rng(seed), n, 6),
+                sequence=seed * 1000 + n,
+                certificate_digest=0x0123456789ABCDEF + seed,
+                clock_offset_ns=(seed - 2) * 3_000_017,  # the stated GPS time is the stamp less it
             ),
             SIGNER,
         )
@@ -577,7 +580,8 @@ def test_peek_admission_reads_what_the_full_decode_admits_on() -> None:
     ]
     for buffer in genuine:  # a genuine signed packet always takes the cheap path
         decoded = decode_packet(buffer, VERIFIER)
-        assert packet_module.peek_admission(buffer) == (decoded.sender_id, decoded.sequence, decoded.certificate_digest)
+        gps_ns = decoded.gps_send_time_ns - decoded.clock_offset_ns
+        assert packet_module.peek_admission(buffer) == (decoded.sender_id, decoded.sequence, decoded.certificate_digest, gps_ns)
     answered = 0
     for original in genuine:
         for buffer in _mutants(original, rng, 300):
@@ -588,7 +592,9 @@ def test_peek_admission_reads_what_the_full_decode_admits_on() -> None:
             assert _admission_fields_of_the_full_decode(buffer) == peeked[:2], buffer.hex()
             header = Packet.GetRootAs(buffer[:-64], 0).Header()  # the digest: in the header the full decode reads
             assert header is not None
-            assert HEADER_STRUCT.unpack_from(header._tab.Bytes, header._tab.Pos)[packet_module._DIGEST_FIELD] == peeked[2]
+            fields = HEADER_STRUCT.unpack_from(header._tab.Bytes, header._tab.Pos)
+            assert fields[packet_module._DIGEST_FIELD] == peeked[2]
+            assert fields[0] - fields[2] == peeked.gps_ns  # gps_send_time_ns less clock_offset_ns
     assert answered > 1000  # most mutants keep a readable header: the comparison is not vacuous
     for buffer in (b"", bytes(200), encode_packet(make_packet(random_forecasts(rng, 2, 3)))):  # nothing, zeros, unsigned
         assert packet_module.peek_admission(buffer) is None

@@ -45,6 +45,28 @@ def test_an_unanswered_record_is_resent_after_the_wait(monkeypatch: pytest.Monke
     assert outbox.due_for_resend() == []
 
 
+def test_a_slow_collector_is_resent_to_ever_less_often_until_it_confirms(monkeypatch: pytest.MonkeyPatch) -> None:
+    clock = [0.0]
+    monkeypatch.setattr("vehicle_agent.transport.outbox.time.monotonic", lambda: clock[0])
+    outbox = RecordOutbox(resend_after_s=2.0, max_resend_after_s=8.0)
+    outbox.add(0, b"record 0")
+    resent_at = []
+    for tick in range(1, 400):  # 40 s of a collector that confirms nothing, polled every 0.1 s
+        clock[0] = tick / 10
+        if outbox.due_for_resend():
+            resent_at.append(clock[0])
+    gaps = [round(b - a, 1) for a, b in zip([0.0, *resent_at], resent_at, strict=False)]
+    assert gaps[:4] == [2.1, 4.1, 8.1, 8.1]  # 2 s, doubled, capped at 8 s
+    outbox.add(1, b"record 1")
+    outbox.confirm(1, done=False)  # progress: the wait starts over at 2 s
+    last = clock[0]
+    while not outbox.due_for_resend():
+        clock[0] += 0.1
+    assert clock[0] - last == pytest.approx(2.05, abs=0.1)  # 2 s, not the 8 s it had grown to
+    outbox.request_resend()  # a collector that came back is resent to at once, whatever the wait
+    assert outbox.due_for_resend() == [b"record 1"]
+
+
 def test_records_must_come_in_order_and_the_wait_must_be_positive() -> None:
     outbox = _filled(2)
     with pytest.raises(ValueError, match="record 3 added where record 2 is next"):
