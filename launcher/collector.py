@@ -25,7 +25,7 @@ from pathlib import Path
 
 import zenoh
 
-from vehicle_agent.process import install_sigterm_exit, log
+from vehicle_agent.process import exit_when_orphaned, install_sigterm_exit, log
 from vehicle_agent.transport.keys import COLLECTOR_NAME, RunKeys
 from vehicle_agent.transport.messages import (
     DoneRecord,
@@ -42,6 +42,7 @@ from vehicle_agent.transport.session import client_config
 
 SUMMARY_FILE = "collector_summary.json"
 RECEIPT_INTERVAL_S = 0.5  # receipts are cumulative: one per vehicle this often is enough
+ORPHANED_COLLECTOR_DELAY_S = 15.0  # launcher gone: agents get this long (their DONE_TIMEOUT_S and more) to send their final records
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", required=True, type=Path)
     args = parser.parse_args(argv)
     install_sigterm_exit()
+    # orphaned (the launcher killed): the agents exit too and send their final records first
+    exit_when_orphaned(delay_s=ORPHANED_COLLECTOR_DELAY_S)
     return Collector(CollectorConfig.load(args.config)).run()
 
 

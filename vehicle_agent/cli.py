@@ -29,10 +29,11 @@ def main(
         typer.echo("vehicle-agent: give exactly one of --config FILE and --standby", err=True)
         raise typer.Exit(2)
     from vehicle_agent.config import AgentConfig
-    from vehicle_agent.process import install_sigterm_exit, log
+    from vehicle_agent.process import exit_when_orphaned, install_sigterm_exit, log
     from vehicle_agent.runtime import AgentRuntime
 
     install_sigterm_exit()
+    exit_when_orphaned()
     if config is None:
         config = _await_activation()
     try:

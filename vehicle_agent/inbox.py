@@ -214,6 +214,7 @@ class Inbox:
         self._cond = threading.Condition()
         self._pending: list[_Pending] = []
         self._last_sequence: dict[str, int] = {peer: -1 for peer in peers}  # highest seen, delivered or lost
+        self._first_sequence: dict[str, int] = {}  # the first taken of the sender's current life (sequence gaps)
         self._shed_sequence: dict[str, int] = {}  # highest shed as stale on arrival, unverified (_shed_stale)
         self._shed_above: dict[str, set[int]] = {}  # shed sequences above the sender's highest passed: not gaps
         self.received = 0
@@ -259,7 +260,8 @@ class Inbox:
         sender is refused as wrong_key before it touches that sender's rate limit.
         estimated_now_ns: in realtime, the receiver's estimate of GPS time as the packet arrives.
         A packet its header dates more than max_age_ns before it is stale for every later cycle
-        (drain's rule; the estimate only moves on): it is counted as `stale` on its peeked header,
+        (drain's rule; the estimate only grows, but for a sync update's step of at most the sync
+        error, milliseconds against max_age's second): it is counted as `stale` on its peeked header,
         before any verification, so that a receiver that fell behind catches up at ~2 us a
         packet instead of verifying and decoding a backlog no cycle can use.
         """
@@ -340,11 +342,14 @@ class Inbox:
             if last >= 0 and packet.sequence >> SEQUENCE_INCARNATION_SHIFT == last >> SEQUENCE_INCARNATION_SHIFT:
                 # numbers skipped within one life: packets that never got this far (lost on the way,
                 # cut by the router's sender cap, refused before the replay check); one released
-                # from the hold below the highest was one of them
+                # from the hold below the highest was one of them, unless it is below the first
+                # this receiver took of that life (numbers before it were never counted)
                 if packet.sequence > last:
                     self.sequence_gaps += packet.sequence - last - 1 - sum(1 for q in shed if last < q < packet.sequence)
-                elif packet.sequence < last:
+                elif packet.sequence > self._first_sequence[packet.sender_id]:
                     self.sequence_gaps -= 1
+            elif last < 0 or packet.sequence > last:  # the first packet of a sender's life
+                self._first_sequence[packet.sender_id] = packet.sequence
             self._last_sequence[packet.sender_id] = max(packet.sequence, last)
             self.received += 1
             self.received_bytes += len(payload)
@@ -554,7 +559,8 @@ class Inbox:
             return None
 
     def wait_for(self, expected_sequence: dict[str, int], timeout_s: float) -> dict[str, int]:
-        """Block until every peer's packets up to its announced sequence were seen.
+        """Block until every peer's packets up to its announced sequence were seen (taken, lost on
+        the channel, or shed as stale on arrival).
 
         Returns the peers still missing packets (empty when complete) after at most `timeout_s`.
         """

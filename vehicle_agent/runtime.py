@@ -335,9 +335,14 @@ class AgentRuntime:
             certificate_server = CertificateServer(session, self.keys, cfg.vehicle_id, self.certificate.encode())
             fetcher = CertificateFetcher(session, self.keys, self._on_certificate)
             self.inbox.fetch_certificate = fetcher.request
-            self._pred_pub = session.declare_publisher(
-                self.keys.pred(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True
-            )
+            # realtime: a V2V broadcast is dropped where a link's queue is full, as a radio drops
+            # it, never waited for: with BLOCK, one receiver that falls behind (a saturated
+            # machine) stalls the router's forwarding of every sender to every receiver, and the
+            # whole fleet's packets queue for seconds. Such a drop is a gap in the sender's sequence
+            # numbers (packets.sequence_gaps). Lockstep's protocol waits for every announced
+            # packet (its channel model decides the losses): BLOCK.
+            v2v_congestion = zenoh.CongestionControl.DROP if cfg.mode is RunMode.REALTIME else zenoh.CongestionControl.BLOCK
+            self._pred_pub = session.declare_publisher(self.keys.pred(cfg.vehicle_id), congestion_control=v2v_congestion, express=True)
             self._ack_pub = session.declare_publisher(
                 self.keys.ack(cfg.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True
             )
@@ -404,7 +409,12 @@ class AgentRuntime:
             elif isinstance(message, Start):
                 self._run_realtime(message)
             else:
-                missing = self.inbox.wait_for(message.expected, self.config.peer_wait_timeout_s)
+                # the peers' last packets, counted before the final record; in realtime one still
+                # missing after max_packet_age_s would be stale on arrival (and no cycle is left)
+                wait_s = self.config.peer_wait_timeout_s
+                if self.config.mode is RunMode.REALTIME:
+                    wait_s = min(wait_s, self.config.link.max_packet_age_s)
+                missing = self.inbox.wait_for(message.expected, wait_s)
                 log("stop", reason=message.reason, missing_at_stop=missing)
                 return
 

@@ -25,15 +25,17 @@ from tests.integration.support import read_metrics, run_realtime_under_attack
 
 
 def _figures(out: Path) -> dict[str, tuple[float, float, float, int, int, int]]:
-    """Per vehicle: fused ADE, TSR_0.5, CPU s, missed frames, hostile packets refused on arrival,
-    genuine packets of its peers it never received."""
+    """Per vehicle: fused ADE, TSR_0.5, CPU s, missed frames, hostile packets refused, genuine
+    packets of its peers it never received."""
     vehicles = read_metrics(out)["vehicles"]
     sent = {name: v["packets"]["sent"] for name, v in vehicles.items()}
     figures = {}
     for name, v in vehicles.items():
         packets = v["packets"]
-        hostile = sum(n for reason, n in packets["rejected"].items() if reason not in ("stale", "future", "rate_limited"))
         missing = sum(sent[peer] - packets["received_by_sender"].get(peer, 0) for peer in sent if peer != name)
+        # every refusal less the peers' packets it did not take (the genuine refusals, where none
+        # was lost on the way): replays of old packets are refused as stale on arrival, for one
+        hostile = sum(packets["rejected"].values()) - missing
         fusion = v["settings"]["fusion"]
         figures[name] = (fusion["ade_m"], fusion["tsr_0_5"], v["cpu_s"], v["deadlines"]["missed"], hostile, missing)
     return figures

@@ -290,7 +290,10 @@ def run_realtime_under_attack(out: Path, sender_rate_cap: bool = False) -> Attac
             attacks = [b"", b"\x00" * 40, bytes(range(200)), bytes(forged), genuine, unknown]
             for payload in attacks:  # at once: the replay is still fresh (a stale one is refused as stale)
                 session.put(keys.pred(sender), payload)
-            samples = [genuine, *(captured.get(timeout=10.0)[1] for _ in range(20))]  # genuine packets
+            samples = [genuine]  # genuine packets (this session's own puts reach its subscriber too: not those)
+            while len(samples) < 21:
+                if (payload := captured.get(timeout=10.0)[1]) not in attacks:
+                    samples.append(payload)
             subscriber.undeclare()
             # the certified forgeries are stamped an hour ahead, never stale on arrival: their
             # certificates refuse them (the other kinds keep their sources' stamps: copies of old

@@ -157,6 +157,20 @@ def test_a_held_packet_overtaken_by_a_newer_one_is_still_delivered_once() -> Non
     assert [p.sequence for p in inbox.drain(NOW_NS + 1)] == [1, 2]
     _accept(inbox, _payload("iv_1", 1, certificate.digest))  # delivered once: now a replay like any other
     assert inbox.received == 2 and inbox.rejected["replayed"] == 2
+    # 1 came after 2, the first taken: no gap was counted before it, none is taken back
+    assert inbox.sequence_gaps == 0
+
+
+def test_a_held_packet_released_inside_a_counted_gap_fills_it() -> None:
+    inbox, _ = _inbox()
+    certificate = _certificate()
+    _accept(inbox, _payload("iv_1", 3, certificate.digest))  # held for the certificate
+    assert inbox.certificates is not None and inbox.certificates.add("iv_1", certificate.encode())[1] is None
+    for sequence in (2, 4):  # 2 is the first taken; 4 leaves 3 as a gap
+        _accept(inbox, _payload("iv_1", sequence, certificate.digest))
+    assert inbox.sequence_gaps == 1
+    inbox.certificate_fetched("iv_1", certificate.encode())  # 3 released: it arrived after all
+    assert inbox.received == 3 and inbox.sequence_gaps == 0
 
 
 def test_packets_under_a_revoked_or_unknown_certificate_or_on_another_key_take_none_of_the_senders_tokens() -> None:
