@@ -407,16 +407,8 @@ class Inbox:
             if unknown.sequence in sequences:
                 return "replayed"
             if sender not in self._fetching:
-                rate, burst = self.admission.fetch_rate_hz, self.admission.fetch_burst
-                tokens, at_ns = self._fetch_tokens.get(sender, (burst, item.now_ns))
-                tokens = min(burst, tokens + max(item.now_ns - at_ns, 0) * 1e-9 * rate)
-                if tokens < 1.0:
-                    self._fetch_tokens[sender] = (tokens, max(at_ns, item.now_ns))
-                    self.certificate_counters["fetch_rate_limited"] += 1
+                if not self._start_fetch(sender, item.now_ns):
                     return "unknown_certificate"
-                self._fetch_tokens[sender] = (tokens - 1.0, max(at_ns, item.now_ns))
-                self._fetching.add(sender)
-                self.certificate_counters["fetches"] += 1
                 ask = True
             held = self._held.setdefault(sender, [])
             if len(held) >= MAX_HELD_PER_SENDER:
@@ -428,6 +420,37 @@ class Inbox:
         if ask:
             self.fetch_certificate(sender)
         return None
+
+    def _start_fetch(self, sender: str, now_ns: int) -> bool:
+        """Under the lock: take one of the sender's fetch tokens and mark its fetch under way;
+        False (counted fetch_rate_limited) when its budget is spent."""
+        rate, burst = self.admission.fetch_rate_hz, self.admission.fetch_burst
+        tokens, at_ns = self._fetch_tokens.get(sender, (burst, now_ns))
+        tokens = min(burst, tokens + max(now_ns - at_ns, 0) * 1e-9 * rate)
+        if tokens < 1.0:
+            self._fetch_tokens[sender] = (tokens, max(at_ns, now_ns))
+            self.certificate_counters["fetch_rate_limited"] += 1
+            return False
+        self._fetch_tokens[sender] = (tokens - 1.0, max(at_ns, now_ns))
+        self._fetching.add(sender)
+        self.certificate_counters["fetches"] += 1
+        return True
+
+    def prefetch_certificate(self, sender: str, now_ns: int) -> None:
+        """Ask for a peer's certificate as soon as it appears (the agent calls this on its alive
+        token), not at its first packet: in a large fleet whose machine is saturated once the
+        clock runs, a fetch then takes seconds, and the packets held meanwhile overflow the hold.
+        Under the same per-sender fetch budget as a fetch a packet starts; nothing for a stranger,
+        a revoked vehicle, one whose fetch is under way or whose certificate is cached (a new
+        certificate, a restarted vehicle's, is fetched when a packet names it)."""
+        with self._cond:
+            if self.closed or self.fetch_certificate is None or self.certificates is None or sender not in self.peers:
+                return
+            if sender in self._revoked_peers or sender in self._fetching or self.certificates.has_vehicle(sender):
+                return
+            if not self._start_fetch(sender, now_ns):
+                return
+        self.fetch_certificate(sender)
 
     def certificate_fetched(self, sender: str, encoded: bytes | None, now_ns: int | None = None) -> None:
         """The answer to fetch_certificate(sender): its certificate's bytes, or None (no answer in

@@ -1,10 +1,10 @@
 """The agent process: the vehicle's stack wired to Zenoh, in lockstep or realtime mode.
 
-Lifecycle: declare subscribers (and the queryable serving the vehicle's certificate; peers'
-certificates are fetched when their packets first name them) -> liveliness `alive/<id>` -> wait
-until the collector is alive and the compiled kernels are loaded -> liveliness `ready/<id>` -> obey the launcher's clock (ticks in lockstep,
-one start message in realtime) -> on stop, send the final statistics to the collector and
-close. Any failure is logged, reported on the ack key and ends the process non-zero.
+Lifecycle: declare subscribers (and the queryable serving the vehicle's certificate; a peer's
+certificate is fetched when its alive token appears, or when a packet names an unknown one) -> liveliness `alive/<id>` -> wait
+until the collector is alive and the compiled kernels are loaded -> liveliness `ready/<id>` ->
+obey the launcher's clock (ticks in lockstep, one start message in realtime) -> on stop, send the
+final statistics to the collector and close. Any failure is logged, reported on the ack key and ends the process non-zero.
 
 Peers come and go (launcher/lifetimes.py): an agent learns who is there from the `alive`
 liveliness tokens (with history), never from a list fixed at start. `_sender_known` is the one
@@ -306,6 +306,10 @@ class AgentRuntime:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
             name = RunKeys.last_segment(sample.key_expr)
+            if sample.kind == zenoh.SampleKind.PUT and name in self.config.peers:
+                # its certificate asked for now, while the fleet comes up, not at its first packet
+                now_ns = self._realtime_gps_ns() if self.config.mode is RunMode.REALTIME else self.gps_now_ns
+                self.inbox.prefetch_certificate(name, now_ns)
             with self._alive_cond:
                 if sample.kind == zenoh.SampleKind.PUT:
                     if name == COLLECTOR_NAME and self._collector_seen:

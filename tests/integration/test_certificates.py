@@ -1,5 +1,5 @@
 """Certificates between real agent processes: every agent starts with an empty cache and fetches
-its peers' certificates from their queryables at run time; a revoked vehicle's packets are
+its peers' certificates from their queryables at run time (as each peer appears); a revoked vehicle's packets are
 refused by reason; the authority's key can be the user's. (The late joiner, a restarted vehicle,
 is in test_lifecycle.py; hostile certificates in the attack test of test_v2v_link.py.)"""
 
@@ -35,9 +35,10 @@ def test_agents_fetch_certificates_at_run_time_and_refuse_a_revoked_vehicle(tmp_
         assert config["link"]["authority_public_key_hex"] == authority_hex and config["link"]["revoked_vehicles"] == ["iv_3"]
         packets, certificates = vehicle["packets"], vehicle["packets"]["certificates"]
         trusted = [peer for peer in vehicles if peer not in (name, "iv_3")]
-        # an empty cache at the start: one fetch per trusted peer, each answered and cached; none for iv_3
+        # an empty cache at the start: one fetch per trusted peer (when it appeared), each answered
+        # and cached; none for iv_3; the packets that came before an answer were held, not lost
         assert certificates["fetches"] == certificates["fetched"] == certificates["cached"] == len(trusted), (name, certificates)
-        assert certificates["fetch_failed"] == 0 and certificates["held"] >= len(trusted), (name, certificates)
+        assert certificates["fetch_failed"] == 0 and certificates["hold_full"] == 0, (name, certificates)
         assert packets["received"] == sum(sent[peer] for peer in trusted), name  # nothing held was lost
         refused = {reason: n for reason, n in packets["rejected"].items() if n}
         assert refused == ({} if name == "iv_3" else {"revoked_certificate": sent["iv_3"]}), (name, refused)

@@ -207,6 +207,7 @@ class CertificateStore:
         self.revoked_digests = frozenset(revoked_digests)
         self._cache: dict[int, _Cached] = {}
         self._refused: dict[int, str] = {}  # certificates already found bad: answered without verifying again
+        self._vehicles: set[str] = set()  # the vehicles with a certificate in the cache
         self.added = 0  # certificates verified and cached
         self.refused: Counter[str] = Counter()  # certificates offered to add() and refused, by reason
 
@@ -226,6 +227,10 @@ class CertificateStore:
 
     def knows(self, digest: int) -> bool:
         return digest in self._cache or digest in self._refused
+
+    def has_vehicle(self, vehicle_id: str) -> bool:
+        """Whether a certificate of `vehicle_id` is cached (whatever its validity)."""
+        return vehicle_id in self._vehicles
 
     def add(self, sender_id: str, encoded: bytes) -> tuple[int | None, str | None]:
         """Verify `sender_id`'s certificate `encoded` against the authority and cache it.
@@ -250,6 +255,7 @@ class CertificateStore:
         certificate = decode_certificate(encoded)
         key = PacketKey(certificate.public_key)
         self._cache[digest] = _Cached(certificate.vehicle_id, key, certificate.valid_from_ns, certificate.valid_until_ns)
+        self._vehicles.add(certificate.vehicle_id)
         self.added += 1
         return digest, None
 

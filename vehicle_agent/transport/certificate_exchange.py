@@ -1,13 +1,14 @@
 """Certificates over Zenoh: every agent answers queries for its own certificate on
-`v2v/<run>/cert/<vehicle>`; a receiver that meets an unknown digest asks the sender's key on a
-worker thread of its own. Neither side blocks a Zenoh callback thread: queries are answered, and
-asked, on worker threads.
+`v2v/<run>/cert/<vehicle>`; a receiver asks a peer's key on worker threads of its own when the
+peer appears, and again when a packet names a digest it does not know. Neither side blocks a
+Zenoh callback thread: queries are answered, and asked, on worker threads.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
+import time
 from collections.abc import Callable
 
 import zenoh
@@ -16,6 +17,7 @@ from vehicle_agent.process import log
 from vehicle_agent.transport.keys import RunKeys
 
 FETCH_TIMEOUT_S = 5.0  # generous: a starved peer answers late; its held packets wait that long at most
+FETCH_WORKERS = 4  # fetches under way at once
 _STOP = ""  # no vehicle id is empty: the worker's end-of-work marker
 
 
@@ -55,23 +57,33 @@ class CertificateServer:
 
 
 class CertificateFetcher:
-    """Fetches senders' certificates one at a time on its own thread: `request` only enqueues.
+    """Fetches senders' certificates on `workers` threads of its own, one fetch each at a time (a
+    fleet's peers appear together: their round trips overlap instead of queueing behind each other,
+    and one that times out holds up only its worker): `request` only enqueues.
 
-    on_result(sender, encoded or None) is called on the worker thread with the first reply's
+    on_result(sender, encoded or None) is called on a worker thread with the first reply's
     bytes, or None when no reply came within `timeout_s`.
     """
 
     def __init__(
-        self, session: zenoh.Session, keys: RunKeys, on_result: Callable[[str, bytes | None], None], timeout_s: float = FETCH_TIMEOUT_S
+        self,
+        session: zenoh.Session,
+        keys: RunKeys,
+        on_result: Callable[[str, bytes | None], None],
+        timeout_s: float = FETCH_TIMEOUT_S,
+        workers: int = FETCH_WORKERS,
     ) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
         self._session = session
         self._keys = keys
         self._on_result = on_result
         self._timeout_s = timeout_s
         self._requests: queue.SimpleQueue[str] = queue.SimpleQueue()
         self.errors = 0
-        self._thread = threading.Thread(target=self._work, name="certificate-fetcher", daemon=True)
-        self._thread.start()
+        self._threads = [threading.Thread(target=self._work, name=f"certificate-fetcher-{k}", daemon=True) for k in range(workers)]
+        for thread in self._threads:
+            thread.start()
 
     def request(self, sender: str) -> None:
         self._requests.put(sender)
@@ -94,6 +106,9 @@ class CertificateFetcher:
                 log("certificate_result_error", sender=sender, error=repr(error))
 
     def close(self, timeout_s: float = FETCH_TIMEOUT_S + 1.0) -> None:
-        """Stop after the fetch under way (before the session closes)."""
-        self._requests.put(_STOP)
-        self._thread.join(timeout_s)
+        """Stop after the fetches under way (before the session closes)."""
+        for _ in self._threads:
+            self._requests.put(_STOP)
+        deadline = time.monotonic() + timeout_s
+        for thread in self._threads:
+            thread.join(max(deadline - time.monotonic(), 0.0))

@@ -188,3 +188,36 @@ def test_packets_under_a_revoked_or_unknown_certificate_or_on_another_key_take_n
     assert inbox.rejected["rate_limited"] == 0 and inbox.received_by_sender["iv_1"] == 3
     inbox.accept(_payload("iv_1", 203, certificate.digest), NOW_NS, RECEIVER_XY, now_ns=NOW_NS, key_sender="iv_1")
     assert inbox.rejected["rate_limited"] == 1 and not asked
+
+
+def test_a_peer_s_certificate_is_prefetched_once_when_it_appears() -> None:
+    """The agent asks for a peer's certificate on its alive token: one fetch, none for a stranger,
+    a revoked vehicle or a peer already cached; a packet arriving while it is under way is held
+    (no second fetch) and goes through with the answer."""
+    inbox, asked = _inbox(revoked_vehicles=("iv_3",))
+    certificate = _certificate()
+    for name in ("iv_1", "iv_1", "intruder", "iv_3"):
+        inbox.prefetch_certificate(name, NOW_NS)
+    assert asked == ["iv_1"]
+    _accept(inbox, _payload("iv_1", 1, certificate.digest))  # its first packet, before the answer
+    assert asked == ["iv_1"] and inbox.received == 0
+    inbox.certificate_fetched("iv_1", certificate.encode())
+    assert inbox.received == 1 and inbox.wait_for({"iv_1": 1}, timeout_s=0.0) == {}
+    inbox.prefetch_certificate("iv_1", NOW_NS)  # cached: nothing more to ask
+    _accept(inbox, _payload("iv_1", 2, certificate.digest))
+    assert asked == ["iv_1"] and inbox.received == 2
+    summary = inbox.certificate_summary()
+    assert (summary["fetches"], summary["fetched"], summary["held"], summary["cached"]) == (1, 1, 1, 1)
+
+
+def test_a_prefetch_answered_before_any_packet_leaves_nothing_to_hold() -> None:
+    inbox, asked = _inbox()
+    certificate = _certificate()
+    inbox.prefetch_certificate("iv_1", NOW_NS)
+    inbox.certificate_fetched("iv_1", certificate.encode())
+    _accept(inbox, _payload("iv_1", 1, certificate.digest))
+    assert asked == ["iv_1"] and inbox.received == 1 and inbox.certificate_summary()["held"] == 0
+    inbox.prefetch_certificate("iv_2", NOW_NS)
+    inbox.certificate_fetched("iv_2", None)  # unanswered: its first packet asks again, within its budget
+    _accept(inbox, _payload("iv_2", 1, _certificate("iv_2").digest))
+    assert asked == ["iv_1", "iv_2", "iv_2"]
