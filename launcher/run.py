@@ -72,6 +72,7 @@ from vehicle_agent.transport.messages import (
 from vehicle_agent.transport.session import SENDER_RATE_CAP_FACTOR, SenderRateCap, free_tcp_port, router_config
 
 SHUTDOWN_GRACE_S = 20.0
+SHUTDOWN_PROGRESS_S = 5.0  # past the grace: how long the collector may go without storing a byte
 PROCESS_CHECK_S = 0.2  # how often a running loop looks for processes that died
 COLLECTOR_RESTARTS = 3  # a collector that dies during the run is started again this many times
 REALTIME_START_DELAY_S = 0.5
@@ -369,7 +370,7 @@ class _Launcher:
                 # sequences lets receivers count every packet before they report; the departed
                 # vehicles are named so that the collector waits for no final record of theirs.
                 clock.put(encode_message(Stop(reason, self.last_sequences, sorted(self.departures))))
-            codes = supervisor.wait_all(SHUTDOWN_GRACE_S)
+            codes = self._wait_exits(supervisor)
             failed = {name: code for name, code in codes.items() if code != 0 and name not in self.departures}
             if failed:
                 raise RunFailure(self._describe_exits(failed, supervisor, "did not exit cleanly"))
@@ -410,6 +411,21 @@ class _Launcher:
         if self.abort is not None:
             raise RunFailure(self.abort, metrics)
         return metrics
+
+    def _wait_exits(self, supervisor: Supervisor) -> dict[str, int | None]:
+        """After the stop: until every process exits by itself, SHUTDOWN_GRACE_S, and longer while
+        the collector is still storing records (its files grow): a collector working through the
+        backlog of a saturated realtime fleet is not killed with part of it unstored. The exit
+        codes (None: still running)."""
+        deadline = time.monotonic() + SHUTDOWN_GRACE_S
+        stored = _stored_bytes(self.run_dir / "collected")
+        while True:
+            codes = supervisor.wait_all(min(1.0, max(deadline - time.monotonic(), 0.0)))
+            if (now_stored := _stored_bytes(self.run_dir / "collected")) > stored:
+                stored = now_stored
+                deadline = max(deadline, time.monotonic() + SHUTDOWN_PROGRESS_S)
+            if all(code is not None for code in codes.values()) or time.monotonic() >= deadline:
+                return codes
 
     def _wait_ready(self, names: set[str], supervisor: Supervisor) -> None:
         """Until every process of `names` is ready. A large fleet on few cores comes up one process
@@ -687,6 +703,14 @@ class _Launcher:
                         f"realtime run: {sorted(pending)} did not finish within {duration_s + self.options.tick_timeout_s:.0f} s"
                     )
                 progress.update(task, completed=min(max((time.time_ns() - wall_start_ns) / NS_PER_S, 0.0), duration_s))
+
+
+def _stored_bytes(directory: Path) -> int:
+    """The bytes of the files in `directory` (0 where it is not there): the collector's progress."""
+    try:
+        return sum(entry.stat().st_size for entry in directory.iterdir() if entry.is_file())
+    except OSError:
+        return 0
 
 
 def vehicle_schedule(config: AgentConfig, scenario: Scenario) -> CycleSchedule:

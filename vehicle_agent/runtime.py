@@ -699,15 +699,24 @@ class AgentRuntime:
         summary = json_fields(done)  # for the log
         record = encode_message(done)
         deadline = time.monotonic() + DONE_TIMEOUT_S
+        stored = self.outbox.stored
         try:
             # Closing a session may drop what is still batched: wait for the collector's receipt,
-            # which it gives once every forecast record is stored too.
+            # which it gives once every forecast record is stored too; longer while its receipts
+            # still advance (a collector working through a saturated fleet's backlog)
+            first = True
             while True:
-                self._resend_unconfirmed(force=True)
+                # everything unconfirmed once, then as the outbox's backed-off timeout says (a
+                # forced resend each second would send a slow collector its backlog over and over)
+                self._resend_unconfirmed(force=first)
+                first = False
                 self._out_pub.put(record)
                 if self.outbox.wait_done(DONE_RESEND_S):
                     log("done", **summary)
                     return
+                if self.outbox.stored > stored:
+                    stored = self.outbox.stored
+                    deadline = max(deadline, time.monotonic() + DONE_TIMEOUT_S)
                 if time.monotonic() > deadline:
                     log("done_not_confirmed", timeout_s=DONE_TIMEOUT_S, **summary)
                     return

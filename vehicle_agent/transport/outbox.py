@@ -47,6 +47,12 @@ class RecordOutbox:
             return self._next_index
 
     @property
+    def stored(self) -> int:
+        """The collector's latest cumulative receipt: records 0 .. stored - 1 are on its disk."""
+        with self._lock:
+            return self._stored
+
+    @property
     def unconfirmed(self) -> int:
         with self._lock:
             return len(self._unconfirmed)
