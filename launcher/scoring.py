@@ -275,8 +275,8 @@ def sequence_gap_warnings(vehicles: dict[str, Any]) -> list[str]:
         if gaps and gaps / (gaps + received) > SEQUENCE_GAPS_WARNING:
             warnings.append(
                 f"{vehicle_id} never got {gaps} of its peers' packets ({gaps / (gaps + received):.1%}, gaps in their sequence "
-                "numbers): lost on the way (a partition, a host's link, the router's --sender-rate-cap on a loaded machine) "
-                "or refused before the replay check"
+                "numbers): lost on the way (a partition, a host's link, a full link queue in realtime on a machine that cannot "
+                "keep up, the router's --sender-rate-cap on a loaded machine) or refused before the replay check"
             )
     return warnings
 

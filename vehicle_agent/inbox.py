@@ -341,7 +341,8 @@ class Inbox:
                 self._shed_above[packet.sender_id] = later
             if last >= 0 and packet.sequence >> SEQUENCE_INCARNATION_SHIFT == last >> SEQUENCE_INCARNATION_SHIFT:
                 # numbers skipped within one life: packets that never got this far (lost on the way,
-                # cut by the router's sender cap, refused before the replay check); one released
+                # dropped at a full link queue in realtime, cut by the router's sender cap, refused
+                # before the replay check); one released
                 # from the hold below the highest was one of them, unless it is below the first
                 # this receiver took of that life (numbers before it were never counted)
                 if packet.sequence > last:
