@@ -433,12 +433,11 @@ class _Launcher:
         that came up, so only a fleet in which none has come up for that long fails."""
         timeout_s = self.options.startup_timeout_s
         deadline = time.monotonic() + timeout_s
-        up = len(names & self.ready)
+        up = 0
         while not names <= self.ready:
             self._check_processes(supervisor)
-            if len(names & self.ready) > up:
-                up = len(names & self.ready)
-                deadline = time.monotonic() + timeout_s
+            if (now_up := len(names & self.ready)) > up:
+                up, deadline = now_up, time.monotonic() + timeout_s
             if time.monotonic() > deadline:
                 missing = sorted(names - self.ready)
                 raise RunFailure(

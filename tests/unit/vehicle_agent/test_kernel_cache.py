@@ -184,6 +184,29 @@ def test_merging_step_caches_keeps_each_function_from_one_step(tmp_path: Path, b
 
 
 _TAKE_LOCK = "from vehicle_agent import compiled\nwith compiled.compile_lock():\n    print('locked')"
+_TAKE_SHARED = "from vehicle_agent import compiled\nwith compiled.compile_lock(shared=True):\n    print('locked')"
+
+
+def _takes_it_at_once(code: str, env: dict[str, str]) -> None:
+    """Another process runs `code` (a lock taken) and gets the lock while this one holds its own."""
+    taken = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True, timeout=60)
+    assert taken.stdout.strip() == "locked"
+
+
+def _start_held_up(code: str, env: dict[str, str]) -> subprocess.Popen[str]:
+    """Another process runs `code` and is still waiting for the lock 3 s later (the caller releases
+    its own, then checks it got it: `_gets_it_after`)."""
+    waiting = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        waiting.wait(timeout=3.0)
+    except subprocess.TimeoutExpired:
+        pass
+    assert waiting.returncode is None
+    return waiting
+
+
+def _gets_it_after(waiting: subprocess.Popen[str]) -> None:
+    assert waiting.communicate(timeout=60)[0].strip() == "locked"
 
 
 def test_the_compile_lock_is_one_per_cache_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -191,20 +214,10 @@ def test_the_compile_lock_is_one_per_cache_directory(tmp_path: Path, monkeypatch
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     with compiled.compile_lock():
         # another cache (another installation) is not held up by this one's lock ...
-        other_env = {**env, "NUMBA_CACHE_DIR": str(tmp_path / "cache-b")}
-        other = subprocess.run([sys.executable, "-c", _TAKE_LOCK], env=other_env, check=True, capture_output=True, text=True, timeout=60)
-        assert other.stdout.strip() == "locked"
+        _takes_it_at_once(_TAKE_LOCK, {**env, "NUMBA_CACHE_DIR": str(tmp_path / "cache-b")})
         # ... a process of the same cache waits until it is released
-        same = subprocess.Popen([sys.executable, "-c", _TAKE_LOCK], env=env, stdout=subprocess.PIPE, text=True)
-        try:
-            same.wait(timeout=3.0)
-        except subprocess.TimeoutExpired:
-            pass
-        assert same.returncode is None
-    assert same.communicate(timeout=60)[0].strip() == "locked"
-
-
-_TAKE_SHARED = "from vehicle_agent import compiled\nwith compiled.compile_lock(shared=True):\n    print('locked')"
+        same = _start_held_up(_TAKE_LOCK, env)
+    _gets_it_after(same)
 
 
 def test_loads_of_what_the_parent_loaded_share_the_lock_and_a_compile_waits_for_them(
@@ -213,17 +226,9 @@ def test_loads_of_what_the_parent_loaded_share_the_lock_and_a_compile_waits_for_
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     with compiled.compile_lock(shared=True):  # one process loading
-        # another load goes ahead at once ...
-        loader = subprocess.run([sys.executable, "-c", _TAKE_SHARED], env=env, check=True, capture_output=True, text=True, timeout=60)
-        assert loader.stdout.strip() == "locked"
-        # ... a compile (the exclusive lock) waits until the loads are done
-        compiler = subprocess.Popen([sys.executable, "-c", _TAKE_LOCK], env=env, stdout=subprocess.PIPE, text=True)
-        try:
-            compiler.wait(timeout=3.0)
-        except subprocess.TimeoutExpired:
-            pass
-        assert compiler.returncode is None
-    assert compiler.communicate(timeout=60)[0].strip() == "locked"
+        _takes_it_at_once(_TAKE_SHARED, env)  # another load goes ahead at once ...
+        compiler = _start_held_up(_TAKE_LOCK, env)  # ... a compile (the exclusive lock) waits until the loads are done
+    _gets_it_after(compiler)
 
 
 def test_a_process_loads_under_the_shared_lock_only_what_its_parent_loaded_from_the_same_cache(
